@@ -186,8 +186,12 @@ class Capture(nn.Module):
             cfg.baseline_m, self.eta_c, self.xi, cfg.shadow_softness_m, cfg.ambient,
         )  # fmt: skip
         if noise:
-            eps = torch.randn(ir.shape, generator=generator, dtype=ir.dtype)
-            ir = soft_floor(ir + eps * self.sigma_n + self.mu_n)
+            ir = self.add_noise(ir, generator)
         depth = torch.where(hits.hit, points[:, 2], torch.zeros_like(points[:, 2]))
         shape = (1, 1, h, w)
         return CaptureResult(ir.reshape(shape), depth.reshape(shape), shadow.reshape(shape), hits.hit.reshape(shape))
+
+    def add_noise(self, ir: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The sensor's noise f_n(I) = I + eps sigma_n + mu_n, then the soft floor at 0 (any shape, intensity units)."""
+        eps = torch.randn(ir.shape, generator=generator, dtype=ir.dtype)
+        return soft_floor(ir + eps * self.sigma_n + self.mu_n)

@@ -60,6 +60,12 @@ def _cmd_stereo_eval(args: argparse.Namespace) -> int:
     return run_stereo_eval(args)
 
 
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    from dds_model.diagnose import run_diagnose_cli
+
+    return run_diagnose_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dds", description="DDS: differentiable structured-light depth sensor simulation")
     sub = p.add_subparsers(dest="command", required=True)
@@ -106,6 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     se = sub.add_parser("stereo-eval", help="the soft matcher against StereoBM / StereoSGBM on Middlebury")
     add_stereo_eval_arguments(se)
     se.set_defaults(func=_cmd_stereo_eval)
+    from dds_model.diagnose import add_diagnose_arguments
+
+    dg = sub.add_parser("diagnose", help="what the simulation gets wrong on measured data: residuals, cause, gain")
+    add_diagnose_arguments(dg)
+    dg.set_defaults(func=_cmd_diagnose)
     return p
 
 

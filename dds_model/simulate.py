@@ -49,13 +49,15 @@ class Simulator:
         self.generator = torch.Generator().manual_seed(int(seed))
 
     @torch.no_grad()
-    def render(self, rotation: np.ndarray, translation: np.ndarray) -> Frame:
-        """Render one frame from a camera pose (optical frame to world: (3, 3) rotation, (3,) translation in m)."""
+    def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0) -> Frame:
+        """Render one frame from a camera pose (optical frame to world: (3, 3) rotation, (3,) translation in m) at
+        ``time_s`` seconds since the capture started (used by time-dependent extensions)."""
         res = self.pipeline(
             self.scene,
             torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
             torch.as_tensor(np.asarray(translation), dtype=torch.float32),
             generator=self.generator,
+            time_s=torch.tensor([float(time_s)]),
         )
         return self.frame_from(res.depth[0, 0].numpy(), res.valid[0, 0].numpy(), res.ir[0, 0].numpy(),
                                res.depth_clean[0, 0].numpy())  # fmt: skip
@@ -72,7 +74,13 @@ class Simulator:
 
 
 def simulate_capture(
-    sensor: SensorConfig, scene: SceneConfig, out: str | Path, frames: int = 1, seed: int = 0, poses=None
+    sensor: SensorConfig,
+    scene: SceneConfig,
+    out: str | Path,
+    frames: int = 1,
+    seed: int = 0,
+    poses=None,
+    stamps_ns: list[int] | None = None,
 ) -> Path:
     """Render ``frames`` frames into a capture folder (DESIGN section 4) plus ``preview.png`` of the first frame.
 
@@ -82,17 +90,23 @@ def simulate_capture(
         frames: number of frames.
         seed: noise seed.
         poses: optional list of (rotation (3, 3), translation (3,)); default: a static camera at the origin.
+        stamps_ns: optional stamp of every frame, ns (default: 30 Hz from 0); time since the first drives
+            time-dependent extensions.
     Returns:
         The folder.
     """
     sim = Simulator(sensor, scene, seed)
     if poses is None:
         poses = [(np.eye(3), np.zeros(3))] * frames
+    if stamps_ns is None:
+        stamps_ns = [i * STAMP_PERIOD_NS for i in range(len(poses))]
+    if len(stamps_ns) != len(poses):
+        raise ValueError(f"{len(stamps_ns)} stamps for {len(poses)} poses")
     with CaptureWriter(out, sensor, scene) as writer:
         for i, (rot, trans) in enumerate(progress(poses, "simulate")):
-            f = sim.render(rot, trans)
+            f = sim.render(rot, trans, (stamps_ns[i] - stamps_ns[0]) * 1e-9)
             q = matrix_to_quaternion_xyzw(rot)
-            writer.add(i, i * STAMP_PERIOD_NS, f.depth_mm, rot, trans, q, ir=f.ir, gt_mm=f.gt_depth_mm)
+            writer.add(i, int(stamps_ns[i]), f.depth_mm, rot, trans, q, ir=f.ir, gt_mm=f.gt_depth_mm)
             if i == 0:
                 ok, png = cv2.imencode(".png", preview_image(f.ir, f.depth_mm, (sensor.z_min_m, sensor.z_max_m)))
                 writer.write_file("preview.png", png.tobytes())

@@ -67,12 +67,13 @@ class OrtSimulator(Simulator):
         self.uses_depth_clean = "depth_clean" in input_names(self.pipeline)
 
     @torch.no_grad()
-    def render(self, rotation: np.ndarray, translation: np.ndarray) -> Frame:
-        cap = self.pipeline.capture(
+    def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0) -> Frame:
+        """As ``Simulator.render``; the exported graph has no time input (time-dependent extensions see t = 0)."""
+        ir_clean, depth_clean, shadow = self.pipeline.capture_clean(
             self.scene,
             torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
             torch.as_tensor(np.asarray(translation), dtype=torch.float32),
-            generator=self.generator,
         )
-        depth = self.matcher(cap.ir, cap.shadow, cap.depth_clean if self.uses_depth_clean else None)[0, 0]
-        return self.frame_from(depth, depth > 0, cap.ir[0, 0].numpy(), cap.depth_clean[0, 0].numpy())
+        ir = self.pipeline.sensor_noise(ir_clean, self.generator)
+        depth = self.matcher(ir, shadow, depth_clean if self.uses_depth_clean else None)[0, 0]
+        return self.frame_from(depth, depth > 0, ir[0, 0].numpy(), depth_clean[0, 0].numpy())

@@ -1,0 +1,268 @@
+"""``dds diagnose DIR --out R`` (DESIGN section 7): what the simulation gets wrong on measured data, and why.
+
+1. Every frame of the capture folder is ray traced once with the nominal sensor (``diagnose_fit.Observed``).
+2. The frames are split: with two or more frames, alternate frames fit and are held out (time interleaved, so a drift
+   is interpolated, not extrapolated); a single frame is split into a checkerboard of tiles.
+3. The nominal simulation is scored on the held-out part (``discrepancy``: per-tile distance between the measured and
+   simulated error distributions, mm), and so is a second nominal simulation against a third one: the *floor*, what
+   the score is when the model is right.
+4. Every registered extension is fitted on the fitting part and scored on the held-out part.
+5. The cause (``select``): if the nominal score is within ``EXPLAINED_RATIO`` of the floor, ``"none"``. Otherwise the
+   candidate with the lowest held-out score after a penalty of ``PARAM_PENALTY`` per fitted parameter, if its
+   held-out gain is at least ``MIN_GAIN``; else ``"unexplained"``. With a cause found and the score still above the
+   floor, the remaining extensions are fitted on top of it and the best further gain is reported as ``next``.
+6. ``diagnose_structure`` measures the residual's structure and ``diagnose_report`` writes report.md with figures;
+   diagnosis.json and sensor_extended.yaml go beside it. The output folder appears complete or not at all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dds_model import discrepancy, extensions
+from dds_model.config import SensorConfig, load_sensor, save_sensor
+from dds_model.conventions import MM_PER_M
+from dds_model.diagnose_fit import Fitted, Observed, Part, evaluate, fit, sensor_with, simulate
+from dds_model.errors import ConfigError
+from dds_model.io import read_capture
+from dds_model.pipeline import DDSPipeline
+from dds_model.progress import progress
+from dds_model.scene import MitsubaScene
+
+EXPLAINED_RATIO = 1.5  # nominal held-out score <= this x the floor: the nominal model explains the data
+MIN_GAIN = 0.25  # a cause must cut the held-out score by at least this share
+PARAM_PENALTY = 0.03  # candidates are ranked by score x (1 + PARAM_PENALTY x fitted parameters)
+DEFAULT_TILE_PX = 12
+MIN_COMPARABLE = 200  # measured valid pixels in the comparison mask needed to diagnose at all
+
+
+@dataclass(frozen=True)
+class Candidate:
+    fitted: Fitted
+    score: discrepancy.Score
+
+    def row(self) -> dict:
+        return {"effect": self.fitted.name, "parameters": _round(self.fitted.parameters),
+                "heldout_score_mm": _r(self.score.score_mm), "heldout_rmse_mm": _r(self.score.rmse_mm),
+                "heldout": self.score.as_dict()}  # fmt: skip
+
+
+def _r(x: float, nd: int = 2):
+    return None if not math.isfinite(x) else round(float(x), nd)
+
+
+def _round(params: dict) -> dict:
+    return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in params.items()}
+
+
+def add_diagnose_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
+    p.add_argument(
+        "--out", required=True, help="report folder to create (diagnosis.json, sensor_extended.yaml, report.md)"
+    )
+    p.add_argument("--sensor", help="nominal sensor file (default: the capture folder's sensor.yaml)")
+    p.add_argument(
+        "--tile", type=int, default=DEFAULT_TILE_PX, help=f"tile size of the comparison, px ({DEFAULT_TILE_PX})"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of every simulated noise draw (default 0)")
+    p.add_argument("--effects", help="comma-separated extensions to consider (default: all registered)")
+
+
+def windowed(sensor: SensorConfig) -> SensorConfig:
+    """The sensor searching only the disparities of each frame's z-buffer range (paper 3.1.1): the diagnosis
+    simulates many times, and every candidate alike, so it trades the rare gross mismatch outside the scene's range
+    (which the scores' central quantiles ignore anyway) for a 2 .. 5x faster matcher."""
+    return sensor.replace(matching=replace(sensor.matching, zbuffer_range=True))
+
+
+def observe(capture, sensor: SensorConfig, sensor_source: str) -> Observed:
+    """Read the measured depth and ray trace every frame once. Raises ConfigError on frames that disagree."""
+    h, w = capture.sensor.height_px, capture.sensor.width_px
+    if (sensor.height_px, sensor.width_px) != (h, w):
+        raise ConfigError(sensor_source, "image", f"is {sensor.width_px} x {sensor.height_px}, the capture's frames "
+                          f"are {w} x {h}")  # fmt: skip
+    measured = torch.from_numpy(np.stack([capture.depth_mm(i).astype(np.float32) for i in range(len(capture.frames))]))
+    measured = measured[:, None] / MM_PER_M
+    pipe = DDSPipeline(sensor).eval()
+    scene = MitsubaScene(capture.scene)
+    rot = torch.from_numpy(np.stack([f.rotation for f in capture.frames])).float()
+    trans = torch.from_numpy(np.stack([f.translation for f in capture.frames])).float()
+    with torch.no_grad():
+        ir, clean, shadow = pipe.capture_clean(scene, rot, trans)
+    stamps = torch.tensor([f.stamp_ns for f in capture.frames], dtype=torch.float64)
+    time_s = ((stamps - stamps[0]) * 1e-9).float()
+    mask = discrepancy.comparison_mask(clean, shadow, sensor.block_size_px, (sensor.z_min_m, sensor.z_max_m))
+    comparable = int(((measured > 0) & mask).sum())
+    if comparable < MIN_COMPARABLE:
+        raise ConfigError(capture.root / "frames.csv", "depth", f"only {comparable} measured pixels with depth where "
+                          f"the scene has a surface in range (need {MIN_COMPARABLE}): every pixel invalid, or the "
+                          "scene/poses do not match the frames")  # fmt: skip
+    return Observed(measured, ir, clean, shadow, time_s, mask)
+
+
+def split(obs: Observed, tile: int) -> tuple[Part, Part, str]:
+    """(fitting part, held-out part, how): alternate frames, or a checkerboard of tiles for a single frame."""
+    n, _, h, w = obs.measured.shape
+    if n >= 2:
+        fit_f = list(range(0, n, 2))
+        held_f = list(range(1, n, 2))
+        ones = lambda k: torch.ones(k, 1, h, w, dtype=torch.bool)  # noqa: E731
+        return Part(fit_f, ones(len(fit_f))), Part(held_f, ones(len(held_f))), "alternate frames"
+    ty = torch.arange(h).view(h, 1) // tile
+    tx = torch.arange(w).view(1, w) // tile
+    board = ((ty + tx) % 2 == 0).view(1, 1, h, w)
+    return Part([0], board), Part([0], ~board), "checkerboard of tiles (one frame)"
+
+
+def floor_score(pipe: DDSPipeline, obs: Observed, part: Part, tile: int, seed: int) -> discrepancy.Score:
+    """The score of one nominal simulation against another: what the score is when the model is right."""
+    with torch.no_grad():
+        pseudo, pseudo_valid, _ = simulate(pipe, obs, part.frames, seed + 104729, draws=1)
+        depth, valid, _ = simulate(pipe, obs, part.frames, seed + 7919)
+    mask = obs.mask[part.frames] & part.mask
+    pseudo = torch.round(pseudo * MM_PER_M) / MM_PER_M  # whole mm, as a capture folder stores depth
+    return discrepancy.score(pseudo, pseudo_valid, depth, valid, obs.depth_clean[part.frames], mask, tile)
+
+
+def rank(c: Candidate) -> float:
+    s = c.score.score_mm
+    return s * (1 + PARAM_PENALTY * c.fitted.n_params) if math.isfinite(s) else math.inf
+
+
+def fit_all(names, nominal, base, obs, fit_part, held_part, tile, seed, label) -> list[Candidate]:
+    out = []
+    for name in progress(names, label):
+        fitted = fit(name, nominal, base, obs, fit_part, tile, seed)
+        pipe = DDSPipeline(sensor_with(nominal, fitted.blocks)).eval()
+        out.append(Candidate(fitted, evaluate(pipe, obs, held_part, tile, seed)))
+    return sorted(out, key=rank)
+
+
+def select(before: float, floor: float, candidates: list[Candidate]) -> str:
+    """The cause: "none", an extension's name or "unexplained" (the criterion of the module doc). Gains are
+    measured above the floor: (D - floor) must fall by MIN_GAIN."""
+    if before <= EXPLAINED_RATIO * floor:
+        return "none"
+    best = candidates[0] if candidates else None
+    if best is None or not best.score.score_mm - floor <= (1 - MIN_GAIN) * (before - floor):
+        return "unexplained"
+    return best.fitted.name
+
+
+def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, seed: int = 0, effects=None) -> dict:
+    """Run the diagnosis and write R/diagnosis.json, R/sensor_extended.yaml, R/report.md (+ figures).
+
+    Raises:
+        ConfigError: bad capture folder, sensor, options or data (nothing is written then).
+    """
+    from dds_model.diagnose_report import write_report
+    from dds_model.diagnose_structure import structure
+
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(out, "", "output folder exists and is not empty")
+    if tile < 4:
+        raise ConfigError("--tile", "", f"must be >= 4 px, got {tile}")
+    capture = read_capture(capture_dir)
+    source = str(sensor_path) if sensor_path else str(Path(capture_dir) / "sensor.yaml")
+    nominal = load_sensor(sensor_path) if sensor_path else capture.sensor
+    names = _effect_names(effects, nominal)
+    declared, nominal = nominal, windowed(nominal)
+    obs = observe(capture, nominal, source)
+    fit_part, held_part, how = split(obs, tile)
+    pipe = DDSPipeline(nominal).eval()
+    before = evaluate(pipe, obs, held_part, tile, seed)
+    floor = floor_score(pipe, obs, held_part, tile, seed)
+    candidates = fit_all(names, nominal, {}, obs, fit_part, held_part, tile, seed, "diagnose")
+    cause = select(before.score_mm, floor.score_mm, candidates)
+    winner = next((c for c in candidates if c.fitted.name == cause), None)
+    second = []
+    if winner is not None and winner.score.score_mm > EXPLAINED_RATIO * floor.score_mm:
+        rest = [n for n in names if n != cause]
+        second = fit_all(rest, nominal, winner.fitted.blocks, obs, fit_part, held_part, tile, seed, "next effect")
+    nxt = None
+    if second and select(winner.score.score_mm, floor.score_mm, second) == second[0].fitted.name:
+        nxt = second[0]
+    final_blocks = (nxt or winner).fitted.blocks if winner else {}
+    extended = sensor_with(declared, final_blocks)
+    after = (nxt or winner).score if winner else before
+    result = {
+        "cause": cause,
+        "parameters": _round(winner.fitted.parameters) if winner else {},
+        "heldout_rmse_mm": {"before": _r(before.rmse_mm), "after": _r(after.rmse_mm), "floor": _r(floor.rmse_mm)},
+        "heldout_score_mm": {"before": _r(before.score_mm), "after": _r(after.score_mm), "floor": _r(floor.score_mm)},
+        "heldout": {"before": before.as_dict(), "after": after.as_dict(), "floor": floor.as_dict()},
+        "candidates": [c.row() for c in candidates],
+        "next": None if nxt is None else {**nxt.row(), "gain": _r(_gain(winner.score, nxt.score, floor), 3)},
+        "next_candidates": [c.row() for c in second],
+        "fit_frames": fit_part.frames,
+        "heldout_frames": held_part.frames,
+        "split": how,
+        "criterion": {
+            "explained_ratio": EXPLAINED_RATIO,
+            "min_gain": MIN_GAIN,
+            "param_penalty": PARAM_PENALTY,
+            "tile_px": tile,
+        },  # fmt: skip
+    }
+    with torch.no_grad():
+        every = list(range(len(capture.frames)))
+        sim_before = simulate(pipe, obs, every, seed + 7919)[:2]
+        sim_after = simulate(DDSPipeline(windowed(extended)).eval(), obs, every, seed + 7919)[:2]
+    result["structure"], arrays = structure(obs, nominal, sim_before, sim_after, held_part)
+    if cause == "unexplained":
+        result["correlates_with"] = result["structure"]["correlations"][0]["factor"]
+    _write(out, result, extended, lambda d: write_report(d, result, arrays, obs))
+    return result
+
+
+def _gain(before: discrepancy.Score, after: discrepancy.Score, floor: discrepancy.Score) -> float:
+    """Share of the score above the floor that ``after`` removes."""
+    return 1.0 - (after.score_mm - floor.score_mm) / max(before.score_mm - floor.score_mm, 1e-9)
+
+
+def _effect_names(effects, nominal: SensorConfig) -> list[str]:
+    known = extensions.registry()
+    if effects is None:
+        names = list(known)
+    else:
+        names = [t.strip() for t in str(effects).split(",") if t.strip()]
+        for n in names:
+            if n not in known:
+                raise ConfigError("--effects", n, f"unknown extension (known: {', '.join(known)})")
+    # An extension the nominal sensor already has is part of the nominal model, not a candidate.
+    return [n for n in names if n not in nominal.extensions]
+
+
+def _write(out: Path, result: dict, extended: SensorConfig, report) -> None:
+    """Write everything into a temporary folder beside ``out`` and rename it into place (all or nothing)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        (tmp / "diagnosis.json").write_text(json.dumps(result, indent=1) + "\n")
+        save_sensor(extended, tmp / "sensor_extended.yaml")
+        report(tmp)
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def run_diagnose_cli(args: argparse.Namespace) -> int:
+    result = diagnose(args.capture, args.out, args.sensor, args.tile, args.seed, args.effects)
+    rm = result["heldout_score_mm"]
+    print(f"cause: {result['cause']} {json.dumps(result['parameters'])}  held-out score {rm['before']} -> "
+          f"{rm['after']} mm (floor {rm['floor']} mm)  report: {Path(args.out) / 'report.md'}")  # fmt: skip
+    return 0

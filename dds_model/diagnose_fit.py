@@ -1,0 +1,185 @@
+"""Fitting and scoring model extensions for ``dds diagnose``.
+
+The ray tracing of every measured frame is done once (``Observed``: noise-free IR, clean depth, shadow); a candidate
+sensor then only re-runs what its extensions change. ``disparity`` and ``depth`` stage candidates act after the
+matcher, so the matcher's output for a few fixed noise draws is cached and each Adam step costs a few tensor ops;
+``ir`` stage candidates re-run the sensor noise and the matcher (with gradients) at every step.
+
+Every candidate is fitted the same way: Adam on its ``fittable`` coordinates, minimising ``discrepancy.loss`` on the
+fitting part of the data; extensions with a ``prefit`` (the lattice of ``disparity_quantization``) first fit what has
+no gradient from the measured values alone. Nothing here knows which effect the data holds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from dds_model import discrepancy, extensions
+from dds_model.config import SensorConfig
+from dds_model.discrepancy import Score
+from dds_model.losses import border_mask, soft_validity
+from dds_model.pipeline import DDSPipeline
+
+DRAWS = 2  # simulated noise draws per frame (pooled per tile)
+LR = 0.1  # Adam step in every extension's coordinate (units put an effect's plausible range at a few units)
+STEPS_AFTER_MATCHER = 120
+STEPS_IR = 30
+SOFT_VALID_T = 0.05  # temperature of the soft validity (as losses.LossConfig)
+EVAL_SEED_STREAM = 7919  # held-out scoring draws use seeds offset by this (fixed across candidates)
+
+
+@dataclass(frozen=True)
+class Observed:
+    """Measured frames with their noise-free simulation. Tensors (N, 1, H, W) unless said."""
+
+    measured: torch.Tensor  # measured depth, m, 0 invalid
+    ir_clean: torch.Tensor  # noise-free IR of the nominal capture
+    depth_clean: torch.Tensor  # noise-free depth, m
+    shadow: torch.Tensor  # shadow probability
+    time_s: torch.Tensor  # (N,) seconds since the first frame
+    mask: torch.Tensor  # bool: comparable pixels (discrepancy.comparison_mask)
+
+    @property
+    def valid(self) -> torch.Tensor:
+        return self.measured > 0
+
+
+@dataclass(frozen=True)
+class Part:
+    """A part of the data: frames and, per frame, the pixels that belong to it ((F, 1, H, W) bool)."""
+
+    frames: list[int]
+    mask: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Fitted:
+    """A fitted candidate: the extension blocks of the sensor and the candidate's own fitted parameters."""
+
+    name: str
+    blocks: dict  # every extension block of the candidate sensor (earlier winners included)
+    parameters: dict  # this extension's fittable parameters, fitted
+    n_params: int
+
+
+def sensor_with(nominal: SensorConfig, blocks: dict) -> SensorConfig:
+    return nominal.replace(extensions={**nominal.extensions, **blocks})
+
+
+def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, draws: int = DRAWS, soft: bool = False):
+    """``draws`` noise draws of ``frames``, seeds fixed by ``seed``: depth (F, S, H, W) m, validity (F, S, H, W) and,
+    with ``soft``, a straight-through soft validity (the hard one forward, sigmoid(peak) gradients backward)."""
+    depth, valid, soft_valid = [], [], []
+    f = frames
+    for s in range(draws):
+        gen = torch.Generator().manual_seed(seed + s)
+        res = pipe.sense(obs.ir_clean[f], obs.shadow[f], obs.depth_clean[f], obs.time_s[f], gen)
+        depth.append(res.depth)
+        valid.append(res.valid)
+        if soft:
+            inside = border_mask(res.peak.shape, pipe.cfg.block_size_px)
+            p = soft_validity(res.peak, res.shadow, pipe.cfg.matching.min_zncc, SOFT_VALID_T, inside)
+            soft_valid.append(res.valid.to(p.dtype) + (p - p.detach()))
+    soft_out = torch.cat(soft_valid, 1) if soft else None
+    return torch.cat(depth, 1), torch.cat(valid, 1), soft_out
+
+
+def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, tile: int, seed: int) -> Score:
+    """The discrepancy on ``part`` with fixed noise draws (the same for every candidate)."""
+    with torch.no_grad():
+        depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
+    f = part.frames
+    return discrepancy.score(
+        obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], obs.mask[f] & part.mask, tile
+    )
+
+
+def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig) -> dict:
+    """Parameters an extension fits from the measured values alone (no gradient), or {}."""
+    if not hasattr(cls, "prefit"):
+        return {}
+    f = part.frames
+    sel = obs.valid[f] & obs.mask[f] & part.mask
+    z_mm = torch.unique(torch.round(obs.measured[f][sel].double() * 1000.0))  # the lattice is in the values
+    fb_mm = sensor.focal_baseline * 1000.0
+    disparity = fb_mm / z_mm
+    # A depth stored in whole mm pins its disparity to within fb / z^2 * 0.5 mm: weight by that sharpness.
+    weight = (z_mm**2 / fb_mm).clamp_max(1e6)
+    out = cls.prefit(disparity, weight)
+    return {k: v for k, v in out.items() if k in cls.defaults}
+
+
+def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part, tile: int, seed: int) -> Fitted:
+    """Fit extension ``name`` on top of the extension blocks ``base`` (earlier winners, kept fixed)."""
+    cls = extensions.registry()[name]
+    block = {**cls.defaults, **cls.fit_start}
+    block.update(prefit_block(cls, obs, part, nominal))
+    pipe = DDSPipeline(sensor_with(nominal, {**base, name: block})).eval()
+    for p in pipe.parameters():
+        p.requires_grad_(False)
+    ext = pipe.extensions[name]
+    params = list(ext.coords.values())
+    for p in params:
+        p.requires_grad_(True)
+    if params:
+        _descend(pipe, ext, obs, part, tile, seed)
+    fitted = ext.block()
+    return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in (*cls.fittable, *_prefitted(cls))},
+                  len(cls.fittable) + len(_prefitted(cls)))  # fmt: skip
+
+
+def _prefitted(cls) -> tuple[str, ...]:
+    return ("steps_per_px", "offset_px") if hasattr(cls, "prefit") else ()
+
+
+def _descend(pipe: DDSPipeline, ext, obs: Observed, part: Part, tile: int, seed: int) -> None:
+    f = part.frames
+    mask = obs.mask[f] & part.mask
+    measured, valid_m, clean = obs.measured[f], obs.valid[f], obs.depth_clean[f]
+    params = list(ext.coords.values())
+    after_matcher = ext.stage != "ir"
+    steps = STEPS_AFTER_MATCHER if after_matcher else STEPS_IR
+    opt = torch.optim.Adam(params, lr=LR)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.5 * (1 + math.cos(math.pi * k / steps)) + 0.02)
+    if after_matcher:
+        cached = _match_cache(pipe, obs, f, seed)
+    for k in range(steps):
+        opt.zero_grad()
+        if after_matcher:
+            depth, valid = _after_matcher(pipe, cached, obs, f)
+            soft = valid.to(depth.dtype)
+        else:
+            depth, valid, soft = simulate(pipe, obs, f, seed + 1000 * (k + 1), soft=True)  # fresh noise every step
+        loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, tile)
+        if not loss.requires_grad:
+            return
+        loss.backward()
+        opt.step()
+        sched.step()
+
+
+def _match_cache(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int):
+    """The matcher's raw (disparity, valid) for DRAWS noise draws of ``frames``, each (F, 1, H, W)."""
+    out = []
+    with torch.no_grad():
+        for s in range(DRAWS):
+            gen = torch.Generator().manual_seed(seed + s)
+            ir = pipe.sensor_noise(obs.ir_clean[frames], gen)
+            window = pipe.search_window(obs.depth_clean[frames])
+            m = pipe.matcher(ir, pipe.references(pipe.capture), window)
+            out.append((m.disparity, pipe.validity(m.valid, m.disparity, obs.shadow[frames])))
+    return out
+
+
+def _after_matcher(pipe: DDSPipeline, cached, obs: Observed, frames: list[int]):
+    depth, valid = [], []
+    for s, (disparity, v) in enumerate(cached):
+        z, _ = pipe.to_depth(disparity, v, obs.time_s[frames])
+        gen = torch.Generator().manual_seed(s)  # the post-process's own noise, if any, fixed per draw
+        z = pipe.post(z, obs.depth_clean[frames], obs.shadow[frames], v, gen)
+        depth.append(z)
+        valid.append(v)
+    return torch.cat(depth, 1), torch.cat(valid, 1)

@@ -1,0 +1,181 @@
+"""``dds diagnose``'s report.md and its figures (PNG, matplotlib's Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from dds_model.conventions import MM_PER_M  # noqa: E402
+from dds_model.diagnose_structure import FACTORS  # noqa: E402
+from dds_model.discrepancy import HOLE_WEIGHT_MM, TIE_WEIGHT_MM  # noqa: E402
+
+FACTOR_LABELS = {"depth_m": "depth (m)", "radius": "image radius (normalised)", "incidence_deg": "incidence (deg)",
+                 "row": "row (px)", "column": "column (px)", "time_s": "time (s)"}  # fmt: skip
+
+
+def _mean_map(r: np.ndarray, frames: list[int]) -> np.ndarray:
+    sel = r[frames]
+    count = np.isfinite(sel).sum(0)
+    total = np.nansum(sel, 0)
+    return np.where(count > 0, total / np.maximum(count, 1), np.nan) * MM_PER_M
+
+
+def residual_maps(path: Path, arrays: dict, frames: list[int]) -> None:
+    before, after = _mean_map(arrays["r_before"], frames), _mean_map(arrays["r_after"], frames)
+    finite = np.abs(before[np.isfinite(before)])
+    lim = float(np.quantile(finite, 0.98)) if finite.size else 1.0
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    for ax, img, title in ((axes[0], before, "nominal model"), (axes[1], after, "extended model")):
+        im = ax.imshow(img, cmap="RdBu_r", vmin=-lim, vmax=lim)
+        ax.set_title(f"residual measured - simulated, {title}")
+        ax.axis("off")
+    fig.colorbar(im, ax=axes, label="mm (mean over held-out frames)", shrink=0.9)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def error_curves(path: Path, arrays: dict) -> None:
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), constrained_layout=True)
+    for ax, f in zip(axes.flat, FACTORS, strict=True):
+        for key, style in (("before", "o-"), ("after", "s--")):
+            c = arrays["curves"][key][f]
+            if c["centres"]:
+                ax.plot(c["centres"], c["median_mm"], style, ms=3, label=f"{key} (R2 {c['r2']:.2f})")
+        ax.axhline(0.0, color="0.6", lw=0.8)
+        ax.set_xlabel(FACTOR_LABELS[f])
+        ax.set_ylabel("median residual (mm)")
+        ax.legend(fontsize=7)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def candidate_bars(path: Path, result: dict) -> None:
+    rows = [c for c in result["candidates"] if c["heldout_score_mm"] is not None]
+    fig, ax = plt.subplots(figsize=(8, 3.2), constrained_layout=True)
+    ax.barh([c["effect"] for c in rows][::-1], [c["heldout_score_mm"] for c in rows][::-1], color="0.55")
+    rm = result["heldout_score_mm"]
+    ax.axvline(rm["before"], color="C3", label=f"nominal {rm['before']} mm")
+    ax.axvline(rm["floor"], color="C2", ls="--", label=f"floor {rm['floor']} mm")
+    ax.set_xlabel("held-out score D (mm, lower is better)")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _table(rows: list[list], header: list[str]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join("" if v is None else str(v) for v in row) + " |" for row in rows]
+    return "\n".join(out)
+
+
+def _params(p: dict) -> str:
+    return ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}" for k, v in p.items())
+
+
+def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
+    """Write out/report.md and its figures."""
+    residual_maps(out / "residual_maps.png", arrays, result["heldout_frames"])
+    error_curves(out / "error_curves.png", arrays)
+    candidate_bars(out / "candidates.png", result)
+    rm = result["heldout_score_mm"]
+    rmse = result["heldout_rmse_mm"]
+    n, _, h, w = obs.measured.shape
+    cause = result["cause"]
+    st = result["structure"]
+    lines = [
+        "# DDS diagnosis",
+        "",
+        f"{n} frames of {w} x {h} px; fitting frames {result['fit_frames']}, held-out frames "
+        f"{result['heldout_frames']} ({result['split']}).",
+        "",
+        "## Finding",
+        "",
+    ]
+    if cause == "none":
+        lines.append(f"**The nominal model explains the data**: its held-out score, {rm['before']} mm, is within "
+                     f"{result['criterion']['explained_ratio']}x of the floor ({rm['floor']} mm, the score of one "
+                     "nominal simulation against another).")  # fmt: skip
+    elif cause == "unexplained":
+        top = st["correlations"][0]
+        lines.append(f"**Unexplained**: the nominal model misses the data (held-out score {rm['before']} mm, floor "
+                     f"{rm['floor']} mm) and no registered extension cuts that by "
+                     f"{int(result['criterion']['min_gain'] * 100)} %. The residual correlates most with "
+                     f"**{top['factor']}** (binned medians explain {top['r2_before']:.0%} of its variance); see the "
+                     "curves below.")  # fmt: skip
+    else:
+        won = next(x for x in result["candidates"] if x["effect"] == cause)
+        lines.append(f"**Cause: `{cause}`** ({_params(result['parameters'])}): held-out score {rm['before']} -> "
+                     f"{won['heldout_score_mm']} mm (floor {rm['floor']} mm); RMSE of measured - simulated "
+                     f"{rmse['before']} -> {won['heldout_rmse_mm']} mm.")  # fmt: skip
+        if result["next"]:
+            nx = result["next"]
+            lines.append(f"\nNext effect: **`{nx['effect']}`** ({_params(nx['parameters'])}) on top of it: "
+                         f"{nx['heldout_score_mm']} mm, removing a further {nx['gain']:.0%} of the score above the "
+                         "floor.")  # fmt: skip
+    c = result["criterion"]
+    lines += [
+        "",
+        f"Criterion: a cause must remove >= {int(c['min_gain'] * 100)} % of the held-out score above the floor; "
+        f"candidates are ranked by score x (1 + {c['param_penalty']} x fitted parameters); 'none' when the nominal "
+        f"score is within {c['explained_ratio']}x of the floor. Score D: the per-pixel CRPS of the simulated depth "
+        f"(two draws) at the measured depth, plus {HOLE_WEIGHT_MM:g} mm per unit of hole-share error (RMS over "
+        f"{c['tile_px']} px tiles) and {TIE_WEIGHT_MM:g} mm per unit of error in the share of equal neighbouring "
+        "depths (a lattice of values); the floor is D of one nominal simulation against another.",
+        "",
+        "## Candidates (each fitted on the fitting frames, scored on the held-out frames)",
+        "",
+        _table(
+            [
+                [
+                    x["effect"],
+                    _params(x["parameters"]),
+                    x["heldout_score_mm"],
+                    x["heldout"]["crps_mm"],
+                    x["heldout_rmse_mm"],
+                    x["heldout"]["hole_error"],
+                    x["heldout"]["ties_simulated"],
+                ]
+                for x in result["candidates"]
+            ],
+            ["effect", "fitted parameters", "score D (mm)", "CRPS (mm)", "RMSE (mm)", "hole-share error", "tie share"],
+        ),  # fmt: skip
+        "",
+        f"Nominal: D {rm['before']} mm, RMSE {rmse['before']} mm, tie share measured "
+        f"{result['heldout']['before']['ties_measured']} vs simulated {result['heldout']['before']['ties_simulated']}.",
+        "",
+        "![candidates](candidates.png)",
+        "",
+        "## Residual structure",
+        "",
+        "![residual maps](residual_maps.png)",
+        "",
+        "![error curves](error_curves.png)",
+        "",
+        _table(
+            [[x["factor"], x["r2_before"], x["r2_after"]] for x in st["correlations"]],
+            ["factor", "R2 nominal", "R2 extended"],
+        ),  # fmt: skip
+        "",
+        "Hole rates (share of surface pixels without depth):",
+        "",
+        _table(
+            [
+                [region, v["pixels"], v["measured"], v["simulated"], st["holes"]["after"][region]["simulated"]]
+                for region, v in st["holes"]["before"].items()
+            ],
+            ["region", "pixels", "measured", "nominal", "extended"],
+        ),  # fmt: skip
+        "",
+    ]
+    dv = st["distinct_values"]
+    lat = dv.get("lattice")
+    lines.append(f"Distinct measured depth values: {dv['count']} over {dv['pixels']} pixels.")
+    if lat:
+        conc = ", ".join(f"1/{k} px: {v}" for k, v in lat["concentration"].items())
+        lines.append(f" Concentration of their disparities on lattices ({conc}); >= 0.5 means on the lattice.")
+    (out / "report.md").write_text("\n".join(lines) + "\n")

@@ -1,0 +1,144 @@
+"""How far a simulation is from measured depth, with a score that the right model minimises.
+
+A pixel-wise RMSE between two noisy scans is minimised by a noise-free simulation (it rewards a model with too
+little noise) and cannot see a lattice of depth values. DDS's decision score ``D`` (mm) has three terms:
+
+- the continuous ranked probability score of the simulated depth distribution at each measured pixel, estimated
+  without bias from two simulated draws x1, x2: CRPS = (|x1 - y| + |x2 - y|) / 2 - |x1 - x2| / 2 (mean over the
+  pixels that did not fail in any of the three, see below). It is a proper score: in expectation it is lowest when
+  the simulated distribution is the measured one, so it rewards matching a bias *and* a spread. For a deterministic
+  error it is about the MAE.
+- ``HOLE_WEIGHT_MM`` x the RMS over tiles of (measured - simulated) share of *failed* pixels: without depth, or a
+  gross mismatch (off the noise-free depth by more than ``GROSS_REL`` of it). Gross mismatches are counted, not
+  measured, so one wrong match of a metre weighs as much as one hole, and a simulation that searches only the
+  scene's disparity range (which cannot mismatch as far) is compared fairly;
+- ``TIE_WEIGHT_MM`` x |measured - simulated| share of horizontally adjacent pixel pairs whose depths (whole mm, as
+  the device writes them) are equal: a device that emits a lattice of values has many more ties than a continuous
+  simulation (``disparity_quantization``), which no distribution distance sees under noise.
+
+When the model is right, D is not 0 but the *floor*: the score of one nominal simulation against another. The
+pixel-wise RMSE of measured - simulated mean is reported beside it (DESIGN's ``heldout_rmse_mm``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from dds_model.conventions import MM_PER_M
+
+HOLE_WEIGHT_MM = 100.0  # mm of score per unit of hole-share error (a 10 % hole mismatch weighs 10 mm)
+TIE_WEIGHT_MM = 20.0  # mm of score per unit of tie-share error
+GROSS_REL = 0.04  # |z - z_clean| > this x z_clean: a gross mismatch (a failure, like a hole)
+MIN_TILE_PIXELS = 12  # a tile's hole share counts when it has this many masked pixels
+
+
+@dataclass(frozen=True)
+class Score:
+    """A discrepancy between measured and simulated frames (see the module doc)."""
+
+    score_mm: float  # D, the decision score
+    crps_mm: float
+    rmse_mm: float  # RMS of measured - mean simulated, pixels valid in both
+    hole_error: float  # RMS over tiles of the hole-share difference
+    ties_measured: float
+    ties_simulated: float
+
+    def as_dict(self) -> dict:
+        return {k: (None if v != v else round(float(v), 4)) for k, v in self.__dict__.items()}
+
+
+def pseudo_abs(e: torch.Tensor, delta: float = 1e-3) -> torch.Tensor:
+    """|e| with a rounded tip of width delta (m): conditionally negative definite, so the score stays proper, and
+    differentiable at 0."""
+    return torch.sqrt(e * e + delta * delta) - delta
+
+
+def good(depth: torch.Tensor, valid: torch.Tensor, clean: torch.Tensor) -> torch.Tensor:
+    """Pixels with depth that is not a gross mismatch (bool, same shape as depth)."""
+    return valid & ((depth - clean).abs() <= GROSS_REL * clean)
+
+
+def crps_map(measured, ok_m, simulated, ok_s, mask):
+    """Per-pixel CRPS (m) from the first two draws, and where it is defined. Shapes (N, 1 | S, H, W)."""
+    x1, x2 = simulated[:, :1], simulated[:, 1:2]
+    ok = ok_m & ok_s[:, :1] & ok_s[:, 1:2] & mask
+    s = 0.5 * (pseudo_abs(x1 - measured) + pseudo_abs(x2 - measured)) - 0.5 * pseudo_abs(x1 - x2)
+    return s, ok
+
+
+def _tiles_mean(x: torch.Tensor, tile: int) -> torch.Tensor:
+    return F.avg_pool2d(x, tile, stride=tile)
+
+
+def hole_terms(ok_m, ok_s, mask, tile: int):
+    """(simulated - measured) share of failed pixels per tile with enough masked pixels: (K,) tensor.
+
+    ``ok_s`` may be a soft (float) "did not fail": the term is then differentiable.
+    """
+    m = mask.to(torch.float32)
+    count = _tiles_mean(m, tile) * tile * tile
+    vm = _tiles_mean(ok_m.to(torch.float32) * m, tile)
+    vs = _tiles_mean(ok_s.to(torch.float32).mean(1, keepdim=True) * m, tile)
+    share = count >= MIN_TILE_PIXELS
+    return ((vm - vs) * tile * tile / count.clamp_min(1.0))[share]
+
+
+def tie_share(depth_mm: torch.Tensor, valid: torch.Tensor, mask: torch.Tensor) -> float:
+    """Share of horizontally adjacent valid pixel pairs in the mask with equal whole-mm depth."""
+    ok = (valid & mask)[..., 1:] & (valid & mask)[..., :-1]
+    same = depth_mm[..., 1:] == depth_mm[..., :-1]
+    n = int(ok.sum())
+    return float((same & ok).sum()) / n if n else float("nan")
+
+
+def score(measured, valid_m, simulated, valid_s, clean, mask, tile: int) -> Score:
+    """The discrepancy of simulated frames (N, S >= 2, H, W) from measured ones (N, 1, H, W) over ``mask``;
+    ``clean`` (N, 1, H, W) is the noise-free depth."""
+    with torch.no_grad():
+        ok_m, ok_s = good(measured, valid_m, clean), good(simulated, valid_s, clean)
+        s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)
+        crps = float(s[ok].mean()) * MM_PER_M if bool(ok.any()) else float("nan")
+        v = valid_s.to(simulated.dtype)
+        mean = (simulated * v).sum(1, keepdim=True) / v.sum(1, keepdim=True).clamp_min(1)
+        both = valid_m & valid_s.any(1, keepdim=True) & mask
+        rmse = float(((measured - mean)[both] ** 2).mean().sqrt()) * MM_PER_M if bool(both.any()) else float("nan")
+        h = hole_terms(ok_m, ok_s, mask, tile)
+        holes = float((h**2).mean().sqrt()) if h.numel() else 0.0
+        ties_m = tie_share(torch.round(measured * MM_PER_M), valid_m, mask)
+        ties_s = tie_share(torch.round(simulated[:, :1] * MM_PER_M), valid_s[:, :1], mask)
+        tie_err = abs(ties_m - ties_s) if ties_m == ties_m and ties_s == ties_s else 0.0
+    total = crps + HOLE_WEIGHT_MM * holes + TIE_WEIGHT_MM * tie_err
+    return Score(total, crps, rmse, holes, ties_m, ties_s)
+
+
+def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask, tile: int) -> torch.Tensor:
+    """Differentiable fitting loss (m): mean CRPS + HOLE_WEIGHT x RMS failed-share term (soft validity)."""
+    ok_m, ok_s = good(measured, valid_m, clean), good(simulated, valid_s, clean)
+    s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)
+    crps = s[ok].mean() if bool(ok.any()) else simulated.sum() * 0.0
+    not_gross = ((simulated - clean).abs() <= GROSS_REL * clean).to(simulated.dtype)
+    h = hole_terms(ok_m, soft_valid * not_gross, mask, tile)
+    holes = (h**2).mean().sqrt() if h.numel() else crps * 0.0
+    return crps + HOLE_WEIGHT_MM / MM_PER_M * holes
+
+
+def comparison_mask(clean: torch.Tensor, shadow: torch.Tensor, block: int, z_range, edge_rel: float = 0.03):
+    """(N, 1, H, W) bool: where measured and simulated depth are comparable.
+
+    Excludes the block border, pixels without a surface or outside the depth range, depth edges (the clean depth
+    varies by more than ``edge_rel`` of itself within a block: mixed blocks and edge fattening) and shadows and
+    their block neighbourhood (shadow probability > 0.05).
+    """
+    r = block // 2
+    k = 2 * r + 1
+    zmax = F.max_pool2d(clean, k, stride=1, padding=r)
+    zmin = -F.max_pool2d(-torch.where(clean > 0, clean, torch.full_like(clean, 1e9)), k, stride=1, padding=r)
+    smooth = (zmax - zmin) <= edge_rel * clean.clamp_min(1e-6)
+    near_shadow = F.max_pool2d(shadow, k, stride=1, padding=r) > 0.05
+    inside = torch.zeros_like(clean, dtype=torch.bool)
+    inside[..., r : clean.shape[-2] - r, r : clean.shape[-1] - r] = True
+    in_range = (clean >= z_range[0]) & (clean <= z_range[1])
+    return inside & in_range & smooth & ~near_shadow
