@@ -23,7 +23,7 @@ import math
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -76,13 +76,6 @@ def add_diagnose_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of every simulated noise draw (default 0)")
     p.add_argument("--effects", help="comma-separated extensions to consider (default: all registered)")
-
-
-def windowed(sensor: SensorConfig) -> SensorConfig:
-    """The sensor searching only the disparities of each frame's z-buffer range (paper 3.1.1): the diagnosis
-    simulates many times, and every candidate alike, so it trades the rare gross mismatch outside the scene's range
-    (which the scores' central quantiles ignore anyway) for a 2 .. 5x faster matcher."""
-    return sensor.replace(matching=replace(sensor.matching, zbuffer_range=True))
 
 
 def observe(capture, sensor: SensorConfig, sensor_source: str) -> Observed:
@@ -148,15 +141,21 @@ def fit_all(names, nominal, base, obs, fit_part, held_part, tile, seed, label) -
     return sorted(out, key=rank)
 
 
-def select(before: float, floor: float, candidates: list[Candidate]) -> str:
-    """The cause: "none", an extension's name or "unexplained" (the criterion of the module doc). Gains are
-    measured above the floor: (D - floor) must fall by MIN_GAIN."""
+def select(before: float, floor: float, best: Candidate | None, best_floor: float) -> str:
+    """The cause: "none", an extension's name or "unexplained" (the criterion of the module doc). The gain is
+    measured above the floors: (D - floor) of the nominal model against (D - its own floor) of the candidate, whose
+    floor is higher when it simulates more noise or failures."""
     if before <= EXPLAINED_RATIO * floor:
         return "none"
-    best = candidates[0] if candidates else None
-    if best is None or not best.score.score_mm - floor <= (1 - MIN_GAIN) * (before - floor):
+    if best is None or not best.score.score_mm - best_floor <= (1 - MIN_GAIN) * (before - floor):
         return "unexplained"
     return best.fitted.name
+
+
+def candidate_floor(nominal, c: Candidate | None, obs, part, tile, seed) -> discrepancy.Score | None:
+    if c is None:
+        return None
+    return floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, part, tile, seed)
 
 
 def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, seed: int = 0, effects=None) -> dict:
@@ -177,33 +176,49 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     source = str(sensor_path) if sensor_path else str(Path(capture_dir) / "sensor.yaml")
     nominal = load_sensor(sensor_path) if sensor_path else capture.sensor
     names = _effect_names(effects, nominal)
-    declared, nominal = nominal, windowed(nominal)
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
     pipe = DDSPipeline(nominal).eval()
     before = evaluate(pipe, obs, held_part, tile, seed)
     floor = floor_score(pipe, obs, held_part, tile, seed)
     candidates = fit_all(names, nominal, {}, obs, fit_part, held_part, tile, seed, "diagnose")
-    cause = select(before.score_mm, floor.score_mm, candidates)
-    winner = next((c for c in candidates if c.fitted.name == cause), None)
-    second = []
-    if winner is not None and winner.score.score_mm > EXPLAINED_RATIO * floor.score_mm:
+    best = candidates[0] if candidates else None
+    best_floor = candidate_floor(nominal, best, obs, held_part, tile, seed)
+    cause = select(before.score_mm, floor.score_mm, best, best_floor.score_mm if best_floor else math.nan)
+    winner = best if best is not None and cause == best.fitted.name else None
+    second, nxt, nxt_floor = [], None, None
+    if winner is not None and winner.score.score_mm > EXPLAINED_RATIO * best_floor.score_mm:
         rest = [n for n in names if n != cause]
         second = fit_all(rest, nominal, winner.fitted.blocks, obs, fit_part, held_part, tile, seed, "next effect")
-    nxt = None
-    if second and select(winner.score.score_mm, floor.score_mm, second) == second[0].fitted.name:
-        nxt = second[0]
+        top = second[0] if second else None
+        top_floor = candidate_floor(nominal, top, obs, held_part, tile, seed)
+        if top and select(winner.score.score_mm, best_floor.score_mm, top, top_floor.score_mm) == top.fitted.name:
+            nxt, nxt_floor = top, top_floor
     final_blocks = (nxt or winner).fitted.blocks if winner else {}
-    extended = sensor_with(declared, final_blocks)
+    extended = sensor_with(nominal, final_blocks)
     after = (nxt or winner).score if winner else before
+    after_floor = (nxt_floor or best_floor) if winner else floor
     result = {
         "cause": cause,
         "parameters": _round(winner.fitted.parameters) if winner else {},
-        "heldout_rmse_mm": {"before": _r(before.rmse_mm), "after": _r(after.rmse_mm), "floor": _r(floor.rmse_mm)},
-        "heldout_score_mm": {"before": _r(before.score_mm), "after": _r(after.score_mm), "floor": _r(floor.score_mm)},
-        "heldout": {"before": before.as_dict(), "after": after.as_dict(), "floor": floor.as_dict()},
+        "heldout_rmse_mm": {"before": _r(before.rmse_mm), "after": _r(after.rmse_mm)},
+        "heldout_score_mm": {
+            "before": _r(before.score_mm),
+            "after": _r(after.score_mm),
+            "floor": _r(floor.score_mm),
+            "floor_after": _r(after_floor.score_mm),
+        },
+        "gain": _r(_gain(before, after, floor, after_floor), 3),
+        "heldout": {
+            "before": before.as_dict(),
+            "after": after.as_dict(),
+            "floor": floor.as_dict(),
+            "floor_after": after_floor.as_dict(),
+        },
         "candidates": [c.row() for c in candidates],
-        "next": None if nxt is None else {**nxt.row(), "gain": _r(_gain(winner.score, nxt.score, floor), 3)},
+        "next": None
+        if nxt is None
+        else {**nxt.row(), "gain": _r(_gain(winner.score, nxt.score, best_floor, nxt_floor), 3)},
         "next_candidates": [c.row() for c in second],
         "fit_frames": fit_part.frames,
         "heldout_frames": held_part.frames,
@@ -218,7 +233,7 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     with torch.no_grad():
         every = list(range(len(capture.frames)))
         sim_before = simulate(pipe, obs, every, seed + 7919)[:2]
-        sim_after = simulate(DDSPipeline(windowed(extended)).eval(), obs, every, seed + 7919)[:2]
+        sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + 7919)[:2]
     result["structure"], arrays = structure(obs, nominal, sim_before, sim_after, held_part)
     if cause == "unexplained":
         result["correlates_with"] = result["structure"]["correlations"][0]["factor"]
@@ -226,9 +241,9 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     return result
 
 
-def _gain(before: discrepancy.Score, after: discrepancy.Score, floor: discrepancy.Score) -> float:
-    """Share of the score above the floor that ``after`` removes."""
-    return 1.0 - (after.score_mm - floor.score_mm) / max(before.score_mm - floor.score_mm, 1e-9)
+def _gain(before, after, floor, after_floor) -> float:
+    """Share of the score above its floor that ``after`` removes (each Score against its own model's floor)."""
+    return 1.0 - (after.score_mm - after_floor.score_mm) / max(before.score_mm - floor.score_mm, 1e-9)
 
 
 def _effect_names(effects, nominal: SensorConfig) -> list[str]:

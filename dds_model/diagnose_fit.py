@@ -13,7 +13,7 @@ no gradient from the measured values alone. Nothing here knows which effect the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -24,9 +24,10 @@ from dds_model.losses import border_mask, soft_validity
 from dds_model.pipeline import DDSPipeline
 
 DRAWS = 2  # simulated noise draws per frame (pooled per tile)
-LR = 0.1  # Adam step in every extension's coordinate (units put an effect's plausible range at a few units)
-STEPS_AFTER_MATCHER = 120
-STEPS_IR = 30
+# Adam's step in every extension's coordinate (units put an effect's plausible range at a few units; a log
+# coordinate moves by e^lr per step); with the cosine decay a fit can travel about steps x lr / 2 units.
+LR_AFTER_MATCHER, STEPS_AFTER_MATCHER = 0.3, 150
+LR_IR, STEPS_IR = 0.25, 30
 SOFT_VALID_T = 0.05  # temperature of the soft validity (as losses.LossConfig)
 EVAL_SEED_STREAM = 7919  # held-out scoring draws use seeds offset by this (fixed across candidates)
 
@@ -67,6 +68,13 @@ class Fitted:
 
 def sensor_with(nominal: SensorConfig, blocks: dict) -> SensorConfig:
     return nominal.replace(extensions={**nominal.extensions, **blocks})
+
+
+def windowed(sensor: SensorConfig) -> SensorConfig:
+    """The sensor searching only the disparities of each frame's z-buffer range (paper 3.1.1), for fitting: 5 .. 15x
+    faster with gradients. Scores are always computed with the sensor's own search (a device searches its whole
+    range, and how often it mismatches far is part of what is compared)."""
+    return sensor.replace(matching=replace(sensor.matching, zbuffer_range=True))
 
 
 def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, draws: int = DRAWS, soft: bool = False):
@@ -117,7 +125,7 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
     cls = extensions.registry()[name]
     block = {**cls.defaults, **cls.fit_start}
     block.update(prefit_block(cls, obs, part, nominal))
-    pipe = DDSPipeline(sensor_with(nominal, {**base, name: block})).eval()
+    pipe = DDSPipeline(windowed(sensor_with(nominal, {**base, name: block}))).eval()
     for p in pipe.parameters():
         p.requires_grad_(False)
     ext = pipe.extensions[name]
@@ -141,18 +149,20 @@ def _descend(pipe: DDSPipeline, ext, obs: Observed, part: Part, tile: int, seed:
     measured, valid_m, clean = obs.measured[f], obs.valid[f], obs.depth_clean[f]
     params = list(ext.coords.values())
     after_matcher = ext.stage != "ir"
-    steps = STEPS_AFTER_MATCHER if after_matcher else STEPS_IR
-    opt = torch.optim.Adam(params, lr=LR)
+    steps, lr = (STEPS_AFTER_MATCHER, LR_AFTER_MATCHER) if after_matcher else (STEPS_IR, LR_IR)
+    opt = torch.optim.Adam(params, lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.5 * (1 + math.cos(math.pi * k / steps)) + 0.02)
     if after_matcher:
         cached = _match_cache(pipe, obs, f, seed)
-    for k in range(steps):
+    for _ in range(steps):
         opt.zero_grad()
         if after_matcher:
             depth, valid = _after_matcher(pipe, cached, obs, f)
             soft = valid.to(depth.dtype)
         else:
-            depth, valid, soft = simulate(pipe, obs, f, seed + 1000 * (k + 1), soft=True)  # fresh noise every step
+            # The same noise draws at every step (common random numbers): the loss is then a smooth function of the
+            # parameters and its gradient does not flip sign with the draw.
+            depth, valid, soft = simulate(pipe, obs, f, seed, soft=True)
         loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, tile)
         if not loss.requires_grad:
             return

@@ -125,20 +125,31 @@ def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask, tile: i
     return crps + HOLE_WEIGHT_MM / MM_PER_M * holes
 
 
-def comparison_mask(clean: torch.Tensor, shadow: torch.Tensor, block: int, z_range, edge_rel: float = 0.03):
+def comparison_mask(clean: torch.Tensor, shadow: torch.Tensor, block: int, z_range, edge_rel: float = 0.025):
     """(N, 1, H, W) bool: where measured and simulated depth are comparable.
 
-    Excludes the block border, pixels without a surface or outside the depth range, depth edges (the clean depth
-    varies by more than ``edge_rel`` of itself within a block: mixed blocks and edge fattening) and shadows and
-    their block neighbourhood (shadow probability > 0.05).
+    Excludes the block border, pixels without a surface or outside the depth range, depth edges (a jump of more than
+    ``edge_rel`` of the depth between adjacent pixels; a steep but smooth surface such as a floor seen at a grazing
+    angle is not an edge) and shadows (shadow probability > 0.05), both with their block neighbourhood (mixed
+    blocks, edge fattening).
     """
     r = block // 2
     k = 2 * r + 1
-    zmax = F.max_pool2d(clean, k, stride=1, padding=r)
-    zmin = -F.max_pool2d(-torch.where(clean > 0, clean, torch.full_like(clean, 1e9)), k, stride=1, padding=r)
-    smooth = (zmax - zmin) <= edge_rel * clean.clamp_min(1e-6)
+    z = torch.where(clean > 0, clean, torch.zeros_like(clean))
+    jump = torch.zeros_like(z, dtype=torch.bool)
+    dx = (z[..., :, 1:] - z[..., :, :-1]).abs() > edge_rel * torch.minimum(z[..., :, 1:], z[..., :, :-1]).clamp_min(
+        1e-6
+    )
+    dy = (z[..., 1:, :] - z[..., :-1, :]).abs() > edge_rel * torch.minimum(z[..., 1:, :], z[..., :-1, :]).clamp_min(
+        1e-6
+    )
+    jump[..., :, 1:] |= dx
+    jump[..., :, :-1] |= dx
+    jump[..., 1:, :] |= dy
+    jump[..., :-1, :] |= dy
+    near_edge = F.max_pool2d(jump.to(z.dtype), k, stride=1, padding=r) > 0
     near_shadow = F.max_pool2d(shadow, k, stride=1, padding=r) > 0.05
     inside = torch.zeros_like(clean, dtype=torch.bool)
     inside[..., r : clean.shape[-2] - r, r : clean.shape[-1] - r] = True
     in_range = (clean >= z_range[0]) & (clean <= z_range[1])
-    return inside & in_range & smooth & ~near_shadow
+    return inside & in_range & ~near_edge & ~near_shadow

@@ -15,7 +15,6 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import KINECT, ROOT, SHARED_DATA, small_kinect
 
 from dds_model.cli import main
 from dds_model.config import load_sensor, parse_scene, save_sensor
@@ -24,6 +23,7 @@ from dds_model.errors import ConfigError
 from dds_model.extensions import registry
 from dds_model.io import read_png_u16, write_png_u16
 from dds_model.simulate import simulate_capture
+from tests.conftest import KINECT, ROOT, SHARED_DATA, small_kinect
 
 FRAMES = 4
 FRAME_PERIOD_NS = 20_000_000_000  # 20 s between frames: a warm-up recording, so a drift shows
@@ -109,8 +109,11 @@ def test_a_hidden_effect_is_found_fitted_and_halves_the_heldout_score(tmp_path, 
     assert result["cause"] == effect, (hidden, result["candidates"][:3])
     got, want = effect_size(effect, result["parameters"]), effect_size(effect, hidden)
     assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want, result["parameters"])
+    # The score above its floor at least halves (the floor: D of the model against itself, see discrepancy).
+    assert result["gain"] >= 0.5, (result["gain"], result["heldout_score_mm"])
     rm = result["heldout_rmse_mm"]
-    assert rm["after"] <= 0.5 * rm["before"], rm
+    if registry()[effect].stage != "ir" and effect != "disparity_quantization":
+        assert rm["after"] < rm["before"], rm  # a deterministic error: the pixel-wise RMSE falls too
     for name in ("diagnosis.json", "sensor_extended.yaml", "report.md", "residual_maps.png", "error_curves.png"):
         assert (tmp_path / "report" / name).is_file()
     extended = load_sensor(tmp_path / "report" / "sensor_extended.yaml")

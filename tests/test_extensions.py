@@ -1,0 +1,131 @@
+"""Model extensions (DESIGN section 6): each one's known answer, its gradient, and its sensor-file block."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from dds_model.config import load_sensor, parse_sensor, sensor_to_dict
+from dds_model.conventions import disparity_to_depth
+from dds_model.errors import ConfigError
+from dds_model.extensions import StageContext, registry
+from dds_model.pipeline import DDSPipeline
+from tests.conftest import KINECT, small_kinect
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return small_kinect(load_sensor(KINECT), 8)
+
+
+def make(cfg, name, **params):
+    return registry()[name]({**registry()[name].defaults, **params}, cfg)
+
+
+def test_the_registry_holds_the_eight_extensions_of_design_section_6():
+    assert set(registry()) >= {"depth_scale", "disparity_offset", "lens_distortion", "disparity_quantization",
+                               "ir_noise", "pattern_blur", "ambient_ir", "temporal_drift"}  # fmt: skip
+    for cls in registry().values():
+        assert cls.stage in ("ir", "disparity", "depth") and set(cls.fittable) <= set(cls.defaults)
+
+
+def test_depth_scale_and_disparity_offset_follow_their_laws(cfg):
+    z = torch.tensor([0.8, 1.6, 3.2]).view(1, 1, 1, 3)
+    valid = torch.ones_like(z, dtype=torch.bool)
+    ctx = StageContext()
+    assert torch.allclose(make(cfg, "depth_scale", scale=1.02)(z, valid, ctx), z * 1.02)
+    fb = cfg.focal_baseline
+    d = fb / z
+    z2 = disparity_to_depth(make(cfg, "disparity_offset", offset_px=0.01)(d, valid, ctx), fb)
+    err = z - z2
+    # The error grows like z^2 (first order: offset z^2 / fb).
+    assert torch.allclose(err, 0.01 * z**2 / fb, rtol=0.05)
+
+
+def test_lens_distortion_shift_is_odd_in_the_column_and_grows_with_radius(cfg):
+    ext = make(cfg, "lens_distortion", k1=0.05)
+    du = ext.shift_px(torch.zeros(1, 1, cfg.height_px, cfg.width_px))[0, 0]
+    row = int(round(cfg.cy_px))
+    du = du.detach()
+    assert float(du[row, 0]) < 0 < float(du[row, -1])
+    assert abs(float(du[row, 0] + du[row, -1])) < 0.05 * abs(float(du[row, -1]))
+    x_n = (cfg.width_px - 1 - cfg.cx_px) / cfg.fx_px
+    y_n = (row - cfg.cy_px) / cfg.fy_px
+    assert float(du[row, -1]) == pytest.approx(x_n * cfg.fx_px * 0.05 * (x_n**2 + y_n**2), rel=1e-4)
+
+
+def test_temporal_drift_scales_with_time_and_needs_it(cfg):
+    ext = make(cfg, "temporal_drift", rate_per_min=0.01)
+    z = torch.full((2, 1, 2, 2), 2.0)
+    valid = torch.ones_like(z, dtype=torch.bool)
+    out = ext(z, valid, StageContext(time_s=torch.tensor([0.0, 120.0])))
+    assert torch.allclose(out[0], z[0]) and torch.allclose(out[1], z[1] * 1.02)
+    assert torch.equal(ext(z, valid, StageContext()), z)
+
+
+def test_pattern_blur_keeps_the_mean_and_lowers_the_contrast(cfg):
+    img = (torch.rand(1, 1, 40, 40, generator=torch.Generator().manual_seed(0)) > 0.9).float()
+    out = make(cfg, "pattern_blur", sigma_px=1.0)(img, None, StageContext())
+    assert out.shape == img.shape
+    assert float(out[..., 8:-8, 8:-8].mean()) == pytest.approx(float(img[..., 8:-8, 8:-8].mean()), rel=0.05)
+    assert float(out.std()) < 0.6 * float(img.std())
+
+
+def test_ambient_ir_lowers_the_contrast_by_one_plus_level(cfg):
+    img = torch.rand(1, 1, 10, 10, generator=torch.Generator().manual_seed(1))
+    out = make(cfg, "ambient_ir", level=1.5)(img, None, StageContext())
+    assert float(out.std()) == pytest.approx(float(img.std()) / 2.5, rel=1e-5)
+
+
+def test_ir_noise_has_landaus_moments_and_a_gradient_in_its_shape(cfg):
+    ext = make(cfg, "ir_noise", read_sigma_counts=1e-6)
+    img = torch.ones(1, 1, 200, 200)
+    out = ext(img, None, StageContext(generator=torch.Generator().manual_seed(2)))
+    k, theta = 4.54, 0.196
+    assert float(out.mean()) == pytest.approx(k * theta, rel=0.01)
+    assert float(out.std()) == pytest.approx(math.sqrt(k) * theta, rel=0.03)
+    out.std().backward()
+    assert ext.coords["speckle_shape"].grad is not None and float(ext.coords["speckle_shape"].grad) != 0.0
+
+
+def test_quantization_prefit_finds_the_lattice_and_its_offset():
+    gen = torch.Generator().manual_seed(3)
+    k = torch.randint(20, 300, (2000,), generator=gen)
+    d = k / 8.0 + 0.07
+    fit = registry()["disparity_quantization"].prefit(d, torch.ones_like(d))
+    assert fit["steps_per_px"] == 8 and fit["offset_px"] == pytest.approx(0.07, abs=1e-4)
+    smooth = torch.rand(2000, generator=gen, dtype=torch.float64) * 30 + 2
+    conc = registry()["disparity_quantization"].prefit(smooth, torch.ones_like(smooth))["concentration"]
+    assert max(conc.values()) < 0.2
+
+
+@pytest.mark.parametrize("name", ["depth_scale", "disparity_offset", "lens_distortion", "temporal_drift"])
+def test_after_matcher_extensions_pass_gradcheck(cfg, name):
+    ext = make(cfg, name).double()
+    x = torch.rand(1, 1, cfg.height_px, cfg.width_px, dtype=torch.float64) + 1.0
+    valid = torch.ones_like(x, dtype=torch.bool)
+    ctx = StageContext(time_s=torch.tensor([30.0], dtype=torch.float64))
+    key = next(iter(ext.coords))
+    start = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)  # an effect of 0.7 coordinate units
+
+    def f(c):
+        return torch.func.functional_call(ext, {f"coords.{key}": c}, (x, valid, ctx))
+
+    assert torch.autograd.gradcheck(f, (start,), eps=1e-6, atol=1e-6)
+    assert float(torch.autograd.grad(f(start).sum(), start)[0]) != 0.0
+
+
+def test_an_extended_sensor_round_trips_through_its_file_and_bad_blocks_are_refused(cfg, tmp_path):
+    blocks = {"pattern_blur": {"sigma_px": 0.8}, "temporal_drift": {"rate_per_min": 0.002}}
+    data = sensor_to_dict(cfg.replace(extensions={n: {**registry()[n].defaults, **b} for n, b in blocks.items()}))
+    back = parse_sensor(data, "x.yaml")
+    assert back.extensions["pattern_blur"]["sigma_px"] == 0.8
+    pipe = DDSPipeline(back)
+    assert set(pipe.extensions) == set(blocks)
+    for block, field in (({"pattern_blur": {"sigma_px": -1.0}}, "extensions.pattern_blur.sigma_px"),
+                         ({"ambient_ir": {"level": "high"}}, "extensions.ambient_ir.level"),
+                         ({"ir_noise": {"speckle": 4.0}}, "extensions.ir_noise.speckle")):  # fmt: skip
+        with pytest.raises(ConfigError, match=field):
+            parse_sensor({**data, "extensions": block}, "bad.yaml")
