@@ -2,8 +2,9 @@
 
     .venv/bin/python scripts/real_kinect_diagnose.py [--out out/real_kinect_diagnosis] [--scale 2]
 
-The frame's scene model is its floor plane (fitted as in ``real_kinect_fit.py``), so the capture folder keeps only
-the floor's pixels (every other pixel is set to 0, "no data": the diagnosis compares only what the scene describes).
+The frame's scene model is its floor plane (fitted as in ``real_kinect_fit.py``), so the capture folder keeps the
+bottom rows where the floor fills at least FLOOR_ROW_SHARE of the row (rows 396 .. 479; the other rows are mostly
+furniture the scene does not describe), and sets the few non-floor pixels there to 0 ("no data").
 ``--scale k`` keeps every k-th pixel of every k-th row (the depth values are untouched, so the device's disparity
 lattice survives: 1/8 px of the full image is 1/(8k) px of the subsampled one) and scales the intrinsics and the
 pattern's focal length to match; the rows above the floor are cropped (only cy moves).
@@ -39,7 +40,7 @@ from dds_model.conventions import depth_m_to_mm_u16  # noqa: E402
 from dds_model.diagnose import diagnose  # noqa: E402
 from dds_model.io import CaptureWriter  # noqa: E402
 
-MARGIN_ROWS = 6  # rows kept above the floor's first row (the matcher's block border)
+FLOOR_ROW_SHARE = 0.8  # a row is kept when this share of its pixels is floor
 
 
 def make_floor_capture(out: Path, scale: int = 1, frame: Path = FRAME, seed: int = 0) -> Path:
@@ -48,10 +49,11 @@ def make_floor_capture(out: Path, scale: int = 1, frame: Path = FRAME, seed: int
     n, d = fit_floor(z, seed)
     zp = plane_depth(n, d, *z.shape)
     floor = np.isfinite(z) & np.isfinite(zp) & (np.abs(z - zp) < FLOOR_BAND_M)
-    z = np.where(floor, z, 0.0)[::scale, ::scale]
-    rows = np.flatnonzero(floor[::scale, ::scale].any(1))
-    top = max(0, int(rows[0]) - MARGIN_ROWS) if rows.size else 0
-    z = z[top:]
+    full = floor.mean(1) >= FLOOR_ROW_SHARE
+    top = int(np.flatnonzero(~full)[-1]) + 1 if not full.all() else 0  # the rows below the last mostly-other row
+    top += (-top) % scale  # keep the subsampling grid of the full image
+    z = np.where(floor, z, 0.0)[top::scale, ::scale]
+    top //= scale
     preset = load_sensor(ROOT / "configs" / "sensors" / "kinect_v1.yaml")
     k = NYU_INTRINSICS
     sensor = preset.replace(

@@ -156,15 +156,15 @@ def _real_script():
     return mod
 
 
-def test_the_real_kinect_frame_shows_its_disparity_lattice(tmp_path):
+def test_the_real_kinect_frame_is_diagnosed_as_its_disparity_lattice(tmp_path):
+    """The real NYU Kinect frame's floor at half size: the device's 1/8 px lattice (1/16 px of the half-size image)."""
     assert (SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm").is_file()
-    cap = _real_script().make_floor_capture(tmp_path / "real", scale=4)
+    cap = _real_script().make_floor_capture(tmp_path / "real", scale=2)
     result = diagnose(cap, tmp_path / "report")
-    lattice = result["structure"]["distinct_values"]["lattice"]
-    assert lattice["steps_per_px"] == 32  # 1/8 px of the full-size image is 1/32 px at 1/4 size
-    assert result["cause"] != "none"
-    q = next(c for c in result["candidates"] if c["effect"] == "disparity_quantization")
-    assert q["parameters"]["steps_per_px"] == 32
+    assert result["structure"]["distinct_values"]["lattice"]["steps_per_px"] == 16
+    assert result["cause"] == "disparity_quantization", result["candidates"][:3]
+    assert result["parameters"]["steps_per_px"] == 16
+    assert result["split"].startswith("checkerboard")
 
 
 def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys):
