@@ -99,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sensor", default=None, help="sensor file (default: the Kinect V1 preset)")
     b.add_argument("--quick", action="store_true", help="small images and few repeats (CI)")
     b.add_argument("--repeats", type=int, default=None, help="timed repeats per figure")
+    b.add_argument("--scaling", action="store_true", help="also sweep image size and disparities (plot)")
     b.set_defaults(func=_cmd_bench)
 
     from dds_model.noise_study import add_noise_study_arguments

@@ -3,14 +3,17 @@
 1. Every frame of the capture folder is ray traced once with the nominal sensor (``diagnose_fit.Observed``).
 2. The frames are split: with two or more frames, alternate frames fit and are held out (time interleaved, so a drift
    is interpolated, not extrapolated); a single frame is split into a checkerboard of tiles.
-3. The nominal simulation is scored on the held-out part (``discrepancy``: per-tile distance between the measured and
-   simulated error distributions, mm), and so is a second nominal simulation against a third one: the *floor*, what
-   the score is when the model is right.
+3. The nominal simulation is scored on the held-out part (``discrepancy``: a proper score D, mm, that is lowest when
+   the simulated depth distribution is the measured one), and so is a nominal simulation against another draw of
+   itself: the *floor*, what the score is when the model is right.
 4. Every registered extension is fitted on the fitting part and scored on the held-out part.
-5. The cause (``select``): if the nominal score is within ``EXPLAINED_RATIO`` of the floor, ``"none"``. Otherwise the
-   candidate with the lowest held-out score after a penalty of ``PARAM_PENALTY`` per fitted parameter, if its
-   held-out gain is at least ``MIN_GAIN``; else ``"unexplained"``. With a cause found and the score still above the
-   floor, the remaining extensions are fitted on top of it and the best further gain is reported as ``next``.
+5. The cause (``select``, then ``leaves_repeatable``): if the nominal score is within ``EXPLAINED_RATIO`` of the
+   floor, ``"none"``. Otherwise the candidate with the lowest held-out score after a penalty of ``PARAM_PENALTY``
+   per fitted parameter, if its held-out gain is at least ``MIN_GAIN``; else ``"unexplained"``. With a cause found
+   and the score still above the floor, the remaining extensions are fitted on top of it and the best further gain
+   is reported as ``next``. A proper score rewards extra noise when the mean is wrong, so a noise-like extension can
+   "explain" a deterministic error it does not model; with two or more frames, a cause that leaves most of a
+   residual that repeats from frame to frame (and dominated the nominal residual) is rejected: "unexplained".
 6. ``diagnose_structure`` measures the residual's structure and ``diagnose_report`` writes report.md with figures;
    diagnosis.json and sensor_extended.yaml go beside it. The output folder appears complete or not at all.
 """
@@ -42,6 +45,8 @@ from dds_model.scene import MitsubaScene
 EXPLAINED_RATIO = 1.5  # nominal held-out score <= this x the floor: the nominal model explains the data
 MIN_GAIN = 0.25  # a cause must cut the held-out score by at least this share
 PARAM_PENALTY = 0.03  # candidates are ranked by score x (1 + PARAM_PENALTY x fitted parameters)
+REPEATABLE_SHARE = 0.3  # share of the nominal residual's mean square that repeats across frames: a deterministic error
+REPEATABLE_KEPT = 0.7  # ... which a cause must not leave mostly in place
 DEFAULT_TILE_PX = 12
 MIN_COMPARABLE = 200  # measured valid pixels in the comparison mask needed to diagnose at all
 
@@ -152,6 +157,15 @@ def select(before: float, floor: float, best: Candidate | None, best_floor: floa
     return best.fitted.name
 
 
+def leaves_repeatable(rep: dict) -> bool:
+    """True when most of the nominal residual repeats from frame to frame (a deterministic error: share >=
+    REPEATABLE_SHARE) and the extended model keeps most of it (>= REPEATABLE_KEPT). Needs two frames or more."""
+    before, after, total = rep["before"], rep["after"], rep["total_before"]
+    if before is None or after is None or not total:
+        return False
+    return before >= REPEATABLE_SHARE * total and after >= REPEATABLE_KEPT * before
+
+
 def candidate_floor(nominal, c: Candidate | None, obs, part, tile, seed) -> discrepancy.Score | None:
     if c is None:
         return None
@@ -235,6 +249,13 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
         sim_before = simulate(pipe, obs, every, seed + 7919)[:2]
         sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + 7919)[:2]
     result["structure"], arrays = structure(obs, nominal, sim_before, sim_after, held_part)
+    if winner is not None and leaves_repeatable(result["structure"]["repeatable_mm2"]):
+        # The winner fits the distribution but leaves the frame-to-frame repeatable residual: it absorbed a
+        # deterministic error as noise. Not a cause; the extended sensor stays nominal.
+        result["cause"] = cause = "unexplained"
+        result["parameters"], result["next"] = {}, None
+        result["rejected"] = {"effect": winner.fitted.name, "why": "leaves the repeatable residual"}
+        extended = nominal
     if cause == "unexplained":
         result["correlates_with"] = result["structure"]["correlations"][0]["factor"]
     _write(out, result, extended, lambda d: write_report(d, result, arrays, obs))

@@ -107,6 +107,12 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
                      f"{int(result['criterion']['min_gain'] * 100)} %. The residual correlates most with "
                      f"**{top['factor']}** (binned medians explain {top['r2_before']:.0%} of its variance); see the "
                      "curves below.")  # fmt: skip
+        if result.get("rejected"):
+            rep = st["repeatable_mm2"]
+            lines.append(f"\nThe best candidate, `{result['rejected']['effect']}`, fits the distribution but leaves "
+                         f"the residual that repeats from frame to frame ({rep['before']} -> {rep['after']} mm^2 of "
+                         f"{rep['total_before']} mm^2): it would absorb a deterministic error as noise, so it is not "
+                         "named.")  # fmt: skip
     else:
         won = next(x for x in result["candidates"] if x["effect"] == cause)
         lines.append(f"**Cause: `{cause}`** ({_params(result['parameters'])}): held-out score {rm['before']} -> "

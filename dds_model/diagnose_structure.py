@@ -18,8 +18,10 @@ from dds_model.extensions import registry
 
 FACTORS = ("depth_m", "radius", "incidence_deg", "row", "column", "time_s")
 BINS = 12
+PIXEL_BIN_PX = 4
 TRIM_MADS = 5.0  # residuals further than this many robust sigmas from the median are gross mismatches
 SHADOWED = 0.5  # shadow probability above which a pixel counts as shadowed
+REPEAT_CLIP_M = 0.1
 
 
 def residual(obs, sim) -> tuple[np.ndarray, np.ndarray]:
@@ -30,6 +32,21 @@ def residual(obs, sim) -> tuple[np.ndarray, np.ndarray]:
     ok = (valid.any(1)) & (obs.measured[:, 0] > 0) & obs.mask[:, 0]
     r = torch.where(ok, obs.measured[:, 0] - mean, torch.full_like(mean, float("nan")))
     return r.numpy(), mean.numpy()
+
+
+def repeatable(r: np.ndarray, clip_m: float = REPEAT_CLIP_M) -> tuple[float, float]:
+    """(repeatable variance, total variance) of a residual (N, H, W), m^2: the mean over frame pairs of the product of
+    their residuals at the same pixel (what repeats from frame to frame: a deterministic error), and the mean square.
+    NaN with a single frame. Residuals are clipped to +-clip_m so a few gross mismatches do not decide."""
+    x = np.clip(r, -clip_m, clip_m)
+    total = float(np.nanmean(x**2)) if np.isfinite(x).any() else float("nan")
+    prods = []
+    for i in range(x.shape[0]):
+        for j in range(i + 1, x.shape[0]):
+            p = x[i] * x[j]
+            if np.isfinite(p).sum() > 0:
+                prods.append(float(np.nanmean(p)))
+    return (float(np.mean(prods)) if prods else float("nan")), total
 
 
 def factor_maps(obs, sensor: SensorConfig) -> dict[str, np.ndarray]:
@@ -56,17 +73,18 @@ def factor_maps(obs, sensor: SensorConfig) -> dict[str, np.ndarray]:
     }
 
 
-def curve(x: np.ndarray, r: np.ndarray) -> dict:
-    """Median residual (mm) per bin of x, and the share of the residual variance the binned medians explain."""
+def curve(x: np.ndarray, r: np.ndarray, bins: int = BINS) -> dict:
+    """Median residual (mm) per bin of x (equal-count bins), and the share of the residual variance the binned
+    medians explain."""
     ok = np.isfinite(r) & np.isfinite(x)
     x, r = x[ok], r[ok]
-    if r.size < 2 * BINS:
+    if r.size < 2 * bins:
         return {"centres": [], "median_mm": [], "count": [], "r2": float("nan")}
     med = np.median(r)
     mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
     keep = np.abs(r - med) <= TRIM_MADS * mad
     x, r = x[keep], r[keep]
-    edges = np.unique(np.quantile(x, np.linspace(0, 1, BINS + 1)))
+    edges = np.unique(np.quantile(x, np.linspace(0, 1, bins + 1)))
     if edges.size < 3:  # a factor that does not vary (time in a single frame)
         return {"centres": [float(x.mean())], "median_mm": [float(np.median(r)) * MM_PER_M], "count": [int(r.size)],
                 "r2": 0.0}  # fmt: skip
@@ -126,16 +144,28 @@ def structure(obs, sensor: SensorConfig, sim_before, sim_after, held_part) -> tu
     r_after, _ = residual(obs, sim_after)
     maps = factor_maps(obs, sensor)
     curves = {"before": {}, "after": {}}
+    h, w = r_before.shape[-2:]
     for f in FACTORS:
-        curves["before"][f] = curve(maps[f], r_before)
-        curves["after"][f] = curve(maps[f], r_after)
+        # Rows and columns in bins of PIXEL_BIN_PX, so a pattern across the image (a ripple) is not averaged away.
+        bins = {"row": h, "column": w}.get(f, BINS * PIXEL_BIN_PX) // PIXEL_BIN_PX
+        curves["before"][f] = curve(maps[f], r_before, bins)
+        curves["after"][f] = curve(maps[f], r_after, bins)
     corr = sorted(
         ({"factor": f, "r2_before": round(curves["before"][f]["r2"], 3), "r2_after": round(curves["after"][f]["r2"], 3)}
          for f in FACTORS),
         key=lambda c: -c["r2_before"] if np.isfinite(c["r2_before"]) else 0.0,
     )  # fmt: skip
+    rep_b, tot_b = repeatable(r_before)
+    rep_a, tot_a = repeatable(r_after)
+    mm2 = MM_PER_M**2
     summary = {
         "correlations": corr,
+        "repeatable_mm2": {
+            "before": _num(rep_b * mm2),
+            "after": _num(rep_a * mm2),
+            "total_before": _num(tot_b * mm2),
+            "total_after": _num(tot_a * mm2),
+        },  # fmt: skip
         "holes": {"before": hole_rates(obs, sim_before), "after": hole_rates(obs, sim_after)},
         "distinct_values": distinct_values(obs, sensor),
         "residual_median_mm": {
@@ -145,6 +175,10 @@ def structure(obs, sensor: SensorConfig, sim_before, sim_after, held_part) -> tu
     }
     arrays = {"r_before": r_before, "r_after": r_after, "curves": curves}
     return summary, arrays
+
+
+def _num(x: float) -> float | None:
+    return round(x, 2) if np.isfinite(x) else None
 
 
 def _nanmedian(x: np.ndarray) -> float | None:

@@ -8,7 +8,7 @@ little noise) and cannot see a lattice of depth values. DDS's decision score ``D
   pixels that did not fail in any of the three, see below). It is a proper score: in expectation it is lowest when
   the simulated distribution is the measured one, so it rewards matching a bias *and* a spread. For a deterministic
   error it is about the MAE.
-- ``HOLE_WEIGHT_MM`` x the RMS over tiles of (measured - simulated) share of *failed* pixels: without depth, or a
+- ``HOLE_WEIGHT_MM`` x the RMS over depth bins of (measured - simulated) share of *failed* pixels: without depth, or a
   gross mismatch (off the noise-free depth by more than ``GROSS_REL`` of it). Gross mismatches are counted, not
   measured, so one wrong match of a metre weighs as much as one hole, and a simulation that searches only the
   scene's disparity range (which cannot mismatch as far) is compared fairly;
@@ -32,7 +32,8 @@ from dds_model.conventions import MM_PER_M
 HOLE_WEIGHT_MM = 100.0  # mm of score per unit of hole-share error (a 10 % hole mismatch weighs 10 mm)
 TIE_WEIGHT_MM = 20.0  # mm of score per unit of tie-share error
 GROSS_REL = 0.04  # |z - z_clean| > this x z_clean: a gross mismatch (a failure, like a hole)
-MIN_TILE_PIXELS = 12  # a tile's hole share counts when it has this many masked pixels
+DEPTH_BINS = 8  # failure shares are compared per bin of noise-free depth
+MIN_BIN_PIXELS = 50
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,7 @@ class Score:
     score_mm: float  # D, the decision score
     crps_mm: float
     rmse_mm: float  # RMS of measured - mean simulated, pixels valid in both
-    hole_error: float  # RMS over tiles of the hole-share difference
+    hole_error: float  # RMS over depth bins of the failed-share difference
     ties_measured: float
     ties_simulated: float
 
@@ -69,21 +70,24 @@ def crps_map(measured, ok_m, simulated, ok_s, mask):
     return s, ok
 
 
-def _tiles_mean(x: torch.Tensor, tile: int) -> torch.Tensor:
-    return F.avg_pool2d(x, tile, stride=tile)
+def hole_terms(ok_m, ok_s, clean, mask, bins: int = DEPTH_BINS):
+    """(simulated - measured) share of failed pixels per noise-free-depth bin (equal-count bins over the masked
+    pixels): (K,) tensor. Failures cluster, so shares of small tiles are noisy; a few thousand pixels per depth bin
+    are not, and how the failure rate grows with depth is what tells a loss of signal from a loss of contrast.
 
-
-def hole_terms(ok_m, ok_s, mask, tile: int):
-    """(simulated - measured) share of failed pixels per tile with enough masked pixels: (K,) tensor.
-
-    ``ok_s`` may be a soft (float) "did not fail": the term is then differentiable.
+    ``ok_s`` (N, S, H, W) may be a soft (float) "did not fail": the term is then differentiable.
     """
-    m = mask.to(torch.float32)
-    count = _tiles_mean(m, tile) * tile * tile
-    vm = _tiles_mean(ok_m.to(torch.float32) * m, tile)
-    vs = _tiles_mean(ok_s.to(torch.float32).mean(1, keepdim=True) * m, tile)
-    share = count >= MIN_TILE_PIXELS
-    return ((vm - vs) * tile * tile / count.clamp_min(1.0))[share]
+    z = clean[mask]
+    if z.numel() < bins * MIN_BIN_PIXELS:
+        return z.new_zeros(0)
+    edges = torch.quantile(z.double(), torch.linspace(0, 1, bins + 1, dtype=torch.float64)).to(z.dtype)
+    idx = torch.bucketize(z, edges[1:-1].contiguous())
+    om = ok_m[mask].to(torch.float32)
+    os_ = ok_s.to(torch.float32).mean(1, keepdim=True)[mask]
+    count = torch.bincount(idx, minlength=bins).to(torch.float32)
+    fm = torch.zeros(bins).index_add(0, idx, om) / count.clamp_min(1)
+    fs = torch.zeros(bins, dtype=os_.dtype).index_add(0, idx, os_) / count.clamp_min(1)
+    return (fm - fs)[count >= MIN_BIN_PIXELS]
 
 
 def tie_share(depth_mm: torch.Tensor, valid: torch.Tensor, mask: torch.Tensor) -> float:
@@ -105,7 +109,7 @@ def score(measured, valid_m, simulated, valid_s, clean, mask, tile: int) -> Scor
         mean = (simulated * v).sum(1, keepdim=True) / v.sum(1, keepdim=True).clamp_min(1)
         both = valid_m & valid_s.any(1, keepdim=True) & mask
         rmse = float(((measured - mean)[both] ** 2).mean().sqrt()) * MM_PER_M if bool(both.any()) else float("nan")
-        h = hole_terms(ok_m, ok_s, mask, tile)
+        h = hole_terms(ok_m, ok_s, clean, mask)
         holes = float((h**2).mean().sqrt()) if h.numel() else 0.0
         ties_m = tie_share(torch.round(measured * MM_PER_M), valid_m, mask)
         ties_s = tie_share(torch.round(simulated[:, :1] * MM_PER_M), valid_s[:, :1], mask)
@@ -120,7 +124,7 @@ def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask, tile: i
     s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)
     crps = s[ok].mean() if bool(ok.any()) else simulated.sum() * 0.0
     not_gross = ((simulated - clean).abs() <= GROSS_REL * clean).to(simulated.dtype)
-    h = hole_terms(ok_m, soft_valid * not_gross, mask, tile)
+    h = hole_terms(ok_m, soft_valid * not_gross, clean, mask)
     holes = (h**2).mean().sqrt() if h.numel() else crps * 0.0
     return crps + HOLE_WEIGHT_MM / MM_PER_M * holes
 

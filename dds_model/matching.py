@@ -62,6 +62,10 @@ def box_mean(x: torch.Tensor, w: int) -> torch.Tensor:
     Separable window sums by doubling (see window_sum): about 8 additions per entry for w = 9, where
     ``avg_pool2d`` re-reads every window (several times slower on CPU; kept as ``box_mean_reference``).
     """
+    if torch.onnx.is_in_onnx_export() and x.dim() == 4:
+        # onnxruntime runs two AveragePools faster than the doubling's Slices and Adds (whole exported matcher at
+        # 320 x 240: 0.58 s against 0.79 s); each window is still summed on its own.
+        return box_mean_reference(x, w)
     return window_sum(window_sum(x, w, -1), w, -2) * (1.0 / (w * w))
 
 
@@ -102,11 +106,18 @@ def reference_padding(n_d: int, block: int) -> int:
     return n_d - 1 + block // 2
 
 
-def _band_cost(ir_band, refs_band, mc, vc, mo_sh, vo_sh, first_col, n_d, block, eps):
-    """ZNCC volume for one band: (B, n_d * n_sub, hb, W), candidates in descending disparity (see soft_block_match)."""
+def _band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, block, eps):
+    """ZNCC volume for one band: (B, n_d * n_sub, hb, W), candidates in descending disparity (see soft_block_match).
+
+    mo_band, vo_band: (n_sub, hb, W + P - r) the references' block statistics of the band's rows, sliced per shift
+    here (a band's copy, recomputed in backward, rather than one (K, H, W) copy of each held for the whole frame).
+    """
     r = block // 2
     n_sub = int(refs_band.shape[0])  # python ints: an ONNX export fixes them (only the batch stays dynamic)
     width = int(ir_band.shape[-1]) - 2 * r
+    rows = int(mo_band.shape[1])
+    mo_sh = shift_windows(mo_band, first_col, n_d, width).permute(2, 0, 1, 3).reshape(1, n_d * n_sub, rows, width)
+    vo_sh = shift_windows(vo_band, first_col, n_d, width).permute(2, 0, 1, 3).reshape(1, n_d * n_sub, rows, width)
     shifted = shift_windows(refs_band, first_col, n_d, width + 2 * r)  # (n_sub, hb + 2r, n_d, W + 2r)
     prod = ir_band[:, :, None] * shifted.permute(2, 0, 1, 3)[None]  # (B, n_d, n_sub, hb + 2r, W + 2r)
     prod = prod.contiguous().view(-1, n_d * n_sub, prod.shape[-2], prod.shape[-1])
@@ -133,14 +144,117 @@ def soft_argmax(cost: torch.Tensor, cand: torch.Tensor, beta, window_px: float =
     c = cand.view(1, -1, 1, 1)
     logits = beta * cost
     if window_px > 0:
-        located = (torch.softmax(LOCATE_BETA * cost, dim=1) * c).sum(dim=1, keepdim=True)
+        located = _softmax_mean(LOCATE_BETA * cost, c)
         logits = logits - (c - located) ** 2 * (0.5 / window_px**2)
+    return _softmax_mean(logits, c)
+
+
+def _softmax_mean(logits: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """sum_k softmax_k(logits) c_k over dim 1. Exported as exp(x - max) sums: onnxruntime's Softmax on a non-last axis
+    transposes the volume there and back (two thirds of the exported matcher's time); torch keeps its softmax."""
+    if torch.onnx.is_in_onnx_export():
+        e = torch.exp(logits - logits.amax(dim=1, keepdim=True))
+        return (e * c).sum(dim=1, keepdim=True) / e.sum(dim=1, keepdim=True)
     return (torch.softmax(logits, dim=1) * c).sum(dim=1, keepdim=True)
 
 
-def _band_reduce(ir_band, refs_band, mc, vc, mo_sh, vo_sh, cand, beta, first_col, n_d, block, eps, window_px):
-    cost = _band_cost(ir_band, refs_band, mc, vc, mo_sh, vo_sh, first_col, n_d, block, eps)
+def _band_reduce(ir_band, refs_band, mc, vc, mo_band, vo_band, cand, beta, first_col, n_d, block, eps, window_px):
+    cost = _band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, block, eps)
     return soft_argmax(cost, cand, beta, window_px), cost.amax(dim=1, keepdim=True)
+
+
+@dataclass(frozen=True)
+class MatchInputs:
+    """The standardised, padded images, their block statistics and the candidates (see soft_block_match).
+
+    ir_p (B, 1, H + 2r, W + 2r); refs_p (n_sub, H + 2r, W + P + r), references flipped (i' = n_sub - 1 - i); mc, vc
+    (B, 1, H, W) block mean / variance of I_c; mo, vo (n_sub, H, W + P - r) those of the references at every column;
+    first_col: the column of refs_p where the first candidate's window starts; cand (K,) candidate disparities, px,
+    descending.
+    """
+
+    ir_p: torch.Tensor
+    refs_p: torch.Tensor
+    mc: torch.Tensor
+    vc: torch.Tensor
+    mo: torch.Tensor
+    vo: torch.Tensor
+    first_col: int
+    cand: torch.Tensor
+
+
+def prepare_refs(refs: torch.Tensor, dtype: torch.dtype, block: int):
+    """The references' part of prepare_match: refs_p (n_sub, H + 2r, W + P + r) flipped, standardised and padded,
+    and its block mean and variance mo, vo (n_sub, H, W + P - r) at every column."""
+    r = block // 2
+    refs = _standardise(refs.to(dtype).flip(0), dims=(0, 1, 2))
+    refs_p = F.pad(refs[None], (0, r, r, r))[0].contiguous()  # rows padded both sides, columns only on the right
+    mo, vo = block_stats(refs_p, block)
+    return refs_p, mo, vo
+
+
+def check_match_inputs(ir, refs, n_d: int, block: int, first_shift: int = 0) -> None:
+    """Raise ShapeError unless soft_block_match can take these inputs (see its Args)."""
+    check_image("ir", ir)
+    if block % 2 == 0:
+        raise ShapeError(f"block must be odd, got {block}")
+    if not isinstance(refs, torch.Tensor) or refs.dim() != 3:
+        raise ShapeError(f"refs: expected (n_sub, H, W + P), got {getattr(refs, 'shape', type(refs).__name__)}")
+    if n_d < 1 or first_shift < 0:
+        raise ShapeError(f"expected n_d >= 1 and first_shift >= 0, got {n_d} and {first_shift}")
+    h, w = int(ir.shape[2]), int(ir.shape[3])
+    need = reference_padding(first_shift + n_d, block)
+    if refs.shape[1] != h or int(refs.shape[-1]) - w < need:
+        raise ShapeError(f"refs: expected (n_sub, {h}, >= {w + need}), got {tuple(refs.shape)}")
+
+
+def candidates(ir, refs, d_min: float, n_d: int, block: int, first_shift: int = 0) -> tuple[int, torch.Tensor]:
+    """(first_col, cand): the column of prepare_refs's refs_p where the first candidate's window starts, and the
+    (K,) candidate disparities, px, descending.
+
+    Candidate layout: the window for shift delta starts at column pad_left - r - delta of the padded reference, so
+    ascending window starts are descending shifts; with the references flipped (i' = n_sub - 1 - i), candidate
+    k = j * n_sub + i' (j = window) has disparity d_min + first_shift + (K - 1 - k) / n_sub: strictly descending,
+    and a window's neighbours in k are its neighbours in disparity. Strided views then need no copy.
+    """
+    n_sub, pad_left = int(refs.shape[0]), int(refs.shape[-1]) - int(ir.shape[3])
+    first_col = pad_left - block // 2 - first_shift - (n_d - 1)
+    k_total = n_d * n_sub
+    return first_col, d_min + first_shift + (k_total - 1 - torch.arange(k_total, dtype=ir.dtype)) / n_sub
+
+
+def standardise_image(ir: torch.Tensor) -> torch.Tensor:
+    """I_c standardised per image (detached mean and std), (B, 1, H, W).
+
+    ZNCC ignores offsets and scales: standardising both images (detached constants) keeps the covariance's
+    difference of products accurate in float32 whatever the intensity units (the Pro2's eta_c makes its IR values
+    ~1e5), and makes eps relative to unit variance.
+    """
+    return _standardise(ir, dims=(1, 2, 3))
+
+
+def prepare_match(ir, refs, d_min: float, n_d: int, block: int, first_shift: int = 0) -> MatchInputs:
+    """Check the inputs of soft_block_match and compute everything that does not depend on the shift.
+
+    Raises:
+        ShapeError: on bad shapes, dtypes or an even block.
+    """
+    check_match_inputs(ir, refs, n_d, block, first_shift)
+    r = block // 2
+    ir_p = F.pad(standardise_image(ir), (r, r, r, r))
+    mc, vc = block_stats(ir_p, block)
+    refs_p, mo, vo = prepare_refs(refs, ir.dtype, block)
+    first_col, cand = candidates(ir, refs, d_min, n_d, block, first_shift)
+    return MatchInputs(ir_p, refs_p, mc, vc, mo, vo, first_col, cand)
+
+
+def finish_match(disp: torch.Tensor, peak: torch.Tensor, block: int, min_zncc: float) -> MatchResult:
+    """Validity (inside the border, peak >= min_zncc) and the masked disparity from (B, 1, H, W) disparity / peak."""
+    h, w, r = int(disp.shape[2]), int(disp.shape[3]), block // 2
+    rows, cols_ = torch.arange(h).view(h, 1), torch.arange(w).view(1, w)
+    inside = (rows >= r) & (rows < h - r) & (cols_ >= r) & (cols_ < w - r)
+    valid = inside & (peak >= min_zncc)
+    return MatchResult(disparity=torch.where(valid, disp, torch.zeros_like(disp)), peak=peak, valid=valid)
 
 
 def soft_block_match(
@@ -177,34 +291,9 @@ def soft_block_match(
     Raises:
         ShapeError: on bad shapes.
     """
-    check_image("ir", ir)
-    if block % 2 == 0:
-        raise ShapeError(f"block must be odd, got {block}")
-    n_sub, h, w = int(refs.shape[0]), int(ir.shape[2]), int(ir.shape[3])
-    pad_left = int(refs.shape[-1]) - w
-    need = reference_padding(first_shift + n_d, block)
-    if refs.dim() != 3 or refs.shape[1] != h or pad_left < need:
-        raise ShapeError(f"refs: expected (n_sub, {h}, >= {w + need}), got {tuple(refs.shape)}")
-    r = block // 2
-    # Candidate layout: the window for shift delta starts at column pad_left - r - delta of the padded reference, so
-    # ascending window starts are descending shifts; with the references flipped (i' = n_sub - 1 - i), candidate
-    # k = j * n_sub + i' (j = window) has disparity d_min + first_shift + (K - 1 - k) / n_sub: strictly descending,
-    # and a window's neighbours in k are its neighbours in disparity. Strided views then need no copy.
-    refs = refs.to(ir.dtype).flip(0)
-    # ZNCC ignores offsets and scales: standardising both images (detached constants) keeps the covariance's
-    # difference of products accurate in float32 whatever the intensity units (the Pro2's eta_c makes its IR values
-    # ~1e5), and makes eps relative to unit variance.
-    ir = _standardise(ir, dims=(1, 2, 3))
-    refs = _standardise(refs, dims=(0, 1, 2))
-    ir_p = F.pad(ir, (r, r, r, r))
-    refs_p = F.pad(refs[None], (0, r, r, r))[0].contiguous()  # rows padded both sides, columns only on the right
-    mc, vc = block_stats(ir_p, block)
-    mo, vo = block_stats(refs_p, block)  # (n_sub, H, W + P - r): block stats at every reference column
-    first_col = pad_left - r - first_shift - (n_d - 1)
-    mo_sh = shift_windows(mo, first_col, n_d, w).permute(2, 0, 1, 3).reshape(n_d * n_sub, h, w)
-    vo_sh = shift_windows(vo, first_col, n_d, w).permute(2, 0, 1, 3).reshape(n_d * n_sub, h, w)
-    k_total = n_d * n_sub
-    cand = d_min + first_shift + (k_total - 1 - torch.arange(k_total, dtype=ir.dtype)) / n_sub
+    prep = prepare_match(ir, refs, d_min, n_d, block, first_shift)
+    ir_p, refs_p, mc, vc, first_col, cand = prep.ir_p, prep.refs_p, prep.mc, prep.vc, prep.first_col, prep.cand
+    h, r = int(ir.shape[2]), block // 2
     beta_t = torch.as_tensor(beta, dtype=ir.dtype)
 
     disps, peaks = [], []
@@ -215,8 +304,8 @@ def soft_block_match(
             refs_p[:, y0 : y1 + 2 * r],
             mc[:, :, y0:y1],
             vc[:, :, y0:y1],
-            mo_sh[None, :, y0:y1],
-            vo_sh[None, :, y0:y1],
+            prep.mo[:, y0:y1],
+            prep.vo[:, y0:y1],
             cand,
             beta_t,
         )
@@ -227,16 +316,16 @@ def soft_block_match(
             d, p = _band_reduce(*args, first_col, n_d, block, eps, window_px)
         disps.append(d)
         peaks.append(p)
-    disp = torch.cat(disps, dim=2)
-    peak = torch.cat(peaks, dim=2)
-    rows, cols_ = torch.arange(h).view(h, 1), torch.arange(w).view(1, w)
-    inside = (rows >= r) & (rows < h - r) & (cols_ >= r) & (cols_ < w - r)
-    valid = inside & (peak >= min_zncc)
-    return MatchResult(disparity=torch.where(valid, disp, torch.zeros_like(disp)), peak=peak, valid=valid)
+    return finish_match(torch.cat(disps, dim=2), torch.cat(peaks, dim=2), block, min_zncc)
 
 
 class SoftBlockMatcher(nn.Module):
     """Holds beta (the softargmax inverse temperature) as a parameter and calls soft_block_match.
+
+    Without gradients (``torch.no_grad()``, or no input nor beta requiring grad) and outside an ONNX export, it runs
+    the fused kernel of matching_fast instead: the same result (peak and validity exactly, the disparity to float
+    rounding), many times faster; where the kernel cannot be built (no C++ compiler) it warns once and falls back.
+    ``fast = False`` (attribute) always runs the torch reference.
 
     Args:
         d_min: smallest disparity, px. n_d: shifts. block: w. beta: initial beta. min_zncc, eps, band_rows,
@@ -250,10 +339,28 @@ class SoftBlockMatcher(nn.Module):
         self.d_min, self.n_d, self.block, self.window_px = d_min, n_d, block, window_px
         self.min_zncc, self.eps, self.band_rows = min_zncc, eps, band_rows
         self.beta = nn.Parameter(torch.tensor(float(beta)))
+        self.fast = True
+
+    def uses_fast_path(self, ir: torch.Tensor, refs: torch.Tensor) -> bool:
+        """Whether forward would run the fused kernel for these inputs (no gradient needed, not exporting)."""
+        if not self.fast or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
+            return False
+        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (ir, refs, self.beta))
+        if needs_grad or ir.dtype not in (torch.float32, torch.float64) or ir.device.type != "cpu":
+            return False
+        from dds_model.matching_fast import kernel_available
+
+        return kernel_available()
 
     def forward(self, ir: torch.Tensor, refs: torch.Tensor, window: tuple[int, int] | None = None) -> MatchResult:
         """Match ``ir`` (B, 1, H, W) against ``refs``; ``window`` = (first shift, shifts) restricts the search."""
         first, n = window if window is not None else (0, self.n_d)
+        if isinstance(ir, torch.Tensor) and isinstance(refs, torch.Tensor) and self.uses_fast_path(ir, refs):
+            from dds_model.matching_fast import fast_soft_block_match
+
+            return fast_soft_block_match(
+                ir, refs, self.d_min, n, self.block, self.beta, self.min_zncc, self.eps, first, self.window_px
+            )
         return soft_block_match(
             ir,
             refs,

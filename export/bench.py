@@ -195,6 +195,99 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+SCALING_SIZES = ((320, 240), (640, 480), (1280, 960))  # at SCALING_BASE_DISPARITIES
+SCALING_DISPARITIES = (48, 97, 194)  # at 640 x 480
+SCALING_BASE_DISPARITIES = 97
+SCALING_TRUE_SHIFT = 0.4  # the synthetic scene's disparity, as a share of the searched range
+SCALING_PLOT = ROOT / "docs" / "images" / "bench_scaling.png"
+
+
+def scaling_inputs(width: int, height: int, n_d: int, block: int, n_sub: int, seed: int = 0):
+    """A synthetic matched pair: a sparse-dot texture (as a speckle pattern) as references, shifted and noisy as I_c.
+
+    Returns ir (1, 1, H, W) and refs (n_sub, H, W + P), float32; reference i is the texture shifted by i / n_sub px.
+    """
+    from dds_model.matching import reference_padding
+
+    g = torch.Generator().manual_seed(seed)
+    pad = reference_padding(n_d, block)
+    dots = (torch.rand(height, width + pad + 2, generator=g) < 0.08).float()
+    tex = torch.nn.functional.avg_pool2d(dots[None, None], 3, stride=1, padding=1)[0, 0] + 0.05
+    view = tex[:, 1 : 1 + width + pad]
+    refs = torch.stack([(1 - i / n_sub) * view + (i / n_sub) * tex[:, : width + pad] for i in range(n_sub)])
+    shift = int(SCALING_TRUE_SHIFT * n_d)
+    ir = view[:, pad - shift : pad - shift + width][None, None]
+    return (ir + 0.02 * torch.rand(ir.shape, generator=g)).contiguous(), refs.contiguous()
+
+
+def scaling(sensor: SensorConfig, repeats: int) -> dict:
+    """The fused torch matcher and StereoBM (same images, same range) over image sizes and disparity counts."""
+    from dds_model.matching_fast import fast_soft_block_match
+
+    m = sensor.matching
+    cases = [(w, h, SCALING_BASE_DISPARITIES) for w, h in SCALING_SIZES]
+    cases += [(640, 480, n) for n in SCALING_DISPARITIES if n != SCALING_BASE_DISPARITIES]
+    rows = []
+    for w, h, n_d in cases:
+        ir, refs = scaling_inputs(w, h, n_d, sensor.block_size_px, sensor.n_sub)
+        pad = refs.shape[-1] - w
+        left, right = to_u8(ir[0, 0].numpy(), 1.0), to_u8(refs[0, :, pad:].numpy(), 1.0)
+        n16 = -(-n_d // STEREOBM_DISPARITY_STEP) * STEREOBM_DISPARITY_STEP
+        bm = cv2.StereoBM_create(numDisparities=n16, blockSize=sensor.block_size_px)
+
+        def fast(ir=ir, refs=refs, n_d=n_d):
+            with torch.no_grad():
+                return fast_soft_block_match(ir, refs, 10, n_d, sensor.block_size_px, sensor.beta, m.min_zncc, m.eps,
+                                             0, m.window_px)  # fmt: skip
+
+        row = {"width": w, "height": h, "disparities": n_d, "stereobm_disparities": n16}
+        row["stereobm_ms"] = median_ms(lambda bm=bm, left=left, right=right: bm.compute(left, right), max(repeats, 5))
+        row["matcher_torch_ms"] = median_ms(fast, repeats)
+        row["ratio"] = row["matcher_torch_ms"] / row["stereobm_ms"]
+        row["torch_ns_per_entry"] = row["matcher_torch_ms"] * 1e6 / (w * h * n_d * sensor.n_sub)
+        rows.append(row)
+    return {"rows": rows, "n_sub": sensor.n_sub, "block_px": sensor.block_size_px, "repeats": repeats}
+
+
+def plot_scaling(result: dict, out: Path) -> Path:
+    """Two panels: time against pixels (97 disparities) and against disparities (640 x 480), both matchers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["rows"]
+    by_size = sorted((r for r in rows if r["disparities"] == SCALING_BASE_DISPARITIES), key=lambda r: r["width"])
+    by_disp = sorted((r for r in rows if (r["width"], r["height"]) == (640, 480)), key=lambda r: r["disparities"])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, sel, x_of, label in (
+        (axes[0], by_size, lambda r: r["width"] * r["height"] / 1e6, "megapixels (97 disparities)"),
+        (axes[1], by_disp, lambda r: r["disparities"], "disparities (640 x 480)"),
+    ):
+        xs = [x_of(r) for r in sel]
+        for key, name in (("matcher_torch_ms", "DDS soft matcher (fused, torch)"), ("stereobm_ms", "OpenCV StereoBM")):
+            ax.plot(xs, [r[key] for r in sel], "o-", label=name)
+        ax.set_xlabel(label)
+        ax.set_ylabel("ms (median)")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(f"matching time, n_sub {result['n_sub']}, block {result['block_px']}, {os.cpu_count()} cores")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def scaling_table(result: dict) -> str:
+    lines = ["| image | disparities | StereoBM ms | soft matcher ms | x StereoBM | ns / volume entry |",
+             "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for r in result["rows"]:
+        lines.append(f"| {r['width']} x {r['height']} | {r['disparities']} | {r['stereobm_ms']:.1f} | "
+                     f"{r['matcher_torch_ms']:.1f} | {r['ratio']:.1f} | {r['torch_ns_per_entry']:.2f} |")  # fmt: skip
+    return "\n".join(lines)
+
+
 def run_bench(args: argparse.Namespace) -> int:
     sensor = load_sensor(args.sensor or DEFAULT_SENSOR)
     repeats = args.repeats if args.repeats is not None else (2 if args.quick else 5)
@@ -205,9 +298,40 @@ def run_bench(args: argparse.Namespace) -> int:
     # The node's fps at half and full size, both backends (a few frames each; skipped in --quick).
     result = run(sensor, repeats, train_repeats=1 if args.quick else 3, node_seconds=0.0 if args.quick else 8.0)
     result["quick"] = bool(args.quick)
+    if getattr(args, "scaling", False):  # --scaling: the full-size sweep (never in --quick: seconds per case)
+        result["scaling"] = scaling(load_sensor(args.sensor or DEFAULT_SENSOR), max(3, repeats // 2))
+        result["scaling"]["plot"] = str(plot_scaling(result["scaling"], Path(getattr(args, "plot", SCALING_PLOT))))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(table(result))
+    if "scaling" in result:
+        print("\n" + scaling_table(result["scaling"]) + f"\n\nwrote {result['scaling']['plot']}")
     print(f"\nwrote {out}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m export.bench``: ``dds bench``'s options plus ``--scaling`` (until the CLI carries it)."""
+    p = argparse.ArgumentParser(prog="python -m export.bench")
+    p.add_argument("--out", required=True)
+    p.add_argument("--sensor", default=None)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--scaling", action="store_true", help="also sweep image size and disparities (writes a plot)")
+    p.add_argument("--scaling-only", action="store_true", help="only the sweep (JSON and plot)")
+    p.add_argument("--plot", default=str(SCALING_PLOT), help="where --scaling writes its plot")
+    args = p.parse_args(argv)
+    if not args.scaling_only:
+        return run_bench(args)
+    result = scaling(load_sensor(args.sensor or DEFAULT_SENSOR), args.repeats or 3)
+    result["plot"] = str(plot_scaling(result, Path(args.plot)))
+    result["load_average"] = os.getloadavg()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(scaling_table(result) + f"\n\nwrote {result['plot']} and {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -3,7 +3,7 @@
     .venv/bin/python scripts/real_kinect_diagnose.py [--out out/real_kinect_diagnosis] [--scale 2]
 
 The frame's scene model is its floor plane (fitted as in ``real_kinect_fit.py``), so the capture folder keeps the
-bottom rows where the floor fills at least FLOOR_ROW_SHARE of the row (rows 396 .. 479; the other rows are mostly
+bottom rows where the floor fills at least FLOOR_ROW_SHARE of the row (rows 391 .. 479; the other rows are mostly
 furniture the scene does not describe), and sets the few non-floor pixels there to 0 ("no data").
 ``--scale k`` keeps every k-th pixel of every k-th row (the depth values are untouched, so the device's disparity
 lattice survives: 1/8 px of the full image is 1/(8k) px of the subsampled one) and scales the intrinsics and the

@@ -1,0 +1,191 @@
+"""The fused no-grad soft block matcher: the reference's ZNCC and local soft-argmax in one C++ pass per tile.
+
+``soft_block_match`` (matching.py) builds each row band's whole (B, K, rows, W) cost volume in torch: tens of
+millions of entries written and re-read by a dozen ops. ``fast_soft_block_match`` gives the same result (the costs
+bit for bit; the soft-argmax to rounding) from ``csrc/soft_match.cpp``, which per tile of TILE_H x TILE_W pixels
+computes every candidate's costs into a buffer that stays in cache, then both softmaxes over it, on all cores.
+It has no backward: the pipeline uses it when no gradient is needed (``SoftBlockMatcher.forward``).
+
+The kernel is compiled with g++ at first use (about 10 s on 2 cores) into torch's extension cache
+(``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``), keyed by the source, the flags, the compiler and the
+CPU (the build is ``-march=native``), and loaded with ctypes: no torch headers and no ninja (``load_inline`` needs
+both). Its threads are std::threads, not OpenMP: no second OpenMP runtime beside torch's.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+from torch.utils.cpp_extension import get_default_build_root
+
+from dds_model.errors import DDSError, ShapeError
+from dds_model.matching import (
+    LOCATE_BETA,
+    MatchResult,
+    candidates,
+    check_match_inputs,
+    finish_match,
+    prepare_refs,
+    standardise_image,
+)
+
+SOURCE = Path(__file__).with_name("csrc") / "soft_match.cpp"
+# -ffp-contract=off: a fused multiply-add would round the costs differently from torch's separate ops.
+# -fno-math-errno, -fno-trapping-math: let sqrt vectorise (no value changes: errno and FP flags only).
+CXX_FLAGS = (
+    "-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
+    "-std=c++17", "-shared", "-fPIC", "-pthread",
+)  # fmt: skip
+KERNELS = {torch.float32: "dds_soft_match_f32", torch.float64: "dds_soft_match_f64"}
+KERNEL_ERRORS = {1: "bad block, shift count or window", 2: "a window would read past the references"}
+
+
+class FastMatcherUnavailable(DDSError):
+    """The fused kernel could not be built or loaded (no C++ compiler, or it failed)."""
+
+
+def _compiler() -> str:
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    if not cxx:
+        raise FastMatcherUnavailable("fast matcher: no C++ compiler (set CXX or install g++)")
+    return cxx
+
+
+def _cpu_id() -> str:
+    """The CPU's flags (a -march=native build only runs where they hold)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return os.uname().machine
+
+
+def _library_path(cxx: str) -> Path:
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
+    key = hashlib.sha256("\n".join([SOURCE.read_text(), *CXX_FLAGS, version, _cpu_id()]).encode()).hexdigest()[:16]
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
+    return Path(root) / "dds_soft_match" / f"soft_match_{key}.so"
+
+
+@functools.cache
+def load_kernel() -> ctypes.CDLL:
+    """The compiled kernel, built on first use and cached on disk.
+
+    Raises:
+        FastMatcherUnavailable: if there is no compiler or the build fails.
+    """
+    cxx = _compiler()
+    lib = _library_path(cxx)
+    if not lib.is_file():
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        # Build under a temporary name and rename: concurrent first uses (test workers) never load a partial file.
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
+        os.close(fd)
+        r = subprocess.run([cxx, *CXX_FLAGS, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+        if r.returncode != 0:
+            Path(tmp).unlink(missing_ok=True)
+            tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
+            raise FastMatcherUnavailable(f"fast matcher: {cxx} failed to build {SOURCE.name}: {tail}")
+        os.replace(tmp, lib)
+    so = ctypes.CDLL(str(lib))
+    i64, dbl, ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+    for name in KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 7 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
+    return so
+
+
+_BUILD_FAILURES: list[str] = []
+# The last few references prepared (standardised, padded, block statistics): a pipeline passes the same cached
+# references every frame. Keyed by identity and version; the entry holds the tensor, so its id is not reused.
+_REFS_CACHE: dict[tuple, tuple] = {}
+REFS_CACHE_SIZE = 4
+
+
+def _prepared_refs(refs: torch.Tensor, dtype: torch.dtype, block: int):
+    key = (id(refs), refs._version, dtype, block)
+    hit = _REFS_CACHE.get(key)
+    if hit is None:
+        if len(_REFS_CACHE) >= REFS_CACHE_SIZE:
+            _REFS_CACHE.pop(next(iter(_REFS_CACHE)))
+        with torch.no_grad():
+            hit = (refs, prepare_refs(refs.detach(), dtype, block))
+        _REFS_CACHE[key] = hit
+    return hit[1]
+
+
+def kernel_available() -> bool:
+    """Whether the kernel builds and loads here; on failure warns once and stays False (no retried builds)."""
+    if _BUILD_FAILURES:
+        return False
+    try:
+        load_kernel()
+    except FastMatcherUnavailable as exc:
+        _BUILD_FAILURES.append(str(exc))
+        warnings.warn(f"{exc}; falling back to the torch matcher", RuntimeWarning, stacklevel=2)
+        return False
+    return True
+
+
+def fast_soft_block_match(
+    ir: torch.Tensor,
+    refs: torch.Tensor,
+    d_min: float,
+    n_d: int,
+    block: int,
+    beta: torch.Tensor | float,
+    min_zncc: float = 0.6,
+    eps: float = 1e-10,
+    first_shift: int = 0,
+    window_px: float = 0.0,
+    threads: int | None = None,
+) -> MatchResult:
+    """soft_block_match without gradients, fused (same arguments; no band_rows: the kernel tiles by itself).
+
+    Args:
+        ir: (B, 1, H, W) captured image I_c, float32 or float64.
+        refs: (n_sub, H, W + P) references (see soft_block_match).
+        d_min, n_d, block, beta, min_zncc, eps, first_shift, window_px: see soft_block_match.
+        threads: worker threads (default: torch.get_num_threads()).
+    Returns:
+        MatchResult with (B, 1, H, W) disparity (px), peak ZNCC and validity, equal to soft_block_match's: the peak
+        and validity exactly, the disparity to float rounding (the softmax's exp and sums round differently).
+    Raises:
+        ShapeError: on bad shapes or dtypes (float16 / bfloat16 are not supported).
+        FastMatcherUnavailable: if the kernel cannot be built.
+    """
+    check_match_inputs(ir, refs, n_d, block, first_shift)
+    dtype = ir.dtype
+    if dtype not in KERNELS:
+        raise ShapeError(f"ir: the fast matcher takes float32 or float64, got {dtype}")
+    kernel = getattr(load_kernel(), KERNELS[dtype])
+    with torch.no_grad():
+        ir_s = standardise_image(ir.detach()).contiguous()
+        refs_p, mo, vo = _prepared_refs(refs, dtype, block)
+        first_col, cand = candidates(ir, refs, d_min, n_d, block, first_shift)
+        b, _, h, w = ir.shape
+        disp = torch.empty((b, 1, h, w), dtype=dtype)
+        peak = torch.empty((b, 1, h, w), dtype=dtype)
+        # The reference multiplies by these as tensors of ir's dtype; the kernel casts them the same way.
+        beta_v = float(torch.as_tensor(beta, dtype=dtype).detach())
+        gauss = 0.5 / window_px**2 if window_px > 0 else 0.0
+        rc = kernel(
+            ir_s.data_ptr(), refs_p.data_ptr(), mo.data_ptr(), vo.data_ptr(), cand.data_ptr(), disp.data_ptr(),
+            peak.data_ptr(), b, h, w, int(refs.shape[0]), int(refs_p.shape[-1]), first_col, n_d, block,
+            eps, 1.0 / (block * block), beta_v, LOCATE_BETA, gauss, threads or torch.get_num_threads(),
+        )  # fmt: skip
+    if rc != 0:
+        raise FastMatcherUnavailable(f"fast matcher: kernel refused its input ({KERNEL_ERRORS.get(rc, rc)})")
+    return finish_match(disp, peak, block, min_zncc)

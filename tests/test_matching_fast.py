@@ -1,0 +1,169 @@
+"""The fused matcher (matching_fast) against the torch reference (matching.soft_block_match).
+
+Tolerances: in float64 the two agree to rounding (1e-9 px asked, ~1e-14 seen). In float32 the costs, and so the peak
+and the validity, are bit-identical (the kernel repeats the reference's order of operations); the disparities differ
+by the softmax's float32 rounding, of which the reference has its own share: on the Kinect frame it is up to 3.6e-4 px
+from an exact (float64) softmax of its own costs, the fused kernel up to 3.7e-4 px at the same pixels (where
+LOCATE_BETA x cost, rounded alike in both, decides), and 4.6e-5 px from the reference. Hence 2e-4 px at most and
+1e-5 px for nearly every pixel in float32.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import dds_model.matching_fast as mf
+from dds_model.config import load_scene
+from dds_model.errors import ShapeError
+from dds_model.matching import SoftBlockMatcher, soft_block_match
+from dds_model.matching_fast import FastMatcherUnavailable, fast_soft_block_match
+from dds_model.pipeline import DDSPipeline
+from dds_model.scene import MitsubaScene
+from tests.conftest import ROOT, small_kinect
+from tests.test_matching import shifted_pair
+
+F64_TOL_PX = 1e-9
+F32_MAX_TOL_PX = 2e-4
+F32_TYPICAL_TOL_PX = 1e-5
+F32_TYPICAL_SHARE = 0.97  # share of valid pixels within F32_TYPICAL_TOL_PX (99 % on the Kinect frame)
+
+
+def noisy_pair(h, w, n_d, block, n_sub, shift=3, seed=1, dtype=torch.float64, batch=1):
+    ir, refs, _ = shifted_pair(h=h, w=w, n_d=n_d, block=block, shift=shift, n_sub=n_sub, seed=seed, dtype=dtype)
+    g = torch.Generator().manual_seed(seed + 100)
+    irs = [ir + 0.3 * torch.rand(ir.shape, generator=g, dtype=dtype) for _ in range(batch)]
+    return torch.cat(irs), refs
+
+
+def assert_same(ref, fast, tol_px):
+    assert torch.equal(ref.valid, fast.valid)
+    assert torch.equal(ref.peak, fast.peak)
+    v = ref.valid
+    assert v.any()
+    assert (ref.disparity[v] - fast.disparity[v]).abs().max().item() <= tol_px
+    assert torch.equal(fast.disparity[~v], torch.zeros_like(fast.disparity[~v]))
+
+
+@pytest.mark.parametrize("window_px", [0.0, 1.0, 2.0])
+@pytest.mark.parametrize(("block", "n_sub"), [(3, 1), (5, 2), (9, 2), (7, 3)])
+def test_random_float64_equals_reference(window_px, block, n_sub):
+    # 37 x 75: rows and columns end inside a kernel tile (16 x 64) and a reference band (7 rows).
+    ir, refs = noisy_pair(37, 75, 9, block, n_sub)
+    args = (ir, refs, 5, 9, block, 12.0, -1.0)
+    ref = soft_block_match(*args, band_rows=7, window_px=window_px)
+    assert_same(ref, fast_soft_block_match(*args, window_px=window_px), F64_TOL_PX)
+
+
+def test_batch_and_a_block_width_without_written_out_sums():
+    # Block 17 takes the kernel's generic window sums (by buffers); two images of a batch are matched independently
+    # (to rounding: torch's per-image standardisation reduces in another order for another batch size).
+    ir, refs = noisy_pair(40, 70, 6, 17, 2, batch=2)
+    args = (ir, refs, 4, 6, 17, 9.0, -1.0)
+    fast = fast_soft_block_match(*args, window_px=1.5)
+    assert_same(soft_block_match(*args, window_px=1.5), fast, F64_TOL_PX)
+    one = fast_soft_block_match(ir[1:], refs, 4, 6, 17, 9.0, -1.0, window_px=1.5)
+    assert torch.allclose(one.disparity[0], fast.disparity[1], rtol=0, atol=F64_TOL_PX)
+
+
+def test_search_window_and_threads():
+    ir, refs = noisy_pair(30, 50, 12, 5, 2, shift=6)
+    for first, n in [(0, 12), (4, 5), (11, 1)]:
+        args = (ir, refs, 5, n, 5, 15.0, 0.5)
+        ref = soft_block_match(*args, first_shift=first, window_px=2.0)
+        for threads in (1, 3):
+            fast = fast_soft_block_match(*args, first_shift=first, window_px=2.0, threads=threads)
+            assert_same(ref, fast, F64_TOL_PX)
+
+
+def test_random_float32_costs_are_bit_identical():
+    ir, refs = noisy_pair(37, 75, 9, 9, 2, dtype=torch.float32)
+    args = (ir, refs, 30, 9, 9, 15.0, 0.0)
+    ref = soft_block_match(*args, window_px=2.0)
+    fast = fast_soft_block_match(*args, window_px=2.0)
+    assert_same(ref, fast, F32_MAX_TOL_PX)
+
+
+@pytest.fixture(scope="module")
+def kinect_frame(kinect):
+    pipe = DDSPipeline(small_kinect(kinect, 4)).eval()
+    with torch.no_grad():
+        cap = pipe.capture(MitsubaScene(load_scene(ROOT / "configs/scenes/tabletop.yaml")), torch.eye(3),
+                           torch.zeros(3), None, torch.Generator().manual_seed(0))  # fmt: skip
+        refs = pipe.references(pipe.capture)
+    return pipe, cap, refs
+
+
+def test_simulated_kinect_frame(kinect_frame):
+    pipe, cap, refs = kinect_frame
+    m = pipe.matcher
+    with torch.no_grad():
+        for dtype in (torch.float32, torch.float64):
+            args = (cap.ir.to(dtype), refs.to(dtype), m.d_min, m.n_d, m.block, m.beta.to(dtype), m.min_zncc, m.eps)
+            ref = soft_block_match(*args, m.band_rows, 0, m.window_px)
+            fast = fast_soft_block_match(*args, 0, m.window_px)
+            assert ref.valid.float().mean() > 0.5
+            assert_same(ref, fast, F64_TOL_PX if dtype == torch.float64 else F32_MAX_TOL_PX)
+            err = (ref.disparity - fast.disparity)[ref.valid].abs()
+            assert (err <= F32_TYPICAL_TOL_PX).float().mean() >= F32_TYPICAL_SHARE
+
+
+def test_matcher_dispatch(kinect_frame, monkeypatch):
+    pipe, cap, refs = kinect_frame
+    m = pipe.matcher
+    window = (m.n_d // 4, m.n_d // 2)  # a z-buffer window (zbuffer_range: true) of half the range
+    with torch.no_grad():
+        assert m.uses_fast_path(cap.ir, refs)
+        fast = m(cap.ir, refs, window)
+        m.fast = False
+        try:
+            ref = m(cap.ir, refs, window)
+        finally:
+            m.fast = True
+    assert_same(ref, fast, F32_MAX_TOL_PX)
+    # beta requires grad: with gradients on, the reference runs and the disparity has a graph.
+    assert not m.uses_fast_path(cap.ir, refs)
+    assert m(cap.ir, refs, window).disparity.grad_fn is not None
+    with torch.no_grad():
+        monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
+        assert not m.uses_fast_path(cap.ir, refs)
+
+
+def test_failed_build_falls_back_to_the_reference_with_one_warning(monkeypatch):
+    def broken():
+        raise FastMatcherUnavailable("fast matcher: no C++ compiler (set CXX or install g++)")
+
+    monkeypatch.setattr(mf, "load_kernel", broken)
+    monkeypatch.setattr(mf, "_BUILD_FAILURES", [])
+    ir, refs = noisy_pair(20, 30, 4, 3, 1)
+    m = SoftBlockMatcher(3, 4, 3, 10.0, min_zncc=-1.0).double()
+    with torch.no_grad(), pytest.warns(RuntimeWarning, match="falling back to the torch matcher"):
+        out = m(ir, refs)
+    assert torch.equal(out.valid, soft_block_match(ir, refs, 3, 4, 3, 10.0, -1.0, window_px=2.0).valid)
+    with torch.no_grad():
+        assert not m.uses_fast_path(ir, refs)  # no second build attempt, no second warning
+
+
+def test_library_goes_to_the_torch_extensions_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    path = mf._library_path(mf._compiler())
+    assert path.parent == tmp_path / "dds_soft_match" and path.suffix == ".so"
+    assert mf.load_kernel().dds_soft_match_f32 is not None  # the cached build of this session still loads
+
+
+def test_bad_input_raises_shape_error():
+    ir, refs = noisy_pair(20, 30, 4, 3, 1)
+    with pytest.raises(ShapeError, match="ir: expected shape"):
+        fast_soft_block_match(ir[0], refs, 3, 4, 3, 10.0)
+    with pytest.raises(ShapeError, match="refs: expected"):
+        fast_soft_block_match(ir, refs[:, :, :20], 3, 4, 3, 10.0)
+    with pytest.raises(ShapeError, match="refs: expected"):
+        fast_soft_block_match(ir, refs[0], 3, 4, 3, 10.0)
+    with pytest.raises(ShapeError, match="block must be odd"):
+        fast_soft_block_match(ir, refs, 3, 4, 4, 10.0)
+    with pytest.raises(ShapeError, match="floating dtype"):
+        fast_soft_block_match(ir.long(), refs, 3, 4, 3, 10.0)
+    with pytest.raises(ShapeError, match="float32 or float64"):
+        fast_soft_block_match(ir.half(), refs, 3, 4, 3, 10.0)
+    with pytest.raises(ShapeError, match="n_d >= 1"):
+        fast_soft_block_match(ir, refs, 3, 0, 3, 10.0)
