@@ -254,7 +254,16 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
         # deterministic error as noise. Not a cause; the extended sensor stays nominal.
         result["cause"] = cause = "unexplained"
         result["parameters"], result["next"] = {}, None
-        result["rejected"] = {"effect": winner.fitted.name, "why": "leaves the repeatable residual"}
+        result["rejected"] = {
+            "effect": winner.fitted.name,
+            "why": "leaves the repeatable residual",
+            "heldout_score_mm": result["heldout_score_mm"]["after"],
+            "gain": result["gain"],
+        }
+        result["heldout_score_mm"].update(after=result["heldout_score_mm"]["before"], floor_after=_r(floor.score_mm))
+        result["heldout_rmse_mm"]["after"] = result["heldout_rmse_mm"]["before"]
+        result["heldout"].update(after=before.as_dict(), floor_after=floor.as_dict())
+        result["gain"] = 0.0
         extended = nominal
     if cause == "unexplained":
         result["correlates_with"] = result["structure"]["correlations"][0]["factor"]
@@ -263,8 +272,12 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
 
 
 def _gain(before, after, floor, after_floor) -> float:
-    """Share of the score above its floor that ``after`` removes (each Score against its own model's floor)."""
-    return 1.0 - (after.score_mm - after_floor.score_mm) / max(before.score_mm - floor.score_mm, 1e-9)
+    """Share of the score above its floor that ``after`` removes (each Score against its own model's floor); 0 when
+    ``before`` is at its floor already (nothing to gain)."""
+    excess = before.score_mm - floor.score_mm
+    if not excess > 0:
+        return 0.0
+    return 1.0 - (after.score_mm - after_floor.score_mm) / excess
 
 
 def _effect_names(effects, nominal: SensorConfig) -> list[str]:

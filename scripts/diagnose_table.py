@@ -37,6 +37,7 @@ def ripple(folder: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "out" / "diagnose_table"))
+    ap.add_argument("--only", help="comma-separated case labels (prefixes) to run")
     args = ap.parse_args(argv)
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
@@ -48,6 +49,8 @@ def main(argv=None) -> int:
     rows = ["| hidden | its parameters | cause found | fitted | score D before -> after (floor) mm | gain | "
             "RMSE before -> after mm |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     for i, (label, effects) in enumerate(cases):
+        if args.only and not any(label.startswith(p) for p in args.only.split(",")):
+            continue
         data = make_measured(out / f"data{i}", effects)
         if label.startswith("column"):
             ripple(data)
