@@ -25,12 +25,12 @@ def _mean_map(r: np.ndarray, frames: list[int]) -> np.ndarray:
     return np.where(count > 0, total / np.maximum(count, 1), np.nan) * MM_PER_M
 
 
-def residual_maps(path: Path, arrays: dict, frames: list[int]) -> None:
+def residual_maps(path: Path, arrays: dict, frames: list[int], after_label: str = "extended model") -> None:
     before, after = _mean_map(arrays["r_before"], frames), _mean_map(arrays["r_after"], frames)
     finite = np.abs(before[np.isfinite(before)])
     lim = float(np.quantile(finite, 0.98)) if finite.size else 1.0
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
-    for ax, img, title in ((axes[0], before, "nominal model"), (axes[1], after, "extended model")):
+    for ax, img, title in ((axes[0], before, "nominal model"), (axes[1], after, after_label)):
         im = ax.imshow(img, cmap="RdBu_r", vmin=-lim, vmax=lim)
         ax.set_title(f"residual measured - simulated, {title}")
         ax.axis("off")
@@ -79,7 +79,9 @@ def _params(p: dict) -> str:
 
 def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
     """Write out/report.md and its figures."""
-    residual_maps(out / "residual_maps.png", arrays, result["heldout_frames"])
+    rejected = result.get("rejected")
+    after_label = f"rejected {rejected['effect']}" if rejected else "extended model"
+    residual_maps(out / "residual_maps.png", arrays, result["heldout_frames"], after_label)
     error_curves(out / "error_curves.png", arrays)
     candidate_bars(out / "candidates.png", result)
     rm = result["heldout_score_mm"]

@@ -22,8 +22,9 @@ ORT_CLASS = "OrtSimulator"
 class Renderer(Protocol):
     """What the node needs from a backend."""
 
-    def render(self, rotation: np.ndarray, translation: np.ndarray):
-        """One frame (dds_model.simulate.Frame) from a camera pose (optical frame to world)."""
+    def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0):
+        """One frame (dds_model.simulate.Frame) from a camera pose (optical frame to world) at ``time_s`` seconds
+        since the start (what time-dependent sensor extensions such as ``temporal_drift`` see)."""
 
 
 def make_renderer(backend: str, sensor: SensorConfig, scene: SceneConfig, seed: int, source: str = "") -> Renderer:

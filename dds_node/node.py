@@ -149,7 +149,7 @@ def run_frames(
         if tick is None:
             break
         rot, trans = pacer.schedule.pose(tick.index, tick.t_s)
-        frame = renderer.render(rot, trans)
+        frame = renderer.render(rot, trans, tick.t_s)  # time since start: time-dependent extensions drift
         msgs = frame_messages(
             frame.depth_mm,
             frame.ir if cfg.outputs.ir else None,

@@ -129,3 +129,18 @@ def test_an_extended_sensor_round_trips_through_its_file_and_bad_blocks_are_refu
                          ({"ir_noise": {"speckle": 4.0}}, "extensions.ir_noise.speckle")):  # fmt: skip
         with pytest.raises(ConfigError, match=field):
             parse_sensor({**data, "extensions": block}, "bad.yaml")
+
+
+def test_the_simulator_passes_time_to_a_drifting_sensor(cfg):
+    """Simulator.render(time_s) (what `dds simulate` and the node call) reaches temporal_drift."""
+    import numpy as np
+
+    from dds_model.simulate import Simulator
+    from tests.conftest import wall_scene
+
+    drifting = cfg.replace(extensions={"temporal_drift": {"rate_per_min": 0.01}})
+    z0 = Simulator(drifting, wall_scene(1.5), seed=0).render(np.eye(3), np.zeros(3), 0.0).depth_m
+    z1 = Simulator(drifting, wall_scene(1.5), seed=0).render(np.eye(3), np.zeros(3), 60.0).depth_m
+    ok = np.isfinite(z0) & np.isfinite(z1)
+    assert ok.mean() > 0.5
+    assert np.allclose(z1[ok], z0[ok] * 1.01, rtol=1e-5)
