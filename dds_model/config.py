@@ -22,8 +22,9 @@ POSTPROCESS_KINDS = ("none", "normal", "conv")
 PATTERN_SOURCES = ("generate", "image")
 
 
-class _Fields:
-    """Reads one YAML mapping, tracking which keys were used so the rest can be rejected by name."""
+class Fields:
+    """Reads one YAML mapping, tracking which keys were used so the rest can be rejected by name (also the launch
+    files' reader, ``dds_node.fields``). ``...`` as a default marks a required field."""
 
     def __init__(self, data: Any, source: Path | str, prefix: str):
         self.source, self.prefix = source, prefix
@@ -91,14 +92,14 @@ class _Fields:
             raise self.error(key, f"every entry must be > 0, got {v!r}")
         return tuple(float(x) for x in v)
 
-    def sub(self, key: str, *, required: bool = True) -> _Fields | None:
+    def sub(self, key: str, *, required: bool = True) -> Fields | None:
         v = self.raw(key, None if not required else ..., required=required)
         if v is None:
             return None
-        return _Fields(v, self.source, self.path(key))
+        return type(self)(v, self.source, self.path(key))
 
     def done(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
+        unknown = sorted(set(map(str, self.data)) - self.used)
         if unknown:
             raise self.error(unknown[0], f"unknown key (allowed: {', '.join(sorted(self.used))})")
 
@@ -217,7 +218,7 @@ class SensorConfig:
         return dataclasses.replace(self, **changes)
 
 
-def _parse_pattern(f: _Fields, base_dir: Path) -> PatternConfig:
+def _parse_pattern(f: Fields, base_dir: Path) -> PatternConfig:
     src = f.string("source", "generate", PATTERN_SOURCES)
     path = f.string("path", None)
     if src == "image":
@@ -250,7 +251,7 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
         ConfigError: naming ``source`` and the offending field.
     """
     base_dir = base_dir or Path(source).parent
-    f = _Fields(data, source, "")
+    f = Fields(data, source, "")
     name = f.string("name")
     img = f.sub("image")
     width = img.number("width_px", lo=16, integer=True)
@@ -425,7 +426,7 @@ class SceneConfig:
     source: str = ""
 
 
-def _parse_pose(f: _Fields | None) -> Pose:
+def _parse_pose(f: Fields | None) -> Pose:
     if f is None:
         return Pose()
     pose = Pose(
@@ -443,14 +444,14 @@ def parse_scene(data: Any, source: Path | str, base_dir: Path | None = None) -> 
         ConfigError: naming ``source`` and the offending field (e.g. ``objects[2].mesh``).
     """
     base_dir = base_dir or Path(source).parent
-    top = _Fields(data, source, "")
+    top = Fields(data, source, "")
     items = top.raw("objects")
     if not isinstance(items, list) or not items:
         raise top.error("objects", "expected a non-empty list of objects")
     top.done()
     objects = []
     for i, item in enumerate(items):
-        f = _Fields(item, source, f"objects[{i}]")
+        f = Fields(item, source, f"objects[{i}]")
         name = f.string("name", f"object_{i}")
         has_mesh, has_prim = f.has("mesh"), f.has("primitive")
         if has_mesh == has_prim:

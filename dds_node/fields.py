@@ -3,19 +3,20 @@ were never read are rejected by name (the same rules as the sensor and scene fil
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from dds_model import config
 from dds_model.errors import ConfigError
 
-REQUIRED = object()  # marks a field without a default
+REQUIRED = ...  # marks a field without a default (the sensor and scene reader's marker)
 
 
-class Fields:
-    """Reads one mapping, remembering the keys it used so ``done`` can reject the rest.
+class Fields(config.Fields):
+    """The sensor and scene files' reader (``dds_model.config.Fields``) with the launch file's rules: a null value
+    counts as absent, nested mappings are optional unless asked for, and paths are relative to the launch file.
 
     Args:
         data: the mapping as YAML gave it.
@@ -24,70 +25,17 @@ class Fields:
     """
 
     def __init__(self, data: Any, source: Path | str, prefix: str = ""):
-        self.source, self.prefix = str(source), prefix
         if not isinstance(data, dict):
             raise ConfigError(source, prefix or "(top level)", f"expected a mapping, got {data!r}")
-        self.data, self.used = data, set()
+        super().__init__(data, str(source), prefix)
 
-    def path(self, key: str) -> str:
-        return f"{self.prefix}.{key}" if self.prefix else key
-
-    def error(self, key: str, message: str) -> ConfigError:
-        return ConfigError(self.source, self.path(key), message)
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def raw(self, key: str, default: Any = REQUIRED) -> Any:
+    def raw(self, key: str, default: Any = REQUIRED, *, required: bool = True) -> Any:
         self.used.add(key)
         if key not in self.data or self.data[key] is None:
             if default is REQUIRED:
                 raise self.error(key, "missing required field")
             return default
         return self.data[key]
-
-    def number(self, key: str, default: Any = REQUIRED, *, lo=None, hi=None, lo_open=False, integer=False) -> Any:
-        """A finite number in [lo, hi] (or (lo, hi] with ``lo_open``); ``default`` when absent."""
-        v = self.raw(key, default)
-        if v is default and default is not REQUIRED:
-            return v
-        if isinstance(v, bool) or not isinstance(v, int | float) or (integer and not isinstance(v, int)):
-            raise self.error(key, f"expected {'an integer' if integer else 'a number'}, got {v!r}")
-        if not math.isfinite(v):
-            raise self.error(key, f"must be finite, got {v!r}")
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self.error(key, f"must be {'>' if lo_open else '>='} {lo}, got {v!r}")
-        if hi is not None and v > hi:
-            raise self.error(key, f"must be <= {hi}, got {v!r}")
-        return int(v) if integer else float(v)
-
-    def string(self, key: str, default: Any = REQUIRED, choices: tuple[str, ...] | None = None) -> Any:
-        """A string, one of ``choices`` when given."""
-        v = self.raw(key, default)
-        if v is default and default is not REQUIRED:
-            return v
-        if not isinstance(v, str):
-            raise self.error(key, f"expected a string, got {v!r}")
-        if choices is not None and v not in choices:
-            raise self.error(key, f"must be one of {', '.join(choices)}; got {v!r}")
-        return v
-
-    def boolean(self, key: str, default: Any = REQUIRED) -> bool:
-        v = self.raw(key, default)
-        if not isinstance(v, bool):
-            raise self.error(key, f"expected true or false, got {v!r}")
-        return v
-
-    def vector(self, key: str, length: int, default: Any = REQUIRED) -> Any:
-        """A list of ``length`` finite numbers, as a tuple of floats."""
-        v = self.raw(key, default)
-        if v is default and default is not REQUIRED:
-            return v
-        bad = not isinstance(v, list | tuple) or len(v) != length
-        bad = bad or any(isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) for x in v)
-        if bad:
-            raise self.error(key, f"expected a list of {length} finite numbers, got {v!r}")
-        return tuple(float(x) for x in v)
 
     def path_value(self, key: str, base_dir: Path, default: Any = REQUIRED, *, must_exist: str | None = None) -> Any:
         """A path relative to ``base_dir`` (the launch file's folder), resolved; checked to exist as "file" or "dir"."""
@@ -106,12 +54,6 @@ class Fields:
         """The nested mapping at ``key`` (None when absent and not required)."""
         v = self.raw(key, REQUIRED if required else None)
         return None if v is None else Fields(v, self.source, self.path(key))
-
-    def done(self) -> None:
-        """Raise for the first key that was never read."""
-        unknown = sorted(set(map(str, self.data)) - self.used)
-        if unknown:
-            raise self.error(unknown[0], f"unknown key (allowed: {', '.join(sorted(self.used))})")
 
 
 def read_yaml(path: Path) -> Any:
