@@ -7,6 +7,7 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+import cv2  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -14,6 +15,7 @@ from dds_model.conventions import MM_PER_M  # noqa: E402
 from dds_model.diagnose_structure import FACTORS  # noqa: E402
 from dds_model.discrepancy import HOLE_WEIGHT_MM, TIE_WEIGHT_MM  # noqa: E402
 
+SPREAD_WINDOW_PX = 9  # window of the local residual spread map
 FACTOR_LABELS = {"depth_m": "depth (m)", "radius": "image radius (normalised)", "incidence_deg": "incidence (deg)",
                  "row": "row (px)", "column": "column (px)", "time_s": "time (s)"}  # fmt: skip
 
@@ -25,16 +27,42 @@ def _mean_map(r: np.ndarray, frames: list[int]) -> np.ndarray:
     return np.where(count > 0, total / np.maximum(count, 1), np.nan) * MM_PER_M
 
 
+def _spread_map(r: np.ndarray, frames: list[int], k: int = SPREAD_WINDOW_PX) -> np.ndarray:
+    """Local spread of the residual: the std over k x k windows of each frame (NaN-aware), mean over frames, mm."""
+    sel = r[frames]
+    ok = np.isfinite(sel).astype(np.float64)
+    x = np.where(ok > 0, sel, 0.0)
+    kernel = np.ones((k, k), np.float64)
+    out = []
+    for xi, oi in zip(x, ok, strict=True):
+        n = cv2.filter2D(oi, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        s1 = cv2.filter2D(xi, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        s2 = cv2.filter2D(xi * xi, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        var = np.where(n >= k, s2 / np.maximum(n, 1) - (s1 / np.maximum(n, 1)) ** 2, np.nan)
+        out.append(np.sqrt(np.clip(var, 0, None)))
+    stack = np.stack(out)
+    count = np.isfinite(stack).sum(0)
+    return np.where(count > 0, np.nansum(stack, 0) / np.maximum(count, 1), np.nan) * MM_PER_M
+
+
 def residual_maps(path: Path, arrays: dict, frames: list[int], after_label: str = "extended model") -> None:
-    before, after = _mean_map(arrays["r_before"], frames), _mean_map(arrays["r_after"], frames)
-    finite = np.abs(before[np.isfinite(before)])
+    """Mean residual (top) and its local spread (bottom), nominal (left) and extended (right), held-out frames."""
+    means = [_mean_map(arrays[k], frames) for k in ("r_before", "r_after")]
+    spreads = [_spread_map(arrays[k], frames) for k in ("r_before", "r_after")]
+    finite = np.abs(means[0][np.isfinite(means[0])])
     lim = float(np.quantile(finite, 0.98)) if finite.size else 1.0
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
-    for ax, img, title in ((axes[0], before, "nominal model"), (axes[1], after, after_label)):
-        im = ax.imshow(img, cmap="RdBu_r", vmin=-lim, vmax=lim)
-        ax.set_title(f"residual measured - simulated, {title}")
+    sp = spreads[0][np.isfinite(spreads[0])]
+    top = float(np.quantile(sp, 0.98)) if sp.size else 1.0
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
+    for col, title in enumerate(("nominal model", after_label)):
+        im = axes[0, col].imshow(means[col], cmap="RdBu_r", vmin=-lim, vmax=lim)
+        axes[0, col].set_title(f"mean residual, {title}")
+        im2 = axes[1, col].imshow(spreads[col], cmap="magma", vmin=0, vmax=top)
+        axes[1, col].set_title(f"local spread ({SPREAD_WINDOW_PX} px), {title}")
+    for ax in axes.flat:
         ax.axis("off")
-    fig.colorbar(im, ax=axes, label="mm (mean over held-out frames)", shrink=0.9)
+    fig.colorbar(im, ax=axes[0], label="mm (measured - simulated)", shrink=0.9)
+    fig.colorbar(im2, ax=axes[1], label="mm (std of the residual)", shrink=0.9)
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
@@ -158,7 +186,7 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
         "",
         "![candidates](candidates.png)",
         "",
-        "## Residual structure",
+        "## Residual structure (mean and local spread, held-out frames)",
         "",
         "![residual maps](residual_maps.png)",
         "",
