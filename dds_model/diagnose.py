@@ -35,7 +35,17 @@ import torch
 from dds_model import discrepancy, extensions
 from dds_model.config import SensorConfig, load_sensor, save_sensor
 from dds_model.conventions import MM_PER_M
-from dds_model.diagnose_fit import Fitted, Observed, Part, evaluate, fit, sensor_with, simulate
+from dds_model.diagnose_fit import (
+    EVAL_SEED_STREAM,
+    FLOOR_SEED_STREAM,
+    Fitted,
+    Observed,
+    Part,
+    evaluate,
+    fit,
+    sensor_with,
+    simulate,
+)
 from dds_model.errors import ConfigError
 from dds_model.io import read_capture
 from dds_model.pipeline import DDSPipeline
@@ -77,7 +87,10 @@ def add_diagnose_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--sensor", help="nominal sensor file (default: the capture folder's sensor.yaml)")
     p.add_argument(
-        "--tile", type=int, default=DEFAULT_TILE_PX, help=f"tile size of the comparison, px ({DEFAULT_TILE_PX})"
+        "--tile",
+        type=int,
+        default=DEFAULT_TILE_PX,
+        help=f"tile size of the one-frame checkerboard split, px ({DEFAULT_TILE_PX})",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of every simulated noise draw (default 0)")
     p.add_argument("--effects", help="comma-separated extensions to consider (default: all registered)")
@@ -122,14 +135,14 @@ def split(obs: Observed, tile: int) -> tuple[Part, Part, str]:
     return Part([0], board), Part([0], ~board), "checkerboard of tiles (one frame)"
 
 
-def floor_score(pipe: DDSPipeline, obs: Observed, part: Part, tile: int, seed: int) -> discrepancy.Score:
+def floor_score(pipe: DDSPipeline, obs: Observed, part: Part, seed: int) -> discrepancy.Score:
     """The score of one nominal simulation against another: what the score is when the model is right."""
     with torch.no_grad():
-        pseudo, pseudo_valid, _ = simulate(pipe, obs, part.frames, seed + 104729, draws=1)
-        depth, valid, _ = simulate(pipe, obs, part.frames, seed + 7919)
+        pseudo, pseudo_valid, _ = simulate(pipe, obs, part.frames, seed + FLOOR_SEED_STREAM, draws=1)
+        depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
     mask = obs.mask[part.frames] & part.mask
     pseudo = torch.round(pseudo * MM_PER_M) / MM_PER_M  # whole mm, as a capture folder stores depth
-    return discrepancy.score(pseudo, pseudo_valid, depth, valid, obs.depth_clean[part.frames], mask, tile)
+    return discrepancy.score(pseudo, pseudo_valid, depth, valid, obs.depth_clean[part.frames], mask)
 
 
 def rank(c: Candidate) -> float:
@@ -137,12 +150,12 @@ def rank(c: Candidate) -> float:
     return s * (1 + PARAM_PENALTY * c.fitted.n_params) if math.isfinite(s) else math.inf
 
 
-def fit_all(names, nominal, base, obs, fit_part, held_part, tile, seed, label) -> list[Candidate]:
+def fit_all(names, nominal, base, obs, fit_part, held_part, seed, label) -> list[Candidate]:
     out = []
     for name in progress(names, label):
-        fitted = fit(name, nominal, base, obs, fit_part, tile, seed)
+        fitted = fit(name, nominal, base, obs, fit_part, seed)
         pipe = DDSPipeline(sensor_with(nominal, fitted.blocks)).eval()
-        out.append(Candidate(fitted, evaluate(pipe, obs, held_part, tile, seed)))
+        out.append(Candidate(fitted, evaluate(pipe, obs, held_part, seed)))
     return sorted(out, key=rank)
 
 
@@ -166,10 +179,10 @@ def leaves_repeatable(rep: dict) -> bool:
     return before >= REPEATABLE_SHARE * total and after >= REPEATABLE_KEPT * before
 
 
-def candidate_floor(nominal, c: Candidate | None, obs, part, tile, seed) -> discrepancy.Score | None:
+def candidate_floor(nominal, c: Candidate | None, obs, part, seed) -> discrepancy.Score | None:
     if c is None:
         return None
-    return floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, part, tile, seed)
+    return floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, part, seed)
 
 
 def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, seed: int = 0, effects=None) -> dict:
@@ -193,19 +206,19 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
     pipe = DDSPipeline(nominal).eval()
-    before = evaluate(pipe, obs, held_part, tile, seed)
-    floor = floor_score(pipe, obs, held_part, tile, seed)
-    candidates = fit_all(names, nominal, {}, obs, fit_part, held_part, tile, seed, "diagnose")
+    before = evaluate(pipe, obs, held_part, seed)
+    floor = floor_score(pipe, obs, held_part, seed)
+    candidates = fit_all(names, nominal, {}, obs, fit_part, held_part, seed, "diagnose")
     best = candidates[0] if candidates else None
-    best_floor = candidate_floor(nominal, best, obs, held_part, tile, seed)
+    best_floor = candidate_floor(nominal, best, obs, held_part, seed)
     cause = select(before.score_mm, floor.score_mm, best, best_floor.score_mm if best_floor else math.nan)
     winner = best if best is not None and cause == best.fitted.name else None
     second, nxt, nxt_floor = [], None, None
     if winner is not None and winner.score.score_mm > EXPLAINED_RATIO * best_floor.score_mm:
         rest = [n for n in names if n != cause]
-        second = fit_all(rest, nominal, winner.fitted.blocks, obs, fit_part, held_part, tile, seed, "next effect")
+        second = fit_all(rest, nominal, winner.fitted.blocks, obs, fit_part, held_part, seed, "next effect")
         top = second[0] if second else None
-        top_floor = candidate_floor(nominal, top, obs, held_part, tile, seed)
+        top_floor = candidate_floor(nominal, top, obs, held_part, seed)
         if top and select(winner.score.score_mm, best_floor.score_mm, top, top_floor.score_mm) == top.fitted.name:
             nxt, nxt_floor = top, top_floor
     final_blocks = (nxt or winner).fitted.blocks if winner else {}
@@ -246,8 +259,8 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     }
     with torch.no_grad():
         every = list(range(len(capture.frames)))
-        sim_before = simulate(pipe, obs, every, seed + 7919)[:2]
-        sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + 7919)[:2]
+        sim_before = simulate(pipe, obs, every, seed + EVAL_SEED_STREAM)[:2]
+        sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
     result["structure"], arrays = structure(obs, nominal, sim_before, sim_after, held_part)
     if winner is not None and leaves_repeatable(result["structure"]["repeatable_mm2"]):
         # The winner fits the distribution but leaves the frame-to-frame repeatable residual: it absorbed a

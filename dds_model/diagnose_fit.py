@@ -30,6 +30,7 @@ LR_AFTER_MATCHER, STEPS_AFTER_MATCHER = 0.3, 150
 LR_IR, STEPS_IR = 0.25, 30
 SOFT_VALID_T = 0.05  # temperature of the soft validity (as losses.LossConfig)
 EVAL_SEED_STREAM = 7919  # held-out scoring draws use seeds offset by this (fixed across candidates)
+FLOOR_SEED_STREAM = 104729  # the floor's pseudo-measured draw
 
 
 @dataclass(frozen=True)
@@ -95,32 +96,25 @@ def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, dra
     return torch.cat(depth, 1), torch.cat(valid, 1), soft_out
 
 
-def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, tile: int, seed: int) -> Score:
+def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int) -> Score:
     """The discrepancy on ``part`` with fixed noise draws (the same for every candidate)."""
     with torch.no_grad():
         depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
     f = part.frames
-    return discrepancy.score(
-        obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], obs.mask[f] & part.mask, tile
-    )
+    return discrepancy.score(obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], obs.mask[f] & part.mask)
 
 
 def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig) -> dict:
     """Parameters an extension fits from the measured values alone (no gradient), or {}."""
-    if not hasattr(cls, "prefit"):
+    if not cls.prefitted:
         return {}
     f = part.frames
     sel = obs.valid[f] & obs.mask[f] & part.mask
-    z_mm = torch.unique(torch.round(obs.measured[f][sel].double() * 1000.0))  # the lattice is in the values
-    fb_mm = sensor.focal_baseline * 1000.0
-    disparity = fb_mm / z_mm
-    # A depth stored in whole mm pins its disparity to within fb / z^2 * 0.5 mm: weight by that sharpness.
-    weight = (z_mm**2 / fb_mm).clamp_max(1e6)
-    out = cls.prefit(disparity, weight)
-    return {k: v for k, v in out.items() if k in cls.defaults}
+    out = cls.prefit_depths(obs.measured[f][sel], sensor.focal_baseline)
+    return {k: out[k] for k in cls.prefitted}
 
 
-def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part, tile: int, seed: int) -> Fitted:
+def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part, seed: int) -> Fitted:
     """Fit extension ``name`` on top of the extension blocks ``base`` (earlier winners, kept fixed)."""
     cls = extensions.registry()[name]
     block = {**cls.defaults, **cls.fit_start}
@@ -133,17 +127,13 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
     for p in params:
         p.requires_grad_(True)
     if params:
-        _descend(pipe, ext, obs, part, tile, seed)
+        _descend(pipe, ext, obs, part, seed)
     fitted = ext.block()
-    return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in (*cls.fittable, *_prefitted(cls))},
-                  len(cls.fittable) + len(_prefitted(cls)))  # fmt: skip
+    return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in (*cls.fittable, *cls.prefitted)},
+                  len(cls.fittable) + len(cls.prefitted))  # fmt: skip
 
 
-def _prefitted(cls) -> tuple[str, ...]:
-    return ("steps_per_px", "offset_px") if hasattr(cls, "prefit") else ()
-
-
-def _descend(pipe: DDSPipeline, ext, obs: Observed, part: Part, tile: int, seed: int) -> None:
+def _descend(pipe: DDSPipeline, ext, obs: Observed, part: Part, seed: int) -> None:
     f = part.frames
     mask = obs.mask[f] & part.mask
     measured, valid_m, clean = obs.measured[f], obs.valid[f], obs.depth_clean[f]
@@ -163,7 +153,7 @@ def _descend(pipe: DDSPipeline, ext, obs: Observed, part: Part, tile: int, seed:
             # The same noise draws at every step (common random numbers): the loss is then a smooth function of the
             # parameters and its gradient does not flip sign with the draw.
             depth, valid, soft = simulate(pipe, obs, f, seed, soft=True)
-        loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, tile)
+        loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask)
         if not loss.requires_grad:
             return
         loss.backward()

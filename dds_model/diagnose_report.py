@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 
 from dds_model.conventions import MM_PER_M  # noqa: E402
 from dds_model.diagnose_structure import FACTORS  # noqa: E402
-from dds_model.discrepancy import HOLE_WEIGHT_MM, TIE_WEIGHT_MM  # noqa: E402
+from dds_model.discrepancy import DEPTH_BINS, HOLE_WEIGHT_MM, TIE_WEIGHT_MM  # noqa: E402
 
 SPREAD_WINDOW_PX = 9  # window of the local residual spread map
 FACTOR_LABELS = {"depth_m": "depth (m)", "radius": "image radius (normalised)", "incidence_deg": "incidence (deg)",
@@ -159,9 +159,10 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
         f"Criterion: a cause must remove >= {int(c['min_gain'] * 100)} % of the held-out score above the floor; "
         f"candidates are ranked by score x (1 + {c['param_penalty']} x fitted parameters); 'none' when the nominal "
         f"score is within {c['explained_ratio']}x of the floor. Score D: the per-pixel CRPS of the simulated depth "
-        f"(two draws) at the measured depth, plus {HOLE_WEIGHT_MM:g} mm per unit of hole-share error (RMS over "
-        f"{c['tile_px']} px tiles) and {TIE_WEIGHT_MM:g} mm per unit of error in the share of equal neighbouring "
-        "depths (a lattice of values); the floor is D of one nominal simulation against another.",
+        f"(two draws) at the measured depth, plus {HOLE_WEIGHT_MM:g} mm per unit of failed-share error (RMS over "
+        f"{DEPTH_BINS} depth bins; failed: no depth or a gross mismatch) and {TIE_WEIGHT_MM:g} mm per unit of error "
+        "in the share of equal neighbouring depths (a lattice of values); the floor is D of one nominal simulation "
+        "against another.",
         "",
         "## Candidates (each fitted on the fitting frames, scored on the held-out frames)",
         "",

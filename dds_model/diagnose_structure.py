@@ -108,7 +108,7 @@ def curve(x: np.ndarray, r: np.ndarray, bins: int = BINS) -> dict:
 def hole_rates(obs, sim) -> dict:
     """Share of pixels without depth, measured and simulated, on surfaces in range outside / inside shadows."""
     _, valid = sim
-    surface = (obs.depth_clean > 0) & obs.mask.new_ones(()).expand_as(obs.depth_clean)
+    surface = obs.depth_clean > 0
     lit = surface & (obs.shadow <= SHADOWED)
     shadowed = surface & (obs.shadow > SHADOWED)
     sim_valid = valid.float().mean(1, keepdim=True)
@@ -130,8 +130,7 @@ def distinct_values(obs, sensor: SensorConfig) -> dict:
     values = torch.unique(z_mm)
     out = {"count": int(values.numel()), "pixels": int(z_mm.numel())}
     if values.numel() > 0:
-        fb_mm = sensor.focal_baseline * MM_PER_M
-        lattice = registry()["disparity_quantization"].prefit(fb_mm / values, (values**2 / fb_mm).clamp_max(1e6))
+        lattice = registry()["disparity_quantization"].prefit_depths(values / MM_PER_M, sensor.focal_baseline)
         conc = {str(k): round(v, 3) for k, v in lattice["concentration"].items()}
         out["lattice"] = {"steps_per_px": lattice["steps_per_px"], "offset_px": round(lattice["offset_px"], 5),
                           "concentration": conc}  # fmt: skip

@@ -98,7 +98,7 @@ def tie_share(depth_mm: torch.Tensor, valid: torch.Tensor, mask: torch.Tensor) -
     return float((same & ok).sum()) / n if n else float("nan")
 
 
-def score(measured, valid_m, simulated, valid_s, clean, mask, tile: int) -> Score:
+def score(measured, valid_m, simulated, valid_s, clean, mask) -> Score:
     """The discrepancy of simulated frames (N, S >= 2, H, W) from measured ones (N, 1, H, W) over ``mask``;
     ``clean`` (N, 1, H, W) is the noise-free depth."""
     with torch.no_grad():
@@ -118,7 +118,7 @@ def score(measured, valid_m, simulated, valid_s, clean, mask, tile: int) -> Scor
     return Score(total, crps, rmse, holes, ties_m, ties_s)
 
 
-def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask, tile: int) -> torch.Tensor:
+def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask) -> torch.Tensor:
     """Differentiable fitting loss (m): mean CRPS + HOLE_WEIGHT x RMS failed-share term (soft validity)."""
     ok_m, ok_s = good(measured, valid_m, clean), good(simulated, valid_s, clean)
     s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)

@@ -61,6 +61,7 @@ class Extension(nn.Module):
     fit_start: ClassVar[dict[str, float]] = {}
     order: ClassVar[int] = 0
     positive: ClassVar[tuple[str, ...]] = ()  # parameters that must be > 0 in a sensor file
+    prefitted: ClassVar[tuple[str, ...]] = ()  # parameters ``prefit_depths`` fits from measured values (no gradient)
 
     def __init__(self, params: dict[str, Any], sensor):
         super().__init__()
@@ -107,6 +108,11 @@ class Extension(nn.Module):
                 raise ConfigError(source, f"{field}.{key}", f"must be > 0, got {value!r}")
             out[key] = value
         return out
+
+    @classmethod
+    def prefit_depths(cls, depth_m: torch.Tensor, focal_baseline: float) -> dict:
+        """Parameters fitted from measured depths (1-D, m) alone, for those without a gradient; {} by default."""
+        return {}
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None, ctx: StageContext) -> torch.Tensor:
         raise NotImplementedError  # pragma: no cover - abstract

@@ -31,6 +31,7 @@ class DisparityQuantization(Extension):
     name = "disparity_quantization"
     stage = "disparity"
     defaults = {"steps_per_px": 8, "offset_px": 0.0, "depth_rounding": "none"}
+    prefitted = ("steps_per_px", "offset_px")
 
     @classmethod
     def validate(cls, block, source, field):
@@ -53,6 +54,14 @@ class DisparityQuantization(Extension):
             z_mm = torch.floor(fb_mm / safe)
             lattice = torch.where(lattice > 0, fb_mm / z_mm.clamp_min(1.0), lattice)
         return torch.where(valid, disparity + (lattice - disparity).detach(), disparity)
+
+    @classmethod
+    def prefit_depths(cls, depth_m: torch.Tensor, focal_baseline: float) -> dict:
+        """``prefit`` on the distinct whole-mm values of measured depths (1-D, m): the lattice is in the values. A
+        depth stored in whole mm pins its disparity to within f b / z^2 x 0.5 mm: each is weighted by that sharpness."""
+        z_mm = torch.unique(torch.round(depth_m.double() * 1000.0))
+        fb_mm = focal_baseline * 1000.0
+        return cls.prefit(fb_mm / z_mm, (z_mm**2 / fb_mm).clamp_max(1e6))
 
     @classmethod
     def prefit(cls, disparity: torch.Tensor, weight: torch.Tensor) -> dict:
