@@ -322,10 +322,10 @@ def soft_block_match(
 class SoftBlockMatcher(nn.Module):
     """Holds beta (the softargmax inverse temperature) as a parameter and calls soft_block_match.
 
-    Without gradients (``torch.no_grad()``, or no input nor beta requiring grad) and outside an ONNX export, it runs
-    the fused kernel of matching_fast instead: the same result (peak and validity exactly, the disparity to float
-    rounding), many times faster; where the kernel cannot be built (no C++ compiler) it warns once and falls back.
-    ``fast = False`` (attribute) always runs the torch reference.
+    On CPU and outside an ONNX export it runs the fused kernels of matching_fast instead: the same result (peak and
+    validity exactly, the disparity to float rounding) and, with gradients, the same gradients (to rounding), many
+    times faster and without storing the cost volume; where the kernels cannot be built (no C++ compiler) it warns
+    once and falls back. ``fast = False`` (attribute) always runs the torch reference.
 
     Args:
         d_min: smallest disparity, px. n_d: shifts. block: w. beta: initial beta. min_zncc, eps, band_rows,
@@ -342,11 +342,10 @@ class SoftBlockMatcher(nn.Module):
         self.fast = True
 
     def uses_fast_path(self, ir: torch.Tensor, refs: torch.Tensor) -> bool:
-        """Whether forward would run the fused kernel for these inputs (no gradient needed, not exporting)."""
+        """Whether forward would run the fused kernels for these inputs (CPU, float32 / float64, not exporting)."""
         if not self.fast or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
             return False
-        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (ir, refs, self.beta))
-        if needs_grad or ir.dtype not in (torch.float32, torch.float64) or ir.device.type != "cpu":
+        if ir.dtype not in (torch.float32, torch.float64) or ir.device.type != "cpu":
             return False
         from dds_model.matching_fast import kernel_available
 

@@ -34,11 +34,14 @@ from dds_model.matching import (
     candidates,
     check_match_inputs,
     finish_match,
+    prepare_match,
     prepare_refs,
     standardise_image,
 )
 
-SOURCE = Path(__file__).with_name("csrc") / "soft_match.cpp"
+CSRC = Path(__file__).with_name("csrc")
+SOURCES = (CSRC / "soft_match.cpp", CSRC / "soft_match_backward.cpp")  # compiled into one library
+HEADERS = (CSRC / "soft_match.h",)
 # -ffp-contract=off: a fused multiply-add would round the costs differently from torch's separate ops.
 # -fno-math-errno, -fno-trapping-math: let sqrt vectorise (no value changes: errno and FP flags only).
 CXX_FLAGS = (
@@ -46,6 +49,7 @@ CXX_FLAGS = (
     "-std=c++17", "-shared", "-fPIC", "-pthread",
 )  # fmt: skip
 KERNELS = {torch.float32: "dds_soft_match_f32", torch.float64: "dds_soft_match_f64"}
+BACKWARD_KERNELS = {torch.float32: "dds_soft_match_backward_f32", torch.float64: "dds_soft_match_backward_f64"}
 KERNEL_ERRORS = {1: "bad block, shift count or window", 2: "a window would read past the references"}
 
 
@@ -73,7 +77,8 @@ def _cpu_id() -> str:
 
 def _library_path(cxx: str) -> Path:
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
-    key = hashlib.sha256("\n".join([SOURCE.read_text(), *CXX_FLAGS, version, _cpu_id()]).encode()).hexdigest()[:16]
+    texts = [f.read_text() for f in (*SOURCES, *HEADERS)]
+    key = hashlib.sha256("\n".join([*texts, *CXX_FLAGS, version, _cpu_id()]).encode()).hexdigest()[:16]
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
     return Path(root) / "dds_soft_match" / f"soft_match_{key}.so"
 
@@ -92,11 +97,11 @@ def load_kernel() -> ctypes.CDLL:
         # Build under a temporary name and rename: concurrent first uses (test workers) never load a partial file.
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
         os.close(fd)
-        r = subprocess.run([cxx, *CXX_FLAGS, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+        r = subprocess.run([cxx, *CXX_FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
         if r.returncode != 0:
             Path(tmp).unlink(missing_ok=True)
             tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
-            raise FastMatcherUnavailable(f"fast matcher: {cxx} failed to build {SOURCE.name}: {tail}")
+            raise FastMatcherUnavailable(f"fast matcher: {cxx} failed to build {SOURCES[0].name}: {tail}")
         os.replace(tmp, lib)
     so = ctypes.CDLL(str(lib))
     i64, dbl, ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
@@ -104,6 +109,14 @@ def load_kernel() -> ctypes.CDLL:
         fn = getattr(so, name)
         fn.restype = ctypes.c_int
         fn.argtypes = [ptr] * 7 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
+    for name in KERNELS.values():
+        fn = getattr(so, name + "_prepared")
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 9 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
+    for name in BACKWARD_KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 16 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
     return so
 
 
@@ -139,6 +152,90 @@ def kernel_available() -> bool:
     return True
 
 
+class _FusedSoftMatch(torch.autograd.Function):
+    """(disparity, peak) of the fused kernel from the padded image, references and block statistics (the arguments
+    of matching._band_reduce, for the whole image); backward by the fused backward kernel, which recomputes each
+    tile's costs (nothing of the volume is stored)."""
+
+    @staticmethod
+    def forward(ctx, ir_p, refs_p, mc, vc, mo, vo, beta, cand, geometry, threads):
+        first_col, n_d, block, eps, gauss = geometry
+        dtype = ir_p.dtype
+        b, _, h, w = mc.shape
+        disp = torch.empty((b, 1, h, w), dtype=dtype)
+        peak = torch.empty((b, 1, h, w), dtype=dtype)
+        beta_v = float(beta)
+        _check_rc(
+            getattr(load_kernel(), KERNELS[dtype] + "_prepared")(
+                *(t.data_ptr() for t in (ir_p, mc, vc, refs_p, mo, vo, cand, disp, peak)),
+                b,
+                h,
+                w,
+                int(refs_p.shape[0]),
+                int(refs_p.shape[-1]),
+                first_col,
+                n_d,
+                block,
+                eps,
+                1.0 / (block * block),
+                beta_v,
+                LOCATE_BETA,
+                gauss,
+                threads,
+            )  # fmt: skip
+        )
+        ctx.save_for_backward(ir_p, refs_p, mc, vc, mo, vo, cand)
+        ctx.geometry, ctx.beta, ctx.threads = geometry, beta_v, threads
+        return disp, peak
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_disp, g_peak):
+        ir_p, refs_p, mc, vc, mo, vo, cand = ctx.saved_tensors
+        first_col, n_d, block, eps, gauss = ctx.geometry
+        dtype = ir_p.dtype
+        b, _, h, w = mc.shape
+        g_disp = torch.zeros_like(mc) if g_disp is None else g_disp.to(dtype).contiguous()
+        g_peak = torch.zeros_like(mc) if g_peak is None else g_peak.to(dtype).contiguous()
+        grads = [torch.zeros_like(t) for t in (ir_p, refs_p, mc, vc, mo, vo)]
+        g_beta = torch.zeros((), dtype=dtype)
+        _check_rc(
+            getattr(load_kernel(), BACKWARD_KERNELS[dtype])(
+                *(t.data_ptr() for t in (ir_p, refs_p, mc, vc, mo, vo, cand, g_disp, g_peak, *grads, g_beta)),
+                b,
+                h,
+                w,
+                int(refs_p.shape[0]),
+                int(refs_p.shape[-1]),
+                first_col,
+                n_d,
+                block,
+                eps,
+                1.0 / (block * block),
+                ctx.beta,
+                LOCATE_BETA,
+                gauss,
+                ctx.threads,
+            )  # fmt: skip
+        )
+        return (*grads, g_beta, None, None, None)
+
+
+def _check_rc(rc: int) -> None:
+    if rc != 0:
+        raise FastMatcherUnavailable(f"fast matcher: kernel refused its input ({KERNEL_ERRORS.get(rc, rc)})")
+
+
+def _fused_with_grad(ir, refs, d_min, n_d, block, beta, eps, first_shift, gauss, threads):
+    """(disparity, peak) with gradients for ir, refs and beta: the shift-independent parts (standardisation,
+    padding, block statistics) in torch autograd, the volume and soft-argmax in _FusedSoftMatch."""
+    prep = prepare_match(ir, refs, d_min, n_d, block, first_shift)
+    beta_t = torch.as_tensor(beta, dtype=ir.dtype)
+    geometry = (prep.first_col, n_d, block, float(eps), gauss)
+    tensors = (prep.ir_p, prep.refs_p, prep.mc, prep.vc, prep.mo, prep.vo)
+    return _FusedSoftMatch.apply(*(t.contiguous() for t in tensors), beta_t, prep.cand, geometry, threads)
+
+
 def fast_soft_block_match(
     ir: torch.Tensor,
     refs: torch.Tensor,
@@ -170,6 +267,12 @@ def fast_soft_block_match(
     dtype = ir.dtype
     if dtype not in KERNELS:
         raise ShapeError(f"ir: the fast matcher takes float32 or float64, got {dtype}")
+    threads = threads or torch.get_num_threads()
+    gauss = 0.5 / window_px**2 if window_px > 0 else 0.0
+    beta_t = torch.as_tensor(beta, dtype=dtype)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (ir, refs, beta_t)):
+        disp, peak = _fused_with_grad(ir, refs, d_min, n_d, block, beta_t, eps, first_shift, gauss, threads)
+        return finish_match(disp, peak, block, min_zncc)
     kernel = getattr(load_kernel(), KERNELS[dtype])
     with torch.no_grad():
         ir_s = standardise_image(ir.detach()).contiguous()
@@ -179,13 +282,29 @@ def fast_soft_block_match(
         disp = torch.empty((b, 1, h, w), dtype=dtype)
         peak = torch.empty((b, 1, h, w), dtype=dtype)
         # The reference multiplies by these as tensors of ir's dtype; the kernel casts them the same way.
-        beta_v = float(torch.as_tensor(beta, dtype=dtype).detach())
-        gauss = 0.5 / window_px**2 if window_px > 0 else 0.0
-        rc = kernel(
-            ir_s.data_ptr(), refs_p.data_ptr(), mo.data_ptr(), vo.data_ptr(), cand.data_ptr(), disp.data_ptr(),
-            peak.data_ptr(), b, h, w, int(refs.shape[0]), int(refs_p.shape[-1]), first_col, n_d, block,
-            eps, 1.0 / (block * block), beta_v, LOCATE_BETA, gauss, threads or torch.get_num_threads(),
-        )  # fmt: skip
-    if rc != 0:
-        raise FastMatcherUnavailable(f"fast matcher: kernel refused its input ({KERNEL_ERRORS.get(rc, rc)})")
+        _check_rc(
+            kernel(
+                ir_s.data_ptr(),
+                refs_p.data_ptr(),
+                mo.data_ptr(),
+                vo.data_ptr(),
+                cand.data_ptr(),
+                disp.data_ptr(),
+                peak.data_ptr(),
+                b,
+                h,
+                w,
+                int(refs.shape[0]),
+                int(refs_p.shape[-1]),
+                first_col,
+                n_d,
+                block,
+                eps,
+                1.0 / (block * block),
+                float(beta_t.detach()),
+                LOCATE_BETA,
+                gauss,
+                threads,
+            )  # fmt: skip
+        )
     return finish_match(disp, peak, block, min_zncc)

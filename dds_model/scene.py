@@ -201,15 +201,19 @@ def _trace_wrapped(ms: MitsubaScene, verts, origin, dirs, emitter):
     )
     o = mi.Point3f(*(dr.gather(mi.Float, origin.array, mi.UInt32(k)) for k in range(3)))
     e = mi.Point3f(*(dr.gather(mi.Float, emitter.array, mi.UInt32(k)) for k in range(3)))
-    si = ms.scene.ray_intersect(mi.Ray3f(o, dr.normalize(dv)), ray_flags=mi.RayFlags.All, coherent=True)
+    si = ms.scene.ray_intersect(mi.Ray3f(o, dr.normalize(dv)), ray_flags=mi.RayFlags.Minimal, coherent=True)
     valid = si.is_valid()
     p = dr.select(valid, si.p, mi.Point3f(0.0))
     to_p = p - e
     dist = dr.norm(to_p)
     dist = dr.select(valid & (dist > 0), dist, 1.0)
-    si2 = ms.scene.ray_intersect(mi.Ray3f(e, to_p / dist), ray_flags=mi.RayFlags.All, coherent=False)
+    si2 = ms.scene.ray_intersect(mi.Ray3f(e, to_p / dist), ray_flags=mi.RayFlags.Minimal, coherent=False)
     # A shadow ray that misses (grazing numerical miss) means nothing occludes V: its occluder is V itself.
     t2 = dr.select(si2.is_valid(), si2.t, dr.detach(dist))
     n = dr.select(valid, si.n, mi.Vector3f(0.0))
     face = dr.select(valid, si.prim_index, 0)
-    return p.x, p.y, p.z, n.x, n.y, n.z, mi.Float(valid), face, t2, dist
+    out = p.x, p.y, p.z, n.x, n.y, n.z, mi.Float(valid), face, t2, dist
+    # One kernel for all outputs: handed back to torch one by one, each would otherwise be its own kernel, tracing
+    # every ray again (ten traces per frame, 35 ms instead of 6 ms at 640 x 480 on 2 cores).
+    dr.eval(*out)
+    return out

@@ -16,7 +16,7 @@ import torch
 import dds_model.matching_fast as mf
 from dds_model.config import load_scene
 from dds_model.errors import ShapeError
-from dds_model.matching import SoftBlockMatcher, soft_block_match
+from dds_model.matching import SoftBlockMatcher, prepare_match, soft_block_match
 from dds_model.matching_fast import FastMatcherUnavailable, fast_soft_block_match
 from dds_model.pipeline import DDSPipeline
 from dds_model.scene import MitsubaScene
@@ -27,6 +27,9 @@ F64_TOL_PX = 1e-9
 F32_MAX_TOL_PX = 2e-4
 F32_TYPICAL_TOL_PX = 1e-5
 F32_TYPICAL_SHARE = 0.97  # share of valid pixels within F32_TYPICAL_TOL_PX (99 % on the Kinect frame)
+F64_GRAD_TOL = 1e-9  # relative to the largest gradient entry (~3e-14 seen)
+F32_GRAD_FACTOR = 3.0  # float32: within this multiple of the float32 reference's own error against float64 ...
+F32_GRAD_TOL = 1e-3  # ... or within this (relative to the largest entry)
 
 
 def noisy_pair(h, w, n_d, block, n_sub, shift=3, seed=1, dtype=torch.float64, batch=1):
@@ -121,8 +124,8 @@ def test_matcher_dispatch(kinect_frame, monkeypatch):
         finally:
             m.fast = True
     assert_same(ref, fast, F32_MAX_TOL_PX)
-    # beta requires grad: with gradients on, the reference runs and the disparity has a graph.
-    assert not m.uses_fast_path(cap.ir, refs)
+    # beta requires grad: with gradients on, the fused kernels run (forward and backward) and the disparity has a graph.
+    assert m.uses_fast_path(cap.ir, refs)
     assert m(cap.ir, refs, window).disparity.grad_fn is not None
     with torch.no_grad():
         monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
@@ -167,3 +170,91 @@ def test_bad_input_raises_shape_error():
         fast_soft_block_match(ir.half(), refs, 3, 4, 3, 10.0)
     with pytest.raises(ShapeError, match="n_d >= 1"):
         fast_soft_block_match(ir, refs, 3, 0, 3, 10.0)
+
+
+def match_grads(fn, ir, refs, beta, upstream, **kw):
+    """Gradients of sum(disparity * a) + sum(peak * p) (fixed random a, p) for ir, refs and beta."""
+    ir, refs = ir.clone().requires_grad_(), refs.clone().requires_grad_()
+    beta = torch.tensor(beta, dtype=ir.dtype, requires_grad=True)
+    m = fn(ir, refs, beta=beta, **kw)
+    ((m.disparity * upstream[0]).sum() + (m.peak * upstream[1]).sum()).backward()
+    return ir.grad, refs.grad, beta.grad
+
+
+def upstream_grads(shape, dtype, seed=7):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(shape, generator=g, dtype=dtype), torch.randn(shape, generator=g, dtype=dtype)
+
+
+def rel_err(a, b):
+    return ((a - b).abs().max() / b.abs().max()).item()
+
+
+def reference(**band):
+    return lambda *a, **k: soft_block_match(*a, band_rows=7, **k)
+
+
+@pytest.mark.parametrize(("block", "n_sub", "window_px", "first", "n", "batch"), [
+    (3, 1, 0.0, 0, 9, 1), (5, 2, 2.0, 0, 9, 1), (9, 2, 2.0, 2, 5, 2), (7, 3, 1.0, 0, 9, 1), (17, 2, 1.5, 1, 6, 1),
+])  # fmt: skip
+def test_gradients_float64_equal_the_references(block, n_sub, window_px, first, n, batch):
+    # Random upstream gradients on the disparity and on the peak (the soft validity loss uses it), every input.
+    ir, refs = noisy_pair(37, 75, 9, block, n_sub, batch=batch)
+    up = upstream_grads(ir.shape, ir.dtype)
+    kw = dict(d_min=5, n_d=n, block=block, min_zncc=-1.0, first_shift=first, window_px=window_px)
+    want = match_grads(reference(), ir, refs, 12.0, up, **kw)
+    for threads in (1, 3):
+        got = match_grads(fast_soft_block_match, ir, refs, 12.0, up, threads=threads, **kw)
+        for g, w in zip(got, want, strict=True):
+            assert rel_err(g, w) <= F64_GRAD_TOL
+
+
+def test_gradients_match_finite_differences():
+    # The fused function of its own inputs (the padded image, references and their block statistics, beta): torch's
+    # standardisation in front of it uses detached statistics on purpose (so differences through ir itself would not
+    # match any analytical gradient, the reference's included).
+    ir, refs = noisy_pair(12, 18, 4, 3, 2)
+    prep = prepare_match(ir, refs, 3, 4, 3)
+    geometry = (prep.first_col, 4, 3, 1e-10, 0.5 / 1.5**2)
+
+    def f(*x):
+        return mf._FusedSoftMatch.apply(*x, prep.cand, geometry, 1)
+
+    inputs = [t.detach().clone().contiguous().requires_grad_() for t in (prep.ir_p, prep.refs_p, prep.mc, prep.vc,
+              prep.mo, prep.vo)]  # fmt: skip
+    beta = torch.tensor(9.0, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(f, (*inputs, beta), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_gradients_float32_kinect_frame(kinect_frame):
+    # float32 against the float64 reference: the fused kernel's error is of the float32 reference's own size.
+    pipe, cap, refs = kinect_frame
+    m = pipe.matcher
+    kw = dict(d_min=m.d_min, n_d=m.n_d, block=m.block, min_zncc=m.min_zncc, window_px=m.window_px)
+    up = upstream_grads(cap.ir.shape, torch.float64)
+    exact = match_grads(reference(), cap.ir.double(), refs.double(), m.beta.item(), up, **kw)
+    up32 = tuple(u.float() for u in up)
+    ref32 = match_grads(reference(), cap.ir, refs, m.beta.item(), up32, **kw)
+    fast32 = match_grads(fast_soft_block_match, cap.ir, refs, m.beta.item(), up32, **kw)
+    for name, r, f, e in zip(("ir", "refs", "beta"), ref32, fast32, exact, strict=True):
+        own, err = rel_err(r.double(), e), rel_err(f.double(), e)
+        assert err <= max(F32_GRAD_FACTOR * own, F32_GRAD_TOL), (name, own, err)
+
+
+def test_training_step_gradients_equal_the_references(kinect_frame):
+    # A depth + peak loss through the whole pipeline, fused kernels against the torch reference: every parameter.
+    pipe, cap, _ = kinect_frame
+    pipe = DDSPipeline(pipe.cfg)
+    scene = MitsubaScene(load_scene(ROOT / "configs/scenes/tabletop.yaml"))
+    grads = {}
+    for fast in (True, False):
+        pipe.matcher.fast = fast
+        res = pipe(scene, torch.eye(3), torch.zeros(3), generator=torch.Generator().manual_seed(3))
+        both = res.valid & (cap.depth_clean > 0)
+        loss = torch.nn.functional.huber_loss(res.depth[both], cap.depth_clean[both], delta=0.05) + res.peak.mean()
+        pipe.zero_grad()
+        loss.backward()
+        grads[fast] = {n: p.grad.clone() for n, p in pipe.named_parameters() if p.grad is not None}
+    assert grads[True].keys() == grads[False].keys() and "capture.pattern.image" in grads[True]
+    for name, want in grads[False].items():
+        assert rel_err(grads[True][name], want) <= F32_GRAD_TOL, name
