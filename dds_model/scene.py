@@ -173,16 +173,14 @@ class MitsubaScene:
         e = emitter.to(torch.float32).reshape(3)
         d = dirs.to(torch.float32).reshape(-1).contiguous()
         px, py, pz, nx, ny, nz, valid, face, t2, dist = _trace_wrapped(self, verts, o, d, e)
-        hit = valid > 0.5
-        points = torch.stack([px, py, pz], -1)
-        zero = torch.zeros_like(points)
+        # Misses were already zeroed (emitter_dist set to 1) inside Dr.Jit.
         return RayHits(
-            points=torch.where(hit[:, None], points, zero),
-            normals=torch.where(hit[:, None], torch.stack([nx, ny, nz], -1), zero),
-            hit=hit,
-            face=torch.where(hit, face.to(torch.int64), torch.zeros_like(face, dtype=torch.int64)),
-            occluder_t=torch.where(hit, t2, torch.zeros_like(t2)),
-            emitter_dist=torch.where(hit, dist, torch.ones_like(dist)),
+            points=torch.stack([px, py, pz], -1),
+            normals=torch.stack([nx, ny, nz], -1),
+            hit=valid > 0.5,
+            face=face.to(torch.int64),
+            occluder_t=t2,
+            emitter_dist=dist,
         )
 
 
@@ -209,7 +207,7 @@ def _trace_wrapped(ms: MitsubaScene, verts, origin, dirs, emitter):
     dist = dr.select(valid & (dist > 0), dist, 1.0)
     si2 = ms.scene.ray_intersect(mi.Ray3f(e, to_p / dist), ray_flags=mi.RayFlags.Minimal, coherent=False)
     # A shadow ray that misses (grazing numerical miss) means nothing occludes V: its occluder is V itself.
-    t2 = dr.select(si2.is_valid(), si2.t, dr.detach(dist))
+    t2 = dr.select(valid, dr.select(si2.is_valid(), si2.t, dr.detach(dist)), 0.0)
     n = dr.select(valid, si.n, mi.Vector3f(0.0))
     face = dr.select(valid, si.prim_index, 0)
     out = p.x, p.y, p.z, n.x, n.y, n.z, mi.Float(valid), face, t2, dist

@@ -2,14 +2,16 @@
 
 On one capture of the tabletop scene (Kinect V1 preset, 640 x 480 unless told otherwise) it times, as medians over
 repeated runs after a warm-up: OpenCV ``StereoBM`` (block 9, the same disparity range, on the same IR / reference pair),
-the torch soft matcher, the onnxruntime soft matcher, the Mitsuba capture, a full frame with each backend, and one
-training step (forward + backward of a depth loss through every parameter); then the process's peak memory. It prints a
-table and writes JSON with each figure, the ratios to StereoBM and the machine's core count.
+the torch soft matcher, the onnxruntime soft matcher, the Mitsuba capture, a full frame with each backend and with the
+search restricted to the frame's z-buffer range (and what that restriction changes), and one training step (forward +
+backward of a depth loss through every parameter) with the process's peak memory during it; then the whole process's
+peak memory. It prints a table and writes JSON with each figure, the ratios to StereoBM and the machine's core count.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -77,6 +79,31 @@ def stereobm_inputs(pipe: DDSPipeline, ir: torch.Tensor, refs: torch.Tensor):
     return bm, left, right
 
 
+def zbuffer_sensor(sensor: SensorConfig) -> SensorConfig:
+    """``sensor`` with the search restricted to each frame's z-buffer range (paper 3.1.1; ``zbuffer_range: true``)."""
+    return sensor.replace(matching=dataclasses.replace(sensor.matching, zbuffer_range=True))
+
+
+def zbuffer_changed_share(pipe: DDSPipeline, refs, cap, window) -> float:
+    """What the z-buffer window costs in realism: the share of pixels whose validity changes, or whose depth moves
+    by more than 1 mm, against the full search (the gross mismatches the window rules out)."""
+    full_depth, full_valid, _, _ = pipe.match_with(refs, cap.ir, cap.shadow)
+    zb_depth, zb_valid, _, _ = pipe.match_with(refs, cap.ir, cap.shadow, tuple(window))
+    changed = (full_valid != zb_valid) | ((full_depth - zb_depth).abs() > 1e-3)
+    return float(changed.float().mean())
+
+
+def peak_rss_mb() -> float | None:
+    """The process's RSS high-water mark so far (Linux: VmHWM), MB; None where it cannot be read."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def node_fps(sensor: SensorConfig, seconds: float) -> dict[str, float]:
     """Frames per second the virtual camera node sustains (dds_node.bench), at half and full width, both backends."""
     from dds_node.bench import measure_fps, scaled_sensor
@@ -101,7 +128,6 @@ def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: fl
         cap = pipe.capture(scene, eye, zero)
         refs = pipe.references(pipe.capture)
     bm, left, right = stereobm_inputs(pipe, cap.ir, refs)
-    ort_matcher = OrtMatcher(pipe)
 
     def torch_match():
         with torch.no_grad():
@@ -120,6 +146,12 @@ def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: fl
             c = pipe.capture(scene, eye, zero)
         return ort_matcher(c.ir, c.shadow)
 
+    zb_pipe = DDSPipeline(zbuffer_sensor(sensor)).eval()
+
+    def frame_zbuffer():
+        with torch.no_grad():
+            return zb_pipe(scene, eye, zero)
+
     train_pipe = DDSPipeline(sensor)
     target = cap.depth_clean
 
@@ -130,16 +162,25 @@ def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: fl
         train_pipe.zero_grad()
         loss.backward()
 
-    out = {
+    # The training step first, while the process holds only what a training process holds (torch, Mitsuba, the
+    # scene): the high-water mark is then the training's (memory freed later is not handed back to the system).
+    out = {"train_step_ms": median_ms(train_step, train_repeats)}
+    out["train_peak_rss_mb"] = peak_rss_mb()
+    ort_matcher = OrtMatcher(pipe)  # after: the export traces the torch reference's whole volume (gigabytes)
+    out |= {
         "stereobm_ms": median_ms(lambda: bm.compute(left, right), max(repeats, 5)),
         "matcher_torch_ms": median_ms(torch_match, repeats),
         "matcher_onnxruntime_ms": median_ms(lambda: ort_matcher(cap.ir, cap.shadow), repeats),
         "capture_ms": median_ms(capture, max(repeats, 3)),
         "frame_ms": median_ms(frame_torch, repeats),
         "frame_onnxruntime_ms": median_ms(frame_ort, repeats),
-        "train_step_ms": median_ms(train_step, train_repeats),
+        "frame_zbuffer_ms": median_ms(frame_zbuffer, repeats),
     }
-    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    with torch.no_grad():
+        out["zbuffer_window"] = list(zb_pipe.search_window(cap.depth_clean))
+        out["zbuffer_changed_share"] = zbuffer_changed_share(pipe, refs, cap, out["zbuffer_window"])
+    # getrusage's high-water mark is never reset; VmHWM counts a little differently: the larger of the two.
+    out["peak_rss_mb"] = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, peak_rss_mb() or 0.0)
     if node_seconds > 0:
         out["node_fps"] = node_fps(sensor, node_seconds)
     out["ratios"] = {
@@ -172,6 +213,7 @@ TABLE_ROWS = [
     ("Mitsuba capture", "capture_ms"),
     ("full frame, torch", "frame_ms"),
     ("full frame, onnxruntime matcher", "frame_onnxruntime_ms"),
+    ("full frame, torch, z-buffer search window", "frame_zbuffer_ms"),
     ("training step (fwd + bwd)", "train_step_ms"),
 ]
 
@@ -182,13 +224,19 @@ def table(result: dict) -> str:
     lines = [
         f"{s['sensor']} {s['image'][0]} x {s['image'][1]}, {s['disparities']} disparities x n_sub {s['n_sub']}, "
         f"block {s['block_px']}; {s['cores']} cores ({s['machine']}); medians of {s['repeats']} runs",
+        f"z-buffer window: shifts {result['zbuffer_window'][0]} .. "
+        f"{result['zbuffer_window'][0] + result['zbuffer_window'][1] - 1} of {s['disparities']}; it changes "
+        f"{100 * result['zbuffer_changed_share']:.2f} % of the pixels (validity, or depth by > 1 mm) against the full "
+        "search",
         "",
         "| stage | ms | x StereoBM |",
         "|---|---:|---:|",
     ]
     for label, key in TABLE_ROWS:
         lines.append(f"| {label} | {result[key]:.1f} | {result[key] / result['stereobm_ms']:.1f} |")
-    lines.append(f"| peak memory (RSS) | {result['peak_rss_mb']:.0f} MB | |")
+    if "train_peak_rss_mb" in result:
+        lines.append(f"| peak memory (RSS) during the training steps | {result['train_peak_rss_mb']:.0f} MB | |")
+    lines.append(f"| peak memory (RSS), the whole benchmark | {result['peak_rss_mb']:.0f} MB | |")
     for key, fps in result.get("node_fps", {}).items():
         size, backend = key.split("_", 1)
         lines.append(f"| dds node, {size}, {backend} | {fps:.2f} fps | |")

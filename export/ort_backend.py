@@ -19,9 +19,14 @@ from export.onnx_export import export_onnx, input_names
 
 
 def session_options(threads: int | None = None) -> ort.SessionOptions:
-    """CPU session options: all graph optimisations; intra-op threads = the machine's cores unless given."""
+    """CPU session options: all graph optimisations; intra-op threads = the machine's cores unless given; no spinning.
+
+    onnxruntime's intra-op threads busy-wait after each run by default: on 2 cores that starves the capture and torch
+    stages between runs (a full frame after an onnxruntime run: 194 ms spinning, 143 ms not; the run itself is as fast).
+    """
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if threads is not None:
         so.intra_op_num_threads = threads
     so.log_severity_level = 3

@@ -150,8 +150,12 @@ def test_bench_quick_writes_every_figure(tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
     for key in ("stereobm_ms", "matcher_torch_ms", "matcher_onnxruntime_ms", "capture_ms", "frame_ms",
-                "train_step_ms", "peak_rss_mb"):  # fmt: skip
+                "frame_zbuffer_ms", "train_step_ms", "train_peak_rss_mb", "peak_rss_mb"):  # fmt: skip
         assert res[key] > 0, key
+    assert res["train_peak_rss_mb"] <= res["peak_rss_mb"]
+    first, count = res["zbuffer_window"]
+    assert 0 <= first and 1 <= count < res["setup"]["disparities"]  # the tabletop spans part of the range
+    assert 0 <= res["zbuffer_changed_share"] < 0.05
     assert res["ratios"]["matcher_torch_vs_stereobm"] == pytest.approx(res["matcher_torch_ms"] / res["stereobm_ms"])
     assert res["ratios"]["matcher_onnxruntime_vs_stereobm"] > 0
     assert res["setup"]["cores"] >= 1
