@@ -90,16 +90,18 @@ def shade(
         (intensity, shadow), each (...).
     """
     he, we = pattern.shape[-2:]
-    pe = points - points.new_tensor([baseline_m, 0.0, 0.0])
-    z_e = torch.where(hit, pe[..., 2], torch.ones_like(pe[..., 2]))
-    x_e = focal_e * pe[..., 0] / z_e + (we - 1) / 2
-    y_e = focal_e * pe[..., 1] / z_e + (he - 1) / 2
+    # V - e by components (reductions over a last axis of 3 are slow in torch: 4 ms for a norm at 640 x 480).
+    ex, ey, ez = points[..., 0] - baseline_m, points[..., 1], points[..., 2]
+    z_e = torch.where(hit, ez, torch.ones_like(ez))
+    x_e = focal_e * ex / z_e + (we - 1) / 2
+    y_e = focal_e * ey / z_e + (he - 1) / 2
     gamma = pattern_lookup(pattern, x_e, y_e)
     shadow = torch.sigmoid((z_e - occluder_z - xi) / tau)
     falloff = eta_c * (FALLOFF_LENGTH_UNIT_M / z_e) ** 2
-    to_emitter = -pe / pe.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    cos_inc = (normals * to_emitter).sum(-1).abs()
-    front = hit & (pe[..., 2] > 0)
+    # |cos| of the incidence: |n . (e - V)| / |e - V|.
+    dist = torch.sqrt(ex * ex + ey * ey + ez * ez).clamp_min(1e-9)
+    cos_inc = (normals[..., 0] * ex + normals[..., 1] * ey + normals[..., 2] * ez).abs() / dist
+    front = hit & (ez > 0)
     lit = gamma * falloff * (1 - shadow) * cos_inc
     intensity = torch.where(front, reflectance * (lit + ambient), torch.zeros_like(lit))
     return intensity, torch.where(front, shadow, torch.zeros_like(shadow))
@@ -170,17 +172,9 @@ class Capture(nn.Module):
         cfg = self.cfg
         h, w = cfg.height_px, cfg.width_px
         dtype = self.xi.dtype  # shading runs in the parameters' dtype (float64 for gradient checks)
-        r = rotation.to(torch.float32)
-        t = translation.to(torch.float32)
-        dirs_world = self.rays_optical.reshape(-1, 3).float() @ r.T
-        emitter = t + r[:, 0] * cfg.baseline_m
-        hits = scene.trace(t, dirs_world, emitter, offsets)
-        points = ((hits.points - t) @ r).to(dtype)  # world -> camera optical frame
-        normals = (hits.normals @ r).to(dtype)
-        hits_t, hits_d = hits.occluder_t.to(dtype), hits.emitter_dist.to(dtype)
-        # The emitter shares the camera's orientation: z_hat (its ray's first hit, camera z) is z * t2 / |V - e|.
-        occluder_z = hits_t / hits_d * points[:, 2]
-        reflectance = scene.reflectance[scene.face_object[hits.face]].to(dtype)
+        hits = scene.trace_camera(self.rays_optical.reshape(-1, 3), rotation, translation, cfg.baseline_m, offsets)
+        points, normals = hits.points.to(dtype), hits.normals.to(dtype)
+        occluder_z, reflectance = hits.occluder_z.to(dtype), hits.reflectance.to(dtype)
         ir, shadow = shade(
             points, normals, hits.hit, reflectance, occluder_z, self.pattern(), self.pattern.focal_px,
             cfg.baseline_m, self.eta_c, self.xi, cfg.shadow_softness_m, cfg.ambient,

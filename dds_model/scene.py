@@ -112,15 +112,14 @@ def scene_geometry(scene: SceneConfig) -> SceneGeometry:
 
 
 @dataclass(frozen=True)
-class RayHits:
-    """Primary hits and emitter-side occluder distances, world frame, flat over rays (N,)."""
+class CameraHits:
+    """What the camera's rays and the emitter's shadow rays hit, in the camera optical frame, flat over pixels (N,)."""
 
-    points: torch.Tensor  # (N, 3) hit points V (0 where no hit)
-    normals: torch.Tensor  # (N, 3) geometric normals
+    points: torch.Tensor  # (N, 3) hit points V, metres (0 where no hit)
+    normals: torch.Tensor  # (N, 3) geometric normals (0 where no hit)
     hit: torch.Tensor  # (N,) bool
-    face: torch.Tensor  # (N,) int64 face index (0 where no hit)
-    occluder_t: torch.Tensor  # (N,) distance from the emitter to the first surface towards V
-    emitter_dist: torch.Tensor  # (N,) distance from the emitter to V
+    reflectance: torch.Tensor  # (N,) IR albedo of the surface hit (0 where no hit)
+    occluder_z: torch.Tensor  # (N,) z_hat: camera-frame depth of the first surface on the emitter's ray to V (0: none)
 
 
 class MitsubaScene:
@@ -143,23 +142,24 @@ class MitsubaScene:
         self.vertex_object = torch.from_numpy(g.vertex_object)
         self.face_object = torch.from_numpy(g.face_object)
         self.reflectance = torch.from_numpy(g.reflectance)
+        self.face_reflectance = mi.Float(g.reflectance[g.face_object])  # per face, gathered at each hit
         self._moved = False
 
     @property
     def num_objects(self) -> int:
         return len(self.geometry.names)
 
-    def trace(self, origin: torch.Tensor, dirs: torch.Tensor, emitter: torch.Tensor, offsets=None) -> RayHits:
-        """Trace primary rays and the emitter's shadow rays.
+    def trace_camera(self, rays: torch.Tensor, rotation, translation, baseline_m: float, offsets=None) -> CameraHits:
+        """Trace the camera's rays and the emitter's shadow rays (one Dr.Jit kernel), results in the camera frame.
 
         Args:
-            origin: (3,) camera centre, world frame, metres.
-            dirs: (N, 3) ray directions, world frame (any length).
-            emitter: (3,) emitter centre, world frame.
+            rays: (N, 3) ray directions in the camera optical frame (any length).
+            rotation: (3, 3) camera optical frame to world. translation: (3,) camera centre, world frame, metres.
+            baseline_m: the emitter's offset along the camera's +x (it shares the camera's orientation).
             offsets: optional (N_obj, 3) translations added to each object's vertices (world frame, metres); when it
                 requires grad, the returned points carry gradients through Mitsuba's AD.
         Returns:
-            RayHits.
+            CameraHits.
         """
         # Rebuilding Mitsuba's BVH costs more than the trace: only touch the vertices when they move (or move back).
         verts = None
@@ -169,37 +169,38 @@ class MitsubaScene:
         elif self._moved:
             verts = self.base_vertices.reshape(-1).contiguous()
             self._moved = False
-        o = origin.to(torch.float32).reshape(3)
-        e = emitter.to(torch.float32).reshape(3)
-        d = dirs.to(torch.float32).reshape(-1).contiguous()
-        px, py, pz, nx, ny, nz, valid, face, t2, dist = _trace_wrapped(self, verts, o, d, e)
-        # Misses were already zeroed (emitter_dist set to 1) inside Dr.Jit.
-        return RayHits(
-            points=torch.stack([px, py, pz], -1),
-            normals=torch.stack([nx, ny, nz], -1),
-            hit=valid > 0.5,
-            face=face.to(torch.int64),
-            occluder_t=t2,
-            emitter_dist=dist,
-        )
+        pose = torch.cat([rotation.to(torch.float32).reshape(9), translation.to(torch.float32).reshape(3)])
+        d = rays.to(torch.float32).reshape(-1).contiguous()
+        points, normals, valid, refl, occ_z = _trace_wrapped(self, verts, d, pose, float(baseline_m))
+        return CameraHits(points.view(-1, 3), normals.view(-1, 3), valid > 0.5, refl, occ_z)
+
+
+def _components(flat, idx):
+    return tuple(dr.gather(mi.Float, flat, idx * 3 + k) for k in range(3))
+
+
+def _interleave(x, y, z, n: int):
+    """(x0, y0, z0, x1, ...) from three evaluated arrays of width n: a cheap kernel of width 3n."""
+    i = dr.arange(mi.UInt32, 3 * n)
+    ray, comp = i // 3, i % 3
+    return dr.select(comp == 0, dr.gather(mi.Float, x, ray), dr.select(comp == 1, dr.gather(mi.Float, y, ray),
+                                                                      dr.gather(mi.Float, z, ray)))  # fmt: skip
 
 
 @dr.wrap(source="torch", target="drjit")
-def _trace_wrapped(ms: MitsubaScene, verts, origin, dirs, emitter):
-    # Inside Dr.Jit: move the vertices (so AD reaches them), trace camera rays, then rays from the emitter towards V.
+def _trace_wrapped(ms: MitsubaScene, verts, rays, pose, baseline_m):
+    # Inside Dr.Jit: move the vertices (so AD reaches them), rotate the rays to the world, trace camera rays, then
+    # rays from the emitter towards V, and express V, its normal and z_hat in the camera frame: one kernel.
     if verts is not None:
         ms.params[MitsubaScene.KEY] = verts.array
         ms.params.update()
-    n = dr.width(dirs.array) // 3
-    idx = dr.arange(mi.UInt32, n)
-    dv = mi.Vector3f(
-        dr.gather(mi.Float, dirs.array, idx * 3),
-        dr.gather(mi.Float, dirs.array, idx * 3 + 1),
-        dr.gather(mi.Float, dirs.array, idx * 3 + 2),
-    )
-    o = mi.Point3f(*(dr.gather(mi.Float, origin.array, mi.UInt32(k)) for k in range(3)))
-    e = mi.Point3f(*(dr.gather(mi.Float, emitter.array, mi.UInt32(k)) for k in range(3)))
-    si = ms.scene.ray_intersect(mi.Ray3f(o, dr.normalize(dv)), ray_flags=mi.RayFlags.Minimal, coherent=True)
+    n_rays = dr.width(rays.array) // 3
+    ro = _components(rays.array, dr.arange(mi.UInt32, n_rays))
+    rot = [[dr.gather(mi.Float, pose.array, mi.UInt32(3 * i + j)) for j in range(3)] for i in range(3)]
+    t = mi.Point3f(*(dr.gather(mi.Float, pose.array, mi.UInt32(9 + i)) for i in range(3)))
+    dw = mi.Vector3f(*(rot[i][0] * ro[0] + rot[i][1] * ro[1] + rot[i][2] * ro[2] for i in range(3)))
+    e = mi.Point3f(*(t[i] + rot[i][0] * baseline_m for i in range(3)))
+    si = ms.scene.ray_intersect(mi.Ray3f(t, dr.normalize(dw)), ray_flags=mi.RayFlags.Minimal, coherent=True)
     valid = si.is_valid()
     p = dr.select(valid, si.p, mi.Point3f(0.0))
     to_p = p - e
@@ -207,11 +208,18 @@ def _trace_wrapped(ms: MitsubaScene, verts, origin, dirs, emitter):
     dist = dr.select(valid & (dist > 0), dist, 1.0)
     si2 = ms.scene.ray_intersect(mi.Ray3f(e, to_p / dist), ray_flags=mi.RayFlags.Minimal, coherent=False)
     # A shadow ray that misses (grazing numerical miss) means nothing occludes V: its occluder is V itself.
-    t2 = dr.select(valid, dr.select(si2.is_valid(), si2.t, dr.detach(dist)), 0.0)
+    t2 = dr.select(si2.is_valid(), si2.t, dr.detach(dist))
     n = dr.select(valid, si.n, mi.Vector3f(0.0))
-    face = dr.select(valid, si.prim_index, 0)
-    out = p.x, p.y, p.z, n.x, n.y, n.z, mi.Float(valid), face, t2, dist
-    # One kernel for all outputs: handed back to torch one by one, each would otherwise be its own kernel, tracing
-    # every ray again (ten traces per frame, 35 ms instead of 6 ms at 640 x 480 on 2 cores).
-    dr.eval(*out)
-    return out
+    # World -> camera: x_cam_j = sum_i R_ij (x - t)_i.
+    pc = [dr.select(valid, sum(rot[i][j] * (p[i] - t[i]) for i in range(3)), 0.0) for j in range(3)]
+    nc = [sum(rot[i][j] * n[i] for i in range(3)) for j in range(3)]
+    # The emitter shares the camera's orientation: z_hat (its ray's first hit, camera z) is z * t2 / |V - e|.
+    occ_z = dr.select(valid, t2 / dist * pc[2], 0.0)
+    refl = dr.select(valid, dr.gather(mi.Float, ms.face_reflectance, si.prim_index, valid), 0.0)
+    hit = mi.Float(valid)
+    # One kernel for all: handed back to torch one by one, each output would otherwise be its own kernel, tracing
+    # every ray again (ten traces per frame: 35 ms instead of 6 at 640 x 480 on 2 cores).
+    dr.eval(*pc, *nc, hit, refl, occ_z)
+    points, normals = _interleave(*pc, n_rays), _interleave(*nc, n_rays)
+    dr.eval(points, normals)
+    return points, normals, hit, refl, occ_z
