@@ -25,51 +25,16 @@ using namespace dds;
 template <typename T>
 void tile_softargmax(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int64_t th, int64_t tw,
                      Workspace<T> &ws) {
-  const int64_t k_total = p.n_d * p.n_sub, px = th * tw, stride = padded(px);
-  const T beta = p.beta, locate_beta = p.locate_beta, gauss = p.gauss, skip = static_cast<T>(SKIP);
+  const int64_t px = th * tw, stride = padded(px);
+  const T beta = p.beta, gauss = p.gauss, skip = static_cast<T>(SKIP);
   const T *__restrict cand = p.cand;
   for (int64_t q0 = 0; q0 < stride; q0 += GROUP) {
     using V = Vec<T>;
-    const V best = load(ws.best.data() + q0);
+    const SoftStats<T> st = soft_stats(p, ws, q0, stride);
     const T *cost = ws.cost.data() + q0;
-    V loc;
-    for (int64_t l = 0; l < GROUP; ++l) loc[l] = cand[ws.arg.data()[q0 + l]];
+    const V loc = st.loc, top = st.top;
     V s0 = V{} + T(0), s1 = s0;
-    if (gauss > 0) {  // locate: the softmax at locate_beta, whose largest logit is locate_beta * peak
-      const V top = locate_beta * best;
-      for (int64_t k = 0; k < k_total; ++k) {
-        const V logit = locate_beta * load(cost + k * stride) - top;
-        if (!any_above<T>(logit, -skip)) continue;
-        const V wgt = exp_nonpos<T>(logit);
-        s0 += wgt;
-        s1 += wgt * (cand[k] - loc);
-      }
-      loc = loc + s1 / s0;
-      s0 = V{} + T(0), s1 = s0;
-    }
-    // The largest logit beta C_k - (d_k - located)^2 gauss per pixel.
-    V top = V{} - INFINITY;
-    for (int64_t k = 0; k < k_total; ++k) {
-      const V off = cand[k] - loc;
-      const V logit = beta * load(cost + k * stride) - off * off * gauss;
-      top = logit > top ? logit : top;
-    }
-    // Candidates farther from the located peak than sqrt((beta peak - top + SKIP) / gauss) are skipped: their logit
-    // is at most beta peak - off^2 gauss. Candidates descend by 1 / n_sub from cand[0].
-    int64_t k_lo = 0, k_hi = k_total - 1;
-    if (gauss > 0) {
-      T hi = -INFINITY, lo = INFINITY;
-      const V room = (beta * best - top + skip) / gauss;
-      for (int64_t l = 0; l < GROUP; ++l) {
-        const T reach = std::sqrt(std::max(T(0), room[l]));
-        hi = std::max(hi, loc[l] + reach);
-        lo = std::min(lo, loc[l] - reach);
-      }
-      const double n_sub = static_cast<double>(p.n_sub);
-      k_lo = std::max<int64_t>(0, static_cast<int64_t>(std::floor((cand[0] - hi) * n_sub)) - 1);
-      k_hi = std::min<int64_t>(k_total - 1, static_cast<int64_t>(std::ceil((cand[0] - lo) * n_sub)) + 1);
-    }
-    for (int64_t k = k_lo; k <= k_hi; ++k) {
+    for (int64_t k = st.k_lo; k <= st.k_hi; ++k) {
       const V off = cand[k] - loc;
       const V logit = beta * load(cost + k * stride) - off * off * gauss - top;
       if (!any_above<T>(logit, -skip)) continue;
@@ -81,7 +46,7 @@ void tile_softargmax(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int
     for (int64_t l = 0; l < GROUP && q0 + l < px; ++l) {
       const int64_t y = (q0 + l) / tw, x = (q0 + l) % tw, o = (b * p.h + y0 + y) * p.w + x0 + x;
       p.disp[o] = disp[l];
-      p.peak[o] = best[l];
+      p.peak[o] = st.best[l];
     }
   }
 }

@@ -11,6 +11,7 @@
 #include <cstring>
 #include <new>
 #include <thread>
+#include <tuple>
 #include <type_traits>
 #include <utility>
 #include <vector>
@@ -290,6 +291,80 @@ void image_stats(const T *ir, int64_t batch, int64_t h, int64_t w, int block, T 
 // largest, so all of them together move the disparity by < K e^-30 x 100 px ~ 2e-9 px. A group of pixels skips a
 // candidate only if every one of them may.
 constexpr double SKIP = 30.0;
+
+// What both softmaxes of the local soft-argmax (matching.soft_argmax) share, for GROUP pixels of a tile (q0 .. q0 +
+// GROUP - 1; costs in ws.cost[k * stride + q]): the peak, the located peak loc (and the locate softmax's normaliser su,
+// 1 without a window), the window softmax's largest logit top = max_k beta C_k - (d_k - loc)^2 gauss, and the candidate
+// range [k_lo, k_hi] outside which every pixel's window weight is below e^-SKIP of its largest.
+template <typename T>
+struct SoftStats {
+  Vec<T> best, loc, su, top;
+  int64_t k_lo, k_hi;
+};
+
+// The first candidate and the last (descending disparities d_k = cand[0] - k / n_sub) within [lo, hi] px, one more
+// on each side for rounding, clipped to the candidates.
+template <typename T>
+inline std::pair<int64_t, int64_t> candidate_span(const Problem<T> &p, T lo, T hi) {
+  const double n_sub = static_cast<double>(p.n_sub), c0 = static_cast<double>(p.cand[0]);
+  const int64_t k_total = p.n_d * p.n_sub;
+  return {std::max<int64_t>(0, static_cast<int64_t>(std::floor((c0 - hi) * n_sub)) - 1),
+          std::min<int64_t>(k_total - 1, static_cast<int64_t>(std::ceil((c0 - lo) * n_sub)) + 1)};
+}
+
+template <typename T>
+SoftStats<T> soft_stats(const Problem<T> &p, Workspace<T> &ws, int64_t q0, int64_t stride) {
+  using V = Vec<T>;
+  const int64_t k_total = p.n_d * p.n_sub;
+  const T beta = p.beta, locate_beta = p.locate_beta, gauss = p.gauss, skip = static_cast<T>(SKIP);
+  const T *__restrict cand = p.cand;
+  const T *cost = ws.cost.data() + q0;
+  SoftStats<T> st{load(ws.best.data() + q0), V{}, V{} + T(1), beta * load(ws.best.data() + q0), 0, k_total - 1};
+  V at_arg;  // d of each pixel's best candidate
+  for (int64_t l = 0; l < GROUP; ++l) at_arg[l] = cand[ws.arg.data()[q0 + l]];
+  st.loc = at_arg;
+  if (gauss <= 0) return st;  // no window: loc is unused, top = beta peak, every candidate counts
+  // Locate: the softmax at locate_beta (largest logit locate_beta peak), sums relative to the best candidate's d.
+  V s0 = V{} + T(0), s1 = s0;
+  const V top_u = locate_beta * st.best;
+  for (int64_t k = 0; k < k_total; ++k) {
+    const V logit = locate_beta * load(cost + k * stride) - top_u;
+    if (!any_above<T>(logit, -skip)) continue;
+    const V wgt = exp_nonpos<T>(logit);
+    s0 += wgt;
+    s1 += wgt * (cand[k] - at_arg);
+  }
+  st.loc = at_arg + s1 / s0;
+  st.su = s0;
+  // top: as C_k <= peak, a candidate farther from loc than the best one has a lower logit than the best one's; only
+  // those within |d_arg - loc| of loc can hold the largest.
+  const V reach_arg = at_arg - st.loc;
+  T lo = INFINITY, hi = -INFINITY;
+  for (int64_t l = 0; l < GROUP; ++l) {
+    const T a = std::abs(reach_arg[l]);
+    lo = std::min(lo, st.loc[l] - a);
+    hi = std::max(hi, st.loc[l] + a);
+  }
+  auto [t_lo, t_hi] = candidate_span(p, lo, hi);
+  V top = V{} - INFINITY;
+  for (int64_t k = t_lo; k <= t_hi; ++k) {
+    const V off = cand[k] - st.loc;
+    const V logit = beta * load(cost + k * stride) - off * off * gauss;
+    top = logit > top ? logit : top;
+  }
+  st.top = top;
+  // Candidates farther from loc than sqrt((beta peak - top + SKIP) / gauss) weigh < e^-SKIP: their logit is at most
+  // beta peak - off^2 gauss.
+  lo = INFINITY, hi = -INFINITY;
+  const V room = (beta * st.best - top + skip) / gauss;
+  for (int64_t l = 0; l < GROUP; ++l) {
+    const T reach = std::sqrt(std::max(T(0), room[l]));
+    hi = std::max(hi, st.loc[l] + reach);
+    lo = std::min(lo, st.loc[l] - reach);
+  }
+  std::tie(st.k_lo, st.k_hi) = candidate_span(p, lo, hi);
+  return st;
+}
 
 // Calls fn(std::integral_constant<int, W>) with W = block for the usual widths (written-out window sums), else W = 0
 // (any odd width, by buffers).

@@ -73,44 +73,11 @@ void tile_cost_grads(const Problem<T> &p, int64_t px, BackwardState<T> &st) {
   Workspace<T> &ws = st.ws;
   std::fill(st.active.begin(), st.active.end(), uint8_t{0});
   for (int64_t q0 = 0; q0 < stride; q0 += GROUP) {
-    const V best = load(ws.best.data() + q0), a = load(st.gd.data() + q0);
+    const SoftStats<T> sm = soft_stats(p, ws, q0, stride);
+    const V a = load(st.gd.data() + q0), loc = sm.loc, top = sm.top, top_u = locate_beta * sm.best;
+    const int64_t k_lo = sm.k_lo, k_hi = sm.k_hi;
     const T *cost = ws.cost.data() + q0;
     T *grad = st.grad.data() + q0;
-    V loc;
-    for (int64_t l = 0; l < GROUP; ++l) loc[l] = cand[ws.arg.data()[q0 + l]];
-    V su = V{} + T(1);
-    const V top_u = locate_beta * best;
-    if (gauss > 0) {
-      V s0 = V{} + T(0), s1 = s0;
-      for (int64_t k = 0; k < k_total; ++k) {
-        const V logit = locate_beta * load(cost + k * stride) - top_u;
-        if (!any_above<T>(logit, -skip)) continue;
-        const V wgt = exp_nonpos<T>(logit);
-        s0 += wgt;
-        s1 += wgt * (cand[k] - loc);
-      }
-      loc = loc + s1 / s0;
-      su = s0;
-    }
-    V top = V{} - INFINITY;
-    for (int64_t k = 0; k < k_total; ++k) {
-      const V off = cand[k] - loc;
-      const V logit = beta * load(cost + k * stride) - off * off * gauss;
-      top = logit > top ? logit : top;
-    }
-    int64_t k_lo = 0, k_hi = k_total - 1;
-    if (gauss > 0) {
-      T hi = -INFINITY, lo = INFINITY;
-      const V room = (beta * best - top + skip) / gauss;
-      for (int64_t l = 0; l < GROUP; ++l) {
-        const T reach = std::sqrt(std::max(T(0), room[l]));
-        hi = std::max(hi, loc[l] + reach);
-        lo = std::min(lo, loc[l] - reach);
-      }
-      const double n_sub = static_cast<double>(p.n_sub);
-      k_lo = std::max<int64_t>(0, static_cast<int64_t>(std::floor((cand[0] - hi) * n_sub)) - 1);
-      k_hi = std::min<int64_t>(k_total - 1, static_cast<int64_t>(std::ceil((cand[0] - lo) * n_sub)) + 1);
-    }
     // The window softmax's weights (unnormalised, into grad) and moments: S0 = sum e, S1 = sum e o, S2 = sum e o^2,
     // SC = sum e C, SOC = sum e o C, with o = d_k - l.
     V s0 = V{} + T(0), s1 = s0, s2 = s0, sc = s0, soc = s0;
@@ -133,7 +100,7 @@ void tile_cost_grads(const Problem<T> &p, int64_t px, BackwardState<T> &st) {
     const V g_beta = a * (soc - mean * sc) / s0;
     for (int64_t l = 0; l < GROUP; ++l) st.acc->beta += static_cast<double>(g_beta[l]);
     const V coef_w = a * beta / s0;
-    const V coef_u = gauss > 0 ? a * (T(2) * gauss) * (s2 / s0 - mean * mean) * locate_beta / su : V{} + T(0);
+    const V coef_u = gauss > 0 ? a * (T(2) * gauss) * (s2 / s0 - mean * mean) * locate_beta / sm.su : V{} + T(0);
     for (int64_t k = 0; k < k_total; ++k) {
       const V off = cand[k] - loc;
       V g = V{} + T(0);
