@@ -59,6 +59,21 @@ def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
     return statistics.median(times)
 
 
+def interleaved_medians_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 1) -> dict[str, float]:
+    """Median wall time (ms) of each function, the functions run in turn, round after round: a machine whose speed
+    drifts during the run (a shared or frequency-scaled CPU) shifts every figure alike, so their ratios hold."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append((time.perf_counter() - t0) * 1e3)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def to_u8(x: np.ndarray, hi: float) -> np.ndarray:
     return (np.clip(x / hi, 0, 1) * 255).astype(np.uint8)
 
@@ -167,14 +182,13 @@ def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: fl
     out = {"train_step_ms": median_ms(train_step, train_repeats)}
     out["train_peak_rss_mb"] = peak_rss_mb()
     ort_matcher = OrtMatcher(pipe)  # after: the export traces the torch reference's whole volume (gigabytes)
+    # StereoBM and the torch stages in turn (their ratios are the headline), then onnxruntime's (seconds each).
+    stages = {"stereobm_ms": lambda: bm.compute(left, right), "matcher_torch_ms": torch_match, "capture_ms": capture,
+              "frame_ms": frame_torch, "frame_zbuffer_ms": frame_zbuffer}  # fmt: skip
+    out |= interleaved_medians_ms(stages, max(repeats, 5))
     out |= {
-        "stereobm_ms": median_ms(lambda: bm.compute(left, right), max(repeats, 5)),
-        "matcher_torch_ms": median_ms(torch_match, repeats),
         "matcher_onnxruntime_ms": median_ms(lambda: ort_matcher(cap.ir, cap.shadow), repeats),
-        "capture_ms": median_ms(capture, max(repeats, 3)),
-        "frame_ms": median_ms(frame_torch, repeats),
         "frame_onnxruntime_ms": median_ms(frame_ort, repeats),
-        "frame_zbuffer_ms": median_ms(frame_zbuffer, repeats),
     }
     with torch.no_grad():
         out["zbuffer_window"] = list(zb_pipe.search_window(cap.depth_clean))
@@ -289,8 +303,8 @@ def scaling(sensor: SensorConfig, repeats: int) -> dict:
                                              0, m.window_px)  # fmt: skip
 
         row = {"width": w, "height": h, "disparities": n_d, "stereobm_disparities": n16}
-        row["stereobm_ms"] = median_ms(lambda bm=bm, left=left, right=right: bm.compute(left, right), max(repeats, 5))
-        row["matcher_torch_ms"] = median_ms(fast, repeats)
+        pair = {"stereobm_ms": lambda bm=bm, left=left, right=right: bm.compute(left, right), "matcher_torch_ms": fast}
+        row |= interleaved_medians_ms(pair, max(repeats, 5))
         row["ratio"] = row["matcher_torch_ms"] / row["stereobm_ms"]
         row["torch_ns_per_entry"] = row["matcher_torch_ms"] * 1e6 / (w * h * n_d * sensor.n_sub)
         rows.append(row)
