@@ -62,12 +62,16 @@ class DDSPipeline(nn.Module):
 
     def search_window(self, depth_clean: torch.Tensor) -> tuple[int, int]:
         """(first shift, shifts) covering the frame's z-buffer range (paper 3.1.1), or the full range."""
-        z = depth_clean[depth_clean > 0]
-        if not self.cfg.matching.zbuffer_range or z.numel() == 0:
+        if not self.cfg.matching.zbuffer_range:
             return 0, self.n_d
+        surface = depth_clean > 0
+        if not bool(surface.any()):
+            return 0, self.n_d
+        z_max = float(depth_clean.amax())  # misses are 0: below any surface
+        z_min = float(torch.where(surface, depth_clean, torch.full_like(depth_clean, math.inf)).amin())
         fb = self.cfg.focal_baseline
-        lo = max(self.d_min, math.floor(fb / float(z.max())) - 1)
-        hi = min(self.d_max, math.ceil(fb / float(z.min())) + 1)
+        lo = max(self.d_min, math.floor(fb / z_max) - 1)
+        hi = min(self.d_max, math.ceil(fb / z_min) + 1)
         return lo - self.d_min, max(1, hi - lo + 1)
 
     def match(self, ir: torch.Tensor, shadow: torch.Tensor, depth_clean: torch.Tensor | None = None, time_s=None):
