@@ -159,31 +159,14 @@ class _FusedSoftMatch(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, ir_p, refs_p, mc, vc, mo, vo, beta, cand, geometry, threads):
-        first_col, n_d, block, eps, gauss = geometry
         dtype = ir_p.dtype
         b, _, h, w = mc.shape
         disp = torch.empty((b, 1, h, w), dtype=dtype)
         peak = torch.empty((b, 1, h, w), dtype=dtype)
         beta_v = float(beta)
-        _check_rc(
-            getattr(load_kernel(), KERNELS[dtype] + "_prepared")(
-                *(t.data_ptr() for t in (ir_p, mc, vc, refs_p, mo, vo, cand, disp, peak)),
-                b,
-                h,
-                w,
-                int(refs_p.shape[0]),
-                int(refs_p.shape[-1]),
-                first_col,
-                n_d,
-                block,
-                eps,
-                1.0 / (block * block),
-                beta_v,
-                LOCATE_BETA,
-                gauss,
-                threads,
-            )  # fmt: skip
-        )
+        kernel = getattr(load_kernel(), KERNELS[dtype] + "_prepared")
+        pointers = (t.data_ptr() for t in (ir_p, mc, vc, refs_p, mo, vo, cand, disp, peak))
+        _check_rc(kernel(*pointers, *_kernel_scalars(mc.shape, refs_p, geometry, beta_v, threads)))
         ctx.save_for_backward(ir_p, refs_p, mc, vc, mo, vo, cand)
         ctx.geometry, ctx.beta, ctx.threads = geometry, beta_v, threads
         return disp, peak
@@ -192,33 +175,24 @@ class _FusedSoftMatch(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_disp, g_peak):
         ir_p, refs_p, mc, vc, mo, vo, cand = ctx.saved_tensors
-        first_col, n_d, block, eps, gauss = ctx.geometry
         dtype = ir_p.dtype
-        b, _, h, w = mc.shape
         g_disp = torch.zeros_like(mc) if g_disp is None else g_disp.to(dtype).contiguous()
         g_peak = torch.zeros_like(mc) if g_peak is None else g_peak.to(dtype).contiguous()
         grads = [torch.zeros_like(t) for t in (ir_p, refs_p, mc, vc, mo, vo)]
         g_beta = torch.zeros((), dtype=dtype)
-        _check_rc(
-            getattr(load_kernel(), BACKWARD_KERNELS[dtype])(
-                *(t.data_ptr() for t in (ir_p, refs_p, mc, vc, mo, vo, cand, g_disp, g_peak, *grads, g_beta)),
-                b,
-                h,
-                w,
-                int(refs_p.shape[0]),
-                int(refs_p.shape[-1]),
-                first_col,
-                n_d,
-                block,
-                eps,
-                1.0 / (block * block),
-                ctx.beta,
-                LOCATE_BETA,
-                gauss,
-                ctx.threads,
-            )  # fmt: skip
-        )
+        kernel = getattr(load_kernel(), BACKWARD_KERNELS[dtype])
+        pointers = (t.data_ptr() for t in (ir_p, refs_p, mc, vc, mo, vo, cand, g_disp, g_peak, *grads, g_beta))
+        _check_rc(kernel(*pointers, *_kernel_scalars(mc.shape, refs_p, ctx.geometry, ctx.beta, ctx.threads)))
         return (*grads, g_beta, None, None, None)
+
+
+def _kernel_scalars(shape, refs_p: torch.Tensor, geometry: tuple, beta: float, threads: int) -> tuple:
+    """The kernels' arguments after their pointers, in the C entries' order: sizes, the candidates' geometry
+    (first_col, n_d, block, eps, gauss), the constants. ``shape`` is the image's (B, 1, H, W)."""
+    first_col, n_d, block, eps, gauss = geometry
+    b, _, h, w = shape
+    n_sub, ref_w = int(refs_p.shape[0]), int(refs_p.shape[-1])
+    return b, h, w, n_sub, ref_w, first_col, n_d, block, eps, 1.0 / (block * block), beta, LOCATE_BETA, gauss, threads
 
 
 def _check_rc(rc: int) -> None:
@@ -282,29 +256,7 @@ def fast_soft_block_match(
         disp = torch.empty((b, 1, h, w), dtype=dtype)
         peak = torch.empty((b, 1, h, w), dtype=dtype)
         # The reference multiplies by these as tensors of ir's dtype; the kernel casts them the same way.
-        _check_rc(
-            kernel(
-                ir_s.data_ptr(),
-                refs_p.data_ptr(),
-                mo.data_ptr(),
-                vo.data_ptr(),
-                cand.data_ptr(),
-                disp.data_ptr(),
-                peak.data_ptr(),
-                b,
-                h,
-                w,
-                int(refs.shape[0]),
-                int(refs_p.shape[-1]),
-                first_col,
-                n_d,
-                block,
-                eps,
-                1.0 / (block * block),
-                float(beta_t.detach()),
-                LOCATE_BETA,
-                gauss,
-                threads,
-            )  # fmt: skip
-        )
+        pointers = (t.data_ptr() for t in (ir_s, refs_p, mo, vo, cand, disp, peak))
+        geometry = (first_col, n_d, block, eps, gauss)
+        _check_rc(kernel(*pointers, *_kernel_scalars(ir.shape, refs_p, geometry, float(beta_t.detach()), threads)))
     return finish_match(disp, peak, block, min_zncc)
