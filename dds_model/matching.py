@@ -131,7 +131,7 @@ def _band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, blo
 LOCATE_BETA = 100.0
 
 
-def soft_argmax(cost: torch.Tensor, cand: torch.Tensor, beta, window_px: float = 0.0) -> torch.Tensor:
+def soft_argmax(cost: torch.Tensor, cand: torch.Tensor, beta, window_px: float = 0.0, peak=None) -> torch.Tensor:
     """Soft-argmax of (B, K, H, W) costs over dim 1 with candidate disparities ``cand`` (K,), px.
 
     ``window_px`` = 0: the paper's d = sum_k softmax_k(beta C_k) d_k. Over the full range, the many poor candidates'
@@ -140,27 +140,32 @@ def soft_argmax(cost: torch.Tensor, cand: torch.Tensor, beta, window_px: float =
     d_hat = sum_k softmax_k(LOCATE_BETA C_k) d_k, then d = sum_k softmax_k(beta C_k - (d_k - d_hat)^2 / (2 window^2))
     d_k, a Gaussian window of ``window_px`` around it. Unlike a window around the argmax, nothing jumps when two
     candidates swap places by a rounding error (so torch and onnxruntime agree), and gradients exist everywhere.
+    ``peak``: cost.amax(dim=1, keepdim=True) if the caller has it (the locating softmax's largest logit is
+    LOCATE_BETA x peak exactly, as rounding is monotonic: one pass over the volume fewer).
     """
     c = cand.view(1, -1, 1, 1)
     logits = beta * cost
     if window_px > 0:
-        located = _softmax_mean(LOCATE_BETA * cost, c)
+        top = None if peak is None else LOCATE_BETA * peak
+        located = _softmax_mean(LOCATE_BETA * cost, c, top)
         logits = logits - (c - located) ** 2 * (0.5 / window_px**2)
     return _softmax_mean(logits, c)
 
 
-def _softmax_mean(logits: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+def _softmax_mean(logits: torch.Tensor, c: torch.Tensor, top=None) -> torch.Tensor:
     """sum_k softmax_k(logits) c_k over dim 1. Exported as exp(x - max) sums: onnxruntime's Softmax on a non-last axis
-    transposes the volume there and back (two thirds of the exported matcher's time); torch keeps its softmax."""
+    transposes the volume there and back (two thirds of the exported matcher's time); torch keeps its softmax.
+    ``top``: the logits' largest over dim 1 if known (the export then skips computing it)."""
     if torch.onnx.is_in_onnx_export():
-        e = torch.exp(logits - logits.amax(dim=1, keepdim=True))
+        e = torch.exp(logits - (logits.amax(dim=1, keepdim=True) if top is None else top))
         return (e * c).sum(dim=1, keepdim=True) / e.sum(dim=1, keepdim=True)
     return (torch.softmax(logits, dim=1) * c).sum(dim=1, keepdim=True)
 
 
 def _band_reduce(ir_band, refs_band, mc, vc, mo_band, vo_band, cand, beta, first_col, n_d, block, eps, window_px):
     cost = _band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, block, eps)
-    return soft_argmax(cost, cand, beta, window_px), cost.amax(dim=1, keepdim=True)
+    peak = cost.amax(dim=1, keepdim=True)
+    return soft_argmax(cost, cand, beta, window_px, peak), peak
 
 
 @dataclass(frozen=True)
