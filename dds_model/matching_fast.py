@@ -1,15 +1,17 @@
-"""The fused no-grad soft block matcher: the reference's ZNCC and local soft-argmax in one C++ pass per tile.
+"""The fused soft block matcher: the reference's ZNCC and local soft-argmax in one C++ pass per tile, and its backward.
 
 ``soft_block_match`` (matching.py) builds each row band's whole (B, K, rows, W) cost volume in torch: tens of
-millions of entries written and re-read by a dozen ops. ``fast_soft_block_match`` gives the same result (the costs
-bit for bit; the soft-argmax to rounding) from ``csrc/soft_match.cpp``, which per tile of TILE_H x TILE_W pixels
-computes every candidate's costs into a buffer that stays in cache, then both softmaxes over it, on all cores.
-It has no backward: the pipeline uses it when no gradient is needed (``SoftBlockMatcher.forward``).
+millions of entries written and re-read by a dozen ops (with gradients, rebuilt in backward).
+``fast_soft_block_match`` gives the same result (the costs bit for bit; the soft-argmax to rounding) from
+``csrc/soft_match.cpp``, which per tile of TILE_H x TILE_W pixels computes every candidate's costs into a buffer that
+stays in cache, then both softmaxes over it, on all cores. With gradients, ``_FusedSoftMatch`` runs that forward and
+``csrc/soft_match_backward.cpp``, which recomputes each tile's costs and returns the gradients of the image, the
+references, their block statistics and beta: the reference's gradients to rounding, with nothing of the volume stored.
 
-The kernel is compiled with g++ at first use (about 10 s on 2 cores) into torch's extension cache
-(``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``), keyed by the source, the flags, the compiler and the
-CPU (the build is ``-march=native``), and loaded with ctypes: no torch headers and no ninja (``load_inline`` needs
-both). Its threads are std::threads, not OpenMP: no second OpenMP runtime beside torch's.
+The kernels are compiled with g++ at first use (about 15 s on 2 cores) into torch's extension cache
+(``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``), keyed by the sources, the flags, the compiler and
+the CPU (the build is ``-march=native``), and loaded with ctypes: no torch headers and no ninja (``load_inline``
+needs both). Their threads are std::threads, not OpenMP: no second OpenMP runtime beside torch's.
 """
 
 from __future__ import annotations
@@ -223,7 +225,8 @@ def fast_soft_block_match(
     window_px: float = 0.0,
     threads: int | None = None,
 ) -> MatchResult:
-    """soft_block_match without gradients, fused (same arguments; no band_rows: the kernel tiles by itself).
+    """soft_block_match, fused (same arguments; no band_rows: the kernels tile by themselves); differentiable in ir,
+    refs and beta.
 
     Args:
         ir: (B, 1, H, W) captured image I_c, float32 or float64.
