@@ -47,18 +47,6 @@ def scaled(cfg: SensorConfig, scale: int) -> SensorConfig:
                        cx_px=(w - 1) / 2, cy_px=(h - 1) / 2, pattern=pattern)  # fmt: skip
 
 
-def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
-    """Median wall time of ``fn`` in ms over ``repeats`` runs after ``warmup`` untimed runs."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
-
-
 def interleaved_medians_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 1) -> dict[str, float]:
     """Median wall time (ms) of each function, the functions run in turn, round after round: a machine whose speed
     drifts during the run (a shared or frequency-scaled CPU) shifts every figure alike, so their ratios hold."""
@@ -72,6 +60,11 @@ def interleaved_medians_ms(fns: dict[str, Callable[[], object]], repeats: int, w
             fn()
             times[k].append((time.perf_counter() - t0) * 1e3)
     return {k: statistics.median(v) for k, v in times.items()}
+
+
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    """Median wall time of ``fn`` in ms over ``repeats`` runs after ``warmup`` untimed runs."""
+    return interleaved_medians_ms({"fn": fn}, repeats, warmup)["fn"]
 
 
 def to_u8(x: np.ndarray, hi: float) -> np.ndarray:
@@ -180,7 +173,9 @@ def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: fl
     # The training step first, while the process holds only what a training process holds (torch, Mitsuba, the
     # scene): the high-water mark is then the training's (memory freed later is not handed back to the system).
     out = {"train_step_ms": median_ms(train_step, train_repeats)}
-    out["train_peak_rss_mb"] = peak_rss_mb()
+    train_peak = peak_rss_mb()
+    if train_peak is not None:  # Linux only; the table leaves the row out otherwise
+        out["train_peak_rss_mb"] = train_peak
     ort_matcher = OrtMatcher(pipe)  # after: the export traces the torch reference's whole volume (gigabytes)
     # StereoBM and the torch stages in turn (their ratios are the headline), then onnxruntime's (seconds each).
     stages = {"stereobm_ms": lambda: bm.compute(left, right), "matcher_torch_ms": torch_match, "capture_ms": capture,
