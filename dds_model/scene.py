@@ -1,8 +1,9 @@
 """Scenes: open3d meshes and primitives (scene file objects) merged into one Mitsuba 3 mesh for ray tracing.
 
-All objects go into a single Mitsuba mesh; the face index of a hit tells the object (``face_object``), which gives its
-reflectance. Object translations can be torch tensors with gradients: the vertex positions are then moved inside a
-``dr.wrap``-ed function so Mitsuba's AD carries d(hit point)/d(translation) back into torch (DESIGN section 11).
+All objects go into a single Mitsuba mesh; the face index of a hit tells the object (``face_object``), whose
+reflectance the trace kernel gathers per hit. Object translations can be torch tensors with gradients: the vertex
+positions are then moved inside a ``dr.wrap``-ed function so Mitsuba's AD carries d(hit point)/d(translation) back
+into torch (DESIGN section 11).
 """
 
 from __future__ import annotations
@@ -140,8 +141,6 @@ class MitsubaScene:
         self.params = mi.traverse(self.scene)
         self.base_vertices = torch.from_numpy(g.vertices)
         self.vertex_object = torch.from_numpy(g.vertex_object)
-        self.face_object = torch.from_numpy(g.face_object)
-        self.reflectance = torch.from_numpy(g.reflectance)
         self.face_reflectance = mi.Float(g.reflectance[g.face_object])  # per face, gathered at each hit
         self._moved = False
 
