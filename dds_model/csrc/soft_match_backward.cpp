@@ -38,7 +38,7 @@ struct Accumulator {
 template <typename T>
 struct BackwardState {
   Workspace<T> ws;
-  Buffer<T> grad, gd, gp, gmc, gvc, pad, hsum, box, part, next;
+  Buffer<T> grad, gd, gp, pad, hsum, box, part, next;
   std::vector<uint8_t> active;
   Accumulator<T> *acc;
   BackwardState(int64_t k, int block, Accumulator<T> *a)
@@ -46,8 +46,6 @@ struct BackwardState {
         grad(k * Workspace<T>::px),
         gd(Workspace<T>::px),
         gp(Workspace<T>::px),
-        gmc(Workspace<T>::px),
-        gvc(Workspace<T>::px),
         pad((TILE_H + 2 * block) * (TILE_W + 2 * block)),
         hsum((TILE_H + 2 * block) * (TILE_W + block)),
         box((TILE_H + block) * (TILE_W + block)),
@@ -137,8 +135,6 @@ void tile_backward(const Problem<T> &p, const Grads<T> &g, int64_t b, int64_t y0
   }
   tile_costs<W>(p, b, y0, x0, th, tw, st.ws);
   tile_cost_grads(p, px, st);
-  std::fill(st.gmc.data(), st.gmc.data() + px, T(0));
-  std::fill(st.gvc.data(), st.gvc.data() + px, T(0));
   std::fill(st.pad.data(), st.pad.data() + pad_h * pad_w, T(0));
   const T inv_area = p.inv_area, eps = p.eps;
   for (int64_t k = 0; k < k_total; ++k) {
@@ -150,7 +146,7 @@ void tile_backward(const Problem<T> &p, const Grads<T> &g, int64_t b, int64_t y0
       const T *__restrict mo = p.mo + orow * mo_w + s + x0, *__restrict vo = p.vo + orow * mo_w + s + x0;
       const T *__restrict gk = st.grad.data() + k * stride + y * tw, *__restrict c = st.ws.cost.data() + k * stride + y * tw;
       T *__restrict gmo = acc.mo + orow * mo_w + s + x0, *__restrict gvo = acc.vo + orow * mo_w + s + x0;
-      T *__restrict gmc = st.gmc.data() + y * tw, *__restrict gvc = st.gvc.data() + y * tw;
+      T *__restrict gmc = acc.mc + row * p.w + x0, *__restrict gvc = acc.vc + row * p.w + x0;  // tiles are disjoint
       T *__restrict gcross = st.pad.data() + (y + edge) * pad_w + edge;
       for (int64_t x = 0; x < tw; ++x) {
         const T v = vc[x] * vo[x] + eps, inv = T(1) / std::sqrt(v);
@@ -176,13 +172,6 @@ void tile_backward(const Problem<T> &p, const Grads<T> &g, int64_t b, int64_t y0
         ga[q] += bx[q] * ref[q];
         gr[q] += bx[q] * a[q];
       }
-    }
-  }
-  for (int64_t y = 0; y < th; ++y) {
-    const int64_t o = (b * p.h + y0 + y) * p.w + x0;
-    for (int64_t x = 0; x < tw; ++x) {
-      acc.mc[o + x] += st.gmc.data()[y * tw + x];
-      acc.vc[o + x] += st.gvc.data()[y * tw + x];
     }
   }
 }
