@@ -1,0 +1,151 @@
+"""Adversarial input and kills (issue 14): nothing lost, nothing written outside ``--out``, no blow-up, no traceback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from dds_node.recover import recover_mcap, temporary_path
+from tests.conftest import ROOT
+
+
+def run_module(module: str, *args, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, cwd=ROOT, **kwargs)
+
+
+def one_error_line(r: subprocess.CompletedProcess) -> str:
+    """The whole of stderr, checked to be one line with no traceback, from a run that exited 2."""
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    return lines[0]
+
+
+# ---------------------------------------------------------------------------------------------------- recover (1)
+
+
+def write_mcap(path, messages: int = 3, *, finish: bool = False) -> bytes:
+    """A small recording; unfinished (no summary, no footer) unless ``finish``."""
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros2", library="test")
+        schema = w.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        channel = w.register_channel("/chatter", "cdr", schema)
+        for i in range(messages):
+            w.add_message(channel, log_time=i, data=b"message %d" % i, publish_time=i)
+        if finish:
+            w.finish()
+        else:
+            w.flush()  # what a SIGKILL leaves: the chunks on disk, no summary, no footer
+    return path.read_bytes()
+
+
+def message_count(path) -> int:
+    with open(path, "rb") as fh:
+        return make_reader(fh).get_summary().statistics.message_count
+
+
+@pytest.mark.parametrize("link", ["same", "relative", "symlink", "hardlink"])
+def test_recover_refuses_to_write_onto_its_source(tmp_path, link):
+    src = tmp_path / "k.mcap"
+    before = write_mcap(src)
+    dst = {"same": src, "relative": tmp_path / "." / "k.mcap", "symlink": tmp_path / "l.mcap",
+           "hardlink": tmp_path / "h.mcap"}[link]  # fmt: skip
+    if link == "symlink":
+        dst.symlink_to(src)
+    elif link == "hardlink":
+        os.link(src, dst)
+    line = one_error_line(run_module("dds_node.recover", str(src), str(dst)))
+    assert "source" in line and str(dst) in line
+    assert src.read_bytes() == before
+    assert not temporary_path(dst).exists()
+
+
+def test_recover_writes_atomically_and_follows_the_umask(tmp_path):
+    src, dst = tmp_path / "k.mcap", tmp_path / "out.mcap"
+    write_mcap(src, 5)
+    old = os.umask(0o022)
+    try:
+        r = recover_mcap(src, dst)
+    finally:
+        os.umask(old)
+    assert r.messages == 5 and message_count(dst) == 5
+    assert stat.S_IMODE(dst.stat().st_mode) == 0o644
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["k.mcap", "out.mcap"]
+
+
+def test_a_garbage_source_leaves_the_destination_as_it_was(tmp_path):
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(os.urandom(4096))
+    one_error_line(run_module("dds_node.recover", str(garbage), str(tmp_path / "new.mcap")))
+    existing = tmp_path / "old.mcap"
+    existing.write_bytes(b"an earlier recovery")
+    one_error_line(run_module("dds_node.recover", str(garbage), str(existing)))
+    assert existing.read_bytes() == b"an earlier recovery"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["garbage.mcap", "old.mcap"]
+
+
+def _stalled_recover(tmp_path, dst):
+    """A recover reading a FIFO that has sent the first records and then stalls; returns it once its temporary
+    file exists (it is then mid-recovery)."""
+    fifo = tmp_path / "live.mcap"
+    os.mkfifo(fifo)
+    proc = subprocess.Popen([sys.executable, "-m", "dds_node.recover", str(fifo), str(dst)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    feed = open(fifo, "wb")  # noqa: SIM115 - held open (and stalled) until the test closes it
+    feed.write(write_mcap(tmp_path / "first.mcap", 2)[:200])
+    feed.flush()
+    deadline = time.monotonic() + 20
+    while not temporary_path(dst).exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not temporary_path(dst).exists():
+        proc.kill()
+        feed.close()
+        pytest.fail(f"no temporary file {temporary_path(dst)} while recovering: {proc.communicate()}")
+    return proc, feed
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signalled_recover_leaves_nothing_behind(tmp_path, signum):
+    dst = tmp_path / "out.mcap"
+    dst.write_bytes(b"kept")
+    proc, feed = _stalled_recover(tmp_path, dst)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=30)
+    feed.close()
+    assert proc.returncode == 128 + signum and "interrupted" in err and "Traceback" not in err, err
+    assert dst.read_bytes() == b"kept" and not temporary_path(dst).exists()
+
+
+def test_the_next_recover_removes_a_killed_runs_temporary(tmp_path):
+    dst = tmp_path / "out.mcap"
+    proc, feed = _stalled_recover(tmp_path, dst)
+    proc.kill()
+    proc.communicate(timeout=30)
+    feed.close()
+    assert temporary_path(dst).exists() and not dst.exists()  # what SIGKILL leaves
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"\0" * 100)
+    one_error_line(run_module("dds_node.recover", str(garbage), str(dst)))
+    assert not temporary_path(dst).exists() and not dst.exists()
+    temporary_path(dst).write_bytes(b"stale")
+    os.chmod(temporary_path(dst), 0o600)
+    src = tmp_path / "k.mcap"
+    write_mcap(src, 4)
+    assert run_module("dds_node.recover", str(src), str(dst)).returncode == 0
+    assert message_count(dst) == 4 and not temporary_path(dst).exists()
+    assert stat.S_IMODE(dst.stat().st_mode) == 0o666 & ~_current_umask()
+
+
+def _current_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
