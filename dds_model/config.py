@@ -14,12 +14,14 @@ from typing import Any
 
 import yaml
 
-from dds_model.errors import ConfigError
+from dds_model.errors import ConfigError, brief
 
 PRIMITIVES = ("plane", "box", "sphere", "cylinder")
 PRIMITIVE_SIZE_LEN = {"plane": 2, "box": 3, "sphere": 1, "cylinder": 2}
 POSTPROCESS_KINDS = ("none", "normal", "conv")
 PATTERN_SOURCES = ("generate", "image")
+# An object's name becomes a file name in a capture folder (meshes/NAME.ply): a plain name, never a path.
+OBJECT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 class Fields:
@@ -437,6 +439,16 @@ def _parse_pose(f: Fields | None) -> Pose:
     return pose
 
 
+def object_name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name an object (its files in a capture folder are named after it); None when it can."""
+    if OBJECT_NAME.fullmatch(name) and ".." not in name:
+        return None
+    return (
+        "must be 1 to 64 letters, digits, '_', '.' or '-', starting with a letter or digit and without '..' "
+        f"(it names the object's files in a capture folder); got {brief(name)}"
+    )
+
+
 def parse_scene(data: Any, source: Path | str, base_dir: Path | None = None) -> SceneConfig:
     """Validate a scene mapping into a SceneConfig (mesh paths resolved; the files are checked to exist).
 
@@ -450,9 +462,15 @@ def parse_scene(data: Any, source: Path | str, base_dir: Path | None = None) -> 
         raise top.error("objects", "expected a non-empty list of objects")
     top.done()
     objects = []
+    seen: dict[str, int] = {}
     for i, item in enumerate(items):
         f = Fields(item, source, f"objects[{i}]")
         name = f.string("name", f"object_{i}")
+        if (problem := object_name_problem(name)) is not None:
+            raise f.error("name", problem)
+        if name in seen:
+            raise f.error("name", f"duplicate name {brief(name)} (objects[{seen[name]}] has it); names must be unique")
+        seen[name] = i
         has_mesh, has_prim = f.has("mesh"), f.has("primitive")
         if has_mesh == has_prim:
             raise f.error("primitive", "give exactly one of primitive or mesh")

@@ -2,7 +2,26 @@
 
 from __future__ import annotations
 
+import reprlib
 from pathlib import Path
+from typing import Any
+
+BRIEF_CHARS = 40  # the most of a value an error message quotes
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 3
+_REPR.maxdict = _REPR.maxlist = _REPR.maxtuple = _REPR.maxset = 6
+_REPR.maxstring = _REPR.maxlong = _REPR.maxother = BRIEF_CHARS
+
+
+def brief(value: Any, limit: int = BRIEF_CHARS) -> str:
+    """The repr of a value for an error message, cut to ``limit`` characters (ending in "..." when cut).
+
+    Built with reprlib, which looks at a few items and levels only, so a huge value (a long string, a YAML alias
+    expanded a billion times over) costs no more time or memory than a small one.
+    """
+    text = _REPR.repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class DDSError(Exception):

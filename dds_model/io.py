@@ -25,7 +25,15 @@ import cv2
 import numpy as np
 import yaml
 
-from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor, scene_to_dict, sensor_to_dict
+from dds_model.config import (
+    SceneConfig,
+    SensorConfig,
+    load_scene,
+    load_sensor,
+    object_name_problem,
+    scene_to_dict,
+    sensor_to_dict,
+)
 from dds_model.conventions import IR_PNG_SCALE, UINT16_MAX, is_rotation, quaternion_xyzw_to_matrix
 from dds_model.errors import ConfigError
 
@@ -93,23 +101,28 @@ class CaptureWriter:
         self.out = Path(out)
         if self.out.exists() and (not self.out.is_dir() or any(self.out.iterdir())):
             raise ConfigError(self.out, "--out", "already exists and is not an empty folder")
+        self.mesh_files = _mesh_files(scene)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", dir=self.out.parent))
         self.sensor, self.scene = sensor, scene
         self.rows: list[list] = []
 
     def __enter__(self) -> CaptureWriter:
-        for sub in ("depth", "ir", "gt_depth"):
-            (self.tmp / sub).mkdir()
-        (self.tmp / "sensor.yaml").write_text(yaml.safe_dump(sensor_to_dict(self.sensor), sort_keys=False))
-        mesh_paths = {}
-        for obj in self.scene.objects:
-            if obj.mesh is not None:
-                (self.tmp / "meshes").mkdir(exist_ok=True)
-                dst = self.tmp / "meshes" / f"{obj.name}{Path(obj.mesh).suffix}"
-                shutil.copyfile(obj.mesh, dst)
-                mesh_paths[obj.name] = f"meshes/{dst.name}"
-        (self.tmp / "scene.yaml").write_text(yaml.safe_dump(scene_to_dict(self.scene, mesh_paths), sort_keys=False))
+        try:
+            for sub in ("depth", "ir", "gt_depth"):
+                (self.tmp / sub).mkdir()
+            (self.tmp / "sensor.yaml").write_text(yaml.safe_dump(sensor_to_dict(self.sensor), sort_keys=False))
+            mesh_paths = {}
+            for obj in self.scene.objects:
+                if obj.mesh is not None:
+                    (self.tmp / "meshes").mkdir(exist_ok=True)
+                    shutil.copyfile(obj.mesh, self.tmp / "meshes" / self.mesh_files[obj.name])
+                    mesh_paths[obj.name] = f"meshes/{self.mesh_files[obj.name]}"
+            text = yaml.safe_dump(scene_to_dict(self.scene, mesh_paths), sort_keys=False)
+            (self.tmp / "scene.yaml").write_text(text)
+        except BaseException:
+            shutil.rmtree(self.tmp, ignore_errors=True)  # __exit__ is not called when __enter__ fails
+            raise
         return self
 
     def add(self, frame: int, stamp_ns: int, depth_mm, rotation, translation, quaternion, ir=None, gt_mm=None) -> None:
@@ -138,6 +151,21 @@ class CaptureWriter:
             os.replace(self.tmp, self.out)
         else:
             shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def _mesh_files(scene: SceneConfig) -> dict[str, str]:
+    """Object name -> the file name its mesh gets in DIR/meshes/, checked to be a plain name and unique (a scene
+    built in code skips parse_scene's checks; a name must never make a path outside the folder)."""
+    files: dict[str, str] = {}
+    for i, obj in enumerate(scene.objects):
+        if obj.mesh is None:
+            continue
+        if (problem := object_name_problem(obj.name)) is not None:
+            raise ConfigError(scene.source, f"objects[{i}].name", problem)
+        if obj.name in files:
+            raise ConfigError(scene.source, f"objects[{i}].name", "duplicate name; names must be unique")
+        files[obj.name] = f"{obj.name}{Path(obj.mesh).suffix}"
+    return files
 
 
 @dataclass(frozen=True)

@@ -10,11 +10,14 @@ import sys
 import time
 
 import pytest
+import yaml
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from dds_node.recover import recover_mcap, temporary_path
-from tests.conftest import ROOT
+from tests.conftest import KINECT, ROOT
+
+MESH = ROOT / "configs" / "scenes" / "meshes" / "torus.ply"
 
 
 def run_module(module: str, *args, **kwargs) -> subprocess.CompletedProcess:
@@ -149,3 +152,54 @@ def _current_umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+# ------------------------------------------------------------------------------------------- object names (2)
+
+
+@pytest.fixture(scope="module")
+def small_sensor(tmp_path_factory):
+    """The Kinect preset at 160 x 120 (today's code renders these scenes, so failing on it stays quick)."""
+    data = yaml.safe_load(KINECT.read_text())
+    data["image"] = {"width_px": 160, "height_px": 120}
+    data["intrinsics"] = {"fx_px": 143.1, "fy_px": 143.1, "cx_px": 79.5, "cy_px": 59.5}
+    data["pattern"]["focal_px"] = 115.0
+    path = tmp_path_factory.mktemp("sensor") / "small.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def tree(root) -> set[str]:
+    return {str(p.relative_to(root)) for p in root.rglob("*")}
+
+
+@pytest.mark.parametrize("names", [["../../x"], ["ABSOLUTE"], ["a/b"], ["part", "part"]])
+def test_object_names_cannot_write_outside_out(tmp_path, small_sensor, capsys, names):
+    from dds_model.cli import main
+
+    work = tmp_path / "deep" / "work"
+    work.mkdir(parents=True)
+    names = [str(tmp_path / "abs") if n == "ABSOLUTE" else n for n in names]
+    objects = [{"name": n, "mesh": str(MESH), "scale": 0.001, "pose": {"translation": [0.0, 0.1 * i, 1.1]}}
+               for i, n in enumerate(names)]  # fmt: skip
+    scene = work / "scene.yaml"
+    scene.write_text(yaml.safe_dump({"objects": objects}))
+    before = tree(tmp_path)
+    code = main(["simulate", "--sensor", str(small_sensor), "--scene", str(scene), "--out", str(work / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"{scene}: objects[{len(names) - 1}].name:" in err
+    assert tree(tmp_path) == before  # no mesh copy outside --out, no --out, no temporary folder
+
+
+def test_a_scene_built_in_code_is_checked_before_anything_is_written(tmp_path):
+    from dds_model.config import load_scene, load_sensor
+    from dds_model.errors import ConfigError
+    from dds_model.io import CaptureWriter
+
+    scene = load_scene(ROOT / "configs" / "scenes" / "mesh_part.yaml")
+    ring = scene.objects[1]
+    bad = scene.__class__(objects=(ring.__class__(**{**ring.__dict__, "name": "../x"}),), source="code")
+    with pytest.raises(ConfigError, match=r"objects\[0\]\.name"):
+        CaptureWriter(tmp_path / "out", load_sensor(KINECT), bad)
+    assert list(tmp_path.iterdir()) == []
