@@ -39,23 +39,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dds_model.config import PostprocessConfig, load_sensor, parse_scene, save_sensor  # noqa: E402
-from dds_model.conventions import depth_m_to_mm_u16, pixel_rays_optical  # noqa: E402
+from dds_model.conventions import depth_m_to_mm_u16  # noqa: E402
 from dds_model.extensions import validate_block  # noqa: E402
 from dds_model.fitting import FitParams, fitted_sensor  # noqa: E402
 from dds_model.io import CaptureWriter, read_capture  # noqa: E402
 from dds_model.losses import band_std, border_mask, soft_validity  # noqa: E402
+from dds_model.nyu_frame import FLOOR_BAND_M, FRAME, NYU_INTRINSICS, fit_floor, plane_depth, plane_pose, read_nyu_depth  # noqa: E402
 from dds_model.pipeline import DDSPipeline  # noqa: E402
 from dds_model.scene import MitsubaScene  # noqa: E402
 
-FRAME = ROOT.parent / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
-PGM_HEADER_BYTES = 17
-NYU_NO_DATA = 2047
-NYU_DEPTH_A, NYU_DEPTH_B = 351.3, 1092.5  # z = A / (B - raw), metres (NYU toolbox)
-NYU_INTRINSICS = {"fx_px": 582.6245, "fy_px": 582.6910, "cx_px": 313.0448, "cy_px": 238.4439}
-RANSAC_ITERATIONS = 400
-RANSAC_INLIER_M = 0.03  # point-to-plane distance of a RANSAC inlier
-FLOOR_BAND_M = 0.05  # a pixel is floor if its depth is within this of the plane's depth along its ray
-FLOOR_SEARCH_FROM_ROW = 240  # the floor is searched for in the lower half of the image
 BAND_M = 0.25  # depth band width
 MIN_BAND_PIXELS = 300  # bands with fewer floor pixels (real or simulated) are not reported
 PLANE_SIZE_M = 40.0  # the scene's floor plane, metres (much larger than what the camera sees)
@@ -66,65 +58,9 @@ LR_DECAY_PER_STEP = 0.95  # the last steps average the noise of the per-step std
 SIGMA_M_START_M = 0.005  # start of the post-process's normal depth noise when it is fitted
 
 
-def read_nyu_depth(path: Path) -> np.ndarray:
-    """(480, 640) float64 depth in metres, NaN where the device gave no data."""
-    raw = np.fromfile(path, dtype="<u2", offset=PGM_HEADER_BYTES)
-    if raw.size != 640 * 480:
-        raise ValueError(f"{path}: expected 640 x 480 samples after the header, got {raw.size}")
-    raw = raw.reshape(480, 640).astype(np.float64)
-    return np.where(raw >= NYU_NO_DATA, np.nan, NYU_DEPTH_A / (NYU_DEPTH_B - raw))
-
-
-def rays(height: int, width: int) -> np.ndarray:
-    k = NYU_INTRINSICS
-    return pixel_rays_optical(width, height, k["fx_px"], k["fy_px"], k["cx_px"], k["cy_px"]).numpy()
-
-
-def fit_floor(z: np.ndarray, seed: int = 0) -> tuple[np.ndarray, float]:
-    """Plane n . p = d (|n| = 1, d > 0) through the floor: RANSAC on the lower image half, least squares refit."""
-    pts = rays(*z.shape) * z[..., None]
-    cand = pts[FLOOR_SEARCH_FROM_ROW:][np.isfinite(z[FLOOR_SEARCH_FROM_ROW:])]
-    rng = np.random.default_rng(seed)
-    best, best_count = None, -1
-    for _ in range(RANSAC_ITERATIONS):
-        a, b, c = cand[rng.choice(len(cand), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        if np.linalg.norm(n) < 1e-9:
-            continue
-        n /= np.linalg.norm(n)
-        count = int((np.abs(cand @ n - n @ a) < RANSAC_INLIER_M).sum())
-        if count > best_count:
-            best, best_count = (n, float(n @ a)), count
-    n, d = best
-    for _ in range(3):  # least squares (total) on the inliers, re-selected with each refit
-        inl = cand[np.abs(cand @ n - d) < RANSAC_INLIER_M]
-        centre = inl.mean(0)
-        n = np.linalg.eigh(np.cov((inl - centre).T))[1][:, 0]
-        d = float(n @ centre)
-    return (n, d) if d > 0 else (-n, -d)
-
-
-def plane_depth(n: np.ndarray, d: float, height: int, width: int) -> np.ndarray:
-    """Depth z of the plane along every pixel's ray (NaN where the ray misses it in front of the camera)."""
-    denom = rays(height, width) @ n
-    z = np.where(np.abs(denom) > 1e-9, d / np.where(np.abs(denom) > 1e-9, denom, 1.0), np.nan)
-    return np.where(z > 0, z, np.nan)
-
-
-def plane_pose(n: np.ndarray, d: float) -> dict:
-    """Scene-file pose of a plane primitive (local z = n) through the point of the plane nearest the camera."""
-    e1 = np.cross([0.0, 0.0, 1.0], n)
-    e1 /= np.linalg.norm(e1)
-    r = np.stack([e1, np.cross(n, e1), n], axis=1)
-    # R = Rz(yaw) Ry(pitch) Rx(roll) (conventions.rpy_deg_to_matrix), inverted.
-    pitch = math.asin(-r[2, 0])
-    roll, yaw = math.atan2(r[2, 1], r[2, 2]), math.atan2(r[1, 0], r[0, 0])
-    return {"translation": (n * d).tolist(), "rotation_rpy_deg": [math.degrees(a) for a in (roll, pitch, yaw)]}
-
-
 def make_capture(out: Path, z: np.ndarray, n: np.ndarray, d: float, floor: np.ndarray) -> Path:
     """Write the real frame as a capture folder whose scene is the fitted floor plane."""
-    preset = load_sensor(ROOT / "configs" / "sensors" / "kinect_v1.yaml")
+    preset = load_sensor(ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml")  # the paper's preset (docs/train.md)
     sensor = preset.replace(name="kinect_v1_nyu", **NYU_INTRINSICS)
     scene = parse_scene(
         {"objects": [{"name": "floor", "primitive": "plane", "size": [PLANE_SIZE_M, PLANE_SIZE_M],

@@ -1,20 +1,28 @@
-# Microsoft Kinect V1 (paper A.3; DESIGN section 2). Lengths in metres, image coordinates in pixels.
+# Microsoft Kinect V1 as the real device (DESIGN section 2, turn 2). Lengths in metres, image coordinates in pixels.
+# Every value says where it comes from. The paper's own values (A.3) are in kinect_v1_paper.yaml.
+# What this preset models and what it does not: README, "The Kinect V1 preset"; measured against Nguyen 2012 and the
+# real NYU frame by `dds noise-study` (docs/images/noise_study.png).
 name: kinect_v1
-image: {width_px: 640, height_px: 480}
-intrinsics: {fx_px: 572.41, fy_px: 572.41, cx_px: 319.5, cy_px: 239.5}
-baseline_m: 0.075              # emitter at +x of the IR camera
-depth_range_m: {min: 0.4, max: 4.0}
-block_size_px: 9               # w
-eta_c: 1.5e6                   # emitter intensity factor; falloff eta_c / z_e^2 with z_e in mm (paper's value)
-xi_m: 0.005                    # shadow bias xi
+image: {width_px: 640, height_px: 480}     # the device's depth / IR stream (paper A.3)
+# f = f*b / b of the device's own disparity lattice: 1/8 px of disparity is 0.1042/36000 per mm in 1/z
+# (shared/data/kinect_depth_levels, PrimeSense's table), so f*b = 43,186 px mm and f = 575.8 px at b = 75 mm.
+intrinsics: {fx_px: 575.8157, fy_px: 575.8157, cx_px: 319.5, cy_px: 239.5}
+baseline_m: 0.075              # emitter at +x of the IR camera (paper A.3; the device's 7.5 cm)
+depth_range_m: {min: 0.4, max: 4.0}   # paper A.3
+block_size_px: 9               # correlation window 9 x 9 (paper A.3; the window Smisek et al. 2011 infer from the IR-depth shift)
+eta_c: 1.5e6                   # emitter intensity factor (paper A.3; DDS's intensity units, see ir_noise.counts_per_unit)
+xi_m: 0.005                    # shadow bias xi (paper A.3)
 shadow_softness_m: 0.001       # tau of the soft shadow sigmoid
-beta: 15.0                     # softargmax inverse temperature
-n_sub: 2                       # sub-pixel refinement: candidates every 1/2 px
-ambient: 0.0                   # ambient IR, intensity units
-noise: {mu_n: 0.0, sigma_n: 0.01}   # IR noise f_n(I) = I + eps * sigma_n + mu_n, intensity units
+beta: 15.0                     # softargmax inverse temperature (paper A.3)
+# References every 1/4 px: the chip reports 1/8 px (the lattice below); with 1/2 px references the soft-argmax locks
+# onto the references' grid and the noise swings x1.6 between distances 0.25 m apart (measured: noise-study).
+n_sub: 4
+ambient: 0.0                   # ambient IR: none indoors (the device's band-pass filter)
+# The sensor's read noise is ir_noise's Landau model below; the paper's extra normal noise is off.
+noise: {mu_n: 0.0, sigma_n: 0.0}
 pattern:
-  # Kinect-like generated pattern (3 x 3 tiles, 11 % fill, 633 x 495 spots). To use the real one:
-  # {source: image, path: ../../../shared/data/kinect_pattern/kinect_v1_pattern_3x3.png, focal_px: 460.0}
+  # Kinect-like generated pattern (3 x 3 tiles, 11 % fill, 633 x 495 spots: the real pattern's statistics, DESIGN 2).
+  # The real one: {source: image, path: ../../../shared/data/kinect_pattern/kinect_v1_pattern_3x3.png, focal_px: 460.0}
   source: generate
   width_px: 633
   height_px: 495
@@ -23,8 +31,30 @@ pattern:
   seed: 0
   focal_px: 460.0              # emitter focal length in spots: field of view 69 x 57 deg, wider than the camera's
 matching:
-  window_px: 2.0               # local soft-argmax: Gaussian window (std, px) around the peak; 0: the paper's full softargmax
-  min_zncc: 0.6                # validity threshold on the best ZNCC
+  window_px: 2.0               # local soft-argmax: Gaussian window (std, px) around the peak (README: departure)
+  # Validity threshold on the best ZNCC: how the chip gives up on weak or stretched texture. Physics leaves it free:
+  # fitted to the real NYU frame's floor, whose pixels 2.25 .. 4 m have no depth in 8.3 % (0.8 gives 4 %, 0.84 12.5 %).
+  min_zncc: 0.82
   band_rows: 48                # rows per band (A.2)
-  zbuffer_range: false
+  # Search the frame's z-buffer range only (paper 3.1.1): keeps the 1/4 px references within 1.5x the cost of a
+  # 1/2 px full search (dds bench); changes 0.25 % of the tabletop's pixels.
+  zbuffer_range: true
 postprocess: {kind: none}
+extensions:
+  # Landau et al. 2016's IR model in 10-bit counts: speckle ~ Gamma(k, scale) x image, read noise N(-0.126, 10.4).
+  ir_noise:
+    # Per-pixel speckle contrast 1 / sqrt(k). Fitted to the real NYU frame's floor (the residual spread per 0.25 m
+    # band, 2.5 .. 4 m; scripts/real_kinect_fit.py): k = 8 (contrast 0.35). Landau's 4.54 (contrast 0.47) makes the
+    # fronto-parallel wall x1.2 .. x1.9 Nguyen's sigma_z with this matcher. The mean k x scale = 0.89 is Landau's.
+    speckle_shape: 8.0
+    speckle_scale: 0.1112
+    read_mean_counts: -0.126   # Landau et al. 2016
+    read_sigma_counts: 10.4    # Landau et al. 2016
+    # Exposure: counts per DDS intensity unit (free: eta_c's units are the paper's). At 3000 a white wall's spots read
+    # ~1300 counts at 1.5 m and ~250 at 3.5 m, so the read noise matters only at the far end of the range, as on the
+    # device (the real floor is measured out to 4 m; at 500 counts per unit the simulation loses it beyond 3 m).
+    counts_per_unit: 3000.0
+    full_scale_counts: 0.0     # no ADC clipping: with this exposure a 10-bit clip would cut the spots beyond 1.5 m
+  # The device's 1/8 px disparity lattice with its phase and PrimeSense's mm flooring: the emitted depths are the
+  # real device's values (shared/data/kinect_depth_levels: z_mm = floor(1 / (1/1200 - n 0.1042/36000))).
+  disparity_quantization: {steps_per_px: 8, offset_px: 0.11348, depth_rounding: floor}

@@ -14,8 +14,12 @@ Stage ``ir``, last (sensor noise, before the sensor's own f_n).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from dds_model.extensions import LOG, Extension, StageContext, register
+
+
+SATURATION_SHARPNESS = 5.0  # per count: the soft clip is within ln(2) / 5 = 0.14 counts of min(x, full scale)
 
 
 @register
@@ -29,6 +33,7 @@ class IRNoise(Extension):
         "read_mean_counts": -0.126,
         "read_sigma_counts": 10.4,
         "counts_per_unit": 500.0,
+        "full_scale_counts": 0.0,
     }
     fittable = {"speckle_shape": (LOG, 1.0), "read_sigma_counts": (LOG, 1.0)}
     fit_start = {"speckle_shape": 20.0, "read_sigma_counts": 2.0}
@@ -43,4 +48,8 @@ class IRNoise(Extension):
         n = torch.randn(ir.shape, generator=ctx.generator, dtype=ir.dtype)
         per_unit = float(self.params["counts_per_unit"])
         read = (float(self.params["read_mean_counts"]) + n * self.value("read_sigma_counts").to(ir.dtype)) / per_unit
-        return ir * speckle + read
+        out = ir * speckle + read
+        full = float(self.params["full_scale_counts"]) / per_unit
+        if full > 0:  # the ADC clips at its full scale: a smooth min(out, full), within 1 % of a count of it
+            out = full - F.softplus(full - out, beta=SATURATION_SHARPNESS * per_unit)
+        return out
