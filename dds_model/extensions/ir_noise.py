@@ -18,7 +18,6 @@ import torch.nn.functional as F
 
 from dds_model.extensions import LOG, Extension, StageContext, register
 
-
 SATURATION_SHARPNESS = 5.0  # per count: the soft clip is within ln(2) / 5 = 0.14 counts of min(x, full scale)
 
 
