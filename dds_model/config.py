@@ -1,6 +1,7 @@
 """Sensor and scene files (DESIGN section 4) loaded into typed, validated, frozen dataclasses.
 
-YAML is read with ``yaml.safe_load``; unknown keys are rejected by name; every error names the file and the field.
+YAML is read with a bounded ``yaml.SafeLoader`` (``dds_model.yaml_reader``); unknown keys are rejected by name; every
+error names the file and the field, quoting at most a few dozen characters of a value.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any
 import yaml
 
 from dds_model.errors import ConfigError, brief
+from dds_model.yaml_reader import read_yaml
 
 PRIMITIVES = ("plane", "box", "sphere", "cylinder")
 PRIMITIVE_SIZE_LEN = {"plane": 2, "box": 3, "sphere": 1, "cylinder": 2}
@@ -57,13 +59,13 @@ class Fields:
             return v
         if isinstance(v, bool) or not isinstance(v, int | float) or (integer and not isinstance(v, int)):
             kind = "an integer" if integer else "a number"
-            raise self.error(key, f"expected {kind}, got {v!r}")
+            raise self.error(key, f"expected {kind}, got {brief(v)}")
         if not math.isfinite(v):
-            raise self.error(key, f"must be finite, got {v!r}")
+            raise self.error(key, f"must be finite, got {brief(v)}")
         if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self.error(key, f"must be {'>' if lo_open else '>='} {lo}, got {v!r}")
+            raise self.error(key, f"must be {'>' if lo_open else '>='} {lo}, got {brief(v)}")
         if hi is not None and v > hi:
-            raise self.error(key, f"must be <= {hi}, got {v!r}")
+            raise self.error(key, f"must be <= {hi}, got {brief(v)}")
         return int(v) if integer else float(v)
 
     def string(self, key: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> Any:
@@ -71,15 +73,15 @@ class Fields:
         if v is default and default is not ...:
             return v
         if not isinstance(v, str):
-            raise self.error(key, f"expected a string, got {v!r}")
+            raise self.error(key, f"expected a string, got {brief(v)}")
         if choices is not None and v not in choices:
-            raise self.error(key, f"must be one of {', '.join(choices)}; got {v!r}")
+            raise self.error(key, f"must be one of {', '.join(choices)}; got {brief(v)}")
         return v
 
     def boolean(self, key: str, default: Any = ...) -> Any:
         v = self.raw(key, default)
         if not isinstance(v, bool):
-            raise self.error(key, f"expected true or false, got {v!r}")
+            raise self.error(key, f"expected true or false, got {brief(v)}")
         return v
 
     def vector(self, key: str, length: int, default: Any = ..., *, positive=False) -> Any:
@@ -89,9 +91,9 @@ class Fields:
         bad = not isinstance(v, list | tuple) or len(v) != length
         bad = bad or any(isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) for x in v)
         if bad:
-            raise self.error(key, f"expected a list of {length} finite numbers, got {v!r}")
+            raise self.error(key, f"expected a list of {length} finite numbers, got {brief(v)}")
         if positive and any(x <= 0 for x in v):
-            raise self.error(key, f"every entry must be > 0, got {v!r}")
+            raise self.error(key, f"every entry must be > 0, got {brief(v)}")
         return tuple(float(x) for x in v)
 
     def sub(self, key: str, *, required: bool = True) -> Fields | None:
@@ -104,32 +106,6 @@ class Fields:
         unknown = sorted(set(map(str, self.data)) - self.used)
         if unknown:
             raise self.error(unknown[0], f"unknown key (allowed: {', '.join(sorted(self.used))})")
-
-
-class _SafeLoader(yaml.SafeLoader):
-    """yaml.SafeLoader that also reads 1.5e6 (no dot, no exponent sign) as a float, as YAML 1.2 and people do."""
-
-
-_SafeLoader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(
-        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?|[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$""",
-        re.X,
-    ),
-    list("-+0123456789."),
-)
-
-
-def _read_yaml(path: Path) -> Any:
-    if not path.is_file():
-        raise ConfigError(path, "", "file not found")
-    try:
-        return yaml.load(path.read_text(), Loader=_SafeLoader)  # noqa: S506 - a SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}" if mark is not None else "(parse)"
-        raise ConfigError(path, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
 
 
 # ----------------------------------------------------------------------------------------------------------- sensor
@@ -314,7 +290,7 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
         for key in ef.data:
             block = ef.raw(key)
             if not isinstance(block, dict):
-                raise ef.error(key, f"expected a mapping of parameters, got {block!r}")
+                raise ef.error(key, f"expected a mapping of parameters, got {brief(block)}")
             extensions[str(key)] = validate_block(str(key), block, str(source))
         ef.done()
     f.done()
@@ -354,7 +330,7 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
 def load_sensor(path: str | Path) -> SensorConfig:
     """Load and validate a sensor file (DESIGN section 4). Raises ConfigError naming the file and field."""
     path = Path(path)
-    return parse_sensor(_read_yaml(path), path, path.parent)
+    return parse_sensor(read_yaml(path), path, path.parent)
 
 
 def sensor_to_dict(cfg: SensorConfig) -> dict[str, Any]:
@@ -499,7 +475,7 @@ def parse_scene(data: Any, source: Path | str, base_dir: Path | None = None) -> 
 def load_scene(path: str | Path) -> SceneConfig:
     """Load and validate a scene file (DESIGN section 4). Raises ConfigError naming the file and field."""
     path = Path(path)
-    return parse_scene(_read_yaml(path), path, path.parent)
+    return parse_scene(read_yaml(path), path, path.parent)
 
 
 def scene_to_dict(scene: SceneConfig, mesh_paths: dict[str, str] | None = None) -> dict[str, Any]:

@@ -6,10 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from dds_model import config
-from dds_model.errors import ConfigError
+from dds_model.errors import ConfigError, brief
 
 REQUIRED = ...  # marks a field without a default (the sensor and scene reader's marker)
 
@@ -26,7 +24,7 @@ class Fields(config.Fields):
 
     def __init__(self, data: Any, source: Path | str, prefix: str = ""):
         if not isinstance(data, dict):
-            raise ConfigError(source, prefix or "(top level)", f"expected a mapping, got {data!r}")
+            raise ConfigError(source, prefix or "(top level)", f"expected a mapping, got {brief(data)}")
         super().__init__(data, str(source), prefix)
 
     def raw(self, key: str, default: Any = REQUIRED, *, required: bool = True) -> Any:
@@ -54,15 +52,3 @@ class Fields(config.Fields):
         """The nested mapping at ``key`` (None when absent and not required)."""
         v = self.raw(key, REQUIRED if required else None)
         return None if v is None else Fields(v, self.source, self.path(key))
-
-
-def read_yaml(path: Path) -> Any:
-    """``yaml.safe_load`` of a file; ConfigError naming the file (and the line) when it is missing or not YAML."""
-    if not path.is_file():
-        raise ConfigError(path, "", "file not found")
-    try:
-        return yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}" if mark is not None else "(parse)"
-        raise ConfigError(path, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None

@@ -31,8 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor
-from dds_model.errors import ConfigError
-from dds_node.fields import Fields, read_yaml
+from dds_model.errors import ConfigError, brief
+from dds_model.yaml_reader import read_yaml
+from dds_node.fields import Fields
 
 BACKENDS = ("torch", "onnxruntime")
 TRAJECTORY_KINDS = ("static", "orbit", "poses_file")
@@ -158,7 +159,7 @@ def _parse_endpoint(f: Fields, key: str, allow_remote: bool) -> str:
     m = _ENDPOINT_RE.match(ep)
     if m is None or m["proto"] not in ZENOH_PROTOCOLS or not 1 <= int(m["port"]) <= 65535:
         raise f.error(key, f"expected PROTO/HOST:PORT with PROTO one of {', '.join(ZENOH_PROTOCOLS)} and a port in "
-                           f"1..65535, got {ep!r}")  # fmt: skip
+                           f"1..65535, got {brief(ep)}")  # fmt: skip
     if not allow_remote and not is_loopback(m["host"]):
         raise f.error(key, f"{m['host']} is not a loopback address; set allow_remote: true to publish beyond this host")
     return ep
@@ -244,7 +245,7 @@ def _parse_namespace(f: Fields) -> str:
     ns = f.string("namespace", "/camera")
     parts = ns.strip("/").split("/") if ns.strip("/") else []
     if not ns.startswith("/") or not all(_NAME_RE.match(p) for p in parts):
-        raise f.error("namespace", f"expected an absolute ROS name like /camera or /robot/front, got {ns!r}")
+        raise f.error("namespace", f"expected an absolute ROS name like /camera or /robot/front, got {brief(ns)}")
     return "/" + "/".join(parts)
 
 

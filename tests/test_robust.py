@@ -203,3 +203,101 @@ def test_a_scene_built_in_code_is_checked_before_anything_is_written(tmp_path):
     with pytest.raises(ConfigError, match=r"objects\[0\]\.name"):
         CaptureWriter(tmp_path / "out", load_sensor(KINECT), bad)
     assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------------- bounded YAML parsing (3)
+
+LAUGHS = "\n".join(
+    ['a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
+    + [f"{b}: &{b} [{','.join([f'*{a}'] * 9)}]" for a, b in zip("abcdefgh", "bcdefghi", strict=True)]
+)  # 9^9 "lol"s in a few hundred bytes
+BOMBS = {
+    "sensor": LAUGHS + "\nname: *i\n",
+    "scene": LAUGHS + "\nobjects: [{name: *i, primitive: plane, size: [1, 1]}]\n",
+    "launch": LAUGHS + "\nsensor: *i\n",
+}
+# Loads each file in a fresh interpreter, its address space capped 1 GiB above what the imports took (today's code
+# takes gigabytes printing the value), and reports the time, the growth of its peak RSS and the error's message.
+MEASURE = """
+import json, resource, sys, time
+from dds_model.config import load_scene, load_sensor
+from dds_model.errors import ConfigError
+from dds_node.launch import load_launch
+vm_kib = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmSize:"))
+resource.setrlimit(resource.RLIMIT_AS, ((vm_kib + (1 << 20)) << 10,) * 2)
+out = {}
+for kind, path in zip(("sensor", "scene", "launch"), sys.argv[1:]):
+    rss0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.monotonic()
+    try:
+        {"sensor": load_sensor, "scene": load_scene, "launch": load_launch}[kind](path)
+        message = None
+    except ConfigError as exc:
+        message = str(exc)
+    grew_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+    out[kind] = {"seconds": time.monotonic() - t0, "grew_mb": grew_mb, "message": message}
+print(json.dumps(out))
+"""
+
+
+def test_a_yaml_alias_bomb_fails_fast_in_little_memory(tmp_path):
+    import json
+
+    paths = []
+    for kind, text in BOMBS.items():
+        paths.append(tmp_path / f"{kind}.yaml")
+        paths[-1].write_text(text)
+    r = subprocess.run([sys.executable, "-c", MEASURE, *map(str, paths)], capture_output=True, text=True, cwd=ROOT,
+                       timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    for kind, got in json.loads(r.stdout).items():
+        assert got["seconds"] < 2 and got["grew_mb"] < 300, (kind, got)
+        assert got["message"] is not None and "\n" not in got["message"] and len(got["message"]) < 300, (kind, got)
+        assert got["message"].startswith(str(tmp_path / kind)), got
+
+
+def test_error_messages_quote_a_few_dozen_characters_of_a_value(tmp_path):
+    from dds_model.config import load_sensor
+    from dds_model.errors import ConfigError
+
+    data = yaml.safe_load(KINECT.read_text())
+    data["n_sub"] = "x" * 100_000
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"n_sub: expected an integer, got 'x+\.\.\.x+'$") as info:
+        load_sensor(path)
+    assert len(info.value.message) < 100
+
+
+def _write(path, text: str | bytes):
+    (path.write_bytes if isinstance(text, bytes) else path.write_text)(text)
+    return path
+
+
+WALL_SCENE = ROOT / "configs" / "scenes" / "wall.yaml"
+
+
+@pytest.mark.parametrize(
+    ("which", "content", "needle"),
+    [
+        ("sensor", KINECT.read_text().encode("utf-16"), "not UTF-8"),
+        ("scene", WALL_SCENE.read_text().replace("wall", "caf\xe9").encode("latin-1"), "not UTF-8"),
+        ("launch", f"sensor: {KINECT}\nscene: {WALL_SCENE}\n".encode("utf-16-le"), "UTF-16"),
+        ("sensor", "name: " + "[" * 100_000 + "]" * 100_000 + "\n", "nested more than"),
+        ("sensor", "unknown_key: 1\n" + "#" * (1 << 20) + "\n", "larger than"),
+        ("sensor", "name: 2001-02-30\n", "not valid YAML"),
+        ("launch", "sensor: &a [*a]\n", "inside its own anchor"),
+    ],
+)
+def test_unreadable_yaml_is_one_line_and_exit_2(tmp_path, capsys, which, content, needle):
+    from dds_model.cli import main
+
+    bad = _write(tmp_path / f"bad_{which}.yaml", content)
+    if which == "launch":
+        argv = ["node", "--launch", str(bad)]
+    else:
+        files = {"sensor": str(KINECT), "scene": str(WALL_SCENE), which: str(bad)}
+        argv = ["simulate", "--sensor", files["sensor"], "--scene", files["scene"], "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and str(bad) in err and needle in err, err[:2000]
+    assert not (tmp_path / "out").exists()

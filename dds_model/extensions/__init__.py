@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from dds_model.errors import ConfigError
+from dds_model.errors import ConfigError, brief
 
 STAGES = ("ir", "disparity", "depth")
 REGISTRY: dict[str, type[Extension]] = {}
@@ -101,11 +101,13 @@ class Extension(nn.Module):
             default = cls.defaults[key]
             if isinstance(default, bool) or isinstance(default, str):
                 if type(value) is not type(default):
-                    raise ConfigError(source, f"{field}.{key}", f"expected {type(default).__name__}, got {value!r}")
+                    raise ConfigError(
+                        source, f"{field}.{key}", f"expected {type(default).__name__}, got {brief(value)}"
+                    )
             elif isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-                raise ConfigError(source, f"{field}.{key}", f"expected a finite number, got {value!r}")
+                raise ConfigError(source, f"{field}.{key}", f"expected a finite number, got {brief(value)}")
             elif key in cls.positive and value <= 0:
-                raise ConfigError(source, f"{field}.{key}", f"must be > 0, got {value!r}")
+                raise ConfigError(source, f"{field}.{key}", f"must be > 0, got {brief(value)}")
             out[key] = value
         return out
 
