@@ -1,8 +1,9 @@
 """``dds node --launch F``: the virtual depth camera (DESIGN section 8).
 
-Loads the launch file, opens its sinks (a port in use fails here, before anything renders), builds the renderer, then
-renders and publishes frames on the trajectory's schedule until SIGINT / SIGTERM, ``max_frames`` or the end of a poses
-file; every sink is closed on the way out (the MCAP file gets its summary and index).
+Loads the launch file, builds the renderer (a sensor, scene or backend that fails to build leaves no file behind), opens
+its sinks (a port in use fails here, before anything renders), then renders and publishes frames on the trajectory's
+schedule until SIGINT / SIGTERM, ``max_frames`` or the end of a poses file; every sink is closed on the way out (the
+MCAP file gets its summary and index).
 """
 
 from __future__ import annotations
@@ -184,9 +185,9 @@ def run_node(launch_path: str) -> int:
     with stop_on_signals(stop):
         cfg = load_launch(launch_path)
         schedule = Schedule(cfg.trajectory, cfg.fps, cfg.source)  # reads a poses file before any port is opened
+        renderer = make_renderer(cfg.backend, cfg.sensor, cfg.scene, cfg.seed, cfg.source)  # before any output opens
         sinks = open_sinks(cfg)
         try:
-            renderer = make_renderer(cfg.backend, cfg.sensor, cfg.scene, cfg.seed, cfg.source)
             publisher = Publisher(sinks, new_run_id())
             for sink in sinks:
                 for topic, typename, latched in topics(cfg):

@@ -301,3 +301,28 @@ def test_unreadable_yaml_is_one_line_and_exit_2(tmp_path, capsys, which, content
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and str(bad) in err and needle in err, err[:2000]
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------------------ the node's outputs (4 = 9)
+
+FACELESS_PLY = (
+    "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
+    "element face 0\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n"
+)
+
+
+def test_a_renderer_that_fails_to_build_leaves_no_recording(tmp_path, capsys):
+    from dds_model.cli import main
+
+    (tmp_path / "flat.ply").write_text(FACELESS_PLY)  # a file load_scene accepts; the renderer cannot build it
+    (tmp_path / "scene.yaml").write_text("objects:\n  - {name: flat, mesh: flat.ply}\n")
+    launch = tmp_path / "launch.yaml"
+    launch.write_text(yaml.safe_dump({
+        "sensor": str(KINECT), "scene": "scene.yaml", "fps": 5, "trajectory": {"kind": "static"},
+        "outputs": {"zenoh": {"enabled": False}, "mcap": {"path": "rec.mcap"}},
+    }))  # fmt: skip
+    for _ in range(2):  # the second start meets the same error, not "rec.mcap already exists"
+        assert main(["node", "--launch", str(launch)]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "objects[0].mesh: mesh has no faces" in err, err
+        assert not (tmp_path / "rec.mcap").exists()
