@@ -7,13 +7,16 @@
    the simulated depth distribution is the measured one), and so is a nominal simulation against another draw of
    itself: the *floor*, what the score is when the model is right.
 4. Every registered extension is fitted on the fitting part and scored on the held-out part.
-5. The cause (``select``, then ``leaves_repeatable``): if the nominal score is within ``EXPLAINED_RATIO`` of the
-   floor, ``"none"``. Otherwise the candidate with the lowest held-out score after a penalty of ``PARAM_PENALTY``
-   per fitted parameter, if its held-out gain is at least ``MIN_GAIN``; else ``"unexplained"``. With a cause found
-   and the score still above the floor, the remaining extensions are fitted on top of it and the best further gain
-   is reported as ``next``. A proper score rewards extra noise when the mean is wrong, so a noise-like extension can
-   "explain" a deterministic error it does not model; with two or more frames, a cause that leaves most of a
-   residual that repeats from frame to frame (and dominated the nominal residual) is rejected: "unexplained".
+5. The cause (``diagnose_rule``): a candidate is named when its held-out improvement over the model it extends is
+   significant against the variation of the score across held-out frames and tiles (a paired, hierarchical
+   bootstrap: p <= ``P_MAX``) and not negligible (at least ``MIN_EFFECT_OF_FLOOR`` of the floor); among the
+   significant ones the lowest score after a penalty of ``PARAM_PENALTY`` per fitted parameter wins. The effects
+   that were significant are refitted on top of the winner and the rule applied again, up to ``MAX_NAMED`` effects
+   (``cause``, ``next``, ...). With none significant: ``"none"`` if the nominal score is within
+   ``EXPLAINED_RATIO`` of the floor or not significantly above it, else ``"unexplained"``. A proper score rewards
+   extra noise when the mean is wrong, so a noise-like extension can "explain" a deterministic error it does not
+   model; with two or more frames, a cause that leaves most of a residual that repeats from frame to frame (and
+   dominated the nominal residual) is rejected: "unexplained".
 6. ``diagnose_structure`` measures the residual's structure and ``diagnose_report`` writes report.md with figures;
    diagnosis.json and sensor_extended.yaml go beside it. The output folder appears complete or not at all.
 """
@@ -26,7 +29,7 @@ import math
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +49,16 @@ from dds_model.diagnose_fit import (
     sensor_with,
     simulate,
 )
+from dds_model.diagnose_rule import (
+    BOOTSTRAP_REPLICATES,
+    BOOTSTRAP_SEED,
+    STAT_TILE_PX,
+    Significance,
+    bootstrap_weights,
+    criterion,
+    paired,
+    significant,
+)
 from dds_model.errors import ConfigError
 from dds_model.io import read_capture
 from dds_model.pipeline import DDSPipeline
@@ -53,7 +66,7 @@ from dds_model.progress import progress
 from dds_model.scene import MitsubaScene
 
 EXPLAINED_RATIO = 1.5  # nominal held-out score <= this x the floor: the nominal model explains the data
-MIN_GAIN = 0.25  # a cause must cut the held-out score by at least this share
+MAX_NAMED = 3  # effects named in order at most (cause, next, ...)
 PARAM_PENALTY = 0.03  # candidates are ranked by score x (1 + PARAM_PENALTY x fitted parameters)
 REPEATABLE_SHARE = 0.3  # share of the nominal residual's mean square that repeats across frames: a deterministic error
 REPEATABLE_KEPT = 0.7  # ... which a cause must not leave mostly in place
@@ -65,11 +78,14 @@ MIN_COMPARABLE = 200  # measured valid pixels in the comparison mask needed to d
 class Candidate:
     fitted: Fitted
     score: discrepancy.Score
+    stats: discrepancy.TileStats
+    significance: Significance | None = None  # against the model it extends (set by ``judge``)
 
     def row(self) -> dict:
+        sig = None if self.significance is None else self.significance.as_dict()
         return {"effect": self.fitted.name, "parameters": _round(self.fitted.parameters),
                 "heldout_score_mm": _r(self.score.score_mm), "heldout_rmse_mm": _r(self.score.rmse_mm),
-                "heldout": self.score.as_dict()}  # fmt: skip
+                "significance": sig, "heldout": self.score.as_dict()}  # fmt: skip
 
 
 def _r(x: float, nd: int = 2):
@@ -142,7 +158,8 @@ def floor_score(pipe: DDSPipeline, obs: Observed, part: Part, seed: int) -> disc
         depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
     mask = obs.mask[part.frames] & part.mask
     pseudo = torch.round(pseudo * MM_PER_M) / MM_PER_M  # whole mm, as a capture folder stores depth
-    return discrepancy.score(pseudo, pseudo_valid, depth, valid, obs.depth_clean[part.frames], mask)
+    args = (pseudo, pseudo_valid, depth, valid, obs.depth_clean[part.frames], mask)
+    return discrepancy.score(*args), discrepancy.tile_stats(*args, STAT_TILE_PX)
 
 
 def rank(c: Candidate) -> float:
@@ -155,19 +172,27 @@ def fit_all(names, nominal, base, obs, fit_part, held_part, seed, label) -> list
     for name in progress(names, label):
         fitted = fit(name, nominal, base, obs, fit_part, seed)
         pipe = DDSPipeline(sensor_with(nominal, fitted.blocks)).eval()
-        out.append(Candidate(fitted, evaluate(pipe, obs, held_part, seed)))
+        out.append(Candidate(fitted, *evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)))
     return sorted(out, key=rank)
 
 
-def select(before: float, floor: float, best: Candidate | None, best_floor: float) -> str:
-    """The cause: "none", an extension's name or "unexplained" (the criterion of the module doc). The gain is
-    measured above the floors: (D - floor) of the nominal model against (D - its own floor) of the candidate, whose
-    floor is higher when it simulates more noise or failures."""
-    if before <= EXPLAINED_RATIO * floor:
+def judge(cands: list[Candidate], reference: discrepancy.TileStats, weights) -> list[Candidate]:
+    """The candidates with their paired significance against the reference model's held-out statistics."""
+    return [replace(c, significance=paired(reference, c.stats, weights)) for c in cands]
+
+
+def choose(cands: list[Candidate], floor_mm: float) -> Candidate | None:
+    """The best-ranked significant candidate (``diagnose_rule.significant``), or None."""
+    ok = [c for c in cands if significant(c.significance, floor_mm)]
+    return min(ok, key=rank) if ok else None
+
+
+def unnamed_cause(before: float, floor: float, excess: Significance) -> str:
+    """With no significant effect: "none" when the nominal model explains the data (its score within
+    EXPLAINED_RATIO of the floor, or not significantly above it), else "unexplained"."""
+    if before <= EXPLAINED_RATIO * floor or not significant(excess, floor):
         return "none"
-    if best is None or not best.score.score_mm - best_floor <= (1 - MIN_GAIN) * (before - floor):
-        return "unexplained"
-    return best.fitted.name
+    return "unexplained"
 
 
 def leaves_repeatable(rep: dict) -> bool:
@@ -206,28 +231,45 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
     pipe = DDSPipeline(nominal).eval()
-    before = evaluate(pipe, obs, held_part, seed)
-    floor = floor_score(pipe, obs, held_part, seed)
-    candidates = fit_all(names, nominal, {}, obs, fit_part, held_part, seed, "diagnose")
-    best = candidates[0] if candidates else None
-    best_floor = candidate_floor(nominal, best, obs, held_part, seed)
-    cause = select(before.score_mm, floor.score_mm, best, best_floor.score_mm if best_floor else math.nan)
-    winner = best if best is not None and cause == best.fitted.name else None
-    second, nxt, nxt_floor = [], None, None
-    if winner is not None and winner.score.score_mm > EXPLAINED_RATIO * best_floor.score_mm:
-        rest = [n for n in names if n != cause]
-        second = fit_all(rest, nominal, winner.fitted.blocks, obs, fit_part, held_part, seed, "next effect")
-        top = second[0] if second else None
-        top_floor = candidate_floor(nominal, top, obs, held_part, seed)
-        if top and select(winner.score.score_mm, best_floor.score_mm, top, top_floor.score_mm) == top.fitted.name:
-            nxt, nxt_floor = top, top_floor
-    final_blocks = (nxt or winner).fitted.blocks if winner else {}
+    before, before_stats = evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)
+    floor, floor_stats = floor_score(pipe, obs, held_part, seed)
+    units = before_stats.crps_sum.size // len(held_part.frames)
+    weights = bootstrap_weights(len(held_part.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
+    excess = paired(before_stats, floor_stats, weights)  # how far above its floor the nominal model is
+    # Rounds: fit every candidate on top of the effects named so far, name the best significant one; the next round
+    # refits only the candidates that were significant in this one (an effect that does not help on its own is not
+    # tried on top: a stated shortcut that saves most of the later rounds).
+    rounds, named = [], []
+    reference, names_left, base = before_stats, names, {}
+    for k in range(MAX_NAMED):
+        label = "diagnose" if k == 0 else f"effect {k + 1} on top"
+        cands = judge(fit_all(names_left, nominal, base, obs, fit_part, held_part, seed, label), reference, weights)
+        rounds.append(cands)
+        win = choose(cands, floor.score_mm)
+        if win is None:
+            break
+        named.append(win)
+        reference, base = win.stats, win.fitted.blocks
+        names_left = [c.fitted.name for c in cands if c is not win and significant(c.significance, floor.score_mm)]
+        if not names_left:
+            break
+    named_floors = [floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, held_part, seed)[0]
+                    for c in named]  # fmt: skip
+    cause = named[0].fitted.name if named else unnamed_cause(before.score_mm, floor.score_mm, excess)
+    winner = named[0] if named else None
+    final_blocks = named[-1].fitted.blocks if named else {}
     extended = sensor_with(nominal, final_blocks)
-    after = (nxt or winner).score if winner else before
-    after_floor = (nxt_floor or best_floor) if winner else floor
+    after = named[-1].score if named else before
+    after_floor = named_floors[-1] if named else floor
+    chain = []
+    prev, prev_floor = before, floor
+    for c, c_floor in zip(named, named_floors, strict=True):
+        chain.append({**c.row(), "gain": _r(_gain(prev, c.score, prev_floor, c_floor), 3)})
+        prev, prev_floor = c.score, c_floor
     result = {
         "cause": cause,
         "parameters": _round(winner.fitted.parameters) if winner else {},
+        "significance": winner.significance.as_dict() if winner else None,
         "heldout_rmse_mm": {"before": _r(before.rmse_mm), "after": _r(after.rmse_mm)},
         "heldout_score_mm": {
             "before": _r(before.score_mm),
@@ -235,25 +277,26 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
             "floor": _r(floor.score_mm),
             "floor_after": _r(after_floor.score_mm),
         },
-        "gain": _r(_gain(before, after, floor, after_floor), 3),
+        "excess_over_floor": excess.as_dict(),
+        "gain": chain[0]["gain"] if chain else 0.0,
         "heldout": {
             "before": before.as_dict(),
             "after": after.as_dict(),
             "floor": floor.as_dict(),
             "floor_after": after_floor.as_dict(),
         },
-        "candidates": [c.row() for c in candidates],
-        "next": None
-        if nxt is None
-        else {**nxt.row(), "gain": _r(_gain(winner.score, nxt.score, best_floor, nxt_floor), 3)},
-        "next_candidates": [c.row() for c in second],
+        "candidates": [c.row() for c in rounds[0]],
+        "named": chain,
+        "next": chain[1] if len(chain) > 1 else None,
+        "next_candidates": [c.row() for c in rounds[1]] if len(rounds) > 1 else [],
         "fit_frames": fit_part.frames,
         "heldout_frames": held_part.frames,
         "split": how,
         "criterion": {
+            **criterion(),
             "explained_ratio": EXPLAINED_RATIO,
-            "min_gain": MIN_GAIN,
             "param_penalty": PARAM_PENALTY,
+            "max_named": MAX_NAMED,
             "tile_px": tile,
         },  # fmt: skip
     }
@@ -266,7 +309,7 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
         # The winner fits the distribution but leaves the frame-to-frame repeatable residual: it absorbed a
         # deterministic error as noise. Not a cause; the extended sensor stays nominal.
         result["cause"] = cause = "unexplained"
-        result["parameters"], result["next"] = {}, None
+        result["parameters"], result["next"], result["named"], result["significance"] = {}, None, [], None
         result["rejected"] = {
             "effect": winner.fitted.name,
             "why": "leaves the repeatable residual",

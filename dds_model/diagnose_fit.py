@@ -12,14 +12,15 @@ no gradient from the measured values alone. Nothing here knows which effect the 
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 
 from dds_model import discrepancy, extensions
 from dds_model.config import SensorConfig
-from dds_model.discrepancy import Score
+from dds_model.discrepancy import Score, TileStats
 from dds_model.losses import border_mask, soft_validity
 from dds_model.pipeline import DDSPipeline
 
@@ -28,6 +29,13 @@ DRAWS = 2  # simulated noise draws per frame (pooled per tile)
 # coordinate moves by e^lr per step); with the cosine decay a fit can travel about steps x lr / 2 units.
 LR_AFTER_MATCHER, STEPS_AFTER_MATCHER = 0.3, 150
 LR_IR, STEPS_IR = 0.25, 30
+# What a fit looks at in a large capture (the tests' 160 x 120 frames are fitted whole): an after-matcher fit's loss
+# on a fixed random subset of pixels; an ir fit (the matcher with gradients, the costly part) on two frames and bands
+# of rows (``_bands``).
+AFTER_MATCHER_FIT_PIXELS = 60_000
+IR_FIT_FRAMES = 2
+IR_FIT_PIXELS = 40_000  # per frame
+BAND_ROWS = 48
 SOFT_VALID_T = 0.05  # temperature of the soft validity (as losses.LossConfig)
 EVAL_SEED_STREAM = 7919  # held-out scoring draws use seeds offset by this (fixed across candidates)
 FLOOR_SEED_STREAM = 104729  # the floor's pseudo-measured draw
@@ -43,6 +51,7 @@ class Observed:
     shadow: torch.Tensor  # shadow probability
     time_s: torch.Tensor  # (N,) seconds since the first frame
     mask: torch.Tensor  # bool: comparable pixels (discrepancy.comparison_mask)
+    matched: dict = field(default_factory=dict)  # matcher outputs of fixed draws, by IR model (``simulate``)
 
     @property
     def valid(self) -> torch.Tensor:
@@ -80,7 +89,14 @@ def windowed(sensor: SensorConfig) -> SensorConfig:
 
 def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, draws: int = DRAWS, soft: bool = False):
     """``draws`` noise draws of ``frames``, seeds fixed by ``seed``: depth (F, S, H, W) m, validity (F, S, H, W) and,
-    with ``soft``, a straight-through soft validity (the hard one forward, sigmoid(peak) gradients backward)."""
+    with ``soft``, a straight-through soft validity (the hard one forward, sigmoid(peak) gradients backward).
+
+    Without ``soft`` (no gradients) the matcher's outputs are kept in ``obs.matched`` by IR model (the sensor's
+    ``ir`` stage blocks), frames and seed: a candidate that acts after the matcher re-runs only the disparity and
+    depth stages, with the same result as ``DDSPipeline.sense``.
+    """
+    if not soft:
+        return _simulate_cached(pipe, obs, frames, seed, draws)
     depth, valid, soft_valid = [], [], []
     f = frames
     for s in range(draws):
@@ -96,12 +112,39 @@ def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, dra
     return torch.cat(depth, 1), torch.cat(valid, 1), soft_out
 
 
-def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int) -> Score:
-    """The discrepancy on ``part`` with fixed noise draws (the same for every candidate)."""
+def _ir_model(pipe: DDSPipeline) -> str:
+    ir = {n: b for n, b in pipe.cfg.extensions.items() if extensions.registry()[n].stage == "ir"}
+    return json.dumps([ir, pipe.cfg.matching.zbuffer_range], sort_keys=True)
+
+
+def _simulate_cached(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, draws: int):
+    f = frames
+    depth, valid = [], []
+    with torch.no_grad():
+        for s in range(draws):
+            key = (_ir_model(pipe), tuple(f), seed + s)
+            if key not in obs.matched:
+                gen = torch.Generator().manual_seed(seed + s)
+                ir = pipe.sensor_noise(obs.ir_clean[f], gen)
+                m = pipe.matcher(ir, pipe.references(pipe.capture), pipe.search_window(obs.depth_clean[f]))
+                obs.matched[key] = (m.disparity, pipe.validity(m.valid, m.disparity, obs.shadow[f]), gen.get_state())
+            disparity, v, state = obs.matched[key]
+            z, _ = pipe.to_depth(disparity, v, obs.time_s[f])
+            gen = torch.Generator()
+            gen.set_state(state)  # the post-process draws where ``sense`` would, after the sensor noise
+            depth.append(pipe.post(z, obs.depth_clean[f], obs.shadow[f], v, gen))
+            valid.append(v)
+    return torch.cat(depth, 1), torch.cat(valid, 1), None
+
+
+def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int, tile: int) -> tuple[Score, TileStats]:
+    """The discrepancy on ``part`` with fixed noise draws (the same for every candidate), and its per-tile sums
+    (``tile`` px) for the paired comparison of ``diagnose_rule``."""
     with torch.no_grad():
         depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
     f = part.frames
-    return discrepancy.score(obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], obs.mask[f] & part.mask)
+    args = (obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], obs.mask[f] & part.mask)
+    return discrepancy.score(*args), discrepancy.tile_stats(*args, tile)
 
 
 def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig) -> dict:
@@ -119,46 +162,109 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
     cls = extensions.registry()[name]
     block = {**cls.defaults, **cls.fit_start}
     block.update(prefit_block(cls, obs, part, nominal))
-    pipe = DDSPipeline(windowed(sensor_with(nominal, {**base, name: block}))).eval()
-    for p in pipe.parameters():
-        p.requires_grad_(False)
-    ext = pipe.extensions[name]
+    sensor = windowed(sensor_with(nominal, {**base, name: block}))
+    views = _bands(sensor, obs, part) if cls.stage == "ir" else [(sensor, obs, part)]
+    pipes = [DDSPipeline(v[0]).eval() for v in views]
+    for pipe in pipes:
+        for p in pipe.parameters():
+            p.requires_grad_(False)
+    ext = pipes[0].extensions[name]
+    for pipe in pipes[1:]:
+        pipe.extensions[name].coords = ext.coords  # one set of parameters for every band
     params = list(ext.coords.values())
     for p in params:
         p.requires_grad_(True)
     if params:
-        _descend(pipe, ext, obs, part, seed)
+        _descend([(pipe, o, pt) for pipe, (_, o, pt) in zip(pipes, views, strict=True)], ext, seed)
     fitted = ext.block()
     return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in (*cls.fittable, *cls.prefitted)},
                   len(cls.fittable) + len(cls.prefitted))  # fmt: skip
 
 
-def _descend(pipe: DDSPipeline, ext, obs: Observed, part: Part, seed: int) -> None:
-    f = part.frames
-    mask = obs.mask[f] & part.mask
-    measured, valid_m, clean = obs.measured[f], obs.valid[f], obs.depth_clean[f]
+def _bands(sensor: SensorConfig, obs: Observed, part: Part) -> list[tuple[SensorConfig, Observed, Part]]:
+    """Where an ``ir`` fit runs the matcher: at most IR_FIT_FRAMES fitting frames (the first and the last) and, in
+    frames of more than IR_FIT_PIXELS pixels, BAND_ROWS-row bands spread evenly over the image, each seen by the
+    sensor cropped to it (the same camera: height and principal point moved, so references and rays are those of
+    the full frame's rows). IR effects act alike everywhere in the image; the band edges are left out of the loss.
+    Small captures (the tests' 160 x 120) are fitted whole."""
+    keep = sorted({0, len(part.frames) - 1}) if len(part.frames) > IR_FIT_FRAMES else list(range(len(part.frames)))
+    frames = [part.frames[k] for k in keep]
+    _, _, h, w = obs.measured.shape
+    n_bands = math.ceil(IR_FIT_PIXELS / (BAND_ROWS * w))
+    if h * w <= IR_FIT_PIXELS or n_bands * BAND_ROWS >= h:
+        rows = [(0, h)]
+    else:
+        starts = torch.linspace(0, h - BAND_ROWS, n_bands).round().long().tolist()
+        rows = [(r0, r0 + BAND_ROWS) for r0 in starts]
+    edge = sensor.block_size_px // 2
+    out = []
+    for r0, r1 in rows:
+        band = sensor.replace(height_px=r1 - r0, cy_px=sensor.cy_px - r0) if (r0, r1) != (0, h) else sensor
+        mask = obs.mask[frames, :, r0:r1].clone()
+        if (r0, r1) != (0, h):
+            mask[..., :edge, :] = False
+            mask[..., -edge:, :] = False
+        cut = [x[frames][..., r0:r1, :] for x in (obs.measured, obs.ir_clean, obs.depth_clean, obs.shadow)]
+        view = Observed(*cut, obs.time_s[frames], mask)
+        out.append((band, view, Part(list(range(len(frames))), part.mask[keep][..., r0:r1, :])))
+    return out
+
+
+def _descend(views, ext, seed: int) -> None:
+    """Adam on ``ext``'s coordinates; ``views``: (pipeline, observed, part) triples whose losses add, weighted by
+    their pixels (one for after-matcher fits, the bands of ``_bands`` for ir fits)."""
     params = list(ext.coords.values())
     after_matcher = ext.stage != "ir"
     steps, lr = (STEPS_AFTER_MATCHER, LR_AFTER_MATCHER) if after_matcher else (STEPS_IR, LR_IR)
     opt = torch.optim.Adam(params, lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.5 * (1 + math.cos(math.pi * k / steps)) + 0.02)
-    if after_matcher:
-        cached = _match_cache(pipe, obs, f, seed)
+    prepared = []
+    for pipe, obs, part in views:
+        f = part.frames
+        mask = obs.mask[f] & part.mask
+        pick = _subsample(mask, seed) if after_matcher else None
+        data = [obs.measured[f], obs.valid[f], obs.depth_clean[f]]
+        data = [_gather(x, pick) for x in data] if pick is not None else data
+        mask = torch.ones_like(data[1]) if pick is not None else mask
+        cached = _match_cache(pipe, obs, f, seed) if after_matcher else None
+        prepared.append((pipe, obs, f, data, mask, discrepancy.depth_bins(data[2], mask), cached, pick))
+    total = sum(float(p[4].sum()) for p in prepared)
     for _ in range(steps):
         opt.zero_grad()
-        if after_matcher:
-            depth, valid = _after_matcher(pipe, cached, obs, f)
-            soft = valid.to(depth.dtype)
-        else:
-            # The same noise draws at every step (common random numbers): the loss is then a smooth function of the
-            # parameters and its gradient does not flip sign with the draw.
-            depth, valid, soft = simulate(pipe, obs, f, seed, soft=True)
-        loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask)
-        if not loss.requires_grad:
+        loss = 0.0
+        for pipe, obs, f, (measured, valid_m, clean), mask, bins, cached, pick in prepared:
+            if after_matcher:
+                depth, valid = _after_matcher(pipe, cached, obs, f)
+                if pick is not None:
+                    depth, valid = _gather(depth, pick), _gather(valid, pick)
+                soft = valid.to(depth.dtype)
+            else:
+                # The same noise draws at every step (common random numbers): the loss is then a smooth function of
+                # the parameters and its gradient does not flip sign with the draw.
+                depth, valid, soft = simulate(pipe, obs, f, seed, soft=True)
+            part_loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, bins)
+            loss = loss + part_loss * (float(mask.sum()) / max(total, 1.0))
+        if not isinstance(loss, torch.Tensor) or not loss.requires_grad:
             return
         loss.backward()
         opt.step()
         sched.step()
+
+
+def _subsample(mask: torch.Tensor, seed: int) -> torch.Tensor | None:
+    """A fixed random subset of AFTER_MATCHER_FIT_PIXELS of the masked pixels (flat indices into (F, H, W)), or None
+    when there are fewer: the loss of an after-matcher fit is a mean over pixels, and its cost is in the pixels."""
+    where = torch.nonzero(mask[:, 0].reshape(-1)).squeeze(1)
+    if where.numel() <= AFTER_MATCHER_FIT_PIXELS:
+        return None
+    gen = torch.Generator().manual_seed(seed)
+    return where[torch.randperm(where.numel(), generator=gen)[:AFTER_MATCHER_FIT_PIXELS]].sort().values
+
+
+def _gather(x: torch.Tensor, pick: torch.Tensor) -> torch.Tensor:
+    """(F, S, H, W) -> (1, S, P, 1): the picked pixels of every draw (the loss only needs pixels, not images)."""
+    f, s, h, w = x.shape
+    return x.transpose(0, 1).reshape(s, f * h * w)[:, pick].reshape(1, s, -1, 1)
 
 
 def _match_cache(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int):

@@ -133,8 +133,8 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
     elif cause == "unexplained":
         top = st["correlations"][0]
         lines.append(f"**Unexplained**: the nominal model misses the data (held-out score {rm['before']} mm, floor "
-                     f"{rm['floor']} mm) and no registered extension cuts that by "
-                     f"{int(result['criterion']['min_gain'] * 100)} %. The residual correlates most with "
+                     f"{rm['floor']} mm; excess z {result['excess_over_floor']['z']}) and no registered extension "
+                     "improves on it significantly. The residual correlates most with "
                      f"**{top['factor']}** (binned medians explain {top['r2_before']:.0%} of its variance); see the "
                      "curves below.")  # fmt: skip
         if result.get("rejected"):
@@ -144,25 +144,29 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
                          f"{rep['total_before']} mm^2): it would absorb a deterministic error as noise, so it is not "
                          "named.")  # fmt: skip
     else:
-        won = next(x for x in result["candidates"] if x["effect"] == cause)
+        won = result["named"][0]
+        sig = won["significance"]
         lines.append(f"**Cause: `{cause}`** ({_params(result['parameters'])}): held-out score {rm['before']} -> "
-                     f"{won['heldout_score_mm']} mm (floor {rm['floor']} mm); RMSE of measured - simulated "
+                     f"{won['heldout_score_mm']} mm (floor {rm['floor']} mm), a paired gain of {sig['gain_mm']} +- "
+                     f"{sig['sd_mm']} mm (z {sig['z']}, p {sig['p']}); RMSE of measured - simulated "
                      f"{rmse['before']} -> {won['heldout_rmse_mm']} mm.")  # fmt: skip
-        if result["next"]:
-            nx = result["next"]
-            lines.append(f"\nNext effect: **`{nx['effect']}`** ({_params(nx['parameters'])}) on top of it: "
-                         f"{nx['heldout_score_mm']} mm, removing a further {nx['gain']:.0%} of the score above the "
-                         "floor.")  # fmt: skip
+        for k, nx in enumerate(result["named"][1:]):
+            sig = nx["significance"]
+            lines.append(f"\n{'Next' if k == 0 else 'Then'} effect: **`{nx['effect']}`** ({_params(nx['parameters'])}) "
+                         f"on top: {nx['heldout_score_mm']} mm, a further gain of {sig['gain_mm']} mm (z {sig['z']}), "
+                         f"{nx['gain']:.0%} of the score above the floor.")  # fmt: skip
     c = result["criterion"]
     lines += [
         "",
-        f"Criterion: a cause must remove >= {int(c['min_gain'] * 100)} % of the held-out score above the floor; "
-        f"candidates are ranked by score x (1 + {c['param_penalty']} x fitted parameters); 'none' when the nominal "
-        f"score is within {c['explained_ratio']}x of the floor. Score D: the per-pixel CRPS of the simulated depth "
-        f"(two draws) at the measured depth, plus {HOLE_WEIGHT_MM:g} mm per unit of failed-share error (RMS over "
-        f"{DEPTH_BINS} depth bins; failed: no depth or a gross mismatch) and {TIE_WEIGHT_MM:g} mm per unit of error "
-        "in the share of equal neighbouring depths (a lattice of values); the floor is D of one nominal simulation "
-        "against another.",
+        f"Criterion: an effect is named when its held-out gain over the model it extends is significant, p <= "
+        f"{c['p_max']} in a paired bootstrap over held-out units ({c['unit_tile_px']} px tiles; {c['resampling']}), "
+        f"and at least {c['min_effect_of_floor']} x the floor; significant candidates are ranked by score x "
+        f"(1 + {c['param_penalty']} x fitted parameters); 'none' when no effect is named and the nominal score is "
+        f"within {c['explained_ratio']}x of the floor or not significantly above it. Score D: the per-pixel CRPS "
+        f"of the simulated depth (two draws) at the measured depth, plus {HOLE_WEIGHT_MM:g} mm per unit of "
+        f"failed-share error (RMS over {DEPTH_BINS} depth bins; failed: no depth or a gross mismatch) and "
+        f"{TIE_WEIGHT_MM:g} mm per unit of error in the share of equal neighbouring depths (a lattice of values); "
+        "the floor is D of one nominal simulation against another.",
         "",
         "## Candidates (each fitted on the fitting frames, scored on the held-out frames)",
         "",
@@ -176,10 +180,22 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
                     x["heldout_rmse_mm"],
                     x["heldout"]["hole_error"],
                     x["heldout"]["ties_simulated"],
+                    (x["significance"] or {}).get("gain_mm"),
+                    (x["significance"] or {}).get("z"),
                 ]
                 for x in result["candidates"]
             ],
-            ["effect", "fitted parameters", "score D (mm)", "CRPS (mm)", "RMSE (mm)", "hole-share error", "tie share"],
+            [
+                "effect",
+                "fitted parameters",
+                "score D (mm)",
+                "CRPS (mm)",
+                "RMSE (mm)",
+                "hole-share error",
+                "tie share",
+                "gain (mm)",
+                "z",
+            ],
         ),  # fmt: skip
         "",
         f"Nominal: D {rm['before']} mm, RMSE {rmse['before']} mm, tie share measured "

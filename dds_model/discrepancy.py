@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -70,18 +71,27 @@ def crps_map(measured, ok_m, simulated, ok_s, mask):
     return s, ok
 
 
-def hole_terms(ok_m, ok_s, clean, mask, bins: int = DEPTH_BINS):
+def depth_bins(clean: torch.Tensor, mask: torch.Tensor, bins: int = DEPTH_BINS) -> torch.Tensor | None:
+    """The equal-count noise-free-depth bin (long) of every masked pixel, or None with too few pixels. Depends only
+    on the noise-free depth and the mask: a fit computes it once."""
+    z = clean[mask]
+    if z.numel() < bins * MIN_BIN_PIXELS:
+        return None
+    edges = torch.quantile(z.double(), torch.linspace(0, 1, bins + 1, dtype=torch.float64)).to(z.dtype)
+    return torch.bucketize(z, edges[1:-1].contiguous())
+
+
+def hole_terms(ok_m, ok_s, clean, mask, bins: int = DEPTH_BINS, idx: torch.Tensor | None = None):
     """(simulated - measured) share of failed pixels per noise-free-depth bin (equal-count bins over the masked
     pixels): (K,) tensor. Failures cluster, so shares of small tiles are noisy; a few thousand pixels per depth bin
     are not, and how the failure rate grows with depth is what tells a loss of signal from a loss of contrast.
 
-    ``ok_s`` (N, S, H, W) may be a soft (float) "did not fail": the term is then differentiable.
+    ``ok_s`` (N, S, H, W) may be a soft (float) "did not fail": the term is then differentiable. ``idx``: the bins
+    from ``depth_bins`` if already computed.
     """
-    z = clean[mask]
-    if z.numel() < bins * MIN_BIN_PIXELS:
-        return z.new_zeros(0)
-    edges = torch.quantile(z.double(), torch.linspace(0, 1, bins + 1, dtype=torch.float64)).to(z.dtype)
-    idx = torch.bucketize(z, edges[1:-1].contiguous())
+    idx = depth_bins(clean, mask, bins) if idx is None else idx
+    if idx is None:
+        return clean.new_zeros(0)
     om = ok_m[mask].to(torch.float32)
     os_ = ok_s.to(torch.float32).mean(1, keepdim=True)[mask]
     count = torch.bincount(idx, minlength=bins).to(torch.float32)
@@ -118,13 +128,14 @@ def score(measured, valid_m, simulated, valid_s, clean, mask) -> Score:
     return Score(total, crps, rmse, holes, ties_m, ties_s)
 
 
-def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask) -> torch.Tensor:
-    """Differentiable fitting loss (m): mean CRPS + HOLE_WEIGHT x RMS failed-share term (soft validity)."""
+def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask, bins=None) -> torch.Tensor:
+    """Differentiable fitting loss (m): mean CRPS + HOLE_WEIGHT x RMS failed-share term (soft validity); ``bins``:
+    ``depth_bins(clean, mask)`` if already computed."""
     ok_m, ok_s = good(measured, valid_m, clean), good(simulated, valid_s, clean)
     s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)
     crps = s[ok].mean() if bool(ok.any()) else simulated.sum() * 0.0
     not_gross = ((simulated - clean).abs() <= GROSS_REL * clean).to(simulated.dtype)
-    h = hole_terms(ok_m, soft_valid * not_gross, clean, mask)
+    h = hole_terms(ok_m, soft_valid * not_gross, clean, mask, idx=bins)
     holes = (h**2).mean().sqrt() if h.numel() else crps * 0.0
     return crps + HOLE_WEIGHT_MM / MM_PER_M * holes
 
@@ -157,3 +168,85 @@ def comparison_mask(clean: torch.Tensor, shadow: torch.Tensor, block: int, z_ran
     inside[..., r : clean.shape[-2] - r, r : clean.shape[-1] - r] = True
     in_range = (clean >= z_range[0]) & (clean <= z_range[1])
     return inside & in_range & ~near_edge & ~near_shadow
+
+
+@dataclass(frozen=True)
+class TileStats:
+    """The sums D is made of, per unit of the data (a tile of one frame), so D can be recomputed for any weighting of
+    the units (a bootstrap) without touching the images. Arrays are float64 numpy, U units (and K depth bins)."""
+
+    crps_sum: np.ndarray  # (U,) sum of per-pixel CRPS, m
+    crps_count: np.ndarray  # (U,)
+    bin_count: np.ndarray  # (U, K) masked pixels per noise-free-depth bin
+    ok_measured: np.ndarray  # (U, K) measured pixels that did not fail
+    ok_simulated: np.ndarray  # (U, K) simulated share that did not fail, summed over pixels
+    pairs_measured: np.ndarray  # (U,) adjacent valid pairs, measured
+    ties_measured: np.ndarray  # (U,)
+    pairs_simulated: np.ndarray  # (U,)
+    ties_simulated: np.ndarray  # (U,)
+
+
+def unit_index(shape, tile: int) -> torch.Tensor:
+    """(N, 1, H, W) long: the unit (frame, tile row, tile column) of every pixel, numbered frame-major."""
+    n, _, h, w = shape
+    ty, tx = -(-h // tile), -(-w // tile)
+    rows = (torch.arange(h) // tile).view(1, 1, h, 1)
+    cols = (torch.arange(w) // tile).view(1, 1, 1, w)
+    frame = torch.arange(n).view(n, 1, 1, 1)
+    return frame * (ty * tx) + rows * tx + cols
+
+
+def tile_stats(measured, valid_m, simulated, valid_s, clean, mask, tile: int) -> TileStats:
+    """Per-tile sums of D's three terms (shapes as ``score``; ``tile`` px squares of every frame)."""
+    with torch.no_grad():
+        unit = unit_index(measured.shape, tile)
+        n_units = int(unit.max()) + 1
+
+        def per_unit(sel, values=None):
+            v = None if values is None else values[sel].double()
+            return torch.bincount(unit[sel], weights=v, minlength=n_units).numpy().astype(np.float64)
+
+        ok_m, ok_s = good(measured, valid_m, clean), good(simulated, valid_s, clean)
+        s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)
+        z = clean[mask]
+        idx = depth_bins(clean, mask)
+        bins = 1 if idx is None else DEPTH_BINS
+        idx = torch.zeros_like(z, dtype=torch.long) if idx is None else idx
+        cell = unit[mask] * bins + idx
+
+        def per_cell(values):
+            out = torch.bincount(cell, weights=values.double(), minlength=n_units * bins)
+            return out.view(n_units, bins).numpy().astype(np.float64)
+
+        pair = {}
+        for key, depth, valid in (("measured", measured, valid_m), ("simulated", simulated[:, :1], valid_s[:, :1])):
+            d_mm = torch.round(depth * MM_PER_M)
+            both = (valid & mask)[..., 1:] & (valid & mask)[..., :-1]
+            same = both & (d_mm[..., 1:] == d_mm[..., :-1])
+            left = unit[..., :-1]
+            pair[key] = [torch.bincount(left[m], minlength=n_units).numpy().astype(np.float64) for m in (both, same)]
+        return TileStats(
+            crps_sum=per_unit(ok, s),
+            crps_count=per_unit(ok),
+            bin_count=per_cell(torch.ones_like(z)),
+            ok_measured=per_cell(ok_m[mask].to(torch.float64)),
+            ok_simulated=per_cell(ok_s.to(torch.float64).mean(1, keepdim=True)[mask]),
+            pairs_measured=pair["measured"][0],
+            ties_measured=pair["measured"][1],
+            pairs_simulated=pair["simulated"][0],
+            ties_simulated=pair["simulated"][1],
+        )
+
+
+def weighted_score(stats: TileStats, weights: np.ndarray) -> np.ndarray:
+    """D (mm) of the units weighted by ``weights`` (B, U): one score per row. All ones gives ``score``'s D."""
+    w = np.atleast_2d(weights)
+    crps = (w @ stats.crps_sum) / np.maximum(w @ stats.crps_count, 1.0) * MM_PER_M
+    count = w @ stats.bin_count
+    used = stats.bin_count.sum(0) >= MIN_BIN_PIXELS
+    share = lambda x: (w @ x) / np.maximum(count, 1.0)  # noqa: E731
+    diff = (share(stats.ok_measured) - share(stats.ok_simulated))[:, used]
+    holes = np.sqrt((diff**2).mean(1)) if used.any() and used.size > 1 else np.zeros(w.shape[0])
+    ties_m = (w @ stats.ties_measured) / np.maximum(w @ stats.pairs_measured, 1.0)
+    ties_s = (w @ stats.ties_simulated) / np.maximum(w @ stats.pairs_simulated, 1.0)
+    return crps + HOLE_WEIGHT_MM * holes + TIE_WEIGHT_MM * np.abs(ties_m - ties_s)

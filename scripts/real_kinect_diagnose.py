@@ -54,7 +54,7 @@ def make_floor_capture(out: Path, scale: int = 1, frame: Path = FRAME, seed: int
     top += (-top) % scale  # keep the subsampling grid of the full image
     z = np.where(floor, z, 0.0)[top::scale, ::scale]
     top //= scale
-    preset = load_sensor(ROOT / "configs" / "sensors" / "kinect_v1.yaml")
+    preset = load_sensor(ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml")
     k = NYU_INTRINSICS
     sensor = preset.replace(
         name=f"kinect_v1_nyu_1_{scale}",

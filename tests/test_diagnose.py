@@ -12,18 +12,36 @@ import importlib.util
 import json
 import math
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
+from dds_model import discrepancy
 from dds_model.cli import main
 from dds_model.config import load_sensor, parse_scene, save_sensor
+from dds_model.conventions import matrix_to_quaternion_xyzw
 from dds_model.diagnose import diagnose
+from dds_model.diagnose_rule import (
+    BOOTSTRAP_REPLICATES,
+    MIN_EFFECT_OF_FLOOR,
+    P_MAX,
+    Significance,
+    bootstrap_weights,
+    paired,
+    significant,
+)
+from dds_model.discrepancy import TileStats, crps_map
 from dds_model.errors import ConfigError
 from dds_model.extensions import registry
-from dds_model.io import read_png_u16, write_png_u16
-from dds_model.simulate import simulate_capture
-from tests.conftest import KINECT, ROOT, SHARED_DATA, small_kinect
+from dds_model.extensions.depth_distortion_field import KNOTS
+from dds_model.extensions.disparity_quantization import STEP_CHOICES
+from dds_model.io import CaptureWriter, read_png_u16, write_png_u16
+from dds_model.simulate import Simulator, simulate_capture
+from tests.conftest import ROOT, SHARED_DATA, small_kinect
+
+KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's values (does not change)
 
 FRAMES = 4
 FRAME_PERIOD_NS = 20_000_000_000  # 20 s between frames: a warm-up recording, so a drift shows
@@ -43,11 +61,51 @@ NO_EFFECT = {"depth_scale": {"scale": 1.0}}  # the parameter values at which eac
 
 
 def nominal():
-    return small_kinect(load_sensor(KINECT), 4)
+    return small_kinect(load_sensor(KINECT_PAPER), 4)
 
 
-def scene():
-    return parse_scene(
+@pytest.fixture(scope="module")
+def kinect_paper():
+    """The nominal sensor of every test here: the paper's Kinect V1 at 160 x 120."""
+    return nominal()
+
+
+def scene(reflectance: float = 1.0):
+    """Wall, floor, a turned box and a ball; ``reflectance`` scales every material's reflectance."""
+    return _scaled(_scene_a(), reflectance)
+
+
+def _scaled(doc: dict, reflectance: float):
+    for obj in doc["objects"]:
+        obj["material"]["reflectance"] *= reflectance
+    return parse_scene(doc, "diagnose-scene")
+
+
+def scene_b(reflectance: float = 1.0):
+    """A second room: a wall turned 15 deg, a floor, a cylinder and two boxes at 0.9 .. 1.9 m."""
+    return _scaled(
+        {"objects": [
+            {"name": "wall", "primitive": "plane", "size": [8.0, 6.0],
+             "pose": {"translation": [0.2, 0.0, 2.6], "rotation_rpy_deg": [0.0, 15.0, 0.0]},
+             "material": {"reflectance": 0.75}},
+            {"name": "floor", "primitive": "plane", "size": [8.0, 8.0],
+             "pose": {"translation": [0.0, 0.45, 1.5], "rotation_rpy_deg": [90.0, 0.0, 0.0]},
+             "material": {"reflectance": 0.5}},
+            {"name": "pillar", "primitive": "cylinder", "size": [0.15, 1.2],
+             "pose": {"translation": [0.45, 0.0, 1.9], "rotation_rpy_deg": [90.0, 0.0, 0.0]},
+             "material": {"reflectance": 0.8}},
+            {"name": "crate", "primitive": "box", "size": [0.5, 0.3, 0.3],
+             "pose": {"translation": [-0.3, 0.25, 1.2], "rotation_rpy_deg": [0.0, -25.0, 0.0]},
+             "material": {"reflectance": 0.65}},
+            {"name": "block", "primitive": "box", "size": [0.2, 0.2, 0.2],
+             "pose": {"translation": [0.1, 0.2, 0.9]}, "material": {"reflectance": 0.85}},
+        ]},
+        reflectance,
+    )  # fmt: skip
+
+
+def _scene_a() -> dict:
+    return (
         {"objects": [
             {"name": "wall", "primitive": "plane", "size": [8.0, 6.0], "pose": {"translation": [0.0, 0.0, 2.3]},
              "material": {"reflectance": 0.8}},
@@ -59,8 +117,7 @@ def scene():
              "material": {"reflectance": 0.7}},
             {"name": "ball", "primitive": "sphere", "size": [0.25], "pose": {"translation": [0.4, 0.1, 1.5]},
              "material": {"reflectance": 0.9}},
-        ]},
-        "diagnose-scene",
+        ]}
     )  # fmt: skip
 
 
@@ -103,7 +160,7 @@ def effect_size(effect: str, params: dict) -> float:
 
 @pytest.mark.parametrize("effect", list(HIDDEN))
 def test_a_hidden_effect_is_found_fitted_and_halves_the_heldout_score(tmp_path, effect):
-    assert set(HIDDEN) == set(registry()), "every registered extension has a hidden-effect test"
+    assert set(HIDDEN) | set(NUMPY_HIDDEN) == set(registry()), "every registered extension has a hidden-effect test"
     hidden = draw(effect)
     result = diagnose(make_measured(tmp_path / "data", {effect: hidden}), tmp_path / "report")
     assert result["cause"] == effect, (hidden, result["candidates"][:3])
@@ -175,7 +232,7 @@ def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys
     with pytest.raises(ConfigError, match="frames.csv.*line 4.depth"):
         diagnose(bad, tmp_path / "r1")
     wrong = tmp_path / "wrong.yaml"
-    save_sensor(small_kinect(load_sensor(KINECT), 2), wrong)
+    save_sensor(small_kinect(load_sensor(KINECT_PAPER), 2), wrong)
     with pytest.raises(ConfigError, match="wrong.yaml.*image"):
         diagnose(data, tmp_path / "r2", sensor_path=wrong)
     empty = tmp_path / "empty"
@@ -188,3 +245,200 @@ def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "frames.csv" in err
     assert not any(p.name.startswith(("r1", "r2", "r3", "r4", ".r")) for p in tmp_path.iterdir())
+
+
+# --- Data the diagnosis did not make -------------------------------------------------------------------------------
+# The data's sensor and scene differ from the nominal ones in ways no extension names (a nuisance mismatch), and the
+# hidden effect is applied by numpy to the depth PNGs, outside the registry's code.
+NUISANCE_NOISE = 1.3  # the data's IR noise sigma_n over the nominal one
+NUISANCE_REFLECTANCE = 0.9  # the data's materials 10 % darker than the scene file says
+JITTER_M, JITTER_DEG = 0.002, 0.2  # every frame's true pose is off the recorded one by this much
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
+
+
+def make_mismatched(folder, seed: int = 0, room=scene):
+    """A capture folder rendered with the nuisance mismatch; it holds the nominal sensor, scene and poses."""
+    cfg = nominal()
+    data_sensor = cfg.replace(noise=replace(cfg.noise, sigma_n=cfg.noise.sigma_n * NUISANCE_NOISE))
+    sim = Simulator(data_sensor, room(NUISANCE_REFLECTANCE), seed)
+    rng = np.random.default_rng(seed)
+    unit = lambda: (lambda v: v / np.linalg.norm(v))(rng.normal(size=3))  # noqa: E731
+    with CaptureWriter(folder, cfg, room()) as writer:
+        for i, (rot, trans) in enumerate(poses()):
+            true_rot = _rotation(unit(), math.radians(JITTER_DEG)) @ rot
+            true_trans = trans + JITTER_M * unit()
+            f = sim.render(true_rot, true_trans, i * FRAME_PERIOD_NS * 1e-9)
+            writer.add(i, i * FRAME_PERIOD_NS, f.depth_mm, rot, trans, matrix_to_quaternion_xyzw(rot))
+    return folder
+
+
+def apply_in_numpy(folder, effect: str, p: dict):
+    """Apply a hidden effect to the folder's depth PNGs with numpy (whole mm, 0 stays invalid)."""
+    cfg = nominal()
+    fb_mm = cfg.focal_baseline * 1000.0  # px mm
+    for i, png in enumerate(sorted((folder / "depth").glob("*.png"))):
+        z = read_png_u16(png, png, "depth").astype(np.float64)
+        ok = z > 0
+        d = fb_mm / np.where(ok, z, 1.0)
+        if effect == "depth_scale":
+            z2 = z * p["scale"]
+        elif effect == "disparity_offset":
+            z2 = fb_mm / (d + p["offset_px"])  # z' = fb / (fb / z + delta)
+        elif effect == "lens_distortion":  # the radial displacement seen as disparity: d - x fx k1 r^2
+            v, u = np.mgrid[: z.shape[0], : z.shape[1]]
+            x, y = (u - cfg.cx_px) / cfg.fx_px, (v - cfg.cy_px) / cfg.fy_px
+            z2 = fb_mm / (d - x * cfg.fx_px * p["k1"] * (x * x + y * y))
+        elif effect == "disparity_quantization":
+            n, off = p["steps_per_px"], p["offset_px"]
+            z2 = fb_mm / (np.round((d - off) * n) / n + off)
+        elif effect == "temporal_drift":
+            z2 = z * (1.0 + p["rate_per_min"] * i * FRAME_PERIOD_NS * 1e-9 / 60.0)
+        elif effect == "depth_distortion_field":
+            z2 = z * bilinear(np.asarray(p["knots"]), *z.shape)
+        else:
+            raise ValueError(effect)
+        write_png_u16(png, np.where(ok, np.round(z2), 0).astype(np.uint16))
+    return folder
+
+
+def bilinear(knots: np.ndarray, h: int, w: int) -> np.ndarray:
+    """A (rows, cols) knot grid upsampled bilinearly to (h, w), corner knots on the corner pixels."""
+    rows, cols = knots.shape
+    y, x = np.linspace(0, rows - 1, h)[:, None], np.linspace(0, cols - 1, w)[None, :]
+    r0, c0 = np.minimum(y.astype(int), rows - 2), np.minimum(x.astype(int), cols - 2)
+    fy, fx = y - r0, x - c0
+    top = (1 - fx) * knots[r0, c0] + fx * knots[r0, c0 + 1]
+    return (1 - fy) * top + fy * ((1 - fx) * knots[r0 + 1, c0] + fx * knots[r0 + 1, c0 + 1])
+
+
+# 1/32 px at 160 x 120 is the Kinect's 1/8 px at 640 x 480.
+NUMPY_HIDDEN = {
+    "depth_scale": {"scale": 1.025},
+    "disparity_offset": {"offset_px": 0.15},
+    "lens_distortion": {"k1": 0.015},
+    "disparity_quantization": {"steps_per_px": 32, "offset_px": 0.011},
+    "temporal_drift": {"rate_per_min": 0.012},
+    # A column structure (as the real NYU frame shows) on a 3 x 4 knot grid, +-2 %.
+    "depth_distortion_field": {
+        "knots": [[0.985, 1.01, 1.02, 0.995], [0.98, 1.005, 1.02, 0.99], [0.985, 1.01, 1.015, 0.99]]
+    },
+}
+
+
+@pytest.mark.parametrize("effect", list(NUMPY_HIDDEN))
+def test_an_effect_applied_outside_the_registry_on_mismatched_data_is_found(tmp_path, effect):
+    hidden = NUMPY_HIDDEN[effect]
+    data = apply_in_numpy(make_mismatched(tmp_path / "data", seed=5), effect, hidden)
+    result = diagnose(data, tmp_path / "report")
+    assert result["cause"] == effect, [(c["effect"], c["significance"]) for c in result["candidates"][:4]]
+    if effect == "depth_distortion_field":
+        # The fields where the data has depth: their RMS difference within the tolerance of the field's own RMS (a
+        # knot whose neighbourhood is all border or shadow is not comparable).
+        h, w = nominal().height_px, nominal().width_px
+        seen = np.any([read_png_u16(f, f, "depth") > 0 for f in sorted((data / "depth").glob("*.png"))], axis=0)
+        want = bilinear(np.asarray(hidden["knots"]), h, w)[seen]
+        knots = np.array([result["parameters"][k] for k in KNOTS]).reshape(np.shape(hidden["knots"]))
+        got = bilinear(knots, h, w)[seen]
+        err, size = np.sqrt(np.mean((got - want) ** 2)), np.sqrt(np.mean((want - 1) ** 2))
+        assert err <= RELATIVE_TOLERANCE * size, (knots.round(4), hidden["knots"], err, size)
+    else:
+        got, want = effect_size(effect, result["parameters"]), effect_size(effect, hidden)
+        assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want, result["parameters"])
+    assert result["significance"]["p"] <= P_MAX and result["significance"]["gain_mm"] > 0
+    assert result["named"][0]["effect"] == effect
+
+
+@pytest.mark.parametrize("room, seed", [(scene, 11), (scene, 12), (scene_b, 13), (scene_b, 14)])
+def test_nothing_hidden_on_mismatched_data_names_no_deterministic_effect(tmp_path, room, seed):
+    """The nuisance mismatch alone: the nominal model misses the data (noise, reflectance, poses), but no effect of
+    the depth's geometry is named; only an extension that lowers the IR's signal to noise, as the data's noise
+    does, may be, and only with the rule's significance."""
+    result = diagnose(make_mismatched(tmp_path / "data", seed, room), tmp_path / "report")
+    snr_like = {n for n, cls in registry().items() if cls.stage == "ir"}
+    for named in result["named"]:
+        assert named["effect"] in snr_like, result["named"]
+        assert named["significance"]["p"] <= P_MAX, named
+    assert result["cause"] in {"none", "unexplained"} | snr_like
+
+
+def test_a_lattice_that_is_not_a_step_choice_is_not_reported_as_one(tmp_path):
+    data = apply_in_numpy(make_mismatched(tmp_path / "data", seed=5), "disparity_quantization",
+                          {"steps_per_px": 12, "offset_px": 0.02})  # fmt: skip
+    result = diagnose(data, tmp_path / "report")
+    assert 12 not in STEP_CHOICES
+    assert "disparity_quantization" not in [n["effect"] for n in result["named"]], result["named"]
+
+
+# --- The score and the rule in isolation ---------------------------------------------------------------------------
+
+
+def test_the_crps_is_lowest_at_the_matching_spread():
+    """A proper score: measured depth spread 20 mm about the truth; simulated spreads 10 .. 30 mm; also a bias."""
+    g = torch.Generator().manual_seed(0)
+    shape = (1, 1, 300, 400)
+    y = 2.0 + 0.02 * torch.randn(shape, generator=g)
+    ok = torch.ones(shape, dtype=torch.bool)
+
+    def mean_crps(sigma, bias=0.0):
+        sim = 2.0 + bias + sigma * torch.randn((1, 2, *shape[2:]), generator=g)
+        s, where = crps_map(y, ok, sim, torch.ones_like(sim, dtype=torch.bool), ok)
+        return float(s[where].mean())
+
+    spreads = [0.010, 0.015, 0.020, 0.025, 0.030]
+    scores = [mean_crps(sd) for sd in spreads]
+    assert spreads[int(np.argmin(scores))] == 0.020, scores
+    assert mean_crps(0.020, bias=0.01) > mean_crps(0.020) + 0.001
+
+
+def _crps_stats(per_unit_m: np.ndarray) -> TileStats:
+    u = per_unit_m.size
+    zero = np.zeros(u)
+    return TileStats(per_unit_m * 100, np.full(u, 100.0), np.zeros((u, 1)), np.zeros((u, 1)), np.zeros((u, 1)),
+                     zero, zero, zero, zero)  # fmt: skip
+
+
+def test_the_paired_rule_at_its_thresholds():
+    rng = np.random.default_rng(0)
+    frames, units = 2, 60
+    w = bootstrap_weights(frames, units, BOOTSTRAP_REPLICATES, 1)
+    ref = 0.010 + 0.002 * rng.normal(size=frames * units)
+    gain = 0.0005 + 0.0002 * rng.normal(size=ref.size)
+    sig = paired(_crps_stats(ref), _crps_stats(ref - gain), w)
+    assert sig.gain_mm == pytest.approx(gain.mean() * 1000, rel=1e-9)
+    assert sig.p == pytest.approx(1 / (BOOTSTRAP_REPLICATES + 1)) and sig.z > 10
+    # The minimum effect: a gain of exactly MIN_EFFECT_OF_FLOOR x floor counts, a hair less does not.
+    at = sig.gain_mm / MIN_EFFECT_OF_FLOOR
+    assert significant(sig, at * (1 - 1e-9)) and not significant(sig, at * 1.001)
+    # The p threshold, on either side.
+    assert significant(Significance(1.0, 0.3, 3.3, P_MAX), 1.0)
+    assert not significant(Significance(1.0, 0.3, 3.3, P_MAX * 1.01), 1.0)
+    # No gain on average: not significant.
+    null = paired(_crps_stats(ref), _crps_stats(ref - 0.0005 * rng.normal(size=ref.size)), w)
+    assert not significant(null, 1.0) and null.p > 0.01
+    # A gain in one frame only (the other loses a little): the tiles alone would call it significant, the frames
+    # resampled do not.
+    one = np.r_[np.full(units, 0.001), np.full(units, -0.0002)] + 0.0001 * rng.normal(size=ref.size)
+    tiles_only = bootstrap_weights(1, frames * units, BOOTSTRAP_REPLICATES, 1)
+    assert significant(paired(_crps_stats(ref), _crps_stats(ref - one), tiles_only), 1.0)
+    assert not significant(paired(_crps_stats(ref), _crps_stats(ref - one), w), 1.0)
+
+
+def test_the_tile_sums_give_the_score_back():
+    """D from the per-tile sums (all weights 1) is ``discrepancy.score``'s D: CRPS, failed shares per depth bin,
+    ties."""
+    g = torch.Generator().manual_seed(3)
+    shape = (2, 1, 60, 80)
+    clean = 1.0 + 2.0 * torch.rand(shape, generator=g)
+    measured = torch.round((clean + 0.01 * torch.randn(shape, generator=g)) * 200) / 200  # a coarse lattice: ties
+    valid_m = torch.rand(shape, generator=g) > 0.1
+    sim = clean + 0.012 * torch.randn((2, 2, 60, 80), generator=g)
+    valid_s = torch.rand(sim.shape, generator=g) > 0.05
+    mask = torch.rand(shape, generator=g) > 0.2
+    args = (measured * valid_m, valid_m, sim, valid_s, clean, mask)
+    want = discrepancy.score(*args).score_mm
+    got = discrepancy.weighted_score(discrepancy.tile_stats(*args, 16), np.ones((1, 2 * 4 * 5)))[0]
+    assert got == pytest.approx(want, rel=1e-5)

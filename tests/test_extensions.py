@@ -12,12 +12,14 @@ from dds_model.conventions import disparity_to_depth
 from dds_model.errors import ConfigError
 from dds_model.extensions import StageContext, registry
 from dds_model.pipeline import DDSPipeline
-from tests.conftest import KINECT, small_kinect
+from tests.conftest import ROOT, small_kinect
+
+KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's values (does not change)
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return small_kinect(load_sensor(KINECT), 8)
+    return small_kinect(load_sensor(KINECT_PAPER), 8)
 
 
 def make(cfg, name, **params):
@@ -101,7 +103,9 @@ def test_quantization_prefit_finds_the_lattice_and_its_offset():
     assert max(conc.values()) < 0.2
 
 
-@pytest.mark.parametrize("name", ["depth_scale", "disparity_offset", "lens_distortion", "temporal_drift"])
+@pytest.mark.parametrize(
+    "name", ["depth_scale", "disparity_offset", "lens_distortion", "temporal_drift", "depth_distortion_field"]
+)
 def test_after_matcher_extensions_pass_gradcheck(cfg, name):
     ext = make(cfg, name).double()
     x = torch.rand(1, 1, cfg.height_px, cfg.width_px, dtype=torch.float64) + 1.0
@@ -144,3 +148,45 @@ def test_the_simulator_passes_time_to_a_drifting_sensor(cfg):
     ok = np.isfinite(z0) & np.isfinite(z1)
     assert ok.mean() > 0.5
     assert np.allclose(z1[ok], z0[ok] * 1.01, rtol=1e-5)
+
+
+def _numpy_field(knots, h: int, w: int):
+    """The bilinear upsampling of a (rows, cols) knot grid to (h, w), corner knots on corner pixels, in numpy."""
+    import numpy as np
+
+    rows, cols = knots.shape
+    y = np.linspace(0, rows - 1, h)[:, None]
+    x = np.linspace(0, cols - 1, w)[None, :]
+    r0, c0 = np.minimum(np.floor(y).astype(int), rows - 2), np.minimum(np.floor(x).astype(int), cols - 2)
+    fy, fx = y - r0, x - c0
+    k = np.asarray(knots)
+    return ((1 - fy) * (1 - fx) * k[r0, c0] + (1 - fy) * fx * k[r0, c0 + 1] + fy * (1 - fx) * k[r0 + 1, c0]
+            + fy * fx * k[r0 + 1, c0 + 1])  # fmt: skip
+
+
+def test_depth_distortion_field_is_a_bilinear_knot_field_and_is_fitted_back(cfg):
+    """Against a field applied with numpy: the same depths, and Adam on the depth error recovers the knots."""
+    import numpy as np
+
+    from dds_model.extensions.depth_distortion_field import GRID_COLS, GRID_ROWS, KNOTS
+
+    rng = np.random.default_rng(4)
+    knots = 1.0 + 0.02 * rng.normal(size=(GRID_ROWS, GRID_COLS))
+    h, w = cfg.height_px, cfg.width_px
+    z = torch.from_numpy(1.0 + 2.0 * rng.random((1, 1, h, w)))
+    valid = torch.from_numpy(rng.random((1, 1, h, w)) > 0.1)
+    want = np.where(valid.numpy(), z.numpy() * _numpy_field(knots, h, w), z.numpy())
+    ext = make(cfg, "depth_distortion_field", **{k: float(v) for k, v in zip(KNOTS, knots.ravel(), strict=True)})
+    got = ext.double()(z, valid, StageContext())
+    assert torch.allclose(got, torch.from_numpy(want), rtol=1e-6, atol=0.0)  # knots held in float32 coordinates
+    assert float(got[~valid].sub(z[~valid]).abs().max()) == 0.0
+    fit = make(cfg, "depth_distortion_field").double()
+    opt = torch.optim.Adam(fit.coords.values(), lr=0.1)
+    target = torch.from_numpy(want)
+    for _ in range(300):
+        opt.zero_grad()
+        loss = ((fit(z, valid, StageContext()) - target)[valid] ** 2).mean()
+        loss.backward()
+        opt.step()
+    back = np.array([fit.block()[k] for k in KNOTS]).reshape(GRID_ROWS, GRID_COLS)
+    assert np.abs(back - knots).max() < 1e-3, (back, knots)

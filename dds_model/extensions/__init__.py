@@ -37,6 +37,7 @@ MODULES = (
     "pattern_blur",
     "ambient_ir",
     "temporal_drift",
+    "depth_distortion_field",
 )
 
 
