@@ -60,7 +60,7 @@ BORDER_PX = 12  # block half-width plus a margin
 OUTLIER_SIGMAS = 5.0
 MAD_TO_SIGMA = 1.4826
 OUTLIER_FLOOR_REL = 0.01  # errors within 1 % of the depth are never called mismatches
-NGUYEN_RANGE_M = (0.8, 3.5)  # where [realism] compares with the Nguyen model
+NGUYEN_RANGE_M = (0.75, 3.5)  # where [kinect] compares with the Nguyen model (fronto-parallel)
 # The real Kinect's lattice (kinect_depth_levels/SOURCE.md): 1/z = 1/1200 - k * 0.1042/36000 per mm.
 LATTICE_INV0_PER_MM = 1.0 / 1200.0
 LATTICE_STEP_PER_MM = 0.1042 / 36000.0
@@ -242,12 +242,12 @@ def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int) -> d
             s, out = robust_spread(err[sel], mismatch_floor_m(RADIUS_DISTANCE_M, cfg.focal_baseline))
             rows_r.append({"sensor": label, "r_px": float(r0 + RADIUS_BIN_PX / 2), "sigma_m": s, "outliers": out})
     out = {"distance": rows_z, "tilt": rows_tilt, "radius": rows_r, "lateral": rows_edge}
-    if nyu_frame.FRAME.is_file():
+    if nyu_frame.FRAME.is_file() and (cfg.width_px, cfg.height_px) == nyu_frame.FRAME_SIZE:
         out["nyu_floor"] = nyu_floor_rows(cfg, label, seed)
     return out
 
 
-def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame=None) -> list[dict]:
+def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame=None, reflectance: float = 0.8) -> list[dict]:
     """The real frame's floor per 0.25 m band of plane depth: the residual spread (depth - plane, on floor pixels) and
     the hole share (no depth, among the pixels that are floor or holes) of the real frame and of the sensor's
     simulation of that plane (NYU Depth V2's intrinsics; the rows above the floor are cropped, rays unchanged)."""
@@ -259,7 +259,7 @@ def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame=None) -> list
     sensor = sensor.replace(height_px=sensor.height_px - r0, cy_px=sensor.cy_px - r0)
     scene = parse_scene(
         {"objects": [{"name": "floor", "primitive": "plane", "size": [40.0, 40.0],
-                      "pose": nyu_frame.plane_pose(n, d)}]},
+                      "pose": nyu_frame.plane_pose(n, d), "material": {"reflectance": reflectance}}]},
         "noise-study NYU floor",
     )  # fmt: skip
     pipe = DDSPipeline(sensor).eval()

@@ -14,6 +14,7 @@ import numpy as np
 from dds_model.conventions import pixel_rays_optical
 
 FRAME = Path(__file__).resolve().parents[2] / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
+FRAME_SIZE = (640, 480)  # width, height
 PGM_HEADER_BYTES = 17
 NYU_NO_DATA = 2047
 NYU_DEPTH_A, NYU_DEPTH_B = 351.3, 1092.5  # z = A / (B - raw), metres (NYU toolbox)
@@ -27,9 +28,10 @@ FLOOR_SEARCH_FROM_ROW = 240  # the floor is searched for in the lower half of th
 def read_nyu_depth(path: Path) -> np.ndarray:
     """(480, 640) float64 depth in metres, NaN where the device gave no data."""
     raw = np.fromfile(path, dtype="<u2", offset=PGM_HEADER_BYTES)
-    if raw.size != 640 * 480:
+    w, h = FRAME_SIZE
+    if raw.size != w * h:
         raise ValueError(f"{path}: expected 640 x 480 samples after the header, got {raw.size}")
-    raw = raw.reshape(480, 640).astype(np.float64)
+    raw = raw.reshape(h, w).astype(np.float64)
     return np.where(raw >= NYU_NO_DATA, np.nan, NYU_DEPTH_A / (NYU_DEPTH_B - raw))
 
 

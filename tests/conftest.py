@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 REAL_PATTERN = SHARED_DATA / "kinect_pattern" / "kinect_v1_pattern_3x3.png"
 KINECT = ROOT / "configs" / "sensors" / "kinect_v1.yaml"
+KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's A.3 values, no device effects
 PRO2 = ROOT / "configs" / "sensors" / "matterport_pro2.yaml"
 
 
@@ -22,13 +23,26 @@ def kinect():
 
 
 @pytest.fixture(scope="session")
+def kinect_paper():
+    """The paper's Kinect (A.3): for tests of mechanisms (fitting, kernels) that the device's noise would only blur."""
+    return load_sensor(KINECT_PAPER)
+
+
+@pytest.fixture(scope="session")
 def kinect_real_pattern(kinect):
     assert REAL_PATTERN.is_file(), f"real pattern missing: {REAL_PATTERN}"
     return kinect.replace(pattern=kinect.pattern.__class__(source="image", path=str(REAL_PATTERN), focal_px=460.0))
 
 
 def small_kinect(cfg, scale: int = 4, **changes):
-    """The Kinect preset at 1/scale resolution (same fields of view; f and disparities scale by 1/scale)."""
+    """The Kinect preset at 1/scale resolution (same fields of view; f and disparities scale by 1/scale; a disparity
+    lattice keeps its depth values: scale times the steps per pixel, its offset / scale)."""
+    extensions = dict(cfg.extensions)
+    if "disparity_quantization" in extensions:
+        q = extensions["disparity_quantization"]
+        extensions["disparity_quantization"] = {**q, "steps_per_px": q["steps_per_px"] * scale,
+                                                "offset_px": q["offset_px"] / scale}  # fmt: skip
+    changes = {"extensions": extensions, **changes}
     return cfg.replace(
         width_px=cfg.width_px // scale,
         height_px=cfg.height_px // scale,

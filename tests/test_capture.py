@@ -18,11 +18,11 @@ def render(cap, scene, seed=0, offsets=None):
 
 
 def test_wall_depth_and_falloff(kinect):
-    cfg = small_kinect(kinect, noise=kinect.noise.__class__(0.0, 0.0))
+    cfg = small_kinect(kinect)
     cap = Capture(cfg)
-    with torch.no_grad():
-        near = render(cap, MitsubaScene(wall_scene(1.0)))
-        far = render(cap, MitsubaScene(wall_scene(2.0)))
+    with torch.no_grad():  # noise-free: the camera's soft floor at 0 lifts every dark pixel by ln 2 / 200
+        near = cap(MitsubaScene(wall_scene(1.0)), torch.eye(3), torch.zeros(3), noise=False)
+        far = cap(MitsubaScene(wall_scene(2.0)), torch.eye(3), torch.zeros(3), noise=False)
     assert torch.allclose(near.depth_clean, torch.ones_like(near.depth_clean), atol=1e-5)
     assert near.hit.all() and (near.shadow < 0.01).all()
     # The pattern's mean brightness follows eta_c / z^2: twice as far, a quarter as bright. Compared on the central
@@ -39,7 +39,8 @@ def test_box_casts_a_shadow_on_the_side_away_from_the_emitter(kinect):
         res = render(Capture(cfg), MitsubaScene(box_scene()))
     row = res.shadow[0, 0, cfg.height_px // 2]
     u_left = cfg.cx_px - cfg.fx_px * 0.15 / 1.0
-    assert row[int(u_left) - 3] > 0.99 and row[int(u_left) + 3] < 0.01  # just left of the box: shadowed
+    band = cfg.focal_baseline * (1 / 1.0 - 1 / 1.5)  # the wall's shadow band left of the box, px (box_scene)
+    assert row[round(u_left - band / 2)] > 0.99 and row[int(u_left) + 3] < 0.01  # just left of the box: shadowed
     u_right = cfg.cx_px + cfg.fx_px * 0.15 / 1.0
     assert (row[int(u_right) + 2 :] < 0.01).all()  # right of the box (towards the emitter): lit
 

@@ -8,11 +8,11 @@ import yaml
 from dds_model.config import load_scene, load_sensor, save_sensor
 from dds_model.errors import ConfigError
 from dds_model.scene import MitsubaScene
-from tests.conftest import KINECT, PRO2, ROOT
+from tests.conftest import KINECT, KINECT_PAPER, PRO2, ROOT
 
 
 def test_presets_hold_the_papers_values():
-    k = load_sensor(KINECT)
+    k = load_sensor(KINECT_PAPER)  # the shipped kinect_v1.yaml is the device: tests/test_kinect_preset.py
     assert (k.width_px, k.height_px, k.fx_px, k.baseline_m) == (640, 480, 572.41, 0.075)
     assert (k.z_min_m, k.z_max_m, k.block_size_px, k.eta_c, k.xi_m, k.beta, k.n_sub) == (
         0.4, 4.0, 9, 1.5e6, 0.005, 15.0, 2
@@ -83,7 +83,7 @@ def write_scene(tmp_path, objects):
 
 def test_missing_mesh_file(tmp_path):
     path = write_scene(tmp_path, [{"name": "m", "mesh": "missing.ply"}])
-    with pytest.raises(ConfigError, match="mesh file not found") as info:
+    with pytest.raises(ConfigError, match="cannot read mesh") as info:
         load_scene(path)
     assert info.value.field == "objects[0].mesh"
 

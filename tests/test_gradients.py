@@ -37,6 +37,8 @@ def test_every_parameter_gets_a_gradient_with_the_conv_post_process(kinect):
     expected = {
         "capture.xi", "capture.eta_c", "capture.mu_n", "capture.sigma_n", "capture.pattern.image", "matcher.beta",
         "post.conv1.weight", "post.conv1.bias", "post.conv2.weight", "post.conv2.bias",
+        # the preset's IR noise (its speckle shape and read noise are fitted parameters of the ir_noise extension)
+        "extensions.ir_noise.coords.speckle_shape", "extensions.ir_noise.coords.read_sigma_counts",
     }  # fmt: skip
     assert set(g) == expected
     for name, grad in g.items():

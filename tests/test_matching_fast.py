@@ -88,8 +88,9 @@ def test_random_float32_costs_are_bit_identical():
 
 
 @pytest.fixture(scope="module")
-def kinect_frame(kinect):
-    pipe = DDSPipeline(small_kinect(kinect, 4)).eval()
+def kinect_frame(kinect_paper):
+    # The paper's sensor: the kernels' equality with the reference does not need the device's noise and lattice.
+    pipe = DDSPipeline(small_kinect(kinect_paper, 4)).eval()
     with torch.no_grad():
         cap = pipe.capture(MitsubaScene(load_scene(ROOT / "configs/scenes/tabletop.yaml")), torch.eye(3),
                            torch.zeros(3), None, torch.Generator().manual_seed(0))  # fmt: skip

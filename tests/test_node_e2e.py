@@ -214,7 +214,9 @@ def test_wall_stream_camera_info_and_a_complete_mcap_after_sigterm(tmp_path, fil
         valid = img[img > 0]
         assert valid.size > 0.8 * img.size
         assert abs(np.median(valid) / 1000.0 - WALL_M) <= 0.01 * WALL_M  # the known wall, within 1 %
-        assert abs(f.get_distance(80, 60) - WALL_M) <= 0.01 * WALL_M
+        # One pixel: the device's noise at 1.5 m is 3.5 mm (Nguyen) at 640 x 480, four times that at a quarter of
+        # the focal length: within 3 % (3 sigma).
+        assert abs(f.get_distance(80, 60) - WALL_M) <= 0.03 * WALL_M
         # camera_info of the same stamp and frame, matching the image and the sensor
         info = f.camera_info
         assert m.stamp_to_ns(info.header.stamp) == f.get_stamp_ns() and info.header.frame_id == m.DEPTH_FRAME_ID

@@ -26,7 +26,7 @@ from dds_model.noise_study import (
 )
 from dds_model.pipeline import DDSPipeline
 from dds_model.scene import MitsubaScene
-from tests.conftest import KINECT, ROOT, wall_scene
+from tests.conftest import KINECT, KINECT_PAPER, ROOT, wall_scene
 
 
 def test_published_models_known_values():
@@ -53,7 +53,8 @@ def test_formula_lattice_reproduces_the_real_kinects_levels():
 
 
 def test_quantized_kinect_emits_values_on_the_real_lattice():
-    cfg = kinect_lattice_sensor(load_sensor(KINECT))
+    # The paper's sensor with the extension on (the shipped preset has it on: tests/test_kinect_preset.py).
+    cfg = kinect_lattice_sensor(load_sensor(KINECT_PAPER))
     lattice = kinect_lattice_mm()
     pipe = DDSPipeline(cfg)
     for z in (1.0, 2.2, 3.4):
@@ -64,7 +65,7 @@ def test_quantized_kinect_emits_values_on_the_real_lattice():
         assert values.size > 0.8 * mm.size
         assert np.isin(values, lattice).mean() >= 0.99
         # Without the extension the same wall's depths are not on the lattice (the test can fail).
-    plain = DDSPipeline(load_sensor(KINECT))
+    plain = DDSPipeline(load_sensor(KINECT_PAPER))
     with torch.no_grad():
         res = plain(MitsubaScene(wall_scene(2.2, rpy=(0.0, 25.0, 0.0))), torch.eye(3), torch.zeros(3))
     mm = depth_m_to_mm_u16(res.depth[0, 0].numpy(), res.valid[0, 0].numpy())
@@ -110,16 +111,20 @@ def test_noise_study_command_writes_its_tables_and_plot(tmp_path):
     data["image"] = {"width_px": 160, "height_px": 120}
     data["intrinsics"] = {"fx_px": 143.1, "fy_px": 143.1, "cx_px": 79.5, "cy_px": 59.5}
     data["pattern"]["focal_px"] = 115.0
+    data["extensions"]["disparity_quantization"].update(steps_per_px=32, offset_px=0.11348 / 4)  # the same lattice
     sensor = tmp_path / "small.yaml"
     sensor.write_text(yaml.safe_dump(data))
     out = tmp_path / "study"
     r = subprocess.run([sys.executable, "-m", "dds_model.cli", "noise-study", "--sensor", str(sensor), "--out",
                         str(out), "--no-quantized"], capture_output=True, text=True, cwd=ROOT)  # fmt: skip
     assert r.returncode == 0, r.stderr
-    for name in ("sigma_vs_distance.csv", "sigma_vs_tilt.csv", "sigma_vs_radius.csv", "noise_study.png"):
+    for name in ("sigma_vs_distance.csv", "sigma_vs_tilt.csv", "sigma_vs_radius.csv", "sigma_vs_lateral.csv",
+                 "noise_study.png"):  # fmt: skip
         assert (out / name).is_file(), name
-    summ = json.loads((out / "summary.json").read_text())["nguyen"]["off the shelf"]
-    assert 0 < summ["min_ratio_to_nguyen"] <= summ["max_ratio_to_nguyen"]
+    assert not (out / "sigma_vs_nyu_floor.csv").exists()  # the real frame is 640 x 480: compared at that size only
+    summ = json.loads((out / "summary.json").read_text())["sensors"]["kinect_v1"]
+    assert 0 < summ["distance_ratio_range"]["min"] <= summ["distance_ratio_range"]["max"]
+    assert set(summ["tilt_ratio_to_nguyen"]) == {f"{z} m, {a} deg" for z in (1.5, 2.5) for a in range(0, 71, 10)}
     lines = (out / "sigma_vs_distance.csv").read_text().splitlines()
     assert lines[0].startswith("sensor,z_m,sigma_m") and len(lines) == 16
 

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from dds_model.config import load_sensor
 from dds_model.pipeline import DDSPipeline
 from dds_model.scene import MitsubaScene
-from tests.conftest import box_scene, wall_scene
+from tests.conftest import KINECT, KINECT_PAPER, box_scene, wall_scene
 
 BORDER_PX = 20  # "away from the image border": the block's half-width plus the emitter's field-of-view margin
 
@@ -56,27 +57,31 @@ def test_tilted_wall_gives_the_right_plane(kinect):
     assert resid.abs().median() < 0.005 * z0
 
 
-def test_shadow_band_width_matches_geometry(kinect):
+@pytest.mark.parametrize("preset, erosion, box_share", [(KINECT_PAPER, 0, 0.9), (KINECT, 4, 0.8)])
+def test_shadow_band_width_matches_geometry(preset, erosion, box_share):
+    """``erosion``: pixels the device's matcher (ZNCC >= 0.82, fitted to the real frame's holes) loses beside each
+    edge of the band, where its 9 px blocks straddle the edge: at most the block's half-width. ``box_share``: the
+    device's speckle leaves a few more holes on the box's face near its edge."""
     z_wall, z_front, half = 1.5, 1.0, 0.15
-    res = simulate(kinect, box_scene(z_wall, z_front, half))
-    cfg = kinect
+    cfg = load_sensor(preset)
+    res = simulate(cfg, box_scene(z_wall, z_front, half))
     # Emitter at +x: the box shadows the wall on its left (away from the emitter). Between the camera's silhouette
     # of the box's front-left edge and the emitter's, the band is f b (1/z_front - 1/z_wall) px wide.
     predicted = cfg.focal_baseline * (1 / z_front - 1 / z_wall)
     u_edge = cfg.cx_px - cfg.fx_px * half / z_front  # the box's left silhouette column
     rows = range(int(cfg.cy_px - 0.5 * cfg.fy_px * half / z_front), int(cfg.cy_px + 0.5 * cfg.fy_px * half / z_front))
-    lo = int(round(u_edge - predicted)) - 15  # the window holds the whole band and a margin of measured wall
-    hi = int(round(u_edge)) + 3
+    lo = int(round(u_edge - predicted)) - 15 - erosion  # the window holds the whole band and a margin of measured wall
+    hi = int(round(u_edge)) + 3 + erosion
     widths = []
     for v in rows:
         valid = res.valid[0, 0, v].numpy()
-        assert valid[hi : hi + 20].mean() > 0.9, "the box itself should be measured"
+        assert valid[hi : hi + 20].mean() > box_share, "the box itself should be measured"
         widths.append(int((~valid[lo:hi]).sum()))
         # Left of the band, the wall is measured again at its own depth.
         wall = res.depth[0, 0, v, lo - 15 : lo]
         assert (wall - z_wall).abs().median() < 0.01 * z_wall
     width = float(np.median(widths))
-    assert abs(width - predicted) <= 2.0, f"band {width} px, geometry says {predicted:.2f} px"
+    assert predicted - 2.0 <= width <= predicted + 2.0 + 2 * erosion, f"band {width} px, geometry: {predicted:.2f} px"
     # And the band is on the left: right of the box the wall is valid straight away.
     u_right = int(round(cfg.cx_px + cfg.fx_px * half / z_front))
     assert res.valid[0, 0, int(cfg.cy_px), u_right + 3 : u_right + 20].float().mean() > 0.9

@@ -85,8 +85,8 @@ def best_heldout(meta):
     return meta["history"][meta["best_epoch"]]["heldout"]
 
 
-def test_recovers_beta_and_the_signal_to_noise_ratio(kinect, tmp_path):
-    nominal = train_sensor(kinect)
+def test_recovers_beta_and_the_signal_to_noise_ratio(kinect_paper, tmp_path):
+    nominal = train_sensor(kinect_paper)
     truth = nominal.replace(beta=25.0, eta_c=nominal.eta_c / 2, noise=NoiseConfig(0.0, 0.03))
     cap, sensor = make_capture(tmp_path, truth, nominal)
     meta = train(cap, sensor, tmp_path / "fit.pt", "--params", "beta,sigma_n,eta_c", "--epochs", "8", *SCHEDULE)
@@ -99,8 +99,8 @@ def test_recovers_beta_and_the_signal_to_noise_ratio(kinect, tmp_path):
     assert best_heldout(meta)["loss"] < 0.8 * meta["heldout_start"]["loss"]
 
 
-def test_recovers_xi_with_the_noise_known(kinect, tmp_path):
-    nominal = train_sensor(kinect)
+def test_recovers_xi_with_the_noise_known(kinect_paper, tmp_path):
+    nominal = train_sensor(kinect_paper)
     cap, sensor = make_capture(tmp_path, nominal.replace(xi_m=0.012), nominal)
     meta = train(cap, sensor, tmp_path / "fit.pt", "--params", "xi", "--epochs", "8", *SCHEDULE)
     assert meta["fitted"]["xi"] == pytest.approx(0.012, rel=0.10)
@@ -121,8 +121,8 @@ def distance_bias(depth_m):
     return np.where(depth_m > 0, depth_m + 0.02 * ((depth_m - 0.5) / 0.5) ** 2, 0.0)
 
 
-def test_conv_post_process_learns_what_the_physics_does_not_model(kinect, tmp_path):
-    nominal = train_sensor(kinect)
+def test_conv_post_process_learns_what_the_physics_does_not_model(kinect_paper, tmp_path):
+    nominal = train_sensor(kinect_paper)
     cap, sensor = make_capture(tmp_path, nominal, nominal, effect=distance_bias)
     meta = train(cap, sensor, tmp_path / "fit.pt", "--params", "conv", "--epochs", "5", "--patience", "5")
     # The conv starts as the identity, so the start evaluation is the error without it (same frames and seeds).
