@@ -29,6 +29,7 @@ import math
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -62,7 +63,7 @@ from dds_model.diagnose_rule import (
 from dds_model.errors import ConfigError
 from dds_model.io import read_capture
 from dds_model.pipeline import DDSPipeline
-from dds_model.progress import progress
+from dds_model.progress import note, progress
 from dds_model.scene import MitsubaScene
 
 EXPLAINED_RATIO = 1.5  # nominal held-out score <= this x the floor: the nominal model explains the data
@@ -228,11 +229,16 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     source = str(sensor_path) if sensor_path else str(Path(capture_dir) / "sensor.yaml")
     nominal = load_sensor(sensor_path) if sensor_path else capture.sensor
     names = _effect_names(effects, nominal)
+    start = time.monotonic()
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
+    note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - start:.0f} s); scoring the nominal "
+         f"model on frames {held_part.frames}")  # fmt: skip
     pipe = DDSPipeline(nominal).eval()
     before, before_stats = evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)
     floor, floor_stats = floor_score(pipe, obs, held_part, seed)
+    note(f"diagnose: nominal score {before.score_mm:.2f} mm, floor {floor.score_mm:.2f} mm "
+         f"({time.monotonic() - start:.0f} s); fitting {len(names)} extensions")  # fmt: skip
     units = before_stats.crps_sum.size // len(held_part.frames)
     weights = bootstrap_weights(len(held_part.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
     excess = paired(before_stats, floor_stats, weights)  # how far above its floor the nominal model is
@@ -300,6 +306,8 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
             "tile_px": tile,
         },  # fmt: skip
     }
+    note(f"diagnose: named {[c.fitted.name for c in named] or cause} ({time.monotonic() - start:.0f} s); residual "
+         "structure and report")  # fmt: skip
     with torch.no_grad():
         every = list(range(len(capture.frames)))
         sim_before = simulate(pipe, obs, every, seed + EVAL_SEED_STREAM)[:2]

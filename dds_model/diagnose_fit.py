@@ -29,12 +29,11 @@ DRAWS = 2  # simulated noise draws per frame (pooled per tile)
 # coordinate moves by e^lr per step); with the cosine decay a fit can travel about steps x lr / 2 units.
 LR_AFTER_MATCHER, STEPS_AFTER_MATCHER = 0.3, 150
 LR_IR, STEPS_IR = 0.25, 30
-# What a fit looks at in a large capture (the tests' 160 x 120 frames are fitted whole): an after-matcher fit's loss
-# on a fixed random subset of pixels; an ir fit (the matcher with gradients, the costly part) on two frames and bands
-# of rows (``_bands``).
+# What a fit looks at in a large capture (``_views``; the tests' captures are fitted whole): two fitting frames, bands
+# of rows, and an after-matcher fit's loss on a fixed random subset of their pixels.
+FIT_FRAMES = 2
+FIT_PIXELS = 40_000  # per frame: larger frames are fitted on bands of rows
 AFTER_MATCHER_FIT_PIXELS = 60_000
-IR_FIT_FRAMES = 2
-IR_FIT_PIXELS = 40_000  # per frame
 BAND_ROWS = 48
 SOFT_VALID_T = 0.05  # temperature of the soft validity (as losses.LossConfig)
 EVAL_SEED_STREAM = 7919  # held-out scoring draws use seeds offset by this (fixed across candidates)
@@ -163,7 +162,7 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
     block = {**cls.defaults, **cls.fit_start}
     block.update(prefit_block(cls, obs, part, nominal))
     sensor = windowed(sensor_with(nominal, {**base, name: block}))
-    views = _bands(sensor, obs, part) if cls.stage == "ir" else [(sensor, obs, part)]
+    views = _views(sensor, obs, part, rows=not getattr(cls, "whole_image", False))
     pipes = [DDSPipeline(v[0]).eval() for v in views]
     for pipe in pipes:
         for p in pipe.parameters():
@@ -181,17 +180,18 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
                   len(cls.fittable) + len(cls.prefitted))  # fmt: skip
 
 
-def _bands(sensor: SensorConfig, obs: Observed, part: Part) -> list[tuple[SensorConfig, Observed, Part]]:
-    """Where an ``ir`` fit runs the matcher: at most IR_FIT_FRAMES fitting frames (the first and the last) and, in
-    frames of more than IR_FIT_PIXELS pixels, BAND_ROWS-row bands spread evenly over the image, each seen by the
-    sensor cropped to it (the same camera: height and principal point moved, so references and rays are those of
-    the full frame's rows). IR effects act alike everywhere in the image; the band edges are left out of the loss.
-    Small captures (the tests' 160 x 120) are fitted whole."""
-    keep = sorted({0, len(part.frames) - 1}) if len(part.frames) > IR_FIT_FRAMES else list(range(len(part.frames)))
+def _views(sensor: SensorConfig, obs: Observed, part: Part, rows: bool) -> list[tuple[SensorConfig, Observed, Part]]:
+    """What a fit looks at: at most FIT_FRAMES fitting frames (the first and the last, so a drift keeps its time
+    span) and, with ``rows``, in frames of more than FIT_PIXELS pixels, BAND_ROWS-row bands spread evenly over the
+    image from its top to its bottom, each seen by the sensor cropped to it (the same camera: height and principal
+    point moved, so references, rays and an extension's pixel coordinates are those of the full frame's rows). The
+    band edges are left out of the loss. An extension whose parameters span the whole image (``whole_image = True``)
+    is fitted on whole frames. The tests' captures (4 frames of 160 x 120: 2 fitting frames) are fitted whole."""
+    keep = sorted({0, len(part.frames) - 1}) if len(part.frames) > FIT_FRAMES else list(range(len(part.frames)))
     frames = [part.frames[k] for k in keep]
     _, _, h, w = obs.measured.shape
-    n_bands = math.ceil(IR_FIT_PIXELS / (BAND_ROWS * w))
-    if h * w <= IR_FIT_PIXELS or n_bands * BAND_ROWS >= h:
+    n_bands = math.ceil(FIT_PIXELS / (BAND_ROWS * w))
+    if not rows or h * w <= FIT_PIXELS or n_bands * BAND_ROWS >= h:
         rows = [(0, h)]
     else:
         starts = torch.linspace(0, h - BAND_ROWS, n_bands).round().long().tolist()
@@ -212,7 +212,7 @@ def _bands(sensor: SensorConfig, obs: Observed, part: Part) -> list[tuple[Sensor
 
 def _descend(views, ext, seed: int) -> None:
     """Adam on ``ext``'s coordinates; ``views``: (pipeline, observed, part) triples whose losses add, weighted by
-    their pixels (one for after-matcher fits, the bands of ``_bands`` for ir fits)."""
+    their pixels (one for after-matcher fits, the bands of ``_views`` for ir fits)."""
     params = list(ext.coords.values())
     after_matcher = ext.stage != "ir"
     steps, lr = (STEPS_AFTER_MATCHER, LR_AFTER_MATCHER) if after_matcher else (STEPS_IR, LR_IR)
@@ -268,15 +268,13 @@ def _gather(x: torch.Tensor, pick: torch.Tensor) -> torch.Tensor:
 
 
 def _match_cache(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int):
-    """The matcher's raw (disparity, valid) for DRAWS noise draws of ``frames``, each (F, 1, H, W)."""
+    """The matcher's raw (disparity, valid) for DRAWS noise draws of ``frames``, each (F, 1, H, W): those of
+    ``simulate`` (kept in ``obs.matched``, so every after-matcher candidate on the same IR model shares them)."""
     out = []
-    with torch.no_grad():
-        for s in range(DRAWS):
-            gen = torch.Generator().manual_seed(seed + s)
-            ir = pipe.sensor_noise(obs.ir_clean[frames], gen)
-            window = pipe.search_window(obs.depth_clean[frames])
-            m = pipe.matcher(ir, pipe.references(pipe.capture), window)
-            out.append((m.disparity, pipe.validity(m.valid, m.disparity, obs.shadow[frames])))
+    for s in range(DRAWS):
+        _simulate_cached(pipe, obs, frames, seed + s, 1)
+        disparity, valid, _ = obs.matched[(_ir_model(pipe), tuple(frames), seed + s)]
+        out.append((disparity, valid))
     return out
 
 

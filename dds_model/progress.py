@@ -42,3 +42,12 @@ def progress(items: Iterable, label: str, total: int | None = None, stream=None)
     elif last_line is not None:
         stream.write(f"{label}: {n}/{n}  {time.monotonic() - start:.1f} s (done)\n")
         stream.flush()
+
+
+def note(message: str, stream=None) -> None:
+    """One line on stderr for a phase of long work between progress loops (DDS_PROGRESS=0 silences it)."""
+    if os.environ.get("DDS_PROGRESS") == "0":
+        return
+    stream = stream or sys.stderr
+    stream.write(message + "\n")
+    stream.flush()

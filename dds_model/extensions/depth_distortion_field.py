@@ -30,6 +30,7 @@ class DepthDistortionField(Extension):
     fittable = dict.fromkeys(KNOTS, (LINEAR, 0.01))  # a unit of the coordinate is 1 % of depth
     fit_start = dict.fromkeys(KNOTS, 1.0)
     positive = KNOTS
+    whole_image = True  # the knots span the image: ``dds diagnose`` fits it on whole frames, not on bands of rows
 
     def grid(self) -> torch.Tensor:
         """(1, 1, GRID_ROWS, GRID_COLS) the multiplier at the knots."""
