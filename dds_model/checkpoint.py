@@ -47,6 +47,11 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     for key in ("sensor", "state_dict"):
         if key not in payload:
             raise ConfigError(path, key, "missing from checkpoint")
+    state = payload["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(k, str) and torch.is_tensor(v) for k, v in state.items()):
+        raise ConfigError(path, "state_dict", f"expected a mapping of names to tensors, got {type(state).__name__}")
+    if not isinstance(payload.get("meta", {}), dict):
+        raise ConfigError(path, "meta", f"expected a mapping, got {type(payload['meta']).__name__}")
     return payload
 
 

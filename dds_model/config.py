@@ -24,6 +24,22 @@ POSTPROCESS_KINDS = ("none", "normal", "conv")
 PATTERN_SOURCES = ("generate", "image")
 # An object's name becomes a file name in a capture folder (meshes/NAME.ply): a plain name, never a path.
 OBJECT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+# Upper bounds, checked on load before anything is allocated (a width of 1e9 would ask for gigabytes first).
+MAX_IMAGE_SIDE_PX = 16384  # a camera image's or a pattern's width or height
+MAX_IMAGE_PIXELS = 4096 * 4096  # width x height of either; the presets are 640 x 480 and 1024 x 1280
+MAX_HIDDEN = 1024  # filters of the conv post-process's hidden layer (A.1 uses 32)
+MAX_WINDOW_PX = 1024.0  # the local soft-argmax window's std: beyond the image it is the full soft-argmax anyway
+MAX_BETA = 1e6  # softargmax inverse temperature (the presets use 15 and 25): beta * ZNCC must stay a float32
+MAX_EXTENT_M = 1e4  # any length, size or coordinate of a scene, pose or trajectory, metres
+MAX_ANGLE_DEG = 1e4  # any angle of a pose
+
+
+def _finite(x: int | float) -> bool:
+    """A finite number that a float holds (an int of 400 digits is not one)."""
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
 
 
 class Fields:
@@ -60,7 +76,7 @@ class Fields:
         if isinstance(v, bool) or not isinstance(v, int | float) or (integer and not isinstance(v, int)):
             kind = "an integer" if integer else "a number"
             raise self.error(key, f"expected {kind}, got {brief(v)}")
-        if not math.isfinite(v):
+        if not _finite(v):
             raise self.error(key, f"must be finite, got {brief(v)}")
         if lo is not None and (v < lo or (lo_open and v == lo)):
             raise self.error(key, f"must be {'>' if lo_open else '>='} {lo}, got {brief(v)}")
@@ -84,17 +100,23 @@ class Fields:
             raise self.error(key, f"expected true or false, got {brief(v)}")
         return v
 
-    def vector(self, key: str, length: int, default: Any = ..., *, positive=False) -> Any:
+    def vector(self, key: str, length: int, default: Any = ..., *, positive=False, bound=None, integer=False) -> Any:
+        """A list of ``length`` finite numbers (> 0 with ``positive``; at most ``bound`` in magnitude; integers
+        with ``integer``), as a tuple of floats (ints with ``integer``)."""
         v = self.raw(key, default)
         if v is default and default is not ...:
             return v
+        kind = int if integer else int | float
         bad = not isinstance(v, list | tuple) or len(v) != length
-        bad = bad or any(isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) for x in v)
+        bad = bad or any(isinstance(x, bool) or not isinstance(x, kind) or not _finite(x) for x in v)
         if bad:
-            raise self.error(key, f"expected a list of {length} finite numbers, got {brief(v)}")
+            what = "integers" if integer else "finite numbers"
+            raise self.error(key, f"expected a list of {length} {what}, got {brief(v)}")
         if positive and any(x <= 0 for x in v):
             raise self.error(key, f"every entry must be > 0, got {brief(v)}")
-        return tuple(float(x) for x in v)
+        if bound is not None and any(abs(x) > bound for x in v):
+            raise self.error(key, f"every entry must be at most {bound:g} in magnitude, got {brief(v)}")
+        return tuple(int(x) if integer else float(x) for x in v)
 
     def sub(self, key: str, *, required: bool = True) -> Fields | None:
         v = self.raw(key, None if not required else ..., required=required)
@@ -121,6 +143,7 @@ class PatternConfig:
     height_px: int = 495
     tiles: tuple[int, int] = (3, 3)  # (rows, cols) of identical tiles (generated patterns)
     fill: float = 0.11  # share of bright spot cells, 0..1 (generated patterns)
+    min_gap_cells: int = 0  # dark cells kept between any two spots (generated; the real Kinect pattern has 1)
     seed: int = 0  # generator seed
     focal_px: float = 460.0  # emitter focal length in pattern pixels: sets its field of view (wider than the camera's)
 
@@ -196,6 +219,9 @@ class SensorConfig:
         return dataclasses.replace(self, **changes)
 
 
+MAX_PATTERN_GAP_CELLS = 8
+
+
 def _parse_pattern(f: Fields, base_dir: Path) -> PatternConfig:
     src = f.string("source", "generate", PATTERN_SOURCES)
     path = f.string("path", None)
@@ -205,19 +231,30 @@ def _parse_pattern(f: Fields, base_dir: Path) -> PatternConfig:
         p = Path(path)
         p = p if p.is_absolute() else (base_dir / p)
         if not p.is_file():
-            raise f.error("path", f"pattern image not found: {p}")
+            raise f.error("path", "cannot read pattern image (no such file, or not a file)")
         path = str(p.resolve())
-    tiles = f.vector("tiles", 2, (3, 3), positive=True)
+    tiles = f.vector("tiles", 2, (3, 3), positive=True, integer=True)
+    width = f.number("width_px", 633, lo=8, hi=MAX_IMAGE_SIDE_PX, integer=True)
+    height = f.number("height_px", 495, lo=8, hi=MAX_IMAGE_SIDE_PX, integer=True)
+    if width * height > MAX_IMAGE_PIXELS:
+        raise f.error("width_px", f"width_px x height_px must be at most {MAX_IMAGE_PIXELS}, got {width} x {height}")
+    if tiles[0] > height or tiles[1] > width:
+        raise f.error("tiles", f"(rows, cols) must be at most the pattern's {height} x {width} cells, got {tiles}")
     cfg = PatternConfig(
         source=src,
         path=path,
-        width_px=f.number("width_px", 633, lo=8, integer=True),
-        height_px=f.number("height_px", 495, lo=8, integer=True),
-        tiles=(int(tiles[0]), int(tiles[1])),
+        width_px=width,
+        height_px=height,
+        tiles=tiles,
         fill=f.number("fill", 0.11, lo=0.0, hi=1.0, lo_open=True),
+        min_gap_cells=f.number("min_gap_cells", 0, lo=0, hi=MAX_PATTERN_GAP_CELLS, integer=True),
         seed=f.number("seed", 0, lo=0, integer=True),
-        focal_px=f.number("focal_px", 460.0, lo=0.0, lo_open=True),
+        focal_px=f.number("focal_px", 460.0, lo=0.0, lo_open=True, hi=1e6),
     )
+    # Random sequential addition with a gap g jams near 0.7 / (g + 1)^2 of the cells; 0.6 / (g + 1)^2 is always reached.
+    most = 0.6 / (cfg.min_gap_cells + 1) ** 2
+    if cfg.source == "generate" and cfg.min_gap_cells and cfg.fill > most:
+        raise f.error("fill", f"at most {most:.3g} with min_gap_cells {cfg.min_gap_cells}, got {cfg.fill}")
     f.done()
     return cfg
 
@@ -232,28 +269,30 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
     f = Fields(data, source, "")
     name = f.string("name")
     img = f.sub("image")
-    width = img.number("width_px", lo=16, integer=True)
-    height = img.number("height_px", lo=16, integer=True)
+    width = img.number("width_px", lo=16, hi=MAX_IMAGE_SIDE_PX, integer=True)
+    height = img.number("height_px", lo=16, hi=MAX_IMAGE_SIDE_PX, integer=True)
+    if width * height > MAX_IMAGE_PIXELS:
+        raise img.error("width_px", f"width_px x height_px must be at most {MAX_IMAGE_PIXELS}, got {width} x {height}")
     img.done()
     k = f.sub("intrinsics")
-    fx = k.number("fx_px", lo=0.0, lo_open=True)
-    fy = k.number("fy_px", lo=0.0, lo_open=True)
+    fx = k.number("fx_px", lo=0.0, lo_open=True, hi=1e6)
+    fy = k.number("fy_px", lo=0.0, lo_open=True, hi=1e6)
     cx = k.number("cx_px", (width - 1) / 2.0)
     cy = k.number("cy_px", (height - 1) / 2.0)
     k.done()
-    baseline = f.number("baseline_m", lo=0.0, lo_open=True)
+    baseline = f.number("baseline_m", lo=0.0, lo_open=True, hi=MAX_EXTENT_M)
     rng = f.sub("depth_range_m")
-    z_min = rng.number("min", lo=0.0, lo_open=True)
-    z_max = rng.number("max", lo=0.0, lo_open=True)
+    z_min = rng.number("min", lo=0.0, lo_open=True, hi=MAX_EXTENT_M)
+    z_max = rng.number("max", lo=0.0, lo_open=True, hi=MAX_EXTENT_M)
     if z_min >= z_max:
         raise rng.error("min", f"must be < depth_range_m.max ({z_max}), got {z_min}")
     rng.done()
-    w = f.number("block_size_px", lo=3, integer=True)
+    w = f.number("block_size_px", lo=3, hi=255, integer=True)
     if w % 2 == 0:
         raise f.error("block_size_px", f"must be odd (the block is centred on its pixel), got {w}")
     eta_c = f.number("eta_c", lo=0.0, lo_open=True)
     xi = f.number("xi_m")
-    beta = f.number("beta", lo=0.0, lo_open=True)
+    beta = f.number("beta", lo=0.0, lo_open=True, hi=MAX_BETA)
     n_sub = f.number("n_sub", lo=1, hi=16, integer=True)
     tau = f.number("shadow_softness_m", 0.001, lo=0.0, lo_open=True)
     ambient = f.number("ambient", 0.0, lo=0.0)
@@ -268,9 +307,9 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
     matching = MatchingConfig()
     if (mf := f.sub("matching", required=False)) is not None:
         matching = MatchingConfig(
-            window_px=mf.number("window_px", 2.0, lo=0.0),
+            window_px=mf.number("window_px", 2.0, lo=0.0, hi=MAX_WINDOW_PX),
             min_zncc=mf.number("min_zncc", 0.6, lo=-1.0, hi=1.0),
-            band_rows=mf.number("band_rows", 48, lo=1, integer=True),
+            band_rows=mf.number("band_rows", 48, lo=1, hi=MAX_IMAGE_SIDE_PX, integer=True),
             zbuffer_range=mf.boolean("zbuffer_range", False),
             eps=mf.number("eps", 1e-10, lo=0.0, lo_open=True),
         )
@@ -280,7 +319,7 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
         post = PostprocessConfig(
             kind=qf.string("kind", "none", POSTPROCESS_KINDS),
             sigma_m=qf.number("sigma_m", 0.0, lo=0.0),
-            hidden=qf.number("hidden", 32, lo=1, integer=True),
+            hidden=qf.number("hidden", 32, lo=1, hi=MAX_HIDDEN, integer=True),
         )
         qf.done()
     extensions = {}
@@ -319,6 +358,10 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
         extensions=extensions,
         source=str(source),
     )
+    fb = cfg.focal_baseline
+    if fb / z_min > width:  # checked before disparity_range rounds it (1e-30 m would overflow)
+        raise ConfigError(source, "depth_range_m.min", f"gives disparities beyond the image's {width} px (f*b/z_min = "
+                          f"{fb / z_min:.4g}); the nearest depth must be at least {fb / width:.4g} m")  # fmt: skip
     d_min, d_max = cfg.disparity_range
     if d_min < 1:
         raise ConfigError(source, "depth_range_m.max", f"gives a disparity below 1 px (f*b/z_max = {d_min})")
@@ -341,6 +384,8 @@ def sensor_to_dict(cfg: SensorConfig) -> dict[str, Any]:
         pattern["path"] = p.path
     else:
         pattern.update(width_px=p.width_px, height_px=p.height_px, tiles=list(p.tiles), fill=p.fill, seed=p.seed)
+        if p.min_gap_cells:
+            pattern["min_gap_cells"] = p.min_gap_cells
     out = {
         "name": cfg.name,
         "image": {"width_px": cfg.width_px, "height_px": cfg.height_px},
@@ -408,8 +453,8 @@ def _parse_pose(f: Fields | None) -> Pose:
     if f is None:
         return Pose()
     pose = Pose(
-        translation=f.vector("translation", 3, (0.0, 0.0, 0.0)),
-        rotation_rpy_deg=f.vector("rotation_rpy_deg", 3, (0.0, 0.0, 0.0)),
+        translation=f.vector("translation", 3, (0.0, 0.0, 0.0), bound=MAX_EXTENT_M),
+        rotation_rpy_deg=f.vector("rotation_rpy_deg", 3, (0.0, 0.0, 0.0), bound=MAX_ANGLE_DEG),
     )
     f.done()
     return pose
@@ -453,15 +498,16 @@ def parse_scene(data: Any, source: Path | str, base_dir: Path | None = None) -> 
         prim, size, mesh, scale = None, (), None, 1.0
         if has_prim:
             prim = f.string("primitive", choices=PRIMITIVES)
-            size = f.vector("size", PRIMITIVE_SIZE_LEN[prim], positive=True)
+            size = f.vector("size", PRIMITIVE_SIZE_LEN[prim], positive=True, bound=MAX_EXTENT_M)
         else:
             rel = f.string("mesh")
             p = Path(rel)
             p = p if p.is_absolute() else base_dir / p
             if not p.is_file():
-                raise f.error("mesh", f"mesh file not found: {p}")
+                # The same words whatever the reason: a scene file must not tell whether some path exists.
+                raise f.error("mesh", f"cannot read mesh {p.resolve()} (no such file, or not a file)")
             mesh = str(p.resolve())
-            scale = f.number("scale", 1.0, lo=0.0, lo_open=True)
+            scale = f.number("scale", 1.0, lo=0.0, lo_open=True, hi=MAX_EXTENT_M)
         pose = _parse_pose(f.sub("pose", required=False))
         reflectance = 0.8
         if (mf := f.sub("material", required=False)) is not None:

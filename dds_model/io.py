@@ -14,10 +14,10 @@ failed or interrupted run leaves nothing half-written.
 
 from __future__ import annotations
 
+import contextlib
 import csv
-import os
 import shutil
-import tempfile
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,7 +25,11 @@ import cv2
 import numpy as np
 import yaml
 
+from dds_model.atomic import atomic_folder, check_folder_destination
 from dds_model.config import (
+    MAX_EXTENT_M,
+    MAX_IMAGE_PIXELS,
+    MAX_IMAGE_SIDE_PX,
     SceneConfig,
     SensorConfig,
     load_scene,
@@ -38,6 +42,10 @@ from dds_model.conventions import IR_PNG_SCALE, UINT16_MAX, is_rotation, quatern
 from dds_model.errors import ConfigError
 
 FRAMES_HEADER = ["frame", "stamp_ns", "depth", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
+# What a capture folder holds: the only names --overwrite replaces (a folder with anything else is left alone).
+CAPTURE_ENTRIES = ("sensor.yaml", "scene.yaml", "frames.csv", "depth", "ir", "gt_depth", "meshes", "preview.png")
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+MAX_STAMP_NS = 2**63 - 1  # stamps are int64 ns (ROS 2 builtin_interfaces/Time)
 
 
 @dataclass(frozen=True)
@@ -60,10 +68,33 @@ def write_png_u16(path: Path, image: np.ndarray) -> None:
         raise OSError(f"{path}: could not write PNG")
 
 
-def read_png_u16(path: Path, source: Path, field: str) -> np.ndarray:
-    """Read a (H, W) uint16 PNG. Raises ConfigError naming ``source`` and ``field`` otherwise."""
+def png_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk (its first 24 bytes), or None when the file does not start like a
+    PNG. Read before decoding: a 20000 x 20000 PNG is a few kB on disk and 800 MB once decoded."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+def read_png_u16(path: Path, source: Path, field: str, expect: tuple[int, int] | None = None) -> np.ndarray:
+    """Read a (H, W) uint16 PNG, its size checked from its header first: ``expect`` (height, width) when given,
+    else at most MAX_IMAGE_PIXELS. Raises ConfigError naming ``source`` and ``field`` otherwise."""
     if not path.is_file():
         raise ConfigError(source, field, f"file not found: {path}")
+    size = png_size(path)
+    if size is None:
+        raise ConfigError(source, field, f"not a PNG file: {path}")
+    w, h = size
+    if (
+        (expect is not None and (h, w) != tuple(expect))
+        or w * h > MAX_IMAGE_PIXELS
+        or w > MAX_IMAGE_SIDE_PX
+        or (h > MAX_IMAGE_SIDE_PX)
+    ):
+        want = f"{expect[1]} x {expect[0]}" if expect is not None else f"at most {MAX_IMAGE_PIXELS} pixels"
+        raise ConfigError(path, "size", f"is {w} x {h} (PNG header), expected {want} (not decoded)")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ConfigError(source, field, f"not a readable image: {path}")
@@ -90,24 +121,26 @@ def preview_image(ir: np.ndarray, depth_mm: np.ndarray, z_range_m: tuple[float, 
 
 
 class CaptureWriter:
-    """Writes a capture folder atomically. Use as a context manager; the folder appears only if the block succeeds.
+    """Writes a capture folder atomically. Use as a context manager; the folder appears only if the block succeeds
+    (``atomic.atomic_folder``: written beside it, renamed into place, modes from the umask; a killed run's
+    temporary folder is removed by the next capture into the same destination).
 
     Args:
-        out: destination folder (must not exist, or be empty).
+        out: destination folder (must not exist, or be empty, unless ``overwrite``).
         sensor, scene: written as sensor.yaml and scene.yaml (mesh files copied into meshes/).
+        overwrite: replace an existing capture folder.
     """
 
-    def __init__(self, out: str | Path, sensor: SensorConfig, scene: SceneConfig):
+    def __init__(self, out: str | Path, sensor: SensorConfig, scene: SceneConfig, *, overwrite: bool = False):
         self.out = Path(out)
-        if self.out.exists() and (not self.out.is_dir() or any(self.out.iterdir())):
-            raise ConfigError(self.out, "--out", "already exists and is not an empty folder")
+        check_folder_destination(self.out, overwrite, CAPTURE_ENTRIES)
         self.mesh_files = _mesh_files(scene)
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", dir=self.out.parent))
-        self.sensor, self.scene = sensor, scene
+        self.sensor, self.scene, self.overwrite = sensor, scene, overwrite
         self.rows: list[list] = []
+        self._stack = contextlib.ExitStack()
 
     def __enter__(self) -> CaptureWriter:
+        self.tmp = self._stack.enter_context(atomic_folder(self.out, overwrite=self.overwrite, owned=CAPTURE_ENTRIES))
         try:
             for sub in ("depth", "ir", "gt_depth"):
                 (self.tmp / sub).mkdir()
@@ -121,7 +154,7 @@ class CaptureWriter:
             text = yaml.safe_dump(scene_to_dict(self.scene, mesh_paths), sort_keys=False)
             (self.tmp / "scene.yaml").write_text(text)
         except BaseException:
-            shutil.rmtree(self.tmp, ignore_errors=True)  # __exit__ is not called when __enter__ fails
+            self._stack.__exit__(*sys.exc_info())  # __exit__ is not called when __enter__ fails
             raise
         return self
 
@@ -142,15 +175,15 @@ class CaptureWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            with open(self.tmp / "frames.csv", "w", newline="") as fh:
-                w = csv.writer(fh)
-                w.writerow(FRAMES_HEADER)
-                w.writerows(self.rows)
-            if self.out.exists():
-                self.out.rmdir()
-            os.replace(self.tmp, self.out)
-        else:
-            shutil.rmtree(self.tmp, ignore_errors=True)
+            try:
+                with open(self.tmp / "frames.csv", "w", newline="") as fh:
+                    w = csv.writer(fh)
+                    w.writerow(FRAMES_HEADER)
+                    w.writerows(self.rows)
+            except BaseException:
+                self._stack.__exit__(*sys.exc_info())
+                raise
+        self._stack.__exit__(exc_type, exc, tb)
 
 
 def _mesh_files(scene: SceneConfig) -> dict[str, str]:
@@ -180,25 +213,29 @@ class CaptureFolder:
     def depth_mm(self, i: int) -> np.ndarray:
         """Depth of frame index i as (H, W) uint16 mm, checked against the sensor's image size."""
         rec = self.frames[i]
-        img = read_png_u16(self.root / rec.depth_path, self.root / "frames.csv", f"frame {rec.frame}.depth")
         want = (self.sensor.height_px, self.sensor.width_px)
-        if img.shape != want:
-            raise ConfigError(
-                self.root / rec.depth_path, "size", f"is {img.shape[1]} x {img.shape[0]}, sensor.yaml says "
-                f"{want[1]} x {want[0]}"
-            )  # fmt: skip
-        return img
+        return read_png_u16(self.root / rec.depth_path, self.root / "frames.csv", f"frame {rec.frame}.depth", want)
 
 
 def read_frames_csv(csv_path: Path) -> list[tuple[int, FrameRecord]]:
-    """The rows of a frames.csv as (line number, FrameRecord), checked: header, column count, numbers, finite poses,
-    unit quaternions that are rotations. The depth files are not looked at.
+    """The rows of a frames.csv as (line number, FrameRecord), checked: UTF-8, header, column count, numbers, frame
+    numbers and stamps that increase, bounded translations, unit quaternions that are rotations. The depth files are
+    not looked at.
 
     Raises:
         ConfigError: naming the file and the line (and column) at fault.
     """
-    rows = []
-    with open(csv_path, newline="") as fh:
+    try:
+        return _read_frames_csv(csv_path)
+    except UnicodeDecodeError as exc:
+        raise ConfigError(csv_path, "", f"not UTF-8 text (byte {exc.start}); save it as UTF-8") from None
+    except csv.Error as exc:
+        raise ConfigError(csv_path, "", f"not a CSV file: {exc}") from None
+
+
+def _read_frames_csv(csv_path: Path) -> list[tuple[int, FrameRecord]]:
+    rows: list[tuple[int, FrameRecord]] = []
+    with open(csv_path, newline="", encoding="utf-8") as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header != FRAMES_HEADER:
@@ -215,6 +252,14 @@ def read_frames_csv(csv_path: Path) -> list[tuple[int, FrameRecord]]:
                 raise ConfigError(csv_path, f"line {line_no}", f"not a number: {exc}") from None
             if not np.all(np.isfinite(vals)):
                 raise ConfigError(csv_path, f"line {line_no}", "pose has non-finite values")
+            if np.any(np.abs(vals[:3]) > MAX_EXTENT_M):
+                raise ConfigError(csv_path, f"line {line_no}.tx..tz", f"translation beyond {MAX_EXTENT_M:g} m")
+            if not 0 <= stamp <= MAX_STAMP_NS or frame < 0:
+                raise ConfigError(csv_path, f"line {line_no}", f"frame and stamp_ns must be in 0..{MAX_STAMP_NS}")
+            if rows and (frame <= rows[-1][1].frame or stamp <= rows[-1][1].stamp_ns):
+                prev = rows[-1][1]
+                raise ConfigError(csv_path, f"line {line_no}", f"frame {frame} stamp_ns {stamp} does not follow frame "
+                                  f"{prev.frame} stamp_ns {prev.stamp_ns}: both must increase")  # fmt: skip
             try:
                 rot = quaternion_xyzw_to_matrix(vals[3:])
             except ValueError as exc:
@@ -248,3 +293,20 @@ def read_capture(root: str | Path) -> CaptureFolder:
     if not frames:
         raise ConfigError(csv_path, "", "no frames")
     return CaptureFolder(root, sensor, scene, tuple(frames))
+
+
+def input_files(capture: CaptureFolder) -> list[Path]:
+    """Every file a command reads from a capture folder (none of them may be one of its outputs)."""
+    files = [capture.root / n for n in ("sensor.yaml", "scene.yaml", "frames.csv")]
+    files += [capture.root / f.depth_path for f in capture.frames]
+    files += [Path(o.mesh) for o in capture.scene.objects if o.mesh is not None]
+    return files + ([Path(capture.sensor.pattern.path)] if capture.sensor.pattern.path else [])
+
+
+def check_valid_depth(capture: CaptureFolder, depth_m: np.ndarray, sensor: SensorConfig) -> None:
+    """Raise ConfigError unless some measured pixel has a depth in the sensor's range (a capture of zeros, or of
+    65535 mm everywhere, leaves nothing to fit or compare with). ``depth_m``: the frames' depth, metres."""
+    valid = (depth_m >= sensor.z_min_m) & (depth_m <= sensor.z_max_m)
+    if not np.any(valid):
+        raise ConfigError(capture.root / "frames.csv", "depth", f"no pixel of any frame has a depth in the sensor's "
+                          f"range ({sensor.z_min_m:g} to {sensor.z_max_m:g} m): nothing to compare with")  # fmt: skip

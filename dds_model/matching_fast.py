@@ -11,7 +11,9 @@ references, their block statistics and beta: the reference's gradients to roundi
 The kernels are compiled with g++ at first use (about 15 s on 2 cores) into torch's extension cache
 (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``), keyed by the sources, the flags, the compiler and
 the CPU (the build is ``-march=native``), and loaded with ctypes: no torch headers and no ninja (``load_inline``
-needs both). Their threads are std::threads, not OpenMP: no second OpenMP runtime beside torch's.
+needs both). Their threads are std::threads, not OpenMP: no second OpenMP runtime beside torch's. A cached library is
+loaded only if its size and sha256 match the marker its build wrote beside it (``.so.sha256``); otherwise it is
+rebuilt (a damaged library would crash the process in dlopen rather than raise).
 """
 
 from __future__ import annotations
@@ -85,6 +87,44 @@ def _library_path(cxx: str) -> Path:
     return Path(root) / "dds_soft_match" / f"soft_match_{key}.so"
 
 
+def marker_path(lib: Path) -> Path:
+    """The file beside a built library that holds its size and sha256 (written after the library is complete)."""
+    return lib.with_name(lib.name + ".sha256")
+
+
+def _digest(lib: Path) -> str:
+    return f"{lib.stat().st_size} {hashlib.sha256(lib.read_bytes()).hexdigest()}"
+
+
+def library_intact(lib: Path) -> bool:
+    """True when ``lib`` is the file its build left: same size and sha256 as its marker. A cached library that was
+    cut short or overwritten (a full disk, another tool) would crash the process in dlopen (SIGBUS) instead of
+    raising, so it is rebuilt rather than loaded."""
+    try:
+        return lib.is_file() and marker_path(lib).read_text().strip() == _digest(lib)
+    except OSError:
+        return False
+
+
+def _build(cxx: str, lib: Path) -> None:
+    """Compile the kernels into ``lib`` and write its marker. Raises FastMatcherUnavailable if the build fails."""
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    # Build under a temporary name and rename: concurrent first uses (test workers) never load a partial file.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
+    os.close(fd)
+    r = subprocess.run([cxx, *CXX_FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
+    if r.returncode != 0:
+        Path(tmp).unlink(missing_ok=True)
+        tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        raise FastMatcherUnavailable(f"fast matcher: {cxx} failed to build {SOURCES[0].name}: {tail}")
+    digest = _digest(Path(tmp))
+    fd, tmp_marker = tempfile.mkstemp(suffix=".sha256", dir=lib.parent)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(digest + "\n")
+    os.replace(tmp, lib)
+    os.replace(tmp_marker, marker_path(lib))
+
+
 @functools.cache
 def load_kernel() -> ctypes.CDLL:
     """The compiled kernel, built on first use and cached on disk.
@@ -94,17 +134,8 @@ def load_kernel() -> ctypes.CDLL:
     """
     cxx = _compiler()
     lib = _library_path(cxx)
-    if not lib.is_file():
-        lib.parent.mkdir(parents=True, exist_ok=True)
-        # Build under a temporary name and rename: concurrent first uses (test workers) never load a partial file.
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
-        os.close(fd)
-        r = subprocess.run([cxx, *CXX_FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
-        if r.returncode != 0:
-            Path(tmp).unlink(missing_ok=True)
-            tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
-            raise FastMatcherUnavailable(f"fast matcher: {cxx} failed to build {SOURCES[0].name}: {tail}")
-        os.replace(tmp, lib)
+    if not library_intact(lib):
+        _build(cxx, lib)
     so = ctypes.CDLL(str(lib))
     i64, dbl, ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
     for name in KERNELS.values():

@@ -9,6 +9,7 @@ into torch (DESIGN section 11).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
@@ -23,6 +24,7 @@ from dds_model.errors import ConfigError
 MITSUBA_VARIANT = "llvm_ad_rgb"
 SPHERE_RESOLUTION = 64  # open3d sphere resolution: facets subtend < 3 degrees, depth error < 0.1 % of r
 CYLINDER_RESOLUTION = 96
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".gltf", ".glb")  # what open3d reads
 
 
 def ensure_variant() -> None:
@@ -44,6 +46,14 @@ def _plane_mesh(w: float, h: float) -> o3d.geometry.TriangleMesh:
     return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
 
 
+def _under(path: str, folder: Path) -> bool:
+    try:
+        Path(path).resolve().relative_to(folder.resolve())
+        return True
+    except ValueError:
+        return False
+
+
 def object_mesh(obj: SceneObject, source: str, index: int) -> o3d.geometry.TriangleMesh:
     """The open3d mesh of one scene object, in the world frame.
 
@@ -51,6 +61,14 @@ def object_mesh(obj: SceneObject, source: str, index: int) -> o3d.geometry.Trian
         ConfigError: ``objects[index].mesh`` when the mesh cannot be read, has no faces or non-finite vertices.
     """
     field = f"objects[{index}].mesh"
+
+    def fail(problem: str) -> ConfigError:
+        # A mesh outside the scene file's folder may be any file on the machine: its error says no more than a
+        # missing file's would (parse_scene's), so a scene file cannot probe what exists elsewhere.
+        if obj.mesh is not None and not _under(obj.mesh, Path(source).parent):
+            return ConfigError(source, field, f"cannot read mesh {obj.mesh} (no such file, or not a file)")
+        return ConfigError(source, field, f"{problem}: {obj.mesh}")
+
     if obj.primitive == "plane":
         mesh = _plane_mesh(*obj.size)
     elif obj.primitive == "box":
@@ -61,16 +79,18 @@ def object_mesh(obj: SceneObject, source: str, index: int) -> o3d.geometry.Trian
         # open3d's cylinder runs along z from -h/2 to h/2, as the scene contract wants.
         mesh = o3d.geometry.TriangleMesh.create_cylinder(obj.size[0], obj.size[1], resolution=CYLINDER_RESOLUTION)
     else:
+        if Path(obj.mesh).suffix.lower() not in MESH_SUFFIXES:
+            raise fail(f"not a mesh file ({', '.join(MESH_SUFFIXES)})")
         mesh = o3d.io.read_triangle_mesh(obj.mesh)
         if len(mesh.triangles) == 0:
-            raise ConfigError(source, field, f"mesh has no faces: {obj.mesh}")
+            raise fail("mesh has no faces")
         mesh.scale(obj.scale, center=(0.0, 0.0, 0.0))
     v = np.asarray(mesh.vertices)
     if not np.all(np.isfinite(v)):
-        raise ConfigError(source, field, f"mesh has non-finite (NaN or inf) vertices: {obj.mesh}")
+        raise fail("mesh has non-finite (NaN or inf) vertices")
     f = np.asarray(mesh.triangles)
     if f.size and (f.min() < 0 or f.max() >= len(v)):
-        raise ConfigError(source, field, f"mesh faces index missing vertices: {obj.mesh}")
+        raise fail("mesh faces index missing vertices")
     r = rpy_deg_to_matrix(obj.pose.rotation_rpy_deg)
     mesh.rotate(r, center=(0.0, 0.0, 0.0))
     mesh.translate(obj.pose.translation)

@@ -81,6 +81,7 @@ def simulate_capture(
     seed: int = 0,
     poses=None,
     stamps_ns: list[int] | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Render ``frames`` frames into a capture folder (DESIGN section 4) plus ``preview.png`` of the first frame.
 
@@ -92,6 +93,7 @@ def simulate_capture(
         poses: optional list of (rotation (3, 3), translation (3,)); default: a static camera at the origin.
         stamps_ns: optional stamp of every frame, ns (default: 30 Hz from 0); time since the first drives
             time-dependent extensions.
+        overwrite: replace an existing capture folder ``out`` (only once the new one is complete).
     Returns:
         The folder.
     """
@@ -102,7 +104,7 @@ def simulate_capture(
         stamps_ns = [i * STAMP_PERIOD_NS for i in range(len(poses))]
     if len(stamps_ns) != len(poses):
         raise ValueError(f"{len(stamps_ns)} stamps for {len(poses)} poses")
-    with CaptureWriter(out, sensor, scene) as writer:
+    with CaptureWriter(out, sensor, scene, overwrite=overwrite) as writer:
         for i, (rot, trans) in enumerate(progress(poses, "simulate")):
             f = sim.render(rot, trans, (stamps_ns[i] - stamps_ns[0]) * 1e-9)
             q = matrix_to_quaternion_xyzw(rot)

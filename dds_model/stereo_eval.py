@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import torch
 
+from dds_model.atomic import atomic_folder, check_outputs
 from dds_model.errors import ConfigError, DDSError, ShapeError
 from dds_model.matching import reference_padding, soft_block_match
 
@@ -362,6 +363,7 @@ def markdown_table(result: dict) -> str:
 FIGURE_TILE_W = 300  # px: every tile is resized to this width
 FIGURE_LABEL_H = 22  # px: label band above each tile
 FIGURE_FONT_SCALE = 0.45
+OUTPUT_FILES = ("stereo_eval.md", "stereo_eval.json", "stereo_eval.png")  # what --out holds (and --overwrite replaces)
 FIGURE_PNG_COMPRESSION = 9  # zlib level 0 .. 9 (lossless; 9: about 1.3 MB for the four pairs instead of 1.8)
 FIGURE_COLUMNS = (
     ("left", "left image"),
@@ -447,8 +449,8 @@ def run_stereo_eval(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise ConfigError(CLI_SOURCE, "--repeats", f"must be >= 1, got {args.repeats}")
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(out, "--out", "exists and is not a folder")
+    overwrite = getattr(args, "overwrite", False)
+    check_outputs([out], [args.data], overwrite=overwrite, folder=True, owned=OUTPUT_FILES)
     names = list(dict.fromkeys(args.pairs))
     load_before = os.getloadavg()[0]
     pairs = [load_pair(args.data, n) for n in names]  # every file is checked before anything is written
@@ -490,13 +492,13 @@ def run_stereo_eval(args: argparse.Namespace) -> int:
         },
         "results": results,
     }
-    out.mkdir(parents=True, exist_ok=True)
     table = markdown_table(result)
-    (out / "stereo_eval.md").write_text(table)
-    (out / "stereo_eval.json").write_text(json.dumps(result, indent=2) + "\n")
     figure = disparity_figure(pairs, maps, results)
-    if not cv2.imwrite(str(out / "stereo_eval.png"), figure, [cv2.IMWRITE_PNG_COMPRESSION, FIGURE_PNG_COMPRESSION]):
-        raise ConfigError(out / "stereo_eval.png", "", "cannot be written")
+    with atomic_folder(out, overwrite=overwrite, owned=OUTPUT_FILES) as tmp:  # all three files, or none
+        (tmp / "stereo_eval.md").write_text(table)
+        (tmp / "stereo_eval.json").write_text(json.dumps(result, indent=2) + "\n")
+        if not cv2.imwrite(str(tmp / "stereo_eval.png"), figure, [cv2.IMWRITE_PNG_COMPRESSION, FIGURE_PNG_COMPRESSION]):
+            raise ConfigError(out / "stereo_eval.png", "", "cannot be written")
     print(table)
     print(f"wrote {out / 'stereo_eval.md'}, {out / 'stereo_eval.json'} and {out / 'stereo_eval.png'}")
     return 0

@@ -28,13 +28,13 @@ import cv2
 import numpy as np
 import torch
 
-from dds_model.atomic import atomic_write
+from dds_model.atomic import atomic_write, check_outputs
 from dds_model.checkpoint import read_checkpoint, save_checkpoint
 from dds_model.config import PostprocessConfig, SensorConfig, load_sensor, save_sensor
 from dds_model.conventions import MM_PER_M, UINT16_MAX
-from dds_model.errors import ConfigError, DDSError
+from dds_model.errors import ConfigError, DDSError, brief
 from dds_model.fitting import PARAMS, FitParams, fitted_sensor, parse_params
-from dds_model.io import read_capture
+from dds_model.io import check_valid_depth, input_files, read_capture
 from dds_model.losses import LossConfig, frame_losses
 from dds_model.pipeline import DDSPipeline
 from dds_model.scene import MitsubaScene
@@ -60,6 +60,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--patience", type=int, default=5, help="epochs without held-out improvement (default 5)")
     p.add_argument("--postprocess", choices=("none", "normal", "conv"), default=None, help="post-process kind")
     p.add_argument("--resume", action="store_true", help="continue the run stored in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint (and its sensor file)")
     p.add_argument(
         "--huber-delta-mm",
         type=float,
@@ -87,6 +88,7 @@ def load_measured(capture, sensor: SensorConfig, sensor_source: str) -> Measured
             sensor_source, "image", f"is {sensor.width_px} x {sensor.height_px}, the capture's frames are {w} x {h}"
         )
     depth = np.stack([capture.depth_mm(i).astype(np.float32) / MM_PER_M for i in range(len(capture.frames))])
+    check_valid_depth(capture, depth, sensor)  # all zeros would train to a checkpoint of NaN losses
     rot = np.stack([f.rotation for f in capture.frames])
     trans = np.stack([f.translation for f in capture.frames])
     return Measured(torch.from_numpy(depth)[:, None], torch.from_numpy(rot).float(), torch.from_numpy(trans).float())
@@ -151,6 +153,10 @@ def sensor_path_for(out: Path) -> Path:
     return out.with_name(out.stem + ".sensor.yaml")
 
 
+def pattern_path_for(out: Path) -> Path:
+    return out.with_name(out.stem + ".pattern.png")
+
+
 def write_outputs(out: Path, nominal: SensorConfig, pipe, fp: FitParams, best, meta: dict) -> SensorConfig:
     """Write CKPT (best parameters) and the fitted sensor file (plus the pattern image when it is fitted)."""
     current = fp.snapshot()
@@ -162,7 +168,7 @@ def write_outputs(out: Path, nominal: SensorConfig, pipe, fp: FitParams, best, m
     save_checkpoint(out, snap, meta)
     file_cfg = cfg
     if "pattern" in fp.names:
-        png = out.with_name(out.stem + ".pattern.png")
+        png = pattern_path_for(out)
         img = np.rint(snap.capture.pattern.image.detach().clamp(0, 1).numpy() * UINT16_MAX).astype(np.uint16)
         atomic_write(png, lambda p: _write_png(p, img))
         file_cfg = cfg.replace(pattern=replace(cfg.pattern, source="image", path=str(png.resolve())))
@@ -220,10 +226,13 @@ def run_train(args: argparse.Namespace) -> int:
     names = parse_params(args.params)
     sensor = nominal_sensor(args, names)
     capture = read_capture(args.capture)
+    out = Path(args.out)
+    outputs = [out, sensor_path_for(out)] + ([pattern_path_for(out)] if "pattern" in names else [])
+    inputs = [args.sensor, sensor.pattern.path, *input_files(capture)]
+    check_outputs(outputs, inputs, overwrite=args.overwrite, replaceable=outputs if args.resume else ())
     data = load_measured(capture, sensor, args.sensor)
     fit, held = split_frames(len(capture.frames), args.heldout_every)
     loss_cfg = LossConfig(huber_delta_m=args.huber_delta_mm / MM_PER_M, w_grad=args.w_grad, w_valid=args.w_valid)
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     scene = MitsubaScene(capture.scene)
     pipe = DDSPipeline(sensor)
@@ -333,24 +342,33 @@ def _resume(out: Path, config: dict, fp: FitParams, opt, state: dict) -> list[to
     if not out.is_file():
         raise ConfigError(out, "--resume", "no checkpoint to resume from")
     meta = read_checkpoint(out).get("meta", {})
-    if meta.get("kind") != META_KIND or "train_state" not in meta:
+    if not isinstance(meta, dict) or meta.get("kind") != META_KIND or not isinstance(meta.get("train_state"), dict):
         raise ConfigError(out, "meta.kind", "not a checkpoint written by dds train")
+    if not isinstance(meta.get("config"), dict):
+        raise ConfigError(out, "meta.config", "missing or not a mapping: not a checkpoint written by dds train")
     for key, value in config.items():
         if meta["config"].get(key) != value:
-            raise ConfigError(out, f"meta.config.{key}", f"is {meta['config'].get(key)!r}, this run asks {value!r}")
+            got = brief(meta["config"].get(key))
+            raise ConfigError(out, f"meta.config.{key}", f"is {got}, this run asks {brief(value)}")
     ts = meta["train_state"]
-    fp.load(ts["coordinates"])
-    opt.load_state_dict(ts["optimizer"])
-    state.update(
-        step=ts["step"],
-        epoch=ts["epoch"],
-        bad_epochs=ts["bad_epochs"],
-        history=list(meta["history"]),
-        best_loss=meta["best_heldout_loss"],
-        best_epoch=meta["best_epoch"],
-        start=meta["heldout_start"],
-    )
-    return [b.clone() for b in ts["best_coordinates"]]
+    try:
+        counters = {k: ts[k] for k in ("step", "epoch", "bad_epochs")}
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in counters.values()):
+            raise TypeError("counters must be integers >= 0")
+        best = [b.clone() for b in ts["best_coordinates"]]
+        fp.load(ts["coordinates"])
+        opt.load_state_dict(ts["optimizer"])
+        state.update(
+            **counters,
+            history=list(meta["history"]),
+            best_loss=float(meta["best_heldout_loss"]),
+            best_epoch=int(meta["best_epoch"]),
+            start=dict(meta["heldout_start"]),
+        )
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as exc:
+        what = f"missing {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {brief(str(exc), 80)}"
+        raise ConfigError(out, "meta.train_state", f"malformed resume state ({what})") from None
+    return best
 
 
 class _Reporter:

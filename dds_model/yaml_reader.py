@@ -5,7 +5,8 @@ A 332-byte file of nested aliases (the "billion laughs") composes into a few doz
 code that walks or prints the value (an error message's repr) then takes gigabytes. So the file is read only if it
 is at most ``MAX_BYTES`` long and UTF-8, and composed with a ``yaml.SafeLoader`` that counts every node as often as
 aliases repeat it (without expanding anything) and stops at ``MAX_NODES`` of them or ``MAX_DEPTH`` levels of nesting
-(so a deeply nested file is an error, not a RecursionError). Every failure is a ConfigError naming the file.
+(so a deeply nested file is an error, not a RecursionError); a key given twice in one mapping is an error too (the
+last would win, silently). Every failure is a ConfigError naming the file.
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ from typing import Any
 
 import yaml
 from yaml.composer import ComposerError
+from yaml.constructor import ConstructorError
 
-from dds_model.errors import ConfigError
+from dds_model.errors import ConfigError, brief
 
 MAX_BYTES = 1 << 20  # the presets are a few kB
 MAX_DEPTH = 64  # nesting levels of collections; the schemas use 4
@@ -59,6 +61,24 @@ class BoundedLoader(yaml.SafeLoader):
                 None, None, f"more than {MAX_NODES} values once its aliases are expanded", event.start_mark
             )
         return node
+
+    def construct_mapping(self, node, deep=False):
+        # Two equal keys in one mapping are a mistake (yaml.safe_load keeps the last, silently); a merge ("<<: *a")
+        # overriding a merged key is not.
+        if isinstance(node, yaml.MappingNode):
+            seen: set = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    duplicate = key in seen
+                    seen.add(key)
+                except TypeError:  # an unhashable key: the base class rejects it
+                    continue
+                if duplicate:
+                    raise ConstructorError(None, None, f"duplicate key {brief(key)}", key_node.start_mark)
+        return super().construct_mapping(node, deep)
 
 
 BoundedLoader.add_implicit_resolver(

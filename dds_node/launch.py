@@ -18,7 +18,8 @@ outputs:
   tf: true                                    # /tf world -> camera_link each frame
   zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7447, allow_remote: false}
   mcap: {enabled: true, path: ../out/demo.mcap, overwrite: false, chunk_size_bytes: 1048576, flush_period_s: 1.0,
-         compression: zstd}
+         compression: zstd, max_bytes: 1000000000, max_duration_s: 3600}   # limits optional: the file is finished
+                                                                          # (and the recording stops) at either
   foxglove: {enabled: false, host: 127.0.0.1, port: 8765, allow_remote: false, backlog_messages: 8}
 ```
 """
@@ -30,7 +31,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor
+from dds_model.config import MAX_ANGLE_DEG, MAX_EXTENT_M, SceneConfig, SensorConfig, load_scene, load_sensor
 from dds_model.errors import ConfigError, brief
 from dds_model.yaml_reader import read_yaml
 from dds_node.fields import Fields
@@ -42,6 +43,12 @@ ZENOH_PROTOCOLS = ("tcp", "udp")
 DEFAULT_ZENOH_PORT = 7447  # Zenoh's own default port
 DEFAULT_FOXGLOVE_PORT = 8765  # Foxglove's default WebSocket port
 LOOPBACK_HOST = "127.0.0.1"
+# Bounds of the launch file's rates and times (a fps of 1e-12 makes a frame period no int64 of ns holds).
+MIN_FPS, MAX_FPS = 1e-3, 1000.0
+MIN_SPEED, MAX_SPEED = 1e-3, 1e3  # poses_file playback speed
+MAX_PERIOD_S = 1e7  # any period or duration, seconds (about 4 months)
+MIN_MCAP_BYTES = 64 * 1024  # outputs.mcap.max_bytes: room for the schemas, channels and a frame or two
+MAX_CHUNK_BYTES = 1 << 30
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z]+)/(?P<host>\[[0-9a-fA-F:]+\]|[^:/\[\]]+):(?P<port>[0-9]+)$")
 
@@ -101,6 +108,8 @@ class McapOutput:
     chunk_size_bytes: int = 1024 * 1024  # a chunk is written once it holds this much (before compression)
     flush_period_s: float = 1.0  # ... or once it is this old: bounds what a SIGKILL loses
     compression: str = "zstd"  # zstd | lz4 | none
+    max_bytes: int | None = None  # finish the file (and stop recording) before it would grow past this many bytes
+    max_duration_s: float | None = None  # ... or once it spans this many seconds of stamps
 
 
 @dataclass(frozen=True)
@@ -169,17 +178,17 @@ def _parse_trajectory(f: Fields, base_dir: Path) -> Trajectory:
     kind = f.string("kind", choices=TRAJECTORY_KINDS)
     if kind == "static":
         traj = StaticTrajectory(
-            translation=f.vector("translation", 3, (0.0, 0.0, 0.0)),
-            rotation_rpy_deg=f.vector("rotation_rpy_deg", 3, (0.0, 0.0, 0.0)),
+            translation=f.vector("translation", 3, (0.0, 0.0, 0.0), bound=MAX_EXTENT_M),
+            rotation_rpy_deg=f.vector("rotation_rpy_deg", 3, (0.0, 0.0, 0.0), bound=MAX_ANGLE_DEG),
         )
     elif kind == "orbit":
         traj = OrbitTrajectory(
-            centre_m=f.vector("centre_m", 3),
-            radius_m=f.number("radius_m", lo=0.0, lo_open=True),
-            height_m=f.number("height_m", 0.0),
-            period_s=f.number("period_s", lo=0.0, lo_open=True),
+            centre_m=f.vector("centre_m", 3, bound=MAX_EXTENT_M),
+            radius_m=f.number("radius_m", lo=0.0, lo_open=True, hi=MAX_EXTENT_M),
+            height_m=f.number("height_m", 0.0, lo=-MAX_EXTENT_M, hi=MAX_EXTENT_M),
+            period_s=f.number("period_s", lo=1.0 / MAX_FPS, hi=MAX_PERIOD_S),
             arc_deg=f.number("arc_deg", 360.0, lo=0.0, hi=360.0, lo_open=True),
-            start_deg=f.number("start_deg", 0.0),
+            start_deg=f.number("start_deg", 0.0, lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG),
         )
     else:
         path = f.path_value("path", base_dir)
@@ -188,7 +197,7 @@ def _parse_trajectory(f: Fields, base_dir: Path) -> Trajectory:
         if not path.is_file():
             raise f.error("path", f"file not found: {path}")
         traj = PosesFileTrajectory(
-            path=str(path), speed=f.number("speed", 1.0, lo=0.0, lo_open=True), loop=f.boolean("loop", True)
+            path=str(path), speed=f.number("speed", 1.0, lo=MIN_SPEED, hi=MAX_SPEED), loop=f.boolean("loop", True)
         )
     f.done()
     return traj
@@ -214,9 +223,13 @@ def _parse_outputs(f: Fields | None, base_dir: Path) -> Outputs:
             enabled=enabled,
             path=None if path is None else str(path),
             overwrite=overwrite,
-            chunk_size_bytes=mf.number("chunk_size_bytes", McapOutput.chunk_size_bytes, lo=1, integer=True),
-            flush_period_s=mf.number("flush_period_s", McapOutput.flush_period_s, lo=0.0, lo_open=True),
+            chunk_size_bytes=mf.number(
+                "chunk_size_bytes", McapOutput.chunk_size_bytes, lo=1, hi=MAX_CHUNK_BYTES, integer=True
+            ),
+            flush_period_s=mf.number("flush_period_s", McapOutput.flush_period_s, lo=0.0, lo_open=True, hi=3600.0),
             compression=mf.string("compression", "zstd", MCAP_COMPRESSIONS),
+            max_bytes=mf.number("max_bytes", None, lo=MIN_MCAP_BYTES, hi=2**62, integer=True),
+            max_duration_s=mf.number("max_duration_s", None, lo=0.0, lo_open=True, hi=MAX_PERIOD_S),
         )
         mf.done()
     fox = FoxgloveOutput()
@@ -232,7 +245,9 @@ def _parse_outputs(f: Fields | None, base_dir: Path) -> Outputs:
             host=host,
             port=ff.number("port", DEFAULT_FOXGLOVE_PORT, lo=1, hi=65535, integer=True),
             allow_remote=allow,
-            backlog_messages=ff.number("backlog_messages", FoxgloveOutput.backlog_messages, lo=1, integer=True),
+            backlog_messages=ff.number(
+                "backlog_messages", FoxgloveOutput.backlog_messages, lo=1, hi=100_000, integer=True
+            ),
         )
         ff.done()
     out = Outputs(zenoh=zenoh, mcap=mcap, foxglove=fox, ir=f.boolean("ir", True),
@@ -268,12 +283,12 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
         f.used.add("fps")
         fps = None
     else:
-        fps = f.number("fps", lo=0.0, lo_open=True)
+        fps = f.number("fps", lo=MIN_FPS, hi=MAX_FPS)
     backend = f.string("backend", "torch", BACKENDS)
-    seed = f.number("seed", 0, lo=0, integer=True)
+    seed = f.number("seed", 0, lo=0, hi=2**63 - 1, integer=True)
     namespace = _parse_namespace(f)
-    max_frames = f.number("max_frames", None, lo=1, integer=True)
-    status_period = f.number("status_period_s", 1.0, lo=0.0, lo_open=True)
+    max_frames = f.number("max_frames", None, lo=1, hi=2**62, integer=True)
+    status_period = f.number("status_period_s", 1.0, lo=0.0, lo_open=True, hi=3600.0)
     outputs = _parse_outputs(f.sub("outputs"), base_dir)
     f.done()
     if not (outputs.zenoh.enabled or outputs.mcap.enabled or outputs.foxglove.enabled):

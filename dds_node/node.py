@@ -118,8 +118,12 @@ class Publisher:
     def send(self, topic: str, data: bytes, stamp_ns: int, frame_number: int, *, live_only: bool = False) -> None:
         info = SampleInfo(frame_number, stamp_ns, self.run_id)
         for sink in self.sinks:
-            if sink.live or not live_only:
+            if not sink.done and (sink.live or not live_only):
                 sink.publish(topic, data, stamp_ns, info)
+
+    def finished(self) -> bool:
+        """Every sink takes no more (the only output was a recording that reached its limit)."""
+        return all(sink.done for sink in self.sinks)
 
 
 def _describe(cfg: LaunchConfig) -> str:
@@ -164,6 +168,8 @@ def run_frames(
             publisher.send(m.topic, m.data, tick.stamp_ns, tick.index)
         frames += 1
         meter.add(tick.t_s)
+        if publisher.finished():
+            break
         if meter.elapsed_s() >= cfg.status_period_s:
             report = RateReport(cfg.fps, meter.take(), frames, pacer.late_frames)
             publisher.send(DIAGNOSTICS_TOPIC, serialize(diagnostics(report, tick.stamp_ns), DIAGNOSTIC_ARRAY),

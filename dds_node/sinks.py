@@ -1,8 +1,10 @@
 """Where the node's messages go: Zenoh (live), MCAP (recording) and Foxglove WebSocket (viewing), behind one interface.
 
-Each sink takes already serialised ROS 2 CDR messages; none of them queues without bound. Zenoh publishers drop under
-congestion (the newest frame wins), Foxglove keeps ``backlog_messages`` per viewer, and MCAP holds at most one chunk
-in memory, written out when it reaches ``chunk_size_bytes`` or ``flush_period_s``, whichever comes first.
+Each sink takes already serialised ROS 2 CDR messages; none of them queues without bound, and none waits for a consumer.
+Every Zenoh publisher drops under congestion (the newest frame wins; /tf_static too: the node re-sends it every
+``status_period_s``, so a late or a dropping subscriber still gets it), Foxglove keeps ``backlog_messages`` per viewer,
+and MCAP holds at most one chunk in memory, written out when it reaches ``chunk_size_bytes`` or ``flush_period_s``,
+whichever comes first; with ``max_bytes`` / ``max_duration_s`` the file is finished before it passes either.
 """
 
 from __future__ import annotations
@@ -24,6 +26,11 @@ SCHEMA_ENCODING = "ros2msg"
 MESSAGE_ENCODING = "cdr"
 LIBRARY = "dds_node"
 UINT32_MOD = 2**32  # MCAP sequence numbers are uint32
+RECORD_OVERHEAD = 64  # bytes a message record and its index entries add to its data (opcode, lengths, times, offset)
+# Kept free under outputs.mcap.max_bytes for what close() writes: the last chunk's records, schemas, channels,
+# statistics and footer, plus one chunk index per chunk.
+SUMMARY_RESERVE = 32 * 1024
+CHUNK_INDEX_RESERVE = 256
 # rosbag2 (Humble) QoS profile fields, integer enums: KEEP_LAST = 1, RELIABLE = 1, BEST_EFFORT = 2,
 # TRANSIENT_LOCAL = 1, VOLATILE = 2, AUTOMATIC liveliness = 1; the "infinite" duration is (2^31 - 1 s, 2^32 - 1 ns).
 _INFINITE = {"sec": 2147483647, "nsec": 4294967295}
@@ -56,6 +63,7 @@ class Sink(ABC):
     """One destination of the node's messages."""
 
     live: bool = True  # a live sink gets latched messages again periodically (late subscribers need them)
+    done: bool = False  # takes no more messages (a recording that reached its limit)
 
     @abstractmethod
     def add_topic(self, topic: str, typename: str, *, latched: bool = False) -> None:
@@ -91,10 +99,10 @@ class ZenohSink(Sink):
 
     def add_topic(self, topic: str, typename: str, *, latched: bool = False) -> None:
         z = self._zenoh
-        # Frames drop under congestion (a slow link gets the newest); latched messages are small and must arrive.
-        cc = z.CongestionControl.BLOCK if latched else z.CongestionControl.DROP
+        # DROP everywhere: BLOCK would let one stalled subscriber stop the camera for every client. Latched
+        # messages (/tf_static) are re-sent periodically instead (node.run_frames), which late joiners need anyway.
         self.publishers[topic] = self.session.declare_publisher(
-            topic_key(topic), encoding=z.Encoding(cdr_encoding(typename)), congestion_control=cc
+            topic_key(topic), encoding=z.Encoding(cdr_encoding(typename)), congestion_control=z.CongestionControl.DROP
         )
 
     def publish(self, topic: str, data: bytes, stamp_ns: int, info: SampleInfo) -> None:
@@ -132,6 +140,12 @@ class McapSink(Sink):
             raise ConfigError(source, "outputs.mcap.path", f"cannot create {self.path}: {exc.strerror}") from None
         self.writer = Writer(self.file, chunk_size=cfg.chunk_size_bytes, compression=compression[cfg.compression])
         self.writer.start(profile=MCAP_PROFILE, library=LIBRARY)
+        self.max_bytes, self.max_duration_s = cfg.max_bytes, cfg.max_duration_s
+        self.pending_bytes = 0  # message bytes added since the file last grew (the chunk in memory, uncompressed)
+        self.file_bytes = 0
+        self.chunks = 0
+        self.first_stamp_ns: int | None = None
+        self.stopped_because: str | None = None
         self.flush_period_s = cfg.flush_period_s
         self.last_flush = time.monotonic()
         self.schemas: dict[str, int] = {}
@@ -149,20 +163,47 @@ class McapSink(Sink):
             metadata={"offered_qos_profiles": _qos_yaml(latched)},
         )
 
+    def over_limit(self, size: int, stamp_ns: int) -> str | None:
+        """Why a message of ``size`` bytes stamped ``stamp_ns`` would take the file past a limit, or None."""
+        if (
+            self.max_bytes is not None
+            and self.file_bytes + self.pending_bytes + size + RECORD_OVERHEAD > self.max_bytes
+        ):
+            return f"max_bytes {self.max_bytes}"
+        first = stamp_ns if self.first_stamp_ns is None else self.first_stamp_ns
+        if self.max_duration_s is not None and (stamp_ns - first) * 1e-9 > self.max_duration_s:
+            return f"max_duration_s {self.max_duration_s:g}"
+        return None
+
     def publish(self, topic: str, data: bytes, stamp_ns: int, info: SampleInfo) -> None:
+        if self.done:
+            return
         if not self.started:
             self.writer.flush()  # schemas and channels reach the disk first: every later chunk can be recovered
+            self.file_bytes = self.file.tell()
             self.started = True
+        if (why := self.over_limit(len(data), stamp_ns)) is not None:
+            self.stopped_because = why
+            self.close()  # a complete file (summary, index) that stays within the limit
+            self.done = True
+            print(f"dds node: mcap: {self.path} reached {why}; finished the file, recording stopped", flush=True)
+            return
+        if self.first_stamp_ns is None:
+            self.first_stamp_ns = stamp_ns
         self.writer.add_message(
             self.channels[topic], log_time=stamp_ns, data=data, publish_time=stamp_ns,
             sequence=info.frame_number % UINT32_MOD,
         )  # fmt: skip
+        self.pending_bytes += len(data) + RECORD_OVERHEAD
         now = time.monotonic()
         if now - self.last_flush >= self.flush_period_s:
             self.writer.flush()  # closes the chunk in progress and flushes the file: what a SIGKILL cannot take
             self.last_flush = now
         else:
             self.file.flush()  # a chunk the writer completed on its own goes to disk now, not at the next flush
+        if self.file.tell() != self.file_bytes:  # a chunk went out: what is pending is at most this message
+            self.file_bytes, self.pending_bytes = self.file.tell(), 0
+            self.chunks += 1
 
     def close(self) -> None:
         if self.file.closed:

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import torch
 
+from dds_model.atomic import atomic_write, check_outputs
 from dds_model.config import SensorConfig, load_scene, load_sensor
 from dds_model.errors import DDSError
 from dds_model.pipeline import DDSPipeline
@@ -34,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SENSOR = ROOT / "configs" / "sensors" / "kinect_v1.yaml"
 SCENE = ROOT / "configs" / "scenes" / "tabletop.yaml"
 QUICK_SCALE = 4  # --quick: 1/4 resolution (160 x 120 for the Kinect)
+MAX_REPEATS = 1000  # --repeats
 STEREOBM_DISPARITY_STEP = 16  # StereoBM's numDisparities must be a multiple of 16
 
 
@@ -330,8 +332,7 @@ def plot_scaling(result: dict, out: Path) -> Path:
     axes[0].legend()
     fig.suptitle(f"matching time, n_sub {result['n_sub']}, block {result['block_px']}, {os.cpu_count()} cores")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=100))
     plt.close(fig)
     return out
 
@@ -345,11 +346,19 @@ def scaling_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def check_bench_outputs(args: argparse.Namespace, sensor: SensorConfig, scaling_plot: bool) -> None:
+    """The JSON file (and plot) may be written: not an input, replaced only with --overwrite, its folder writable."""
+    outputs = [Path(args.out)] + ([Path(getattr(args, "plot", SCALING_PLOT))] if scaling_plot else [])
+    inputs = [args.sensor or DEFAULT_SENSOR, SCENE, sensor.pattern.path]
+    check_outputs(outputs, inputs, overwrite=getattr(args, "overwrite", False))
+
+
 def run_bench(args: argparse.Namespace) -> int:
     sensor = load_sensor(args.sensor or DEFAULT_SENSOR)
     repeats = args.repeats if args.repeats is not None else (2 if args.quick else 5)
-    if repeats < 1:
-        raise DDSError(f"--repeats: must be >= 1, got {repeats}")
+    if not 1 <= repeats <= MAX_REPEATS:
+        raise DDSError(f"--repeats: must be in 1..{MAX_REPEATS}, got {repeats}")
+    check_bench_outputs(args, sensor, getattr(args, "scaling", False))  # before minutes of timing
     if args.quick:
         sensor = scaled(sensor, QUICK_SCALE)
     # The node's fps at half and full size, both backends (a few frames each; skipped in --quick).
@@ -358,9 +367,7 @@ def run_bench(args: argparse.Namespace) -> int:
     if getattr(args, "scaling", False):  # --scaling: the full-size sweep (never in --quick: seconds per case)
         result["scaling"] = scaling(load_sensor(args.sensor or DEFAULT_SENSOR), max(3, repeats // 2))
         result["scaling"]["plot"] = str(plot_scaling(result["scaling"], Path(getattr(args, "plot", SCALING_PLOT))))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    out = atomic_write(args.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
     print(table(result))
     if "scaling" in result:
         print("\n" + scaling_table(result["scaling"]) + f"\n\nwrote {result['scaling']['plot']}")
@@ -378,14 +385,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scaling", action="store_true", help="also sweep image size and disparities (writes a plot)")
     p.add_argument("--scaling-only", action="store_true", help="only the sweep (JSON and plot)")
     p.add_argument("--plot", default=str(SCALING_PLOT), help="where --scaling writes its plot")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing JSON file and plot")
     args = p.parse_args(argv)
     if not args.scaling_only:
         return run_bench(args)
-    result = scaling(load_sensor(args.sensor or DEFAULT_SENSOR), args.repeats or 3)
+    sensor = load_sensor(args.sensor or DEFAULT_SENSOR)
+    check_bench_outputs(args, sensor, True)
+    result = scaling(sensor, args.repeats or 3)
     result["plot"] = str(plot_scaling(result, Path(args.plot)))
     result["load_average"] = os.getloadavg()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    atomic_write(args.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
     print(scaling_table(result) + f"\n\nwrote {result['plot']} and {args.out}")
     return 0
 

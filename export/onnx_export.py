@@ -22,7 +22,7 @@ import onnx
 import torch
 from torch import nn
 
-from dds_model.atomic import atomic_write
+from dds_model.atomic import atomic_write, check_outputs
 from dds_model.config import SensorConfig, load_sensor, sensor_to_dict
 from dds_model.errors import DDSError
 from dds_model.pipeline import DDSPipeline
@@ -122,8 +122,19 @@ def pipeline_from_args(checkpoint: str | None, sensor: str | None) -> DDSPipelin
     return DDSPipeline(load_sensor(sensor))
 
 
+def check_finite(pipeline: DDSPipeline, source: str) -> None:
+    """Raise DDSError naming the first parameter or buffer that holds NaN or inf (an exported graph would carry it
+    into every frame)."""
+    for name, t in pipeline.state_dict().items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise DDSError(f"{source}: state_dict.{name}: holds NaN or inf values; refusing to export it")
+
+
 def run_export(args: argparse.Namespace) -> int:
     pipeline = pipeline_from_args(args.checkpoint, args.sensor)
+    inputs = [args.checkpoint, args.sensor, pipeline.cfg.pattern.path]
+    check_outputs([args.out], inputs, overwrite=getattr(args, "overwrite", False))
+    check_finite(pipeline, args.checkpoint or args.sensor)
     model = export_onnx(pipeline, args.opset)
     out = save_model(model, args.out)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, inputs {', '.join(input_names(pipeline))} -> depth)")

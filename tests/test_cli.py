@@ -98,7 +98,7 @@ def test_bad_sensor_exits_2_with_one_line_and_no_output(tmp_path, edit, needle):
 @pytest.mark.parametrize(
     ("scene_text", "mesh_text", "needle"),
     [
-        ("objects:\n  - {name: m, mesh: gone.ply}\n", None, "objects[0].mesh: mesh file not found"),
+        ("objects:\n  - {name: m, mesh: gone.ply}\n", None, "objects[0].mesh: cannot read mesh"),
         (
             "objects:\n  - {name: m, mesh: m.ply}\n",
             "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n"

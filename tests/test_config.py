@@ -60,7 +60,7 @@ BAD_SENSORS = [
         "missing pattern",
         lambda d: d.update(pattern={"source": "image", "path": "nope.png"}),
         "pattern.path",
-        "not found",
+        "cannot read pattern image",
     ),
 ]
 

@@ -79,8 +79,8 @@ def test_defaults_and_relative_paths(tmp_path):
         ({"trajectory": {"kind": "static", "radius_m": 1.0}}, "trajectory.radius_m: unknown key"),
         ({"scene": "nowhere.yaml"}, "scene: file not found:"),
         ({"sensor": None}, "sensor: missing required field"),
-        ({"fps": 0}, "fps: must be > 0.0, got 0"),
-        ({"fps": -5}, "fps: must be > 0.0, got -5"),
+        ({"fps": 0}, "fps: must be >= 0.001, got 0"),
+        ({"fps": -5}, "fps: must be >= 0.001, got -5"),
         ({"fps": "fast"}, "fps: expected a number"),
         ({"fps": None}, "fps: missing required field"),
         ({"backend": "tensorrt"}, "backend: must be one of torch, onnxruntime"),
@@ -129,7 +129,7 @@ def test_poses_file_trajectory_rejects_fps_and_bad_rows(tmp_path):
     # A capture folder works as well as its frames.csv.
     assert load_launch(write_launch(tmp_path, trajectory={**traj, "path": "."}, fps=None)).trajectory == cfg.trajectory
     csv_path.write_text(header + "0,50,d.png,0,0,0,0,0,0,1\n1,50,d.png,0,0,0,0,0,0,1\n")
-    with pytest.raises(ConfigError, match=r"frames.csv: line 3.stamp_ns: stamps must increase"):
+    with pytest.raises(ConfigError, match=r"frames.csv: line 3: .*both must increase"):
         Schedule(cfg.trajectory, None)
     csv_path.write_text(header + "0,0,d.png,0,0,0,0,0,0,2\n")
     with pytest.raises(ConfigError, match=r"line 2.qx..qw: pose is not a rotation"):

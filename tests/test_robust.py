@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import stat
 import subprocess
@@ -326,3 +327,616 @@ def test_a_renderer_that_fails_to_build_leaves_no_recording(tmp_path, capsys):
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and "objects[0].mesh: mesh has no faces" in err, err
         assert not (tmp_path / "rec.mcap").exists()
+
+
+# ------------------------------------------------------------------ shared inputs of the checks below (5 to 11)
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory, small_sensor):
+    """A one-frame 160 x 120 capture of a wall (simulated once for the module)."""
+    from dds_model.config import load_scene, load_sensor
+    from dds_model.simulate import simulate_capture
+
+    out = tmp_path_factory.mktemp("capture") / "cap"
+    return simulate_capture(load_sensor(small_sensor), load_scene(WALL_SCENE), out, frames=1)
+
+
+def copy_capture(capture, dst, edit_depth=None, frames_csv=None):
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    shutil.copytree(capture, dst)
+    if edit_depth is not None:
+        depth = cv2.imread(str(dst / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(dst / "depth" / "000000.png"), edit_depth(depth).astype(np.uint16))
+    if frames_csv is not None:
+        (dst / "frames.csv").write_bytes(frames_csv if isinstance(frames_csv, bytes) else frames_csv.encode())
+    return dst
+
+
+def cli(capsys, *argv) -> str:
+    """``dds ARGV`` in this process: the one line it printed, checked to be a one-line error with exit 2."""
+    from dds_model.cli import main
+
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, (code, err[-2000:])
+    return err.strip()
+
+
+def sensor_with(tmp_path, small_sensor, name="s.yaml", **edits):
+    """The small sensor with dotted fields replaced (``pattern__tiles=[...]`` sets pattern.tiles)."""
+    data = yaml.safe_load(small_sensor.read_text())
+    for key, value in edits.items():
+        *parents, leaf = key.split("__")
+        node = data
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+# ------------------------------------------------------------------- inputs never overwritten (5)
+
+
+def test_train_never_writes_onto_its_inputs(tmp_path, capsys, capture, small_sensor):
+    cap = copy_capture(capture, tmp_path / "cap")
+    sensor = tmp_path / "fit.sensor.yaml"
+    sensor.write_text(small_sensor.read_text())
+    before = {p: p.read_bytes() for p in [*cap.rglob("*.*"), sensor]}
+    for out in (cap / "scene.yaml", cap / "frames.csv", sensor, tmp_path / "fit.pt"):  # fit.pt -> fit.sensor.yaml
+        line = cli(capsys, "train", cap, "--sensor", sensor, "--params", "xi", "--out", out, "--overwrite")
+        assert "is the input" in line, line
+    assert {p: p.read_bytes() for p in before} == before
+    assert not (tmp_path / "fit.pt").exists()
+
+
+def test_existing_outputs_need_overwrite(tmp_path, capsys, capture, small_sensor):
+    ckpt, onnx = tmp_path / "old.pt", tmp_path / "old.onnx"
+    ckpt.write_bytes(b"an earlier run")
+    onnx.write_bytes(b"an earlier export")
+    line = cli(capsys, "train", capture, "--sensor", small_sensor, "--params", "xi", "--out", ckpt)
+    assert "--overwrite" in line
+    assert "--overwrite" in cli(capsys, "export", "--sensor", small_sensor, "--out", onnx)
+    assert "is the input" in cli(capsys, "export", "--sensor", small_sensor, "--out", small_sensor)
+    assert ckpt.read_bytes() == b"an earlier run" and onnx.read_bytes() == b"an earlier export"
+    bench_out = tmp_path / "bench.json"
+    bench_out.write_text("{}")
+    assert "--overwrite" in cli(capsys, "bench", "--quick", "--sensor", small_sensor, "--out", bench_out)
+    assert bench_out.read_text() == "{}"
+
+
+def test_simulate_replaces_a_capture_only_with_overwrite(tmp_path, capsys, capture, small_sensor):
+    from dds_model.cli import main
+
+    out = copy_capture(capture, tmp_path / "out")
+    stamp = (out / "frames.csv").stat().st_mtime_ns
+    argv = ["simulate", "--sensor", small_sensor, "--scene", WALL_SCENE, "--out", out]
+    assert "--overwrite" in cli(capsys, *argv)
+    assert (out / "frames.csv").stat().st_mtime_ns == stamp
+    assert main([str(a) for a in argv] + ["--overwrite", "--frames", "2"]) == 0
+    assert len((out / "frames.csv").read_text().splitlines()) == 3
+    (out / "notes.txt").write_text("mine")  # a folder holding anything else is never replaced
+    assert "notes.txt" in cli(capsys, *argv, "--overwrite")
+    assert (out / "notes.txt").read_text() == "mine"
+    assert "holds the input" in cli(capsys, "simulate", "--sensor", out / "sensor.yaml", "--scene", WALL_SCENE,
+                                    "--out", out, "--overwrite")  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+# ------------------------------------------------------------------------ one line, exit 2 (6)
+
+
+def test_every_listed_traceback_is_one_line(tmp_path, capsys, capture, small_sensor):
+    out = tmp_path / "out"
+    sim = ["simulate", "--scene", WALL_SCENE, "--out", out, "--sensor"]
+    assert "tiles" in cli(capsys, *sim, sensor_with(tmp_path, small_sensor, pattern__tiles=[0.5, 0.5]))
+    assert "depth_range_m.min" in cli(capsys, *sim, sensor_with(tmp_path, small_sensor, depth_range_m__min=1e-30))
+    assert "window_px" in cli(capsys, *sim, sensor_with(tmp_path, small_sensor, matching__window_px=1e308))
+    assert "--seed" in cli(capsys, *sim, small_sensor, "--seed", 10**23)
+    assert "--seed" in cli(capsys, *sim, small_sensor, "--seed", "1e23")
+    (tmp_path / "file").write_text("")
+    under_file = ["simulate", "--scene", WALL_SCENE, "--sensor", small_sensor, "--out", tmp_path / "file" / "x"]
+    assert "which is a file" in cli(capsys, *under_file)
+    t0 = time.monotonic()  # a folder no one may write (even root): refused before the work, not after
+    assert "cannot be written" in cli(capsys, "simulate", "--scene", WALL_SCENE, "--sensor", small_sensor,
+                                      "--out", "/sys/dds_robust_out")  # fmt: skip
+    assert "cannot be written" in cli(capsys, "train", capture, "--sensor", small_sensor, "--params", "xi",
+                                      "--out", "/sys/dds_robust.pt")  # fmt: skip
+    assert "cannot be written" in cli(capsys, "diagnose", capture, "--out", "/sys/dds_robust_report")
+    assert time.monotonic() - t0 < 20
+    bad = tmp_path / "utf16.yaml"
+    bad.write_bytes(small_sensor.read_text().encode("utf-16"))
+    assert "not UTF-8" in cli(capsys, "bench", "--quick", "--sensor", bad, "--out", tmp_path / "b.json")
+    assert "not UTF-8" in cli(capsys, "noise-study", "--sensor", small_sensor, "--fitted", bad, "--out", out)
+    header = (capture / "frames.csv").read_text().splitlines()[0]
+    latin = copy_capture(capture, tmp_path / "latin", frames_csv=(header + "\n0,0,d\xe9pth.png\n").encode("latin-1"))
+    assert "frames.csv: not UTF-8" in cli(capsys, "train", latin, "--sensor", small_sensor, "--params", "xi",
+                                          "--out", tmp_path / "c.pt")  # fmt: skip
+    assert not out.exists() and not (tmp_path / "c.pt").exists()
+
+
+def _launch(tmp_path, small_sensor, **fields):
+    data = {"sensor": str(small_sensor), "scene": str(WALL_SCENE), "fps": 5, "trajectory": {"kind": "static"},
+            "max_frames": 1, "outputs": {"zenoh": {"enabled": False}, "mcap": {"path": "rec.mcap"}}}  # fmt: skip
+    data.update(fields)
+    path = tmp_path / "launch.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_node_rates_out_of_bounds_are_one_line(tmp_path, capsys, capture, small_sensor):
+    assert "fps: must be >=" in cli(capsys, "node", "--launch", _launch(tmp_path, small_sensor, fps=1e-12))
+    poses = {"kind": "poses_file", "path": str(capture), "speed": 1e-300}
+    launch = _launch(tmp_path, small_sensor, fps=None, trajectory=poses)
+    assert "trajectory.speed: must be >=" in cli(capsys, "node", "--launch", launch)
+    assert not (tmp_path / "rec.mcap").exists()
+
+
+def test_bad_checkpoints_and_depth_are_one_line(tmp_path, capsys, capture, small_sensor):
+    import torch
+
+    from dds_model.checkpoint import save_checkpoint
+    from dds_model.config import load_sensor
+    from dds_model.pipeline import DDSPipeline
+
+    pipe = DDSPipeline(load_sensor(small_sensor))
+    ckpt = save_checkpoint(tmp_path / "ok.pt", pipe, {"kind": "dds-train-1"})
+    payload = torch.load(ckpt, weights_only=True)
+    torch.save({**payload, "state_dict": list(payload["state_dict"].values())}, tmp_path / "list.pt")
+    line = cli(capsys, "export", tmp_path / "list.pt", "--out", tmp_path / "x.onnx")
+    assert "state_dict: expected a mapping" in line
+    meta = {"kind": "dds-train-1", "config": {}, "train_state": {"step": "x"}}
+    for bad_meta in (meta, "junk"):
+        torch.save({**payload, "meta": bad_meta}, tmp_path / "meta.pt")
+        line = cli(capsys, "train", capture, "--sensor", small_sensor, "--params", "xi", "--out", tmp_path / "meta.pt",
+                   "--resume")  # fmt: skip
+        assert "meta" in line, line
+    far = copy_capture(capture, tmp_path / "far", edit_depth=lambda d: d * 0 + 65535)
+    assert "no pixel of any frame has a depth" in cli(capsys, "diagnose", far, "--out", tmp_path / "r1")
+    assert "--tile" in cli(capsys, "diagnose", capture, "--out", tmp_path / "r2", "--tile", 100000)
+    assert "--tile" in cli(capsys, "diagnose", capture, "--out", tmp_path / "r2", "--tile", 100)  # > 160 / 2
+    assert not any(p.name.startswith(("r1", "r2", "x.onnx")) for p in tmp_path.iterdir())
+
+
+def test_a_corrupt_cached_kernel_library_is_rebuilt(tmp_path):
+    # The build itself is replaced by a copy of a good library (a real build takes 15 s); what is tested is that a
+    # damaged cached file is never loaded (dlopen of a cut-short .so can SIGBUS the process).
+    script = """
+import os, shutil, sys
+from pathlib import Path
+import dds_model.matching_fast as mf
+good = mf._library_path(mf._compiler())
+mf.load_kernel()  # builds (once per machine) or loads the real cache
+os.environ["TORCH_EXTENSIONS_DIR"] = sys.argv[1]
+lib = mf._library_path(mf._compiler())
+lib.parent.mkdir(parents=True)
+data = good.read_bytes()
+shutil.copyfile(good, lib); mf.marker_path(lib).write_text(mf._digest(lib))
+lib.write_bytes(data[: len(data) // 3])  # cut short after its marker was written
+built = []
+mf._build = lambda cxx, path: (built.append(path), shutil.copyfile(good, path),
+                               mf.marker_path(path).write_text(mf._digest(path)))
+mf.load_kernel.cache_clear()
+mf.load_kernel()
+print(len(built), lib.read_bytes() == data)
+"""
+    r = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, cwd=ROOT,
+                       timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["1", "True"]
+
+
+# --------------------------------------------------------------------------- bounds before allocation (7)
+
+
+@pytest.mark.parametrize(
+    ("edits", "field"),
+    [
+        ({"image": {"width_px": 100000, "height_px": 75000}}, "image.width_px"),
+        ({"image": {"width_px": 8192, "height_px": 8192}}, "image.width_px"),
+        ({"pattern__tiles": [100000, 100000]}, "pattern.tiles"),
+        ({"pattern__width_px": 100000}, "pattern.width_px"),
+        ({"postprocess__hidden": 10**9}, "postprocess.hidden"),
+    ],
+)
+def test_sizes_are_bounded_on_load(tmp_path, small_sensor, edits, field):
+    from dds_model.config import load_sensor
+    from dds_model.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=rf": {re.escape(field)}: .*(at most|<=)") as info:
+        load_sensor(sensor_with(tmp_path, small_sensor, **edits))
+    assert "\n" not in str(info.value)
+
+
+def test_frames_and_fps_are_bounded(tmp_path, capsys, small_sensor):
+    argv = ["simulate", "--sensor", small_sensor, "--scene", WALL_SCENE, "--out", tmp_path / "o", "--frames", 10**9]
+    assert "--frames: must be in" in cli(capsys, *argv)
+    assert "fps: must be <=" in cli(capsys, "node", "--launch", _launch(tmp_path, small_sensor, fps=1e9))
+
+
+def test_a_huge_png_is_refused_from_its_header(tmp_path, capture, monkeypatch):
+    import struct
+    import zlib
+
+    from dds_model import io
+    from dds_model.errors import ConfigError
+
+    cap = copy_capture(capture, tmp_path / "cap")
+    ihdr = struct.pack(">IIBBBBB", 20000, 20000, 16, 0, 0, 0, 0)
+    chunk = b"IHDR" + ihdr
+    head = io.PNG_SIGNATURE + struct.pack(">I", len(ihdr)) + chunk + struct.pack(">I", zlib.crc32(chunk))
+    (cap / "depth" / "000000.png").write_bytes(head + b"\0" * 64)  # the rest would decode to 800 MB
+    monkeypatch.setattr(io.cv2, "imread", lambda *a: pytest.fail("decoded before its size was checked"))
+    with pytest.raises(ConfigError, match=r"is 20000 x 20000 \(PNG header\), expected 160 x 120"):
+        io.read_capture(cap).depth_mm(0)
+
+
+# ------------------------------------------------------------------- SIGTERM, stale temporaries (8)
+
+
+def _temporaries(folder, name):
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith(f".{name}.") and ".dds-tmp" in p.name)
+
+
+def _started(proc, ready, timeout_s=90.0):
+    deadline = time.monotonic() + timeout_s
+    while not ready() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not ready():
+        proc.kill()
+        pytest.fail(f"never got ready: {proc.communicate()}")
+
+
+def test_sigterm_and_sigkill_of_simulate_leave_nothing_after_the_next_run(tmp_path, small_sensor):
+    from dds_model.cli import main
+
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "dds_model.cli", "simulate", "--sensor", str(small_sensor), "--scene",
+            str(WALL_SCENE), "--out", str(out), "--frames", "500"]  # fmt: skip
+    for signum in (signal.SIGTERM, signal.SIGKILL):
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _started(proc, lambda: _temporaries(tmp_path, "out"))  # mid-capture: its temporary folder exists
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=60)
+        if signum == signal.SIGTERM:
+            assert proc.returncode == 128 + signum and "interrupted (SIGTERM)" in err and "Traceback" not in err, err
+            assert list(tmp_path.iterdir()) == []
+        else:
+            assert proc.returncode == -signum and len(_temporaries(tmp_path, "out")) == 1  # what SIGKILL leaves
+    old = os.umask(0o022)
+    try:
+        assert main(["simulate", "--sensor", str(small_sensor), "--scene", str(WALL_SCENE), "--out", str(out)]) == 0
+    finally:
+        os.umask(old)
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # the killed run's temporary is gone
+    modes = {stat.S_IMODE(p.stat().st_mode) for p in [out, *out.rglob("*")]}  # 11: the umask, not mkdtemp's 0700
+    assert modes == {0o755, 0o644}, modes
+
+
+def test_sigterm_of_train_is_one_line_and_leaves_no_checkpoint(tmp_path, capture, small_sensor):
+    ckpt = tmp_path / "c.pt"
+    argv = [sys.executable, "-m", "dds_model.cli", "train", str(capture), "--sensor", str(small_sensor), "--params",
+            "xi", "--out", str(ckpt), "--epochs", "50", "--heldout-every", "0"]  # fmt: skip
+    log = tmp_path / "err.txt"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=fh, text=True)
+        _started(proc, lambda: "nominal:" in log.read_text())  # training has begun
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    err = log.read_text()
+    assert proc.returncode == 128 + signal.SIGTERM and "dds: interrupted (SIGTERM)" in err and "Traceback" not in err
+    assert _temporaries(tmp_path, "c.pt") == [] and _temporaries(tmp_path, "c.sensor.yaml") == []
+
+
+def test_atomic_write_removes_a_killed_writers_temporary_and_keeps_a_live_ones(tmp_path):
+    import fcntl
+
+    from dds_model.atomic import atomic_write
+
+    dest = tmp_path / "bench.json"
+    stale, live = tmp_path / ".bench.json.0123456789ab.dds-tmp.json", tmp_path / ".bench.json.ba9876543210.dds-tmp.json"
+    stale.write_text("killed")
+    live.write_text("running")
+    with open(live) as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # another process writing it now (a separate open file description)
+        atomic_write(dest, lambda tmp: tmp.write_text("{}"))
+        assert not stale.exists() and live.exists() and dest.read_text() == "{}"
+
+
+def test_stereo_eval_writes_all_three_files_or_none(tmp_path, capsys, monkeypatch):
+    from dds_model import stereo_eval
+
+    out = tmp_path / "se"
+    out.mkdir()
+    (out / "stereo_eval.md").write_text("an earlier run")
+    line = cli(capsys, "stereo-eval", "--out", out, "--pairs", "tsukuba", "--repeats", "1")
+    assert "--overwrite" in line and (out / "stereo_eval.md").read_text() == "an earlier run"
+    (out / "mine.txt").write_text("not ours")
+    assert "mine.txt" in cli(capsys, "stereo-eval", "--out", out, "--pairs", "tsukuba", "--repeats", "1", "--overwrite")
+
+    def figure_fails(*args):
+        raise OSError(28, "No space left on device")  # the last of the three files
+
+    monkeypatch.setattr(stereo_eval, "disparity_figure", lambda *a: __import__("numpy").zeros((4, 4, 3), "uint8"))
+    monkeypatch.setattr(stereo_eval.cv2, "imwrite", figure_fails)
+    monkeypatch.setattr(stereo_eval, "evaluate", lambda pairs, methods, repeats: ({}, {}))
+    monkeypatch.setattr(stereo_eval, "markdown_table", lambda result: "table")
+    fresh = tmp_path / "fresh"
+    assert "No space left" in cli(capsys, "stereo-eval", "--out", fresh, "--pairs", "tsukuba", "--repeats", "1")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["se"]  # no half-written folder, no temporary
+
+
+# --------------------------------------------------------------------------------- finite and ordered (10)
+
+
+def test_training_refuses_data_without_valid_depth(tmp_path, capsys, capture, small_sensor):
+    zeros = copy_capture(capture, tmp_path / "zeros", edit_depth=lambda d: d * 0)
+    line = cli(capsys, "train", zeros, "--sensor", small_sensor, "--params", "xi", "--out", tmp_path / "c.pt")
+    assert "no pixel of any frame has a depth" in line and not (tmp_path / "c.pt").exists()
+
+
+def test_export_refuses_non_finite_weights(tmp_path, capsys, small_sensor):
+    import torch
+
+    from dds_model.checkpoint import save_checkpoint
+    from dds_model.config import load_sensor
+    from dds_model.pipeline import DDSPipeline
+
+    pipe = DDSPipeline(load_sensor(sensor_with(tmp_path, small_sensor, postprocess__kind="conv")))
+    with torch.no_grad():
+        next(p for p in pipe.parameters() if p.dim() == 4).fill_(float("nan"))
+    ckpt = save_checkpoint(tmp_path / "nan.pt", pipe, {})
+    assert "NaN or inf" in cli(capsys, "export", ckpt, "--out", tmp_path / "nan.onnx")
+    assert not (tmp_path / "nan.onnx").exists()
+
+
+@pytest.mark.parametrize(
+    ("kind", "text", "needle"),
+    [
+        ("scene", "objects: [{name: s, primitive: sphere, size: [1.0e+300]}]", "objects[0].size: every entry"),
+        (
+            "scene",
+            "objects: [{name: p, primitive: plane, size: [1, 1], pose: {translation: [0, 0, 1.0e+300]}}]",
+            "pose.translation: every entry",
+        ),  # fmt: skip
+        (
+            "scene",
+            "objects: [{name: p, primitive: plane, size: [1, 1], pose: {translation: [0, 0, 10000000000000"
+            "00000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000"
+            "000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000"
+            "0000000000000000000000000000000000000000000000000000000000000000000000000000000000000]}}]",
+            "pose.translation: every entry",
+        ),  # fmt: skip
+        ("scene", "objects: [{name: a, primitive: plane, size: [1, 1], size: [2, 2]}]", "duplicate key 'size'"),
+        ("sensor", "name: a\nname: b\n", "duplicate key 'name'"),
+        ("launch", "trajectory: {kind: orbit, centre_m: [0, 0, 1], radius_m: 1.0e+300, period_s: 10}", "radius_m"),
+    ],
+)
+def test_huge_values_and_duplicate_keys_are_refused(tmp_path, small_sensor, kind, text, needle):
+    from dds_model.config import load_scene, load_sensor
+    from dds_model.errors import ConfigError
+    from dds_node.launch import load_launch
+
+    path = tmp_path / f"{kind}.yaml"
+    if kind == "launch":
+        text = f"sensor: {small_sensor}\nscene: {WALL_SCENE}\nfps: 5\n{text}\n"
+    path.write_text(text + "\n")
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        {"sensor": load_sensor, "scene": load_scene, "launch": load_launch}[kind](path)
+
+
+@pytest.mark.parametrize("rows", [["0,5", "1,5"], ["0,5", "2,3"], ["1,5", "1,6"], ["0,5", "0,6"]])
+def test_frames_and_stamps_must_increase(tmp_path, rows):
+    from dds_model.errors import ConfigError
+    from dds_model.io import FRAMES_HEADER, read_frames_csv
+
+    path = tmp_path / "frames.csv"
+    path.write_text("\n".join([",".join(FRAMES_HEADER)] + [f"{r},depth/x.png,0,0,0,0,0,0,1" for r in rows]) + "\n")
+    with pytest.raises(ConfigError, match=r"line 3: .*both must increase"):
+        read_frames_csv(path)
+
+
+# ------------------------------------------------------------------- umask, MCAP limits, mesh paths (11)
+
+
+def test_checkpoints_and_sensor_files_follow_the_umask(tmp_path, small_sensor):
+    from dds_model.config import load_sensor, save_sensor
+
+    old = os.umask(0o027)
+    try:
+        save_sensor(load_sensor(small_sensor), tmp_path / "s.yaml")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "s.yaml").stat().st_mode) == 0o640
+
+
+@pytest.mark.parametrize("limit", [{"max_bytes": 150_000}, {"max_duration_s": 0.3}])
+def test_an_mcap_limit_finishes_the_recording(tmp_path, capsys, small_sensor, limit):
+    from dds_model.cli import main
+
+    mcap = {"path": "rec.mcap", "chunk_size_bytes": 20_000, **limit}
+    launch = _launch(tmp_path, small_sensor, fps=20, max_frames=200,
+                     outputs={"zenoh": {"enabled": False}, "pointcloud": True, "mcap": mcap})  # fmt: skip
+    assert main(["node", "--launch", str(launch)]) == 0
+    assert "recording stopped" in capsys.readouterr().out
+    rec = tmp_path / "rec.mcap"
+    with open(rec, "rb") as fh:
+        reader = make_reader(fh)
+        stats = reader.get_summary().statistics  # a finished file: summary and footer
+        stamps = [m.log_time for _, _, m in reader.iter_messages()]
+    assert 2 <= stats.message_count < 200 * 5
+    if "max_bytes" in limit:
+        assert rec.stat().st_size <= limit["max_bytes"]
+    else:
+        assert (max(stamps) - min(stamps)) * 1e-9 <= limit["max_duration_s"]
+
+
+def test_mesh_errors_do_not_tell_whether_a_file_exists(tmp_path, capsys, small_sensor):
+    exists, missing = tmp_path / "outside" / "secret.txt", tmp_path / "outside" / "nothing.ply"
+    exists.parent.mkdir()
+    exists.write_text("not a mesh")
+    lines = []
+    for target in (exists, missing):
+        scene = tmp_path / "scenes" / "scene.yaml"
+        scene.parent.mkdir(exist_ok=True)
+        scene.write_text(yaml.safe_dump({"objects": [{"name": "m", "mesh": str(target)}]}))
+        line = cli(capsys, "simulate", "--sensor", small_sensor, "--scene", scene, "--out", tmp_path / "o")
+        lines.append(line.replace(str(target), "PATH"))
+    assert lines[0] == lines[1] and "cannot read mesh" in lines[0], lines
+
+
+# ---------------------------------------------------------------------------------------------------- fuzz
+
+FUZZ = r"""
+import copy, json, random, resource, shutil, signal, sys, time, traceback
+from pathlib import Path
+import yaml
+from dds_model.config import load_scene, load_sensor
+from dds_model.errors import DDSError
+from dds_node.launch import load_launch
+
+CASE_S = 5  # a case taking longer is a hang
+vm_kib = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmSize:"))
+resource.setrlimit(resource.RLIMIT_AS, ((vm_kib + (1 << 20)) << 10,) * 2)  # 1 GiB above what the imports took
+root, work, seed, cases = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+for sub in ("configs", "launch"):  # mutated files sit beside copies of the presets (their relative paths hold)
+    shutil.copytree(root / sub, work / sub)
+presets = {kind: sorted((work / sub).glob("*.yaml"))
+           for kind, sub in (("sensor", "configs/sensors"), ("scene", "configs/scenes"), ("launch", "launch"))}
+loaders = {"sensor": load_sensor, "scene": load_scene, "launch": load_launch}
+HOSTILE = [None, True, 0, -1, 1e-300, 1e300, -1e300, float("nan"), float("inf"), 10**400, 2**63, "", "x" * 5000,
+           "../../../etc/passwd", "/dev/zero", [], [1.0] * 3, [[[[]]]], {}, {"a": 1}, [0.5, 0.5], 1e9, 65535, -0.0]
+
+def leaves(node, path=()):
+    yield path
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from leaves(v, path + (k,))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from leaves(v, path + (i,))
+
+def mutate(doc, rng):
+    doc = copy.deepcopy(doc)
+    for _ in range(rng.randint(1, 3)):
+        paths = [p for p in leaves(doc) if p]
+        if not paths:
+            return rng.choice(HOSTILE)
+        path = rng.choice(paths)
+        parent = doc
+        for k in path[:-1]:
+            parent = parent[k]
+        op = rng.random()
+        if op < 0.6:
+            parent[path[-1]] = copy.deepcopy(rng.choice(HOSTILE))
+        elif op < 0.75 and isinstance(parent, dict):
+            del parent[path[-1]]
+        elif op < 0.9 and isinstance(parent, dict):
+            parent[rng.choice(["extra", "x" * 300, 7])] = rng.choice(HOSTILE)
+        else:
+            value = parent[path[-1]]
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                parent[path[-1]] = value * rng.choice([-1, 0, 1e-12, 1e12, 10**30])
+    return doc
+
+def alarm(signum, frame):
+    raise TimeoutError("case over its time")
+
+signal.signal(signal.SIGALRM, alarm)
+rng = random.Random(seed)
+failures, worst = [], 0.0
+for case in range(cases):
+    kind = ("sensor", "scene", "launch")[case % 3]
+    preset = rng.choice(presets[kind])
+    path = preset.parent / f"fuzz_{case}.yaml"
+    text = preset.read_text()
+    if rng.random() < 0.15:  # the text itself: cut, a byte flipped, another encoding
+        data = bytearray(text.encode())
+        choice = rng.random()
+        if choice < 0.4:
+            data = data[: rng.randrange(len(data))]
+        elif choice < 0.8:
+            data[rng.randrange(len(data))] = rng.randrange(256)
+        else:
+            data = bytearray(text.encode("utf-16"))
+        path.write_bytes(bytes(data))
+    else:
+        path.write_text(yaml.safe_dump(mutate(yaml.safe_load(text), rng), allow_unicode=True))
+    t0 = time.monotonic()
+    signal.alarm(CASE_S)
+    try:
+        loaders[kind](path)
+    except DDSError as exc:
+        if "\n" in str(exc) or len(str(exc)) > 2000:
+            failures.append((case, kind, "long message", str(exc)[:300]))
+    except BaseException as exc:  # noqa: BLE001
+        failures.append((case, kind, type(exc).__name__, traceback.format_exc()[-600:]))
+    finally:
+        signal.alarm(0)
+        path.unlink()
+    worst = max(worst, time.monotonic() - t0)
+print(json.dumps({"failures": failures, "worst_s": worst,
+                  "grew_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def test_fuzzed_presets_never_crash_blow_up_or_hang(tmp_path):
+    import json
+
+    r = subprocess.run([sys.executable, "-c", FUZZ, str(ROOT), str(tmp_path), "1414", "300"], capture_output=True,
+                       text=True, cwd=ROOT, timeout=240)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.splitlines()[-1])
+    assert got["failures"] == [], got["failures"][:5]
+    assert got["worst_s"] < 5
+
+
+# --------------------------------------------------------------------------- a stalled subscriber (4)
+
+
+def test_a_stalled_subscriber_leaves_the_other_clients_gaps_within_two_periods(tmp_path, small_sensor):
+    import threading
+
+    import zenoh
+
+    from dds_node.transport import client_config
+    from tests.test_node_e2e import free_port, running
+
+    fps, watch_s = 2.0, 12.0
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # loopback only; client_config turns scouting off
+    launch = tmp_path / "launch.yaml"
+    launch.write_text(yaml.safe_dump({
+        "sensor": str(small_sensor), "scene": str(WALL_SCENE), "fps": fps, "status_period_s": 0.5,
+        "trajectory": {"kind": "static"}, "outputs": {"zenoh": {"endpoint": endpoint}, "pointcloud": True},
+    }))  # fmt: skip
+    arrivals: list[float] = []
+    release = threading.Event()
+    with running(launch, tmp_path / "node.log") as node:
+        small_buffer = client_config(endpoint)
+        small_buffer.insert_json5("transport/link/tcp/so_rcvbuf", "8192")  # so a stalled reader fills it in a second
+        good, stalled = zenoh.open(client_config(endpoint)), zenoh.open(small_buffer)
+        try:
+            good.declare_subscriber("camera/depth/image_rect_raw", lambda s: arrivals.append(time.monotonic()))
+            # Called on the session's own receive thread (indirect=False): while it waits, nothing this peer is
+            # sent is read, its socket fills and the node's queue towards it with it.
+            handler = zenoh.handlers.Callback(lambda s: release.wait(120), indirect=False)
+            stalled.declare_subscriber("**", handler)
+            deadline = time.monotonic() + 120
+            while len(arrivals) < 3 and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert len(arrivals) >= 3, node.output()[-2000:]
+            t0 = time.monotonic()
+            time.sleep(watch_s)
+            seen = [t for t in arrivals if t >= t0]
+        finally:
+            release.set()
+            stalled.close()
+            good.close()
+    gaps = [b - a for a, b in zip(seen, seen[1:], strict=False)]
+    assert len(seen) >= watch_s * fps / 2 and max(gaps) <= 2 / fps, (len(seen), max(gaps, default=None))
