@@ -49,6 +49,7 @@ PHASES = 4  # walls per distance, spread over one reference period of disparity
 MISMATCH_PX = 0.5  # a disparity error above this is a wrong correlation peak, not noise
 EDGE_DISTANCE_M = 1.5  # the lateral-noise target
 EDGE_TARGET_WIDTH_M = 0.8
+EDGE_MAX_DEG = 60
 EDGE_SEARCH_PX = 12  # how far beyond the true edge a fattened edge is looked for
 EDGE_OFFSET_M = -0.3  # target centre left of the axis: its right edge near the image centre
 NYU_BAND_M = 0.25
@@ -130,7 +131,8 @@ def wall(z_m: float, tilt_deg: float = 0.0):
 
 
 def simulate_wall(pipe: DDSPipeline, z_m: float, tilt_deg: float, seed: int):
-    """Errors (m), radii (px) and true depths (m) of the valid pixels of one wall frame, and the emitted mm."""
+    """Errors (m), radii (px) and true depths (m) of the valid pixels of one wall frame, the emitted mm, and the share
+    of the wall's pixels inside the BORDER_PX border that have depth."""
     cfg = pipe.cfg
     with torch.no_grad():
         res = pipe(MitsubaScene(wall(z_m, tilt_deg)), torch.eye(3), torch.zeros(3),
@@ -140,10 +142,13 @@ def simulate_wall(pipe: DDSPipeline, z_m: float, tilt_deg: float, seed: int):
     valid[:b], valid[-b:], valid[:, :b], valid[:, -b:] = False, False, False, False
     depth, truth = res.depth[0, 0].numpy(), res.depth_clean[0, 0].numpy()
     valid &= truth > 0
+    surface = np.zeros_like(valid)
+    surface[b:-b, b:-b] = truth[b:-b, b:-b] > 0
     v, u = np.nonzero(valid)
     radius = np.hypot(u - cfg.cx_px, v - cfg.cy_px)
     mm = depth_m_to_mm_u16(depth, valid)
-    return depth[valid] - truth[valid], radius, truth[valid], mm[mm > 0], float(valid.mean())
+    share = float(valid.sum() / max(int(surface.sum()), 1))
+    return depth[valid] - truth[valid], radius, truth[valid], mm[mm > 0], share
 
 
 def phase_offsets_m(cfg: SensorConfig, z_m: float, phases: int = PHASES) -> list[float]:
@@ -232,8 +237,9 @@ def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int) -> d
     rows_z = [distance_row(pipe, label, float(z), seed) for z in progress(z_values, f"{label}: distance")]
     rows_tilt = [tilt_row(pipe, label, zt, float(a), seed) for zt in TILT_DISTANCES_M
                  for a in progress(tilts, f"{label}: tilt at {zt} m")]  # fmt: skip
+    # Up to 60 deg: beyond, the turned plate itself is mostly holes and its edge cannot be told from them.
     rows_edge = [lateral_row(pipe, label, float(a), seed) for a in progress(
-        [a for a in tilts if a <= 70], f"{label}: edge")]  # fmt: skip
+        [a for a in tilts if a <= EDGE_MAX_DEG], f"{label}: edge")]  # fmt: skip
     rows_r = []
     err, radius, _, _, _ = simulate_wall(pipe, RADIUS_DISTANCE_M, 0.0, seed)
     for r0 in np.arange(0, radius.max() if radius.size else 0, RADIUS_BIN_PX):
@@ -363,7 +369,7 @@ def plot(results: dict, quant: list[dict] | None, real: list[dict] | None, out: 
     ax.set(xlabel="tilt alpha (deg)", ylabel="sigma_z (mm)", title="tilted wall", yscale="log")
     ax.legend(fontsize=7)
     ax = axes[2]
-    th = np.linspace(0, 70, 71)
+    th = np.linspace(0, EDGE_MAX_DEG, 61)
     ax.plot(th, nguyen_lateral_px(np.radians(th)), "k--", label="Nguyen 2012")
     for label, res in results.items():
         e = res["lateral"]
@@ -380,7 +386,7 @@ def plot(results: dict, quant: list[dict] | None, real: list[dict] | None, out: 
         ax.plot([r["alpha_deg"] / 20 for r in t], [(1 - r["valid"]) * 100 for r in t], "s:", ms=3,
                 label=f"DDS {label}, tilt/20 deg at {TILT_DISTANCES_M[0]} m")  # fmt: skip
     ax.set(xlabel="distance z (m), or tilt / 20 deg", ylabel="no depth (%)",
-           title=f"holes (the {BORDER_PX} px border excluded)")  # fmt: skip
+           title=f"no depth on the wall (inside a {BORDER_PX} px border)")  # fmt: skip
     ax.legend(fontsize=7)
     ax = axes[4]
     first = True

@@ -19,27 +19,57 @@ from dds_model.errors import ConfigError
 
 
 def generate_pattern(
-    width: int = 633, height: int = 495, tiles=(3, 3), fill: float = 0.11, seed: int = 0
+    width: int = 633, height: int = 495, tiles=(3, 3), fill: float = 0.11, seed: int = 0, min_gap: int = 0
 ) -> torch.Tensor:
     """A binary pseudo-random spot pattern with the real Kinect V1's statistics.
 
     The real projector repeats one tile of pseudo-random spots 3 x 3 times (211 x 165 spots per tile, about 11 % lit).
     Spots are drawn without replacement inside one tile, so the fill is exact to one spot, then the tile is repeated.
+    With ``min_gap`` g > 0 no two spots are closer than g + 1 cells in either direction (random sequential addition
+    in the tile, wrapping round so the repeated tiles keep it too): the real pattern has g = 1 (no two of its 34,749
+    spots touch, not even diagonally), which spreads the spots evenly (its 7 x 7 windows hold 5.4 +- 1.1 spots; a
+    pattern without the gap 5.4 +- 2.2, with g = 1 5.4 +- 1.4).
 
     Args:
         width, height: pattern size in spot cells (the real one is 633 x 495).
         tiles: (rows, cols) of identical tiles.
         fill: share of lit cells, in (0, 1].
         seed: generator seed (the same seed gives the same pattern).
+        min_gap: dark cells kept between any two spots.
     Returns:
         (height, width) float32 tensor of 0 and 1.
+    Raises:
+        ConfigError: if ``fill`` cannot be reached with ``min_gap`` (field ``pattern.fill``).
     """
     rows, cols = int(tiles[0]), int(tiles[1])
     th, tw = -(-height // rows), -(-width // cols)
     rng = np.random.default_rng(seed)
-    tile = np.zeros(th * tw, dtype=np.float32)
-    tile[rng.choice(th * tw, size=max(1, int(round(fill * th * tw))), replace=False)] = 1.0
-    full = np.tile(tile.reshape(th, tw), (rows, cols))[:height, :width]
+    target = max(1, int(round(fill * th * tw)))
+    if min_gap == 0:
+        tile = np.zeros(th * tw, dtype=np.float32)
+        tile[rng.choice(th * tw, size=target, replace=False)] = 1.0
+        tile = tile.reshape(th, tw)
+    else:
+        tile = np.zeros((th, tw), dtype=np.float32)
+        blocked = np.zeros((th, tw), dtype=bool)
+        offsets = np.arange(-min_gap, min_gap + 1)
+        count = 0
+        for idx in rng.permutation(th * tw):
+            y, x = divmod(int(idx), tw)
+            if blocked[y, x]:
+                continue
+            tile[y, x] = 1.0
+            blocked[np.ix_((y + offsets) % th, (x + offsets) % tw)] = True
+            count += 1
+            if count == target:
+                break
+        if count < target:
+            raise ConfigError(
+                "pattern",
+                "pattern.fill",
+                f"{fill} is more than min_gap_cells {min_gap} leaves room for ({count / (th * tw):.3f})",
+            )
+    full = np.tile(tile, (rows, cols))[:height, :width]
     return torch.from_numpy(np.ascontiguousarray(full))
 
 
@@ -62,7 +92,7 @@ def make_pattern(cfg: PatternConfig) -> torch.Tensor:
     """The pattern a PatternConfig describes: generated or loaded."""
     if cfg.source == "image":
         return load_pattern_image(cfg.path)
-    return generate_pattern(cfg.width_px, cfg.height_px, cfg.tiles, cfg.fill, cfg.seed)
+    return generate_pattern(cfg.width_px, cfg.height_px, cfg.tiles, cfg.fill, cfg.seed, cfg.min_gap_cells)
 
 
 class Pattern(nn.Module):

@@ -74,7 +74,10 @@ def test_capture_gradients_match_finite_differences(kinect, name):
     assert analytic == pytest.approx(numeric, rel=1e-4, abs=1e-9)
 
 
-def test_capture_gradient_wrt_pattern_matches_finite_differences(kinect):
+def test_capture_gradient_wrt_pattern_matches_finite_differences(kinect_paper):
+    # The paper's sensor: its IR noise keeps most pixels off the soft floor's bend at 0, where a central difference
+    # of step 1e-4 is no longer accurate to 1e-4 (the device preset has no sigma_n: its dark pixels sit on the bend).
+    kinect = kinect_paper
     cfg = small_kinect(kinect)
     cap = Capture(cfg).double()
     scene = MitsubaScene(box_scene())

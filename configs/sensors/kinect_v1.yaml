@@ -15,7 +15,7 @@ xi_m: 0.005                    # shadow bias xi (paper A.3)
 shadow_softness_m: 0.001       # tau of the soft shadow sigmoid
 beta: 15.0                     # softargmax inverse temperature (paper A.3)
 # References every 1/4 px: the chip reports 1/8 px (the lattice below); with 1/2 px references the soft-argmax locks
-# onto the references' grid and the noise swings x1.6 between distances 0.25 m apart (measured: noise-study).
+# onto the references' grid: the spread of a wall's depth swings by up to x1.8 between distances 0.25 m apart.
 n_sub: 4
 ambient: 0.0                   # ambient IR: none indoors (the device's band-pass filter)
 # The sensor's read noise is ir_noise's Landau model below; the paper's extra normal noise is off.
@@ -28,13 +28,17 @@ pattern:
   height_px: 495
   tiles: [3, 3]
   fill: 0.11
+  # No two spots touch, not even diagonally, as in the real pattern (none of its 34,749 spots has a lit neighbour):
+  # the spots spread evenly, which halves the spread of spots per 7 x 7 window (real 1.1, no gap 2.2, gap 1 1.4).
+  min_gap_cells: 1
   seed: 0
   focal_px: 460.0              # emitter focal length in spots: field of view 69 x 57 deg, wider than the camera's
 matching:
   window_px: 2.0               # local soft-argmax: Gaussian window (std, px) around the peak (README: departure)
   # Validity threshold on the best ZNCC: how the chip gives up on weak or stretched texture. Physics leaves it free:
-  # fitted to the real NYU frame's floor, whose pixels 2.25 .. 4 m have no depth in 8.3 % (0.8 gives 4 %, 0.84 12.5 %).
-  min_zncc: 0.82
+  # fitted to the real NYU frame's floor, whose pixels 2.25 .. 4 m have no depth in 8.3 % (0.75 gives 7.6 %, 0.7
+  # 1.8 %, 0.76 9.8 %; `dds noise-study`).
+  min_zncc: 0.75
   band_rows: 48                # rows per band (A.2)
   # Search the frame's z-buffer range only (paper 3.1.1): keeps the 1/4 px references within 1.5x the cost of a
   # 1/2 px full search (dds bench); changes 0.25 % of the tabletop's pixels.
@@ -43,18 +47,15 @@ postprocess: {kind: none}
 extensions:
   # Landau et al. 2016's IR model in 10-bit counts: speckle ~ Gamma(k, scale) x image, read noise N(-0.126, 10.4).
   ir_noise:
-    # Per-pixel speckle contrast 1 / sqrt(k). Fitted to the real NYU frame's floor (the residual spread per 0.25 m
-    # band, 2.5 .. 4 m; scripts/real_kinect_fit.py): k = 8 (contrast 0.35). Landau's 4.54 (contrast 0.47) makes the
-    # fronto-parallel wall x1.2 .. x1.9 Nguyen's sigma_z with this matcher. The mean k x scale = 0.89 is Landau's.
-    speckle_shape: 8.0
-    speckle_scale: 0.1112
+    speckle_shape: 4.54        # Landau et al. 2016: per-pixel speckle contrast 1 / sqrt(4.54) = 0.47
+    speckle_scale: 0.196       # Landau et al. 2016
     read_mean_counts: -0.126   # Landau et al. 2016
     read_sigma_counts: 10.4    # Landau et al. 2016
-    # Exposure: counts per DDS intensity unit (free: eta_c's units are the paper's). At 3000 a white wall's spots read
-    # ~1300 counts at 1.5 m and ~250 at 3.5 m, so the read noise matters only at the far end of the range, as on the
-    # device (the real floor is measured out to 4 m; at 500 counts per unit the simulation loses it beyond 3 m).
+    # Exposure: counts per DDS intensity unit (free: eta_c's units are the paper's). At 3000 the brightest spots of a
+    # white wall read ~1300 counts at 1.5 m and ~250 at 3.5 m, so the read noise matters only near the end of the
+    # range. Chosen on the real NYU frame, whose floor has depth out to 4 m: at 500 the simulation loses it beyond 3 m.
     counts_per_unit: 3000.0
-    full_scale_counts: 0.0     # no ADC clipping: with this exposure a 10-bit clip would cut the spots beyond 1.5 m
+    full_scale_counts: 0.0     # no ADC clipping: at this exposure a 10-bit clip would cut the spots beyond 1.5 m
   # The device's 1/8 px disparity lattice with its phase and PrimeSense's mm flooring: the emitted depths are the
   # real device's values (shared/data/kinect_depth_levels: z_mm = floor(1 / (1/1200 - n 0.1042/36000))).
   disparity_quantization: {steps_per_px: 8, offset_px: 0.11348, depth_rounding: floor}
