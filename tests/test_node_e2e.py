@@ -384,7 +384,7 @@ def bad_runs(files, tmp_path_factory):
         "port_in_use": ({"fps": 5.0, "outputs": {"zenoh": {"endpoint": f"tcp/127.0.0.1:{busy_port}"},
                                                  "mcap": {"path": str(d / "port_in_use.mcap")}}},
                         f"outputs.zenoh.endpoint: cannot listen on tcp/127.0.0.1:{busy_port}"),
-        "fps_zero": ({"fps": 0}, "fps: must be > 0"),
+        "fps_zero": ({"fps": 0}, "fps: must be >= 0.001"),
     }  # fmt: skip
     procs = {}
     for name, (extra, _) in cases.items():
