@@ -32,9 +32,10 @@ import numpy as np
 import torch
 
 from dds_model import nyu_frame
+from dds_model.atomic import atomic_folder, check_outputs
 from dds_model.config import SensorConfig, load_sensor, parse_scene
 from dds_model.conventions import depth_m_to_mm_u16
-from dds_model.errors import ConfigError, DDSError
+from dds_model.errors import ConfigError
 from dds_model.pipeline import DDSPipeline
 from dds_model.progress import progress
 from dds_model.scene import MitsubaScene
@@ -52,6 +53,8 @@ EDGE_TARGET_WIDTH_M = 0.8
 EDGE_MAX_DEG = 60
 EDGE_SEARCH_PX = 12  # how far beyond the true edge a fattened edge is looked for
 EDGE_OFFSET_M = -0.3  # target centre left of the axis: its right edge near the image centre
+OUTPUT_FILES = tuple(f"sigma_vs_{axis}.csv" for axis in ("distance", "tilt", "radius", "lateral", "nyu_floor")) + (
+    "quantization_steps.csv", "real_kinect_steps.csv", "noise_study.png", "summary.json")  # fmt: skip
 NYU_BAND_M = 0.25
 NYU_MIN_PIXELS = 300
 NYU_CROP_MARGIN_ROWS = 8
@@ -508,9 +511,10 @@ def run_noise_study_cli(args: argparse.Namespace) -> int:
     if not args.no_quantized and not LATTICE_FILE.is_file():
         raise ConfigError(LATTICE_FILE, "", "the real Kinect's depth levels are needed for the lattice part")
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise DDSError(f"--out: {out} exists and is not a folder")
-    summ = run_noise_study(sensors, out, quantized=not args.no_quantized, seed=args.seed)
+    inputs = [args.sensor, *args.compare, *args.fitted, LATTICE_FILE, nyu_frame.FRAME]
+    check_outputs([out], inputs, overwrite=args.overwrite, folder=True, owned=OUTPUT_FILES)
+    with atomic_folder(out, overwrite=args.overwrite, owned=OUTPUT_FILES) as tmp:  # every file, or none
+        summ = run_noise_study(sensors, tmp, quantized=not args.no_quantized, seed=args.seed)
     print(json.dumps(summ, indent=2))
     print(f"wrote {out}")
     return 0
