@@ -7,6 +7,7 @@ pipeline without any pickled object.
 
 from __future__ import annotations
 
+import io
 import warnings
 from pathlib import Path
 from typing import Any
@@ -20,26 +21,33 @@ from dds_model.errors import ConfigError
 FORMAT = "dds-checkpoint-1"
 
 
-def save_checkpoint(path: str | Path, pipeline, meta: dict[str, Any] | None = None) -> Path:
-    """Write ``pipeline`` (a DDSPipeline) and ``meta`` (plain values only) to ``path``, atomically."""
-    payload = {
+def checkpoint_payload(pipeline, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+    """What a checkpoint of ``pipeline`` (a DDSPipeline) holds, ``meta`` plain values only."""
+    return {
         "format": FORMAT,
         "sensor": sensor_to_dict(pipeline.cfg),
         "state_dict": {k: v.detach().cpu().clone() for k, v in pipeline.state_dict().items()},
         "meta": dict(meta or {}),
     }
+
+
+def save_checkpoint(path: str | Path, pipeline, meta: dict[str, Any] | None = None) -> Path:
+    """Write ``pipeline`` (a DDSPipeline) and ``meta`` (plain values only) to ``path``, atomically."""
+    payload = checkpoint_payload(pipeline, meta)
     return atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a checkpoint's payload (``weights_only=True``). Raises ConfigError if missing, corrupt or not ours."""
+def read_checkpoint(path: str | Path, data: bytes | None = None) -> dict[str, Any]:
+    """Load a checkpoint's payload (``weights_only=True``) from ``path``, or from ``data`` (a checkpoint's bytes;
+    ``path`` then names where they came from). Raises ConfigError if missing, corrupt or not ours."""
     path = Path(path)
-    if not path.is_file():
+    if data is None and not path.is_file():
         raise ConfigError(path, "", "checkpoint not found")
     try:
         with warnings.catch_warnings():  # torch warns before it raises on a foreign pickle; the error says it all
             warnings.simplefilter("ignore")
-            payload = torch.load(path, map_location="cpu", weights_only=True)
+            source = path if data is None else io.BytesIO(data)
+            payload = torch.load(source, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for a damaged or foreign file
         raise ConfigError(path, "", f"not a readable checkpoint ({type(exc).__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
@@ -55,15 +63,15 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return payload
 
 
-def load_pipeline(path: str | Path):
-    """Rebuild the DDSPipeline a checkpoint holds. Returns (pipeline, sensor, meta).
+def load_pipeline(path: str | Path, data: bytes | None = None):
+    """Rebuild the DDSPipeline a checkpoint (a file, or ``data``: its bytes) holds. Returns (pipeline, sensor, meta).
 
     Raises:
         ConfigError: missing or corrupt file, or tensors that do not fit the stored sensor's layout.
     """
     from dds_model.pipeline import DDSPipeline
 
-    payload = read_checkpoint(path)
+    payload = read_checkpoint(path, data)
     sensor: SensorConfig = parse_sensor(payload["sensor"], f"{path} (sensor)", Path(path).parent)
     pipe = DDSPipeline(sensor)
     try:

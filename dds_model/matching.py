@@ -162,8 +162,26 @@ def _softmax_mean(logits: torch.Tensor, c: torch.Tensor, top=None) -> torch.Tens
     return (torch.softmax(logits, dim=1) * c).sum(dim=1, keepdim=True)
 
 
-def _band_reduce(ir_band, refs_band, mc, vc, mo_band, vo_band, cand, beta, first_col, n_d, block, eps, window_px):
+# The cost given to candidates outside a search-window mask: far below any ZNCC (-1 .. 1), so that no masked candidate
+# is ever the peak and its softmax weight exp(beta (MASKED_COST - peak)) underflows to 0 in float32 (beta >= 0.02).
+MASKED_COST = -1e4
+
+
+def window_mask(search: torch.Tensor, n_d: int, n_sub: int) -> torch.Tensor:
+    """(1, n_d * n_sub, 1, 1) bool: the candidates (descending disparity, see candidates) whose shift lies in
+    ``search`` = (first shift, shifts), a (2,) int64 tensor (an exported graph's input; a strided window cannot be)."""
+    k_total = n_d * n_sub
+    shift = (k_total - 1 - torch.arange(k_total)) // n_sub
+    first, count = search[0], search[1]
+    return ((shift >= first) & (shift < first + count)).view(1, k_total, 1, 1)
+
+
+def _band_reduce(
+    ir_band, refs_band, mc, vc, mo_band, vo_band, cand, beta, first_col, n_d, block, eps, window_px, mask=None
+):
     cost = _band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, block, eps)
+    if mask is not None:
+        cost = torch.where(mask, cost, torch.full_like(cost, MASKED_COST))
     peak = cost.amax(dim=1, keepdim=True)
     return soft_argmax(cost, cand, beta, window_px, peak), peak
 
@@ -274,6 +292,7 @@ def soft_block_match(
     band_rows: int = 48,
     first_shift: int = 0,
     window_px: float = 0.0,
+    search: torch.Tensor | None = None,
 ) -> MatchResult:
     """Soft block matching of I_c against n_sub interlaced references.
 
@@ -291,6 +310,9 @@ def soft_block_match(
         window_px: width (std) of the local soft-argmax's Gaussian window around the located peak, px; 0 = all
             candidates alike (the paper's eq. as written). See soft_argmax.
         first_shift: search shifts first_shift .. first_shift + n_d - 1 (a z-buffer-restricted window, paper 3.1.1).
+        search: optional (2,) int64 tensor (first shift, shifts) within the n_d searched: the candidates outside it
+            get MASKED_COST (the same softmax and peak as a search of the window alone, the volume still full size).
+            An exported graph's window input.
     Returns:
         MatchResult with (B, 1, H, W) disparity (px), peak ZNCC and validity.
     Raises:
@@ -300,6 +322,7 @@ def soft_block_match(
     ir_p, refs_p, mc, vc, first_col, cand = prep.ir_p, prep.refs_p, prep.mc, prep.vc, prep.first_col, prep.cand
     h, r = int(ir.shape[2]), block // 2
     beta_t = torch.as_tensor(beta, dtype=ir.dtype)
+    mask = None if search is None else window_mask(search, n_d, int(refs.shape[0]))
 
     disps, peaks = [], []
     for y0 in range(0, h, band_rows):
@@ -316,9 +339,9 @@ def soft_block_match(
         )
         if torch.is_grad_enabled() and any(a.requires_grad for a in args):
             # Recompute the band's volume in backward instead of keeping it (memory stays at one band).
-            d, p = checkpoint(_band_reduce, *args, first_col, n_d, block, eps, window_px, use_reentrant=False)
+            d, p = checkpoint(_band_reduce, *args, first_col, n_d, block, eps, window_px, mask, use_reentrant=False)
         else:
-            d, p = _band_reduce(*args, first_col, n_d, block, eps, window_px)
+            d, p = _band_reduce(*args, first_col, n_d, block, eps, window_px, mask)
         disps.append(d)
         peaks.append(p)
     return finish_match(torch.cat(disps, dim=2), torch.cat(peaks, dim=2), block, min_zncc)
@@ -356,8 +379,15 @@ class SoftBlockMatcher(nn.Module):
 
         return kernel_available()
 
-    def forward(self, ir: torch.Tensor, refs: torch.Tensor, window: tuple[int, int] | None = None) -> MatchResult:
-        """Match ``ir`` (B, 1, H, W) against ``refs``; ``window`` = (first shift, shifts) restricts the search."""
+    def forward(self, ir: torch.Tensor, refs: torch.Tensor, window=None) -> MatchResult:
+        """Match ``ir`` (B, 1, H, W) against ``refs``; ``window`` = (first shift, shifts) restricts the search.
+
+        ``window`` as a (2,) int64 tensor (an exported graph's input) masks the candidates outside it instead: the
+        torch reference over the full range (see soft_block_match's ``search``).
+        """
+        if isinstance(window, torch.Tensor):
+            return soft_block_match(ir, refs, self.d_min, self.n_d, self.block, self.beta, self.min_zncc, self.eps,
+                                    self.band_rows, 0, self.window_px, search=window)  # fmt: skip
         first, n = window if window is not None else (0, self.n_d)
         if isinstance(ir, torch.Tensor) and isinstance(refs, torch.Tensor) and self.uses_fast_path(ir, refs):
             from dds_model.matching_fast import fast_soft_block_match

@@ -1,5 +1,8 @@
-"""The DDS pipeline: capture -> soft block matching with sub-pixel references -> depth -> post-process.
+"""The DDS pipeline: capture -> sensed IR -> soft block matching with sub-pixel references -> depth -> post-process.
 
+Each stage returns a frozen result (``Captured``, ``Sensed``, ``Matched``, ``Depth``, ``SimResult``), and
+``DDSPipeline.run`` is the one place that orders them: the torch path (``forward``, ``sense``), the onnxruntime path
+(``export.ort_backend``, which swaps ``after_sensing`` for its exported graph of it) and the benchmark all call it.
 Only composes the stages (like PyTorch3D's ``MeshRenderer(rasterizer, shader)``). Every learnable parameter is a torch
 parameter: ``capture.xi``, ``capture.eta_c``, ``capture.mu_n``, ``capture.sigma_n``, ``capture.pattern.image``,
 ``matcher.beta`` and the post-process's (``post.sigma_m`` or the conv weights).
@@ -8,6 +11,7 @@ parameter: ``capture.xi``, ``capture.eta_c``, ``capture.mu_n``, ``capture.sigma_
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -27,8 +31,46 @@ SHADOW_INVALID_ABOVE = 0.5
 
 
 @dataclass(frozen=True)
+class Captured:
+    """Stage 1, the geometry (ray tracing and shading): noise-free maps, each (B, 1, H, W)."""
+
+    ir_clean: torch.Tensor  # noise-free IR image, intensity units
+    depth_clean: torch.Tensor  # noise-free depth, metres, 0 where no surface
+    shadow: torch.Tensor  # soft shadow probability
+
+
+@dataclass(frozen=True)
+class Sensed:
+    """Stage 2, what the camera records: the IR image after the ``ir`` stage extensions and f_n (B, 1, H, W), with the
+    maps the later stages read. ``depth_clean`` is None only inside an export whose post-process does not read it."""
+
+    ir: torch.Tensor  # captured IR image I_c, intensity units
+    shadow: torch.Tensor  # soft shadow probability
+    depth_clean: torch.Tensor | None  # noise-free depth, metres (the conv post-process reads it, A.1)
+
+
+@dataclass(frozen=True)
+class Matched:
+    """Stage 3, soft block matching and validity, each (B, 1, H, W)."""
+
+    disparity: torch.Tensor  # the matcher's soft disparity, px, 0 where it did not match
+    valid: torch.Tensor  # bool: matched, lit, in range
+    peak: torch.Tensor  # best ZNCC
+
+
+@dataclass(frozen=True)
+class Depth:
+    """Stage 4, depth through the ``disparity`` and ``depth`` stage extensions, each (B, 1, H, W), 0 where invalid."""
+
+    depth: torch.Tensor  # metres
+    disparity: torch.Tensor  # px, after the disparity extensions
+    valid: torch.Tensor  # bool
+    peak: torch.Tensor  # best ZNCC
+
+
+@dataclass(frozen=True)
 class SimResult:
-    """One simulated frame batch. Every tensor is (B, 1, H, W)."""
+    """Stage 5, the post-processed frame batch. Every tensor is (B, 1, H, W)."""
 
     depth: torch.Tensor  # simulated depth, metres, 0 where invalid
     valid: torch.Tensor  # bool
@@ -37,6 +79,11 @@ class SimResult:
     shadow: torch.Tensor  # soft shadow probability
     disparity: torch.Tensor  # soft disparity, px, 0 where invalid
     peak: torch.Tensor  # best ZNCC
+
+
+# What runs after the IR stage: (sensed, window, time_s, generator) -> SimResult. ``DDSPipeline.after_sensing`` in
+# torch; an exported graph of that same method in onnxruntime (export.ort_backend.OrtMatcher.after_sensing).
+AfterSensing = Callable[[Sensed, "tuple[int, int]", "torch.Tensor | None", "torch.Generator | None"], SimResult]
 
 
 class DDSPipeline(nn.Module):
@@ -74,25 +121,82 @@ class DDSPipeline(nn.Module):
         hi = min(self.d_max, math.ceil(fb / z_min) + 1)
         return lo - self.d_min, max(1, hi - lo + 1)
 
-    def match(self, ir: torch.Tensor, shadow: torch.Tensor, depth_clean: torch.Tensor | None = None, time_s=None):
-        """Matching + depth + validity from a captured image; returns (depth, valid, disparity, peak), (B, 1, H, W)."""
-        refs = self.references(self.capture)
-        window = self.search_window(depth_clean) if depth_clean is not None else None
-        return self.match_with(refs, ir, shadow, window, time_s)
+    # ---- the stages, in order: capture -> sense -> match -> depth -> post. ``run`` is the one place that orders
+    # them (``after_sensing`` the part an export bakes); every other method here is one stage or a view of them.
 
-    def match_with(self, refs: torch.Tensor, ir: torch.Tensor, shadow: torch.Tensor, window=None, time_s=None):
-        """Matching against given references (the stage ONNX export bakes): (depth, valid, disparity, peak).
+    def run(
+        self,
+        cap: Captured,
+        time_s: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        after_sensing: AfterSensing | None = None,
+    ) -> SimResult:
+        """Everything after the geometry: the IR stage (extensions, f_n), then matching, depth and post-process.
 
         Args:
-            refs: (n_sub, H, W + P) references from ``self.references``.
-            ir: (B, 1, H, W) captured image. shadow: (B, 1, H, W) shadow probability.
-            window: optional (first shift, shifts) search window.
+            cap: noise-free captures (``capture_stage``).
             time_s: optional (B,) seconds since the capture started (time-dependent extensions).
+            generator: torch generator for all noise (determinism).
+            after_sensing: what runs matching + depth + post-process (default: this pipeline's torch stages; the
+                onnxruntime backend passes its exported graph of the same method).
+        Returns:
+            SimResult with (B, 1, H, W) tensors.
         """
-        m = self.matcher(ir, refs, window)
-        valid = self.validity(m.valid, m.disparity, shadow)
-        depth, disparity = self.to_depth(m.disparity, valid, time_s)
-        return depth, valid, disparity, m.peak
+        sensed = self.sense_stage(cap, generator)
+        window = self.search_window(cap.depth_clean)
+        return (after_sensing or self.after_sensing)(sensed, window, time_s, generator)
+
+    def after_sensing(self, sensed: Sensed, window=None, time_s=None, generator=None, refs=None) -> SimResult:
+        """Matching -> depth -> post-process of sensed images (what ``dds export`` bakes into a graph).
+
+        Args:
+            sensed: the IR stage's output.
+            window: (first shift, shifts) search window, or a (2,) int64 tensor of them (an exported graph's input);
+                None: the full range.
+            time_s: optional (B,) seconds (time-dependent extensions).
+            generator: noise of the ``normal`` post-process.
+            refs: (n_sub, H, W + P) references (default: rendered from the current parameters).
+        """
+        matched = self.match_stage(sensed, window, refs)
+        return self.post_stage(self.depth_stage(matched, time_s), sensed, generator)
+
+    def capture_stage(self, scene: MitsubaScene, rotation, translation, offsets=None) -> Captured:
+        """Stage 1: noise-free captures of frames ((3, 3) or (B, 3, 3) rotations, (3,) or (B, 3) translations, m)."""
+        rots = rotation.reshape(-1, 3, 3)
+        trans = translation.reshape(-1, 3)
+        caps = [self.capture(scene, r, t, offsets, noise=False) for r, t in zip(rots, trans, strict=True)]
+        return Captured(*(torch.cat([getattr(c, k) for c in caps]) for k in ("ir", "depth_clean", "shadow")))
+
+    def sense_stage(self, cap: Captured, generator: torch.Generator | None = None) -> Sensed:
+        """Stage 2: what the camera records, the ``ir`` stage extensions then f_n.
+
+        Frames are drawn one after another, so a batch gets the same noise as the frames one by one.
+        """
+        ctx = extensions.StageContext(None, generator)
+        out = []
+        for b in range(cap.ir_clean.shape[0]):
+            x = extensions.apply_stage(self.extensions, "ir", cap.ir_clean[b : b + 1], None, ctx)
+            out.append(self.capture.add_noise(x, generator))
+        return Sensed(torch.cat(out), cap.shadow, cap.depth_clean)
+
+    def match_stage(self, sensed: Sensed, window=None, refs: torch.Tensor | None = None) -> Matched:
+        """Stage 3: soft block matching (within ``window``, see ``after_sensing``) and validity."""
+        refs = self.references(self.capture) if refs is None else refs
+        m = self.matcher(sensed.ir, refs, window)
+        return Matched(m.disparity, self.validity(m.valid, m.disparity, sensed.shadow), m.peak)
+
+    def depth_stage(self, matched: Matched, time_s=None) -> Depth:
+        """Stage 4: the matcher's disparity (px) -> depth (m) through the ``disparity`` and ``depth`` extensions."""
+        depth, disparity = self.to_depth(matched.disparity, matched.valid, time_s)
+        return Depth(depth, disparity, matched.valid, matched.peak)
+
+    def post_stage(self, d: Depth, sensed: Sensed, generator=None) -> SimResult:
+        """Stage 5: the post-process (validity is the matcher's decision: 0 where invalid)."""
+        depth = self.post(d.depth, sensed.depth_clean, sensed.shadow, d.valid, generator)
+        depth = torch.where(d.valid, depth, torch.zeros_like(depth))
+        return SimResult(depth, d.valid, sensed.ir, sensed.depth_clean, sensed.shadow, d.disparity, d.peak)
+
+    # ---- the stages' parts, and the older entry points (dds diagnose calls these) as views of the stages.
 
     def validity(self, matched: torch.Tensor, disparity: torch.Tensor, shadow: torch.Tensor) -> torch.Tensor:
         """A pixel has depth when it matched, is lit and its disparity is in range (all (B, 1, H, W))."""
@@ -108,35 +212,30 @@ class DDSPipeline(nn.Module):
         depth = disparity_to_depth(disparity, self.cfg.focal_baseline)
         return extensions.apply_stage(self.extensions, "depth", depth, valid, ctx), disparity
 
-    def sensor_noise(self, ir_clean: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Noise-free captures (B, 1, H, W) -> what the camera records: the ``ir`` stage extensions, then f_n.
+    def match(self, ir: torch.Tensor, shadow: torch.Tensor, depth_clean: torch.Tensor | None = None, time_s=None):
+        """Stages 3-4 on a captured image: (depth, valid, disparity, peak), (B, 1, H, W)."""
+        window = self.search_window(depth_clean) if depth_clean is not None else None
+        d = self.depth_stage(self.match_stage(Sensed(ir, shadow, depth_clean), window), time_s)
+        return d.depth, d.valid, d.disparity, d.peak
 
-        Frames are drawn one after another, so a batch gets the same noise as the frames one by one.
-        """
-        ctx = extensions.StageContext(None, generator)
-        out = []
-        for b in range(ir_clean.shape[0]):
-            x = extensions.apply_stage(self.extensions, "ir", ir_clean[b : b + 1], None, ctx)
-            out.append(self.capture.add_noise(x, generator))
-        return torch.cat(out)
+    def match_with(self, refs: torch.Tensor, ir: torch.Tensor, shadow: torch.Tensor, window=None, time_s=None):
+        """Stages 3-4 against given references: (depth, valid, disparity, peak), (B, 1, H, W)."""
+        d = self.depth_stage(self.match_stage(Sensed(ir, shadow, None), window, refs), time_s)
+        return d.depth, d.valid, d.disparity, d.peak
+
+    def sensor_noise(self, ir_clean: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Stage 2's image: noise-free captures (B, 1, H, W) -> the recorded IR image."""
+        z = torch.zeros_like(ir_clean)
+        return self.sense_stage(Captured(ir_clean, z, z), generator).ir
 
     def sense(self, ir_clean, shadow, depth_clean, time_s=None, generator=None) -> SimResult:
-        """Everything after the geometry: sensor noise, matching, depth, post-process. Inputs (B, 1, H, W); time_s (B,).
-
-        ``dds diagnose`` calls this on cached noise-free captures (the ray tracing does not depend on the sensor's
-        noise or extensions).
-        """
-        ir = self.sensor_noise(ir_clean, generator)
-        depth, valid, disparity, peak = self.match(ir, shadow, depth_clean, time_s)
-        depth = self.post(depth, depth_clean, shadow, valid, generator)
-        return SimResult(depth, valid, ir, depth_clean, shadow, disparity, peak)
+        """``run`` on cached noise-free captures (B, 1, H, W); time_s (B,). ``dds diagnose`` calls this."""
+        return self.run(Captured(ir_clean, depth_clean, shadow), time_s, generator)
 
     def capture_clean(self, scene: MitsubaScene, rotation, translation, offsets=None):
-        """Noise-free captures of frames: (ir_clean, depth_clean, shadow), each (B, 1, H, W)."""
-        rots = rotation.reshape(-1, 3, 3)
-        trans = translation.reshape(-1, 3)
-        caps = [self.capture(scene, r, t, offsets, noise=False) for r, t in zip(rots, trans, strict=True)]
-        return tuple(torch.cat([getattr(c, k) for c in caps]) for k in ("ir", "depth_clean", "shadow"))
+        """``capture_stage`` as a tuple (ir_clean, depth_clean, shadow), each (B, 1, H, W)."""
+        c = self.capture_stage(scene, rotation, translation, offsets)
+        return c.ir_clean, c.depth_clean, c.shadow
 
     def forward(
         self,
@@ -147,7 +246,7 @@ class DDSPipeline(nn.Module):
         generator: torch.Generator | None = None,
         time_s: torch.Tensor | None = None,
     ) -> SimResult:
-        """Simulate frames.
+        """Simulate frames: ``run`` on ``capture_stage``.
 
         Args:
             scene: the Mitsuba scene.
@@ -159,5 +258,4 @@ class DDSPipeline(nn.Module):
         Returns:
             SimResult with (B, 1, H, W) tensors.
         """
-        ir_clean, depth_clean, shadow = self.capture_clean(scene, rotation, translation, offsets)
-        return self.sense(ir_clean, shadow, depth_clean, time_s, generator)
+        return self.run(self.capture_stage(scene, rotation, translation, offsets), time_s, generator)

@@ -16,7 +16,7 @@ import torch
 from dds_model.config import SceneConfig, SensorConfig
 from dds_model.conventions import depth_m_to_mm_u16, matrix_to_quaternion_xyzw
 from dds_model.io import CaptureWriter, preview_image
-from dds_model.pipeline import DDSPipeline
+from dds_model.pipeline import DDSPipeline, SimResult
 from dds_model.progress import progress
 from dds_model.scene import MitsubaScene
 
@@ -40,25 +40,29 @@ class Simulator:
         sensor: the sensor.
         scene: the scene.
         seed: seed of the noise generator; the same seed and poses give the same frames.
+        pipeline: the (trained) pipeline to render with, e.g. from a checkpoint (default: the sensor's nominal one).
     """
 
-    def __init__(self, sensor: SensorConfig, scene: SceneConfig, seed: int = 0):
+    def __init__(self, sensor: SensorConfig, scene: SceneConfig, seed: int = 0, pipeline: DDSPipeline | None = None):
         self.sensor = sensor
         self.scene = MitsubaScene(scene)
-        self.pipeline = DDSPipeline(sensor).eval()
+        self.pipeline = (DDSPipeline(sensor) if pipeline is None else pipeline).eval()
         self.generator = torch.Generator().manual_seed(int(seed))
+
+    def run_stages(self, cap, time_s: torch.Tensor) -> SimResult:
+        """The stages after the geometry (``DDSPipeline.run``; a backend swaps what runs after the IR stage)."""
+        return self.pipeline.run(cap, time_s, self.generator)
 
     @torch.no_grad()
     def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0) -> Frame:
         """Render one frame from a camera pose (optical frame to world: (3, 3) rotation, (3,) translation in m) at
         ``time_s`` seconds since the capture started (used by time-dependent extensions)."""
-        res = self.pipeline(
+        cap = self.pipeline.capture_stage(
             self.scene,
             torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
             torch.as_tensor(np.asarray(translation), dtype=torch.float32),
-            generator=self.generator,
-            time_s=torch.tensor([float(time_s)]),
         )
+        res = self.run_stages(cap, torch.tensor([float(time_s)]))
         return self.frame_from(res.depth[0, 0].numpy(), res.valid[0, 0].numpy(), res.ir[0, 0].numpy(),
                                res.depth_clean[0, 0].numpy())  # fmt: skip
 
@@ -82,6 +86,7 @@ def simulate_capture(
     poses=None,
     stamps_ns: list[int] | None = None,
     overwrite: bool = False,
+    simulator: Simulator | None = None,
 ) -> Path:
     """Render ``frames`` frames into a capture folder (DESIGN section 4) plus ``preview.png`` of the first frame.
 
@@ -94,10 +99,11 @@ def simulate_capture(
         stamps_ns: optional stamp of every frame, ns (default: 30 Hz from 0); time since the first drives
             time-dependent extensions.
         overwrite: replace an existing capture folder ``out`` (only once the new one is complete).
+        simulator: what renders (default: ``Simulator(sensor, scene, seed)``; a model's, or another backend's).
     Returns:
         The folder.
     """
-    sim = Simulator(sensor, scene, seed)
+    sim = Simulator(sensor, scene, seed) if simulator is None else simulator
     if poses is None:
         poses = [(np.eye(3), np.zeros(3))] * frames
     if stamps_ns is None:

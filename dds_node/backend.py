@@ -27,7 +27,9 @@ class Renderer(Protocol):
         since the start (what time-dependent sensor extensions such as ``temporal_drift`` see)."""
 
 
-def make_renderer(backend: str, sensor: SensorConfig, scene: SceneConfig, seed: int, source: str = "") -> Renderer:
+def make_renderer(
+    backend: str, sensor: SensorConfig, scene: SceneConfig, seed: int, source: str = "", model=None
+) -> Renderer:
     """Build the renderer a launch file asks for.
 
     Args:
@@ -35,9 +37,15 @@ def make_renderer(backend: str, sensor: SensorConfig, scene: SceneConfig, seed: 
         sensor, scene: what to render.
         seed: noise seed.
         source: the launch file, for messages.
+        model: an ``export.model_file.Model`` (a launch file's ``model:``), rendered instead of the nominal sensor:
+            onnxruntime runs an ONNX file as it is, a checkpoint exported in memory.
     Raises:
         ConfigError: naming ``backend`` when it is unknown or its module is not available.
     """
+    if model is not None and backend in ("torch", "onnxruntime"):
+        from export.model_file import model_renderer
+
+        return model_renderer(model, backend, scene, seed)
     if backend == "torch":
         from dds_model.simulate import Simulator
 

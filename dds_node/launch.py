@@ -1,7 +1,8 @@
 """Launch files of the virtual depth camera (DESIGN section 8), loaded into typed, validated, frozen dataclasses.
 
 ```yaml
-sensor: ../configs/sensors/kinect_v1.yaml     # relative to this file
+sensor: ../configs/sensors/kinect_v1.yaml     # relative to this file; optional with model: (then it must agree)
+model: ../out/trained.onnx                    # optional: a dds train checkpoint or a dds export ONNX file
 scene: ../configs/scenes/tabletop.yaml
 fps: 5.0                                      # > 0; not given with a poses_file trajectory (its stamps set the pace)
 backend: torch                                # torch | onnxruntime
@@ -35,6 +36,7 @@ from dds_model.config import MAX_ANGLE_DEG, MAX_EXTENT_M, SceneConfig, SensorCon
 from dds_model.errors import ConfigError, brief
 from dds_model.yaml_reader import read_yaml
 from dds_node.fields import Fields
+from export.model_file import Model, check_sensor_agrees, load_model
 
 BACKENDS = ("torch", "onnxruntime")
 TRAJECTORY_KINDS = ("static", "orbit", "poses_file")
@@ -150,6 +152,7 @@ class LaunchConfig:
     status_period_s: float = 1.0  # window of the achieved-rate measurement and its report
     outputs: Outputs = field(default_factory=Outputs)
     source: str = ""  # the launch file
+    model: Model | None = None  # a trained model (its sensor is ``sensor``), or None for the sensor's nominal one
 
 
 def is_loopback(host: str) -> bool:
@@ -273,7 +276,11 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
     source = Path(source)
     base_dir = base_dir or source.parent
     f = Fields(data, source)
-    sensor_path = f.path_value("sensor", base_dir, must_exist="file")
+    model_path = f.path_value("model", base_dir, None, must_exist="file") if f.has("model") else None
+    if model_path is None or f.has("sensor"):
+        sensor_path = f.path_value("sensor", base_dir, must_exist="file")
+    else:
+        sensor_path = None
     scene_path = f.path_value("scene", base_dir, must_exist="file")
     tf = f.sub("trajectory", required=True)
     trajectory = _parse_trajectory(tf, base_dir)
@@ -293,8 +300,14 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
     f.done()
     if not (outputs.zenoh.enabled or outputs.mcap.enabled or outputs.foxglove.enabled):
         raise ConfigError(source, "outputs", "every output is disabled; enable zenoh, mcap or foxglove")
+    model = None if model_path is None else load_model(model_path)
+    if model is None:
+        sensor = load_sensor(sensor_path)
+    else:
+        sensor = model.sensor if sensor_path is None else check_sensor_agrees(model, sensor_path)
     return LaunchConfig(
-        sensor=load_sensor(sensor_path),
+        sensor=sensor,
+        model=model,
         scene=load_scene(scene_path),
         trajectory=trajectory,
         fps=fps,

@@ -237,6 +237,7 @@ def diagnostics(report: RateReport, stamp_ns: int, name: str = "dds_node: depth"
 DEPTH_TOPIC = "depth/image_rect_raw"
 CAMERA_INFO_TOPIC = "depth/camera_info"
 IR_TOPIC = "ir/image_raw"
+IR_CAMERA_INFO_TOPIC = "ir/camera_info"  # image_pipeline expects one camera_info beside each image topic
 POINTS_TOPIC = "depth/points"
 TF_STATIC_TOPIC = "/tf_static"
 TF_TOPIC = "/tf"
@@ -292,6 +293,8 @@ def frame_messages(
         Outgoing(resolve_topic(namespace, DEPTH_TOPIC), IMAGE, serialize(depth_image(depth_mm, stamp_ns), IMAGE)),
     ]
     if ir is not None:
+        # The depth image is the IR camera's (a structured-light sensor matches in its IR image): one calibration.
+        out.append(Outgoing(resolve_topic(namespace, IR_CAMERA_INFO_TOPIC), CAMERA_INFO, out[0].data))
         out.append(Outgoing(resolve_topic(namespace, IR_TOPIC), IMAGE, serialize(ir_image(ir, stamp_ns), IMAGE)))
     if pointcloud:
         msg = point_cloud(depth_mm, sensor, stamp_ns)

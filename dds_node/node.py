@@ -23,6 +23,7 @@ from dds_node.messages import (
     DIAGNOSTIC_ARRAY,
     DIAGNOSTICS_TOPIC,
     IMAGE,
+    IR_CAMERA_INFO_TOPIC,
     IR_TOPIC,
     POINT_CLOUD2,
     POINTS_TOPIC,
@@ -58,6 +59,7 @@ def topics(cfg: LaunchConfig) -> list[tuple[str, str, bool]]:
         (DIAGNOSTICS_TOPIC, DIAGNOSTIC_ARRAY, False),
     ]
     if out.ir:
+        items.append((resolve_topic(ns, IR_CAMERA_INFO_TOPIC), CAMERA_INFO, False))
         items.append((resolve_topic(ns, IR_TOPIC), IMAGE, False))
     if out.pointcloud:
         items.append((resolve_topic(ns, POINTS_TOPIC), POINT_CLOUD2, False))
@@ -137,7 +139,8 @@ def _describe(cfg: LaunchConfig) -> str:
         parts.append(f"foxglove ws://{out.foxglove.host}:{out.foxglove.port}")
     rate = "at the poses file's stamps" if cfg.fps is None else f"at {cfg.fps:g} fps"
     s = cfg.sensor
-    return f"{s.name} {s.width_px}x{s.height_px} ({cfg.backend}) on {cfg.namespace} {rate}; " + ", ".join(parts)
+    model = "" if cfg.model is None else f", model {cfg.model.path}"
+    return f"{s.name} {s.width_px}x{s.height_px} ({cfg.backend}{model}) on {cfg.namespace} {rate}; " + ", ".join(parts)
 
 
 def run_frames(
@@ -191,7 +194,8 @@ def run_node(launch_path: str) -> int:
     with stop_on_signals(stop):
         cfg = load_launch(launch_path)
         schedule = Schedule(cfg.trajectory, cfg.fps, cfg.source)  # reads a poses file before any port is opened
-        renderer = make_renderer(cfg.backend, cfg.sensor, cfg.scene, cfg.seed, cfg.source)  # before any output opens
+        # The renderer (and a model's graph) before any output opens.
+        renderer = make_renderer(cfg.backend, cfg.sensor, cfg.scene, cfg.seed, cfg.source, cfg.model)
         sinks = open_sinks(cfg)
         try:
             publisher = Publisher(sinks, new_run_id())

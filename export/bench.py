@@ -3,7 +3,9 @@
 On one capture of the tabletop scene (Kinect V1 preset, 640 x 480 unless told otherwise) it times, as medians over
 repeated runs after a warm-up: OpenCV ``StereoBM`` (block 9, the same disparity range, on the same IR / reference pair),
 the torch soft matcher, the onnxruntime soft matcher, the Mitsuba capture, a full frame with each backend and with the
-search restricted to the frame's z-buffer range (and what that restriction changes), and one training step (forward +
+search restricted to the frame's z-buffer range with each backend (and what that restriction changes; every frame goes
+through ``DDSPipeline.run``, onnxruntime's with its exported graph after the IR stage; the graph masks the candidates
+outside the window, so its volume, and its time, stay those of the full search), and one training step (forward +
 backward of a depth loss through every parameter) with the process's peak memory during it; then the whole process's
 peak memory. It prints a table and writes JSON with each figure, the ratios to StereoBM and the machine's core count.
 """
@@ -89,9 +91,10 @@ def stereobm_inputs(pipe: DDSPipeline, ir: torch.Tensor, refs: torch.Tensor):
     return bm, left, right
 
 
-def zbuffer_sensor(sensor: SensorConfig) -> SensorConfig:
-    """``sensor`` with the search restricted to each frame's z-buffer range (paper 3.1.1; ``zbuffer_range: true``)."""
-    return sensor.replace(matching=dataclasses.replace(sensor.matching, zbuffer_range=True))
+def zbuffer_sensor(sensor: SensorConfig, on: bool = True) -> SensorConfig:
+    """``sensor`` with the search restricted to each frame's z-buffer range (paper 3.1.1; ``zbuffer_range: true``),
+    or, ``on`` False, over the full range."""
+    return sensor.replace(matching=dataclasses.replace(sensor.matching, zbuffer_range=on))
 
 
 def zbuffer_changed_share(pipe: DDSPipeline, refs, cap, window) -> float:
@@ -151,12 +154,15 @@ def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: fl
         with torch.no_grad():
             return pipe(scene, eye, zero)
 
-    def frame_ort():
-        with torch.no_grad():
-            c = pipe.capture(scene, eye, zero)
-        return ort_matcher(c.ir, c.shadow)
-
     zb_pipe = DDSPipeline(zbuffer_sensor(sensor)).eval()
+    zb_pipe.load_state_dict(pipe.state_dict())
+    full_pipe = DDSPipeline(zbuffer_sensor(sensor, False)).eval()  # frame_onnxruntime_ms: the full search
+    full_pipe.load_state_dict(pipe.state_dict())
+
+    def frame_ort(frame_pipe=full_pipe):
+        # The staged API with the exported graph after the IR stage: the torch frame's stages, in its order.
+        with torch.no_grad():
+            return frame_pipe.run(frame_pipe.capture_stage(scene, eye, zero), after_sensing=ort_matcher.after_sensing)
 
     def frame_zbuffer():
         with torch.no_grad():
@@ -185,8 +191,11 @@ def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: fl
     out |= interleaved_medians_ms(stages, max(repeats, 5))
     out |= {
         "matcher_onnxruntime_ms": median_ms(lambda: ort_matcher(cap.ir, cap.shadow), repeats),
-        "frame_onnxruntime_ms": median_ms(frame_ort, repeats),
     }
+    # The same graph (its window is an input) searching only the frame's z-buffer range, beside the full search.
+    out |= interleaved_medians_ms(
+        {"frame_onnxruntime_ms": frame_ort, "frame_ort_zbuffer_ms": lambda: frame_ort(zb_pipe)}, repeats
+    )
     with torch.no_grad():
         out["zbuffer_window"] = list(zb_pipe.search_window(cap.depth_clean))
         out["zbuffer_changed_share"] = zbuffer_changed_share(pipe, refs, cap, out["zbuffer_window"])
@@ -225,6 +234,7 @@ TABLE_ROWS = [
     ("full frame, torch", "frame_ms"),
     ("full frame, onnxruntime matcher", "frame_onnxruntime_ms"),
     ("full frame, torch, z-buffer search window", "frame_zbuffer_ms"),
+    ("full frame, onnxruntime, z-buffer search window", "frame_ort_zbuffer_ms"),
     ("training step (fwd + bwd)", "train_step_ms"),
 ]
 

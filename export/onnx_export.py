@@ -1,17 +1,24 @@
 """``dds export``: soft block matching, sub-pixel refinement and post-processing as one ONNX graph.
 
-Inputs ``ir`` and ``shadow`` (B, 1, H, W) float32 (shadow decides validity, as in the torch pipeline), plus
-``depth_clean`` (B, 1, H, W) when the post-process is the conv net (A.1 feeds it the noise-free depth). Output
-``depth`` (B, 1, H, W) float32 metres, 0 where invalid. The n_sub references are baked in as an initialiser; the batch
-is dynamic, H and W are fixed per export. The sensor's name and a hash of its parameters go into the metadata.
+The graph is ``DDSPipeline.after_sensing`` traced (matching -> depth -> post-process, the code the torch path runs).
+Inputs ``ir`` and ``shadow`` (B, 1, H, W) float32 (shadow decides validity, as in the torch pipeline), ``window``
+(2,) int64, the (first shift, shifts) searched of the sensor's 0 .. N_d - 1 (``search_window``: the frame's z-buffer
+range with ``matching.zbuffer_range: true``, else (0, N_d); the candidates outside it are masked, so the volume is still
+computed in full), plus ``depth_clean`` (B, 1, H, W) when the post-process is the conv net (A.1 feeds it the noise-free
+depth). Outputs ``depth`` (B, 1, H, W) float32 metres, 0 where invalid, ``valid`` (bool), ``disparity`` (px) and
+``peak`` (best ZNCC). The n_sub references are baked in as an initialiser; the batch is dynamic, H and W are fixed per
+export. The graph has no time input: time-dependent extensions see t = 0.
 
-The exported graph always searches the sensor's full disparity range: a z-buffer window depends on the scene, which
-the matcher alone does not see.
+Metadata: ``dds.sensor`` (name), ``dds.sensor_hash`` (sha256 of the sensor mapping: a sensor file given beside the
+model must hash the same), ``dds.parameter_hash`` (every parameter too), ``dds.checkpoint`` (the whole checkpoint,
+base64: the capture stage, which stays in torch + Mitsuba, is rebuilt from it), ``dds.image``, ``dds.inputs``,
+``dds.shifts``, ``dds.postprocess``.
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
 import hashlib
 import io
 import json
@@ -25,17 +32,18 @@ from torch import nn
 from dds_model.atomic import atomic_write, check_outputs
 from dds_model.config import SensorConfig, load_sensor, sensor_to_dict
 from dds_model.errors import DDSError
-from dds_model.pipeline import DDSPipeline
+from dds_model.pipeline import DDSPipeline, Sensed
 
 DEFAULT_OPSET = 17
-INPUTS_BASE = ("ir", "shadow")
+INPUTS_BASE = ("ir", "shadow", "window")
+OUTPUTS = ("depth", "valid", "disparity", "peak")
+META_CHECKPOINT = "dds.checkpoint"
 
 
 class MatchingStage(nn.Module):
-    """The pipeline's matching + depth + post-process with its references frozen as a buffer.
+    """``DDSPipeline.after_sensing`` with the references frozen as a buffer (what the graph traces).
 
-    ``forward(ir, shadow[, depth_clean]) -> depth`` calls ``DDSPipeline.match_with`` and ``DDSPipeline.post``, the same
-    code the torch pipeline runs.
+    ``forward(ir, shadow, window[, depth_clean]) -> (depth, valid, disparity, peak)``.
     """
 
     def __init__(self, pipeline: DDSPipeline):
@@ -43,15 +51,15 @@ class MatchingStage(nn.Module):
         self.pipeline = pipeline
         with torch.no_grad():
             self.register_buffer("refs", pipeline.references(pipeline.capture).detach().clone())
-        self.uses_depth_clean = pipeline.cfg.postprocess.kind == "conv"
 
-    def forward(self, ir: torch.Tensor, shadow: torch.Tensor, depth_clean: torch.Tensor | None = None):
-        depth, valid, _, _ = self.pipeline.match_with(self.refs, ir, shadow)
-        if self.uses_depth_clean:
-            depth = self.pipeline.post(depth, depth_clean, shadow, valid)
-        elif self.pipeline.cfg.postprocess.kind == "normal":
-            raise DDSError("export: the normal-noise post-process draws random numbers; export with kind none or conv")
-        return torch.where(valid, depth, torch.zeros_like(depth))
+    def forward(self, ir, shadow, window, depth_clean=None):
+        res = self.pipeline.after_sensing(Sensed(ir, shadow, depth_clean), window, refs=self.refs)
+        return res.depth, res.valid, res.disparity, res.peak
+
+
+def sensor_hash(cfg: SensorConfig) -> str:
+    """sha256 of the sensor mapping (what a sensor file holds; a trained model keeps its nominal sensor's)."""
+    return hashlib.sha256(json.dumps(sensor_to_dict(cfg), sort_keys=True).encode()).hexdigest()
 
 
 def parameter_hash(pipeline: DDSPipeline) -> str:
@@ -64,6 +72,7 @@ def parameter_hash(pipeline: DDSPipeline) -> str:
 
 
 def input_names(pipeline: DDSPipeline) -> list[str]:
+    """The graph's inputs: ir, shadow, window, and depth_clean with the conv post-process."""
     return [*INPUTS_BASE, "depth_clean"] if pipeline.cfg.postprocess.kind == "conv" else list(INPUTS_BASE)
 
 
@@ -74,17 +83,21 @@ def export_onnx(pipeline: DDSPipeline, opset: int = DEFAULT_OPSET) -> onnx.Model
         DDSError: if the export fails or the model does not pass the checker.
     """
     cfg: SensorConfig = pipeline.cfg
+    if cfg.postprocess.kind == "normal":
+        raise DDSError("export: the normal-noise post-process draws random numbers; export with kind none or conv")
     stage = MatchingStage(pipeline.eval()).eval()
     names = input_names(pipeline)
     shape = (1, 1, cfg.height_px, cfg.width_px)
-    args = tuple(torch.zeros(shape) for _ in names)
+    example = {"window": torch.tensor([0, pipeline.n_d], dtype=torch.int64)}
+    args = tuple(example.get(n, torch.zeros(shape)) for n in names)
     buf = io.BytesIO()
     try:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             torch.onnx.export(
-                stage, args, buf, dynamo=False, opset_version=opset, input_names=names, output_names=["depth"],
-                dynamic_axes={n: {0: "batch"} for n in [*names, "depth"]}, do_constant_folding=True,
+                stage, args, buf, dynamo=False, opset_version=opset, input_names=names, output_names=list(OUTPUTS),
+                dynamic_axes={n: {0: "batch"} for n in [*names, *OUTPUTS] if n != "window"},
+                do_constant_folding=True,
             )  # fmt: skip
         model = onnx.load_from_string(buf.getvalue())
         onnx.checker.check_model(model)
@@ -94,16 +107,28 @@ def export_onnx(pipeline: DDSPipeline, opset: int = DEFAULT_OPSET) -> onnx.Model
         raise DDSError(f"export: ONNX export failed: {type(exc).__name__}: {str(exc).splitlines()[0]}") from None
     meta = {
         "dds.sensor": cfg.name,
-        "dds.sensor_hash": parameter_hash(pipeline),
+        "dds.sensor_hash": sensor_hash(cfg),
+        "dds.parameter_hash": parameter_hash(pipeline),
         "dds.image": f"{cfg.width_px}x{cfg.height_px}",
         "dds.inputs": ",".join(names),
+        "dds.shifts": str(pipeline.n_d),
         "dds.postprocess": cfg.postprocess.kind,
+        META_CHECKPOINT: base64.b64encode(checkpoint_bytes(pipeline)).decode("ascii"),
     }
     for k, v in meta.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = k, v
     model.producer_name = "dds"
     return model
+
+
+def checkpoint_bytes(pipeline: DDSPipeline) -> bytes:
+    """The checkpoint ``save_checkpoint`` would write, in memory (embedded in the graph's metadata)."""
+    from dds_model.checkpoint import checkpoint_payload
+
+    buf = io.BytesIO()
+    torch.save(checkpoint_payload(pipeline), buf)
+    return buf.getvalue()
 
 
 def save_model(model: onnx.ModelProto, out: str | Path) -> Path:
@@ -137,5 +162,6 @@ def run_export(args: argparse.Namespace) -> int:
     check_finite(pipeline, args.checkpoint or args.sensor)
     model = export_onnx(pipeline, args.opset)
     out = save_model(model, args.out)
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, inputs {', '.join(input_names(pipeline))} -> depth)")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, inputs {', '.join(input_names(pipeline))} -> "
+          f"{', '.join(OUTPUTS)})")  # fmt: skip
     return 0

@@ -1,8 +1,9 @@
-"""The onnxruntime backend of the matching stage: what the pipeline (or the node) runs instead of torch's matcher.
+"""The onnxruntime backend of the stages after the IR stage: what the pipeline (or the node) runs instead of torch's.
 
-``OrtMatcher`` exports a pipeline's matching stage in memory (or loads a ``dds export`` file) and runs it with
-onnxruntime's CPU provider. ``OrtSimulator`` is ``dds_model.simulate.Simulator`` with its matching done by onnxruntime:
-the capture stays in torch + Mitsuba.
+``OrtMatcher`` exports a pipeline's ``after_sensing`` in memory (or loads a ``dds export`` file) and runs it with
+onnxruntime's CPU provider; its ``after_sensing`` has the torch method's signature, so ``DDSPipeline.run`` orders the
+stages for both backends. ``OrtSimulator`` is ``dds_model.simulate.Simulator`` with those stages in onnxruntime: the
+capture and the IR stage (extensions, noise) stay in torch + Mitsuba.
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from dds_model.pipeline import DDSPipeline
-from dds_model.simulate import Frame, Simulator
-from export.onnx_export import export_onnx, input_names
+from dds_model.config import SceneConfig, SensorConfig
+from dds_model.pipeline import DDSPipeline, Sensed, SimResult
+from dds_model.simulate import Simulator
+from export.onnx_export import export_onnx
 
 
 def session_options(threads: int | None = None) -> ort.SessionOptions:
@@ -33,8 +35,13 @@ def session_options(threads: int | None = None) -> ort.SessionOptions:
     return so
 
 
+def _array(x, dtype) -> np.ndarray:
+    x = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    return np.ascontiguousarray(x, dtype=dtype)
+
+
 class OrtMatcher:
-    """Runs an exported matching stage.
+    """Runs an exported ``after_sensing`` graph.
 
     Args:
         model: an ONNX model path or bytes, or a DDSPipeline to export in memory.
@@ -48,37 +55,64 @@ class OrtMatcher:
             model = Path(model).read_bytes()
         self.session = ort.InferenceSession(model, session_options(threads), providers=["CPUExecutionProvider"])
         self.inputs = [i.name for i in self.session.get_inputs()]
+        self.outputs = [o.name for o in self.session.get_outputs()]
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.shifts = int(self.metadata.get("dds.shifts", 0)) or None
 
-    def __call__(self, ir, shadow, depth_clean=None) -> np.ndarray:
-        """depth (B, 1, H, W) float32 metres, 0 invalid, from (B, 1, H, W) arrays or tensors."""
-        feeds = {"ir": ir, "shadow": shadow, "depth_clean": depth_clean}
+    def run(self, ir, shadow, depth_clean=None, window=None) -> dict[str, np.ndarray]:
+        """Every output of the graph by name, from (B, 1, H, W) arrays or tensors and an optional (first shift,
+        shifts) window (default: the full range). A graph without a window input (an older export) searches the full
+        range whatever ``window`` says."""
+        if window is None and "window" in self.inputs:
+            if self.shifts is None:
+                raise ValueError("the exported model has a window input but no dds.shifts metadata; give window")
+            window = (0, self.shifts)
+        feeds = {"ir": ir, "shadow": shadow, "depth_clean": depth_clean, "window": window}
         feed = {}
         for name in self.inputs:
-            x = feeds[name]
+            x = feeds.get(name)
             if x is None:
                 raise ValueError(f"the exported model needs input {name!r}")
-            x = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-            feed[name] = np.ascontiguousarray(x, dtype=np.float32)
-        return self.session.run(["depth"], feed)[0]
+            feed[name] = _array(x, np.int64 if name == "window" else np.float32)
+        return dict(zip(self.outputs, self.session.run(self.outputs, feed), strict=True))
+
+    def __call__(self, ir, shadow, depth_clean=None, window=None) -> np.ndarray:
+        """depth (B, 1, H, W) float32 metres, 0 invalid (see ``run``)."""
+        return self.run(ir, shadow, depth_clean, window)["depth"]
+
+    def after_sensing(self, sensed: Sensed, window=None, time_s=None, generator=None) -> SimResult:
+        """``DDSPipeline.after_sensing`` in onnxruntime (the graph has no time input; its post-process no noise)."""
+        out = {
+            k: torch.from_numpy(v) for k, v in self.run(sensed.ir, sensed.shadow, sensed.depth_clean, window).items()
+        }
+        depth = out["depth"]
+        valid = out["valid"] if "valid" in out else depth > 0
+        zeros = torch.zeros_like(depth)
+        return SimResult(depth, valid, sensed.ir, sensed.depth_clean, sensed.shadow, out.get("disparity", zeros),
+                         out.get("peak", zeros))  # fmt: skip
 
 
 class OrtSimulator(Simulator):
-    """A Simulator whose matching and post-processing run in onnxruntime (capture stays torch + Mitsuba)."""
+    """A Simulator whose matching, depth and post-processing run in onnxruntime (capture stays torch + Mitsuba).
 
-    def __init__(self, sensor, scene, seed: int = 0, threads: int | None = None):
-        super().__init__(sensor, scene, seed)
-        self.matcher = OrtMatcher(self.pipeline, threads)
-        self.uses_depth_clean = "depth_clean" in input_names(self.pipeline)
+    Args:
+        sensor, scene, seed: as Simulator.
+        threads: onnxruntime intra-op threads.
+        pipeline: the (trained) pipeline to render with (default: the sensor's nominal one).
+        model: an exported graph (path or bytes) of ``pipeline`` to run (default: ``pipeline`` exported in memory).
+    """
 
-    @torch.no_grad()
-    def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0) -> Frame:
-        """As ``Simulator.render``; the exported graph has no time input (time-dependent extensions see t = 0)."""
-        ir_clean, depth_clean, shadow = self.pipeline.capture_clean(
-            self.scene,
-            torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
-            torch.as_tensor(np.asarray(translation), dtype=torch.float32),
-        )
-        ir = self.pipeline.sensor_noise(ir_clean, self.generator)
-        depth = self.matcher(ir, shadow, depth_clean if self.uses_depth_clean else None)[0, 0]
-        return self.frame_from(depth, depth > 0, ir[0, 0].numpy(), depth_clean[0, 0].numpy())
+    def __init__(
+        self,
+        sensor: SensorConfig,
+        scene: SceneConfig,
+        seed: int = 0,
+        threads: int | None = None,
+        pipeline: DDSPipeline | None = None,
+        model: str | Path | bytes | None = None,
+    ):
+        super().__init__(sensor, scene, seed, pipeline)
+        self.matcher = OrtMatcher(self.pipeline if model is None else model, threads)
+
+    def run_stages(self, cap, time_s):
+        return self.pipeline.run(cap, time_s, self.generator, self.matcher.after_sensing)

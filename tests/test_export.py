@@ -17,7 +17,7 @@ from dds_model.config import PostprocessConfig, load_scene, load_sensor
 from dds_model.pipeline import DDSPipeline
 from dds_model.scene import MitsubaScene
 from export.bench import scaled
-from export.onnx_export import export_onnx, parameter_hash
+from export.onnx_export import export_onnx, parameter_hash, sensor_hash
 from export.ort_backend import OrtMatcher
 from tests.conftest import PRO2, ROOT
 
@@ -61,8 +61,10 @@ def test_parity_matterport_pro2(tmp_path):
 
 
 @pytest.fixture
-def conv_checkpoint(tmp_path, kinect):
-    cfg = scaled(kinect, 2).replace(postprocess=PostprocessConfig(kind="conv"))
+def conv_checkpoint(tmp_path, kinect_paper):
+    # The paper's Kinect: the device preset's 1/8 px disparity lattice turns a 1e-6 px float difference at a step
+    # into a whole step (mm), which is no test of the export.
+    cfg = scaled(kinect_paper, 2).replace(postprocess=PostprocessConfig(kind="conv"))
     pipe = DDSPipeline(cfg)
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():  # a "trained" post-process: no longer the identity
@@ -79,7 +81,7 @@ def test_parity_trained_checkpoint_with_conv_post_process(tmp_path, conv_checkpo
     r = dds("export", str(ckpt), "--out", str(out))
     assert r.returncode == 0, r.stderr
     model = onnx.load(out)
-    assert [i.name for i in model.graph.input] == ["ir", "shadow", "depth_clean"]
+    assert [i.name for i in model.graph.input] == ["ir", "shadow", "window", "depth_clean"]
     assert_parity(pipe, out)
 
 
@@ -88,8 +90,9 @@ def test_exported_model_checks_carries_metadata_and_takes_any_batch(kinect):
     model = export_onnx(pipe)
     onnx.checker.check_model(model)
     meta = {p.key: p.value for p in model.metadata_props}
-    assert meta["dds.sensor"] == "kinect_v1" and meta["dds.sensor_hash"] == parameter_hash(pipe)
-    assert [i.name for i in model.graph.input] == ["ir", "shadow"]
+    assert meta["dds.sensor"] == "kinect_v1" and meta["dds.parameter_hash"] == parameter_hash(pipe)
+    assert meta["dds.sensor_hash"] == sensor_hash(pipe.cfg)
+    assert [i.name for i in model.graph.input] == ["ir", "shadow", "window"]
     # The references are baked in: an initialiser holding the (n_sub, H, W + P) references (maybe with a batch axis).
     refs = pipe.references(pipe.capture).detach()
     baked = [onnx.numpy_helper.to_array(i) for i in model.graph.initializer]
@@ -105,7 +108,7 @@ def test_exported_model_checks_carries_metadata_and_takes_any_batch(kinect):
     # A changed parameter changes the hash.
     with torch.no_grad():
         pipe.matcher.beta.add_(1.0)
-    assert parameter_hash(pipe) != meta["dds.sensor_hash"]
+    assert parameter_hash(pipe) != meta["dds.parameter_hash"]
 
 
 def test_export_from_sensor_file(tmp_path):
@@ -150,7 +153,8 @@ def test_bench_quick_writes_every_figure(tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
     for key in ("stereobm_ms", "matcher_torch_ms", "matcher_onnxruntime_ms", "capture_ms", "frame_ms",
-                "frame_zbuffer_ms", "train_step_ms", "train_peak_rss_mb", "peak_rss_mb"):  # fmt: skip
+                "frame_zbuffer_ms", "frame_onnxruntime_ms", "frame_ort_zbuffer_ms", "train_step_ms",
+                "train_peak_rss_mb", "peak_rss_mb"):  # fmt: skip
         assert res[key] > 0, key
     assert res["train_peak_rss_mb"] <= res["peak_rss_mb"]
     first, count = res["zbuffer_window"]

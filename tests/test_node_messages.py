@@ -140,7 +140,10 @@ def test_frame_messages_order_topics_and_shared_stamp(sensor):
     ir = np.ones(d.shape, np.float32)
     out = m.frame_messages(d, ir, sensor, STAMP, "/robot/cam", pointcloud=True, pose=(np.eye(3), np.zeros(3)))
     assert [o.topic for o in out] == ["/robot/cam/depth/camera_info", "/robot/cam/depth/image_rect_raw",
-                                      "/robot/cam/ir/image_raw", "/robot/cam/depth/points", "/tf"]  # fmt: skip
+                                      "/robot/cam/ir/camera_info", "/robot/cam/ir/image_raw",
+                                      "/robot/cam/depth/points", "/tf"]  # fmt: skip
+    ir_info = m.deserialize(out[2].data, m.CAMERA_INFO)  # the IR image's calibration is the depth image's
+    assert (ir_info.width, ir_info.height) == (d.shape[1], d.shape[0]) and out[2].data == out[0].data
     for o in out:
         msg = m.deserialize(o.data, o.typename)
         stamp = msg.transforms[0].header.stamp if o.typename == m.TF_MESSAGE else msg.header.stamp
