@@ -4,8 +4,8 @@
 A checkpoint holds the whole pipeline. An ONNX file holds the stages after the IR stage as a graph, and the whole
 checkpoint in its ``dds.checkpoint`` metadata (the capture and IR stages run in torch + Mitsuba): the file is checked
 to be a DDS export whose embedded pipeline is the one exported (``dds.parameter_hash``). A sensor file given as well
-must be the model's sensor: the same ``dds.sensor_hash`` (sha256 of the sensor mapping), else a one-line error naming
-both files.
+must be the model's sensor: the same ``dds.sensor_hash`` (sha256 of the sensor mapping; for a ``dds train`` checkpoint
+its STEM.sensor.yaml, the nominal sensor with the fitted scalars), else a one-line error naming both files.
 """
 
 from __future__ import annotations
@@ -92,8 +92,8 @@ def check_sensor_agrees(model: Model, sensor_path: str | Path) -> SensorConfig:
     own = sensor_hash(model.sensor)
     if given != own:
         raise ConfigError(sensor_path, "dds.sensor_hash", f"{given[:12]} does not match the model {model.path}'s "
-                          f"{own[:12]}: the model was not made from this sensor (give one of --sensor / --model, or "
-                          "the sensor it was trained from)")  # fmt: skip
+                          f"{own[:12]}: not the model's sensor (give its own, e.g. dds train's STEM.sensor.yaml, or "
+                          "leave the sensor out: the model carries it)")  # fmt: skip
     return model.sensor
 
 

@@ -1,13 +1,14 @@
 """``dds export``: soft block matching, sub-pixel refinement and post-processing as one ONNX graph.
 
 The graph is ``DDSPipeline.after_sensing`` traced (matching -> depth -> post-process, the code the torch path runs).
-Inputs ``ir`` and ``shadow`` (B, 1, H, W) float32 (shadow decides validity, as in the torch pipeline), ``window``
-(2,) int64, the (first shift, shifts) searched of the sensor's 0 .. N_d - 1 (``search_window``: the frame's z-buffer
-range with ``matching.zbuffer_range: true``, else (0, N_d); the candidates outside it are masked, so the volume is still
-computed in full), plus ``depth_clean`` (B, 1, H, W) when the post-process is the conv net (A.1 feeds it the noise-free
-depth). Outputs ``depth`` (B, 1, H, W) float32 metres, 0 where invalid, ``valid`` (bool), ``disparity`` (px) and
-``peak`` (best ZNCC). The n_sub references are baked in as an initialiser; the batch is dynamic, H and W are fixed per
-export. The graph has no time input: time-dependent extensions see t = 0.
+Inputs: ``ir`` and ``shadow`` (B, 1, H, W) float32 (shadow decides validity, as in the torch pipeline); ``window`` (2,)
+int64, the (first shift, shifts) searched of the sensor's 0 .. N_d - 1 (``search_window``: the frame's z-buffer range
+with ``matching.zbuffer_range: true``, else (0, N_d); the candidates outside it are masked, so the volume is still
+computed in full); ``time_s`` (B,) float32 seconds since the capture started (time-dependent extensions such as
+``temporal_drift``; left out of a graph where nothing reads it); ``depth_clean`` (B, 1, H, W) when the post-process is
+the conv net (A.1 feeds it the noise-free depth). Outputs ``depth`` (B, 1, H, W) float32 metres, 0 where invalid,
+``valid`` (bool), ``disparity`` (px) and ``peak`` (best ZNCC). The n_sub references are baked in as an initialiser;
+the batch is dynamic, H and W are fixed per export.
 
 Metadata: ``dds.sensor`` (name), ``dds.sensor_hash`` (sha256 of the sensor mapping: a sensor file given beside the
 model must hash the same), ``dds.parameter_hash`` (every parameter too), ``dds.checkpoint`` (the whole checkpoint,
@@ -35,7 +36,7 @@ from dds_model.errors import DDSError
 from dds_model.pipeline import DDSPipeline, Sensed
 
 DEFAULT_OPSET = 17
-INPUTS_BASE = ("ir", "shadow", "window")
+INPUTS_BASE = ("ir", "shadow", "window", "time_s")
 OUTPUTS = ("depth", "valid", "disparity", "peak")
 META_CHECKPOINT = "dds.checkpoint"
 
@@ -43,7 +44,7 @@ META_CHECKPOINT = "dds.checkpoint"
 class MatchingStage(nn.Module):
     """``DDSPipeline.after_sensing`` with the references frozen as a buffer (what the graph traces).
 
-    ``forward(ir, shadow, window[, depth_clean]) -> (depth, valid, disparity, peak)``.
+    ``forward(ir, shadow, window, time_s[, depth_clean]) -> (depth, valid, disparity, peak)``.
     """
 
     def __init__(self, pipeline: DDSPipeline):
@@ -52,8 +53,8 @@ class MatchingStage(nn.Module):
         with torch.no_grad():
             self.register_buffer("refs", pipeline.references(pipeline.capture).detach().clone())
 
-    def forward(self, ir, shadow, window, depth_clean=None):
-        res = self.pipeline.after_sensing(Sensed(ir, shadow, depth_clean), window, refs=self.refs)
+    def forward(self, ir, shadow, window, time_s, depth_clean=None):
+        res = self.pipeline.after_sensing(Sensed(ir, shadow, depth_clean), window, time_s, refs=self.refs)
         return res.depth, res.valid, res.disparity, res.peak
 
 
@@ -72,7 +73,8 @@ def parameter_hash(pipeline: DDSPipeline) -> str:
 
 
 def input_names(pipeline: DDSPipeline) -> list[str]:
-    """The graph's inputs: ir, shadow, window, and depth_clean with the conv post-process."""
+    """The traced function's inputs: ir, shadow, window, time_s, and depth_clean with the conv post-process (the
+    exporter drops time_s where nothing reads it: ``dds.inputs`` holds the graph's own)."""
     return [*INPUTS_BASE, "depth_clean"] if pipeline.cfg.postprocess.kind == "conv" else list(INPUTS_BASE)
 
 
@@ -88,7 +90,7 @@ def export_onnx(pipeline: DDSPipeline, opset: int = DEFAULT_OPSET) -> onnx.Model
     stage = MatchingStage(pipeline.eval()).eval()
     names = input_names(pipeline)
     shape = (1, 1, cfg.height_px, cfg.width_px)
-    example = {"window": torch.tensor([0, pipeline.n_d], dtype=torch.int64)}
+    example = {"window": torch.tensor([0, pipeline.n_d], dtype=torch.int64), "time_s": torch.zeros(1)}
     args = tuple(example.get(n, torch.zeros(shape)) for n in names)
     buf = io.BytesIO()
     try:
@@ -110,7 +112,7 @@ def export_onnx(pipeline: DDSPipeline, opset: int = DEFAULT_OPSET) -> onnx.Model
         "dds.sensor_hash": sensor_hash(cfg),
         "dds.parameter_hash": parameter_hash(pipeline),
         "dds.image": f"{cfg.width_px}x{cfg.height_px}",
-        "dds.inputs": ",".join(names),
+        "dds.inputs": ",".join(i.name for i in model.graph.input),  # time_s is left out where nothing reads it
         "dds.shifts": str(pipeline.n_d),
         "dds.postprocess": cfg.postprocess.kind,
         META_CHECKPOINT: base64.b64encode(checkpoint_bytes(pipeline)).decode("ascii"),
@@ -162,6 +164,7 @@ def run_export(args: argparse.Namespace) -> int:
     check_finite(pipeline, args.checkpoint or args.sensor)
     model = export_onnx(pipeline, args.opset)
     out = save_model(model, args.out)
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, inputs {', '.join(input_names(pipeline))} -> "
+    inputs = ", ".join(i.name for i in model.graph.input)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, inputs {inputs} -> "
           f"{', '.join(OUTPUTS)})")  # fmt: skip
     return 0

@@ -59,15 +59,17 @@ class OrtMatcher:
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         self.shifts = int(self.metadata.get("dds.shifts", 0)) or None
 
-    def run(self, ir, shadow, depth_clean=None, window=None) -> dict[str, np.ndarray]:
-        """Every output of the graph by name, from (B, 1, H, W) arrays or tensors and an optional (first shift,
-        shifts) window (default: the full range). A graph without a window input (an older export) searches the full
-        range whatever ``window`` says."""
+    def run(self, ir, shadow, depth_clean=None, window=None, time_s=None) -> dict[str, np.ndarray]:
+        """Every output of the graph by name, from (B, 1, H, W) arrays or tensors, an optional (first shift, shifts)
+        window (default: the full range) and optional (B,) seconds (default 0). A graph without a window or time input
+        (an older export) searches the full range at t = 0 whatever these say."""
         if window is None and "window" in self.inputs:
             if self.shifts is None:
                 raise ValueError("the exported model has a window input but no dds.shifts metadata; give window")
             window = (0, self.shifts)
-        feeds = {"ir": ir, "shadow": shadow, "depth_clean": depth_clean, "window": window}
+        if time_s is None:
+            time_s = np.zeros(np.shape(ir)[0], np.float32)
+        feeds = {"ir": ir, "shadow": shadow, "depth_clean": depth_clean, "window": window, "time_s": time_s}
         feed = {}
         for name in self.inputs:
             x = feeds.get(name)
@@ -76,15 +78,14 @@ class OrtMatcher:
             feed[name] = _array(x, np.int64 if name == "window" else np.float32)
         return dict(zip(self.outputs, self.session.run(self.outputs, feed), strict=True))
 
-    def __call__(self, ir, shadow, depth_clean=None, window=None) -> np.ndarray:
+    def __call__(self, ir, shadow, depth_clean=None, window=None, time_s=None) -> np.ndarray:
         """depth (B, 1, H, W) float32 metres, 0 invalid (see ``run``)."""
-        return self.run(ir, shadow, depth_clean, window)["depth"]
+        return self.run(ir, shadow, depth_clean, window, time_s)["depth"]
 
     def after_sensing(self, sensed: Sensed, window=None, time_s=None, generator=None) -> SimResult:
-        """``DDSPipeline.after_sensing`` in onnxruntime (the graph has no time input; its post-process no noise)."""
-        out = {
-            k: torch.from_numpy(v) for k, v in self.run(sensed.ir, sensed.shadow, sensed.depth_clean, window).items()
-        }
+        """``DDSPipeline.after_sensing`` in onnxruntime (an exported post-process draws no noise: no generator)."""
+        ran = self.run(sensed.ir, sensed.shadow, sensed.depth_clean, window, time_s)
+        out = {k: torch.from_numpy(v) for k, v in ran.items()}
         depth = out["depth"]
         valid = out["valid"] if "valid" in out else depth > 0
         zeros = torch.zeros_like(depth)

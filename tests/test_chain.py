@@ -183,6 +183,23 @@ def test_parity_with_the_zbuffer_window_input(chain):
     assert (full.valid != narrow.valid).float().mean() > 0.01
 
 
+def test_parity_of_a_time_dependent_extension_through_the_time_input(chain, kinect_paper):
+    cfg = small_kinect(kinect_paper, 4, extensions={"temporal_drift": {"rate_per_min": 0.01}})
+    pipe = DDSPipeline(cfg).eval()
+    matcher = OrtMatcher(pipe)
+    assert "time_s" in matcher.inputs
+    scene = MitsubaScene(load_scene(chain / "box.yaml"))
+    with torch.no_grad():
+        cap = pipe.capture_stage(scene, torch.stack([torch.eye(3)] * 2), torch.zeros(2, 3))
+        t = torch.tensor([0.0, 120.0])  # 2 min: 2 % deeper
+        a = pipe.run(cap, t, torch.Generator().manual_seed(SEED))
+        b = pipe.run(cap, t, torch.Generator().manual_seed(SEED), matcher.after_sensing)
+    both = a.valid & b.valid
+    assert (a.depth - b.depth)[both].abs().max().item() < DEPTH_TOL_M
+    later = both[0] & both[1]
+    assert (b.depth[1] / b.depth[0])[later].median().item() == pytest.approx(1.02, abs=2e-3)
+
+
 # ---- the node, client side
 
 
