@@ -131,7 +131,8 @@ def _simulate_cached(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: 
             z, _ = pipe.to_depth(disparity, v, obs.time_s[f])
             gen = torch.Generator()
             gen.set_state(state)  # the post-process draws where ``sense`` would, after the sensor noise
-            depth.append(pipe.post(z, obs.depth_clean[f], obs.shadow[f], v, gen))
+            z = pipe.post(z, obs.depth_clean[f], obs.shadow[f], v, gen)
+            depth.append(torch.where(v, z, torch.zeros_like(z)))  # as DDSPipeline.post_stage
             valid.append(v)
     return torch.cat(depth, 1), torch.cat(valid, 1), None
 
