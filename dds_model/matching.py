@@ -85,9 +85,9 @@ def shift_windows(x: torch.Tensor, first: int, count: int, width: int) -> torch.
     """Windows ``x[..., s : s + width]`` for s = first .. first + count - 1, stacked on a new axis -2.
 
     (A, R, C) -> (A, R, count, width). A strided view (no copy) in torch; one Gather when exporting to ONNX, which has
-    no strided views.
+    no strided views, or when ``first`` / ``count`` are tensors (an exported graph's window input).
     """
-    if torch.onnx.is_in_onnx_export() or x.dim() != 3:
+    if torch.onnx.is_in_onnx_export() or x.dim() != 3 or isinstance(count, torch.Tensor):
         cols = first + torch.arange(count)[:, None] + torch.arange(width)
         return x[:, :, cols]
     a, rows, _ = x.shape
@@ -113,14 +113,14 @@ def _band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, blo
     here (a band's copy, recomputed in backward, rather than one (K, H, W) copy of each held for the whole frame).
     """
     r = block // 2
-    n_sub = int(refs_band.shape[0])  # python ints: an ONNX export fixes them (only the batch stays dynamic)
-    width = int(ir_band.shape[-1]) - 2 * r
+    width = int(ir_band.shape[-1]) - 2 * r  # python ints: an ONNX export fixes them (the batch and window stay dynamic)
     rows = int(mo_band.shape[1])
-    mo_sh = shift_windows(mo_band, first_col, n_d, width).permute(2, 0, 1, 3).reshape(1, n_d * n_sub, rows, width)
-    vo_sh = shift_windows(vo_band, first_col, n_d, width).permute(2, 0, 1, 3).reshape(1, n_d * n_sub, rows, width)
+    # n_d may be a 0-d tensor (an exported graph's window): shapes then follow it (-1 and flatten, no n_d * n_sub).
+    mo_sh = shift_windows(mo_band, first_col, n_d, width).permute(2, 0, 1, 3).reshape(1, -1, rows, width)
+    vo_sh = shift_windows(vo_band, first_col, n_d, width).permute(2, 0, 1, 3).reshape(1, -1, rows, width)
     shifted = shift_windows(refs_band, first_col, n_d, width + 2 * r)  # (n_sub, hb + 2r, n_d, W + 2r)
     prod = ir_band[:, :, None] * shifted.permute(2, 0, 1, 3)[None]  # (B, n_d, n_sub, hb + 2r, W + 2r)
-    prod = prod.contiguous().view(-1, n_d * n_sub, prod.shape[-2], prod.shape[-1])
+    prod = prod.contiguous().flatten(1, 2)
     cross = box_mean(prod, block)
     cov = cross - mc * mo_sh
     return cov * torch.rsqrt(vc * vo_sh + eps)
@@ -162,26 +162,8 @@ def _softmax_mean(logits: torch.Tensor, c: torch.Tensor, top=None) -> torch.Tens
     return (torch.softmax(logits, dim=1) * c).sum(dim=1, keepdim=True)
 
 
-# The cost given to candidates outside a search-window mask: far below any ZNCC (-1 .. 1), so that no masked candidate
-# is ever the peak and its softmax weight exp(beta (MASKED_COST - peak)) underflows to 0 in float32 (beta >= 0.02).
-MASKED_COST = -1e4
-
-
-def window_mask(search: torch.Tensor, n_d: int, n_sub: int) -> torch.Tensor:
-    """(1, n_d * n_sub, 1, 1) bool: the candidates (descending disparity, see candidates) whose shift lies in
-    ``search`` = (first shift, shifts), a (2,) int64 tensor (an exported graph's input; a strided window cannot be)."""
-    k_total = n_d * n_sub
-    shift = (k_total - 1 - torch.arange(k_total)) // n_sub
-    first, count = search[0], search[1]
-    return ((shift >= first) & (shift < first + count)).view(1, k_total, 1, 1)
-
-
-def _band_reduce(
-    ir_band, refs_band, mc, vc, mo_band, vo_band, cand, beta, first_col, n_d, block, eps, window_px, mask=None
-):
+def _band_reduce(ir_band, refs_band, mc, vc, mo_band, vo_band, cand, beta, first_col, n_d, block, eps, window_px):
     cost = _band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, block, eps)
-    if mask is not None:
-        cost = torch.where(mask, cost, torch.full_like(cost, MASKED_COST))
     peak = cost.amax(dim=1, keepdim=True)
     return soft_argmax(cost, cand, beta, window_px, peak), peak
 
@@ -310,9 +292,8 @@ def soft_block_match(
         window_px: width (std) of the local soft-argmax's Gaussian window around the located peak, px; 0 = all
             candidates alike (the paper's eq. as written). See soft_argmax.
         first_shift: search shifts first_shift .. first_shift + n_d - 1 (a z-buffer-restricted window, paper 3.1.1).
-        search: optional (2,) int64 tensor (first shift, shifts) within the n_d searched: the candidates outside it
-            get MASKED_COST (the same softmax and peak as a search of the window alone, the volume still full size).
-            An exported graph's window input.
+        search: optional (2,) int64 tensor (first shift, shifts) within 0 .. n_d - 1, in place of first_shift and
+            n_d: an exported graph's window input (the volume's size then follows it at run time).
     Returns:
         MatchResult with (B, 1, H, W) disparity (px), peak ZNCC and validity.
     Raises:
@@ -320,9 +301,14 @@ def soft_block_match(
     """
     prep = prepare_match(ir, refs, d_min, n_d, block, first_shift)
     ir_p, refs_p, mc, vc, first_col, cand = prep.ir_p, prep.refs_p, prep.mc, prep.vc, prep.first_col, prep.cand
+    if search is not None:  # first_shift = 0 above: first_col is the full range's; move it to the window's
+        n_full, n_sub = n_d, int(refs.shape[0])
+        first_shift, n_d = search[0], search[1]
+        first_col = first_col + n_full - first_shift - n_d  # see candidates: pad_left - r - first - (n_d - 1)
+        k = torch.arange(n_d * n_sub, dtype=ir.dtype)
+        cand = d_min + first_shift.to(ir.dtype) + (n_d * n_sub - 1 - k) / n_sub
     h, r = int(ir.shape[2]), block // 2
     beta_t = torch.as_tensor(beta, dtype=ir.dtype)
-    mask = None if search is None else window_mask(search, n_d, int(refs.shape[0]))
 
     disps, peaks = [], []
     for y0 in range(0, h, band_rows):
@@ -339,9 +325,9 @@ def soft_block_match(
         )
         if torch.is_grad_enabled() and any(a.requires_grad for a in args):
             # Recompute the band's volume in backward instead of keeping it (memory stays at one band).
-            d, p = checkpoint(_band_reduce, *args, first_col, n_d, block, eps, window_px, mask, use_reentrant=False)
+            d, p = checkpoint(_band_reduce, *args, first_col, n_d, block, eps, window_px, use_reentrant=False)
         else:
-            d, p = _band_reduce(*args, first_col, n_d, block, eps, window_px, mask)
+            d, p = _band_reduce(*args, first_col, n_d, block, eps, window_px)
         disps.append(d)
         peaks.append(p)
     return finish_match(torch.cat(disps, dim=2), torch.cat(peaks, dim=2), block, min_zncc)
@@ -382,8 +368,8 @@ class SoftBlockMatcher(nn.Module):
     def forward(self, ir: torch.Tensor, refs: torch.Tensor, window=None) -> MatchResult:
         """Match ``ir`` (B, 1, H, W) against ``refs``; ``window`` = (first shift, shifts) restricts the search.
 
-        ``window`` as a (2,) int64 tensor (an exported graph's input) masks the candidates outside it instead: the
-        torch reference over the full range (see soft_block_match's ``search``).
+        ``window`` as a (2,) int64 tensor (an exported graph's input) runs the torch reference with the window's size
+        read at run time (see soft_block_match's ``search``).
         """
         if isinstance(window, torch.Tensor):
             return soft_block_match(ir, refs, self.d_min, self.n_d, self.block, self.beta, self.min_zncc, self.eps,

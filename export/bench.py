@@ -4,10 +4,10 @@ On one capture of the tabletop scene (Kinect V1 preset, 640 x 480 unless told ot
 repeated runs after a warm-up: OpenCV ``StereoBM`` (block 9, the same disparity range, on the same IR / reference pair),
 the torch soft matcher, the onnxruntime soft matcher, the Mitsuba capture, a full frame with each backend and with the
 search restricted to the frame's z-buffer range with each backend (and what that restriction changes; every frame goes
-through ``DDSPipeline.run``, onnxruntime's with its exported graph after the IR stage; the graph masks the candidates
-outside the window, so its volume, and its time, stay those of the full search), and one training step (forward +
-backward of a depth loss through every parameter) with the process's peak memory during it; then the whole process's
-peak memory. It prints a table and writes JSON with each figure, the ratios to StereoBM and the machine's core count.
+through ``DDSPipeline.run``, onnxruntime's with its exported graph after the IR stage, whose window is an input), and
+one training step (forward + backward of a depth loss through every parameter) with the process's peak memory during
+it; then the whole process's peak memory. It prints a table and writes JSON with each figure, the ratios to StereoBM
+and the machine's core count.
 """
 
 from __future__ import annotations

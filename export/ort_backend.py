@@ -69,6 +69,10 @@ class OrtMatcher:
             window = (0, self.shifts)
         if time_s is None:
             time_s = np.zeros(np.shape(ir)[0], np.float32)
+        if window is not None and self.shifts is not None:
+            first, count = (int(v) for v in window)
+            if not (0 <= first and 1 <= count and first + count <= self.shifts):
+                raise ValueError(f"window {first, count}: must lie within the model's 0 .. {self.shifts - 1} shifts")
         feeds = {"ir": ir, "shadow": shadow, "depth_clean": depth_clean, "window": window, "time_s": time_s}
         feed = {}
         for name in self.inputs:
