@@ -26,9 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -37,6 +34,7 @@ import numpy as np
 import torch
 
 from dds_model import discrepancy, extensions
+from dds_model.atomic import atomic_folder
 from dds_model.config import SensorConfig, load_sensor, save_sensor
 from dds_model.conventions import MM_PER_M
 from dds_model.diagnose_fit import (
@@ -358,19 +356,12 @@ def _effect_names(effects, nominal: SensorConfig) -> list[str]:
 
 
 def _write(out: Path, result: dict, extended: SensorConfig, report) -> None:
-    """Write everything into a temporary folder beside ``out`` and rename it into place (all or nothing)."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    """Write everything into a temporary folder beside ``out`` and rename it into place (all or nothing; a killed
+    run's temporary is removed by the next run on the same ``out``: ``atomic.atomic_folder``)."""
+    with atomic_folder(out) as tmp:
         (tmp / "diagnosis.json").write_text(json.dumps(result, indent=1) + "\n")
         save_sensor(extended, tmp / "sensor_extended.yaml")
         report(tmp)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def run_diagnose_cli(args: argparse.Namespace) -> int:

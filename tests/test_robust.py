@@ -940,3 +940,28 @@ def test_a_stalled_subscriber_leaves_the_other_clients_gaps_within_two_periods(t
             good.close()
     gaps = [b - a for a, b in zip(seen, seen[1:], strict=False)]
     assert len(seen) >= watch_s * fps / 2 and max(gaps) <= 2 / fps, (len(seen), max(gaps, default=None))
+
+
+def test_diagnose_writes_through_an_atomic_folder_and_removes_a_killed_runs_temporary(tmp_path):
+    """Item 8 for diagnose: its report folder is written by atomic_folder, so a SIGKILLed run's hidden temporary
+    (no live lock) is removed by the next run on the same destination, and a failing write leaves nothing."""
+    from dds_model.config import load_sensor
+    from dds_model.diagnose import _write
+    from tests.conftest import KINECT_PAPER
+
+    out = tmp_path / "report"
+    stale = tmp_path / ".report.0123456789ab.dds-tmp"
+    stale.mkdir()
+    (stale / "diagnosis.json").write_text("{}")  # what a killed run left
+    sensor = load_sensor(KINECT_PAPER)
+    _write(out, {"cause": "none"}, sensor, lambda d: (d / "report.md").write_text("# r\n"))
+    assert not stale.exists()
+    assert sorted(p.name for p in out.iterdir()) == ["diagnosis.json", "report.md", "sensor_extended.yaml"]
+    other = tmp_path / "other"
+
+    def broken(d):
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        _write(other, {"cause": "none"}, sensor, broken)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
