@@ -124,7 +124,8 @@ def observe(capture, sensor: SensorConfig, sensor_source: str) -> Observed:
     rot = torch.from_numpy(np.stack([f.rotation for f in capture.frames])).float()
     trans = torch.from_numpy(np.stack([f.translation for f in capture.frames])).float()
     with torch.no_grad():
-        ir, clean, shadow = pipe.capture_clean(scene, rot, trans)
+        cap = pipe.capture_stage(scene, rot, trans)
+    ir, clean, shadow = cap.ir_clean, cap.depth_clean, cap.shadow
     stamps = torch.tensor([f.stamp_ns for f in capture.frames], dtype=torch.float64)
     time_s = ((stamps - stamps[0]) * 1e-9).float()
     mask = discrepancy.comparison_mask(clean, shadow, sensor.block_size_px, (sensor.z_min_m, sensor.z_max_m))

@@ -22,7 +22,7 @@ from dds_model import discrepancy, extensions
 from dds_model.config import SensorConfig
 from dds_model.discrepancy import Score, TileStats
 from dds_model.losses import border_mask, soft_validity
-from dds_model.pipeline import DDSPipeline
+from dds_model.pipeline import Captured, DDSPipeline, Sensed
 
 DRAWS = 2  # simulated noise draws per frame (pooled per tile)
 # Adam's step in every extension's coordinate (units put an effect's plausible range at a few units; a log
@@ -92,7 +92,7 @@ def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, dra
 
     Without ``soft`` (no gradients) the matcher's outputs are kept in ``obs.matched`` by IR model (the sensor's
     ``ir`` stage blocks), frames and seed: a candidate that acts after the matcher re-runs only the disparity and
-    depth stages, with the same result as ``DDSPipeline.sense``.
+    depth stages, with the same result as ``DDSPipeline.run``.
     """
     if not soft:
         return _simulate_cached(pipe, obs, frames, seed, draws)
@@ -100,7 +100,7 @@ def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, dra
     f = frames
     for s in range(draws):
         gen = torch.Generator().manual_seed(seed + s)
-        res = pipe.sense(obs.ir_clean[f], obs.shadow[f], obs.depth_clean[f], obs.time_s[f], gen)
+        res = pipe.run(Captured(obs.ir_clean[f], obs.depth_clean[f], obs.shadow[f]), obs.time_s[f], gen)
         depth.append(res.depth)
         valid.append(res.valid)
         if soft:
@@ -109,6 +109,12 @@ def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, dra
             soft_valid.append(res.valid.to(p.dtype) + (p - p.detach()))
     soft_out = torch.cat(soft_valid, 1) if soft else None
     return torch.cat(depth, 1), torch.cat(valid, 1), soft_out
+
+
+def _sensed(obs: Observed, frames) -> Sensed:
+    """The maps the post-process reads (the noise-free IR stands in for the recorded one, which nothing after the
+    matcher reads)."""
+    return Sensed(obs.ir_clean[frames], obs.shadow[frames], obs.depth_clean[frames])
 
 
 def _ir_model(pipe: DDSPipeline) -> str:
@@ -124,16 +130,14 @@ def _simulate_cached(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: 
             key = (_ir_model(pipe), tuple(f), seed + s)
             if key not in obs.matched:
                 gen = torch.Generator().manual_seed(seed + s)
-                ir = pipe.sensor_noise(obs.ir_clean[f], gen)
-                m = pipe.matcher(ir, pipe.references(pipe.capture), pipe.search_window(obs.depth_clean[f]))
-                obs.matched[key] = (m.disparity, pipe.validity(m.valid, m.disparity, obs.shadow[f]), gen.get_state())
-            disparity, v, state = obs.matched[key]
-            z, _ = pipe.to_depth(disparity, v, obs.time_s[f])
+                sensed = pipe.sense_stage(Captured(obs.ir_clean[f], obs.depth_clean[f], obs.shadow[f]), gen)
+                obs.matched[key] = (pipe.match_stage(sensed, pipe.search_window(obs.depth_clean[f])), gen.get_state())
+            matched, state = obs.matched[key]
             gen = torch.Generator()
-            gen.set_state(state)  # the post-process draws where ``sense`` would, after the sensor noise
-            z = pipe.post(z, obs.depth_clean[f], obs.shadow[f], v, gen)
-            depth.append(torch.where(v, z, torch.zeros_like(z)))  # as DDSPipeline.post_stage
-            valid.append(v)
+            gen.set_state(state)  # the post-process draws where ``DDSPipeline.run`` would, after the sensor noise
+            res = pipe.post_stage(pipe.depth_stage(matched, obs.time_s[f]), _sensed(obs, f), gen)
+            depth.append(res.depth)
+            valid.append(res.valid)
     return torch.cat(depth, 1), torch.cat(valid, 1), None
 
 
@@ -274,17 +278,15 @@ def _match_cache(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int)
     out = []
     for s in range(DRAWS):
         _simulate_cached(pipe, obs, frames, seed + s, 1)
-        disparity, valid, _ = obs.matched[(_ir_model(pipe), tuple(frames), seed + s)]
-        out.append((disparity, valid))
+        out.append(obs.matched[(_ir_model(pipe), tuple(frames), seed + s)][0])
     return out
 
 
 def _after_matcher(pipe: DDSPipeline, cached, obs: Observed, frames: list[int]):
     depth, valid = [], []
-    for s, (disparity, v) in enumerate(cached):
-        z, _ = pipe.to_depth(disparity, v, obs.time_s[frames])
+    for s, matched in enumerate(cached):
         gen = torch.Generator().manual_seed(s)  # the post-process's own noise, if any, fixed per draw
-        z = pipe.post(z, obs.depth_clean[frames], obs.shadow[frames], v, gen)
-        depth.append(z)
-        valid.append(v)
+        res = pipe.post_stage(pipe.depth_stage(matched, obs.time_s[frames]), _sensed(obs, frames), gen)
+        depth.append(res.depth)
+        valid.append(res.valid)
     return torch.cat(depth, 1), torch.cat(valid, 1)

@@ -196,7 +196,7 @@ class DDSPipeline(nn.Module):
         depth = torch.where(d.valid, depth, torch.zeros_like(depth))
         return SimResult(depth, d.valid, sensed.ir, sensed.depth_clean, sensed.shadow, d.disparity, d.peak)
 
-    # ---- the stages' parts, and the older entry points (dds diagnose calls these) as views of the stages.
+    # ---- the stages' parts, and matching against given references (the benchmark) as a view of the stages.
 
     def validity(self, matched: torch.Tensor, disparity: torch.Tensor, shadow: torch.Tensor) -> torch.Tensor:
         """A pixel has depth when it matched, is lit and its disparity is in range (all (B, 1, H, W))."""
@@ -212,30 +212,10 @@ class DDSPipeline(nn.Module):
         depth = disparity_to_depth(disparity, self.cfg.focal_baseline)
         return extensions.apply_stage(self.extensions, "depth", depth, valid, ctx), disparity
 
-    def match(self, ir: torch.Tensor, shadow: torch.Tensor, depth_clean: torch.Tensor | None = None, time_s=None):
-        """Stages 3-4 on a captured image: (depth, valid, disparity, peak), (B, 1, H, W)."""
-        window = self.search_window(depth_clean) if depth_clean is not None else None
-        d = self.depth_stage(self.match_stage(Sensed(ir, shadow, depth_clean), window), time_s)
-        return d.depth, d.valid, d.disparity, d.peak
-
     def match_with(self, refs: torch.Tensor, ir: torch.Tensor, shadow: torch.Tensor, window=None, time_s=None):
         """Stages 3-4 against given references: (depth, valid, disparity, peak), (B, 1, H, W)."""
         d = self.depth_stage(self.match_stage(Sensed(ir, shadow, None), window, refs), time_s)
         return d.depth, d.valid, d.disparity, d.peak
-
-    def sensor_noise(self, ir_clean: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Stage 2's image: noise-free captures (B, 1, H, W) -> the recorded IR image."""
-        z = torch.zeros_like(ir_clean)
-        return self.sense_stage(Captured(ir_clean, z, z), generator).ir
-
-    def sense(self, ir_clean, shadow, depth_clean, time_s=None, generator=None) -> SimResult:
-        """``run`` on cached noise-free captures (B, 1, H, W); time_s (B,). ``dds diagnose`` calls this."""
-        return self.run(Captured(ir_clean, depth_clean, shadow), time_s, generator)
-
-    def capture_clean(self, scene: MitsubaScene, rotation, translation, offsets=None):
-        """``capture_stage`` as a tuple (ir_clean, depth_clean, shadow), each (B, 1, H, W)."""
-        c = self.capture_stage(scene, rotation, translation, offsets)
-        return c.ir_clean, c.depth_clean, c.shadow
 
     def forward(
         self,
