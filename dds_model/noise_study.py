@@ -45,7 +45,6 @@ LATTICE_FILE = ROOT.parent / "shared" / "data" / "kinect_depth_levels" / "depth_
 Z_VALUES_M = tuple(np.round(np.arange(0.5, 4.01, 0.25), 3))
 TILTS_DEG = (0, 10, 20, 30, 40, 50, 60, 70, 80)
 TILT_DISTANCES_M = (1.5, 2.5)
-TILT_DISTANCE_M = TILT_DISTANCES_M[0]
 PHASES = 4  # walls per distance, spread over one reference period of disparity
 MISMATCH_PX = 0.5  # a disparity error above this is a wrong correlation peak, not noise
 EDGE_DISTANCE_M = 1.5  # the lateral-noise target
@@ -63,7 +62,6 @@ RADIUS_BIN_PX = 40
 BORDER_PX = 12  # block half-width plus a margin
 OUTLIER_SIGMAS = 5.0
 MAD_TO_SIGMA = 1.4826
-OUTLIER_FLOOR_REL = 0.01  # errors within 1 % of the depth are never called mismatches
 NGUYEN_RANGE_M = (0.75, 3.5)  # where [kinect] compares with the Nguyen model (fronto-parallel)
 # The real Kinect's lattice (kinect_depth_levels/SOURCE.md): 1/z = 1/1200 - k * 0.1042/36000 per mm.
 LATTICE_INV0_PER_MM = 1.0 / 1200.0
@@ -256,11 +254,12 @@ def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int) -> d
     return out
 
 
-def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame=None, reflectance: float = 0.8) -> list[dict]:
+def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame=None) -> list[dict]:
     """The real frame's floor per 0.25 m band of plane depth: the residual spread (depth - plane, on floor pixels) and
     the hole share (no depth, among the pixels that are floor or holes) of the real frame and of the sensor's
-    simulation of that plane (NYU Depth V2's intrinsics; the rows above the floor are cropped, rays unchanged)."""
-    z, zp, floor, n, d = nyu_frame.nyu_floor(frame or nyu_frame.FRAME, seed)
+    simulation of that plane (NYU Depth V2's intrinsics; the rows above the floor are cropped, rays unchanged).
+    ``seed`` is the simulation's noise; the floor plane is the frame's own (one fit, whatever the seed)."""
+    z, zp, floor, n, d = nyu_frame.nyu_floor(frame or nyu_frame.FRAME)
     region = np.isfinite(zp) & (floor | ~np.isfinite(z))
     region &= np.cumsum(floor.any(1))[:, None] > 0  # rows from the floor's first one down
     r0 = max(0, int(np.nonzero(floor.any(1))[0].min()) - NYU_CROP_MARGIN_ROWS)
@@ -268,7 +267,7 @@ def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame=None, reflect
     sensor = sensor.replace(height_px=sensor.height_px - r0, cy_px=sensor.cy_px - r0)
     scene = parse_scene(
         {"objects": [{"name": "floor", "primitive": "plane", "size": [40.0, 40.0],
-                      "pose": nyu_frame.plane_pose(n, d), "material": {"reflectance": reflectance}}]},
+                      "pose": nyu_frame.plane_pose(n, d)}]},
         "noise-study NYU floor",
     )  # fmt: skip
     pipe = DDSPipeline(sensor).eval()

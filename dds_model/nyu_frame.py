@@ -6,6 +6,7 @@ The file is read as its SOURCE.md says: little-endian uint16 after the 17-byte h
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 
@@ -30,7 +31,7 @@ def read_nyu_depth(path: Path) -> np.ndarray:
     raw = np.fromfile(path, dtype="<u2", offset=PGM_HEADER_BYTES)
     w, h = FRAME_SIZE
     if raw.size != w * h:
-        raise ValueError(f"{path}: expected 640 x 480 samples after the header, got {raw.size}")
+        raise ValueError(f"{path}: expected {w} x {h} samples after the header, got {raw.size}")
     raw = raw.reshape(h, w).astype(np.float64)
     return np.where(raw >= NYU_NO_DATA, np.nan, NYU_DEPTH_A / (NYU_DEPTH_B - raw))
 
@@ -84,9 +85,15 @@ def plane_pose(n: np.ndarray, d: float) -> dict:
 
 def nyu_floor(path: Path = FRAME, seed: int = 0):
     """(depth, plane depth, floor mask, plane normal, plane offset) of the real frame: (480, 640) arrays, metres,
-    NaN where no data / no plane; floor pixels are real depths within FLOOR_BAND_M of the plane."""
-    z = read_nyu_depth(path)
+    NaN where no data / no plane; floor pixels are real depths within FLOOR_BAND_M of the plane. ``seed``: RANSAC's.
+    The fit is done once per file and seed (the arrays returned are copies)."""
+    return tuple(a.copy() for a in _nyu_floor(str(Path(path).resolve()), seed))
+
+
+@functools.lru_cache(maxsize=4)
+def _nyu_floor(path: str, seed: int):
+    z = read_nyu_depth(Path(path))
     n, d = fit_floor(z, seed)
     zp = plane_depth(n, d, *z.shape)
     floor = np.isfinite(z) & np.isfinite(zp) & (np.abs(z - zp) < FLOOR_BAND_M)
-    return z, zp, floor, n, d
+    return z, zp, floor, n, np.float64(d)

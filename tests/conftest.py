@@ -23,6 +23,20 @@ def kinect():
 
 
 @pytest.fixture(scope="session")
+def small_sensor(tmp_path_factory):
+    """A sensor file: the Kinect preset at 160 x 120, for CLI tests that run commands on it quickly."""
+    import yaml
+
+    data = yaml.safe_load(KINECT.read_text())
+    data["image"] = {"width_px": 160, "height_px": 120}
+    data["intrinsics"] = {"fx_px": 143.1, "fy_px": 143.1, "cx_px": 79.5, "cy_px": 59.5}
+    data["pattern"]["focal_px"] = 115.0
+    path = tmp_path_factory.mktemp("sensor") / "small.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.fixture(scope="session")
 def kinect_paper():
     """The paper's Kinect (A.3): for tests of mechanisms (fitting, kernels) that the device's noise would only blur."""
     return load_sensor(KINECT_PAPER)

@@ -19,18 +19,6 @@ def dds(*args, cwd=ROOT):
     return subprocess.run([sys.executable, "-m", "dds_model.cli", *args], capture_output=True, text=True, cwd=cwd)
 
 
-@pytest.fixture(scope="module")
-def small_sensor(tmp_path_factory):
-    """The Kinect preset at 160 x 120 so the CLI tests stay quick."""
-    data = yaml.safe_load(KINECT.read_text())
-    data["image"] = {"width_px": 160, "height_px": 120}
-    data["intrinsics"] = {"fx_px": 143.1, "fy_px": 143.1, "cx_px": 79.5, "cy_px": 59.5}
-    data["pattern"]["focal_px"] = 115.0
-    path = tmp_path_factory.mktemp("sensor") / "small.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
 def test_simulate_writes_a_capture_folder(tmp_path, small_sensor):
     out = tmp_path / "cap"
     r = dds("simulate", "--sensor", str(small_sensor), "--scene", "configs/scenes/mesh_part.yaml", "--out", str(out),

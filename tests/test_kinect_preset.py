@@ -101,9 +101,9 @@ def test_lateral_noise_at_an_edge(kinect):
 
 def test_the_real_nyu_floor_spread_and_holes(kinect):
     """The real frame's floor per 0.25 m band, two noise seeds: the simulated spread within 20 % of the real one
-    from 2.5 m on (0.85 .. 1.01); the nearest band, 2.25 .. 2.5 m, measures 0.79 .. 0.84 (its real residual holds the
-    frame's column distortion): within [0.75, 1.2]. The hole share within 3 points of the real one (the ZNCC threshold
-    is fitted to it; the spread is not fitted: the speckle and read noise are Landau's)."""
+    from 2.5 m on (0.81 .. 1.01 over seeds 0 and 1); the nearest band, 2.25 .. 2.5 m, measures 0.77 .. 0.84 (its real
+    residual holds the frame's column distortion): within [0.75, 1.2]. The hole share within 3 points of the real one
+    (the ZNCC threshold is fitted to it; the spread is not fitted: the speckle and read noise are Landau's)."""
     assert (SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm").is_file()
     runs = [nyu_floor_rows(kinect, "preset", seed=s) for s in (0, 1)]
     rows = runs[0]

@@ -158,18 +158,6 @@ def _current_umask() -> int:
 # ------------------------------------------------------------------------------------------- object names (2)
 
 
-@pytest.fixture(scope="module")
-def small_sensor(tmp_path_factory):
-    """The Kinect preset at 160 x 120 (today's code renders these scenes, so failing on it stays quick)."""
-    data = yaml.safe_load(KINECT.read_text())
-    data["image"] = {"width_px": 160, "height_px": 120}
-    data["intrinsics"] = {"fx_px": 143.1, "fy_px": 143.1, "cx_px": 79.5, "cy_px": 59.5}
-    data["pattern"]["focal_px"] = 115.0
-    path = tmp_path_factory.mktemp("sensor") / "small.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
 def tree(root) -> set[str]:
     return {str(p.relative_to(root)) for p in root.rglob("*")}
 
