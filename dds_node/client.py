@@ -28,19 +28,26 @@ import threading
 import time
 from collections import OrderedDict, deque
 
+import numpy as np
+
+from dds_model.conventions import IR_PNG_SCALE
 from dds_node.frames import (
     DEPTH_SCALE_M,
     DepthFrame,
-    DepthSensor,
-    Device,
     FrameSet,
-    Intrinsics,
-    PipelineProfile,
     VideoFrame,
     VideoStreamProfile,
-    format,
-    stream,
+    composite_frame,
+    depth_frame,
+    disparity_frame,
+    frame,
+    frameset,
+    intrinsics_from_camera_info,
+    points,
+    video_frame,
+    video_stream_profile,
 )
+from dds_node.launch import ZenohOutput
 from dds_node.messages import (
     CAMERA_INFO,
     CAMERA_INFO_TOPIC,
@@ -53,27 +60,109 @@ from dds_node.messages import (
     image_to_array,
     resolve_topic,
 )
+from dds_node.rs_device import DepthSensor, Device, PipelineProfile, depth_sensor, device, pipeline_profile, sensor
+from dds_node.rs_filters import (
+    align,
+    colorizer,
+    decimation_filter,
+    disparity_transform,
+    hole_filling_filter,
+    pointcloud,
+    processing_block,
+    spatial_filter,
+    temporal_filter,
+    threshold_filter,
+)
+from dds_node.rs_geometry import (
+    rs2_deproject_pixel_to_point,
+    rs2_fov,
+    rs2_project_point_to_pixel,
+    rs2_transform_point_to_point,
+)
+from dds_node.rs_types import (
+    camera_info,
+    check_enum,
+    distortion,
+    extrinsics,
+    format,
+    frame_metadata_value,
+    intrinsics,
+    option,
+    option_range,
+    stream,
+    timestamp_domain,
+)
 from dds_node.transport import SampleInfo, client_config, topic_key, unpack_attachment
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_ENDPOINT = ZenohOutput.endpoint  # the node's default (its launch file's outputs.zenoh.endpoint)
 DEFAULT_TIMEOUT_MS = 5000
 PENDING_STAMPS = 8  # framesets being assembled (depth waiting for its IR) kept at most
 CAMERA_INFOS_KEPT = 8  # recent camera_info messages kept to pair with images by stamp
+IR_INDEX = 1  # the IR stream's index, as a D400's left imager (index 0 in a request means "any")
+Y8_MAX = 255
+# The formats each stream is offered in; the first is the default. IR y8 is the intensity I (mono16 = I x 1000)
+# scaled to 0..255 for I in 0..1 and clamped.
+STREAM_FORMATS = {stream.depth: (format.z16,), stream.infrared: (format.y16, format.y8)}
+STREAM_TOPICS = {stream.depth: DEPTH_TOPIC, stream.infrared: IR_TOPIC}
+
+
+def ir_to_y8(ir_u16: np.ndarray) -> np.ndarray:
+    """IR mono16 (round(I x 1000)) to y8: round(I x 255), clamped to 0..255."""
+    return np.clip(np.rint(ir_u16.astype(np.float32) * (Y8_MAX / IR_PNG_SCALE)), 0, Y8_MAX).astype(np.uint8)
 
 
 class Config:
     """Which streams to receive (pyrealsense2's ``rs.config``)."""
 
     def __init__(self):
-        self.requests: dict[stream, tuple[int, int, format | None, int]] = {}
+        self.requests: dict[stream, tuple[int, int, int, format | None, int]] = {}
+        self.serial: str | None = None
 
-    def enable_stream(self, stream_type: stream, width: int = 0, height: int = 0, fmt: format | None = None,
-                      framerate: int = 0) -> None:  # fmt: skip
-        """Ask for a stream; width / height 0 take the camera's; the frame rate is the camera's, this is a hint."""
-        self.requests[stream_type] = (int(width), int(height), fmt, int(framerate))
+    def enable_stream(self, stream_type: stream, *args, **kwargs) -> None:
+        """Ask for a stream, with pyrealsense2's overloads: ``(s)``, ``(s, index)``, ``(s, format, fps)``,
+        ``(s, width, height, format, fps)``, ``(s, index, format, fps)``, ``(s, index, width, height, format, fps)``
+        (or keywords stream_index, width, height, format, framerate). 0 means any; the frame rate is the node's,
+        this is a hint; the size and format are checked in ``start``.
+
+        Raises:
+            TypeError: for arguments no overload takes.
+        """
+        stream_type = check_enum(stream_type, stream, "enable_stream")
+        names = {0: (), 1: ("stream_index",), 2: ("format", "framerate"), 3: ("stream_index", "format", "framerate"),
+                 4: ("width", "height", "format", "framerate"),
+                 5: ("stream_index", "width", "height", "format", "framerate")}  # fmt: skip
+        if len(args) not in names:
+            raise TypeError(f"enable_stream(): incompatible function arguments: {len(args) + 1} positional")
+        given = dict(zip(names[len(args)], args, strict=True))
+        if overlap := set(given) & set(kwargs):
+            raise TypeError(f"enable_stream(): {sorted(overlap)} given twice")
+        given.update(kwargs)
+        allowed = {"stream_index", "width", "height", "format", "framerate"}
+        if unknown := set(given) - allowed:
+            raise TypeError(f"enable_stream(): unexpected arguments {sorted(unknown)}; allowed: {sorted(allowed)}")
+        fmt = given.get("format")
+        fmt = None if fmt is None else check_enum(fmt, format, "enable_stream format")
+        ints = {}
+        for k in ("stream_index", "width", "height", "framerate"):
+            v = given.get(k, 0)
+            if not isinstance(v, int | np.integer) or isinstance(v, bool):
+                raise TypeError(f"enable_stream(): {k} must be an int, got {type(v).__name__}")
+            ints[k] = int(v)
+        self.requests[stream_type] = (ints["stream_index"], ints["width"], ints["height"], fmt, ints["framerate"])
+
+    def disable_stream(self, stream_type: stream, index: int = -1) -> None:
+        self.requests.pop(check_enum(stream_type, stream, "disable_stream"), None)
+
+    def enable_all_streams(self) -> None:
+        for s in STREAM_FORMATS:
+            self.requests.setdefault(s, (0, 0, 0, None, 0))
 
     def disable_all_streams(self) -> None:
         self.requests.clear()
+
+    def enable_device(self, serial: str) -> None:
+        """Only a camera whose serial number (its namespace without slashes, e.g. "camera") is ``serial``."""
+        self.serial = str(serial)
 
 
 class Pipeline:
@@ -99,7 +188,8 @@ class Pipeline:
         self._dropped = 0
         self._restarts = 0
         self._achieved_fps: float | None = None
-        self._streams: dict[stream, VideoStreamProfile] = {}
+        self._streams: dict[stream, video_stream_profile] = {}
+        self._device: device | None = None
 
     # ------------------------------------------------------------------------------------------------ callbacks
     def _on_info(self, sample) -> None:
@@ -118,7 +208,7 @@ class Pipeline:
             return
         data = sample.payload.to_bytes()
         with self._cond:
-            entry = self._pending.setdefault(info.stamp_ns, {"info": info})
+            entry = self._pending.setdefault(info.stamp_ns, {"info": info, "arrival_ms": time.time() * 1000.0})
             entry[kind] = data
             while len(self._pending) > PENDING_STAMPS:
                 self._pending.popitem(last=False)
@@ -135,20 +225,26 @@ class Pipeline:
                     self._achieved_fps = float(kv.value)
 
     # ------------------------------------------------------------------------------------------------ public API
-    def start(self, config: Config | None = None, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> PipelineProfile:
+    def start(self, config: Config | None = None, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> pipeline_profile:
         """Connect and wait (up to ``timeout_ms``) for the camera's calibration; returns the active profile.
 
         Raises:
-            RuntimeError: if no camera answers in time, if it is already started, or if the camera's image size does
-                not match an enabled stream's.
+            RuntimeError: if no camera answers in time, if it is already started, or if an enabled stream's index,
+                size or format is not what the camera streams ("Couldn't resolve requests").
         """
         import zenoh
 
         if self._session is not None:
             raise RuntimeError("start() cannot be called before stop()")
-        requests = dict(config.requests) if config is not None and config.requests else {stream.depth: (0, 0, None, 0)}
+        if config is not None and not isinstance(config, Config):
+            raise TypeError(f"start(): expected an rs.config, got {type(config).__name__}")
+        requests = dict(config.requests) if config is not None and config.requests else {}
+        requests = requests or {stream.depth: (0, 0, 0, None, 0)}
         if stream.depth not in requests:
             raise RuntimeError("this camera needs the depth stream enabled (frames are keyed by their depth image)")
+        for s in requests:
+            if s not in STREAM_FORMATS:
+                raise RuntimeError(f"Couldn't resolve requests: this camera has no {s.name} stream")
         self._session = zenoh.open(client_config(self.endpoint))
         # A Zenoh session still open at interpreter exit keeps the process alive: close it on the way out.
         atexit.register(self.stop)
@@ -162,17 +258,39 @@ class Pipeline:
             self.stop()
             raise RuntimeError(f"No device connected: no {resolve_topic(ns, CAMERA_INFO_TOPIC)} from {self.endpoint} "
                                f"within {timeout_ms} ms")  # fmt: skip
-        for s, (w, h, fmt, fps) in requests.items():
-            if (w and w != info.width) or (h and h != info.height):
-                self.stop()
-                raise RuntimeError(f"Couldn't resolve requests: {s.name} {w}x{h}, the camera streams "
-                                   f"{info.width}x{info.height}")  # fmt: skip
-            default = format.z16 if s is stream.depth else format.y16
-            self._streams[s] = VideoStreamProfile(s, fmt or default, fps, info)
-        topic = {stream.depth: DEPTH_TOPIC, stream.infrared: IR_TOPIC}
+        try:
+            self._streams = self._resolve(requests, info)
+            self._device = device(ns, self.endpoint, list(self._streams.values()))
+            serial = config.serial if config is not None else None
+            if serial is not None and serial != self._device.get_info(camera_info.serial_number):
+                raise RuntimeError(f"Couldn't resolve requests: no device with serial number {serial!r} (this "
+                                   f"one is {self._device.get_info(camera_info.serial_number)!r})")  # fmt: skip
+        except RuntimeError:
+            self.stop()
+            raise
         for s in self._streams:
-            self._subs.append(self._subscribe(resolve_topic(ns, topic[s]), lambda smp, s=s: self._on_image(s, smp)))
-        return PipelineProfile(dict(self._streams), Device(ns))
+            topic = resolve_topic(ns, STREAM_TOPICS[s])
+            self._subs.append(self._subscribe(topic, lambda smp, s=s: self._on_image(s, smp)))
+        return self.get_active_profile()
+
+    def _resolve(self, requests: dict, info) -> dict[stream, video_stream_profile]:
+        """The profiles of the requested streams, checked against the camera's camera_info."""
+        intr = intrinsics_from_camera_info(info)
+        out = {}
+        for uid, (s, (index, w, h, fmt, fps)) in enumerate(requests.items()):
+            own_index = IR_INDEX if s is stream.infrared else 0
+            what = f"{s.name} {index} {w}x{h} {fmt.name if fmt else 'any'}"
+            if index not in (0, -1, own_index):
+                raise RuntimeError(f"Couldn't resolve requests: {what}: the {s.name} stream's index is {own_index}")
+            if (w and w != intr.width) or (h and h != intr.height):
+                raise RuntimeError(f"Couldn't resolve requests: {what}: the camera streams "
+                                   f"{intr.width}x{intr.height}")  # fmt: skip
+            if fmt not in (None, format.any) and fmt not in STREAM_FORMATS[s]:
+                raise RuntimeError(f"Couldn't resolve requests: {what}: {s.name} comes as "
+                                   f"{' or '.join(f.name for f in STREAM_FORMATS[s])}")  # fmt: skip
+            fmt = STREAM_FORMATS[s][0] if fmt in (None, format.any) else fmt
+            out[s] = video_stream_profile(s, fmt, fps, intr, own_index, uid, info)
+        return out
 
     def _subscribe(self, topic: str, callback):
         import zenoh
@@ -206,17 +324,20 @@ class Pipeline:
         self._last = info
         return entry, dropped, self._infos.get(info.stamp_ns)
 
-    def _decode(self, entry: dict, dropped: int, cam_bytes: bytes | None) -> FrameSet:
+    def _decode(self, entry: dict, dropped: int, cam_bytes: bytes | None) -> composite_frame:
         """Deserialise a frameset (outside the lock, so the Zenoh callbacks never wait on it)."""
         info: SampleInfo = entry["info"]
-        depth_profile = self._streams[stream.depth]
-        cam = deserialize(cam_bytes, CAMERA_INFO) if cam_bytes is not None else depth_profile.camera_info
-        depth = DepthFrame(image_to_array(deserialize(entry[stream.depth], IMAGE)), info, depth_profile, cam)
-        ir = None
-        if stream.infrared in entry:
-            ir = VideoFrame(image_to_array(deserialize(entry[stream.infrared], IMAGE)), info,
-                            self._streams[stream.infrared], cam)  # fmt: skip
-        return FrameSet(depth, ir, dropped)
+        cam = deserialize(cam_bytes, CAMERA_INFO) if cam_bytes is not None else None
+        md = {frame_metadata_value.time_of_arrival: int(entry["arrival_ms"])}
+        frames = []
+        for s, profile in self._streams.items():
+            data = image_to_array(deserialize(entry[s], IMAGE))
+            if s is stream.depth:
+                frames.append(depth_frame(data, info, profile, cam or profile.camera_info, None, md))
+            else:
+                data = ir_to_y8(data) if profile.format() is format.y8 else data
+                frames.append(video_frame(data, info, profile, cam or profile.camera_info, None, md))
+        return composite_frame(frames, dropped)
 
     def wait_for_frames(self, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> FrameSet:
         """The next frameset (the newest when the consumer is slow).
@@ -238,7 +359,7 @@ class Pipeline:
             while not self._ready:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    return False, FrameSet()
+                    return False, composite_frame()
                 self._cond.wait(left)
             taken = self._take()
         return True, self._decode(*taken)
@@ -249,7 +370,7 @@ class Pipeline:
             raise RuntimeError("poll_for_frames cannot be called before start()")
         with self._cond:
             if not self._ready:
-                return FrameSet()
+                return composite_frame()
             taken = self._take()
         return self._decode(*taken)
 
@@ -265,8 +386,10 @@ class Pipeline:
         """The node's own measurement of its frame rate (from /diagnostics), None until the first report."""
         return self._achieved_fps
 
-    def get_active_profile(self) -> PipelineProfile:
-        return PipelineProfile(dict(self._streams), Device(self.namespace))
+    def get_active_profile(self) -> pipeline_profile:
+        if self._session is None or self._device is None:
+            raise RuntimeError("get_active_profile() can only be called between a start() and a following stop()")
+        return pipeline_profile(list(self._streams.values()), self._device)
 
     def stop(self) -> None:
         """Disconnect (idempotent)."""
@@ -278,7 +401,7 @@ class Pipeline:
         self._subs = []
         self._session.close()
         self._session = None
-        self._streams = {}
+        self._streams, self._device = {}, None
         with self._cond:
             self._ready.clear()
             self._pending.clear()
@@ -300,19 +423,53 @@ pipeline = Pipeline
 config = Config
 
 __all__ = [
+    "DEFAULT_ENDPOINT",
     "DEPTH_SCALE_M",
     "Config",
     "DepthFrame",
     "DepthSensor",
     "Device",
     "FrameSet",
-    "Intrinsics",
     "Pipeline",
     "PipelineProfile",
     "VideoFrame",
     "VideoStreamProfile",
+    "align",
+    "camera_info",
+    "colorizer",
+    "composite_frame",
     "config",
+    "decimation_filter",
+    "depth_frame",
+    "depth_sensor",
+    "device",
+    "disparity_frame",
+    "disparity_transform",
+    "distortion",
+    "extrinsics",
     "format",
+    "frame",
+    "frame_metadata_value",
+    "frameset",
+    "hole_filling_filter",
+    "intrinsics",
+    "option",
+    "option_range",
     "pipeline",
+    "pipeline_profile",
+    "pointcloud",
+    "points",
+    "processing_block",
+    "rs2_deproject_pixel_to_point",
+    "rs2_fov",
+    "rs2_project_point_to_pixel",
+    "rs2_transform_point_to_point",
+    "sensor",
+    "spatial_filter",
     "stream",
+    "temporal_filter",
+    "threshold_filter",
+    "timestamp_domain",
+    "video_frame",
+    "video_stream_profile",
 ]

@@ -1,0 +1,137 @@
+"""pyrealsense2's processing blocks on the virtual camera's frames, run by librealsense itself (``rs_bridge``).
+
+Each block here holds the real librealsense block, so its parameters, option names, ranges, defaults and outputs are
+librealsense's (post-processing-filters.md):
+
+- ``decimation_filter(magnitude)``: filter_magnitude 1..8 (default 2); a median of the non-zero pixels of each
+  block for magnitude 2 and 3, their mean for 4 and up; the intrinsics scale with it.
+- ``spatial_filter(smooth_alpha, smooth_delta, magnitude, hole_fill)``: filter_magnitude 1..5, filter_smooth_alpha
+  0.25..1, filter_smooth_delta 1..50, holes_fill 0..5 (0 none, 1: 2 px, 2: 4, 3: 8, 4: 16, 5: unlimited).
+- ``temporal_filter(smooth_alpha, smooth_delta, persistence_control)``: filter_smooth_alpha 0..1,
+  filter_smooth_delta 1..100, and the persistence index 0..8 (librealsense sets it through ``option.holes_fill``).
+- ``hole_filling_filter(mode)``: holes_fill 0 fill_from_left, 1 farest_from_around, 2 nearest_from_around.
+- ``threshold_filter(min_dist, max_dist)``: min_distance / max_distance in metres; depth outside becomes 0.
+- ``disparity_transform(transform_to_disparity)``: depth <-> disparity32 (librealsense's scale: 32 x f x B / z).
+- ``colorizer(color_scheme)``, ``align(align_to)``, ``pointcloud()`` with ``map_to`` and ``calculate``.
+"""
+
+from __future__ import annotations
+
+from dds_node.frames import frame, points
+from dds_node.rs_bridge import from_rs, pyrealsense2, to_rs
+from dds_node.rs_types import check_enum, option, option_range, stream
+
+POOL_HINT = ("; librealsense keeps at most 16 frames of one block alive (disparity frames stay librealsense's "
+             "frames): drop old ones")  # fmt: skip
+
+
+class processing_block:  # noqa: N801 - pyrealsense2's spelling
+    """A librealsense block with pyrealsense2's option interface; ``process(frame)`` gives this package's frame."""
+
+    _rs_name = ""
+
+    def __init__(self, *args):
+        self._block = getattr(pyrealsense2(), self._rs_name)(*args)
+
+    def _rs_option(self, opt):
+        return getattr(pyrealsense2().option, check_enum(opt, option, "option").name)
+
+    def supports(self, opt) -> bool:
+        return bool(self._block.supports(self._rs_option(opt)))
+
+    def get_supported_options(self) -> list:
+        return [option[o.name] for o in self._block.get_supported_options() if o.name in option.__members__]
+
+    def get_option(self, opt) -> float:
+        return float(self._block.get_option(self._rs_option(opt)))
+
+    def set_option(self, opt, value: float) -> None:
+        self._block.set_option(self._rs_option(opt), float(value))
+
+    def get_option_range(self, opt) -> option_range:
+        r = self._block.get_option_range(self._rs_option(opt))
+        return option_range(float(r.min), float(r.max), float(r.step), float(r.default))
+
+    def get_option_description(self, opt) -> str:
+        return self._block.get_option_description(self._rs_option(opt))
+
+    def is_option_read_only(self, opt) -> bool:
+        return bool(self._block.is_option_read_only(self._rs_option(opt)))
+
+    def process(self, f: frame) -> frame:
+        """The block's output for ``f`` (a frame or a frameset), with ``f``'s stamp, number and metadata."""
+        rs_in = to_rs(f)
+        try:
+            out = self._block.process(rs_in)
+        except RuntimeError as exc:
+            raise RuntimeError(f"{type(self).__name__}: {exc}{POOL_HINT}") from exc
+        return from_rs(out, f)
+
+
+class decimation_filter(processing_block):  # noqa: N801
+    _rs_name = "decimation_filter"
+
+
+class spatial_filter(processing_block):  # noqa: N801
+    _rs_name = "spatial_filter"
+
+
+class temporal_filter(processing_block):  # noqa: N801
+    _rs_name = "temporal_filter"
+
+
+class hole_filling_filter(processing_block):  # noqa: N801
+    _rs_name = "hole_filling_filter"
+
+
+class threshold_filter(processing_block):  # noqa: N801
+    _rs_name = "threshold_filter"
+
+
+class disparity_transform(processing_block):  # noqa: N801
+    _rs_name = "disparity_transform"
+
+
+class colorizer(processing_block):  # noqa: N801
+    """Depth to rgb8 with librealsense's colour schemes (color_scheme 0..9, histogram equalisation on by default)."""
+
+    _rs_name = "colorizer"
+
+    def colorize(self, depth: frame) -> frame:
+        return self.process(depth)
+
+
+class align(processing_block):  # noqa: N801
+    """librealsense's align: ``align(rs.stream.depth)`` maps the other streams of a frameset into the depth's
+    pixels, ``align(rs.stream.infrared)`` the depth into the IR's. This camera's streams share one optical frame and
+    intrinsics, so the mapping is the identity, but it is librealsense's own (each depth pixel deprojected, projected
+    and splatted over its footprint), and so is the output."""
+
+    _rs_name = "align"
+
+    def __init__(self, align_to: stream):
+        super().__init__(getattr(pyrealsense2().stream, check_enum(align_to, stream, "align_to").name))
+
+
+class pointcloud(processing_block):  # noqa: N801
+    """librealsense's point cloud: ``calculate(depth)`` gives ``points`` (vertices in metres, texture coordinates of
+    the frame given to ``map_to``)."""
+
+    _rs_name = "pointcloud"
+
+    def __init__(self, *args):
+        if args:
+            args = (getattr(pyrealsense2().stream, check_enum(args[0], stream, "stream").name), *args[1:])
+        super().__init__(*args)
+        self._texture: frame | None = None
+
+    def map_to(self, mapped: frame) -> None:
+        """Texture coordinates of the next clouds refer to ``mapped`` (an IR or depth frame)."""
+        self._block.map_to(to_rs(mapped))
+        self._texture = mapped
+
+    def calculate(self, depth: frame) -> points:
+        pts = self._block.calculate(to_rs(depth))
+        out = from_rs(pts, depth)
+        out._source = (depth, self._texture)
+        return out
