@@ -8,6 +8,8 @@ pixel of disparity, 0.5 z^2 / (f b): a wrong correlation peak), whose share is r
 quantises disparity gives one wall at one distance a spread that depends on where its disparity falls between two
 lattice values (and the references' 1 / n_sub px grid); each distance is therefore the RMS over PHASES walls spread
 over one reference period (1 / n_sub px of disparity) around it, as a measured wall of finite flatness averages it.
+A tilted wall's spread is taken on its pixels within TILT_BAND of z (the whole frame's is reported beside it: a wall
+that fills the frame spans a wide range of depths once tilted).
 Besides: the lateral noise at a vertical depth edge against tilt (the edge's column per row, simulated minus true),
 the hole share of the walls, and the real NYU frame's floor per 0.25 m band (``nyu_frame``: its residual spread and
 hole share beside the simulation of that plane). Published models (DESIGN section 10) are drawn on the same axes:
@@ -45,6 +47,7 @@ LATTICE_FILE = ROOT.parent / "shared" / "data" / "kinect_depth_levels" / "depth_
 Z_VALUES_M = tuple(np.round(np.arange(0.5, 4.01, 0.25), 3))
 TILTS_DEG = (0, 10, 20, 30, 40, 50, 60, 70, 80)
 TILT_DISTANCES_M = (1.5, 2.5)
+TILT_BAND = 0.05  # a tilted wall's sigma_z is measured on its pixels within 5 % of z (see tilt_row)
 PHASES = 4  # walls per distance, spread over one reference period of disparity
 MISMATCH_PX = 0.5  # a disparity error above this is a wrong correlation peak, not noise
 EDGE_DISTANCE_M = 1.5  # the lateral-noise target
@@ -177,11 +180,23 @@ def distance_row(pipe: DDSPipeline, label: str, z: float, seed: int, phases: int
 
 
 def tilt_row(pipe: DDSPipeline, label: str, z: float, alpha: float, seed: int) -> dict:
-    err, _, _, _, share = simulate_wall(pipe, z, alpha, seed)
-    s, out = robust_spread(err, mismatch_floor_m(z, pipe.cfg.focal_baseline))
+    """sigma_z of a wall at z tilted by alpha, on its pixels within TILT_BAND of z (``sigma_m``) and on all of them
+    (``sigma_whole_m``).
+
+    Nguyen's model is a function of the distance and the angle; the wall fills the frame, so tilted by 40 deg it spans
+    1.0 .. 2.8 m of depth across the image at z = 1.5 m, and its whole spread is mostly the far side's larger
+    distance noise (x1.8 of Nguyen at z, against x1.3 in the band). The band is the part of the wall at the distance
+    the model is evaluated at, as Nguyen's target of finite size around the optical axis was.
+    """
+    err, _, truth, _, share = simulate_wall(pipe, z, alpha, seed)
+    floor = mismatch_floor_m(z, pipe.cfg.focal_baseline)
+    band = np.abs(truth - z) <= TILT_BAND * z
+    s, out = robust_spread(err[band], floor)
+    whole, _ = robust_spread(err, floor)
     theta = min(math.radians(alpha), math.radians(89))
-    return {"sensor": label, "z_m": float(z), "alpha_deg": float(alpha), "sigma_m": s, "outliers": out,
-            "valid": share, "nguyen_m": float(nguyen_sigma_m(z, theta))}  # fmt: skip
+    return {"sensor": label, "z_m": float(z), "alpha_deg": float(alpha), "sigma_m": s, "sigma_whole_m": whole,
+            "outliers": out, "valid": share, "band_pixels": int(band.sum()),
+            "nguyen_m": float(nguyen_sigma_m(z, theta))}  # fmt: skip
 
 
 def edge_scene(theta_deg: float):

@@ -77,15 +77,15 @@ def test_the_paper_preset_is_far_too_clean_so_the_test_can_fail():
 
 
 def test_tilted_wall_sigma_z(preset_pipe):
-    """Within [0.7, 1.4] of Nguyen up to 20 deg at 1.5 m. Beyond, the soft block matcher is less robust to the
-    stretched pattern than the chip (the paper's own finding, 4.1): 30 .. 60 deg measure 1.5 .. 1.9x (full frame);
-    bounded here so that it cannot get worse unseen."""
-    for alpha in (0.0, 10.0, 20.0):
+    """Within [0.7, 1.4] of Nguyen from 0 to 40 deg at 1.5 m, on the wall's pixels within 5 % of z (Nguyen's model
+    is per distance; see noise_study.tilt_row). From 50 deg on the simulation gets noisier than Nguyen's fit
+    (full frame: x1.6 at 60 deg, x1.9 at 70; the real NYU floor, seen at 60 .. 70 deg, is as noisy as the
+    simulation of it, test_the_real_nyu_floor_spread_and_holes): bounded so it cannot get worse unseen."""
+    for alpha in (0.0, 20.0, 40.0):
         row = tilt_row(preset_pipe, "preset", 1.5, alpha, seed=2)
-        assert 0.7 <= row["sigma_m"] / row["nguyen_m"] <= 1.4, (alpha, row)
-    for alpha in (40.0, 60.0):
-        row = tilt_row(preset_pipe, "preset", 1.5, alpha, seed=2)
-        assert 1.0 <= row["sigma_m"] / row["nguyen_m"] <= 2.2, (alpha, row)
+        assert row["band_pixels"] > 2000 and 0.7 <= row["sigma_m"] / row["nguyen_m"] <= 1.4, (alpha, row)
+    row = tilt_row(preset_pipe, "preset", 1.5, 60.0, seed=2)
+    assert 1.0 <= row["sigma_m"] / row["nguyen_m"] <= 2.0, row
 
 
 def test_lateral_noise_at_an_edge(kinect):
