@@ -16,8 +16,10 @@ trajectory: {kind: orbit, centre_m: [0.0, 0.3, 1.4], radius_m: 1.4, height_m: 0.
 outputs:
   ir: true                                    # ir/image_raw
   pointcloud: false                           # depth/points
-  tf: true                                    # /tf world -> camera_link each frame
-  zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7447, allow_remote: false}
+  tf: true                                    # /tf scene -> camera_link each frame
+  world_z_up: true                            # /tf_static world (z up, REP 103) -> scene (y down); false: world = scene
+  zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7448, allow_remote: false}
+  ros2: {enabled: true, domain_id: 0, peers: [127.0.0.1], allow_remote: false}   # ROS 2 over DDS (Cyclone DDS)
   mcap: {enabled: true, path: ../out/demo.mcap, overwrite: false, chunk_size_bytes: 1048576, flush_period_s: 1.0,
          compression: zstd, max_bytes: 1000000000, max_duration_s: 3600}   # limits optional: the file is finished
                                                                           # (and the recording stops) at either
@@ -36,13 +38,15 @@ from dds_model.config import MAX_ANGLE_DEG, MAX_EXTENT_M, SceneConfig, SensorCon
 from dds_model.errors import ConfigError, brief
 from dds_model.yaml_reader import read_yaml
 from dds_node.fields import Fields
+from dds_node.transport import DEFAULT_ZENOH_PORT
 from export.model_file import Model, check_sensor_agrees, load_model
 
 BACKENDS = ("torch", "onnxruntime")
 TRAJECTORY_KINDS = ("static", "orbit", "poses_file")
 MCAP_COMPRESSIONS = ("zstd", "lz4", "none")
 ZENOH_PROTOCOLS = ("tcp", "udp")
-DEFAULT_ZENOH_PORT = 7447  # Zenoh's own default port
+MAX_DOMAIN_ID = 232  # the largest ROS_DOMAIN_ID whose RTPS ports (7400 + 250 d + ...) fit in 16 bits
+MAX_PEERS = 64
 DEFAULT_FOXGLOVE_PORT = 8765  # Foxglove's default WebSocket port
 LOOPBACK_HOST = "127.0.0.1"
 # Bounds of the launch file's rates and times (a fps of 1e-12 makes a frame period no int64 of ns holds).
@@ -52,6 +56,7 @@ MAX_PERIOD_S = 1e7  # any period or duration, seconds (about 4 months)
 MIN_MCAP_BYTES = 64 * 1024  # outputs.mcap.max_bytes: room for the schemas, channels and a frame or two
 MAX_CHUNK_BYTES = 1 << 30
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_HOST_RE = re.compile(r"^(\[[0-9a-fA-F:]+\]|[0-9a-fA-F:.]+|[A-Za-z0-9]([A-Za-z0-9.-]{0,252}))$")
 _ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z]+)/(?P<host>\[[0-9a-fA-F:]+\]|[^:/\[\]]+):(?P<port>[0-9]+)$")
 
 
@@ -101,6 +106,16 @@ class ZenohOutput:
 
 
 @dataclass(frozen=True)
+class Ros2Output:
+    """Live publishing to ROS 2 over DDS (Cyclone DDS): rt/<topic>, ROS 2 type names and QoS; off unless asked."""
+
+    enabled: bool = False
+    domain_id: int = 0  # ROS_DOMAIN_ID, 0 .. 232
+    peers: tuple[str, ...] = (LOOPBACK_HOST,)  # hosts discovery is sent to (unicast; multicast stays off)
+    allow_remote: bool = False  # allow non-loopback peers, and the machine's network interface instead of loopback
+
+
+@dataclass(frozen=True)
 class McapOutput:
     """Recording to one MCAP file with the ``ros2`` profile (ros2msg schemas, CDR messages)."""
 
@@ -130,11 +145,13 @@ class Outputs:
     """What is published, and where."""
 
     zenoh: ZenohOutput = field(default_factory=ZenohOutput)
+    ros2: Ros2Output = field(default_factory=Ros2Output)
     mcap: McapOutput = field(default_factory=McapOutput)
     foxglove: FoxgloveOutput = field(default_factory=FoxgloveOutput)
     ir: bool = True  # publish ir/image_raw
     pointcloud: bool = False  # publish depth/points
-    tf: bool = True  # publish /tf (world -> camera_link) every frame
+    tf: bool = True  # publish /tf (scene -> camera_link) every frame
+    world_z_up: bool = True  # REP 103 world (z up) above the scene's y-down frame; False: world is the scene's frame
 
 
 @dataclass(frozen=True)
@@ -177,6 +194,27 @@ def _parse_endpoint(f: Fields, key: str, allow_remote: bool) -> str:
     return ep
 
 
+def _parse_ros2(f: Fields) -> Ros2Output:
+    allow = f.boolean("allow_remote", False)
+    peers = f.raw("peers", [LOOPBACK_HOST])
+    if not isinstance(peers, list) or not 1 <= len(peers) <= MAX_PEERS:
+        raise f.error("peers", f"expected a list of 1 to {MAX_PEERS} hosts, got {brief(peers)}")
+    for i, host in enumerate(peers):
+        if not isinstance(host, str) or not _HOST_RE.match(host):
+            raise f.error(f"peers[{i}]", f"expected an IP address or a host name, got {brief(host)}")
+        if not allow and not is_loopback(host):
+            raise f.error(f"peers[{i}]", f"{host} is not a loopback address; set allow_remote: true to discover beyond "
+                                         "this host")  # fmt: skip
+    out = Ros2Output(
+        enabled=f.boolean("enabled", True),
+        domain_id=f.number("domain_id", 0, lo=0, hi=MAX_DOMAIN_ID, integer=True),
+        peers=tuple(peers),
+        allow_remote=allow,
+    )
+    f.done()
+    return out
+
+
 def _parse_trajectory(f: Fields, base_dir: Path) -> Trajectory:
     kind = f.string("kind", choices=TRAJECTORY_KINDS)
     if kind == "static":
@@ -215,6 +253,7 @@ def _parse_outputs(f: Fields | None, base_dir: Path) -> Outputs:
         zenoh = ZenohOutput(enabled=zf.boolean("enabled", True), endpoint=_parse_endpoint(zf, "endpoint", allow),
                             allow_remote=allow)  # fmt: skip
         zf.done()
+    ros2 = Ros2Output() if (rf := f.sub("ros2")) is None else _parse_ros2(rf)
     mcap = McapOutput()
     if (mf := f.sub("mcap")) is not None:
         enabled = mf.boolean("enabled", True)
@@ -253,8 +292,9 @@ def _parse_outputs(f: Fields | None, base_dir: Path) -> Outputs:
             ),
         )
         ff.done()
-    out = Outputs(zenoh=zenoh, mcap=mcap, foxglove=fox, ir=f.boolean("ir", True),
-                  pointcloud=f.boolean("pointcloud", False), tf=f.boolean("tf", True))  # fmt: skip
+    out = Outputs(zenoh=zenoh, ros2=ros2, mcap=mcap, foxglove=fox, ir=f.boolean("ir", True),
+                  pointcloud=f.boolean("pointcloud", False), tf=f.boolean("tf", True),
+                  world_z_up=f.boolean("world_z_up", True))  # fmt: skip
     f.done()
     return out
 
@@ -298,8 +338,8 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
     status_period = f.number("status_period_s", 1.0, lo=0.0, lo_open=True, hi=3600.0)
     outputs = _parse_outputs(f.sub("outputs"), base_dir)
     f.done()
-    if not (outputs.zenoh.enabled or outputs.mcap.enabled or outputs.foxglove.enabled):
-        raise ConfigError(source, "outputs", "every output is disabled; enable zenoh, mcap or foxglove")
+    if not (outputs.zenoh.enabled or outputs.ros2.enabled or outputs.mcap.enabled or outputs.foxglove.enabled):
+        raise ConfigError(source, "outputs", "every output is disabled; enable zenoh, ros2, mcap or foxglove")
     model = None if model_path is None else load_model(model_path)
     if model is None:
         sensor = load_sensor(sensor_path)

@@ -34,9 +34,13 @@ IR_ENCODING = "mono16"  # IR as uint16 round(I * IR_PNG_SCALE), the capture fold
 DISTORTION_MODEL = "plumb_bob"
 PLUMB_BOB_COEFFS = 5  # k1, k2, t1, t2, k3
 CAMERA_LINK_FRAME_ID = "camera_link"  # the device body: x forward, y left, z up (REP 103)
-WORLD_FRAME_ID = "world"  # the scene file's frame
+WORLD_FRAME_ID = "world"  # REP 103: x forward, y left, z up (with world_z_up: false, the scene file's frame)
+SCENE_FRAME_ID = "scene"  # the scene file's frame: y down (DESIGN 4), x right, z forward: a camera at the origin
 # camera_link -> optical frame (x right, y down, z forward): the fixed REP 103 rotation, quaternion (x, y, z, w).
 LINK_TO_OPTICAL_XYZW = (-0.5, 0.5, -0.5, 0.5)
+# world (z up) -> scene (y down): the same rotation, since the scene's axes are an optical frame's (scene z = world x,
+# scene x = world -y, scene y = world -z).
+WORLD_TO_SCENE_XYZW = LINK_TO_OPTICAL_XYZW
 NS_PER_S = 1_000_000_000
 _BYTES_PER_U16 = 2
 
@@ -176,11 +180,20 @@ def _transform(parent: str, child: str, stamp_ns: int, translation, quaternion_x
     )
 
 
-def tf_static(stamp_ns: int):
-    """tf2_msgs/TFMessage for ``/tf_static``: camera_link -> camera_depth_optical_frame (the REP 103 rotation)."""
-    return _T[TF_MESSAGE](
-        transforms=[_transform(CAMERA_LINK_FRAME_ID, DEPTH_FRAME_ID, stamp_ns, (0.0, 0.0, 0.0), LINK_TO_OPTICAL_XYZW)]
-    )
+def tf_static(stamp_ns: int, world_z_up: bool = True):
+    """tf2_msgs/TFMessage for ``/tf_static``: camera_link -> camera_depth_optical_frame (the REP 103 rotation), and
+    with ``world_z_up`` world (z up) -> scene (y down), so that ``world`` is REP 103's and the scene hangs below it."""
+    zero = (0.0, 0.0, 0.0)
+    transforms = [_transform(CAMERA_LINK_FRAME_ID, DEPTH_FRAME_ID, stamp_ns, zero, LINK_TO_OPTICAL_XYZW)]
+    if world_z_up:
+        transforms.append(_transform(WORLD_FRAME_ID, SCENE_FRAME_ID, stamp_ns, zero, WORLD_TO_SCENE_XYZW))
+    return _T[TF_MESSAGE](transforms=transforms)
+
+
+def pose_parent_frame(world_z_up: bool = True) -> str:
+    """The frame ``/tf`` gives the camera in: the scene's own (below a z-up world), or ``world`` when that is the
+    scene's frame (``world_z_up: false``, the behaviour before REP 103)."""
+    return SCENE_FRAME_ID if world_z_up else WORLD_FRAME_ID
 
 
 def link_to_optical_matrix() -> np.ndarray:
@@ -188,17 +201,18 @@ def link_to_optical_matrix() -> np.ndarray:
     return np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
-def tf_pose(rotation: np.ndarray, translation: np.ndarray, stamp_ns: int):
-    """tf2_msgs/TFMessage for ``/tf``: world -> camera_link, from the camera pose (optical frame to world).
+def tf_pose(rotation: np.ndarray, translation: np.ndarray, stamp_ns: int, parent: str = SCENE_FRAME_ID):
+    """tf2_msgs/TFMessage for ``/tf``: parent (the scene's frame) -> camera_link, from the camera pose.
 
     Args:
-        rotation: (3, 3) optical frame to world.
-        translation: (3,) camera position in the world, metres.
+        rotation: (3, 3) optical frame to scene.
+        translation: (3,) camera position in the scene, metres.
         stamp_ns: the frame's stamp.
+        parent: the frame the pose is in (``pose_parent_frame``).
     """
     r_link = np.asarray(rotation, dtype=np.float64) @ link_to_optical_matrix().T
     q = matrix_to_quaternion_xyzw(r_link)
-    return _T[TF_MESSAGE](transforms=[_transform(WORLD_FRAME_ID, CAMERA_LINK_FRAME_ID, stamp_ns, translation, q)])
+    return _T[TF_MESSAGE](transforms=[_transform(parent, CAMERA_LINK_FRAME_ID, stamp_ns, translation, q)])
 
 
 @dataclass(frozen=True)
@@ -269,6 +283,7 @@ def frame_messages(
     *,
     pointcloud: bool = False,
     pose: tuple[np.ndarray, np.ndarray] | None = None,
+    pose_parent: str = SCENE_FRAME_ID,
 ) -> list[Outgoing]:
     """Every message of one frame, serialised, in publishing order (camera info first, so that a subscriber that gets
     an image already holds its calibration).
@@ -280,7 +295,8 @@ def frame_messages(
         stamp_ns: the frame's stamp, shared by all its messages.
         namespace: e.g. "/camera".
         pointcloud: also build ``depth/points``.
-        pose: optional camera pose ((3, 3) optical frame to world, (3,) metres) for ``/tf``.
+        pose: optional camera pose ((3, 3) optical frame to scene, (3,) metres) for ``/tf``.
+        pose_parent: the frame ``/tf`` gives the pose in (``pose_parent_frame``).
     Returns:
         Outgoing messages.
     """
@@ -300,7 +316,7 @@ def frame_messages(
         msg = point_cloud(depth_mm, sensor, stamp_ns)
         out.append(Outgoing(resolve_topic(namespace, POINTS_TOPIC), POINT_CLOUD2, serialize(msg, POINT_CLOUD2)))
     if pose is not None:
-        out.append(Outgoing(TF_TOPIC, TF_MESSAGE, serialize(tf_pose(pose[0], pose[1], stamp_ns), TF_MESSAGE)))
+        out.append(Outgoing(TF_TOPIC, TF_MESSAGE, serialize(tf_pose(*pose, stamp_ns, pose_parent), TF_MESSAGE)))
     return out
 
 

@@ -33,14 +33,15 @@ from dds_node.messages import (
     RateReport,
     diagnostics,
     frame_messages,
+    pose_parent_frame,
     resolve_topic,
     serialize,
     tf_static,
 )
 from dds_node.pacing import Pacer, RateMeter
-from dds_node.sinks import FoxgloveSink, McapSink, Sink, ZenohSink
+from dds_node.sinks import FoxgloveSink, McapSink, Ros2DdsSink, Sink, ZenohSink
 from dds_node.trajectory import Schedule
-from dds_node.transport import SampleInfo, new_run_id
+from dds_node.transport import LATCHED, RELIABLE, SENSOR_DATA, SampleInfo, TopicQos, new_run_id
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -49,22 +50,24 @@ def log(message: str) -> None:
     print(f"dds node: {message}", flush=True)
 
 
-def topics(cfg: LaunchConfig) -> list[tuple[str, str, bool]]:
-    """(topic, type, latched) of everything this launch file publishes."""
+def topics(cfg: LaunchConfig) -> list[tuple[str, str, TopicQos]]:
+    """(topic, type, QoS profile) of everything this launch file publishes: sensor data for the camera's topics (what
+    realsense-ros offers), ROS 2's reliable default for /tf and /diagnostics, reliable + transient local for
+    /tf_static (what tf2's broadcasters offer and its listener asks for)."""
     ns, out = cfg.namespace, cfg.outputs
     items = [
-        (resolve_topic(ns, CAMERA_INFO_TOPIC), CAMERA_INFO, False),
-        (resolve_topic(ns, DEPTH_TOPIC), IMAGE, False),
-        (TF_STATIC_TOPIC, TF_MESSAGE, True),
-        (DIAGNOSTICS_TOPIC, DIAGNOSTIC_ARRAY, False),
+        (resolve_topic(ns, CAMERA_INFO_TOPIC), CAMERA_INFO, SENSOR_DATA),
+        (resolve_topic(ns, DEPTH_TOPIC), IMAGE, SENSOR_DATA),
+        (TF_STATIC_TOPIC, TF_MESSAGE, LATCHED),
+        (DIAGNOSTICS_TOPIC, DIAGNOSTIC_ARRAY, RELIABLE),
     ]
     if out.ir:
-        items.append((resolve_topic(ns, IR_CAMERA_INFO_TOPIC), CAMERA_INFO, False))
-        items.append((resolve_topic(ns, IR_TOPIC), IMAGE, False))
+        items.append((resolve_topic(ns, IR_CAMERA_INFO_TOPIC), CAMERA_INFO, SENSOR_DATA))
+        items.append((resolve_topic(ns, IR_TOPIC), IMAGE, SENSOR_DATA))
     if out.pointcloud:
-        items.append((resolve_topic(ns, POINTS_TOPIC), POINT_CLOUD2, False))
+        items.append((resolve_topic(ns, POINTS_TOPIC), POINT_CLOUD2, SENSOR_DATA))
     if out.tf:
-        items.append((TF_TOPIC, TF_MESSAGE, False))
+        items.append((TF_TOPIC, TF_MESSAGE, RELIABLE))
     return items
 
 
@@ -76,6 +79,8 @@ def open_sinks(cfg: LaunchConfig) -> list[Sink]:
     try:
         if out.zenoh.enabled:
             sinks.append(ZenohSink(out.zenoh, cfg.source))
+        if out.ros2.enabled:
+            sinks.append(Ros2DdsSink(out.ros2, cfg.source))
         if out.foxglove.enabled:
             sinks.append(FoxgloveSink(out.foxglove, cfg.source))
         if out.mcap.enabled:
@@ -133,6 +138,8 @@ def _describe(cfg: LaunchConfig) -> str:
     parts = []
     if out.zenoh.enabled:
         parts.append(f"zenoh {out.zenoh.endpoint}")
+    if out.ros2.enabled:
+        parts.append(f"ros2 dds domain {out.ros2.domain_id} (peers {', '.join(out.ros2.peers)})")
     if out.mcap.enabled:
         parts.append(f"mcap {out.mcap.path}")
     if out.foxglove.enabled:
@@ -149,7 +156,8 @@ def run_frames(
     """The frame loop. Returns (frames published, seconds, late frames)."""
     pacer = Pacer(schedule, stop)
     meter = RateMeter()
-    tf_static_cdr = serialize(tf_static(pacer.wall0_ns), TF_MESSAGE)
+    tf_static_cdr = serialize(tf_static(pacer.wall0_ns, cfg.outputs.world_z_up), TF_MESSAGE)
+    pose_parent = pose_parent_frame(cfg.outputs.world_z_up)
     publisher.send(TF_STATIC_TOPIC, tf_static_cdr, pacer.wall0_ns, 0)
     frames = 0
     while cfg.max_frames is None or frames < cfg.max_frames:
@@ -166,6 +174,7 @@ def run_frames(
             cfg.namespace,
             pointcloud=cfg.outputs.pointcloud,
             pose=(rot, trans) if cfg.outputs.tf else None,
+            pose_parent=pose_parent,
         )
         for m in msgs:
             publisher.send(m.topic, m.data, tick.stamp_ns, tick.index)
@@ -200,8 +209,8 @@ def run_node(launch_path: str) -> int:
         try:
             publisher = Publisher(sinks, new_run_id())
             for sink in sinks:
-                for topic, typename, latched in topics(cfg):
-                    sink.add_topic(topic, typename, latched=latched)
+                for topic, typename, qos in topics(cfg):
+                    sink.add_topic(topic, typename, qos)
             log(_describe(cfg))
             frames, seconds, late = run_frames(cfg, schedule, renderer, publisher, stop)
         finally:

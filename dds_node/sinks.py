@@ -1,7 +1,10 @@
-"""Where the node's messages go: Zenoh (live), MCAP (recording) and Foxglove WebSocket (viewing), behind one interface.
+"""Where the node's messages go: Zenoh and ROS 2 over DDS (live), MCAP (recording) and Foxglove WebSocket (viewing),
+behind one interface.
 
 Each sink takes already serialised ROS 2 CDR messages; none of them queues without bound, and none waits for a consumer.
-Every Zenoh publisher drops under congestion (the newest frame wins; /tf_static too: the node re-sends it every
+DDS writers keep the last few samples of their topic's ROS 2 QoS (best effort for sensor data; a reliable writer gives
+up a sample after ``ros2dds.MAX_BLOCKING_MS`` rather than wait for a stalled reader). Every Zenoh publisher drops under
+congestion (the newest frame wins; /tf_static too: the node re-sends it every
 ``status_period_s``, so a late or a dropping subscriber still gets it), Foxglove keeps ``backlog_messages`` per viewer,
 and MCAP holds at most one chunk in memory, written out when it reaches ``chunk_size_bytes`` or ``flush_period_s``,
 whichever comes first; with ``max_bytes`` / ``max_duration_s`` the file is finished before it passes either.
@@ -17,9 +20,17 @@ from pathlib import Path
 import yaml
 
 from dds_model.errors import ConfigError
-from dds_node.launch import FoxgloveOutput, McapOutput, ZenohOutput
+from dds_node.launch import FoxgloveOutput, McapOutput, Ros2Output, ZenohOutput
 from dds_node.messages import schema_text
-from dds_node.transport import SampleInfo, cdr_encoding, node_config, pack_attachment, topic_key
+from dds_node.transport import (
+    ROS2_ZENOH_ROUTER_PORT,
+    SampleInfo,
+    TopicQos,
+    cdr_encoding,
+    node_config,
+    pack_attachment,
+    topic_key,
+)
 
 MCAP_PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"
@@ -36,21 +47,22 @@ CHUNK_INDEX_RESERVE = 256
 _INFINITE = {"sec": 2147483647, "nsec": 4294967295}
 
 
-def _qos_yaml(latched: bool) -> str:
-    """offered_qos_profiles as rosbag2 writes them: sensor data best effort / volatile, latched topics (tf_static)
-    reliable / transient local, so ``ros2 bag play`` re-offers them the way a driver does."""
-    qos = {
+def _qos_yaml(qos: TopicQos) -> str:
+    """offered_qos_profiles as rosbag2 writes them, from the topic's profile (sensor data best effort / volatile, /tf
+    and /diagnostics reliable, /tf_static reliable / transient local), so ``ros2 bag play`` re-offers them the way a
+    driver does and a tf2 listener (reliable) matches."""
+    profile = {
         "history": 1,
-        "depth": 1,
-        "reliability": 1 if latched else 2,
-        "durability": 1 if latched else 2,
+        "depth": qos.depth,
+        "reliability": 1 if qos.reliable else 2,
+        "durability": 1 if qos.transient_local else 2,
         "deadline": _INFINITE,
         "lifespan": _INFINITE,
         "liveliness": 1,
         "liveliness_lease_duration": _INFINITE,
         "avoid_ros_namespace_conventions": False,
     }
-    return yaml.safe_dump([qos], sort_keys=False).strip()
+    return yaml.safe_dump([profile], sort_keys=False).strip()
 
 
 def _short(exc: BaseException) -> str:
@@ -66,8 +78,8 @@ class Sink(ABC):
     done: bool = False  # takes no more messages (a recording that reached its limit)
 
     @abstractmethod
-    def add_topic(self, topic: str, typename: str, *, latched: bool = False) -> None:
-        """Declare a topic before its first message."""
+    def add_topic(self, topic: str, typename: str, qos: TopicQos) -> None:
+        """Declare a topic, with its ROS 2 QoS profile, before its first message."""
 
     @abstractmethod
     def publish(self, topic: str, data: bytes, stamp_ns: int, info: SampleInfo) -> None:
@@ -76,6 +88,20 @@ class Sink(ABC):
     @abstractmethod
     def close(self) -> None:
         """Flush and release everything (idempotent)."""
+
+
+def _listen_error(endpoint: str, exc: BaseException) -> str:
+    """What went wrong binding a Zenoh endpoint, in a line that names the port."""
+    text = _short(exc)
+    port = int(endpoint.rsplit(":", 1)[1])
+    if "Address already in use" not in text:
+        return f"cannot listen on {endpoint}: {text}"
+    hint = (
+        f" ({ROS2_ZENOH_ROUTER_PORT} is the ROS 2 Zenoh router's default port: is rmw_zenohd running?)"
+        if port == ROS2_ZENOH_ROUTER_PORT
+        else ""
+    )
+    return f"cannot listen on {endpoint}: port {port} is already in use{hint}; choose another endpoint"
 
 
 class ZenohSink(Sink):
@@ -92,12 +118,10 @@ class ZenohSink(Sink):
         try:
             self.session = zenoh.open(node_config(cfg.endpoint))
         except zenoh.ZError as exc:
-            raise ConfigError(
-                source, "outputs.zenoh.endpoint", f"cannot listen on {cfg.endpoint}: {_short(exc)}"
-            ) from None
+            raise ConfigError(source, "outputs.zenoh.endpoint", _listen_error(cfg.endpoint, exc)) from None
         self.publishers: dict[str, object] = {}
 
-    def add_topic(self, topic: str, typename: str, *, latched: bool = False) -> None:
+    def add_topic(self, topic: str, typename: str, qos: TopicQos) -> None:
         z = self._zenoh
         # DROP everywhere: BLOCK would let one stalled subscriber stop the camera for every client. Latched
         # messages (/tf_static) are re-sent periodically instead (node.run_frames), which late joiners need anyway.
@@ -152,7 +176,7 @@ class McapSink(Sink):
         self.channels: dict[str, int] = {}
         self.started = False
 
-    def add_topic(self, topic: str, typename: str, *, latched: bool = False) -> None:
+    def add_topic(self, topic: str, typename: str, qos: TopicQos) -> None:
         if typename not in self.schemas:
             data = schema_text(typename).encode()
             self.schemas[typename] = self.writer.register_schema(name=typename, encoding=SCHEMA_ENCODING, data=data)
@@ -160,7 +184,7 @@ class McapSink(Sink):
             topic=topic,
             message_encoding=MESSAGE_ENCODING,
             schema_id=self.schemas[typename],
-            metadata={"offered_qos_profiles": _qos_yaml(latched)},
+            metadata={"offered_qos_profiles": _qos_yaml(qos)},
         )
 
     def over_limit(self, size: int, stamp_ns: int) -> str | None:
@@ -212,8 +236,41 @@ class McapSink(Sink):
         self.file.close()
 
 
+class Ros2DdsSink(Sink):
+    """ROS 2 over DDS: one Cyclone DDS participant, a writer per topic (``rt/<topic>``, ROS 2 type names and QoS).
+
+    Raises:
+        ConfigError: naming ``outputs.ros2`` when Cyclone DDS refuses the domain or cannot open its sockets.
+    """
+
+    def __init__(self, cfg: Ros2Output, source: str):
+        from cyclonedds.core import DDSException
+
+        from dds_node.ros2dds import Ros2DdsWriter
+
+        try:
+            self.writer = Ros2DdsWriter(cfg.domain_id, cfg.peers, loopback=not cfg.allow_remote)
+        except DDSException as exc:
+            raise ConfigError(
+                source, "outputs.ros2", f"cannot join DDS domain {cfg.domain_id}: {_short(exc)}"
+            ) from None
+
+    def add_topic(self, topic: str, typename: str, qos: TopicQos) -> None:
+        self.writer.add_topic(topic, typename, qos)
+
+    def publish(self, topic: str, data: bytes, stamp_ns: int, info: SampleInfo) -> None:
+        self.writer.write(topic, data, stamp_ns)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
 class FoxgloveSink(Sink):
     """A Foxglove WebSocket server with one channel per topic (ros2msg schema, CDR), on its own context.
+
+    The SDK's server listens on a private loopback port; viewers connect to ``host:port`` through a relay that also
+    admits clients asking for ``foxglove.websocket.v1`` (``ws_subprotocol``: the SDK accepts only
+    ``foxglove.sdk.v1``).
 
     Raises:
         ConfigError: naming ``outputs.foxglove.port`` when the server cannot bind.
@@ -222,20 +279,27 @@ class FoxgloveSink(Sink):
     def __init__(self, cfg: FoxgloveOutput, source: str):
         import foxglove
 
+        from dds_node.ws_subprotocol import SubprotocolRelay
+
         self._foxglove = foxglove
         self.context = foxglove.Context()
         try:
             self.server = foxglove.start_server(
-                name=LIBRARY, host=cfg.host, port=cfg.port, context=self.context,
+                name=LIBRARY, host="127.0.0.1", port=0, context=self.context,
                 message_backlog_size=cfg.backlog_messages,
             )  # fmt: skip
         except Exception as exc:  # noqa: BLE001 - the SDK raises its own RuntimeError subclasses
+            raise ConfigError(source, "outputs.foxglove", f"cannot start the Foxglove server: {_short(exc)}") from None
+        try:
+            self.relay = SubprotocolRelay(cfg.host, cfg.port, self.server.port)
+        except OSError as exc:
+            self.server.stop()
             raise ConfigError(
-                source, "outputs.foxglove.port", f"cannot serve on {cfg.host}:{cfg.port}: {_short(exc)}"
+                source, "outputs.foxglove.port", f"cannot serve on {cfg.host}:{cfg.port}: {exc.strerror}"
             ) from None
         self.channels: dict[str, object] = {}
 
-    def add_topic(self, topic: str, typename: str, *, latched: bool = False) -> None:
+    def add_topic(self, topic: str, typename: str, qos: TopicQos) -> None:
         fg = self._foxglove
         schema = fg.Schema(name=typename, encoding=SCHEMA_ENCODING, data=schema_text(typename).encode())
         self.channels[topic] = fg.Channel(topic, schema=schema, message_encoding=MESSAGE_ENCODING, context=self.context)
@@ -246,6 +310,7 @@ class FoxgloveSink(Sink):
     def close(self) -> None:
         if self.server is None:
             return
+        self.relay.close()
         for ch in self.channels.values():
             ch.close()
         self.server.stop()

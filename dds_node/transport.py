@@ -16,9 +16,28 @@ import secrets
 import struct
 from dataclasses import dataclass
 
+# Not Zenoh's own default (7447): that is the ROS 2 Zenoh router's (rmw_zenohd) port, and a node there would refuse to
+# start on a machine running ROS 2 with rmw_zenoh.
+DEFAULT_ZENOH_PORT = 7448
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ZENOH_PORT}"
+ROS2_ZENOH_ROUTER_PORT = 7447
 ATTACHMENT = struct.Struct("<QqQ")
 # Clients retry a lost or refused connection with this backoff (ms): quick enough for a node restart in a test.
 CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
+@dataclass(frozen=True)
+class TopicQos:
+    """A topic's ROS 2 QoS profile (what DDS offers live and what the MCAP records as ``offered_qos_profiles``)."""
+
+    reliable: bool  # RELIABLE, else BEST_EFFORT
+    transient_local: bool  # TRANSIENT_LOCAL (latched: a late reader gets the last sample), else VOLATILE
+    depth: int  # KEEP_LAST depth
+
+
+SENSOR_DATA = TopicQos(reliable=False, transient_local=False, depth=5)  # rclcpp's SensorDataQoS: images, points
+RELIABLE = TopicQos(reliable=True, transient_local=False, depth=10)  # ROS 2's default profile: /tf, /diagnostics
+LATCHED = TopicQos(reliable=True, transient_local=True, depth=1)  # tf2's StaticTransformBroadcaster: /tf_static
 
 
 @dataclass(frozen=True)

@@ -8,5 +8,5 @@ seed: 0
 trajectory: {kind: poses_file, path: poses/tabletop_sweep.csv, speed: 1.0, loop: true}
 outputs:
   ir: true
-  zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7447}
+  zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7448}
   mcap: {enabled: true, path: ../out/replay_capture.mcap, overwrite: true}

@@ -11,5 +11,5 @@ namespace: /camera
 trajectory: {kind: static}
 outputs:
   ir: true
-  zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7447}
+  zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7448}
   mcap: {enabled: true, path: ../out/chain/trained_model.mcap, overwrite: true}

@@ -26,7 +26,7 @@ from dds_node.pacing import Pacer, RateMeter
 from dds_node.recover import recover_mcap
 from dds_node.sinks import McapSink
 from dds_node.trajectory import Schedule, orbit_pose, read_poses_file
-from dds_node.transport import SampleInfo, pack_attachment, topic_key, unpack_attachment
+from dds_node.transport import LATCHED, SENSOR_DATA, SampleInfo, pack_attachment, topic_key, unpack_attachment
 from tests.conftest import KINECT, ROOT
 
 WALL = ROOT / "configs" / "scenes" / "wall.yaml"
@@ -64,7 +64,8 @@ def test_defaults_and_relative_paths(tmp_path):
     cfg = load_launch(path)
     assert cfg.scene.source == str(tmp_path / "scenes" / "w.yaml")
     assert cfg.namespace == "/camera" and cfg.backend == "torch" and cfg.max_frames is None and cfg.seed == 0
-    assert cfg.outputs.zenoh.endpoint == "tcp/127.0.0.1:7447"
+    assert cfg.outputs.zenoh.endpoint == "tcp/127.0.0.1:7448"  # not 7447, the ROS 2 Zenoh router's default
+    assert not cfg.outputs.ros2.enabled and cfg.outputs.world_z_up
     assert cfg.outputs.mcap.enabled and cfg.outputs.mcap.path == str(tmp_path / "rec" / "out.mcap")
     assert cfg.outputs.mcap.flush_period_s == McapOutput.flush_period_s
     assert cfg.outputs.ir and not cfg.outputs.pointcloud and not cfg.outputs.foxglove.enabled
@@ -96,6 +97,12 @@ def test_defaults_and_relative_paths(tmp_path):
         ({"outputs": {"mcap": {"enabled": True}}}, "outputs.mcap.path: missing required field"),
         ({"outputs": {"mcap": {"path": "x.mcap", "compression": "gzip"}}}, "compression: must be one of zstd"),
         ({"outputs": {"zenoh": {"enabled": False}}}, "outputs: every output is disabled"),
+        ({"outputs": {"ros2": {"peers": ["10.1.2.3"]}}}, "outputs.ros2.peers[0]: 10.1.2.3 is not a loopback address"),
+        ({"outputs": {"ros2": {"peers": ["127.0.0.1", "a b"]}}}, "outputs.ros2.peers[1]: expected an IP address"),
+        ({"outputs": {"ros2": {"peers": []}}}, "outputs.ros2.peers: expected a list of 1 to 64 hosts"),
+        ({"outputs": {"ros2": {"domain_id": 233}}}, "outputs.ros2.domain_id: must be <= 232"),
+        ({"outputs": {"ros2": {"multicast": True}}}, "outputs.ros2.multicast: unknown key"),
+        ({"outputs": {"world_z_up": "yes"}}, "outputs.world_z_up: expected"),
     ],
 )
 def test_bad_launch_files_name_the_file_and_field(tmp_path, changes, needle):
@@ -241,8 +248,8 @@ STAMP_NS = 1_700_000_000_000_000_000
 
 def _write_recording(path, frames, flush_period_s=1e-6):
     sink = McapSink(McapOutput(enabled=True, path=str(path), flush_period_s=flush_period_s), "test")
-    sink.add_topic("/camera/depth/image_rect_raw", m.IMAGE)
-    sink.add_topic("/tf_static", m.TF_MESSAGE, latched=True)
+    sink.add_topic("/camera/depth/image_rect_raw", m.IMAGE, SENSOR_DATA)
+    sink.add_topic("/tf_static", m.TF_MESSAGE, LATCHED)
     sink.publish("/tf_static", m.serialize(m.tf_static(STAMP_NS), m.TF_MESSAGE), STAMP_NS, SampleInfo(0, STAMP_NS, 1))
     images = []
     for i in range(frames):

@@ -107,7 +107,7 @@ def test_point_cloud_back_projects_through_the_intrinsics(sensor):
 
 
 def test_tf_static_is_the_rep103_optical_rotation():
-    msg = round_trip(m.tf_static(STAMP), m.TF_MESSAGE)
+    msg = round_trip(m.tf_static(STAMP, world_z_up=False), m.TF_MESSAGE)
     (t,) = msg.transforms
     assert t.header.frame_id == "camera_link" and t.child_frame_id == DEPTH_FRAME_ID
     q = t.transform.rotation
@@ -117,10 +117,22 @@ def test_tf_static_is_the_rep103_optical_rotation():
     assert np.allclose(r, m.link_to_optical_matrix())
 
 
+def test_world_is_z_up_above_the_y_down_scene():
+    link, world = round_trip(m.tf_static(STAMP), m.TF_MESSAGE).transforms
+    assert link.child_frame_id == DEPTH_FRAME_ID
+    assert (world.header.frame_id, world.child_frame_id) == ("world", "scene")
+    q = world.transform.rotation
+    r = quaternion_xyzw_to_matrix([q.x, q.y, q.z, q.w])  # scene axes in world coordinates
+    # The scene's up (-y) is the world's +z (REP 103); its forward (+z, where a camera at the origin looks) is +x.
+    assert np.allclose(r @ [0, -1, 0], [0, 0, 1]) and np.allclose(r @ [0, 0, 1], [1, 0, 0])
+    assert np.allclose(np.linalg.det(r), 1.0)
+    assert m.pose_parent_frame(True) == "scene" and m.pose_parent_frame(False) == "world"
+
+
 def test_tf_pose_composes_back_to_the_camera_pose():
     rot, trans = rpy_deg_to_matrix([10.0, -20.0, 35.0]), np.array([0.3, -0.1, 1.2])
     (t,) = round_trip(m.tf_pose(rot, trans, STAMP), m.TF_MESSAGE).transforms
-    assert t.header.frame_id == "world" and t.child_frame_id == "camera_link"
+    assert t.header.frame_id == "scene" and t.child_frame_id == "camera_link"
     q = t.transform.rotation
     world_link = quaternion_xyzw_to_matrix([q.x, q.y, q.z, q.w])
     assert np.allclose(world_link @ m.link_to_optical_matrix(), rot, atol=1e-9)
