@@ -60,9 +60,9 @@ from dds_node.messages import (
     image_to_array,
     resolve_topic,
 )
+from dds_node.rs_align import align
 from dds_node.rs_device import DepthSensor, Device, PipelineProfile, depth_sensor, device, pipeline_profile, sensor
 from dds_node.rs_filters import (
-    align,
     colorizer,
     decimation_filter,
     disparity_transform,

@@ -12,7 +12,9 @@ librealsense's (post-processing-filters.md):
 - ``hole_filling_filter(mode)``: holes_fill 0 fill_from_left, 1 farest_from_around, 2 nearest_from_around.
 - ``threshold_filter(min_dist, max_dist)``: min_distance / max_distance in metres; depth outside becomes 0.
 - ``disparity_transform(transform_to_disparity)``: depth <-> disparity32 (librealsense's scale: 32 x f x B / z).
-- ``colorizer(color_scheme)``, ``align(align_to)``, ``pointcloud()`` with ``map_to`` and ``calculate``.
+- ``colorizer(color_scheme)``, ``pointcloud()`` with ``map_to`` and ``calculate``.
+
+``align`` is written here (``rs_align``): librealsense's drops rows and columns on this camera's identical streams.
 """
 
 from __future__ import annotations
@@ -99,18 +101,6 @@ class colorizer(processing_block):  # noqa: N801
 
     def colorize(self, depth: frame) -> frame:
         return self.process(depth)
-
-
-class align(processing_block):  # noqa: N801
-    """librealsense's align: ``align(rs.stream.depth)`` maps the other streams of a frameset into the depth's
-    pixels, ``align(rs.stream.infrared)`` the depth into the IR's. This camera's streams share one optical frame and
-    intrinsics, so the mapping is the identity, but it is librealsense's own (each depth pixel deprojected, projected
-    and splatted over its footprint), and so is the output."""
-
-    _rs_name = "align"
-
-    def __init__(self, align_to: stream):
-        super().__init__(getattr(pyrealsense2().stream, check_enum(align_to, stream, "align_to").name))
 
 
 class pointcloud(processing_block):  # noqa: N801
