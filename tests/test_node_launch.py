@@ -349,5 +349,26 @@ def test_busy_ports_are_config_errors_naming_the_field():
         port = busy.getsockname()[1]
         with pytest.raises(ConfigError, match=f"x.yaml: outputs.foxglove.port: cannot serve on 127.0.0.1:{port}"):
             FoxgloveSink(FoxgloveOutput(enabled=True, port=port), "x.yaml")
-        with pytest.raises(ConfigError, match=f"outputs.zenoh.endpoint: cannot listen on tcp/127.0.0.1:{port}: "):
+        with pytest.raises(ConfigError, match=f"outputs.zenoh.endpoint: cannot listen on tcp/127.0.0.1:{port}: "
+                                              f"port {port} is already in use; choose another endpoint$"):  # fmt: skip
             ZenohSink(ZenohOutput(endpoint=f"tcp/127.0.0.1:{port}"), "x.yaml")
+
+
+def test_zenoh_on_the_ros2_zenoh_routers_port_says_so():
+    import errno
+    import socket
+
+    from dds_node.launch import ZenohOutput
+    from dds_node.sinks import ZenohSink
+
+    router = socket.socket()
+    try:
+        router.bind(("127.0.0.1", 7447))  # stands in for rmw_zenohd (if one runs here, the port is busy anyway)
+        router.listen()
+    except OSError as exc:
+        assert exc.errno == errno.EADDRINUSE
+    try:
+        with pytest.raises(ConfigError, match="port 7447 is already in use .7447 is the ROS 2 Zenoh router's default"):
+            ZenohSink(ZenohOutput(endpoint="tcp/127.0.0.1:7447"), "x.yaml")
+    finally:
+        router.close()
