@@ -470,7 +470,7 @@ def test_foxglove_ws_protocol_subprotocol_is_accepted_and_gets_depth(run):
     assert m.stamp_to_ns(img.header.stamp) == log_time
 
 
-def test_the_node_binds_and_sends_on_loopback_only(run):
+def test_the_node_listens_on_loopback_and_sends_from_loopback_only(run):
     pid = run["node"].pid
     udp = [ln.split() for ln in run["ss"].splitlines() if f"pid={pid}," in ln]
     tcp = [ln.split() for ln in run["ss_tcp"].splitlines() if f"pid={pid}," in ln]
