@@ -3,7 +3,7 @@
 ```python
 from dds_node import client as rs
 
-pipeline = rs.Pipeline(endpoint="tcp/127.0.0.1:7447", namespace="/camera")
+pipeline = rs.pipeline(endpoint="tcp/127.0.0.1:7448", namespace="/camera")  # the node's default endpoint
 config = rs.Config()
 config.enable_stream(rs.stream.depth, 640, 480, rs.format.z16, 30)
 profile = pipeline.start(config)  # RuntimeError if no camera answers within timeout_ms
@@ -47,7 +47,6 @@ from dds_node.frames import (
     video_frame,
     video_stream_profile,
 )
-from dds_node.launch import ZenohOutput
 from dds_node.messages import (
     CAMERA_INFO,
     CAMERA_INFO_TOPIC,
@@ -92,9 +91,8 @@ from dds_node.rs_types import (
     stream,
     timestamp_domain,
 )
-from dds_node.transport import SampleInfo, client_config, topic_key, unpack_attachment
+from dds_node.transport import DEFAULT_ENDPOINT, SampleInfo, client_config, topic_key, unpack_attachment
 
-DEFAULT_ENDPOINT = ZenohOutput.endpoint  # the node's default (its launch file's outputs.zenoh.endpoint)
 DEFAULT_TIMEOUT_MS = 5000
 PENDING_STAMPS = 8  # framesets being assembled (depth waiting for its IR) kept at most
 CAMERA_INFOS_KEPT = 8  # recent camera_info messages kept to pair with images by stamp

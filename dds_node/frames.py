@@ -52,8 +52,14 @@ class video_stream_profile:  # noqa: N801 - pyrealsense2's spelling
         camera_info: the sensor_msgs/CameraInfo the intrinsics came from (None for a processing block's output).
     """
 
-    def __init__(self, stream_type: stream, fmt: format, fps: int, intrin: intrinsics, index: int = 0,
-                 unique_id: int = 0, camera_info=None):  # fmt: skip
+    def __init__(self, stream_type: stream | video_stream_profile, fmt: format | None = None, fps: int = 0,
+                 intrin: intrinsics | None = None, index: int = 0, unique_id: int = 0, camera_info=None):  # fmt: skip
+        if isinstance(stream_type, video_stream_profile):  # pyrealsense2's cast: rs.video_stream_profile(profile)
+            other = stream_type
+            stream_type, fmt, fps, intrin = other._stream, other._format, other._fps, other._intrinsics
+            index, unique_id, camera_info = other._index, other._uid, other.camera_info
+        if fmt is None or intrin is None:
+            raise TypeError("video_stream_profile(): give a profile to cast, or stream, format, fps and intrinsics")
         self._stream, self._format, self._fps, self._intrinsics = stream_type, fmt, int(fps), intrin
         self._index, self._uid, self.camera_info = int(index), int(unique_id), camera_info
 
@@ -326,8 +332,10 @@ class disparity_frame(depth_frame):  # noqa: N801
 
     def get_baseline(self) -> float:
         """The stereo baseline (millimetres) the disparity was computed with."""
+        from dds_node.rs_bridge import pyrealsense2
+
         self._check()
-        return float(self._rs.as_disparity_frame().get_baseline())
+        return float(pyrealsense2().disparity_frame(self._rs).get_baseline())
 
     def get_distance(self, x: int, y: int) -> float:
         raise RuntimeError("get_distance needs a depth (z16) frame; apply disparity_transform(False) first")

@@ -1,0 +1,123 @@
+"""A pyrealsense2-style script (tests/rs_script.py) runs unchanged, but for its import and endpoint, against a running
+node: a 64 x 48 Kinect looking at a wall 1.5 m away, at 2 fps, over Zenoh on a loopback port picked at test time.
+The same node also answers the client's request checks (stream index, size, format, serial)."""
+
+from __future__ import annotations
+
+import ast
+import json
+import signal
+import socket
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+import dds_node.client as rs
+from dds_model.config import load_sensor, save_sensor
+from tests.conftest import KINECT, ROOT, small_kinect
+
+pytest.importorskip("pyrealsense2")  # the script's filters run librealsense
+
+WALL_M = 1.5
+STARTUP_MS = 90_000  # the node imports torch and Mitsuba first; the machine is shared
+SCRIPT = ROOT / "tests" / "rs_script.py"
+SCRIPT_TIMEOUT_S = 120
+MIN_CALLS = 80
+NOT_RS = {"np", "json", "sys"}  # calls on these are the script's own, not the camera API
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def node(tmp_path_factory):
+    """A running node; yields its endpoint."""
+    d = tmp_path_factory.mktemp("rs_node")
+    save_sensor(small_kinect(load_sensor(KINECT), 10, z_min_m=1.0, z_max_m=3.0), d / "tiny.yaml")
+    wall = {"name": "wall", "primitive": "plane", "size": [20.0, 20.0], "pose": {"translation": [0.0, 0.0, WALL_M]}}
+    (d / "wall.yaml").write_text(yaml.safe_dump({"objects": [wall]}))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    launch = d / "node.yaml"
+    launch.write_text(yaml.safe_dump({"sensor": str(d / "tiny.yaml"), "scene": str(d / "wall.yaml"), "fps": 2.0,
+                                      "trajectory": {"kind": "static"},
+                                      "outputs": {"ir": True, "zenoh": {"endpoint": endpoint}}}))  # fmt: skip
+    log = open(d / "node.log", "w")  # noqa: SIM115 - closed below
+    proc = subprocess.Popen([sys.executable, "-m", "dds_model.cli", "node", "--launch", str(launch)], cwd=ROOT,
+                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)  # fmt: skip
+    try:
+        pipe = rs.pipeline(endpoint=endpoint)
+        pipe.start(timeout_ms=STARTUP_MS)  # the camera is up once its calibration arrives
+        pipe.wait_for_frames(STARTUP_MS)
+        pipe.stop()
+        yield endpoint
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            assert proc.wait(60) == 0, (d / "node.log").read_text()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(60)
+            log.close()
+
+
+def count_api_calls(path) -> int:
+    """Calls in the script that go to the camera API (method calls and rs.* constructors)."""
+    calls = 0
+    for n in ast.walk(ast.parse(path.read_text())):
+        if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute):
+            root = n.func
+            while isinstance(root, ast.Attribute):
+                root = root.value
+            calls += not (isinstance(root, ast.Name) and root.id in NOT_RS)
+    return calls
+
+
+def test_the_script_has_enough_typical_calls():
+    assert count_api_calls(SCRIPT) >= MIN_CALLS
+
+
+def test_pyrealsense2_script_runs_against_the_node(node):
+    run = subprocess.run([sys.executable, str(SCRIPT), node, str(WALL_M)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=SCRIPT_TIMEOUT_S)  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    assert out["streams"] == ["Depth", "Infrared 1"] and out["size"] == [64, 48]
+    assert abs(out["centre_m"] - WALL_M) < 0.05 * WALL_M and abs(out["filtered_m"] - WALL_M) < 0.1 * WALL_M
+    # Hole filling only adds valid pixels (the Kinect's invalid band at the image border has no left neighbour).
+    assert out["filtered_valid"] >= out["depth_valid"] > 0.5 and out["colored_max"] > 0
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [((rs.stream.infrared, 2, 0, 0, rs.format.y8, 2), "index is 1"),
+     ((rs.stream.depth, 640, 480, rs.format.z16, 30), "the camera streams 64x48"),
+     ((rs.stream.depth, 0, 0, rs.format.y8, 30), "depth comes as z16"),
+     ((rs.stream.color,), "no color stream")],
+)  # fmt: skip
+def test_requests_the_camera_cannot_serve_are_refused(node, args, needle):
+    cfg = rs.config()
+    cfg.enable_stream(rs.stream.depth)
+    cfg.enable_stream(*args)
+    pipe = rs.pipeline(endpoint=node)
+    with pytest.raises(RuntimeError, match="Couldn't resolve requests") as err:
+        pipe.start(cfg, timeout_ms=STARTUP_MS)
+    assert needle in str(err.value)
+    with pytest.raises(RuntimeError, match="between a start"):
+        pipe.get_active_profile()
+
+
+def test_enable_device_checks_the_serial(node):
+    cfg = rs.config()
+    cfg.enable_device("not-this-one")
+    with pytest.raises(RuntimeError, match="serial number 'not-this-one'"):
+        rs.pipeline(endpoint=node).start(cfg, timeout_ms=STARTUP_MS)
+    cfg.enable_device("camera")
+    pipe = rs.pipeline(endpoint=node)
+    assert pipe.start(cfg, timeout_ms=STARTUP_MS).get_device().get_info(rs.camera_info.serial_number) == "camera"
+    pipe.stop()
