@@ -1,24 +1,38 @@
-"""A pyrealsense2-like client of the virtual camera, over Zenoh, so a test written for a real camera needs few changes.
+"""pyrealsense2's API for the virtual camera, over Zenoh: ``import dds_node.client as rs`` and a script written for a
+RealSense runs with one more change, the endpoint.
 
 ```python
-from dds_node import client as rs
+import dds_node.client as rs  # with a RealSense: import pyrealsense2 as rs
 
 pipeline = rs.pipeline(endpoint="tcp/127.0.0.1:7448", namespace="/camera")  # the node's default endpoint
-config = rs.Config()
+config = rs.config()
 config.enable_stream(rs.stream.depth, 640, 480, rs.format.z16, 30)
-profile = pipeline.start(config)  # RuntimeError if no camera answers within timeout_ms
-scale = profile.get_device().first_depth_sensor().get_depth_scale()  # 0.001 m per unit
+config.enable_stream(rs.stream.infrared, 1, 640, 480, rs.format.y8, 30)
+profile = pipeline.start(config)  # RuntimeError "No device connected" if no camera answers within timeout_ms
+intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
 frames = pipeline.wait_for_frames(5000)  # RuntimeError("Frame didn't arrive within 5000")
-depth = frames.get_depth_frame()
-z = depth.get_distance(320, 240)  # metres, 0.0 where invalid
-img = depth.get_data()  # (H, W) uint16 mm
+depth, ir = frames.get_depth_frame(), frames.get_infrared_frame(1)
+z = depth.get_distance(320, 240)  # metres, 0.0 where invalid; RuntimeError outside the image
+point = rs.rs2_deproject_pixel_to_point(intr, [320, 240], z)
+depth = rs.spatial_filter().process(rs.decimation_filter(2).process(depth))
+vertices = np.asanyarray(rs.pointcloud().calculate(depth).get_vertices()).view(np.float32).reshape(-1, 3)
 pipeline.stop()
 ```
 
-Differences from pyrealsense2: the camera is found by its Zenoh endpoint and namespace instead of a serial number;
-``enable_stream`` checks width and height against the camera's and takes the frame rate as a hint only; framesets hold
-the depth (and optionally the IR) frame of one stamp. Buffers are bounded: ``queue_size`` framesets (default 1, the
-newest wins), and ``get_dropped_frames`` counts every frame the consumer never saw (lost in transport or overwritten).
+What is librealsense's and what is written here:
+- the post-processing blocks (decimation, spatial, temporal, hole filling, threshold, disparity transform), the
+  colorizer and the point cloud are librealsense's own (pyrealsense2), fed through a software sensor
+  (``rs_bridge``): their options, ranges and outputs are the real ones;
+- ``align`` goes through the projection path here (``rs_align``): librealsense's drops rows and columns on this
+  camera's identical depth and IR intrinsics;
+- the pipeline, frames, profiles, device and the projection helpers (``rs2_deproject_pixel_to_point`` etc., the
+  formulas of librealsense's rsutil.h, tested against pyrealsense2's) are written here.
+
+Differences from pyrealsense2: the camera is found by its Zenoh endpoint and namespace (its serial number is the
+namespace, "camera"); ``enable_stream`` checks index, size and format against the camera's and takes the frame rate as
+a hint only; the streams are depth (z16, index 0) and infrared (y16 = round(I x 1000), or y8, index 1); ``get_data``
+gives numpy arrays. Buffers are bounded: ``queue_size`` framesets (default 1, the newest wins), and
+``get_dropped_frames`` counts every frame the consumer never saw (lost in transport or overwritten).
 """
 
 from __future__ import annotations
