@@ -66,7 +66,8 @@ class processing_block:  # noqa: N801 - pyrealsense2's spelling
         try:
             out = self._block.process(rs_in)
         except RuntimeError as exc:
-            raise RuntimeError(f"{type(self).__name__}: {exc}{POOL_HINT}") from exc
+            hint = POOL_HINT if "processing block" in str(exc) else ""  # librealsense's word for a failed allocation
+            raise RuntimeError(f"{type(self).__name__}: {exc}{hint}") from exc
         return from_rs(out, f)
 
 

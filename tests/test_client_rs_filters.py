@@ -10,12 +10,11 @@ test feeds the same image to pyrealsense2 through a software sensor it builds it
 from __future__ import annotations
 
 import numpy as np
+import pyrealsense2 as rs2
 import pytest
 
 import dds_node.client as rs
 from dds_node.transport import SampleInfo
-
-rs2 = pytest.importorskip("pyrealsense2")  # the processing blocks run librealsense: a project dependency
 
 W, H, F = 16, 12, 20.0
 INTR = rs.intrinsics(W, H, (W - 1) / 2, (H - 1) / 2, F, F, rs.distortion.brown_conrady, [0.0] * 5)

@@ -18,8 +18,6 @@ import dds_node.client as rs
 from dds_model.config import load_sensor, save_sensor
 from tests.conftest import KINECT, ROOT, small_kinect
 
-pytest.importorskip("pyrealsense2")  # the script's filters run librealsense
-
 WALL_M = 1.5
 STARTUP_MS = 90_000  # the node imports torch and Mitsuba first; the machine is shared
 SCRIPT = ROOT / "tests" / "rs_script.py"
