@@ -35,6 +35,9 @@ FIT_FRAMES = 2
 FIT_PIXELS = 40_000  # per frame: larger frames are fitted on bands of rows
 AFTER_MATCHER_FIT_PIXELS = 60_000
 BAND_ROWS = 48
+# Share of the fitting pixels with the largest CRPS that an effect's fit leaves out (``discrepancy.loss``'s trim): a
+# robust loss against what no effect models (pose errors at surfaces' edges, the data's own matcher's outliers).
+FIT_TRIM = 0.0
 SOFT_VALID_T = 0.05  # temperature of the soft validity (as losses.LossConfig)
 EVAL_SEED_STREAM = 7919  # held-out scoring draws use seeds offset by this (fixed across candidates)
 FLOOR_SEED_STREAM = 104729  # the floor's pseudo-measured draw
@@ -119,7 +122,8 @@ def _sensed(obs: Observed, frames) -> Sensed:
 
 def _ir_model(pipe: DDSPipeline) -> str:
     ir = {n: b for n, b in pipe.cfg.extensions.items() if extensions.registry()[n].stage == "ir"}
-    return json.dumps([ir, pipe.cfg.matching.zbuffer_range], sort_keys=True)
+    noise = pipe.cfg.noise  # the sensor's f_n too: the nuisance fit changes it (``diagnose_nuisance``)
+    return json.dumps([ir, pipe.cfg.matching.zbuffer_range, noise.mu_n, noise.sigma_n], sort_keys=True)
 
 
 def _simulate_cached(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, draws: int):
@@ -247,7 +251,7 @@ def _descend(views, ext, seed: int) -> None:
                 # The same noise draws at every step (common random numbers): the loss is then a smooth function of
                 # the parameters and its gradient does not flip sign with the draw.
                 depth, valid, soft = simulate(pipe, obs, f, seed, soft=True)
-            part_loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, bins)
+            part_loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, bins, FIT_TRIM)
             loss = loss + part_loss * (float(mask.sum()) / max(total, 1.0))
         if not isinstance(loss, torch.Tensor) or not loss.requires_grad:
             return

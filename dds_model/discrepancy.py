@@ -128,12 +128,23 @@ def score(measured, valid_m, simulated, valid_s, clean, mask) -> Score:
     return Score(total, crps, rmse, holes, ties_m, ties_s)
 
 
-def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask, bins=None) -> torch.Tensor:
+def trimmed_mean(x: torch.Tensor, trim: float) -> torch.Tensor:
+    """Mean of the 1-D ``x`` without its largest ``trim`` share (the cut-off is not differentiated: least trimmed
+    squares' alternation, one step per call)."""
+    keep = x.numel() - int(trim * x.numel())
+    if trim <= 0 or keep >= x.numel() or keep < 1:
+        return x.mean()
+    cut = torch.kthvalue(x.detach(), keep).values
+    return x[x <= cut].mean()
+
+
+def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask, bins=None, trim: float = 0.0) -> torch.Tensor:
     """Differentiable fitting loss (m): mean CRPS + HOLE_WEIGHT x RMS failed-share term (soft validity); ``bins``:
-    ``depth_bins(clean, mask)`` if already computed."""
+    ``depth_bins(clean, mask)`` if already computed; ``trim``: share of the pixels with the largest CRPS left out
+    of its mean (a robust fit: a few pixels the model cannot explain do not pull it)."""
     ok_m, ok_s = good(measured, valid_m, clean), good(simulated, valid_s, clean)
     s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)
-    crps = s[ok].mean() if bool(ok.any()) else simulated.sum() * 0.0
+    crps = trimmed_mean(s[ok], trim) if bool(ok.any()) else simulated.sum() * 0.0
     not_gross = ((simulated - clean).abs() <= GROSS_REL * clean).to(simulated.dtype)
     h = hole_terms(ok_m, soft_valid * not_gross, clean, mask, idx=bins)
     holes = (h**2).mean().sqrt() if h.numel() else crps * 0.0
