@@ -48,6 +48,7 @@ from dds_model.diagnose_fit import (
     sensor_with,
     simulate,
 )
+from dds_model.diagnose_nuisance import fit_nuisance
 from dds_model.diagnose_rule import (
     BOOTSTRAP_REPLICATES,
     BOOTSTRAP_SEED,
@@ -109,6 +110,10 @@ def add_diagnose_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of every simulated noise draw (default 0)")
     p.add_argument("--effects", help="comma-separated extensions to consider (default: all registered)")
+    p.add_argument(
+        "--nuisance", action="store_true", help="fit the IR noise level first and compare effects against that "
+        "baseline (diagnose_nuisance; off by default: on the tests' data it doubled the floor and halved true gains)"
+    )  # fmt: skip
 
 
 def observe(capture, sensor: SensorConfig, sensor_source: str) -> Observed:
@@ -187,6 +192,22 @@ def choose(cands: list[Candidate], floor_mm: float) -> Candidate | None:
     return min(ok, key=rank) if ok else None
 
 
+def alternatives(win: Candidate, cands: list[Candidate], weights, floor_mm: float) -> list[dict]:
+    """The other significant candidates the held-out data does not tell from ``win``: the winner's paired gain over
+    each is not significant by the same rule (``diagnose_rule.significant``). The cause is the best-ranked of
+    them, but the data supports each about as well (e.g. a blur, speckle or ambient light: each a loss of the IR's
+    signal to noise)."""
+    out = []
+    for c in cands:
+        if c is win or not significant(c.significance, floor_mm):
+            continue
+        sig = paired(c.stats, win.stats, weights)
+        if not significant(sig, floor_mm):
+            out.append({"effect": c.fitted.name, "parameters": _round(c.fitted.parameters),
+                        "heldout_score_mm": _r(c.score.score_mm), "winner_gain_over_it": sig.as_dict()})  # fmt: skip
+    return out
+
+
 def unnamed_cause(before: float, floor: float, excess: Significance) -> str:
     """With no significant effect: "none" when the nominal model explains the data (its score within
     EXPLAINED_RATIO of the floor, or not significantly above it), else "unexplained"."""
@@ -210,8 +231,13 @@ def candidate_floor(nominal, c: Candidate | None, obs, part, seed) -> discrepanc
     return floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, part, seed)
 
 
-def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, seed: int = 0, effects=None) -> dict:
+def diagnose(
+    capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, seed: int = 0, effects=None, nuisance: bool = False
+) -> dict:
     """Run the diagnosis and write R/diagnosis.json, R/sensor_extended.yaml, R/report.md (+ figures).
+
+    With ``nuisance`` the nominal model's IR noise level is fitted first (``diagnose_nuisance``) and every effect is
+    compared against that nuisance-absorbed baseline (off by default: see that module for what it cost).
 
     Raises:
         ConfigError: bad capture folder, sensor, options or data (nothing is written then).
@@ -233,18 +259,27 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     fit_part, held_part, how = split(obs, tile)
     note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - start:.0f} s); scoring the nominal "
          f"model on frames {held_part.frames}")  # fmt: skip
+    nominal_score = evaluate(DDSPipeline(nominal).eval(), obs, held_part, seed, STAT_TILE_PX)[0]
+    nuisance_row = None
+    if nuisance:
+        fitted_nuisance = fit_nuisance(nominal, obs, fit_part, seed)
+        nominal = fitted_nuisance.sensor  # from here on "nominal" is the nuisance-absorbed baseline
+        nuisance_row = {"parameters": fitted_nuisance.parameters}
     pipe = DDSPipeline(nominal).eval()
     before, before_stats = evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)
     floor, floor_stats = floor_score(pipe, obs, held_part, seed)
-    note(f"diagnose: nominal score {before.score_mm:.2f} mm, floor {floor.score_mm:.2f} mm "
-         f"({time.monotonic() - start:.0f} s); fitting {len(names)} extensions")  # fmt: skip
+    if nuisance_row is not None:
+        nuisance_row["heldout_score_mm"] = {"nominal": _r(nominal_score.score_mm), "nuisance": _r(before.score_mm)}
+    note(f"diagnose: nominal score {nominal_score.score_mm:.2f} mm, nuisance-absorbed {before.score_mm:.2f} mm, "
+         f"floor {floor.score_mm:.2f} mm ({time.monotonic() - start:.0f} s); fitting {len(names)} "
+         "extensions")  # fmt: skip
     units = before_stats.crps_sum.size // len(held_part.frames)
     weights = bootstrap_weights(len(held_part.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
     excess = paired(before_stats, floor_stats, weights)  # how far above its floor the nominal model is
     # Rounds: fit every candidate on top of the effects named so far, name the best significant one; the next round
     # refits only the candidates that were significant in this one (an effect that does not help on its own is not
     # tried on top: a stated shortcut that saves most of the later rounds).
-    rounds, named = [], []
+    rounds, named, alike = [], [], []
     reference, names_left, base = before_stats, names, {}
     for k in range(MAX_NAMED):
         label = "diagnose" if k == 0 else f"effect {k + 1} on top"
@@ -254,6 +289,7 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
         if win is None:
             break
         named.append(win)
+        alike.append(alternatives(win, cands, weights, floor.score_mm))
         reference, base = win.stats, win.fitted.blocks
         names_left = [c.fitted.name for c in cands if c is not win and significant(c.significance, floor.score_mm)]
         if not names_left:
@@ -268,13 +304,14 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
     after_floor = named_floors[-1] if named else floor
     chain = []
     prev, prev_floor = before, floor
-    for c, c_floor in zip(named, named_floors, strict=True):
-        chain.append({**c.row(), "gain": _r(_gain(prev, c.score, prev_floor, c_floor), 3)})
+    for c, c_floor, alt in zip(named, named_floors, alike, strict=True):
+        chain.append({**c.row(), "gain": _r(_gain(prev, c.score, prev_floor, c_floor), 3), "alternatives": alt})
         prev, prev_floor = c.score, c_floor
     result = {
         "cause": cause,
         "parameters": _round(winner.fitted.parameters) if winner else {},
         "significance": winner.significance.as_dict() if winner else None,
+        "alternatives": chain[0]["alternatives"] if chain else [],
         "heldout_rmse_mm": {"before": _r(before.rmse_mm), "after": _r(after.rmse_mm)},
         "heldout_score_mm": {
             "before": _r(before.score_mm),
@@ -282,6 +319,8 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
             "floor": _r(floor.score_mm),
             "floor_after": _r(after_floor.score_mm),
         },
+        "nominal_heldout_score_mm": _r(nominal_score.score_mm),
+        "nuisance": nuisance_row,
         "excess_over_floor": excess.as_dict(),
         "gain": chain[0]["gain"] if chain else 0.0,
         "heldout": {
@@ -317,6 +356,7 @@ def diagnose(capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, se
         # deterministic error as noise. Not a cause; the extended sensor stays nominal.
         result["cause"] = cause = "unexplained"
         result["parameters"], result["next"], result["named"], result["significance"] = {}, None, [], None
+        result["alternatives"] = []
         result["rejected"] = {
             "effect": winner.fitted.name,
             "why": "leaves the repeatable residual",
@@ -366,7 +406,7 @@ def _write(out: Path, result: dict, extended: SensorConfig, report) -> None:
 
 
 def run_diagnose_cli(args: argparse.Namespace) -> int:
-    result = diagnose(args.capture, args.out, args.sensor, args.tile, args.seed, args.effects)
+    result = diagnose(args.capture, args.out, args.sensor, args.tile, args.seed, args.effects, nuisance=args.nuisance)
     rm = result["heldout_score_mm"]
     print(f"cause: {result['cause']} {json.dumps(result['parameters'])}  held-out score {rm['before']} -> "
           f"{rm['after']} mm (floor {rm['floor']} mm)  report: {Path(args.out) / 'report.md'}")  # fmt: skip

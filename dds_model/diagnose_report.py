@@ -150,11 +150,22 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
                      f"{won['heldout_score_mm']} mm (floor {rm['floor']} mm), a paired gain of {sig['gain_mm']} +- "
                      f"{sig['sd_mm']} mm (z {sig['z']}, p {sig['p']}); RMSE of measured - simulated "
                      f"{rmse['before']} -> {won['heldout_rmse_mm']} mm.")  # fmt: skip
+        if result.get("alternatives"):
+            alt = ", ".join(f"`{a['effect']}` ({_params(a['parameters'])}, {a['heldout_score_mm']} mm)"
+                            for a in result["alternatives"])  # fmt: skip
+            lines.append(f"\nThe held-out data does not tell it from {alt}: its paired gain over each is not "
+                         "significant by the same rule, so any of them describes the data about as well.")  # fmt: skip
         for k, nx in enumerate(result["named"][1:]):
             sig = nx["significance"]
             lines.append(f"\n{'Next' if k == 0 else 'Then'} effect: **`{nx['effect']}`** ({_params(nx['parameters'])}) "
                          f"on top: {nx['heldout_score_mm']} mm, a further gain of {sig['gain_mm']} mm (z {sig['z']}), "
                          f"{nx['gain']:.0%} of the score above the floor.")  # fmt: skip
+    if result.get("nuisance"):
+        nz = result["nuisance"]
+        vals = ", ".join(f"{k} {v['nominal']:g} -> {v['fitted']:g}" for k, v in nz["parameters"].items())
+        score = nz["heldout_score_mm"]
+        lines.append(f"\nNuisance fitted before the effects were compared: {vals} (held-out score {score['nominal']} "
+                     f"-> {score['nuisance']} mm; the scores above are against this baseline).")  # fmt: skip
     c = result["criterion"]
     lines += [
         "",
