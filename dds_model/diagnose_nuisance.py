@@ -27,7 +27,7 @@ leaves it off unless asked (``--nuisance``): the fitted level is the same with a
 other); the nuisance-only best gains fell only a little (0.19, 0.16, 0.11, 0.13 floors -> 0.12, 0.10, 0.02,
 0.14), while the floor doubled (4.25 -> 9.1 mm) and with it every true gain in floors halved or worse (the 1/8 px
 lattice 1.70 -> 0.62 floors, the depth scale 8.6 -> 3.3); the held-out score of the nuisance baseline was worse
-than the nominal one in four of eleven captures; and with the project's own data the IR effects (speckle, blur,
+than the nominal one in five of eleven captures; and with the project's own data the IR effects (speckle, blur,
 ambient light) were absorbed (named: none, ir_noise for a blur, none). A noise level is too crude a nuisance for
 what the real pattern changes.
 """

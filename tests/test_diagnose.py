@@ -474,3 +474,30 @@ def test_progress_writes_plain_lines_without_a_terminal_only_for_slow_work(monke
     list(prog.progress(range(10), "fit", stream=silent))
     prog.note("a phase", stream=silent)
     assert silent.getvalue() == ""
+
+
+def test_alternatives_are_the_significant_candidates_the_winner_does_not_beat():
+    """``diagnose.alternatives``: of three significant candidates, one as good as the winner (their paired
+    difference is noise) is an alternative, one clearly worse is not; nor is one that is not significant."""
+    from dds_model.diagnose import Candidate, alternatives
+    from dds_model.diagnose_fit import Fitted
+
+    rng = np.random.default_rng(1)
+    frames, units = 2, 60
+    w = bootstrap_weights(frames, units, BOOTSTRAP_REPLICATES, 2)
+    ref = 0.010 + 0.002 * rng.normal(size=frames * units)
+    floor_mm = 1.0
+
+    def cand(name, per_unit):
+        stats = _crps_stats(per_unit)
+        score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
+        return Candidate(Fitted(name, {}, {}, 1), score, stats, paired(_crps_stats(ref), stats, w))
+
+    win = cand("a", ref - 0.004 + 0.0002 * rng.normal(size=ref.size))
+    alike = cand("b", ref - 0.004 + 0.0002 * rng.normal(size=ref.size))
+    worse = cand("c", ref - 0.002 + 0.0002 * rng.normal(size=ref.size))
+    null = cand("d", ref + 0.0002 * rng.normal(size=ref.size))
+    assert all(significant(c.significance, floor_mm) for c in (win, alike, worse))
+    assert not significant(null.significance, floor_mm)
+    got = alternatives(win, [win, alike, worse, null], w, floor_mm)
+    assert [a["effect"] for a in got] == ["b"], got
