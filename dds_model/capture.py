@@ -163,7 +163,8 @@ class Capture(nn.Module):
             scene: the Mitsuba scene.
             rotation: (3, 3) camera optical frame to world.
             translation: (3,) camera centre in the world, metres.
-            offsets: optional (N_obj, 3) object translations (world frame) to differentiate the scene through.
+            offsets: optional ObjectMotion (or (N_obj, 3) object translations, world frame) to differentiate the scene
+                through.
             generator: torch generator for the noise epsilon (determinism).
             noise: apply f_n; False gives the noise-free image.
         Returns:

@@ -146,6 +146,12 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
     return run_diagnose_cli(args)
 
 
+def _cmd_optimize(args: argparse.Namespace) -> int:
+    from dds_model.optimize import run_optimize_cli
+
+    return run_optimize_cli(args)
+
+
 def _check_diagnose_inputs(args: argparse.Namespace) -> None:
     """What ``dds diagnose`` must refuse before its minutes of fitting: an output folder that is an input or cannot
     be written, a tile that leaves one frame no held-out part, measured depth with no pixel in the sensor's range."""
@@ -232,6 +238,12 @@ def build_parser() -> argparse.ArgumentParser:
     dg = sub.add_parser("diagnose", help="what the simulation gets wrong on measured data: residuals, cause, gain")
     add_diagnose_arguments(dg)
     dg.set_defaults(func=_cmd_diagnose)
+
+    from dds_model.optimize import add_optimize_arguments
+
+    op = sub.add_parser("optimize", help="solve an inverse problem through the simulator (scene pose, paper 4.3)")
+    add_optimize_arguments(op)
+    op.set_defaults(func=_cmd_optimize)
     return p
 
 

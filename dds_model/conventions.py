@@ -74,6 +74,31 @@ def rpy_deg_to_matrix(rpy_deg) -> np.ndarray:
     return rz @ ry @ rx
 
 
+def rpy_deg_to_matrix_torch(rpy_deg: torch.Tensor) -> torch.Tensor:
+    """rpy_deg_to_matrix for (..., 3) torch angles (degrees), differentiable: (..., 3, 3)."""
+    r, p, y = torch.deg2rad(rpy_deg).unbind(-1)
+    one, zero = torch.ones_like(r), torch.zeros_like(r)
+
+    def mat(rows):
+        return torch.stack([torch.stack(row, -1) for row in rows], -2)
+
+    rx = mat([[one, zero, zero], [zero, r.cos(), -r.sin()], [zero, r.sin(), r.cos()]])
+    ry = mat([[p.cos(), zero, p.sin()], [zero, one, zero], [-p.sin(), zero, p.cos()]])
+    rz = mat([[y.cos(), -y.sin(), zero], [y.sin(), y.cos(), zero], [zero, zero, one]])
+    return rz @ ry @ rx
+
+
+def matrix_to_rpy_deg(r: np.ndarray) -> np.ndarray:
+    """The inverse of rpy_deg_to_matrix: (roll, pitch, yaw) in degrees, pitch in [-90, 90] (roll 0 at the pole)."""
+    r = np.asarray(r, dtype=np.float64)
+    pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
+    if abs(r[2, 0]) < 1.0 - 1e-9:
+        roll, yaw = math.atan2(r[2, 1], r[2, 2]), math.atan2(r[1, 0], r[0, 0])
+    else:  # gimbal lock: only roll - yaw (or roll + yaw) is defined
+        roll, yaw = 0.0, math.atan2(-r[0, 1], r[1, 1])
+    return np.degrees([roll, pitch, yaw])
+
+
 def quaternion_xyzw_to_matrix(q) -> np.ndarray:
     """Unit quaternion (x, y, z, w) to a (3, 3) rotation matrix. Raises ValueError if |q| is not 1 (to 1e-3)."""
     x, y, z, w = (float(v) for v in q)

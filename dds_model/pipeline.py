@@ -114,8 +114,8 @@ class DDSPipeline(nn.Module):
         surface = depth_clean > 0
         if not bool(surface.any()):
             return 0, self.n_d
-        z_max = float(depth_clean.amax())  # misses are 0: below any surface
-        z_min = float(torch.where(surface, depth_clean, torch.full_like(depth_clean, math.inf)).amin())
+        z_max = float(depth_clean.detach().amax())  # misses are 0: below any surface
+        z_min = float(torch.where(surface, depth_clean.detach(), torch.full_like(depth_clean, math.inf)).amin())
         fb = self.cfg.focal_baseline
         lo = max(self.d_min, math.floor(fb / z_max) - 1)
         hi = min(self.d_max, math.ceil(fb / z_min) + 1)
@@ -232,7 +232,7 @@ class DDSPipeline(nn.Module):
             scene: the Mitsuba scene.
             rotation: (3, 3) or (B, 3, 3) camera optical frame to world.
             translation: (3,) or (B, 3) camera centre, world frame, metres.
-            offsets: optional (N_obj, 3) object translations to differentiate the scene through.
+            offsets: optional ObjectMotion (or (N_obj, 3) object translations) to differentiate the scene through.
             generator: torch generator for all noise (determinism).
             time_s: optional (B,) seconds since the capture started (time-dependent extensions).
         Returns:

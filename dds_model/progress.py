@@ -13,9 +13,10 @@ PLAIN_AFTER_S = (
 PLAIN_EVERY_S = 10.0  # ... and the next ones at most this often
 
 
-def progress(items: Iterable, label: str, total: int | None = None, stream=None) -> Iterator:
+def progress(items: Iterable, label: str, total: int | None = None, stream=None, status=None) -> Iterator:
     """Yield from ``items`` while reporting ``label k/n  t s``: on a terminal as a bar redrawn in place; otherwise as
     one line per PLAIN_EVERY_S once PLAIN_AFTER_S have passed, and a last line at the end if any was written.
+    ``status``: optional callable whose text (e.g. the current loss) follows each report.
     DDS_PROGRESS=1 forces the bar, DDS_PROGRESS=0 silences both."""
     stream = stream or sys.stderr
     items = list(items) if total is None and not hasattr(items, "__len__") else items
@@ -28,19 +29,21 @@ def progress(items: Iterable, label: str, total: int | None = None, stream=None)
     for k, item in enumerate(items):
         yield item
         now = time.monotonic()
+        extra = f"  {status()}" if status is not None else ""
         if bar:
             done = int(30 * (k + 1) / max(n, 1))
-            stream.write(f"\r{label} [{'#' * done}{' ' * (30 - done)}] {k + 1}/{n}  {now - start:.1f} s")
+            stream.write(f"\r{label} [{'#' * done}{' ' * (30 - done)}] {k + 1}/{n}  {now - start:.1f} s{extra}")
             stream.flush()
         elif plain and now - start >= PLAIN_AFTER_S and (last_line is None or now - last_line >= PLAIN_EVERY_S):
             last_line = now
             if k + 1 < n:
-                stream.write(f"{label}: {k + 1}/{n}  {now - start:.1f} s\n")
+                stream.write(f"{label}: {k + 1}/{n}  {now - start:.1f} s{extra}\n")
                 stream.flush()
     if bar:
         stream.write("\n")
     elif last_line is not None:
-        stream.write(f"{label}: {n}/{n}  {time.monotonic() - start:.1f} s (done)\n")
+        extra = f"  {status()}" if status is not None else ""
+        stream.write(f"{label}: {n}/{n}  {time.monotonic() - start:.1f} s (done){extra}\n")
         stream.flush()
 
 

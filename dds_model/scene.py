@@ -1,9 +1,10 @@
 """Scenes: open3d meshes and primitives (scene file objects) merged into one Mitsuba 3 mesh for ray tracing.
 
 All objects go into a single Mitsuba mesh; the face index of a hit tells the object (``face_object``), whose
-reflectance the trace kernel gathers per hit. Object translations can be torch tensors with gradients: the vertex
-positions are then moved inside a ``dr.wrap``-ed function so Mitsuba's AD carries d(hit point)/d(translation) back
-into torch (DESIGN section 11).
+reflectance the trace kernel gathers per hit. Objects can be moved by torch tensors with gradients (``ObjectMotion``:
+a translation, a rotation about the object's origin and a scale, per object; or a plain (N_obj, 3) translation): the
+vertex positions are then computed in torch and set inside a ``dr.wrap``-ed function, so Mitsuba's AD carries
+d(hit point)/d(vertex) back into torch and on to the motion's parameters (DESIGN section 11).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import open3d as o3d
 import torch
 
 from dds_model.config import SceneConfig, SceneObject
-from dds_model.conventions import rpy_deg_to_matrix
+from dds_model.conventions import rpy_deg_to_matrix, rpy_deg_to_matrix_torch
 from dds_model.errors import ConfigError
 
 MITSUBA_VARIANT = "llvm_ad_rgb"
@@ -133,6 +134,38 @@ def scene_geometry(scene: SceneConfig) -> SceneGeometry:
 
 
 @dataclass(frozen=True)
+class ObjectMotion:
+    """A motion of each object relative to its scene-file pose, as torch tensors (any may require grad).
+
+    Vertex v of object i, at its file pose with origin o_i (the pose's translation), moves to
+    o_i + translation_i + scale_i R(rotation_rpy_deg_i) (v - o_i): a rotation about the object's own origin in world
+    axes, applied after the file's rotation, and a scale about the origin. The object's new pose is then
+    (R(rotation) R_file, o + translation), its size (or mesh scale) times ``scale``.
+
+    Fields (None: no such motion): translation (N_obj, 3) metres, world frame; rotation_rpy_deg (N_obj, 3) degrees
+    (rpy_deg_to_matrix's convention); scale (N_obj,) > 0.
+    """
+
+    translation: torch.Tensor | None = None
+    rotation_rpy_deg: torch.Tensor | None = None
+    scale: torch.Tensor | None = None
+
+    def vertices(self, base: torch.Tensor, origin: torch.Tensor, vertex_object: torch.Tensor) -> torch.Tensor:
+        """Moved (V, 3) float32 vertices from the file pose's ``base`` (V, 3), per-object ``origin`` (N_obj, 3)."""
+        o = origin[vertex_object]
+        v = base - o
+        if self.rotation_rpy_deg is not None:
+            r = rpy_deg_to_matrix_torch(self.rotation_rpy_deg.to(torch.float32))[vertex_object]  # (V, 3, 3)
+            v = (r @ v[:, :, None])[:, :, 0]
+        if self.scale is not None:
+            v = v * self.scale.to(torch.float32)[vertex_object][:, None]
+        v = v + o
+        if self.translation is not None:
+            v = v + self.translation.to(torch.float32)[vertex_object]
+        return v
+
+
+@dataclass(frozen=True)
 class CameraHits:
     """What the camera's rays and the emitter's shadow rays hit, in the camera optical frame, flat over pixels (N,)."""
 
@@ -161,6 +194,7 @@ class MitsubaScene:
         self.params = mi.traverse(self.scene)
         self.base_vertices = torch.from_numpy(g.vertices)
         self.vertex_object = torch.from_numpy(g.vertex_object)
+        self.origins = torch.tensor([o.pose.translation for o in scene.objects], dtype=torch.float32).reshape(-1, 3)
         self.face_reflectance = mi.Float(g.reflectance[g.face_object])  # per face, gathered at each hit
         self._moved = False
 
@@ -175,15 +209,16 @@ class MitsubaScene:
             rays: (N, 3) ray directions in the camera optical frame (any length).
             rotation: (3, 3) camera optical frame to world. translation: (3,) camera centre, world frame, metres.
             baseline_m: the emitter's offset along the camera's +x (it shares the camera's orientation).
-            offsets: optional (N_obj, 3) translations added to each object's vertices (world frame, metres); when it
-                requires grad, the returned points carry gradients through Mitsuba's AD.
+            offsets: optional ObjectMotion, or (N_obj, 3) translations added to each object's vertices (world frame,
+                metres); when its tensors require grad, the returned points carry gradients through Mitsuba's AD.
         Returns:
             CameraHits.
         """
         # Rebuilding Mitsuba's BVH costs more than the trace: only touch the vertices when they move (or move back).
         verts = None
         if offsets is not None:
-            verts = (self.base_vertices + offsets.to(torch.float32)[self.vertex_object]).reshape(-1).contiguous()
+            motion = offsets if isinstance(offsets, ObjectMotion) else ObjectMotion(translation=offsets)
+            verts = motion.vertices(self.base_vertices, self.origins, self.vertex_object).reshape(-1).contiguous()
             self._moved = True
         elif self._moved:
             verts = self.base_vertices.reshape(-1).contiguous()
