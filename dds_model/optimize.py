@@ -7,6 +7,12 @@ Tasks (``TASKS``):
   over ``NOISE_SEEDS`` fixed noise draws, so the objective is one deterministic function. Gradients run through
   the whole simulator: Mitsuba's AD of the hit points (``scene.ObjectMotion``), the pattern lookup, the soft block
   matcher and the depth conversion; the noise-free depth's own dependence on the pose is kept too.
+- ``pattern-for-scene`` (Fig. 6C): the scene stays as it is and the projector's pattern image (every cell's
+  intensity, kept in [0, 1]) is optimised for the same L1 error; the references are rendered from the pattern being
+  optimised, so both sides of the matching follow it. Whether the gain generalises is measured on held-out scenes:
+  the objects turned by HELD_OUT_TILTS_DEG about the world's y axis, under other noise draws. One band only: the
+  capture is monochrome (one IR band, one reflectance per object), so the paper's spectral variant does not apply.
+  The optimised pattern is written as ``pattern.png`` (16-bit) and the sensor file names it.
 - ``pose-from-scan``: the pose of a known object is recovered from a measured depth frame (``--capture``: frame 0 and
   its camera pose) by matching the simulation's ray-traced (noise-free) depth of the scene to the measured depth, with
   a robust loss over the pixels valid in the measurement: Geman-McClure, rho(r) = r^2 / (r^2 + c^2), bounded, so
@@ -18,7 +24,7 @@ Tasks (``TASKS``):
 The scene's camera is the capture's first pose for ``pose-from-scan`` and the origin (identity) otherwise, as in
 ``dds simulate``. Every run writes ``scene.yaml`` and ``sensor.yaml`` (the optimised files, the formats of the
 inputs, so ``dds simulate`` takes them), ``history.csv`` (loss and parameters per step), ``before.png`` /
-``after.png`` and ``result.json`` into ``--out``, which appears complete or not at all.
+``after.png``, ``result.json`` (and ``pattern.png``) into ``--out``, which appears complete or not at all.
 """
 
 from __future__ import annotations
@@ -36,19 +42,29 @@ from dds_model.atomic import atomic_folder, check_outputs
 from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor, save_sensor, scene_to_dict
 from dds_model.conventions import matrix_to_rpy_deg, rpy_deg_to_matrix
 from dds_model.errors import ConfigError, DDSError
-from dds_model.io import read_capture
+from dds_model.io import read_capture, write_png_u16
 from dds_model.pipeline import DDSPipeline
 from dds_model.progress import progress
 from dds_model.scene import MitsubaScene, ObjectMotion
 
-TASKS = ("pose-for-precision", "pose-from-scan")
-OUTPUT_FILES = ("scene.yaml", "sensor.yaml", "history.csv", "before.png", "after.png", "result.json")
+TASKS = ("pose-for-precision", "pattern-for-scene", "pose-from-scan")
+OUTPUT_FILES = ("scene.yaml", "sensor.yaml", "pattern.png", "history.csv", "before.png", "after.png", "result.json")
 # (steps, learning rate) per task: Adam's step is about lr per parameter unit (degrees; metres for translations).
-DEFAULTS = {"pose-for-precision": (60, 2.0), "pose-from-scan": (60, 0.5)}
+DEFAULTS = {"pose-for-precision": (60, 2.0), "pattern-for-scene": (60, 0.05), "pose-from-scan": (60, 0.5)}
 MAX_STEPS = 10_000
 LR_FLOOR = 0.05  # the learning rate decays (cosine) to this share of --lr by the last step
 MAX_LR = 100.0
-NOISE_SEEDS = 2  # noise draws averaged per step of pose-for-precision (seed, seed + 1)
+NOISE_SEEDS = 2  # noise draws averaged per step (seed, seed + 1)
+# pattern-for-scene: the held-out scenes are the scene's objects turned by these angles about the world's y axis
+# (each about its own origin), under other noise draws (HELD_OUT_SEED_OFFSET + seed, + 1).
+HELD_OUT_TILTS_DEG = (-15.0, 15.0)
+HELD_OUT_SEED_OFFSET = 100
+# pattern-for-scene's training draws its noise afresh every step (seed + TRAIN_SEED_OFFSET + 2 step, + 1): with fixed
+# draws the training L1 fell about twice as fast as the held-out one (the pattern learns the draws).
+TRAIN_SEED_OFFSET = 1000
+HOLE_WEIGHT_M = 0.2  # metres of loss per unit of mean ZNCC deficit below min_zncc + HOLE_MARGIN
+HOLE_MARGIN = 0.05
+PATTERN_PNG_MAX = 65535
 TRANSLATION_LR_PER_DEG = 0.01  # pose-from-scan: metres of translation step per degree of rotation step
 # pose-from-scan's coarse-to-fine schedule: (share of the steps, pixel stride, Geman-McClure scale c in metres).
 POSE_SCHEDULE = ((0.3, 4, 0.10), (0.4, 2, 0.10), (0.3, 1, 0.05))
@@ -118,16 +134,26 @@ def _motion(n_obj: int, index: int, rpy: torch.Tensor, translation: torch.Tensor
     return ObjectMotion(translation=trans, rotation_rpy_deg=rot)
 
 
-def precision_loss(pipe: DDSPipeline, scene: MitsubaScene, problem: Problem, motion: ObjectMotion, seed: int):
+def precision_loss(pipe: DDSPipeline, scene: MitsubaScene, problem: Problem, motion: ObjectMotion, seed: int,
+                   hole_weight: float = 0.0):  # fmt: skip
     """Mean over NOISE_SEEDS draws of the L1 error (m) between simulated and noise-free depth on valid pixels; and
-    the last draw's (H, W) error map (m, NaN where no depth)."""
+    the last draw's (H, W) error map (m, NaN where no depth).
+
+    ``hole_weight`` > 0 adds hole_weight x the mean over surface pixels of max(0, min_zncc + HOLE_MARGIN - peak):
+    the L1 over valid pixels alone can be lowered by losing the worst pixels (validity itself has no gradient), the
+    correlation peak that decides validity has one."""
     total, err_map = 0.0, None
+    tau = pipe.cfg.matching.min_zncc + HOLE_MARGIN
     for k in range(NOISE_SEEDS):
         gen = torch.Generator().manual_seed(seed + k)
         res = pipe(scene, problem.rotation, problem.translation, motion, gen)
         valid = res.valid & (res.depth_clean > 0)
         err = (res.depth - res.depth_clean).abs()
         total = total + (err * valid).sum() / valid.sum().clamp_min(1) / NOISE_SEEDS
+        if hole_weight > 0:
+            surface = res.depth_clean > 0
+            deficit = (torch.relu(tau - res.peak) * surface).sum() / surface.sum().clamp_min(1)
+            total = total + hole_weight * deficit / NOISE_SEEDS
         err_map = torch.where(valid, err, torch.full_like(err, math.nan))[0, 0].detach().numpy()
     return total, err_map
 
@@ -175,26 +201,81 @@ def _optimise_pose_for_precision(problem: Problem, steps: int, lr: float, seed: 
     opt = torch.optim.Adam([rpy], lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=LR_FLOOR * lr)
     history = []
-    first_map = None
     state = {"loss": math.nan}
 
     def line() -> str:
         return f"L1 {state['loss'] * 1000:.3f} mm"
 
+    with torch.no_grad():
+        before, first_map = precision_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy), seed)
     for step in progress(range(steps), "optimize pose-for-precision", status=line):
         opt.zero_grad()
-        loss, err_map = precision_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy), seed)
+        motion = _motion(ms.num_objects, problem.index, rpy)
+        loss, _ = precision_loss(pipe, ms, problem, motion, seed + TRAIN_SEED_OFFSET + 2 * step)
         loss.backward()
-        if first_map is None:
-            first_map = err_map
         state["loss"] = float(loss.detach())
         history.append({"step": step, "loss": float(loss.detach()), **_rpy_columns(rpy)})
         opt.step()
         sched.step()
     with torch.no_grad():
         final, last_map = precision_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy), seed)
-    history.append({"step": steps, "loss": float(final), **_rpy_columns(rpy)})
-    return rpy.detach().numpy().astype(np.float64), np.zeros(3), history, first_map, last_map
+    evals = {"loss_before": float(before), "loss_after": float(final)}
+    return rpy.detach().numpy().astype(np.float64), np.zeros(3), history, first_map, last_map, evals
+
+
+def _tilted(n_obj: int, degrees: float) -> ObjectMotion:
+    return ObjectMotion(rotation_rpy_deg=torch.tensor([[0.0, degrees, 0.0]] * n_obj))
+
+
+def _held_out(pipe: DDSPipeline, ms: MitsubaScene, problem: Problem, seed: int) -> tuple[float, float, np.ndarray]:
+    """Mean L1 (m) and valid share over the held-out tilts, and the first tilt's error map."""
+    losses, shares, first = [], [], None
+    with torch.no_grad():
+        for tilt in HELD_OUT_TILTS_DEG:
+            motion = _tilted(ms.num_objects, tilt)
+            loss, err = precision_loss(pipe, ms, problem, motion, seed + HELD_OUT_SEED_OFFSET)
+            losses.append(float(loss))
+            shares.append(float(np.isfinite(err).mean()))
+            first = err if first is None else first
+    return float(np.mean(losses)), float(np.mean(shares)), first
+
+
+def _optimise_pattern_for_scene(problem: Problem, steps: int, lr: float, seed: int):
+    pipe = DDSPipeline(problem.sensor).eval()
+    for p in pipe.parameters():
+        p.requires_grad_(False)
+    image = pipe.capture.pattern.image
+    image.requires_grad_(True)  # the references are rendered from it too, every step (pipe.references)
+    ms = MitsubaScene(problem.scene)
+    held_before, valid_before, first_map = _held_out(pipe, ms, problem, seed)
+    with torch.no_grad():
+        before, _ = precision_loss(pipe, ms, problem, None, seed)
+    opt = torch.optim.Adam([image], lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=LR_FLOOR * lr)
+    history = []
+    state = {"loss": math.nan}
+
+    def line() -> str:
+        return f"L1 {state['loss'] * 1000:.3f} mm"
+
+    for step in progress(range(steps), "optimize pattern-for-scene", status=line):
+        opt.zero_grad()
+        loss, _ = precision_loss(pipe, ms, problem, None, seed + TRAIN_SEED_OFFSET + 2 * step, HOLE_WEIGHT_M)
+        loss.backward()
+        state["loss"] = float(loss.detach())
+        history.append({"step": step, "loss": float(loss.detach()), "pattern_mean": float(image.detach().mean())})
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            image.clamp_(0.0, 1.0)  # a projector's pattern is an intensity: projected gradient descent
+    with torch.no_grad():
+        final, _ = precision_loss(pipe, ms, problem, None, seed)
+    held_after, valid_after, last_map = _held_out(pipe, ms, problem, seed)
+    held = {"held_out_tilts_deg": list(HELD_OUT_TILTS_DEG), "held_out_loss_before": held_before,
+            "held_out_loss_after": held_after, "held_out_ratio": held_after / held_before if held_before else None,
+            "held_out_valid_before": valid_before, "held_out_valid_after": valid_after}  # fmt: skip
+    return image.detach().clone(), held, history, first_map, last_map, {"loss_before": float(before),
+                                                                        "loss_after": float(final)}  # fmt: skip
 
 
 def _optimise_pose_from_scan(problem: Problem, steps: int, lr: float, seed: int):
@@ -238,8 +319,9 @@ def _optimise_pose_from_scan(problem: Problem, steps: int, lr: float, seed: int)
         final, last_map = scan_loss(pipe, ms, problem, motion, 1, c_last)
     history.append({"step": len(plan), "loss": float(final), "stride": 1, "c_m": c_last, **_rpy_columns(rpy),
                     **_translation_columns(trans)})  # fmt: skip
+    evals = {"loss_before": history[0]["loss"], "loss_after": float(final)}
     return (rpy.detach().numpy().astype(np.float64), trans.detach().numpy().astype(np.float64), history, first_map,
-            last_map)  # fmt: skip
+            last_map, evals)  # fmt: skip
 
 
 def _rpy_columns(rpy: torch.Tensor) -> dict:
@@ -292,10 +374,14 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
     if not (math.isfinite(lr) and 0 < lr <= MAX_LR):
         raise DDSError(f"--lr: must be in (0, {MAX_LR:g}], got {lr}")
     check_outputs([out], [Path(problem.scene.source)], overwrite=overwrite, folder=True)
+    pattern, held = None, {}
     if task == "pose-for-precision":
-        rpy, trans, history, before, after = _optimise_pose_for_precision(problem, steps, lr, seed)
+        rpy, trans, history, before, after, evals = _optimise_pose_for_precision(problem, steps, lr, seed)
+    elif task == "pattern-for-scene":
+        pattern, held, history, before, after, evals = _optimise_pattern_for_scene(problem, steps, lr, seed)
+        rpy, trans = np.zeros(3), np.zeros(3)
     else:
-        rpy, trans, history, before, after = _optimise_pose_from_scan(problem, steps, lr, seed)
+        rpy, trans, history, before, after, evals = _optimise_pose_from_scan(problem, steps, lr, seed)
     scene = moved_scene(problem.scene, problem.index, rpy, trans)
     cam = problem.rotation.numpy().astype(np.float64)
     result = {
@@ -304,9 +390,8 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
         "steps": steps,
         "lr": lr,
         "seed": seed,
-        "loss_before": history[0]["loss"],
-        "loss_after": history[-1]["loss"],
-        "loss_ratio": history[-1]["loss"] / history[0]["loss"] if history[0]["loss"] > 0 else None,
+        **evals,
+        "loss_ratio": evals["loss_after"] / evals["loss_before"] if evals["loss_before"] > 0 else None,
         "rotation_rpy_deg_change": rpy.tolist(),
         "translation_change_m": trans.tolist(),
         "facing_angle_before_deg": facing_angle_deg(problem.scene, problem.index, cam),
@@ -314,7 +399,8 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
         "pose_after": {
             "translation": list(scene.objects[problem.index].pose.translation),
             "rotation_rpy_deg": list(scene.objects[problem.index].pose.rotation_rpy_deg),
-        },  # fmt: skip
+        },
+        **held,
     }
     if task == "pose-from-scan" and problem.truth is not None:
         r_true, t_true = problem.truth
@@ -324,15 +410,21 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
             result[f"translation_error_{label}_m"] = float(np.linalg.norm(t - t_true))
     with atomic_folder(out, overwrite=overwrite, owned=OUTPUT_FILES) as tmp:
         (tmp / "scene.yaml").write_text(_yaml(scene_to_dict(scene)))
-        save_sensor(problem.sensor, tmp / "sensor.yaml")
+        sensor = problem.sensor
+        if pattern is not None:  # the optimised pattern as a 16-bit image beside the sensor file that names it
+            png = np.round(pattern.numpy().clip(0.0, 1.0) * PATTERN_PNG_MAX).astype(np.uint16)
+            write_png_u16(tmp / "pattern.png", png)
+            sensor = sensor.replace(pattern=replace(sensor.pattern, source="image", path="pattern.png"))
+        save_sensor(sensor, tmp / "sensor.yaml")
         with open(tmp / "history.csv", "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=list(history[0]))
             writer.writeheader()
             writer.writerows(history)
         signed = task == "pose-from-scan"
         unit = "loss" if signed else "L1"
-        _figure(before, f"{task}: before ({unit} {history[0]['loss']:.4g})", tmp / "before.png", signed)
-        _figure(after, f"{task}: after {len(history) - 1} steps ({unit} {history[-1]['loss']:.4g})",
+        name = f"{task} (held-out {HELD_OUT_TILTS_DEG[0]:+.0f} deg)" if task == "pattern-for-scene" else task
+        _figure(before, f"{name}: before ({unit} {evals['loss_before']:.4g})", tmp / "before.png", signed)
+        _figure(after, f"{name}: after {steps} steps ({unit} {evals['loss_after']:.4g})",
                 tmp / "after.png", signed)  # fmt: skip
         (tmp / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
@@ -352,7 +444,12 @@ def add_optimize_arguments(p) -> None:
     p.add_argument("--capture", help="pose-from-scan: the measured capture folder (frame 0 and its camera pose)")
     p.add_argument("--object", help="the object to move (default: the scene's only object)")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per task)")
-    p.add_argument("--lr", type=float, default=None, help="Adam's learning rate, degrees per step (default per task)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=None,
+        help="Adam's learning rate: degrees per step for poses, intensity for the pattern (default per task)",
+    )
     p.add_argument("--seed", type=int, default=0, help="noise seed (pose-for-precision)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
 

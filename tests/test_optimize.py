@@ -98,8 +98,9 @@ def test_pose_from_scan_recovers_the_pose_of_an_open3d_scan(scan, tmp_path):
 
 def test_pose_for_precision_turns_a_tilted_plane_towards_the_camera(tmp_path, kinect):
     """The shipped preset at 160 x 120: from 40 deg the plane turns towards fronto-parallel and its L1 error falls.
-    Measured: 40 -> 6.2 deg, L1 x0.69 (17.3 -> 11.9 mm) in 60 steps; the issue's 3 deg and x0.5 are not met
-    (at this size the sensor's own noise is most of the L1 at every tilt)."""
+    Measured: 40 -> 4.2 deg, L1 x0.69 on the same noise draws, in the default 60 steps; the issue's 3 deg and x0.5
+    are not met: the sensor's own noise is most of the L1 at every tilt (fronto 11.9 mm against 17.3 at 40 deg), and
+    within about 5 deg of fronto-parallel the L1 changes by less than its draw-to-draw variation."""
     sensor = tmp_path / "small.yaml"
     save_sensor(small_kinect(kinect), sensor)
     scene = tmp_path / "plane.yaml"
@@ -111,8 +112,30 @@ def test_pose_for_precision_turns_a_tilted_plane_towards_the_camera(tmp_path, ki
                  "--out", str(out)]) == 0  # fmt: skip
     r = json.loads((out / "result.json").read_text())
     assert r["facing_angle_before_deg"] == pytest.approx(40.0, abs=1e-6)
-    assert r["facing_angle_after_deg"] < 12.0, r
+    assert r["facing_angle_after_deg"] < 8.0, r
     assert r["loss_ratio"] < 0.8, r
+
+
+def test_pattern_for_scene_cuts_the_error_on_held_out_tilts(tmp_path, kinect):
+    """A wall tilted by 30 deg; the pattern is optimised on it and judged on the wall turned by -15 and +15 deg under
+    other noise draws (measured: -24 % in the default 60 steps, holes up by 2.6 points: the training loss's ZNCC
+    hinge holds them, without it they grew by 6 points). The optimised sensor file names the written pattern."""
+    from dds_model.config import load_sensor
+
+    sensor = tmp_path / "small.yaml"
+    save_sensor(small_kinect(kinect), sensor)
+    scene = tmp_path / "plane.yaml"
+    scene.write_text(yaml.safe_dump({"objects": [{"name": "wall", "primitive": "plane", "size": [20.0, 20.0],
+                                                  "pose": {"translation": [0.0, 0.0, 1.5],
+                                                           "rotation_rpy_deg": [0.0, 30.0, 0.0]}}]}))  # fmt: skip
+    out = tmp_path / "out"
+    assert main(["optimize", "--sensor", str(sensor), "--scene", str(scene), "--task", "pattern-for-scene",
+                 "--out", str(out)]) == 0  # fmt: skip
+    r = json.loads((out / "result.json").read_text())
+    assert r["held_out_ratio"] <= 0.8, r
+    assert r["held_out_valid_after"] >= r["held_out_valid_before"] - 0.05, r  # not bought with holes
+    fitted = load_sensor(out / "sensor.yaml")
+    assert fitted.pattern.source == "image" and fitted.pattern.path == str((out / "pattern.png").resolve())
 
 
 @pytest.mark.parametrize(
