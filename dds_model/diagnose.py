@@ -270,9 +270,9 @@ def diagnose(
     floor, floor_stats = floor_score(pipe, obs, held_part, seed)
     if nuisance_row is not None:
         nuisance_row["heldout_score_mm"] = {"nominal": _r(nominal_score.score_mm), "nuisance": _r(before.score_mm)}
-    note(f"diagnose: nominal score {nominal_score.score_mm:.2f} mm, nuisance-absorbed {before.score_mm:.2f} mm, "
-         f"floor {floor.score_mm:.2f} mm ({time.monotonic() - start:.0f} s); fitting {len(names)} "
-         "extensions")  # fmt: skip
+    absorbed = f", nuisance-absorbed {before.score_mm:.2f} mm" if nuisance else ""
+    note(f"diagnose: nominal score {nominal_score.score_mm:.2f} mm{absorbed}, floor {floor.score_mm:.2f} mm "
+         f"({time.monotonic() - start:.0f} s); fitting {len(names)} extensions")  # fmt: skip
     units = before_stats.crps_sum.size // len(held_part.frames)
     weights = bootstrap_weights(len(held_part.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
     excess = paired(before_stats, floor_stats, weights)  # how far above its floor the nominal model is
