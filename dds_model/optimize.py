@@ -422,9 +422,12 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
             writer.writerows(history)
         signed = task == "pose-from-scan"
         unit = "loss" if signed else "L1"
-        name = f"{task} (held-out {HELD_OUT_TILTS_DEG[0]:+.0f} deg)" if task == "pattern-for-scene" else task
-        _figure(before, f"{name}: before ({unit} {evals['loss_before']:.4g})", tmp / "before.png", signed)
-        _figure(after, f"{name}: after {steps} steps ({unit} {evals['loss_after']:.4g})",
+        name, shown = task, evals
+        if task == "pattern-for-scene":  # the maps are of the first held-out scene; the losses the held-out mean
+            name = f"{task} (held out {HELD_OUT_TILTS_DEG[0]:+.0f} deg)"
+            shown = {"loss_before": held["held_out_loss_before"], "loss_after": held["held_out_loss_after"]}
+        _figure(before, f"{name}: before ({unit} {shown['loss_before']:.4g})", tmp / "before.png", signed)
+        _figure(after, f"{name}: after {steps} steps ({unit} {shown['loss_after']:.4g})",
                 tmp / "after.png", signed)  # fmt: skip
         (tmp / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
