@@ -96,17 +96,23 @@ def test_pose_from_scan_recovers_the_pose_of_an_open3d_scan(scan, tmp_path):
     )
 
 
+def tilted_plane_files(folder, kinect, tilt_deg: float):
+    """A 160 x 120 Kinect sensor file and a scene file with one wall at 1.5 m tilted by tilt_deg about y."""
+    sensor = folder / "small.yaml"
+    save_sensor(small_kinect(kinect), sensor)
+    scene = folder / "plane.yaml"
+    scene.write_text(yaml.safe_dump({"objects": [{"name": "wall", "primitive": "plane", "size": [20.0, 20.0],
+                                                  "pose": {"translation": [0.0, 0.0, 1.5],
+                                                           "rotation_rpy_deg": [0.0, tilt_deg, 0.0]}}]}))  # fmt: skip
+    return sensor, scene
+
+
 def test_pose_for_precision_turns_a_tilted_plane_towards_the_camera(tmp_path, kinect):
     """The shipped preset at 160 x 120: from 40 deg the plane turns towards fronto-parallel and its L1 error falls.
     Measured: 40 -> 4.2 deg, L1 x0.69 on the same noise draws, in the default 60 steps; the issue's 3 deg and x0.5
     are not met: the sensor's own noise is most of the L1 at every tilt (fronto 11.9 mm against 17.3 at 40 deg), and
     within about 5 deg of fronto-parallel the L1 changes by less than its draw-to-draw variation."""
-    sensor = tmp_path / "small.yaml"
-    save_sensor(small_kinect(kinect), sensor)
-    scene = tmp_path / "plane.yaml"
-    scene.write_text(yaml.safe_dump({"objects": [{"name": "plate", "primitive": "plane", "size": [20.0, 20.0],
-                                                  "pose": {"translation": [0.0, 0.0, 1.5],
-                                                           "rotation_rpy_deg": [0.0, 40.0, 0.0]}}]}))  # fmt: skip
+    sensor, scene = tilted_plane_files(tmp_path, kinect, 40.0)
     out = tmp_path / "out"
     assert main(["optimize", "--sensor", str(sensor), "--scene", str(scene), "--task", "pose-for-precision",
                  "--out", str(out)]) == 0  # fmt: skip
@@ -122,12 +128,7 @@ def test_pattern_for_scene_cuts_the_error_on_held_out_tilts(tmp_path, kinect):
     hinge holds them, without it they grew by 6 points). The optimised sensor file names the written pattern."""
     from dds_model.config import load_sensor
 
-    sensor = tmp_path / "small.yaml"
-    save_sensor(small_kinect(kinect), sensor)
-    scene = tmp_path / "plane.yaml"
-    scene.write_text(yaml.safe_dump({"objects": [{"name": "wall", "primitive": "plane", "size": [20.0, 20.0],
-                                                  "pose": {"translation": [0.0, 0.0, 1.5],
-                                                           "rotation_rpy_deg": [0.0, 30.0, 0.0]}}]}))  # fmt: skip
+    sensor, scene = tilted_plane_files(tmp_path, kinect, 30.0)
     out = tmp_path / "out"
     assert main(["optimize", "--sensor", str(sensor), "--scene", str(scene), "--task", "pattern-for-scene",
                  "--out", str(out)]) == 0  # fmt: skip
