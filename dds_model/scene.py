@@ -277,3 +277,33 @@ def _trace_wrapped(ms: MitsubaScene, verts, rays, pose, baseline_m):
     points, normals = _interleave(*pc, n_rays), _interleave(*nc, n_rays)
     dr.eval(points, normals)
     return points, normals, hit, refl, occ_z
+
+
+def trace_object_index(ms: MitsubaScene, rays: torch.Tensor, rotation, translation) -> np.ndarray:
+    """The object each camera ray hits first: the per-pixel instance map of a frame (no gradients).
+
+    The rays are traced exactly as ``MitsubaScene.trace_camera`` traces them (same rotation to the world in Dr.Jit,
+    same normalisation, same ``coherent`` flag), so a pixel has an object here exactly where it has a hit there.
+
+    Args:
+        ms: the scene (its vertices as the last trace left them).
+        rays: (N, 3) ray directions in the camera optical frame (any length).
+        rotation: (3, 3) camera optical frame to world. translation: (3,) camera centre, world frame, metres.
+    Returns:
+        (N,) int64: the index of the object (``ms.config.objects``) hit, -1 where the ray hits nothing.
+    """
+    pose = torch.cat([torch.as_tensor(rotation, dtype=torch.float32).reshape(9),
+                      torch.as_tensor(translation, dtype=torch.float32).reshape(3)])  # fmt: skip
+    d = mi.Float(rays.detach().to(torch.float32).reshape(-1).contiguous().numpy())
+    p = mi.Float(pose.numpy())
+    n_rays = dr.width(d) // 3
+    ro = _components(d, dr.arange(mi.UInt32, n_rays))
+    rot = [[dr.gather(mi.Float, p, mi.UInt32(3 * i + j)) for j in range(3)] for i in range(3)]
+    t = mi.Point3f(*(dr.gather(mi.Float, p, mi.UInt32(9 + i)) for i in range(3)))
+    dw = mi.Vector3f(*(rot[i][0] * ro[0] + rot[i][1] * ro[1] + rot[i][2] * ro[2] for i in range(3)))
+    si = ms.scene.ray_intersect(mi.Ray3f(t, dr.normalize(dw)), ray_flags=mi.RayFlags.Minimal, coherent=True)
+    valid = np.asarray(si.is_valid(), dtype=bool)
+    prim = np.asarray(si.prim_index, dtype=np.int64)
+    out = np.full(n_rays, -1, dtype=np.int64)
+    out[valid] = ms.geometry.face_object[prim[valid]]
+    return out
