@@ -152,6 +152,12 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     return run_optimize_cli(args)
 
 
+def _cmd_render_dataset(args: argparse.Namespace) -> int:
+    from dds_model.dataset.run import run_render_dataset_cli
+
+    return run_render_dataset_cli(args)
+
+
 def _check_diagnose_inputs(args: argparse.Namespace) -> None:
     """What ``dds diagnose`` must refuse before its minutes of fitting: an output folder that is an input or cannot
     be written, a tile that leaves one frame no held-out part, measured depth with no pixel in the sensor's range."""
@@ -244,6 +250,12 @@ def build_parser() -> argparse.ArgumentParser:
     op = sub.add_parser("optimize", help="solve an inverse problem through the simulator (scene pose, paper 4.3)")
     add_optimize_arguments(op)
     op.set_defaults(func=_cmd_optimize)
+
+    from dds_model.dataset.run import add_render_dataset_arguments
+
+    rd = sub.add_parser("render-dataset", help="render a labelled dataset of many scenes and views on Ray (shards)")
+    add_render_dataset_arguments(rd)
+    rd.set_defaults(func=_cmd_render_dataset)
     return p
 
 
