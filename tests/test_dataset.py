@@ -6,7 +6,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
 import tarfile
+import time
 
 import numpy as np
 import pytest
@@ -212,3 +216,39 @@ def test_bad_inputs_exit_2_in_one_line(setup, case, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and expect in err, err
     assert sha256_file(setup["out"] / "manifest.json") == before
+
+
+def test_sigkill_then_rerun_finishes_with_what_an_uninterrupted_run_renders(setup, tmp_path):
+    out = tmp_path / "killed"
+    argv = list(setup["argv"])
+    argv[argv.index("--out") + 1] = str(out)
+    argv[argv.index("--workers") + 1] = "1"
+    argv[argv.index("--shard-views") + 1] = "1"  # 12 shards: the kill lands between two of them
+    proc = subprocess.Popen([sys.executable, "-m", "dds_model.cli", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "DDS_PROGRESS": "0"})  # fmt: skip
+    deadline, killed_at = time.monotonic() + 60, None
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            shards = json.loads((out / "manifest.json").read_text())["shards"]
+        except (OSError, ValueError):
+            shards = []
+        if len(shards) >= 2:
+            proc.send_signal(signal.SIGKILL)
+            killed_at = len(shards)
+            break
+        time.sleep(0.02)
+    proc.wait(timeout=30)
+    assert killed_at is not None and proc.returncode == -signal.SIGKILL
+    kept = json.loads((out / "manifest.json").read_text())["shards"]
+    assert 2 <= len(kept) < 2 * VIEWS
+    assert main(argv) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and len(manifest["shards"]) == 2 * VIEWS
+    assert manifest["shards"][: len(kept)] == kept or all(s in manifest["shards"] for s in kept)
+    assert not [p for p in out.rglob("*") if ".dds-tmp" in p.name]
+    ours, theirs = {}, {}
+    for s in manifest["shards"]:
+        ours.update(_members(out / s["file"]))
+    for s in json.loads((setup["out"] / "manifest.json").read_text())["shards"]:
+        theirs.update(_members(setup["out"] / s["file"]))
+    assert ours == theirs
