@@ -10,9 +10,10 @@
 5. The cause (``diagnose_rule``): a candidate is named when its held-out improvement over the model it extends is
    significant against the variation of the score across held-out frames and tiles (a paired, hierarchical
    bootstrap: p <= ``P_MAX``) and not negligible (at least ``MIN_EFFECT_OF_FLOOR`` of the floor); among the
-   significant ones the lowest score after a penalty of ``PARAM_PENALTY`` per fitted parameter wins. The effects
-   that were significant are refitted on top of the winner and the rule applied again, up to ``MAX_NAMED`` effects
-   (``cause``, ``next``, ...). With none significant: ``"none"`` if the nominal score is within
+   significant ones the lowest score after a penalty of ``PARAM_PENALTY`` per fitted parameter wins, unless another
+   beats it significantly by the same paired rule (``choose``); those it does not beat are its ``alternatives``.
+   The effects that were significant are refitted on top of the winner and the rule applied again, up to
+   ``MAX_NAMED`` effects (``cause``, ``next``, ...). With none significant: ``"none"`` if the nominal score is within
    ``EXPLAINED_RATIO`` of the floor or not significantly above it, else ``"unexplained"``. A proper score rewards
    extra noise when the mean is wrong, so a noise-like extension can "explain" a deterministic error it does not
    model; with two or more frames, a cause that leaves most of a residual that repeats from frame to frame (and
@@ -186,10 +187,20 @@ def judge(cands: list[Candidate], reference: discrepancy.TileStats, weights) -> 
     return [replace(c, significance=paired(reference, c.stats, weights)) for c in cands]
 
 
-def choose(cands: list[Candidate], floor_mm: float) -> Candidate | None:
-    """The best-ranked significant candidate (``diagnose_rule.significant``), or None."""
+def choose(cands: list[Candidate], floor_mm: float, weights) -> Candidate | None:
+    """The best-ranked significant candidate (``diagnose_rule.significant``), unless another significant one beats it
+    significantly by the same paired rule: then that one (the best-ranked of those that do), and so on. The rank's
+    penalty per parameter only breaks what the data cannot tell apart; it does not overrule a significant
+    difference (a 12-knot depth field 0.62 floors above the nuisance lost on rank to ambient light 0.26 above it)."""
     ok = [c for c in cands if significant(c.significance, floor_mm)]
-    return min(ok, key=rank) if ok else None
+    if not ok:
+        return None
+    win = min(ok, key=rank)
+    while True:
+        better = [c for c in ok if c is not win and significant(paired(win.stats, c.stats, weights), floor_mm)]
+        if not better:
+            return win
+        win = min(better, key=rank)  # its score is lower than the last winner's: the loop ends
 
 
 def alternatives(win: Candidate, cands: list[Candidate], weights, floor_mm: float) -> list[dict]:
@@ -285,7 +296,7 @@ def diagnose(
         label = "diagnose" if k == 0 else f"effect {k + 1} on top"
         cands = judge(fit_all(names_left, nominal, base, obs, fit_part, held_part, seed, label), reference, weights)
         rounds.append(cands)
-        win = choose(cands, floor.score_mm)
+        win = choose(cands, floor.score_mm, weights)
         if win is None:
             break
         named.append(win)

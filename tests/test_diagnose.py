@@ -501,3 +501,29 @@ def test_alternatives_are_the_significant_candidates_the_winner_does_not_beat():
     assert not significant(null.significance, floor_mm)
     got = alternatives(win, [win, alike, worse, null], w, floor_mm)
     assert [a["effect"] for a in got] == ["b"], got
+
+
+def test_a_candidate_that_beats_the_best_ranked_one_significantly_is_chosen():
+    """``diagnose.choose``: the parameter penalty ranks a 12-parameter candidate behind a 1-parameter one whose gain
+    is a third of its own; the paired rule between the two says the larger one is significantly better, so it is
+    chosen. A 12-parameter candidate as good as the small one is not (the rank breaks that tie)."""
+    from dds_model.diagnose import Candidate, choose
+    from dds_model.diagnose_fit import Fitted
+
+    rng = np.random.default_rng(4)
+    frames, units = 2, 60
+    w = bootstrap_weights(frames, units, BOOTSTRAP_REPLICATES, 3)
+    ref = 0.030 + 0.002 * rng.normal(size=frames * units)
+
+    def cand(name, per_unit, n_params):
+        stats = _crps_stats(per_unit)
+        score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
+        return Candidate(Fitted(name, {}, {}, n_params), score, stats, paired(_crps_stats(ref), stats, w))
+
+    small = cand("small", ref - 0.002 + 0.0002 * rng.normal(size=ref.size), 1)
+    large = cand("large", ref - 0.006 + 0.0002 * rng.normal(size=ref.size), 12)
+    tie = cand("tie", ref - 0.002 + 0.0002 * rng.normal(size=ref.size), 12)
+    floor_mm = 1.0
+    assert all(significant(c.significance, floor_mm) for c in (small, large, tie))
+    assert choose([small, large], floor_mm, w) is large
+    assert choose([small, tie], floor_mm, w) is small
