@@ -35,7 +35,14 @@ P_MAX = 0.001  # one-sided bootstrap p of the paired gain at or below which an i
 # ... and the gain must be at least this share of the nominal floor (mm of score). Calibrated on the tests' data the
 # diagnosis did not make (tests/test_diagnose.py): with the nuisance mismatch alone the best significant gains were
 # 0.17 - 0.20 floors (ambient_ir absorbing the darker, noisier data; a depth field after a lattice), the smallest
-# hidden effect 0.53 (ambient_ir), every deterministic one >= 1.1.
+# hidden effect 0.53 (ambient_ir), every deterministic one >= 1.1. Checked on captures it was not calibrated on
+# (scripts/diagnose_nuisance.py --seed-data 21 --effect-seed 6 --effect-room scene_b: the real pattern in the data,
+# the generated one in the nominal sensor, other seeds and the other room): effects of the depth's geometry on
+# nuisance-only data gain <= 0.02 floors and are never significant (p >= 0.16), so for them the p rule decides and
+# this floor does not bind; the IR effects that absorb the data's lower signal to noise gained up to 0.28 floors
+# (ir_noise, p 0.0005: named, as the false-positive test allows for IR effects), and the smallest true effect was a
+# 1/8 px lattice at 0.59 floors in the other room (1.70 in the first). It cannot be lowered without naming those IR
+# effects more often, nor raised past ~0.5 without missing that lattice.
 MIN_EFFECT_OF_FLOOR = 0.25
 BOOTSTRAP_REPLICATES = 2000
 BOOTSTRAP_SEED = 12345
