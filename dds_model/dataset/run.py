@@ -240,7 +240,7 @@ def render_dataset(args: argparse.Namespace, stream=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / SHARDS).mkdir(exist_ok=True)
     stats = {"shards": len(plan), "kept": len(done), "rendered": 0, "views_rendered": 0, "ray_start_s": 0.0,
-             "render_s": 0.0}  # fmt: skip
+             "render_s": 0.0, "first_shard_s": 0.0, "first_shard_views": 0}  # fmt: skip
     if not todo:
         save()
         manifest["stats"] = stats
@@ -265,6 +265,8 @@ def render_dataset(args: argparse.Namespace, stream=None) -> dict:
             done[shard.file] = {"file": shard.file, "sha256": sha, "scene": shard.scene, "views": views}
             save()
             views_done[0] += len(views)
+            if not stats["rendered"]:  # the actors' start-up (imports, Simulator, JIT) is in the first shard's time
+                stats["first_shard_s"], stats["first_shard_views"] = time.monotonic() - t1, len(views)
             stats["rendered"] += 1
             stats["views_rendered"] += len(views)
         stats["render_s"] = time.monotonic() - t1
