@@ -67,6 +67,7 @@ HOLE_MARGIN = 0.05
 PATTERN_PNG_MAX = 65535
 TRANSLATION_LR_PER_DEG = 0.01  # pose-from-scan: metres of translation step per degree of rotation step
 # pose-from-scan's coarse-to-fine schedule: (share of the steps, pixel stride, Geman-McClure scale c in metres).
+RESIDUAL_INLIER_M = 0.05  # pose-from-scan's report: pixels within this of the fitted surface are its inliers
 POSE_SCHEDULE = ((0.3, 4, 0.10), (0.4, 2, 0.10), (0.3, 1, 0.05))
 
 
@@ -408,6 +409,18 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
             r, t = object_pose(sc, problem.index)
             result[f"rotation_error_{label}_deg"] = rotation_error_deg(r, r_true)
             result[f"translation_error_{label}_m"] = float(np.linalg.norm(t - t_true))
+            if problem.scene.objects[problem.index].primitive == "plane":
+                # A plane's in-plane shift and turn about its normal change nothing: its normal and offset do.
+                normal, normal_true = r[:, 2], r_true[:, 2]
+                result[f"normal_error_{label}_deg"] = math.degrees(
+                    math.acos(min(1.0, abs(float(normal @ normal_true))))
+                )
+                result[f"offset_error_{label}_m"] = abs(abs(float(normal @ t)) - abs(float(normal_true @ t_true)))
+    if task == "pose-from-scan":
+        r = after[np.isfinite(after)]
+        inliers = np.abs(r) < RESIDUAL_INLIER_M
+        result["residual_inlier_share"] = float(inliers.mean()) if r.size else 0.0
+        result["residual_median_abs_m"] = float(np.median(np.abs(r[inliers]))) if inliers.any() else None
     with atomic_folder(out, overwrite=overwrite, owned=OUTPUT_FILES) as tmp:
         (tmp / "scene.yaml").write_text(_yaml(scene_to_dict(scene)))
         sensor = problem.sensor

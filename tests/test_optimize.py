@@ -52,14 +52,13 @@ def open3d_depth(cfg) -> np.ndarray:
     return np.where(np.isfinite(t), t, 0.0)  # the directions have z = 1: t is the depth
 
 
-@pytest.fixture(scope="module")
-def scan(tmp_path_factory, kinect):
-    """A capture folder whose depth comes from open3d (a Kinect's mm rounding and a 5 % of pixels dropped)."""
+def make_scan(root, kinect, d_t, d_rpy, depth_scale: float = 1.0):
+    """A capture folder whose depth comes from open3d (times ``depth_scale``, an effect the optimiser does not model;
+    mm rounding; 5 % of pixels dropped) and a scene file with the box moved by (d_t, d_rpy) from the truth."""
     from dds_model.config import parse_scene
 
-    root = tmp_path_factory.mktemp("scan")
     cfg = small_kinect(kinect)
-    depth = open3d_depth(cfg)
+    depth = open3d_depth(cfg) * depth_scale
     rng = np.random.default_rng(3)
     depth[rng.random(depth.shape) < 0.05] = 0.0
     mm = np.round(depth * 1000.0).astype(np.uint16)
@@ -67,19 +66,28 @@ def scan(tmp_path_factory, kinect):
     with CaptureWriter(root / "cap", cfg, truth) as w:
         w.add(0, 0, mm, np.eye(3), np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
     save_sensor(cfg, root / "sensor.yaml")
-    wrong_t = np.add(BOX["translation"], [0.03, -0.025, 0.04])
-    wrong_rpy = np.add(BOX["rpy"], [6.0, -8.0, 5.0])
+    wrong_t = np.add(BOX["translation"], d_t)
+    wrong_rpy = np.add(BOX["rpy"], d_rpy)
     (root / "wrong.yaml").write_text(yaml.safe_dump(scene_dict(wrong_t.tolist(), wrong_rpy.tolist())))
     return root
 
 
-def test_pose_from_scan_recovers_the_pose_of_an_open3d_scan(scan, tmp_path):
-    out = tmp_path / "fit"
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory, kinect):
+    return make_scan(tmp_path_factory.mktemp("scan"), kinect, [0.03, -0.025, 0.04], [6.0, -8.0, 5.0])
+
+
+def fit_scan(scan, out) -> dict:
     rc = main(["optimize", "--sensor", str(scan / "sensor.yaml"), "--scene", str(scan / "wrong.yaml"),
                "--task", "pose-from-scan", "--capture", str(scan / "cap"), "--object", "box",
                "--out", str(out)])  # fmt: skip
     assert rc == 0
-    result = json.loads((out / "result.json").read_text())
+    return json.loads((out / "result.json").read_text())
+
+
+def test_pose_from_scan_recovers_the_pose_of_an_open3d_scan(scan, tmp_path):
+    out = tmp_path / "fit"
+    result = fit_scan(scan, out)
     # Start: 5.6 cm and 9.7 deg off; measured after: 1.9 mm, 0.04 deg. The scan is mm-rounded with holes; 160 x 120
     # pixels see the box.
     assert result["translation_error_before_m"] > 0.05 and result["rotation_error_before_deg"] > 8
@@ -94,6 +102,66 @@ def test_pose_from_scan_recovers_the_pose_of_an_open3d_scan(scan, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["after.png", "before.png", "history.csv", "result.json", "scene.yaml", "sensor.yaml"]
     )
+
+
+@pytest.mark.parametrize("depth_scale", [1.0, 1.01])
+def test_pose_from_scan_from_8_cm_and_15_deg_and_under_an_unknown_depth_scale(tmp_path, kinect, depth_scale):
+    """The issue's start (8.1 cm, 15.4 deg off), on the scan as it is and with its depth scaled by 1.01, an effect
+    the optimiser does not model. A depth scale moves every point 1 % along its ray: the scan shows the box at
+    1.01 x its true position, 11.5 mm farther at 1.15 m, so no pose is within 1 cm of the unscaled truth and also
+    fits the scan. Measured: 1.8 mm / 0.25 deg unscaled; scaled, 1.6 mm from the scan's box (11.1 mm from the
+    unscaled truth), 0.25 deg."""
+    scan = make_scan(tmp_path, kinect, [0.05, -0.04, 0.05], [12.0, -11.0, 9.0], depth_scale)
+    out = tmp_path / "fit"
+    result = fit_scan(scan, out)
+    assert result["translation_error_before_m"] > 0.08 and result["rotation_error_before_deg"] > 15, result
+    assert result["rotation_error_after_deg"] < 2.0, result
+    fitted = yaml.safe_load((out / "scene.yaml").read_text())
+    t = np.array(next(o for o in fitted["objects"] if o["name"] == "box")["pose"]["translation"])
+    assert np.linalg.norm(t - depth_scale * np.array(BOX["translation"])) < 0.005, t
+    assert result["translation_error_after_m"] < (0.01 if depth_scale == 1.0 else 0.015), result
+
+
+def test_pose_from_scan_recovers_the_real_nyu_floor(tmp_path, kinect):
+    """The real Kinect frame (NYU Depth V2): its floor plane (RANSAC, dds_model.nyu_frame) perturbed by 10 deg and
+    10 cm is fitted back to the measured depth, everything that is not floor (walls, furniture) left to the robust
+    loss. A plane's pose is its normal and offset (in-plane shifts change nothing). Measured (150 steps): 0.31 deg
+    and 1.4 cm (at the plane's point nearest the camera, 1 m below it) from the RANSAC plane: the robust fit is its
+    own estimate of a floor that is not flat (the frame's column distortion): median |residual| on the floor 13.5 mm
+    against the RANSAC plane's 14.1."""
+    from dds_model import nyu_frame
+    from dds_model.config import parse_scene
+
+    z, _, floor, n, d = nyu_frame.nyu_floor()
+    cfg = kinect.replace(**nyu_frame.NYU_INTRINSICS)
+    mm = np.where(np.isfinite(z), np.round(z * 1000.0), 0).astype(np.uint16)
+    pose = nyu_frame.plane_pose(n, d)
+    plane = {"name": "floor", "primitive": "plane", "size": [40.0, 40.0], "pose": pose}
+    truth = parse_scene({"objects": [plane]}, tmp_path / "truth.yaml")
+    with CaptureWriter(tmp_path / "cap", cfg, truth) as w:
+        w.add(0, 0, mm, np.eye(3), np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+    save_sensor(cfg, tmp_path / "sensor.yaml")
+    rpy = np.add(pose["rotation_rpy_deg"], [10.0, 0.0, 0.0])  # tilts the normal by 10 deg
+    wrong = {**plane, "pose": {"translation": (np.asarray(pose["translation"]) + 0.1 * n).tolist(),
+                               "rotation_rpy_deg": rpy.tolist()}}  # fmt: skip
+    (tmp_path / "wrong.yaml").write_text(yaml.safe_dump({"objects": [wrong]}))
+    out = tmp_path / "fit"
+    assert main(["optimize", "--sensor", str(tmp_path / "sensor.yaml"), "--scene", str(tmp_path / "wrong.yaml"),
+                 "--task", "pose-from-scan", "--capture", str(tmp_path / "cap"), "--object", "floor",
+                 "--out", str(out), "--steps", "150"]) == 0  # fmt: skip
+    r = json.loads((out / "result.json").read_text())
+    assert r["normal_error_before_deg"] > 9.0 and r["offset_error_before_m"] > 0.07, r
+    assert r["normal_error_after_deg"] < 1.0 and r["offset_error_after_m"] < 0.02, r
+    # The fitted plane's residual on the RANSAC floor pixels against the RANSAC plane's own (rays with z = 1).
+    fitted = yaml.safe_load((out / "scene.yaml").read_text())["objects"][0]["pose"]
+    r_fit = rpy_matrix(fitted["rotation_rpy_deg"])
+    n_fit, t_fit = r_fit[:, 2], np.asarray(fitted["translation"])
+    rays = nyu_frame.rays(*z.shape)
+    z_fit = (n_fit @ t_fit) / (rays @ n_fit)
+    z_ransac = d / (rays @ n)
+    res_fit = np.median(np.abs(z - z_fit)[floor])
+    res_ransac = np.median(np.abs(z - z_ransac)[floor])
+    assert floor.sum() > 50_000 and res_fit <= 1.2 * res_ransac, (res_fit, res_ransac)
 
 
 def tilted_plane_files(folder, kinect, tilt_deg: float):
