@@ -252,3 +252,39 @@ def test_sigkill_then_rerun_finishes_with_what_an_uninterrupted_run_renders(setu
     for s in json.loads((setup["out"] / "manifest.json").read_text())["shards"]:
         theirs.update(_members(setup["out"] / s["file"]))
     assert ours == theirs
+
+
+def test_a_model_renders_the_dataset_and_its_hash_is_in_the_manifest(setup, tmp_path):
+    """--model: a checkpoint whose beta differs from the sensor file's renders the views (equal to a one-process render
+    with the checkpoint's pipeline, and not to the plain sensor's), and the manifest carries its parameter hash."""
+    from dds_model.checkpoint import load_pipeline, save_checkpoint
+    from dds_model.pipeline import DDSPipeline
+    from export.onnx_export import parameter_hash
+
+    sensor = load_sensor(setup["sensor"])
+    pipe = DDSPipeline(sensor)
+    with torch.no_grad():
+        pipe.matcher.beta.fill_(40.0)
+    ckpt = save_checkpoint(tmp_path / "ckpt.pt", pipe)
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    shutil.copy(setup["scenes"] / "box.yaml", scenes / "box.yaml")
+    out = tmp_path / "out"
+    argv = ["render-dataset", "--model", str(ckpt), "--scenes", str(scenes), "--views", "2", "--out", str(out),
+            "--workers", "1", "--seed", "3", "--shard-views", "2", "--views-config", str(setup["views"])]  # fmt: skip
+    assert main(argv) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    loaded, _, _ = load_pipeline(ckpt)
+    assert manifest["model_hash"] == parameter_hash(loaded)
+    got = _members(out / manifest["shards"][0]["file"])
+    views_cfg = ViewsConfig(look_at_m=(0.0, 0.0, 1.5), distance_m=(1.0, 1.6), azimuth_deg=(-25.0, 25.0),
+                            elevation_deg=(0.0, 20.0))  # fmt: skip
+    vps = sample_viewpoints(views_cfg, 3, "box", 2)
+    class_ids = {c: i for i, c in enumerate(manifest["classes"])}
+    box = load_scene(scenes / "box.yaml")
+    with_model = dict(view_members(render_view(Simulator(sensor, box, pipeline=loaded), ViewJob("box", 0, vps[0]),
+                                               class_ids)))  # fmt: skip
+    plain = dict(view_members(render_view(Simulator(sensor, box), ViewJob("box", 0, vps[0]), class_ids)))
+    depth = next(n for n in with_model if n.endswith("depth.png") and "gt" not in n)
+    assert got[depth] == with_model[depth]
+    assert got[depth] != plain[depth]
