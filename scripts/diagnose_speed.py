@@ -11,9 +11,10 @@ cause and its parameters, the torch thread count (the target is on 2 cores) and 
 (the machine is shared). ``--nuisance`` adds the nuisance fit. A benchmark, not a test: the time
 depends on the machine and on what else runs on it.
 
-Measured (the shared 2-core machine, OMP_NUM_THREADS=2, 640 x 480, 8 frames, no nuisance): the lattice 79 s (load
-1.7 -> 2.1), the time ramp 173 s (load 2.3 -> 3.1), the radial field 275 s (load 3.1 -> 3.5), each named right with
-its parameters (steps 8, offset 0.0497 px; 0.0201 / min; corner knots 1.018, centre 0.999 of 1.02 / 1.0).
+Measured (the shared 2-core machine, OMP_NUM_THREADS=2, 640 x 480, 8 frames, no nuisance), under load 1.7 .. 3.5:
+the lattice 79 s, the time ramp 173 s, the radial field 275 s; with the machine nearly idle (load 0.3 .. 1.6): 43 s,
+53 s, 53 s. The same answers both times, each right: steps 8, offset 0.0497 px; 0.0201 / min; corner knots 1.018,
+centre 0.999 (of 1.02 / 1.0).
 """
 
 from __future__ import annotations
