@@ -71,8 +71,8 @@ def test_pattern_blur_keeps_the_mean_and_lowers_the_contrast(cfg):
     img = (torch.rand(1, 1, 40, 40, generator=torch.Generator().manual_seed(0)) > 0.9).float()
     out = make(cfg, "pattern_blur", sigma_px=1.0)(img, None, StageContext())
     assert out.shape == img.shape
-    assert float(out[..., 8:-8, 8:-8].mean()) == pytest.approx(float(img[..., 8:-8, 8:-8].mean()), rel=0.05)
-    assert float(out.std()) < 0.6 * float(img.std())
+    assert float(out[..., 8:-8, 8:-8].detach().mean()) == pytest.approx(float(img[..., 8:-8, 8:-8].mean()), rel=0.05)
+    assert float(out.detach().std()) < 0.6 * float(img.std())
 
 
 def test_ambient_ir_lowers_the_contrast_by_one_plus_level(cfg):

@@ -36,7 +36,7 @@ from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 from mcap.reader import make_reader
-from mcap_ros2.reader import read_ros2_messages
+from mcap_ros2.decoder import DecoderFactory
 
 from dds_model.config import load_sensor, save_sensor
 from dds_model.conventions import quaternion_xyzw_to_matrix
@@ -447,12 +447,13 @@ def test_mcap_offers_tf_reliable_has_a_z_up_world_and_decodes_with_mcap_ros2(run
 
     counts: dict[str, int] = {}
     static = None
-    for r in read_ros2_messages(str(path)):  # mcap-ros2-support decodes from the ros2msg schemas alone
-        counts[r.channel.topic] = counts.get(r.channel.topic, 0) + 1
-        if r.channel.topic == "/tf_static":
-            static = r.ros_msg
-        if r.channel.topic == "/camera/depth/image_rect_raw":
-            assert r.ros_msg.encoding == "16UC1" and len(r.ros_msg.data) == 2 * 64 * 48
+    with open(path, "rb") as fh:  # mcap-ros2-support's decoder works from the recorded ros2msg schemas alone
+        for _, channel, _, msg in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/tf_static":
+                static = msg
+            if channel.topic == "/camera/depth/image_rect_raw":
+                assert msg.encoding == "16UC1" and len(msg.data) == 2 * 64 * 48
     assert set(counts) == set(channels) and all(n > 0 for n in counts.values()), counts
     world = next(x for x in static.transforms if x.header.frame_id == "world")
     q = world.transform.rotation
