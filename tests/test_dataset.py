@@ -218,14 +218,29 @@ def test_bad_inputs_exit_2_in_one_line(setup, case, tmp_path, capsys):
     assert sha256_file(setup["out"] / "manifest.json") == before
 
 
+def alive_in_group(pgid: int, within_s: float) -> list[str]:
+    """Processes of group ``pgid`` still running (zombies, already dead, not counted) once ``within_s`` has passed or
+    none is left."""
+    deadline = time.monotonic() + within_s
+    while True:
+        ps = subprocess.run(["ps", "-o", "pid=,stat=", "-g", str(pgid)], capture_output=True, text=True).stdout
+        alive = [line.split()[0] for line in ps.splitlines() if line.split() and not line.split()[1].startswith("Z")]
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.2)
+
+
 def test_sigkill_then_rerun_finishes_with_what_an_uninterrupted_run_renders(setup, tmp_path):
     out = tmp_path / "killed"
     argv = list(setup["argv"])
     argv[argv.index("--out") + 1] = str(out)
     argv[argv.index("--workers") + 1] = "1"
     argv[argv.index("--shard-views") + 1] = "1"  # 12 shards: the kill lands between two of them
+    # Its own process group: the kill takes the command and Ray's processes under it (Ray's agents outlive a killed
+    # driver by a minute or more otherwise, holding their loopback ports).
     proc = subprocess.Popen([sys.executable, "-m", "dds_model.cli", *argv], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env={**os.environ, "DDS_PROGRESS": "0"})  # fmt: skip
+                            stderr=subprocess.DEVNULL, env={**os.environ, "DDS_PROGRESS": "0"},
+                            start_new_session=True)  # fmt: skip
     deadline, killed_at = time.monotonic() + 60, None
     while proc.poll() is None and time.monotonic() < deadline:
         try:
@@ -233,12 +248,13 @@ def test_sigkill_then_rerun_finishes_with_what_an_uninterrupted_run_renders(setu
         except (OSError, ValueError):
             shards = []
         if len(shards) >= 2:
-            proc.send_signal(signal.SIGKILL)
+            os.killpg(proc.pid, signal.SIGKILL)
             killed_at = len(shards)
             break
         time.sleep(0.02)
     proc.wait(timeout=30)
     assert killed_at is not None and proc.returncode == -signal.SIGKILL
+    assert not alive_in_group(proc.pid, within_s=20.0), "processes of the killed run still alive"
     kept = json.loads((out / "manifest.json").read_text())["shards"]
     assert 2 <= len(kept) < 2 * VIEWS
     assert main(argv) == 0
