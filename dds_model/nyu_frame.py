@@ -7,12 +7,11 @@ The file is read as its SOURCE.md says: little-endian uint16 after the 17-byte h
 from __future__ import annotations
 
 import functools
-import math
 from pathlib import Path
 
 import numpy as np
 
-from dds_model.conventions import pixel_rays_optical
+from dds_model.conventions import matrix_to_rpy_deg, pixel_rays_optical
 
 FRAME = Path(__file__).resolve().parents[2] / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
 FRAME_SIZE = (640, 480)  # width, height
@@ -77,10 +76,7 @@ def plane_pose(n: np.ndarray, d: float) -> dict:
     e1 = np.cross([0.0, 0.0, 1.0], n)
     e1 /= np.linalg.norm(e1)
     r = np.stack([e1, np.cross(n, e1), n], axis=1)
-    # R = Rz(yaw) Ry(pitch) Rx(roll) (conventions.rpy_deg_to_matrix), inverted.
-    pitch = math.asin(-r[2, 0])
-    roll, yaw = math.atan2(r[2, 1], r[2, 2]), math.atan2(r[1, 0], r[0, 0])
-    return {"translation": (n * d).tolist(), "rotation_rpy_deg": [math.degrees(a) for a in (roll, pitch, yaw)]}
+    return {"translation": (n * d).tolist(), "rotation_rpy_deg": matrix_to_rpy_deg(r).tolist()}
 
 
 def nyu_floor(path: Path = FRAME, seed: int = 0):

@@ -40,7 +40,7 @@ import torch
 
 from dds_model.atomic import atomic_folder, check_outputs
 from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor, save_sensor, scene_to_dict
-from dds_model.conventions import matrix_to_rpy_deg, rpy_deg_to_matrix
+from dds_model.conventions import matrix_to_rpy_deg, pixel_rays_optical, rpy_deg_to_matrix
 from dds_model.errors import ConfigError, DDSError
 from dds_model.io import read_capture, write_png_u16
 from dds_model.pipeline import DDSPipeline
@@ -66,8 +66,8 @@ HOLE_WEIGHT_M = 0.2  # metres of loss per unit of mean ZNCC deficit below min_zn
 HOLE_MARGIN = 0.05
 PATTERN_PNG_MAX = 65535
 TRANSLATION_LR_PER_DEG = 0.01  # pose-from-scan: metres of translation step per degree of rotation step
-# pose-from-scan's coarse-to-fine schedule: (share of the steps, pixel stride, Geman-McClure scale c in metres).
 RESIDUAL_INLIER_M = 0.05  # pose-from-scan's report: pixels within this of the fitted surface are its inliers
+# pose-from-scan's coarse-to-fine schedule: (share of the steps, pixel stride, Geman-McClure scale c in metres).
 POSE_SCHEDULE = ((0.3, 4, 0.10), (0.4, 2, 0.10), (0.3, 1, 0.05))
 
 
@@ -119,11 +119,15 @@ def rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
+def line_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between the lines along unit vectors a and b (sign ignored), 0 .. 90 deg."""
+    return math.degrees(math.acos(min(1.0, abs(float(a @ b)))))
+
+
 def facing_angle_deg(scene: SceneConfig, index: int, camera_rotation: np.ndarray) -> float:
     """Angle between the object's local z axis (a plane's normal) and the camera's optical axis, 0 .. 90 deg."""
     normal = object_pose(scene, index)[0][:, 2]
-    axis = np.asarray(camera_rotation, dtype=np.float64)[:, 2]
-    return math.degrees(math.acos(min(1.0, abs(float(normal @ axis)))))
+    return line_angle_deg(normal, np.asarray(camera_rotation, dtype=np.float64)[:, 2])
 
 
 def _motion(n_obj: int, index: int, rpy: torch.Tensor, translation: torch.Tensor | None = None) -> ObjectMotion:
@@ -159,13 +163,14 @@ def precision_loss(pipe: DDSPipeline, scene: MitsubaScene, problem: Problem, mot
     return total, err_map
 
 
-def scan_loss(pipe: DDSPipeline, scene: MitsubaScene, problem: Problem, motion: ObjectMotion, stride: int, c: float):
+def scan_loss(rays: torch.Tensor, scene: MitsubaScene, problem: Problem, motion: ObjectMotion, stride: int, c: float):
     """Geman-McClure loss between the ray-traced depth and the measured one on every ``stride``-th pixel valid in
-    the measurement; and the (H, W) residual map (m, NaN where not compared) at that stride."""
-    cfg = pipe.cfg
-    rays = pipe.capture.rays_optical[::stride, ::stride]
+    the measurement; and the (H, W) residual map (m, NaN where not compared) at that stride. ``rays``: the sensor's
+    (H, W, 3) pixel rays, optical frame."""
+    rays = rays[::stride, ::stride]
     measured = torch.from_numpy(problem.measured[::stride, ::stride].astype(np.float32))
-    hits = scene.trace_camera(rays.reshape(-1, 3), problem.rotation, problem.translation, cfg.baseline_m, motion)
+    hits = scene.trace_camera(rays.reshape(-1, 3), problem.rotation, problem.translation, problem.sensor.baseline_m,
+                              motion)  # fmt: skip
     z = hits.points[:, 2].reshape(measured.shape)
     use = (measured > 0) & hits.hit.reshape(measured.shape)
     r = torch.where(use, z - measured, torch.zeros_like(z))
@@ -193,10 +198,16 @@ def _figure(err_m: np.ndarray, title: str, path: Path, signed: bool = False) -> 
     plt.close(fig)
 
 
-def _optimise_pose_for_precision(problem: Problem, steps: int, lr: float, seed: int):
-    pipe = DDSPipeline(problem.sensor).eval()
+def _frozen_pipeline(sensor: SensorConfig) -> DDSPipeline:
+    """The sensor's pipeline in eval mode with no parameter requiring grad (only what a task optimises does)."""
+    pipe = DDSPipeline(sensor).eval()
     for p in pipe.parameters():
         p.requires_grad_(False)
+    return pipe
+
+
+def _optimise_pose_for_precision(problem: Problem, steps: int, lr: float, seed: int):
+    pipe = _frozen_pipeline(problem.sensor)
     ms = MitsubaScene(problem.scene)
     rpy = torch.zeros(3, requires_grad=True)
     opt = torch.optim.Adam([rpy], lr=lr)
@@ -242,9 +253,7 @@ def _held_out(pipe: DDSPipeline, ms: MitsubaScene, problem: Problem, seed: int) 
 
 
 def _optimise_pattern_for_scene(problem: Problem, steps: int, lr: float, seed: int):
-    pipe = DDSPipeline(problem.sensor).eval()
-    for p in pipe.parameters():
-        p.requires_grad_(False)
+    pipe = _frozen_pipeline(problem.sensor)
     image = pipe.capture.pattern.image
     image.requires_grad_(True)  # the references are rendered from it too, every step (pipe.references)
     ms = MitsubaScene(problem.scene)
@@ -281,19 +290,22 @@ def _optimise_pattern_for_scene(problem: Problem, steps: int, lr: float, seed: i
 
 def _optimise_pose_from_scan(problem: Problem, steps: int, lr: float, seed: int):
     del seed  # the ray trace has no noise
-    pipe = DDSPipeline(problem.sensor)
+    cfg = problem.sensor
+    rays = pixel_rays_optical(cfg.width_px, cfg.height_px, cfg.fx_px, cfg.fy_px, cfg.cx_px, cfg.cy_px).to(torch.float32)
     ms = MitsubaScene(problem.scene)
     rpy = torch.zeros(3, requires_grad=True)
     trans = torch.zeros(3, requires_grad=True)
     stages = [(max(1, round(share * steps)), stride, c) for share, stride, c in POSE_SCHEDULE]
     stages[-1] = (max(1, steps - sum(n for n, _, _ in stages[:-1])), *stages[-1][1:])
-    history, first_map = [], None
+    history = []
     state = {"loss": math.nan, "stride": stages[0][1]}
 
     def line() -> str:
         return f"loss {state['loss']:.4f} (stride {state['stride']})"
 
     plan = [(k, stride, c) for k, (n, stride, c) in enumerate(stages) for _ in range(n)][:steps]
+    with torch.no_grad():
+        first_map = scan_loss(rays, ms, problem, _motion(ms.num_objects, problem.index, rpy, trans), 1, plan[0][2])[1]
     opt = sched = None
     for step, (k, stride, c) in enumerate(progress(plan, "optimize pose-from-scan", status=line)):
         if step == 0 or plan[step - 1][0] != k:
@@ -304,11 +316,8 @@ def _optimise_pose_from_scan(problem: Problem, steps: int, lr: float, seed: int)
                                     {"params": [trans], "lr": stage_lr * TRANSLATION_LR_PER_DEG}])  # fmt: skip
             sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=stages[k][0], eta_min=LR_FLOOR * stage_lr)
         opt.zero_grad()
-        loss, res_map = scan_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy, trans), stride, c)
+        loss, _ = scan_loss(rays, ms, problem, _motion(ms.num_objects, problem.index, rpy, trans), stride, c)
         loss.backward()
-        if first_map is None:
-            with torch.no_grad():
-                first_map = scan_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy, trans), 1, c)[1]
         state.update(loss=float(loss.detach()), stride=stride)
         history.append({"step": step, "loss": float(loss.detach()), "stride": stride, "c_m": c, **_rpy_columns(rpy),
                         **_translation_columns(trans)})  # fmt: skip
@@ -317,7 +326,7 @@ def _optimise_pose_from_scan(problem: Problem, steps: int, lr: float, seed: int)
     c_last = POSE_SCHEDULE[-1][2]
     with torch.no_grad():
         motion = _motion(ms.num_objects, problem.index, rpy, trans)
-        final, last_map = scan_loss(pipe, ms, problem, motion, 1, c_last)
+        final, last_map = scan_loss(rays, ms, problem, motion, 1, c_last)
     history.append({"step": len(plan), "loss": float(final), "stride": 1, "c_m": c_last, **_rpy_columns(rpy),
                     **_translation_columns(trans)})  # fmt: skip
     evals = {"loss_before": history[0]["loss"], "loss_after": float(final)}
@@ -412,9 +421,7 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
             if problem.scene.objects[problem.index].primitive == "plane":
                 # A plane's in-plane shift and turn about its normal change nothing: its normal and offset do.
                 normal, normal_true = r[:, 2], r_true[:, 2]
-                result[f"normal_error_{label}_deg"] = math.degrees(
-                    math.acos(min(1.0, abs(float(normal @ normal_true))))
-                )
+                result[f"normal_error_{label}_deg"] = line_angle_deg(normal, normal_true)
                 result[f"offset_error_{label}_m"] = abs(abs(float(normal @ t)) - abs(float(normal_true @ t_true)))
     if task == "pose-from-scan":
         r = after[np.isfinite(after)]
