@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 import pytest
@@ -46,6 +47,13 @@ def kinect_paper():
 def kinect_real_pattern(kinect):
     assert REAL_PATTERN.is_file(), f"real pattern missing: {REAL_PATTERN}"
     return kinect.replace(pattern=kinect.pattern.__class__(source="image", path=str(REAL_PATTERN), focal_px=460.0))
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now (the OS's pick)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def small_kinect(cfg, scale: int = 4, **changes):

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -36,7 +35,7 @@ from dds_model.io import read_capture
 from dds_model.pipeline import DDSPipeline
 from dds_model.scene import MitsubaScene
 from export.ort_backend import OrtMatcher
-from tests.conftest import ROOT, small_kinect
+from tests.conftest import ROOT, free_port, small_kinect
 
 SEED = 3
 DEPTH_TOL_M = 1e-4
@@ -201,12 +200,6 @@ def test_parity_of_a_time_dependent_extension_through_the_time_input(chain, kine
 
 
 # ---- the node, client side
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def node_launch(chain: Path, path: Path, model: str, backend: str, endpoint: str, **extra) -> Path:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import ast
 import json
 import signal
-import socket
 import subprocess
 import sys
 
@@ -16,7 +15,7 @@ import yaml
 
 import dds_node.client as rs
 from dds_model.config import load_sensor, save_sensor
-from tests.conftest import KINECT, ROOT, small_kinect
+from tests.conftest import KINECT, ROOT, free_port, small_kinect
 
 WALL_M = 1.5
 STARTUP_MS = 90_000  # the node imports torch and Mitsuba first; the machine is shared
@@ -24,12 +23,6 @@ SCRIPT = ROOT / "tests" / "rs_script.py"
 SCRIPT_TIMEOUT_S = 120
 MIN_CALLS = 80
 NOT_RS = {"np", "json", "sys"}  # calls on these are the script's own, not the camera API
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -31,19 +31,13 @@ from dds_model.config import load_sensor, save_sensor
 from dds_node import client as rs
 from dds_node import messages as m
 from dds_node.recover import recover_mcap
-from tests.conftest import KINECT, ROOT, small_kinect
+from tests.conftest import KINECT, ROOT, free_port, small_kinect
 
 WALL_M = 1.5
 PERIOD_NS = 500_000_000  # 2 fps for the wall stream: a 160 x 120 frame renders well within it, even on a busy machine
 STARTUP_MS = 90_000  # a node imports torch and Mitsuba and builds its renderer first; the machine is shared
 FRAME_MS = 20_000
 EXIT_S = 60
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -41,7 +41,7 @@ from mcap_ros2.decoder import DecoderFactory
 from dds_model.config import load_sensor, save_sensor
 from dds_model.conventions import quaternion_xyzw_to_matrix
 from dds_node import messages as m
-from tests.conftest import KINECT, ROOT, small_kinect
+from tests.conftest import KINECT, ROOT, free_port, small_kinect
 
 DDS = Path(sys.executable).with_name("dds")
 STARTUP_S = 90.0  # the node imports torch and Mitsuba and builds its renderer first; the machine is shared
@@ -202,12 +202,6 @@ LATCHED_QOS = Qos(RELIABLE, Policy.Durability.TransientLocal, Policy.History.Kee
 
 def stamp_ns(h: Header) -> int:
     return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # --- a WebSocket client by hand (RFC 6455), offering only Foxglove's ws-protocol subprotocol -----------------------
