@@ -1,29 +1,24 @@
 """Which renderer the node uses: the torch pipeline of ``dds simulate``, or the onnxruntime one of ``export``.
 
-Both are ``Simulator``-like: ``render(rotation (3, 3), translation (3,)) -> dds_model.simulate.Frame``. The onnxruntime
-backend lives in ``export.ort_backend`` (its ``OrtSimulator``); until that module is installed the node refuses the
-backend with a one-line error instead of falling back silently.
+Both are ``Simulator``-like: ``render(rotation (3, 3), translation (3,)) -> dds_model.data.simulate.Frame``. The
+onnxruntime backend is ``export.ort_backend.OrtSimulator`` (imported when asked for: it loads onnx and onnxruntime).
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import Protocol
 
 import numpy as np
 
+from dds_model.base.errors import ConfigError
 from dds_model.config import SceneConfig, SensorConfig
-from dds_model.errors import ConfigError
-
-ORT_MODULE = "export.ort_backend"
-ORT_CLASS = "OrtSimulator"
 
 
 class Renderer(Protocol):
     """What the node needs from a backend."""
 
     def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0):
-        """One frame (dds_model.simulate.Frame) from a camera pose (optical frame to world) at ``time_s`` seconds
+        """One frame (dds_model.data.simulate.Frame) from a camera pose (optical frame to world) at ``time_s`` seconds
         since the start (what time-dependent sensor extensions such as ``temporal_drift`` see)."""
 
 
@@ -47,20 +42,11 @@ def make_renderer(
 
         return model_renderer(model, backend, scene, seed)
     if backend == "torch":
-        from dds_model.simulate import Simulator
+        from dds_model.data.simulate import Simulator
 
         return Simulator(sensor, scene, seed)
     if backend == "onnxruntime":
-        try:
-            module = importlib.import_module(ORT_MODULE)
-        except ModuleNotFoundError as exc:
-            if exc.name is not None and ORT_MODULE.startswith(exc.name):
-                raise ConfigError(source, "backend", f"the onnxruntime backend is not available yet ({ORT_MODULE} "
-                                  "is not installed); use backend: torch") from None  # fmt: skip
-            raise
-        cls = getattr(module, ORT_CLASS, None)
-        if cls is None:
-            raise ConfigError(source, "backend", f"the onnxruntime backend is not available yet ({ORT_MODULE} has "
-                              f"no {ORT_CLASS}); use backend: torch")  # fmt: skip
-        return cls(sensor, scene, seed)
+        from export.ort_backend import OrtSimulator
+
+        return OrtSimulator(sensor, scene, seed)
     raise ConfigError(source, "backend", f"must be one of torch, onnxruntime; got {backend!r}")

@@ -44,7 +44,7 @@ from collections import OrderedDict, deque
 
 import numpy as np
 
-from dds_model.conventions import IR_PNG_SCALE
+from dds_model.base.conventions import IR_PNG_SCALE
 from dds_node.frames import (
     DEPTH_SCALE_M,
     DepthFrame,

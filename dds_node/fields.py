@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from dds_model import config
-from dds_model.errors import ConfigError, brief
+from dds_model.base.errors import ConfigError, brief
 
 REQUIRED = ...  # marks a field without a default (the sensor and scene reader's marker)
 

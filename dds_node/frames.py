@@ -8,9 +8,11 @@ accessor of an empty frame raises RuntimeError. ``get_data()`` gives a numpy arr
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from dds_model.conventions import MM_PER_M
+from dds_model.base.conventions import MM_PER_M
 from dds_node.rs_types import (
     BYTES_PER_PIXEL,
     check_enum,
@@ -19,6 +21,7 @@ from dds_node.rs_types import (
     format,
     frame_metadata_value,
     intrinsics,
+    pyrealsense2,
     stream,
     timestamp_domain,
 )
@@ -332,8 +335,6 @@ class disparity_frame(depth_frame):  # noqa: N801
 
     def get_baseline(self) -> float:
         """The stereo baseline (millimetres) the disparity was computed with."""
-        from dds_node.rs_bridge import pyrealsense2
-
         self._check()
         return float(pyrealsense2().disparity_frame(self._rs).get_baseline())
 
@@ -350,7 +351,8 @@ class points(frame):  # noqa: N801
                  profile: video_stream_profile | None = None, rs_frame=None):  # fmt: skip
         super().__init__(vertices, info, profile, None, rs_frame)
         self._tex, self._shape = tex_coords, shape
-        self._source: tuple[frame, frame | None] | None = None  # (depth, mapped texture) it was calculated from
+        # Set by the pointcloud block that made it (rs_filters): writes the PLY of the depth it was calculated from.
+        self._export: Callable[[str, frame], None] | None = None
 
     def size(self) -> int:
         self._check()
@@ -380,15 +382,10 @@ class points(frame):  # noqa: N801
     def export_to_ply(self, path: str, texture: frame) -> None:
         """librealsense's PLY writer (vertices, faces of the organised cloud, colours from ``texture``), run again on
         the depth this cloud was calculated from (librealsense's own points are not kept: a block keeps 16 alive)."""
-        from dds_node import rs_bridge
-
         self._check()
-        if self._source is None:
+        if self._export is None:
             raise RuntimeError("export_to_ply needs points made by rs.pointcloud().calculate(depth)")
-        rs2 = rs_bridge.pyrealsense2()
-        pc, tex = rs2.pointcloud(), rs_bridge.to_rs(texture)
-        pc.map_to(tex)
-        pc.calculate(rs_bridge.to_rs(self._source[0])).as_points().export_to_ply(str(path), tex.as_video_frame())
+        self._export(str(path), texture)
 
 
 class composite_frame(frame):  # noqa: N801

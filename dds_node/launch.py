@@ -34,9 +34,9 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dds_model.base.errors import ConfigError, brief
+from dds_model.base.yaml_reader import read_yaml
 from dds_model.config import MAX_ANGLE_DEG, MAX_EXTENT_M, SceneConfig, SensorConfig, load_scene, load_sensor
-from dds_model.errors import ConfigError, brief
-from dds_model.yaml_reader import read_yaml
 from dds_node.fields import Fields
 from dds_node.transport import DEFAULT_ZENOH_PORT
 from export.model_file import Model, check_sensor_agrees, load_model

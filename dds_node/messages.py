@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
+from dds_model.base.conventions import DEPTH_FRAME_ID, MM_PER_M, matrix_to_quaternion_xyzw
 from dds_model.config import SensorConfig
-from dds_model.conventions import DEPTH_FRAME_ID, MM_PER_M, matrix_to_quaternion_xyzw
-from dds_model.io import ir_to_u16
+from dds_model.data.io import ir_to_u16
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 _T = TYPESTORE.types

@@ -46,7 +46,7 @@ class Recovery:
 
 class RecoverError(Exception):
     """The destination cannot be written (it is the source, or another recovery holds it). Defined here rather than
-    taken from ``dds_model.errors`` so that recovering a file does not import torch."""
+    taken from ``dds_model.base.errors`` so that recovering a file does not import torch."""
 
 
 class Interrupted(BaseException):

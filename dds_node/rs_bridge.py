@@ -25,8 +25,7 @@ from dds_node.frames import (
     video_frame,
     video_stream_profile,
 )
-from dds_node.rs_device import STEREO_BASELINE_MM
-from dds_node.rs_types import BYTES_PER_PIXEL, distortion, format, intrinsics, stream
+from dds_node.rs_types import BYTES_PER_PIXEL, STEREO_BASELINE_MM, distortion, format, intrinsics, pyrealsense2, stream
 
 INJECT_TIMEOUT_MS = 1000  # a software sensor hands an injected frame back at once; this only bounds a failure
 QUEUE_CAPACITY = 4
@@ -34,16 +33,6 @@ QUEUE_CAPACITY = 4
 STREAMS = ((stream.depth, 0, format.z16), (stream.infrared, 1, format.y8), (stream.infrared, 1, format.y16))
 _lock = threading.Lock()
 _cameras: dict[tuple, _Camera] = {}
-
-
-def pyrealsense2():
-    """The pyrealsense2 module, or RuntimeError saying how to get it (the processing blocks need librealsense)."""
-    try:
-        import pyrealsense2 as rs2
-    except ImportError as exc:
-        raise RuntimeError("the processing blocks (filters, align, pointcloud, colorizer) run librealsense: "
-                           "pip install pyrealsense2") from exc  # fmt: skip
-    return rs2
 
 
 def rs_intrinsics(intr: intrinsics):

@@ -6,7 +6,7 @@ from __future__ import annotations
 from importlib import metadata
 
 from dds_node.frames import DEPTH_SCALE_M, video_stream_profile
-from dds_node.rs_types import Options, camera_info, check_enum, option, option_range, stream
+from dds_node.rs_types import STEREO_BASELINE_MM, Options, camera_info, check_enum, option, option_range, stream
 
 DEVICE_NAME = "DDS Virtual Depth Camera"
 PRODUCT_ID = "DD50"  # not a USB product id: the virtual camera's own four hex digits
@@ -14,7 +14,6 @@ PRODUCT_LINE = "DDS"
 SENSOR_NAME = "Stereo Module"  # what a D400's depth sensor reports, so code that looks it up by name finds it
 # The node's CameraInfo has P = [K | 0] (no right camera), so the baseline is not on the wire: librealsense's
 # disparity_transform needs one; this is the Kinect V1's projector-camera baseline, the default sensor's.
-STEREO_BASELINE_MM = 75.0
 
 
 def _package_version() -> str:

@@ -20,8 +20,8 @@ librealsense's (post-processing-filters.md):
 from __future__ import annotations
 
 from dds_node.frames import frame, points
-from dds_node.rs_bridge import from_rs, pyrealsense2, to_rs
-from dds_node.rs_types import check_enum, option, option_range, stream
+from dds_node.rs_bridge import from_rs, to_rs
+from dds_node.rs_types import check_enum, option, option_range, pyrealsense2, stream
 
 POOL_HINT = ("; librealsense keeps at most 16 frames of one block alive (disparity frames stay librealsense's "
              "frames): drop old ones")  # fmt: skip
@@ -124,5 +124,12 @@ class pointcloud(processing_block):  # noqa: N801
     def calculate(self, depth: frame) -> points:
         pts = self._block.calculate(to_rs(depth))
         out = from_rs(pts, depth)
-        out._source = (depth, self._texture)
+
+        def export(path: str, texture: frame) -> None:
+            rs2 = pyrealsense2()
+            pc, tex = rs2.pointcloud(), to_rs(texture)
+            pc.map_to(tex)
+            pc.calculate(to_rs(depth)).as_points().export_to_ply(path, tex.as_video_frame())
+
+        out._export = export
         return out

@@ -192,3 +192,16 @@ class Options:
 
 def _title(opt) -> str:
     return opt.name.replace("_", " ").title()
+
+
+STEREO_BASELINE_MM = 75.0  # the stereo baseline the client's device reports (option.stereo_baseline)
+
+
+def pyrealsense2():
+    """The pyrealsense2 module, or RuntimeError saying how to get it (the processing blocks need librealsense)."""
+    try:
+        import pyrealsense2 as rs2
+    except ImportError as exc:
+        raise RuntimeError("the processing blocks (filters, align, pointcloud, colorizer) run librealsense: "
+                           "pip install pyrealsense2") from exc  # fmt: skip
+    return rs2

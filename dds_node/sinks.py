@@ -19,7 +19,7 @@ from pathlib import Path
 
 import yaml
 
-from dds_model.errors import ConfigError
+from dds_model.base.errors import ConfigError
 from dds_node.launch import FoxgloveOutput, McapOutput, Ros2Output, ZenohOutput
 from dds_node.messages import schema_text
 from dds_node.transport import (

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dds_model.conventions import rpy_deg_to_matrix
-from dds_model.errors import ConfigError
-from dds_model.io import read_frames_csv
+from dds_model.base.conventions import rpy_deg_to_matrix
+from dds_model.base.errors import ConfigError
+from dds_model.data.io import read_frames_csv
 from dds_node.launch import OrbitTrajectory, PosesFileTrajectory, StaticTrajectory, Trajectory
 
 Pose = tuple[np.ndarray, np.ndarray]  # (rotation (3, 3), translation (3,) m)

@@ -15,10 +15,10 @@ import binascii
 from dataclasses import dataclass
 from pathlib import Path
 
-from dds_model.checkpoint import load_pipeline
+from dds_model.base.errors import ConfigError
 from dds_model.config import SceneConfig, SensorConfig, load_sensor
-from dds_model.errors import ConfigError
-from dds_model.pipeline import DDSPipeline
+from dds_model.data.checkpoint import load_pipeline
+from dds_model.sim.pipeline import DDSPipeline
 from export.onnx_export import META_CHECKPOINT, parameter_hash, sensor_hash
 
 ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive
@@ -101,7 +101,7 @@ def model_renderer(model: Model, backend: str, scene: SceneConfig, seed: int):
     """The renderer of a model: torch runs its pipeline; onnxruntime runs the ONNX file as it is, or the checkpoint's
     pipeline exported in memory."""
     if backend == "torch":
-        from dds_model.simulate import Simulator
+        from dds_model.data.simulate import Simulator
 
         return Simulator(model.sensor, scene, seed, model.pipeline)
     if backend == "onnxruntime":

@@ -30,10 +30,10 @@ import onnx
 import torch
 from torch import nn
 
-from dds_model.atomic import atomic_write, check_outputs
+from dds_model.base.atomic import atomic_write, check_outputs
+from dds_model.base.errors import DDSError
 from dds_model.config import SensorConfig, load_sensor, sensor_to_dict
-from dds_model.errors import DDSError
-from dds_model.pipeline import DDSPipeline, Sensed
+from dds_model.sim.pipeline import DDSPipeline, Sensed
 
 DEFAULT_OPSET = 17
 INPUTS_BASE = ("ir", "shadow", "window", "time_s")
@@ -126,7 +126,7 @@ def export_onnx(pipeline: DDSPipeline, opset: int = DEFAULT_OPSET) -> onnx.Model
 
 def checkpoint_bytes(pipeline: DDSPipeline) -> bytes:
     """The checkpoint ``save_checkpoint`` would write, in memory (embedded in the graph's metadata)."""
-    from dds_model.checkpoint import checkpoint_payload
+    from dds_model.data.checkpoint import checkpoint_payload
 
     buf = io.BytesIO()
     torch.save(checkpoint_payload(pipeline), buf)
@@ -143,7 +143,7 @@ def pipeline_from_args(checkpoint: str | None, sensor: str | None) -> DDSPipelin
     if (checkpoint is None) == (sensor is None):
         raise DDSError("export: give exactly one of CKPT or --sensor")
     if checkpoint is not None:
-        from dds_model.checkpoint import load_pipeline
+        from dds_model.data.checkpoint import load_pipeline
 
         return load_pipeline(checkpoint)[0]
     return DDSPipeline(load_sensor(sensor))

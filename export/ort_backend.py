@@ -2,8 +2,8 @@
 
 ``OrtMatcher`` exports a pipeline's ``after_sensing`` in memory (or loads a ``dds export`` file) and runs it with
 onnxruntime's CPU provider; its ``after_sensing`` has the torch method's signature, so ``DDSPipeline.run`` orders the
-stages for both backends. ``OrtSimulator`` is ``dds_model.simulate.Simulator`` with those stages in onnxruntime: the
-capture and the IR stage (extensions, noise) stay in torch + Mitsuba.
+stages for both backends. ``OrtSimulator`` is ``dds_model.data.simulate.Simulator`` with those stages in onnxruntime:
+the capture and the IR stage (extensions, noise) stay in torch + Mitsuba.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import onnxruntime as ort
 import torch
 
 from dds_model.config import SceneConfig, SensorConfig
-from dds_model.pipeline import DDSPipeline, Sensed, SimResult
-from dds_model.simulate import Simulator
+from dds_model.data.simulate import Simulator
+from dds_model.sim.pipeline import DDSPipeline, Sensed, SimResult
 from export.onnx_export import export_onnx
 
 

@@ -25,8 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dds_model import diagnose_fit  # noqa: E402
-from dds_model.diagnose import diagnose  # noqa: E402
+from dds_model.diagnosis import fit as diagnose_fit  # noqa: E402
+from dds_model.diagnosis.diagnose import diagnose  # noqa: E402
 from tests.test_diagnose import (  # noqa: E402
     NUMPY_HIDDEN,
     apply_in_numpy,

@@ -34,9 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dds_model.config import load_sensor, save_sensor  # noqa: E402
-from dds_model.diagnose import diagnose  # noqa: E402
-from dds_model.io import read_png_u16, write_png_u16  # noqa: E402
-from dds_model.simulate import simulate_capture  # noqa: E402
+from dds_model.data.io import read_png_u16, write_png_u16  # noqa: E402
+from dds_model.data.simulate import simulate_capture  # noqa: E402
+from dds_model.diagnosis.diagnose import diagnose  # noqa: E402
 from tests.conftest import small_kinect  # noqa: E402
 from tests.test_diagnose import FRAME_PERIOD_NS, scene  # noqa: E402
 

@@ -21,8 +21,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dds_model.diagnose import diagnose  # noqa: E402
-from dds_model.io import read_png_u16, write_png_u16  # noqa: E402
+from dds_model.data.io import read_png_u16, write_png_u16  # noqa: E402
+from dds_model.diagnosis.diagnose import diagnose  # noqa: E402
 from tests.test_diagnose import (  # noqa: E402
     HIDDEN,
     NUMPY_HIDDEN,

@@ -35,10 +35,10 @@ from real_kinect_fit import (  # noqa: E402
     read_nyu_depth,
 )
 
+from dds_model.base.conventions import depth_m_to_mm_u16  # noqa: E402
 from dds_model.config import load_sensor, parse_scene  # noqa: E402
-from dds_model.conventions import depth_m_to_mm_u16  # noqa: E402
-from dds_model.diagnose import diagnose  # noqa: E402
-from dds_model.io import CaptureWriter  # noqa: E402
+from dds_model.data.io import CaptureWriter  # noqa: E402
+from dds_model.diagnosis.diagnose import diagnose  # noqa: E402
 
 FLOOR_ROW_SHARE = 0.8  # a row is kept when this share of its pixels is floor
 

@@ -38,15 +38,23 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dds_model.base.conventions import depth_m_to_mm_u16  # noqa: E402
 from dds_model.config import PostprocessConfig, load_sensor, parse_scene, save_sensor  # noqa: E402
-from dds_model.conventions import depth_m_to_mm_u16  # noqa: E402
-from dds_model.extensions import validate_block  # noqa: E402
-from dds_model.fitting import FitParams, fitted_sensor  # noqa: E402
-from dds_model.io import CaptureWriter, read_capture  # noqa: E402
-from dds_model.losses import band_std, border_mask, soft_validity  # noqa: E402
-from dds_model.nyu_frame import FLOOR_BAND_M, FRAME, NYU_INTRINSICS, fit_floor, plane_depth, plane_pose, read_nyu_depth  # noqa: E402
-from dds_model.pipeline import DDSPipeline  # noqa: E402
-from dds_model.scene import MitsubaScene  # noqa: E402
+from dds_model.data.io import CaptureWriter, read_capture  # noqa: E402
+from dds_model.data.nyu_frame import (  # noqa: E402
+    FLOOR_BAND_M,
+    FRAME,
+    NYU_INTRINSICS,
+    fit_floor,
+    plane_depth,
+    plane_pose,
+    read_nyu_depth,
+)
+from dds_model.sim.extensions import validate_block  # noqa: E402
+from dds_model.sim.pipeline import DDSPipeline  # noqa: E402
+from dds_model.sim.scene import MitsubaScene  # noqa: E402
+from dds_model.train.fitting import FitParams, fitted_sensor  # noqa: E402
+from dds_model.train.losses import band_std, border_mask, soft_validity  # noqa: E402
 
 BAND_M = 0.25  # depth band width
 MIN_BAND_PIXELS = 300  # bands with fewer floor pixels (real or simulated) are not reported

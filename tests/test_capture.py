@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
-from dds_model.capture import Capture
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
+from dds_model.sim.capture import Capture
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
 from tests.conftest import box_scene, small_kinect, wall_scene
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from dds_model.io import read_capture
+from dds_model.data.io import read_capture
 from tests.conftest import KINECT, ROOT
 
 

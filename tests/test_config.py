@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import yaml
 
+from dds_model.base.errors import ConfigError
 from dds_model.config import load_scene, load_sensor, save_sensor
-from dds_model.errors import ConfigError
-from dds_model.scene import MitsubaScene
+from dds_model.sim.scene import MitsubaScene
 from tests.conftest import KINECT, KINECT_PAPER, PRO2, ROOT
 
 

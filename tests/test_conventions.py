@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dds_model.conventions import (
+from dds_model.base.conventions import (
     depth_m_to_mm_u16,
     depth_mm_u16_to_m,
     disparity_to_depth,

@@ -19,11 +19,11 @@ import yaml
 
 from dds_model.cli import main
 from dds_model.config import load_scene, load_sensor
+from dds_model.data.simulate import Simulator
 from dds_model.dataset.loader import ShardDataset
 from dds_model.dataset.render import ShardRenderer, ViewJob, render_view, view_members
 from dds_model.dataset.shards import sha256_file
 from dds_model.dataset.viewpoints import Viewpoint, ViewsConfig, sample_viewpoints
-from dds_model.simulate import Simulator
 from tests.conftest import KINECT, box_scene
 
 VIEWS, SHARD_VIEWS = 6, 3
@@ -273,8 +273,8 @@ def test_sigkill_then_rerun_finishes_with_what_an_uninterrupted_run_renders(setu
 def test_a_model_renders_the_dataset_and_its_hash_is_in_the_manifest(setup, tmp_path):
     """--model: a checkpoint whose beta differs from the sensor file's renders the views (equal to a one-process render
     with the checkpoint's pipeline, and not to the plain sensor's), and the manifest carries its parameter hash."""
-    from dds_model.checkpoint import load_pipeline, save_checkpoint
-    from dds_model.pipeline import DDSPipeline
+    from dds_model.data.checkpoint import load_pipeline, save_checkpoint
+    from dds_model.sim.pipeline import DDSPipeline
     from export.onnx_export import parameter_hash
 
     sensor = load_sensor(setup["sensor"])

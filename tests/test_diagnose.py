@@ -19,12 +19,16 @@ import numpy as np
 import pytest
 import torch
 
-from dds_model import discrepancy
+from dds_model.base.conventions import matrix_to_quaternion_xyzw
+from dds_model.base.errors import ConfigError
 from dds_model.cli import main
 from dds_model.config import load_sensor, parse_scene, save_sensor
-from dds_model.conventions import matrix_to_quaternion_xyzw
-from dds_model.diagnose import diagnose
-from dds_model.diagnose_rule import (
+from dds_model.data.io import CaptureWriter, read_png_u16, write_png_u16
+from dds_model.data.simulate import Simulator, simulate_capture
+from dds_model.diagnosis import discrepancy
+from dds_model.diagnosis.diagnose import diagnose
+from dds_model.diagnosis.discrepancy import TileStats, crps_map
+from dds_model.diagnosis.rule import (
     BOOTSTRAP_REPLICATES,
     MIN_EFFECT_OF_FLOOR,
     P_MAX,
@@ -33,13 +37,9 @@ from dds_model.diagnose_rule import (
     paired,
     significant,
 )
-from dds_model.discrepancy import TileStats, crps_map
-from dds_model.errors import ConfigError
-from dds_model.extensions import registry
-from dds_model.extensions.depth_distortion_field import KNOTS
-from dds_model.extensions.disparity_quantization import STEP_CHOICES
-from dds_model.io import CaptureWriter, read_png_u16, write_png_u16
-from dds_model.simulate import Simulator, simulate_capture
+from dds_model.sim.extensions import registry
+from dds_model.sim.extensions.depth_distortion_field import KNOTS
+from dds_model.sim.extensions.disparity_quantization import STEP_CHOICES
 from tests.conftest import REAL_PATTERN, ROOT, SHARED_DATA, small_kinect
 
 KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's values (does not change)
@@ -453,7 +453,7 @@ def test_the_tile_sums_give_the_score_back():
 def test_progress_writes_plain_lines_without_a_terminal_only_for_slow_work(monkeypatch):
     """A log or a pipe gets a line every PLAIN_EVERY_S once PLAIN_AFTER_S have passed (and a last one); quick work
     stays silent; DDS_PROGRESS=0 silences it."""
-    from dds_model import progress as prog
+    from dds_model.base import progress as prog
 
     monkeypatch.delenv("DDS_PROGRESS", raising=False)
     clock = iter(range(0, 1000, 3))  # every call to the clock: 3 s later
@@ -479,8 +479,8 @@ def test_progress_writes_plain_lines_without_a_terminal_only_for_slow_work(monke
 def test_alternatives_are_the_significant_candidates_the_winner_does_not_beat():
     """``diagnose.alternatives``: of three significant candidates, one as good as the winner (their paired
     difference is noise) is an alternative, one clearly worse is not; nor is one that is not significant."""
-    from dds_model.diagnose import Candidate, alternatives
-    from dds_model.diagnose_fit import Fitted
+    from dds_model.diagnosis.diagnose import Candidate, alternatives
+    from dds_model.diagnosis.fit import Fitted
 
     rng = np.random.default_rng(1)
     frames, units = 2, 60
@@ -507,8 +507,8 @@ def test_a_candidate_that_beats_the_best_ranked_one_significantly_is_chosen():
     """``diagnose.choose``: the parameter penalty ranks a 12-parameter candidate behind a 1-parameter one whose gain
     is a third of its own; the paired rule between the two says the larger one is significantly better, so it is
     chosen. A 12-parameter candidate as good as the small one is not (the rank breaks that tie)."""
-    from dds_model.diagnose import Candidate, choose
-    from dds_model.diagnose_fit import Fitted
+    from dds_model.diagnosis.diagnose import Candidate, choose
+    from dds_model.diagnosis.fit import Fitted
 
     rng = np.random.default_rng(4)
     frames, units = 2, 60

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 import torch
 
-from dds_model.conventions import matrix_to_quaternion_xyzw
-from dds_model.diagnose import diagnose
-from dds_model.diagnose_rule import P_MAX
-from dds_model.extensions import registry
-from dds_model.io import CaptureWriter
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
+from dds_model.base.conventions import matrix_to_quaternion_xyzw
+from dds_model.data.io import CaptureWriter
+from dds_model.diagnosis.diagnose import diagnose
+from dds_model.diagnosis.rule import P_MAX
+from dds_model.sim.extensions import registry
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
 from tests.conftest import REAL_PATTERN, wall_scene
 from tests.test_diagnose import (
     FRAME_PERIOD_NS,
@@ -59,7 +59,7 @@ def _noise_free(sensor, room, rot=None, trans=None):
 
 
 class ZnccMatcher:
-    """A block matcher independent of ``dds_model.matching``: ZNCC of ``block`` px boxes (OpenCV box filter)
+    """A block matcher independent of ``dds_model.sim.matching``: ZNCC of ``block`` px boxes (OpenCV box filter)
     against references of a wall at disparities d_min + j / SUB_STEPS (rendered ``pad`` px wider on the left),
     hard arg-max over shifts and sub-steps, a parabola through the peak and its two neighbours, valid where the
     peak is at least ``min_zncc``."""

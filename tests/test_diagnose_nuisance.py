@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from dds_model.diagnose import observe, split
-from dds_model.diagnose_nuisance import HIGHPASS_PX, fit_nuisance, highpass
-from dds_model.io import read_capture
+from dds_model.data.io import read_capture
+from dds_model.diagnosis.diagnose import observe, split
+from dds_model.diagnosis.nuisance import HIGHPASS_PX, fit_nuisance, highpass
 from tests.test_diagnose import apply_in_numpy, make_mismatched
 
 

@@ -12,11 +12,11 @@ import onnx.numpy_helper
 import pytest
 import torch
 
-from dds_model.checkpoint import save_checkpoint
 from dds_model.config import PostprocessConfig, load_scene, load_sensor
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
-from export.bench import scaled
+from dds_model.data.checkpoint import save_checkpoint
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+from dds_model.studies.bench import scaled
 from export.onnx_export import export_onnx, parameter_hash, sensor_hash
 from export.ort_backend import OrtMatcher
 from tests.conftest import PRO2, ROOT

@@ -7,11 +7,11 @@ import math
 import pytest
 import torch
 
+from dds_model.base.conventions import disparity_to_depth
+from dds_model.base.errors import ConfigError
 from dds_model.config import load_sensor, parse_sensor, sensor_to_dict
-from dds_model.conventions import disparity_to_depth
-from dds_model.errors import ConfigError
-from dds_model.extensions import StageContext, registry
-from dds_model.pipeline import DDSPipeline
+from dds_model.sim.extensions import StageContext, registry
+from dds_model.sim.pipeline import DDSPipeline
 from tests.conftest import ROOT, small_kinect
 
 KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's values (does not change)
@@ -139,7 +139,7 @@ def test_the_simulator_passes_time_to_a_drifting_sensor(cfg):
     """Simulator.render(time_s) (what `dds simulate` and the node call) reaches temporal_drift."""
     import numpy as np
 
-    from dds_model.simulate import Simulator
+    from dds_model.data.simulate import Simulator
     from tests.conftest import wall_scene
 
     drifting = cfg.replace(extensions={"temporal_drift": {"rate_per_min": 0.01}})
@@ -168,7 +168,7 @@ def test_depth_distortion_field_is_a_bilinear_knot_field_and_is_fitted_back(cfg)
     """Against a field applied with numpy: the same depths, and Adam on the depth error recovers the knots."""
     import numpy as np
 
-    from dds_model.extensions.depth_distortion_field import GRID_COLS, GRID_ROWS, KNOTS
+    from dds_model.sim.extensions.depth_distortion_field import GRID_COLS, GRID_ROWS, KNOTS
 
     rng = np.random.default_rng(4)
     knots = 1.0 + 0.02 * rng.normal(size=(GRID_ROWS, GRID_COLS))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from dds_model.config import PostprocessConfig
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
 from tests.conftest import small_kinect
 
 TABLETOP = "configs/scenes/tabletop.yaml"

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from dds_model.conventions import depth_m_to_mm_u16
-from dds_model.noise_study import distance_row, kinect_lattice_mm, lateral_row, nyu_floor_rows, tilt_row
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
+from dds_model.base.conventions import depth_m_to_mm_u16
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+from dds_model.studies.noise_study import distance_row, kinect_lattice_mm, lateral_row, nyu_floor_rows, tilt_row
 from tests.conftest import KINECT, ROOT, SHARED_DATA, wall_scene
 
 PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
@@ -121,8 +121,8 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
 
 def test_ir_noise_full_scale_clips_smoothly():
     from dds_model.config import load_sensor
-    from dds_model.extensions import StageContext, validate_block
-    from dds_model.extensions.ir_noise import IRNoise
+    from dds_model.sim.extensions import StageContext, validate_block
+    from dds_model.sim.extensions.ir_noise import IRNoise
 
     sensor = load_sensor(PAPER)
     params = validate_block(

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dds_model.errors import ShapeError
-from dds_model.matching import box_mean, reference_padding, soft_argmax, soft_block_match
+from dds_model.base.errors import ShapeError
+from dds_model.sim.matching import box_mean, reference_padding, soft_argmax, soft_block_match
 
 
 def shifted_pair(h=24, w=40, n_d=6, block=5, shift=3, n_sub=1, seed=0, dtype=torch.float64):

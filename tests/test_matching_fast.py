@@ -13,13 +13,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-import dds_model.matching_fast as mf
+import dds_model.sim.matching_fast as mf
+from dds_model.base.errors import ShapeError
 from dds_model.config import load_scene
-from dds_model.errors import ShapeError
-from dds_model.matching import SoftBlockMatcher, prepare_match, soft_block_match
-from dds_model.matching_fast import FastMatcherUnavailable, fast_soft_block_match
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
+from dds_model.sim.matcher import SoftBlockMatcher
+from dds_model.sim.matching import prepare_match, soft_block_match
+from dds_model.sim.matching_fast import FastMatcherUnavailable, fast_soft_block_match
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
 from tests.conftest import ROOT, small_kinect
 from tests.test_matching import shifted_pair
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import sys
 import threading
 
 import numpy as np
@@ -11,8 +10,8 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from dds_model.conventions import is_rotation
-from dds_model.errors import ConfigError
+from dds_model.base.conventions import is_rotation
+from dds_model.base.errors import ConfigError
 from dds_node import messages as m
 from dds_node.launch import (
     McapOutput,
@@ -315,12 +314,10 @@ def same_arrays(a, b):
     return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
 
 
-def test_onnxruntime_backend_is_refused_in_one_line_while_its_module_is_missing(monkeypatch):
-    from dds_node.backend import ORT_MODULE, make_renderer
+def test_an_unknown_backend_is_refused_in_one_line():
+    # (export is part of this distribution, so the old "onnxruntime backend not available yet" case cannot arise.)
+    from dds_node.backend import make_renderer
 
-    monkeypatch.setitem(sys.modules, ORT_MODULE, None)  # what an install without the export package looks like
-    with pytest.raises(ConfigError, match="launch.yaml: backend: the onnxruntime backend is not available yet"):
-        make_renderer("onnxruntime", None, None, 0, "launch.yaml")
     with pytest.raises(ConfigError, match="backend: must be one of torch, onnxruntime"):
         make_renderer("tensorrt", None, None, 0, "launch.yaml")
 

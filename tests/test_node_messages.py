@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dds_model.base.conventions import DEPTH_FRAME_ID, IR_PNG_SCALE, quaternion_xyzw_to_matrix, rpy_deg_to_matrix
 from dds_model.config import load_sensor
-from dds_model.conventions import DEPTH_FRAME_ID, IR_PNG_SCALE, quaternion_xyzw_to_matrix, rpy_deg_to_matrix
 from dds_node import messages as m
 from tests.conftest import KINECT, small_kinect
 

@@ -38,8 +38,8 @@ from cyclonedds.util import duration
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from dds_model.base.conventions import quaternion_xyzw_to_matrix
 from dds_model.config import load_sensor, save_sensor
-from dds_model.conventions import quaternion_xyzw_to_matrix
 from dds_node import messages as m
 from tests.conftest import KINECT, ROOT, free_port, small_kinect
 

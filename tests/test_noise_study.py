@@ -13,10 +13,12 @@ import pytest
 import torch
 import yaml
 
+from dds_model.base.conventions import depth_m_to_mm_u16
+from dds_model.base.errors import ConfigError
 from dds_model.config import load_sensor, parse_sensor, sensor_to_dict
-from dds_model.conventions import depth_m_to_mm_u16
-from dds_model.errors import ConfigError
-from dds_model.noise_study import (
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+from dds_model.studies.noise_study import (
     LATTICE_FILE,
     khoshelham_sigma_m,
     kinect_lattice_mm,
@@ -24,8 +26,6 @@ from dds_model.noise_study import (
     nguyen_sigma_m,
     robust_spread,
 )
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
 from tests.conftest import KINECT, KINECT_PAPER, ROOT, wall_scene
 
 

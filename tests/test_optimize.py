@@ -12,7 +12,7 @@ import yaml
 
 from dds_model.cli import main
 from dds_model.config import save_sensor
-from dds_model.io import CaptureWriter
+from dds_model.data.io import CaptureWriter
 from tests.conftest import small_kinect
 
 WALL_Z = 1.6
@@ -123,14 +123,14 @@ def test_pose_from_scan_from_8_cm_and_15_deg_and_under_an_unknown_depth_scale(tm
 
 
 def test_pose_from_scan_recovers_the_real_nyu_floor(tmp_path, kinect):
-    """The real Kinect frame (NYU Depth V2): its floor plane (RANSAC, dds_model.nyu_frame) perturbed by 10 deg and
+    """The real Kinect frame (NYU Depth V2): its floor plane (RANSAC, dds_model.data.nyu_frame) perturbed by 10 deg and
     10 cm is fitted back to the measured depth, everything that is not floor (walls, furniture) left to the robust
     loss. A plane's pose is its normal and offset (in-plane shifts change nothing). Measured (150 steps): 0.31 deg
     and 1.4 cm (at the plane's point nearest the camera, 1 m below it) from the RANSAC plane: the robust fit is its
     own estimate of a floor that is not flat (the frame's column distortion): median |residual| on the floor 13.5 mm
     against the RANSAC plane's 14.1."""
-    from dds_model import nyu_frame
     from dds_model.config import parse_scene
+    from dds_model.data import nyu_frame
 
     z, _, floor, n, d = nyu_frame.nyu_floor()
     cfg = kinect.replace(**nyu_frame.NYU_INTRINSICS)

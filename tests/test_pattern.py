@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dds_model.errors import ConfigError
-from dds_model.pattern import generate_pattern, load_pattern_image
+from dds_model.base.errors import ConfigError
+from dds_model.sim.pattern import generate_pattern, load_pattern_image
 from tests.conftest import REAL_PATTERN
 
 

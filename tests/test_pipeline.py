@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from dds_model.config import load_sensor
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
 from tests.conftest import KINECT, KINECT_PAPER, box_scene, wall_scene
 
 BORDER_PX = 20  # "away from the image border": the block's half-width plus the emitter's field-of-view margin

@@ -182,9 +182,9 @@ def test_object_names_cannot_write_outside_out(tmp_path, small_sensor, capsys, n
 
 
 def test_a_scene_built_in_code_is_checked_before_anything_is_written(tmp_path):
+    from dds_model.base.errors import ConfigError
     from dds_model.config import load_scene, load_sensor
-    from dds_model.errors import ConfigError
-    from dds_model.io import CaptureWriter
+    from dds_model.data.io import CaptureWriter
 
     scene = load_scene(ROOT / "configs" / "scenes" / "mesh_part.yaml")
     ring = scene.objects[1]
@@ -210,7 +210,7 @@ BOMBS = {
 MEASURE = """
 import json, resource, sys, time
 from dds_model.config import load_scene, load_sensor
-from dds_model.errors import ConfigError
+from dds_model.base.errors import ConfigError
 from dds_node.launch import load_launch
 vm_kib = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmSize:"))
 resource.setrlimit(resource.RLIMIT_AS, ((vm_kib + (1 << 20)) << 10,) * 2)
@@ -245,8 +245,8 @@ def test_a_yaml_alias_bomb_fails_fast_in_little_memory(tmp_path):
 
 
 def test_error_messages_quote_a_few_dozen_characters_of_a_value(tmp_path):
+    from dds_model.base.errors import ConfigError
     from dds_model.config import load_sensor
-    from dds_model.errors import ConfigError
 
     data = yaml.safe_load(KINECT.read_text())
     data["n_sub"] = "x" * 100_000
@@ -324,7 +324,7 @@ def test_a_renderer_that_fails_to_build_leaves_no_recording(tmp_path, capsys):
 def capture(tmp_path_factory, small_sensor):
     """A one-frame 160 x 120 capture of a wall (simulated once for the module)."""
     from dds_model.config import load_scene, load_sensor
-    from dds_model.simulate import simulate_capture
+    from dds_model.data.simulate import simulate_capture
 
     out = tmp_path_factory.mktemp("capture") / "cap"
     return simulate_capture(load_sensor(small_sensor), load_scene(WALL_SCENE), out, frames=1)
@@ -469,9 +469,9 @@ def test_node_rates_out_of_bounds_are_one_line(tmp_path, capsys, capture, small_
 def test_bad_checkpoints_and_depth_are_one_line(tmp_path, capsys, capture, small_sensor):
     import torch
 
-    from dds_model.checkpoint import save_checkpoint
     from dds_model.config import load_sensor
-    from dds_model.pipeline import DDSPipeline
+    from dds_model.data.checkpoint import save_checkpoint
+    from dds_model.sim.pipeline import DDSPipeline
 
     pipe = DDSPipeline(load_sensor(small_sensor))
     ckpt = save_checkpoint(tmp_path / "ok.pt", pipe, {"kind": "dds-train-1"})
@@ -498,7 +498,7 @@ def test_a_corrupt_cached_kernel_library_is_rebuilt(tmp_path):
     script = """
 import os, shutil, sys
 from pathlib import Path
-import dds_model.matching_fast as mf
+import dds_model.sim.matching_fast as mf
 good = mf._library_path(mf._compiler())
 mf.load_kernel()  # builds (once per machine) or loads the real cache
 os.environ["TORCH_EXTENSIONS_DIR"] = sys.argv[1]
@@ -534,8 +534,8 @@ print(len(built), lib.read_bytes() == data)
     ],
 )
 def test_sizes_are_bounded_on_load(tmp_path, small_sensor, edits, field):
+    from dds_model.base.errors import ConfigError
     from dds_model.config import load_sensor
-    from dds_model.errors import ConfigError
 
     with pytest.raises(ConfigError, match=rf": {re.escape(field)}: .*(at most|<=)") as info:
         load_sensor(sensor_with(tmp_path, small_sensor, **edits))
@@ -552,8 +552,8 @@ def test_a_huge_png_is_refused_from_its_header(tmp_path, capture, monkeypatch):
     import struct
     import zlib
 
-    from dds_model import io
-    from dds_model.errors import ConfigError
+    from dds_model.base.errors import ConfigError
+    from dds_model.data import io
 
     cap = copy_capture(capture, tmp_path / "cap")
     ihdr = struct.pack(">IIBBBBB", 20000, 20000, 16, 0, 0, 0, 0)
@@ -625,7 +625,7 @@ def test_sigterm_of_train_is_one_line_and_leaves_no_checkpoint(tmp_path, capture
 def test_atomic_write_removes_a_killed_writers_temporary_and_keeps_a_live_ones(tmp_path):
     import fcntl
 
-    from dds_model.atomic import atomic_write
+    from dds_model.base.atomic import atomic_write
 
     dest = tmp_path / "bench.json"
     stale, live = tmp_path / ".bench.json.0123456789ab.dds-tmp.json", tmp_path / ".bench.json.ba9876543210.dds-tmp.json"
@@ -638,7 +638,7 @@ def test_atomic_write_removes_a_killed_writers_temporary_and_keeps_a_live_ones(t
 
 
 def test_stereo_eval_writes_all_three_files_or_none(tmp_path, capsys, monkeypatch):
-    from dds_model import stereo_eval
+    from dds_model.studies import stereo_eval
 
     out = tmp_path / "se"
     out.mkdir()
@@ -672,9 +672,9 @@ def test_training_refuses_data_without_valid_depth(tmp_path, capsys, capture, sm
 def test_export_refuses_non_finite_weights(tmp_path, capsys, small_sensor):
     import torch
 
-    from dds_model.checkpoint import save_checkpoint
     from dds_model.config import load_sensor
-    from dds_model.pipeline import DDSPipeline
+    from dds_model.data.checkpoint import save_checkpoint
+    from dds_model.sim.pipeline import DDSPipeline
 
     pipe = DDSPipeline(load_sensor(sensor_with(tmp_path, small_sensor, postprocess__kind="conv")))
     with torch.no_grad():
@@ -707,8 +707,8 @@ def test_export_refuses_non_finite_weights(tmp_path, capsys, small_sensor):
     ],
 )
 def test_huge_values_and_duplicate_keys_are_refused(tmp_path, small_sensor, kind, text, needle):
+    from dds_model.base.errors import ConfigError
     from dds_model.config import load_scene, load_sensor
-    from dds_model.errors import ConfigError
     from dds_node.launch import load_launch
 
     path = tmp_path / f"{kind}.yaml"
@@ -721,8 +721,8 @@ def test_huge_values_and_duplicate_keys_are_refused(tmp_path, small_sensor, kind
 
 @pytest.mark.parametrize("rows", [["0,5", "1,5"], ["0,5", "2,3"], ["1,5", "1,6"], ["0,5", "0,6"]])
 def test_frames_and_stamps_must_increase(tmp_path, rows):
-    from dds_model.errors import ConfigError
-    from dds_model.io import FRAMES_HEADER, read_frames_csv
+    from dds_model.base.errors import ConfigError
+    from dds_model.data.io import FRAMES_HEADER, read_frames_csv
 
     path = tmp_path / "frames.csv"
     path.write_text("\n".join([",".join(FRAMES_HEADER)] + [f"{r},depth/x.png,0,0,0,0,0,0,1" for r in rows]) + "\n")
@@ -786,7 +786,7 @@ import copy, json, random, resource, shutil, signal, sys, time, traceback
 from pathlib import Path
 import yaml
 from dds_model.config import load_scene, load_sensor
-from dds_model.errors import DDSError
+from dds_model.base.errors import DDSError
 from dds_node.launch import load_launch
 
 CASE_S = 5  # a case taking longer is a hang
@@ -934,7 +934,7 @@ def test_diagnose_writes_through_an_atomic_folder_and_removes_a_killed_runs_temp
     """Item 8 for diagnose: its report folder is written by atomic_folder, so a SIGKILLed run's hidden temporary
     (no live lock) is removed by the next run on the same destination, and a failing write leaves nothing."""
     from dds_model.config import load_sensor
-    from dds_model.diagnose import _write
+    from dds_model.diagnosis.diagnose import _write
     from tests.conftest import KINECT_PAPER
 
     out = tmp_path / "report"

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from dds_model.capture import Capture
+from dds_model.base.conventions import matrix_to_rpy_deg, rpy_deg_to_matrix, rpy_deg_to_matrix_torch
 from dds_model.config import parse_scene
-from dds_model.conventions import matrix_to_rpy_deg, rpy_deg_to_matrix, rpy_deg_to_matrix_torch
-from dds_model.scene import MitsubaScene, ObjectMotion
+from dds_model.sim.capture import Capture
+from dds_model.sim.scene import MitsubaScene, ObjectMotion
 from tests.conftest import small_kinect, wall_scene
 
 

@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import pytest
 
-from dds_model.errors import ConfigError, DDSError, ShapeError
-from dds_model.stereo_eval import (
+from dds_model.base.errors import ConfigError, DDSError, ShapeError
+from dds_model.studies.stereo_eval import (
     BLOCK_PX,
     DEFAULT_DATA,
     FIGURE_COLUMNS,

@@ -21,12 +21,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dds_model.checkpoint import read_checkpoint
+from dds_model.base.conventions import depth_m_to_mm_u16, matrix_to_quaternion_xyzw, rpy_deg_to_matrix
 from dds_model.cli import main
 from dds_model.config import MatchingConfig, NoiseConfig, parse_scene, save_sensor
-from dds_model.conventions import depth_m_to_mm_u16, matrix_to_quaternion_xyzw, rpy_deg_to_matrix
-from dds_model.io import CaptureWriter
-from dds_model.simulate import Simulator, simulate_capture
+from dds_model.data.checkpoint import read_checkpoint
+from dds_model.data.io import CaptureWriter
+from dds_model.data.simulate import Simulator, simulate_capture
 from tests.conftest import small_kinect
 
 FLOOR_TILT_DEG = 50.0

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from dds_model.checkpoint import load_pipeline, read_checkpoint
 from dds_model.cli import main
 from dds_model.config import NoiseConfig, load_sensor
-from dds_model.io import read_capture
-from dds_model.pipeline import DDSPipeline
+from dds_model.data.checkpoint import load_pipeline, read_checkpoint
+from dds_model.data.io import read_capture
+from dds_model.sim.pipeline import DDSPipeline
 from tests.test_train import make_capture, train_sensor
 
 

@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 import torch
 
+from dds_model.base.errors import ConfigError
 from dds_model.config import MatchingConfig
-from dds_model.errors import ConfigError
-from dds_model.fitting import PARAMS, FitParams, fitted_sensor, parse_params
-from dds_model.losses import (
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+from dds_model.train.fitting import PARAMS, FitParams, fitted_sensor, parse_params
+from dds_model.train.losses import (
     LossConfig,
     band_std,
     border_mask,
@@ -22,8 +24,6 @@ from dds_model.losses import (
     soft_validity,
     validity_term,
 )
-from dds_model.pipeline import DDSPipeline
-from dds_model.scene import MitsubaScene
 from tests.conftest import box_scene, small_kinect
 
 

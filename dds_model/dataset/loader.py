@@ -23,9 +23,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from dds_model.conventions import IR_PNG_SCALE, depth_mm_u16_to_m
+from dds_model.base.conventions import IR_PNG_SCALE, depth_mm_u16_to_m
+from dds_model.base.errors import ConfigError
 from dds_model.dataset.shards import decode_png_u16, read_manifest, sha256_file, tar_index
-from dds_model.errors import ConfigError
 
 
 class ShardDataset(Dataset):

@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dds_model.base.conventions import MM_PER_M, matrix_to_quaternion_xyzw
 from dds_model.config import SceneConfig, SceneObject, SensorConfig
-from dds_model.conventions import MM_PER_M, matrix_to_quaternion_xyzw
+from dds_model.data.io import ir_to_u16
+from dds_model.data.simulate import Frame, Simulator
 from dds_model.dataset.shards import encode_png_u16, sha256_bytes, tar_bytes
 from dds_model.dataset.viewpoints import Viewpoint
-from dds_model.io import ir_to_u16
-from dds_model.scene import trace_object_index
-from dds_model.simulate import Frame, Simulator
+from dds_model.sim.scene import trace_object_index
 
 KEY_CHARS = re.compile(r"[^A-Za-z0-9_-]")  # a WebDataset key splits at its first '.': no dots in a scene key
 MAX_KEY_CHARS = 64

@@ -17,7 +17,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from dds_model.atomic import check_outputs, clean_stale
+from dds_model.base.atomic import check_outputs, clean_stale
+from dds_model.base.errors import ConfigError, DDSError
+from dds_model.base.progress import note, progress
 from dds_model.config import SceneConfig, load_scene, load_sensor
 from dds_model.dataset.render import ViewJob, object_class, scene_key
 from dds_model.dataset.shards import (
@@ -31,8 +33,6 @@ from dds_model.dataset.shards import (
     write_shard,
 )
 from dds_model.dataset.viewpoints import load_views, sample_viewpoints
-from dds_model.errors import ConfigError, DDSError
-from dds_model.progress import note, progress
 
 MAX_VIEWS = 1_000_000  # per scene
 MAX_WORKERS = 1024

@@ -26,8 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dds_model.atomic import atomic_write
-from dds_model.errors import ConfigError
+from dds_model.base.atomic import atomic_write
+from dds_model.base.errors import ConfigError
 
 MANIFEST = "manifest.json"
 SHARDS = "shards"

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
+from dds_model.base.errors import ConfigError
+from dds_model.base.yaml_reader import read_yaml
 from dds_model.config import MAX_EXTENT_M, Fields
-from dds_model.errors import ConfigError
-from dds_model.yaml_reader import read_yaml
 
 SAMPLERS = ("orbit", "hemisphere", "poses")
 WORLD_DOWN = np.array([0.0, 1.0, 0.0])  # scene files have the optical frame's y (down) as the world's down
@@ -131,7 +131,7 @@ def sample_viewpoints(cfg: ViewsConfig, seed: int, scene_key: str, views: int) -
     """
     poses = None
     if cfg.sampler == "poses":
-        from dds_model.io import read_frames_csv
+        from dds_model.data.io import read_frames_csv
 
         poses = [rec for _, rec in read_frames_csv(Path(cfg.poses_file))]
         if len(poses) < views:

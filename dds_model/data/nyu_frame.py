@@ -1,0 +1,95 @@
+"""The real Kinect V1 frame of ``shared/data/real_kinect_frames`` (NYU Depth V2) and the floor plane it shows.
+
+The file is read as its SOURCE.md says: little-endian uint16 after the 17-byte header, z = 351.3 / (1092.5 - raw) m,
+2047 = no data. The floor is found by RANSAC on the lower image half and refitted by total least squares.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+
+from dds_model.base.conventions import matrix_to_rpy_deg, pixel_rays_optical
+
+FRAME = Path(__file__).resolve().parents[3] / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
+FRAME_SIZE = (640, 480)  # width, height
+PGM_HEADER_BYTES = 17
+NYU_NO_DATA = 2047
+NYU_DEPTH_A, NYU_DEPTH_B = 351.3, 1092.5  # z = A / (B - raw), metres (NYU toolbox)
+NYU_INTRINSICS = {"fx_px": 582.6245, "fy_px": 582.6910, "cx_px": 313.0448, "cy_px": 238.4439}
+RANSAC_ITERATIONS = 400
+RANSAC_INLIER_M = 0.03  # point-to-plane distance of a RANSAC inlier
+FLOOR_BAND_M = 0.05  # a pixel is floor if its depth is within this of the plane's depth along its ray
+FLOOR_SEARCH_FROM_ROW = 240  # the floor is searched for in the lower half of the image
+
+
+def read_nyu_depth(path: Path) -> np.ndarray:
+    """(480, 640) float64 depth in metres, NaN where the device gave no data."""
+    raw = np.fromfile(path, dtype="<u2", offset=PGM_HEADER_BYTES)
+    w, h = FRAME_SIZE
+    if raw.size != w * h:
+        raise ValueError(f"{path}: expected {w} x {h} samples after the header, got {raw.size}")
+    raw = raw.reshape(h, w).astype(np.float64)
+    return np.where(raw >= NYU_NO_DATA, np.nan, NYU_DEPTH_A / (NYU_DEPTH_B - raw))
+
+
+def rays(height: int, width: int) -> np.ndarray:
+    k = NYU_INTRINSICS
+    return pixel_rays_optical(width, height, k["fx_px"], k["fy_px"], k["cx_px"], k["cy_px"]).numpy()
+
+
+def fit_floor(z: np.ndarray, seed: int = 0) -> tuple[np.ndarray, float]:
+    """Plane n . p = d (|n| = 1, d > 0) through the floor: RANSAC on the lower image half, least squares refit."""
+    pts = rays(*z.shape) * z[..., None]
+    cand = pts[FLOOR_SEARCH_FROM_ROW:][np.isfinite(z[FLOOR_SEARCH_FROM_ROW:])]
+    rng = np.random.default_rng(seed)
+    best, best_count = None, -1
+    for _ in range(RANSAC_ITERATIONS):
+        a, b, c = cand[rng.choice(len(cand), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        if np.linalg.norm(n) < 1e-9:
+            continue
+        n /= np.linalg.norm(n)
+        count = int((np.abs(cand @ n - n @ a) < RANSAC_INLIER_M).sum())
+        if count > best_count:
+            best, best_count = (n, float(n @ a)), count
+    n, d = best
+    for _ in range(3):  # least squares (total) on the inliers, re-selected with each refit
+        inl = cand[np.abs(cand @ n - d) < RANSAC_INLIER_M]
+        centre = inl.mean(0)
+        n = np.linalg.eigh(np.cov((inl - centre).T))[1][:, 0]
+        d = float(n @ centre)
+    return (n, d) if d > 0 else (-n, -d)
+
+
+def plane_depth(n: np.ndarray, d: float, height: int, width: int) -> np.ndarray:
+    """Depth z of the plane along every pixel's ray (NaN where the ray misses it in front of the camera)."""
+    denom = rays(height, width) @ n
+    z = np.where(np.abs(denom) > 1e-9, d / np.where(np.abs(denom) > 1e-9, denom, 1.0), np.nan)
+    return np.where(z > 0, z, np.nan)
+
+
+def plane_pose(n: np.ndarray, d: float) -> dict:
+    """Scene-file pose of a plane primitive (local z = n) through the point of the plane nearest the camera."""
+    e1 = np.cross([0.0, 0.0, 1.0], n)
+    e1 /= np.linalg.norm(e1)
+    r = np.stack([e1, np.cross(n, e1), n], axis=1)
+    return {"translation": (n * d).tolist(), "rotation_rpy_deg": matrix_to_rpy_deg(r).tolist()}
+
+
+def nyu_floor(path: Path = FRAME, seed: int = 0):
+    """(depth, plane depth, floor mask, plane normal, plane offset) of the real frame: (480, 640) arrays, metres,
+    NaN where no data / no plane; floor pixels are real depths within FLOOR_BAND_M of the plane. ``seed``: RANSAC's.
+    The fit is done once per file and seed (the arrays returned are copies)."""
+    return tuple(a.copy() for a in _nyu_floor(str(Path(path).resolve()), seed))
+
+
+@functools.lru_cache(maxsize=4)
+def _nyu_floor(path: str, seed: int):
+    z = read_nyu_depth(Path(path))
+    n, d = fit_floor(z, seed)
+    zp = plane_depth(n, d, *z.shape)
+    floor = np.isfinite(z) & np.isfinite(zp) & (np.abs(z - zp) < FLOOR_BAND_M)
+    return z, zp, floor, n, np.float64(d)

@@ -1,0 +1,121 @@
+"""The public simulation entry point shared by ``dds simulate`` and the virtual camera node.
+
+``Simulator`` owns a sensor, a scene and a DDSPipeline and renders numpy frames from camera poses; ``simulate_capture``
+renders a whole capture folder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from dds_model.base.conventions import depth_m_to_mm_u16, matrix_to_quaternion_xyzw
+from dds_model.base.progress import progress
+from dds_model.config import SceneConfig, SensorConfig
+from dds_model.data.io import CaptureWriter, preview_image
+from dds_model.sim.pipeline import DDSPipeline, SimResult
+from dds_model.sim.scene import MitsubaScene
+
+STAMP_PERIOD_NS = 33_333_333  # frames of a static capture are stamped at 30 Hz
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One simulated frame as numpy arrays (H, W)."""
+
+    depth_mm: np.ndarray  # uint16 mm, 0 invalid
+    ir: np.ndarray  # float32 intensity
+    gt_depth_mm: np.ndarray  # uint16 mm, noise-free, 0 where no surface
+    depth_m: np.ndarray  # float32 metres, NaN invalid
+
+
+class Simulator:
+    """Renders frames of one scene with one sensor.
+
+    Args:
+        sensor: the sensor.
+        scene: the scene.
+        seed: seed of the noise generator; the same seed and poses give the same frames.
+        pipeline: the (trained) pipeline to render with, e.g. from a checkpoint (default: the sensor's nominal one).
+    """
+
+    def __init__(self, sensor: SensorConfig, scene: SceneConfig, seed: int = 0, pipeline: DDSPipeline | None = None):
+        self.sensor = sensor
+        self.scene = MitsubaScene(scene)
+        self.pipeline = (DDSPipeline(sensor) if pipeline is None else pipeline).eval()
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def run_stages(self, cap, time_s: torch.Tensor) -> SimResult:
+        """The stages after the geometry (``DDSPipeline.run``; a backend swaps what runs after the IR stage)."""
+        return self.pipeline.run(cap, time_s, self.generator)
+
+    @torch.no_grad()
+    def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0) -> Frame:
+        """Render one frame from a camera pose (optical frame to world: (3, 3) rotation, (3,) translation in m) at
+        ``time_s`` seconds since the capture started (used by time-dependent extensions)."""
+        cap = self.pipeline.capture_stage(
+            self.scene,
+            torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
+            torch.as_tensor(np.asarray(translation), dtype=torch.float32),
+        )
+        res = self.run_stages(cap, torch.tensor([float(time_s)]))
+        return self.frame_from(res.depth[0, 0].numpy(), res.valid[0, 0].numpy(), res.ir[0, 0].numpy(),
+                               res.depth_clean[0, 0].numpy())  # fmt: skip
+
+    @staticmethod
+    def frame_from(depth: np.ndarray, valid: np.ndarray, ir: np.ndarray, clean: np.ndarray) -> Frame:
+        """Assemble a Frame from (H, W) metres, validity, IR and noise-free depth (the conventions' conversions)."""
+        return Frame(
+            depth_mm=depth_m_to_mm_u16(depth, valid),
+            ir=np.asarray(ir, dtype=np.float32),
+            gt_depth_mm=depth_m_to_mm_u16(clean, clean > 0),
+            depth_m=np.where(valid, depth, np.nan).astype(np.float32),
+        )
+
+
+def simulate_capture(
+    sensor: SensorConfig,
+    scene: SceneConfig,
+    out: str | Path,
+    frames: int = 1,
+    seed: int = 0,
+    poses=None,
+    stamps_ns: list[int] | None = None,
+    overwrite: bool = False,
+    simulator: Simulator | None = None,
+) -> Path:
+    """Render ``frames`` frames into a capture folder (DESIGN section 4) plus ``preview.png`` of the first frame.
+
+    Args:
+        sensor, scene: what to simulate.
+        out: the folder to create (must not exist or be empty); nothing is left there if rendering fails.
+        frames: number of frames.
+        seed: noise seed.
+        poses: optional list of (rotation (3, 3), translation (3,)); default: a static camera at the origin.
+        stamps_ns: optional stamp of every frame, ns (default: 30 Hz from 0); time since the first drives
+            time-dependent extensions.
+        overwrite: replace an existing capture folder ``out`` (only once the new one is complete).
+        simulator: what renders (default: ``Simulator(sensor, scene, seed)``; a model's, or another backend's).
+    Returns:
+        The folder.
+    """
+    sim = Simulator(sensor, scene, seed) if simulator is None else simulator
+    if poses is None:
+        poses = [(np.eye(3), np.zeros(3))] * frames
+    if stamps_ns is None:
+        stamps_ns = [i * STAMP_PERIOD_NS for i in range(len(poses))]
+    if len(stamps_ns) != len(poses):
+        raise ValueError(f"{len(stamps_ns)} stamps for {len(poses)} poses")
+    with CaptureWriter(out, sensor, scene, overwrite=overwrite) as writer:
+        for i, (rot, trans) in enumerate(progress(poses, "simulate")):
+            f = sim.render(rot, trans, (stamps_ns[i] - stamps_ns[0]) * 1e-9)
+            q = matrix_to_quaternion_xyzw(rot)
+            writer.add(i, int(stamps_ns[i]), f.depth_mm, rot, trans, q, ir=f.ir, gt_mm=f.gt_depth_mm)
+            if i == 0:
+                ok, png = cv2.imencode(".png", preview_image(f.ir, f.depth_mm, (sensor.z_min_m, sensor.z_max_m)))
+                writer.write_file("preview.png", png.tobytes())
+    return Path(out)

@@ -1,0 +1,425 @@
+"""``dds diagnose DIR --out R`` (DESIGN section 7): what the simulation gets wrong on measured data, and why.
+
+1. Every frame of the capture folder is ray traced once with the nominal sensor (``diagnose_fit.Observed``).
+2. The frames are split: with two or more frames, alternate frames fit and are held out (time interleaved, so a drift
+   is interpolated, not extrapolated); a single frame is split into a checkerboard of tiles.
+3. The nominal simulation is scored on the held-out part (``discrepancy``: a proper score D, mm, that is lowest when
+   the simulated depth distribution is the measured one), and so is a nominal simulation against another draw of
+   itself: the *floor*, what the score is when the model is right.
+4. Every registered extension is fitted on the fitting part and scored on the held-out part.
+5. The cause (``diagnose_rule``): a candidate is named when its held-out improvement over the model it extends is
+   significant against the variation of the score across held-out frames and tiles (a paired, hierarchical
+   bootstrap: p <= ``P_MAX``) and not negligible (at least ``MIN_EFFECT_OF_FLOOR`` of the floor); among the
+   significant ones the lowest score after a penalty of ``PARAM_PENALTY`` per fitted parameter wins, unless another
+   beats it significantly by the same paired rule (``choose``); those it does not beat are its ``alternatives``.
+   The effects that were significant are refitted on top of the winner and the rule applied again, up to
+   ``MAX_NAMED`` effects (``cause``, ``next``, ...). With none significant: ``"none"`` if the nominal score is within
+   ``EXPLAINED_RATIO`` of the floor or not significantly above it, else ``"unexplained"``. A proper score rewards
+   extra noise when the mean is wrong, so a noise-like extension can "explain" a deterministic error it does not
+   model; with two or more frames, a cause that leaves most of a residual that repeats from frame to frame (and
+   dominated the nominal residual) is rejected: "unexplained".
+6. ``diagnose_structure`` measures the residual's structure and ``diagnose_report`` writes report.md with figures;
+   diagnosis.json and sensor_extended.yaml go beside it. The output folder appears complete or not at all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dds_model.base.atomic import atomic_folder
+from dds_model.base.conventions import MM_PER_M
+from dds_model.base.errors import ConfigError
+from dds_model.base.progress import note, progress
+from dds_model.config import SensorConfig, load_sensor, save_sensor
+from dds_model.data.io import read_capture
+from dds_model.diagnosis import discrepancy
+from dds_model.diagnosis.fit import (
+    EVAL_SEED_STREAM,
+    FLOOR_SEED_STREAM,
+    Fitted,
+    Observed,
+    Part,
+    evaluate,
+    fit,
+    sensor_with,
+    simulate,
+)
+from dds_model.diagnosis.nuisance import fit_nuisance
+from dds_model.diagnosis.rule import (
+    BOOTSTRAP_REPLICATES,
+    BOOTSTRAP_SEED,
+    STAT_TILE_PX,
+    Significance,
+    bootstrap_weights,
+    criterion,
+    paired,
+    significant,
+)
+from dds_model.sim import extensions
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+
+EXPLAINED_RATIO = 1.5  # nominal held-out score <= this x the floor: the nominal model explains the data
+MAX_NAMED = 3  # effects named in order at most (cause, next, ...)
+PARAM_PENALTY = 0.03  # candidates are ranked by score x (1 + PARAM_PENALTY x fitted parameters)
+REPEATABLE_SHARE = 0.3  # share of the nominal residual's mean square that repeats across frames: a deterministic error
+REPEATABLE_KEPT = 0.7  # ... which a cause must not leave mostly in place
+DEFAULT_TILE_PX = 12
+MIN_COMPARABLE = 200  # measured valid pixels in the comparison mask needed to diagnose at all
+
+
+@dataclass(frozen=True)
+class Candidate:
+    fitted: Fitted
+    score: discrepancy.Score
+    stats: discrepancy.TileStats
+    significance: Significance | None = None  # against the model it extends (set by ``judge``)
+
+    def row(self) -> dict:
+        sig = None if self.significance is None else self.significance.as_dict()
+        return {"effect": self.fitted.name, "parameters": _round(self.fitted.parameters),
+                "heldout_score_mm": _r(self.score.score_mm), "heldout_rmse_mm": _r(self.score.rmse_mm),
+                "significance": sig, "heldout": self.score.as_dict()}  # fmt: skip
+
+
+def _r(x: float, nd: int = 2):
+    return None if not math.isfinite(x) else round(float(x), nd)
+
+
+def _round(params: dict) -> dict:
+    return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in params.items()}
+
+
+def add_diagnose_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
+    p.add_argument(
+        "--out", required=True, help="report folder to create (diagnosis.json, sensor_extended.yaml, report.md)"
+    )
+    p.add_argument("--sensor", help="nominal sensor file (default: the capture folder's sensor.yaml)")
+    p.add_argument(
+        "--tile",
+        type=int,
+        default=DEFAULT_TILE_PX,
+        help=f"tile size of the one-frame checkerboard split, px ({DEFAULT_TILE_PX})",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of every simulated noise draw (default 0)")
+    p.add_argument("--effects", help="comma-separated extensions to consider (default: all registered)")
+    p.add_argument(
+        "--nuisance", action="store_true", help="fit the IR noise level first and compare effects against that "
+        "baseline (diagnose_nuisance; off by default: on the tests' data it doubled the floor and halved true gains)"
+    )  # fmt: skip
+
+
+def observe(capture, sensor: SensorConfig, sensor_source: str) -> Observed:
+    """Read the measured depth and ray trace every frame once. Raises ConfigError on frames that disagree."""
+    h, w = capture.sensor.height_px, capture.sensor.width_px
+    if (sensor.height_px, sensor.width_px) != (h, w):
+        raise ConfigError(sensor_source, "image", f"is {sensor.width_px} x {sensor.height_px}, the capture's frames "
+                          f"are {w} x {h}")  # fmt: skip
+    measured = torch.from_numpy(np.stack([capture.depth_mm(i).astype(np.float32) for i in range(len(capture.frames))]))
+    measured = measured[:, None] / MM_PER_M
+    pipe = DDSPipeline(sensor).eval()
+    scene = MitsubaScene(capture.scene)
+    rot = torch.from_numpy(np.stack([f.rotation for f in capture.frames])).float()
+    trans = torch.from_numpy(np.stack([f.translation for f in capture.frames])).float()
+    with torch.no_grad():
+        cap = pipe.capture_stage(scene, rot, trans)
+    ir, clean, shadow = cap.ir_clean, cap.depth_clean, cap.shadow
+    stamps = torch.tensor([f.stamp_ns for f in capture.frames], dtype=torch.float64)
+    time_s = ((stamps - stamps[0]) * 1e-9).float()
+    mask = discrepancy.comparison_mask(clean, shadow, sensor.block_size_px, (sensor.z_min_m, sensor.z_max_m))
+    comparable = int(((measured > 0) & mask).sum())
+    if comparable < MIN_COMPARABLE:
+        raise ConfigError(capture.root / "frames.csv", "depth", f"only {comparable} measured pixels with depth where "
+                          f"the scene has a surface in range (need {MIN_COMPARABLE}): every pixel invalid, or the "
+                          "scene/poses do not match the frames")  # fmt: skip
+    return Observed(measured, ir, clean, shadow, time_s, mask)
+
+
+def split(obs: Observed, tile: int) -> tuple[Part, Part, str]:
+    """(fitting part, held-out part, how): alternate frames, or a checkerboard of tiles for a single frame."""
+    n, _, h, w = obs.measured.shape
+    if n >= 2:
+        fit_f = list(range(0, n, 2))
+        held_f = list(range(1, n, 2))
+        ones = lambda k: torch.ones(k, 1, h, w, dtype=torch.bool)  # noqa: E731
+        return Part(fit_f, ones(len(fit_f))), Part(held_f, ones(len(held_f))), "alternate frames"
+    ty = torch.arange(h).view(h, 1) // tile
+    tx = torch.arange(w).view(1, w) // tile
+    board = ((ty + tx) % 2 == 0).view(1, 1, h, w)
+    return Part([0], board), Part([0], ~board), "checkerboard of tiles (one frame)"
+
+
+def floor_score(pipe: DDSPipeline, obs: Observed, part: Part, seed: int) -> discrepancy.Score:
+    """The score of one nominal simulation against another: what the score is when the model is right."""
+    with torch.no_grad():
+        pseudo, pseudo_valid, _ = simulate(pipe, obs, part.frames, seed + FLOOR_SEED_STREAM, draws=1)
+        depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
+    mask = obs.mask[part.frames] & part.mask
+    pseudo = torch.round(pseudo * MM_PER_M) / MM_PER_M  # whole mm, as a capture folder stores depth
+    args = (pseudo, pseudo_valid, depth, valid, obs.depth_clean[part.frames], mask)
+    return discrepancy.score(*args), discrepancy.tile_stats(*args, STAT_TILE_PX)
+
+
+def rank(c: Candidate) -> float:
+    s = c.score.score_mm
+    return s * (1 + PARAM_PENALTY * c.fitted.n_params) if math.isfinite(s) else math.inf
+
+
+def fit_all(names, nominal, base, obs, fit_part, held_part, seed, label) -> list[Candidate]:
+    out = []
+    for name in progress(names, label):
+        fitted = fit(name, nominal, base, obs, fit_part, seed)
+        pipe = DDSPipeline(sensor_with(nominal, fitted.blocks)).eval()
+        out.append(Candidate(fitted, *evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)))
+    return sorted(out, key=rank)
+
+
+def judge(cands: list[Candidate], reference: discrepancy.TileStats, weights) -> list[Candidate]:
+    """The candidates with their paired significance against the reference model's held-out statistics."""
+    return [replace(c, significance=paired(reference, c.stats, weights)) for c in cands]
+
+
+def choose(cands: list[Candidate], floor_mm: float, weights) -> Candidate | None:
+    """The best-ranked significant candidate (``diagnose_rule.significant``), unless another significant one beats it
+    significantly by the same paired rule: then that one (the best-ranked of those that do), and so on. The rank's
+    penalty per parameter only breaks what the data cannot tell apart; it does not overrule a significant
+    difference (a 12-knot depth field 0.62 floors above the nuisance lost on rank to ambient light 0.26 above it)."""
+    ok = [c for c in cands if significant(c.significance, floor_mm)]
+    if not ok:
+        return None
+    win = min(ok, key=rank)
+    while True:
+        better = [c for c in ok if c is not win and significant(paired(win.stats, c.stats, weights), floor_mm)]
+        if not better:
+            return win
+        win = min(better, key=rank)  # its score is lower than the last winner's: the loop ends
+
+
+def alternatives(win: Candidate, cands: list[Candidate], weights, floor_mm: float) -> list[dict]:
+    """The other significant candidates the held-out data does not tell from ``win``: the winner's paired gain over
+    each is not significant by the same rule (``diagnose_rule.significant``). The cause is the best-ranked of
+    them, but the data supports each about as well (e.g. a blur, speckle or ambient light: each a loss of the IR's
+    signal to noise)."""
+    out = []
+    for c in cands:
+        if c is win or not significant(c.significance, floor_mm):
+            continue
+        sig = paired(c.stats, win.stats, weights)
+        if not significant(sig, floor_mm):
+            out.append({"effect": c.fitted.name, "parameters": _round(c.fitted.parameters),
+                        "heldout_score_mm": _r(c.score.score_mm), "winner_gain_over_it": sig.as_dict()})  # fmt: skip
+    return out
+
+
+def unnamed_cause(before: float, floor: float, excess: Significance) -> str:
+    """With no significant effect: "none" when the nominal model explains the data (its score within
+    EXPLAINED_RATIO of the floor, or not significantly above it), else "unexplained"."""
+    if before <= EXPLAINED_RATIO * floor or not significant(excess, floor):
+        return "none"
+    return "unexplained"
+
+
+def leaves_repeatable(rep: dict) -> bool:
+    """True when most of the nominal residual repeats from frame to frame (a deterministic error: share >=
+    REPEATABLE_SHARE) and the extended model keeps most of it (>= REPEATABLE_KEPT). Needs two frames or more."""
+    before, after, total = rep["before"], rep["after"], rep["total_before"]
+    if before is None or after is None or not total:
+        return False
+    return before >= REPEATABLE_SHARE * total and after >= REPEATABLE_KEPT * before
+
+
+def candidate_floor(nominal, c: Candidate | None, obs, part, seed) -> discrepancy.Score | None:
+    if c is None:
+        return None
+    return floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, part, seed)
+
+
+def diagnose(
+    capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, seed: int = 0, effects=None, nuisance: bool = False
+) -> dict:
+    """Run the diagnosis and write R/diagnosis.json, R/sensor_extended.yaml, R/report.md (+ figures).
+
+    With ``nuisance`` the nominal model's IR noise level is fitted first (``diagnose_nuisance``) and every effect is
+    compared against that nuisance-absorbed baseline (off by default: see that module for what it cost).
+
+    Raises:
+        ConfigError: bad capture folder, sensor, options or data (nothing is written then).
+    """
+    from dds_model.diagnosis.report import write_report
+    from dds_model.diagnosis.structure import structure
+
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(out, "", "output folder exists and is not empty")
+    if tile < 4:
+        raise ConfigError("--tile", "", f"must be >= 4 px, got {tile}")
+    capture = read_capture(capture_dir)
+    source = str(sensor_path) if sensor_path else str(Path(capture_dir) / "sensor.yaml")
+    nominal = load_sensor(sensor_path) if sensor_path else capture.sensor
+    names = _effect_names(effects, nominal)
+    start = time.monotonic()
+    obs = observe(capture, nominal, source)
+    fit_part, held_part, how = split(obs, tile)
+    note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - start:.0f} s); scoring the nominal "
+         f"model on frames {held_part.frames}")  # fmt: skip
+    nominal_score = evaluate(DDSPipeline(nominal).eval(), obs, held_part, seed, STAT_TILE_PX)[0]
+    nuisance_row = None
+    if nuisance:
+        fitted_nuisance = fit_nuisance(nominal, obs, fit_part, seed)
+        nominal = fitted_nuisance.sensor  # from here on "nominal" is the nuisance-absorbed baseline
+        nuisance_row = {"parameters": fitted_nuisance.parameters}
+    pipe = DDSPipeline(nominal).eval()
+    before, before_stats = evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)
+    floor, floor_stats = floor_score(pipe, obs, held_part, seed)
+    if nuisance_row is not None:
+        nuisance_row["heldout_score_mm"] = {"nominal": _r(nominal_score.score_mm), "nuisance": _r(before.score_mm)}
+    absorbed = f", nuisance-absorbed {before.score_mm:.2f} mm" if nuisance else ""
+    note(f"diagnose: nominal score {nominal_score.score_mm:.2f} mm{absorbed}, floor {floor.score_mm:.2f} mm "
+         f"({time.monotonic() - start:.0f} s); fitting {len(names)} extensions")  # fmt: skip
+    units = before_stats.crps_sum.size // len(held_part.frames)
+    weights = bootstrap_weights(len(held_part.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
+    excess = paired(before_stats, floor_stats, weights)  # how far above its floor the nominal model is
+    # Rounds: fit every candidate on top of the effects named so far, name the best significant one; the next round
+    # refits only the candidates that were significant in this one (an effect that does not help on its own is not
+    # tried on top: a stated shortcut that saves most of the later rounds).
+    rounds, named, alike = [], [], []
+    reference, names_left, base = before_stats, names, {}
+    for k in range(MAX_NAMED):
+        label = "diagnose" if k == 0 else f"effect {k + 1} on top"
+        cands = judge(fit_all(names_left, nominal, base, obs, fit_part, held_part, seed, label), reference, weights)
+        rounds.append(cands)
+        win = choose(cands, floor.score_mm, weights)
+        if win is None:
+            break
+        named.append(win)
+        alike.append(alternatives(win, cands, weights, floor.score_mm))
+        reference, base = win.stats, win.fitted.blocks
+        names_left = [c.fitted.name for c in cands if c is not win and significant(c.significance, floor.score_mm)]
+        if not names_left:
+            break
+    named_floors = [floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, held_part, seed)[0]
+                    for c in named]  # fmt: skip
+    cause = named[0].fitted.name if named else unnamed_cause(before.score_mm, floor.score_mm, excess)
+    winner = named[0] if named else None
+    final_blocks = named[-1].fitted.blocks if named else {}
+    extended = sensor_with(nominal, final_blocks)
+    after = named[-1].score if named else before
+    after_floor = named_floors[-1] if named else floor
+    chain = []
+    prev, prev_floor = before, floor
+    for c, c_floor, alt in zip(named, named_floors, alike, strict=True):
+        chain.append({**c.row(), "gain": _r(_gain(prev, c.score, prev_floor, c_floor), 3), "alternatives": alt})
+        prev, prev_floor = c.score, c_floor
+    result = {
+        "cause": cause,
+        "parameters": _round(winner.fitted.parameters) if winner else {},
+        "significance": winner.significance.as_dict() if winner else None,
+        "alternatives": chain[0]["alternatives"] if chain else [],
+        "heldout_rmse_mm": {"before": _r(before.rmse_mm), "after": _r(after.rmse_mm)},
+        "heldout_score_mm": {
+            "before": _r(before.score_mm),
+            "after": _r(after.score_mm),
+            "floor": _r(floor.score_mm),
+            "floor_after": _r(after_floor.score_mm),
+        },
+        "nominal_heldout_score_mm": _r(nominal_score.score_mm),
+        "nuisance": nuisance_row,
+        "excess_over_floor": excess.as_dict(),
+        "gain": chain[0]["gain"] if chain else 0.0,
+        "heldout": {
+            "before": before.as_dict(),
+            "after": after.as_dict(),
+            "floor": floor.as_dict(),
+            "floor_after": after_floor.as_dict(),
+        },
+        "candidates": [c.row() for c in rounds[0]],
+        "named": chain,
+        "next": chain[1] if len(chain) > 1 else None,
+        "next_candidates": [c.row() for c in rounds[1]] if len(rounds) > 1 else [],
+        "fit_frames": fit_part.frames,
+        "heldout_frames": held_part.frames,
+        "split": how,
+        "criterion": {
+            **criterion(),
+            "explained_ratio": EXPLAINED_RATIO,
+            "param_penalty": PARAM_PENALTY,
+            "max_named": MAX_NAMED,
+            "tile_px": tile,
+        },  # fmt: skip
+    }
+    note(f"diagnose: named {[c.fitted.name for c in named] or cause} ({time.monotonic() - start:.0f} s); residual "
+         "structure and report")  # fmt: skip
+    with torch.no_grad():
+        every = list(range(len(capture.frames)))
+        sim_before = simulate(pipe, obs, every, seed + EVAL_SEED_STREAM)[:2]
+        sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
+    result["structure"], arrays = structure(obs, nominal, sim_before, sim_after, held_part)
+    if winner is not None and leaves_repeatable(result["structure"]["repeatable_mm2"]):
+        # The winner fits the distribution but leaves the frame-to-frame repeatable residual: it absorbed a
+        # deterministic error as noise. Not a cause; the extended sensor stays nominal.
+        result["cause"] = cause = "unexplained"
+        result["parameters"], result["next"], result["named"], result["significance"] = {}, None, [], None
+        result["alternatives"] = []
+        result["rejected"] = {
+            "effect": winner.fitted.name,
+            "why": "leaves the repeatable residual",
+            "heldout_score_mm": result["heldout_score_mm"]["after"],
+            "gain": result["gain"],
+        }
+        result["heldout_score_mm"].update(after=result["heldout_score_mm"]["before"], floor_after=_r(floor.score_mm))
+        result["heldout_rmse_mm"]["after"] = result["heldout_rmse_mm"]["before"]
+        result["heldout"].update(after=before.as_dict(), floor_after=floor.as_dict())
+        result["gain"] = 0.0
+        extended = nominal
+    if cause == "unexplained":
+        result["correlates_with"] = result["structure"]["correlations"][0]["factor"]
+    _write(out, result, extended, lambda d: write_report(d, result, arrays, obs))
+    return result
+
+
+def _gain(before, after, floor, after_floor) -> float:
+    """Share of the score above its floor that ``after`` removes (each Score against its own model's floor); 0 when
+    ``before`` is at its floor already (nothing to gain)."""
+    excess = before.score_mm - floor.score_mm
+    if not excess > 0:
+        return 0.0
+    return 1.0 - (after.score_mm - after_floor.score_mm) / excess
+
+
+def _effect_names(effects, nominal: SensorConfig) -> list[str]:
+    known = extensions.registry()
+    if effects is None:
+        names = list(known)
+    else:
+        names = [t.strip() for t in str(effects).split(",") if t.strip()]
+        for n in names:
+            if n not in known:
+                raise ConfigError("--effects", n, f"unknown extension (known: {', '.join(known)})")
+    # An extension the nominal sensor already has is part of the nominal model, not a candidate.
+    return [n for n in names if n not in nominal.extensions]
+
+
+def _write(out: Path, result: dict, extended: SensorConfig, report) -> None:
+    """Write everything into a temporary folder beside ``out`` and rename it into place (all or nothing; a killed
+    run's temporary is removed by the next run on the same ``out``: ``atomic.atomic_folder``)."""
+    with atomic_folder(out) as tmp:
+        (tmp / "diagnosis.json").write_text(json.dumps(result, indent=1) + "\n")
+        save_sensor(extended, tmp / "sensor_extended.yaml")
+        report(tmp)
+
+
+def run_diagnose_cli(args: argparse.Namespace) -> int:
+    result = diagnose(args.capture, args.out, args.sensor, args.tile, args.seed, args.effects, nuisance=args.nuisance)
+    rm = result["heldout_score_mm"]
+    print(f"cause: {result['cause']} {json.dumps(result['parameters'])}  held-out score {rm['before']} -> "
+          f"{rm['after']} mm (floor {rm['floor']} mm)  report: {Path(args.out) / 'report.md'}")  # fmt: skip
+    return 0

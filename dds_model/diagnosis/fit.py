@@ -1,0 +1,297 @@
+"""Fitting and scoring model extensions for ``dds diagnose``.
+
+The ray tracing of every measured frame is done once (``Observed``: noise-free IR, clean depth, shadow); a candidate
+sensor then only re-runs what its extensions change. ``disparity`` and ``depth`` stage candidates act after the
+matcher, so the matcher's output for a few fixed noise draws is cached and each Adam step costs a few tensor ops;
+``ir`` stage candidates re-run the sensor noise and the matcher (with gradients) at every step.
+
+Every candidate is fitted the same way: Adam on its ``fittable`` coordinates, minimising ``discrepancy.loss`` on the
+fitting part of the data; extensions with a ``prefit`` (the lattice of ``disparity_quantization``) first fit what has
+no gradient from the measured values alone. Nothing here knows which effect the data holds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+
+import torch
+
+from dds_model.config import SensorConfig
+from dds_model.diagnosis import discrepancy
+from dds_model.diagnosis.discrepancy import Score, TileStats
+from dds_model.sim import extensions
+from dds_model.sim.pipeline import Captured, DDSPipeline, Sensed
+from dds_model.train.losses import border_mask, soft_validity
+
+DRAWS = 2  # simulated noise draws per frame (pooled per tile)
+# Adam's step in every extension's coordinate (units put an effect's plausible range at a few units; a log
+# coordinate moves by e^lr per step); with the cosine decay a fit can travel about steps x lr / 2 units.
+LR_AFTER_MATCHER, STEPS_AFTER_MATCHER = 0.3, 150
+LR_IR, STEPS_IR = 0.25, 30
+# What a fit looks at in a large capture (``_views``; the tests' captures are fitted whole): two fitting frames, bands
+# of rows, and an after-matcher fit's loss on a fixed random subset of their pixels.
+FIT_FRAMES = 2
+FIT_PIXELS = 40_000  # per frame: larger frames are fitted on bands of rows
+AFTER_MATCHER_FIT_PIXELS = 60_000
+BAND_ROWS = 48
+# Share of the fitting pixels with the largest CRPS that an effect's fit leaves out (``discrepancy.loss``'s trim): a
+# robust loss against what no effect models (pose errors at surfaces' edges, the data's own matcher's outliers).
+FIT_TRIM = 0.0
+SOFT_VALID_T = 0.05  # temperature of the soft validity (as losses.LossConfig)
+EVAL_SEED_STREAM = 7919  # held-out scoring draws use seeds offset by this (fixed across candidates)
+FLOOR_SEED_STREAM = 104729  # the floor's pseudo-measured draw
+
+
+@dataclass(frozen=True)
+class Observed:
+    """Measured frames with their noise-free simulation. Tensors (N, 1, H, W) unless said."""
+
+    measured: torch.Tensor  # measured depth, m, 0 invalid
+    ir_clean: torch.Tensor  # noise-free IR of the nominal capture
+    depth_clean: torch.Tensor  # noise-free depth, m
+    shadow: torch.Tensor  # shadow probability
+    time_s: torch.Tensor  # (N,) seconds since the first frame
+    mask: torch.Tensor  # bool: comparable pixels (discrepancy.comparison_mask)
+    matched: dict = field(default_factory=dict)  # matcher outputs of fixed draws, by IR model (``simulate``)
+
+    @property
+    def valid(self) -> torch.Tensor:
+        return self.measured > 0
+
+
+@dataclass(frozen=True)
+class Part:
+    """A part of the data: frames and, per frame, the pixels that belong to it ((F, 1, H, W) bool)."""
+
+    frames: list[int]
+    mask: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Fitted:
+    """A fitted candidate: the extension blocks of the sensor and the candidate's own fitted parameters."""
+
+    name: str
+    blocks: dict  # every extension block of the candidate sensor (earlier winners included)
+    parameters: dict  # this extension's fittable parameters, fitted
+    n_params: int
+
+
+def sensor_with(nominal: SensorConfig, blocks: dict) -> SensorConfig:
+    return nominal.replace(extensions={**nominal.extensions, **blocks})
+
+
+def windowed(sensor: SensorConfig) -> SensorConfig:
+    """The sensor searching only the disparities of each frame's z-buffer range (paper 3.1.1), for fitting: 5 .. 15x
+    faster with gradients. Scores are always computed with the sensor's own search (a device searches its whole
+    range, and how often it mismatches far is part of what is compared)."""
+    return sensor.replace(matching=replace(sensor.matching, zbuffer_range=True))
+
+
+def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, draws: int = DRAWS, soft: bool = False):
+    """``draws`` noise draws of ``frames``, seeds fixed by ``seed``: depth (F, S, H, W) m, validity (F, S, H, W) and,
+    with ``soft``, a straight-through soft validity (the hard one forward, sigmoid(peak) gradients backward).
+
+    Without ``soft`` (no gradients) the matcher's outputs are kept in ``obs.matched`` by IR model (the sensor's
+    ``ir`` stage blocks), frames and seed: a candidate that acts after the matcher re-runs only the disparity and
+    depth stages, with the same result as ``DDSPipeline.run``.
+    """
+    if not soft:
+        return _simulate_cached(pipe, obs, frames, seed, draws)
+    depth, valid, soft_valid = [], [], []
+    f = frames
+    for s in range(draws):
+        gen = torch.Generator().manual_seed(seed + s)
+        res = pipe.run(Captured(obs.ir_clean[f], obs.depth_clean[f], obs.shadow[f]), obs.time_s[f], gen)
+        depth.append(res.depth)
+        valid.append(res.valid)
+        if soft:
+            inside = border_mask(res.peak.shape, pipe.cfg.block_size_px)
+            p = soft_validity(res.peak, res.shadow, pipe.cfg.matching.min_zncc, SOFT_VALID_T, inside)
+            soft_valid.append(res.valid.to(p.dtype) + (p - p.detach()))
+    soft_out = torch.cat(soft_valid, 1) if soft else None
+    return torch.cat(depth, 1), torch.cat(valid, 1), soft_out
+
+
+def _sensed(obs: Observed, frames) -> Sensed:
+    """The maps the post-process reads (the noise-free IR stands in for the recorded one, which nothing after the
+    matcher reads)."""
+    return Sensed(obs.ir_clean[frames], obs.shadow[frames], obs.depth_clean[frames])
+
+
+def _ir_model(pipe: DDSPipeline) -> str:
+    ir = {n: b for n, b in pipe.cfg.extensions.items() if extensions.registry()[n].stage == "ir"}
+    noise = pipe.cfg.noise  # the sensor's f_n too: the nuisance fit changes it (``diagnose_nuisance``)
+    return json.dumps([ir, pipe.cfg.matching.zbuffer_range, noise.mu_n, noise.sigma_n], sort_keys=True)
+
+
+def _simulate_cached(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, draws: int):
+    f = frames
+    depth, valid = [], []
+    with torch.no_grad():
+        for s in range(draws):
+            key = (_ir_model(pipe), tuple(f), seed + s)
+            if key not in obs.matched:
+                gen = torch.Generator().manual_seed(seed + s)
+                sensed = pipe.sense_stage(Captured(obs.ir_clean[f], obs.depth_clean[f], obs.shadow[f]), gen)
+                obs.matched[key] = (pipe.match_stage(sensed, pipe.search_window(obs.depth_clean[f])), gen.get_state())
+            matched, state = obs.matched[key]
+            gen = torch.Generator()
+            gen.set_state(state)  # the post-process draws where ``DDSPipeline.run`` would, after the sensor noise
+            res = pipe.post_stage(pipe.depth_stage(matched, obs.time_s[f]), _sensed(obs, f), gen)
+            depth.append(res.depth)
+            valid.append(res.valid)
+    return torch.cat(depth, 1), torch.cat(valid, 1), None
+
+
+def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int, tile: int) -> tuple[Score, TileStats]:
+    """The discrepancy on ``part`` with fixed noise draws (the same for every candidate), and its per-tile sums
+    (``tile`` px) for the paired comparison of ``diagnose_rule``."""
+    with torch.no_grad():
+        depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
+    f = part.frames
+    args = (obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], obs.mask[f] & part.mask)
+    return discrepancy.score(*args), discrepancy.tile_stats(*args, tile)
+
+
+def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig) -> dict:
+    """Parameters an extension fits from the measured values alone (no gradient), or {}."""
+    if not cls.prefitted:
+        return {}
+    f = part.frames
+    sel = obs.valid[f] & obs.mask[f] & part.mask
+    out = cls.prefit_depths(obs.measured[f][sel], sensor.focal_baseline)
+    return {k: out[k] for k in cls.prefitted}
+
+
+def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part, seed: int) -> Fitted:
+    """Fit extension ``name`` on top of the extension blocks ``base`` (earlier winners, kept fixed)."""
+    cls = extensions.registry()[name]
+    block = {**cls.defaults, **cls.fit_start}
+    block.update(prefit_block(cls, obs, part, nominal))
+    sensor = windowed(sensor_with(nominal, {**base, name: block}))
+    views = _views(sensor, obs, part, rows=not getattr(cls, "whole_image", False))
+    pipes = [DDSPipeline(v[0]).eval() for v in views]
+    for pipe in pipes:
+        for p in pipe.parameters():
+            p.requires_grad_(False)
+    ext = pipes[0].extensions[name]
+    for pipe in pipes[1:]:
+        pipe.extensions[name].coords = ext.coords  # one set of parameters for every band
+    params = list(ext.coords.values())
+    for p in params:
+        p.requires_grad_(True)
+    if params:
+        _descend([(pipe, o, pt) for pipe, (_, o, pt) in zip(pipes, views, strict=True)], ext, seed)
+    fitted = ext.block()
+    return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in (*cls.fittable, *cls.prefitted)},
+                  len(cls.fittable) + len(cls.prefitted))  # fmt: skip
+
+
+def _views(sensor: SensorConfig, obs: Observed, part: Part, rows: bool) -> list[tuple[SensorConfig, Observed, Part]]:
+    """What a fit looks at: at most FIT_FRAMES fitting frames (the first and the last, so a drift keeps its time
+    span) and, with ``rows``, in frames of more than FIT_PIXELS pixels, BAND_ROWS-row bands spread evenly over the
+    image from its top to its bottom, each seen by the sensor cropped to it (the same camera: height and principal
+    point moved, so references, rays and an extension's pixel coordinates are those of the full frame's rows). The
+    band edges are left out of the loss. An extension whose parameters span the whole image (``whole_image = True``)
+    is fitted on whole frames. The tests' captures (4 frames of 160 x 120: 2 fitting frames) are fitted whole."""
+    keep = sorted({0, len(part.frames) - 1}) if len(part.frames) > FIT_FRAMES else list(range(len(part.frames)))
+    frames = [part.frames[k] for k in keep]
+    _, _, h, w = obs.measured.shape
+    n_bands = math.ceil(FIT_PIXELS / (BAND_ROWS * w))
+    if not rows or h * w <= FIT_PIXELS or n_bands * BAND_ROWS >= h:
+        rows = [(0, h)]
+    else:
+        starts = torch.linspace(0, h - BAND_ROWS, n_bands).round().long().tolist()
+        rows = [(r0, r0 + BAND_ROWS) for r0 in starts]
+    edge = sensor.block_size_px // 2
+    out = []
+    for r0, r1 in rows:
+        band = sensor.replace(height_px=r1 - r0, cy_px=sensor.cy_px - r0) if (r0, r1) != (0, h) else sensor
+        mask = obs.mask[frames, :, r0:r1].clone()
+        if (r0, r1) != (0, h):
+            mask[..., :edge, :] = False
+            mask[..., -edge:, :] = False
+        cut = [x[frames][..., r0:r1, :] for x in (obs.measured, obs.ir_clean, obs.depth_clean, obs.shadow)]
+        view = Observed(*cut, obs.time_s[frames], mask)
+        out.append((band, view, Part(list(range(len(frames))), part.mask[keep][..., r0:r1, :])))
+    return out
+
+
+def _descend(views, ext, seed: int) -> None:
+    """Adam on ``ext``'s coordinates; ``views``: (pipeline, observed, part) triples whose losses add, weighted by
+    their pixels (one for after-matcher fits, the bands of ``_views`` for ir fits)."""
+    params = list(ext.coords.values())
+    after_matcher = ext.stage != "ir"
+    steps, lr = (STEPS_AFTER_MATCHER, LR_AFTER_MATCHER) if after_matcher else (STEPS_IR, LR_IR)
+    opt = torch.optim.Adam(params, lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.5 * (1 + math.cos(math.pi * k / steps)) + 0.02)
+    prepared = []
+    for pipe, obs, part in views:
+        f = part.frames
+        mask = obs.mask[f] & part.mask
+        pick = _subsample(mask, seed) if after_matcher else None
+        data = [obs.measured[f], obs.valid[f], obs.depth_clean[f]]
+        data = [_gather(x, pick) for x in data] if pick is not None else data
+        mask = torch.ones_like(data[1]) if pick is not None else mask
+        cached = _match_cache(pipe, obs, f, seed) if after_matcher else None
+        prepared.append((pipe, obs, f, data, mask, discrepancy.depth_bins(data[2], mask), cached, pick))
+    total = sum(float(p[4].sum()) for p in prepared)
+    for _ in range(steps):
+        opt.zero_grad()
+        loss = 0.0
+        for pipe, obs, f, (measured, valid_m, clean), mask, bins, cached, pick in prepared:
+            if after_matcher:
+                depth, valid = _after_matcher(pipe, cached, obs, f)
+                if pick is not None:
+                    depth, valid = _gather(depth, pick), _gather(valid, pick)
+                soft = valid.to(depth.dtype)
+            else:
+                # The same noise draws at every step (common random numbers): the loss is then a smooth function of
+                # the parameters and its gradient does not flip sign with the draw.
+                depth, valid, soft = simulate(pipe, obs, f, seed, soft=True)
+            part_loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, bins, FIT_TRIM)
+            loss = loss + part_loss * (float(mask.sum()) / max(total, 1.0))
+        if not isinstance(loss, torch.Tensor) or not loss.requires_grad:
+            return
+        loss.backward()
+        opt.step()
+        sched.step()
+
+
+def _subsample(mask: torch.Tensor, seed: int) -> torch.Tensor | None:
+    """A fixed random subset of AFTER_MATCHER_FIT_PIXELS of the masked pixels (flat indices into (F, H, W)), or None
+    when there are fewer: the loss of an after-matcher fit is a mean over pixels, and its cost is in the pixels."""
+    where = torch.nonzero(mask[:, 0].reshape(-1)).squeeze(1)
+    if where.numel() <= AFTER_MATCHER_FIT_PIXELS:
+        return None
+    gen = torch.Generator().manual_seed(seed)
+    return where[torch.randperm(where.numel(), generator=gen)[:AFTER_MATCHER_FIT_PIXELS]].sort().values
+
+
+def _gather(x: torch.Tensor, pick: torch.Tensor) -> torch.Tensor:
+    """(F, S, H, W) -> (1, S, P, 1): the picked pixels of every draw (the loss only needs pixels, not images)."""
+    f, s, h, w = x.shape
+    return x.transpose(0, 1).reshape(s, f * h * w)[:, pick].reshape(1, s, -1, 1)
+
+
+def _match_cache(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int):
+    """The matcher's raw (disparity, valid) for DRAWS noise draws of ``frames``, each (F, 1, H, W): those of
+    ``simulate`` (kept in ``obs.matched``, so every after-matcher candidate on the same IR model shares them)."""
+    out = []
+    for s in range(DRAWS):
+        _simulate_cached(pipe, obs, frames, seed + s, 1)
+        out.append(obs.matched[(_ir_model(pipe), tuple(frames), seed + s)][0])
+    return out
+
+
+def _after_matcher(pipe: DDSPipeline, cached, obs: Observed, frames: list[int]):
+    depth, valid = [], []
+    for s, matched in enumerate(cached):
+        gen = torch.Generator().manual_seed(s)  # the post-process's own noise, if any, fixed per draw
+        res = pipe.post_stage(pipe.depth_stage(matched, obs.time_s[frames]), _sensed(obs, frames), gen)
+        depth.append(res.depth)
+        valid.append(res.valid)
+    return torch.cat(depth, 1), torch.cat(valid, 1)

@@ -1,0 +1,486 @@
+"""``dds optimize``: inverse problems solved through the simulator's gradients (paper 4.3, Figure 6).
+
+Tasks (``TASKS``):
+
+- ``pose-for-precision`` (Fig. 6B): an object (a plane, say, tilted by alpha) is rotated about its own origin to
+  minimise the L1 error between its simulated depth and its noise-free depth (on the pixels with depth), averaged
+  over ``NOISE_SEEDS`` fixed noise draws, so the objective is one deterministic function. Gradients run through
+  the whole simulator: Mitsuba's AD of the hit points (``scene.ObjectMotion``), the pattern lookup, the soft block
+  matcher and the depth conversion; the noise-free depth's own dependence on the pose is kept too.
+- ``pattern-for-scene`` (Fig. 6C): the scene stays as it is and the projector's pattern image (every cell's
+  intensity, kept in [0, 1]) is optimised for the same L1 error; the references are rendered from the pattern being
+  optimised, so both sides of the matching follow it. Whether the gain generalises is measured on held-out scenes:
+  the objects turned by HELD_OUT_TILTS_DEG about the world's y axis, under other noise draws. One band only: the
+  capture is monochrome (one IR band, one reflectance per object), so the paper's spectral variant does not apply.
+  The optimised pattern is written as ``pattern.png`` (16-bit) and the sensor file names it.
+- ``pose-from-scan``: the pose of a known object is recovered from a measured depth frame (``--capture``: frame 0 and
+  its camera pose) by matching the simulation's ray-traced (noise-free) depth of the scene to the measured depth, with
+  a robust loss over the pixels valid in the measurement: Geman-McClure, rho(r) = r^2 / (r^2 + c^2), bounded, so
+  pixels the wrong pose puts on another surface (silhouettes, which carry no gradient through a ray trace) stop
+  pulling; coarse to fine: every ``stride``-th pixel with a wide c first, then denser pixels and a narrower c
+  (``POSE_SCHEDULE``). The object's translation and rotation are fitted together (Adam, the rotation in degrees).
+  When the capture's own scene.yaml holds the object, the rotation and translation errors against it are reported.
+
+The scene's camera is the capture's first pose for ``pose-from-scan`` and the origin (identity) otherwise, as in
+``dds simulate``. Every run writes ``scene.yaml`` and ``sensor.yaml`` (the optimised files, the formats of the
+inputs, so ``dds simulate`` takes them), ``history.csv`` (loss and parameters per step), ``before.png`` /
+``after.png``, ``result.json`` (and ``pattern.png``) into ``--out``, which appears complete or not at all.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dds_model.base.atomic import atomic_folder, check_outputs
+from dds_model.base.conventions import matrix_to_rpy_deg, pixel_rays_optical, rpy_deg_to_matrix
+from dds_model.base.errors import ConfigError, DDSError
+from dds_model.base.progress import progress
+from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor, save_sensor, scene_to_dict
+from dds_model.data.io import read_capture, write_png_u16
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene, ObjectMotion
+
+TASKS = ("pose-for-precision", "pattern-for-scene", "pose-from-scan")
+OUTPUT_FILES = ("scene.yaml", "sensor.yaml", "pattern.png", "history.csv", "before.png", "after.png", "result.json")
+# (steps, learning rate) per task: Adam's step is about lr per parameter unit (degrees; metres for translations).
+DEFAULTS = {"pose-for-precision": (60, 2.0), "pattern-for-scene": (60, 0.05), "pose-from-scan": (60, 0.5)}
+MAX_STEPS = 10_000
+LR_FLOOR = 0.05  # the learning rate decays (cosine) to this share of --lr by the last step
+MAX_LR = 100.0
+NOISE_SEEDS = 2  # noise draws averaged per step (seed, seed + 1)
+# pattern-for-scene: the held-out scenes are the scene's objects turned by these angles about the world's y axis
+# (each about its own origin), under other noise draws (HELD_OUT_SEED_OFFSET + seed, + 1).
+HELD_OUT_TILTS_DEG = (-15.0, 15.0)
+HELD_OUT_SEED_OFFSET = 100
+# pattern-for-scene's training draws its noise afresh every step (seed + TRAIN_SEED_OFFSET + 2 step, + 1): with fixed
+# draws the training L1 fell about twice as fast as the held-out one (the pattern learns the draws).
+TRAIN_SEED_OFFSET = 1000
+HOLE_WEIGHT_M = 0.2  # metres of loss per unit of mean ZNCC deficit below min_zncc + HOLE_MARGIN
+HOLE_MARGIN = 0.05
+PATTERN_PNG_MAX = 65535
+TRANSLATION_LR_PER_DEG = 0.01  # pose-from-scan: metres of translation step per degree of rotation step
+RESIDUAL_INLIER_M = 0.05  # pose-from-scan's report: pixels within this of the fitted surface are its inliers
+# pose-from-scan's coarse-to-fine schedule: (share of the steps, pixel stride, Geman-McClure scale c in metres).
+POSE_SCHEDULE = ((0.3, 4, 0.10), (0.4, 2, 0.10), (0.3, 1, 0.05))
+
+
+@dataclass(frozen=True)
+class Problem:
+    """What a task optimises: the sensor, the scene, the object's index, the camera pose, and (pose-from-scan) the
+    measured depth (H, W) metres, 0 = no data, and the object's true pose if the capture holds it."""
+
+    sensor: SensorConfig
+    scene: SceneConfig
+    index: int
+    rotation: torch.Tensor
+    translation: torch.Tensor
+    measured: np.ndarray | None = None
+    truth: tuple[np.ndarray, np.ndarray] | None = None  # (rotation (3, 3), translation (3,)) of the object
+
+
+def object_index(scene: SceneConfig, name: str | None) -> int:
+    """The index of the object called ``name`` (None: the scene's only object, else an error naming the choices)."""
+    names = [o.name for o in scene.objects]
+    if name is None:
+        if len(names) == 1:
+            return 0
+        raise DDSError(f"--object: the scene has {len(names)} objects ({', '.join(names)}); name the one to optimise")
+    if name not in names:
+        raise ConfigError(scene.source, "objects", f"no object named {name!r} (objects: {', '.join(names)})")
+    return names.index(name)
+
+
+def moved_scene(scene: SceneConfig, index: int, rpy_deg: np.ndarray, translation: np.ndarray) -> SceneConfig:
+    """The scene with object ``index`` moved as ObjectMotion moves it (rotation about its origin, world axes)."""
+    obj = scene.objects[index]
+    r = rpy_deg_to_matrix(rpy_deg) @ rpy_deg_to_matrix(obj.pose.rotation_rpy_deg)
+    pose = replace(obj.pose, translation=tuple(float(v) for v in np.add(obj.pose.translation, translation)),
+                   rotation_rpy_deg=tuple(float(v) for v in matrix_to_rpy_deg(r)))  # fmt: skip
+    objects = list(scene.objects)
+    objects[index] = replace(obj, pose=pose)
+    return replace(scene, objects=tuple(objects))
+
+
+def object_pose(scene: SceneConfig, index: int) -> tuple[np.ndarray, np.ndarray]:
+    obj = scene.objects[index]
+    return rpy_deg_to_matrix(obj.pose.rotation_rpy_deg), np.asarray(obj.pose.translation, dtype=np.float64)
+
+
+def rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle of the rotation a^T b, degrees."""
+    c = (np.trace(a.T @ b) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def line_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between the lines along unit vectors a and b (sign ignored), 0 .. 90 deg."""
+    return math.degrees(math.acos(min(1.0, abs(float(a @ b)))))
+
+
+def facing_angle_deg(scene: SceneConfig, index: int, camera_rotation: np.ndarray) -> float:
+    """Angle between the object's local z axis (a plane's normal) and the camera's optical axis, 0 .. 90 deg."""
+    normal = object_pose(scene, index)[0][:, 2]
+    return line_angle_deg(normal, np.asarray(camera_rotation, dtype=np.float64)[:, 2])
+
+
+def _motion(n_obj: int, index: int, rpy: torch.Tensor, translation: torch.Tensor | None = None) -> ObjectMotion:
+    """An ObjectMotion that moves object ``index`` only (the parameters are its (3,) rotation and translation)."""
+    rows = torch.zeros(n_obj, 3)
+    one = torch.nn.functional.one_hot(torch.tensor(index), n_obj).to(torch.float32)[:, None]
+    rot = rows + one * rpy[None]
+    trans = None if translation is None else rows + one * translation[None]
+    return ObjectMotion(translation=trans, rotation_rpy_deg=rot)
+
+
+def precision_loss(pipe: DDSPipeline, scene: MitsubaScene, problem: Problem, motion: ObjectMotion, seed: int,
+                   hole_weight: float = 0.0):  # fmt: skip
+    """Mean over NOISE_SEEDS draws of the L1 error (m) between simulated and noise-free depth on valid pixels; and
+    the last draw's (H, W) error map (m, NaN where no depth).
+
+    ``hole_weight`` > 0 adds hole_weight x the mean over surface pixels of max(0, min_zncc + HOLE_MARGIN - peak):
+    the L1 over valid pixels alone can be lowered by losing the worst pixels (validity itself has no gradient), the
+    correlation peak that decides validity has one."""
+    total, err_map = 0.0, None
+    tau = pipe.cfg.matching.min_zncc + HOLE_MARGIN
+    for k in range(NOISE_SEEDS):
+        gen = torch.Generator().manual_seed(seed + k)
+        res = pipe(scene, problem.rotation, problem.translation, motion, gen)
+        valid = res.valid & (res.depth_clean > 0)
+        err = (res.depth - res.depth_clean).abs()
+        total = total + (err * valid).sum() / valid.sum().clamp_min(1) / NOISE_SEEDS
+        if hole_weight > 0:
+            surface = res.depth_clean > 0
+            deficit = (torch.relu(tau - res.peak) * surface).sum() / surface.sum().clamp_min(1)
+            total = total + hole_weight * deficit / NOISE_SEEDS
+        err_map = torch.where(valid, err, torch.full_like(err, math.nan))[0, 0].detach().numpy()
+    return total, err_map
+
+
+def scan_loss(rays: torch.Tensor, scene: MitsubaScene, problem: Problem, motion: ObjectMotion, stride: int, c: float):
+    """Geman-McClure loss between the ray-traced depth and the measured one on every ``stride``-th pixel valid in
+    the measurement; and the (H, W) residual map (m, NaN where not compared) at that stride. ``rays``: the sensor's
+    (H, W, 3) pixel rays, optical frame."""
+    rays = rays[::stride, ::stride]
+    measured = torch.from_numpy(problem.measured[::stride, ::stride].astype(np.float32))
+    hits = scene.trace_camera(rays.reshape(-1, 3), problem.rotation, problem.translation, problem.sensor.baseline_m,
+                              motion)  # fmt: skip
+    z = hits.points[:, 2].reshape(measured.shape)
+    use = (measured > 0) & hits.hit.reshape(measured.shape)
+    r = torch.where(use, z - measured, torch.zeros_like(z))
+    rho = r * r / (r * r + c * c)
+    loss = (rho * use).sum() / use.sum().clamp_min(1)
+    return loss, torch.where(use, r, torch.full_like(r, math.nan)).detach().numpy()
+
+
+def _figure(err_m: np.ndarray, title: str, path: Path, signed: bool = False) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 4.0))
+    mm = err_m * 1000.0
+    finite = mm[np.isfinite(mm)]
+    top = float(np.percentile(np.abs(finite), 99)) if finite.size else 1.0
+    im = ax.imshow(mm, cmap="coolwarm" if signed else "magma", vmin=-top if signed else 0.0, vmax=max(top, 1e-3))
+    fig.colorbar(im, ax=ax, label="depth residual (mm)" if signed else "|depth error| (mm)")
+    ax.set_title(title, fontsize=9)
+    ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _frozen_pipeline(sensor: SensorConfig) -> DDSPipeline:
+    """The sensor's pipeline in eval mode with no parameter requiring grad (only what a task optimises does)."""
+    pipe = DDSPipeline(sensor).eval()
+    for p in pipe.parameters():
+        p.requires_grad_(False)
+    return pipe
+
+
+def _optimise_pose_for_precision(problem: Problem, steps: int, lr: float, seed: int):
+    pipe = _frozen_pipeline(problem.sensor)
+    ms = MitsubaScene(problem.scene)
+    rpy = torch.zeros(3, requires_grad=True)
+    opt = torch.optim.Adam([rpy], lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=LR_FLOOR * lr)
+    history = []
+    state = {"loss": math.nan}
+
+    def line() -> str:
+        return f"L1 {state['loss'] * 1000:.3f} mm"
+
+    with torch.no_grad():
+        before, first_map = precision_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy), seed)
+    for step in progress(range(steps), "optimize pose-for-precision", status=line):
+        opt.zero_grad()
+        motion = _motion(ms.num_objects, problem.index, rpy)
+        loss, _ = precision_loss(pipe, ms, problem, motion, seed + TRAIN_SEED_OFFSET + 2 * step)
+        loss.backward()
+        state["loss"] = float(loss.detach())
+        history.append({"step": step, "loss": float(loss.detach()), **_rpy_columns(rpy)})
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        final, last_map = precision_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy), seed)
+    evals = {"loss_before": float(before), "loss_after": float(final)}
+    return rpy.detach().numpy().astype(np.float64), np.zeros(3), history, first_map, last_map, evals
+
+
+def _tilted(n_obj: int, degrees: float) -> ObjectMotion:
+    return ObjectMotion(rotation_rpy_deg=torch.tensor([[0.0, degrees, 0.0]] * n_obj))
+
+
+def _held_out(pipe: DDSPipeline, ms: MitsubaScene, problem: Problem, seed: int) -> tuple[float, float, np.ndarray]:
+    """Mean L1 (m) and valid share over the held-out tilts, and the first tilt's error map."""
+    losses, shares, first = [], [], None
+    with torch.no_grad():
+        for tilt in HELD_OUT_TILTS_DEG:
+            motion = _tilted(ms.num_objects, tilt)
+            loss, err = precision_loss(pipe, ms, problem, motion, seed + HELD_OUT_SEED_OFFSET)
+            losses.append(float(loss))
+            shares.append(float(np.isfinite(err).mean()))
+            first = err if first is None else first
+    return float(np.mean(losses)), float(np.mean(shares)), first
+
+
+def _optimise_pattern_for_scene(problem: Problem, steps: int, lr: float, seed: int):
+    pipe = _frozen_pipeline(problem.sensor)
+    image = pipe.capture.pattern.image
+    image.requires_grad_(True)  # the references are rendered from it too, every step (pipe.references)
+    ms = MitsubaScene(problem.scene)
+    held_before, valid_before, first_map = _held_out(pipe, ms, problem, seed)
+    with torch.no_grad():
+        before, _ = precision_loss(pipe, ms, problem, None, seed)
+    opt = torch.optim.Adam([image], lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=LR_FLOOR * lr)
+    history = []
+    state = {"loss": math.nan}
+
+    def line() -> str:
+        return f"L1 {state['loss'] * 1000:.3f} mm"
+
+    for step in progress(range(steps), "optimize pattern-for-scene", status=line):
+        opt.zero_grad()
+        loss, _ = precision_loss(pipe, ms, problem, None, seed + TRAIN_SEED_OFFSET + 2 * step, HOLE_WEIGHT_M)
+        loss.backward()
+        state["loss"] = float(loss.detach())
+        history.append({"step": step, "loss": float(loss.detach()), "pattern_mean": float(image.detach().mean())})
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            image.clamp_(0.0, 1.0)  # a projector's pattern is an intensity: projected gradient descent
+    with torch.no_grad():
+        final, _ = precision_loss(pipe, ms, problem, None, seed)
+    held_after, valid_after, last_map = _held_out(pipe, ms, problem, seed)
+    held = {"held_out_tilts_deg": list(HELD_OUT_TILTS_DEG), "held_out_loss_before": held_before,
+            "held_out_loss_after": held_after, "held_out_ratio": held_after / held_before if held_before else None,
+            "held_out_valid_before": valid_before, "held_out_valid_after": valid_after}  # fmt: skip
+    return image.detach().clone(), held, history, first_map, last_map, {"loss_before": float(before),
+                                                                        "loss_after": float(final)}  # fmt: skip
+
+
+def _optimise_pose_from_scan(problem: Problem, steps: int, lr: float, seed: int):
+    del seed  # the ray trace has no noise
+    cfg = problem.sensor
+    rays = pixel_rays_optical(cfg.width_px, cfg.height_px, cfg.fx_px, cfg.fy_px, cfg.cx_px, cfg.cy_px).to(torch.float32)
+    ms = MitsubaScene(problem.scene)
+    rpy = torch.zeros(3, requires_grad=True)
+    trans = torch.zeros(3, requires_grad=True)
+    stages = [(max(1, round(share * steps)), stride, c) for share, stride, c in POSE_SCHEDULE]
+    stages[-1] = (max(1, steps - sum(n for n, _, _ in stages[:-1])), *stages[-1][1:])
+    history = []
+    state = {"loss": math.nan, "stride": stages[0][1]}
+
+    def line() -> str:
+        return f"loss {state['loss']:.4f} (stride {state['stride']})"
+
+    plan = [(k, stride, c) for k, (n, stride, c) in enumerate(stages) for _ in range(n)][:steps]
+    with torch.no_grad():
+        first_map = scan_loss(rays, ms, problem, _motion(ms.num_objects, problem.index, rpy, trans), 1, plan[0][2])[1]
+    opt = sched = None
+    for step, (k, stride, c) in enumerate(progress(plan, "optimize pose-from-scan", status=line)):
+        if step == 0 or plan[step - 1][0] != k:
+            # A new stage: the steps shrink with the loss's scale c (a step of lr at c = 0.1 m would overshoot the
+            # narrow basin at 1 cm), from lr degrees and lr x TRANSLATION_LR_PER_DEG metres at the first stage.
+            stage_lr = lr * c / POSE_SCHEDULE[0][2]
+            opt = torch.optim.Adam([{"params": [rpy], "lr": stage_lr},
+                                    {"params": [trans], "lr": stage_lr * TRANSLATION_LR_PER_DEG}])  # fmt: skip
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=stages[k][0], eta_min=LR_FLOOR * stage_lr)
+        opt.zero_grad()
+        loss, _ = scan_loss(rays, ms, problem, _motion(ms.num_objects, problem.index, rpy, trans), stride, c)
+        loss.backward()
+        state.update(loss=float(loss.detach()), stride=stride)
+        history.append({"step": step, "loss": float(loss.detach()), "stride": stride, "c_m": c, **_rpy_columns(rpy),
+                        **_translation_columns(trans)})  # fmt: skip
+        opt.step()
+        sched.step()
+    c_last = POSE_SCHEDULE[-1][2]
+    with torch.no_grad():
+        motion = _motion(ms.num_objects, problem.index, rpy, trans)
+        final, last_map = scan_loss(rays, ms, problem, motion, 1, c_last)
+    history.append({"step": len(plan), "loss": float(final), "stride": 1, "c_m": c_last, **_rpy_columns(rpy),
+                    **_translation_columns(trans)})  # fmt: skip
+    evals = {"loss_before": history[0]["loss"], "loss_after": float(final)}
+    return (rpy.detach().numpy().astype(np.float64), trans.detach().numpy().astype(np.float64), history, first_map,
+            last_map, evals)  # fmt: skip
+
+
+def _rpy_columns(rpy: torch.Tensor) -> dict:
+    r = rpy.detach().tolist()
+    return {"d_roll_deg": r[0], "d_pitch_deg": r[1], "d_yaw_deg": r[2]}
+
+
+def _translation_columns(t: torch.Tensor) -> dict:
+    v = t.detach().tolist()
+    return {"d_tx_m": v[0], "d_ty_m": v[1], "d_tz_m": v[2]}
+
+
+def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_name=None) -> Problem:
+    """Read and check a task's inputs (one-line errors naming the file / option)."""
+    if task not in TASKS:
+        raise DDSError(f"--task: unknown task {task!r} (choose from {', '.join(TASKS)})")
+    sensor = load_sensor(sensor_path)
+    scene = load_scene(scene_path)
+    index = object_index(scene, object_name)
+    rotation, translation = torch.eye(3), torch.zeros(3)
+    measured = truth = None
+    if task == "pose-from-scan":
+        if capture_path is None:
+            raise DDSError("--capture: required by task pose-from-scan (the measured depth frame)")
+        cap = read_capture(capture_path)
+        if (cap.sensor.width_px, cap.sensor.height_px) != (sensor.width_px, sensor.height_px):
+            raise ConfigError(sensor_path, "width_px", f"{sensor.width_px} x {sensor.height_px} px, but the capture "
+                              f"is {cap.sensor.width_px} x {cap.sensor.height_px}")  # fmt: skip
+        measured = cap.depth_mm(0).astype(np.float32) / 1000.0
+        if not (measured > 0).any():
+            raise ConfigError(Path(capture_path) / cap.frames[0].depth_path, "depth", "no valid pixel in frame 0")
+        rotation = torch.from_numpy(cap.frames[0].rotation.astype(np.float32))
+        translation = torch.from_numpy(cap.frames[0].translation.astype(np.float32))
+        name = scene.objects[index].name
+        known = [i for i, o in enumerate(cap.scene.objects) if o.name == name]
+        truth = object_pose(cap.scene, known[0]) if known else None
+    elif capture_path is not None:
+        raise DDSError(f"--capture: task {task} takes no capture")
+    return Problem(sensor, scene, index, rotation, translation, measured, truth)
+
+
+def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None = None, lr: float | None = None,
+                 seed: int = 0, overwrite: bool = False) -> dict:  # fmt: skip
+    """Run ``task`` on ``problem`` and write the output folder ``out`` (complete or not at all). Returns result.json."""
+    d_steps, d_lr = DEFAULTS[task]
+    steps = d_steps if steps is None else steps
+    lr = d_lr if lr is None else lr
+    if not 1 <= steps <= MAX_STEPS:
+        raise DDSError(f"--steps: must be in 1..{MAX_STEPS}, got {steps}")
+    if not (math.isfinite(lr) and 0 < lr <= MAX_LR):
+        raise DDSError(f"--lr: must be in (0, {MAX_LR:g}], got {lr}")
+    check_outputs([out], [Path(problem.scene.source)], overwrite=overwrite, folder=True)
+    pattern, held = None, {}
+    if task == "pose-for-precision":
+        rpy, trans, history, before, after, evals = _optimise_pose_for_precision(problem, steps, lr, seed)
+    elif task == "pattern-for-scene":
+        pattern, held, history, before, after, evals = _optimise_pattern_for_scene(problem, steps, lr, seed)
+        rpy, trans = np.zeros(3), np.zeros(3)
+    else:
+        rpy, trans, history, before, after, evals = _optimise_pose_from_scan(problem, steps, lr, seed)
+    scene = moved_scene(problem.scene, problem.index, rpy, trans)
+    cam = problem.rotation.numpy().astype(np.float64)
+    result = {
+        "task": task,
+        "object": problem.scene.objects[problem.index].name,
+        "steps": steps,
+        "lr": lr,
+        "seed": seed,
+        **evals,
+        "loss_ratio": evals["loss_after"] / evals["loss_before"] if evals["loss_before"] > 0 else None,
+        "rotation_rpy_deg_change": rpy.tolist(),
+        "translation_change_m": trans.tolist(),
+        "facing_angle_before_deg": facing_angle_deg(problem.scene, problem.index, cam),
+        "facing_angle_after_deg": facing_angle_deg(scene, problem.index, cam),
+        "pose_after": {
+            "translation": list(scene.objects[problem.index].pose.translation),
+            "rotation_rpy_deg": list(scene.objects[problem.index].pose.rotation_rpy_deg),
+        },
+        **held,
+    }
+    if task == "pose-from-scan" and problem.truth is not None:
+        r_true, t_true = problem.truth
+        for label, sc in (("before", problem.scene), ("after", scene)):
+            r, t = object_pose(sc, problem.index)
+            result[f"rotation_error_{label}_deg"] = rotation_error_deg(r, r_true)
+            result[f"translation_error_{label}_m"] = float(np.linalg.norm(t - t_true))
+            if problem.scene.objects[problem.index].primitive == "plane":
+                # A plane's in-plane shift and turn about its normal change nothing: its normal and offset do.
+                normal, normal_true = r[:, 2], r_true[:, 2]
+                result[f"normal_error_{label}_deg"] = line_angle_deg(normal, normal_true)
+                result[f"offset_error_{label}_m"] = abs(abs(float(normal @ t)) - abs(float(normal_true @ t_true)))
+    if task == "pose-from-scan":
+        r = after[np.isfinite(after)]
+        inliers = np.abs(r) < RESIDUAL_INLIER_M
+        result["residual_inlier_share"] = float(inliers.mean()) if r.size else 0.0
+        result["residual_median_abs_m"] = float(np.median(np.abs(r[inliers]))) if inliers.any() else None
+    with atomic_folder(out, overwrite=overwrite, owned=OUTPUT_FILES) as tmp:
+        (tmp / "scene.yaml").write_text(_yaml(scene_to_dict(scene)))
+        sensor = problem.sensor
+        if pattern is not None:  # the optimised pattern as a 16-bit image beside the sensor file that names it
+            png = np.round(pattern.numpy().clip(0.0, 1.0) * PATTERN_PNG_MAX).astype(np.uint16)
+            write_png_u16(tmp / "pattern.png", png)
+            sensor = sensor.replace(pattern=replace(sensor.pattern, source="image", path="pattern.png"))
+        save_sensor(sensor, tmp / "sensor.yaml")
+        with open(tmp / "history.csv", "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(history[0]))
+            writer.writeheader()
+            writer.writerows(history)
+        signed = task == "pose-from-scan"
+        unit = "loss" if signed else "L1"
+        name, shown = task, evals
+        if task == "pattern-for-scene":  # the maps are of the first held-out scene; the losses the held-out mean
+            name = f"{task} (held out {HELD_OUT_TILTS_DEG[0]:+.0f} deg)"
+            shown = {"loss_before": held["held_out_loss_before"], "loss_after": held["held_out_loss_after"]}
+        _figure(before, f"{name}: before ({unit} {shown['loss_before']:.4g})", tmp / "before.png", signed)
+        _figure(after, f"{name}: after {steps} steps ({unit} {shown['loss_after']:.4g})",
+                tmp / "after.png", signed)  # fmt: skip
+        (tmp / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _yaml(data: dict) -> str:
+    import yaml
+
+    return yaml.safe_dump(data, sort_keys=False)
+
+
+def add_optimize_arguments(p) -> None:
+    p.add_argument("--sensor", required=True, help="sensor file")
+    p.add_argument("--scene", required=True, help="scene file (the starting poses)")
+    p.add_argument("--task", required=True, choices=TASKS, help="what to optimise")
+    p.add_argument("--out", required=True, help="output folder (scene.yaml, sensor.yaml, history.csv, figures)")
+    p.add_argument("--capture", help="pose-from-scan: the measured capture folder (frame 0 and its camera pose)")
+    p.add_argument("--object", help="the object to move (default: the scene's only object)")
+    p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per task)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=None,
+        help="Adam's learning rate: degrees per step for poses, intensity for the pattern (default per task)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed (pose-for-precision)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+
+
+def run_optimize_cli(args) -> int:
+    problem = load_problem(args.task, args.sensor, args.scene, args.capture, args.object)
+    result = run_optimize(problem, args.task, args.out, args.steps, args.lr, args.seed, args.overwrite)
+    keys = ("loss", "facing", "rotation_error", "translation_error")
+    summary = {k: v for k, v in result.items() if k.startswith(keys)}
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,99 @@
+"""``disparity_quantization``: the device reports disparity on a lattice of 1 / n px (Kinect V1: n = 8).
+
+The lattice is d_k = offset_px + k / steps_per_px. With ``depth_rounding: floor`` the depth is then floored to whole
+millimetres as the PrimeSense table does, so the simulated Kinect emits exactly the real one's depth values:
+z_mm = floor(f b / d_k) (``shared/data/kinect_depth_levels``: z_mm = floor(1 / (1/1200 - k 0.1042/36000)), which is
+this lattice for f b = 43,186 px mm, i.e. f = 575.8 px, and offset_px = 0.1135).
+
+Rounding has no useful derivative: forward applies it exactly, backward passes the gradient straight through
+(d d_k / d d = 1, the straight-through estimator), so the parameters upstream still train. The lattice itself is
+fitted to measured disparities by ``fit_lattice``: the steps from the lattice's concentration and the offset by
+gradient descent on a smooth surrogate of the distance to the lattice, 1 - cos(2 pi n (d - offset)).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from dds_model.base.errors import ConfigError
+from dds_model.sim.extensions.base import Extension, StageContext, register
+
+STEP_CHOICES = (1, 2, 4, 8, 16, 32, 64)
+CONCENTRATION_MIN = 0.5  # mean resultant length above which the values are taken to sit on a 1 / n lattice
+SURROGATE_STEPS = 200
+MIN_PERIODS = 4.0  # the values must span this many lattice periods for the lattice to be tested
+
+
+@register
+class DisparityQuantization(Extension):
+    name = "disparity_quantization"
+    stage = "disparity"
+    defaults = {"steps_per_px": 8, "offset_px": 0.0, "depth_rounding": "none"}
+    prefitted = ("steps_per_px", "offset_px")
+
+    @classmethod
+    def validate(cls, block, source, field):
+        out = super().validate(block, source, field)
+        if not isinstance(out["steps_per_px"], int) or out["steps_per_px"] < 1:
+            raise ConfigError(source, f"{field}.steps_per_px", f"must be an integer >= 1, got {out['steps_per_px']!r}")
+        if out["depth_rounding"] not in ("none", "floor"):
+            raise ConfigError(source, f"{field}.depth_rounding", "must be one of none, floor")
+        return out
+
+    def forward(self, disparity: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
+        """(B, 1, H, W) disparity, px -> the nearest lattice value (straight-through gradient)."""
+        n = float(self.params["steps_per_px"])
+        off = float(self.params["offset_px"])
+        lattice = torch.round((disparity - off) * n) / n + off
+        if self.params["depth_rounding"] == "floor":
+            # Pick the disparity whose z = f b / d is the floored millimetre value, so z = f b / d is on the lattice.
+            fb_mm = self.sensor.focal_baseline * 1000.0
+            safe = torch.where(lattice > 0, lattice, torch.ones_like(lattice))
+            z_mm = torch.floor(fb_mm / safe)
+            lattice = torch.where(lattice > 0, fb_mm / z_mm.clamp_min(1.0), lattice)
+        return torch.where(valid, disparity + (lattice - disparity).detach(), disparity)
+
+    @classmethod
+    def prefit_depths(cls, depth_m: torch.Tensor, focal_baseline: float) -> dict:
+        """``prefit`` on the distinct whole-mm values of measured depths (1-D, m): the lattice is in the values. A
+        depth stored in whole mm pins its disparity to within f b / z^2 x 0.5 mm: each is weighted by that sharpness."""
+        z_mm = torch.unique(torch.round(depth_m.double() * 1000.0))
+        fb_mm = focal_baseline * 1000.0
+        return cls.prefit(fb_mm / z_mm, (z_mm**2 / fb_mm).clamp_max(1e6))
+
+    @classmethod
+    def prefit(cls, disparity: torch.Tensor, weight: torch.Tensor) -> dict:
+        """Fit the lattice to measured disparities (1-D, px) with weights (how sharply each is known).
+
+        The steps are the smallest n whose phases 2 pi n d concentrate (mean resultant length >= CONCENTRATION_MIN;
+        multiples of the true n concentrate too, divisors do not) among the n the values span MIN_PERIODS periods of
+        (else the most concentrated); the offset is then found by Adam on the surrogate
+        mean(w (1 - cos(2 pi n (d - offset)))), started at the circular mean. Returns the block's parameters and the
+        concentration of every n tried (``{"steps_per_px", "offset_px", "concentration"}``).
+        """
+        d = disparity.double()
+        w = weight.double() / weight.double().sum().clamp_min(1e-12)
+        # Values that span less than a few periods concentrate on any coarse lattice: only lattices they span count.
+        span = float(torch.quantile(d, 0.95) - torch.quantile(d, 0.05)) if d.numel() > 1 else 0.0
+        conc = {}
+        for n in STEP_CHOICES:
+            if n * span < MIN_PERIODS:
+                continue
+            phase = 2 * math.pi * n * d
+            conc[n] = float(torch.hypot((w * phase.cos()).sum(), (w * phase.sin()).sum()))
+        if not conc:
+            conc[STEP_CHOICES[-1]] = 0.0
+        steps = next((n for n in conc if conc[n] >= CONCENTRATION_MIN), max(conc, key=conc.get))
+        phase = 2 * math.pi * steps * d
+        start = math.atan2(float((w * phase.sin()).sum()), float((w * phase.cos()).sum())) / (2 * math.pi * steps)
+        offset = torch.tensor(start, dtype=torch.float64, requires_grad=True)
+        opt = torch.optim.Adam([offset], lr=0.02 / steps)
+        for _ in range(SURROGATE_STEPS):
+            opt.zero_grad()
+            loss = (w * (1 - torch.cos(2 * math.pi * steps * (d - offset)))).sum()
+            loss.backward()
+            opt.step()
+        off = float(offset.detach()) % (1.0 / steps)
+        return {"steps_per_px": steps, "offset_px": off, "concentration": conc}

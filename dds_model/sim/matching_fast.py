@@ -1,0 +1,296 @@
+"""The fused soft block matcher: the reference's ZNCC and local soft-argmax in one C++ pass per tile, and its backward.
+
+``soft_block_match`` (matching.py) builds each row band's whole (B, K, rows, W) cost volume in torch: tens of
+millions of entries written and re-read by a dozen ops (with gradients, rebuilt in backward).
+``fast_soft_block_match`` gives the same result (the costs bit for bit; the soft-argmax to rounding) from
+``csrc/soft_match.cpp``, which per tile of TILE_H x TILE_W pixels computes every candidate's costs into a buffer that
+stays in cache, then both softmaxes over it, on all cores. With gradients, ``_FusedSoftMatch`` runs that forward and
+``csrc/soft_match_backward.cpp``, which recomputes each tile's costs and returns the gradients of the image, the
+references, their block statistics and beta: the reference's gradients to rounding, with nothing of the volume stored.
+
+The kernels are compiled with g++ at first use (about 15 s on 2 cores) into torch's extension cache
+(``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``), keyed by the sources, the flags, the compiler and
+the CPU (the build is ``-march=native``), and loaded with ctypes: no torch headers and no ninja (``load_inline``
+needs both). Their threads are std::threads, not OpenMP: no second OpenMP runtime beside torch's. A cached library is
+loaded only if its size and sha256 match the marker its build wrote beside it (``.so.sha256``); otherwise it is
+rebuilt (a damaged library would crash the process in dlopen rather than raise).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+from torch.utils.cpp_extension import get_default_build_root
+
+from dds_model.base.errors import DDSError, ShapeError
+from dds_model.sim.matching import (
+    LOCATE_BETA,
+    MatchResult,
+    candidates,
+    check_match_inputs,
+    finish_match,
+    prepare_match,
+    prepare_refs,
+    standardise_image,
+)
+
+CSRC = Path(__file__).with_name("csrc")
+SOURCES = (CSRC / "soft_match.cpp", CSRC / "soft_match_backward.cpp")  # compiled into one library
+HEADERS = (CSRC / "soft_match.h",)
+# -ffp-contract=off: a fused multiply-add would round the costs differently from torch's separate ops.
+# -fno-math-errno, -fno-trapping-math: let sqrt vectorise (no value changes: errno and FP flags only).
+CXX_FLAGS = (
+    "-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
+    "-std=c++17", "-shared", "-fPIC", "-pthread",
+)  # fmt: skip
+KERNELS = {torch.float32: "dds_soft_match_f32", torch.float64: "dds_soft_match_f64"}
+BACKWARD_KERNELS = {torch.float32: "dds_soft_match_backward_f32", torch.float64: "dds_soft_match_backward_f64"}
+KERNEL_ERRORS = {1: "bad block, shift count or window", 2: "a window would read past the references"}
+
+
+class FastMatcherUnavailable(DDSError):
+    """The fused kernel could not be built or loaded (no C++ compiler, or it failed)."""
+
+
+def _compiler() -> str:
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    if not cxx:
+        raise FastMatcherUnavailable("fast matcher: no C++ compiler (set CXX or install g++)")
+    return cxx
+
+
+def _cpu_id() -> str:
+    """The CPU's flags (a -march=native build only runs where they hold)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return os.uname().machine
+
+
+def _library_path(cxx: str) -> Path:
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
+    texts = [f.read_text() for f in (*SOURCES, *HEADERS)]
+    key = hashlib.sha256("\n".join([*texts, *CXX_FLAGS, version, _cpu_id()]).encode()).hexdigest()[:16]
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
+    return Path(root) / "dds_soft_match" / f"soft_match_{key}.so"
+
+
+def marker_path(lib: Path) -> Path:
+    """The file beside a built library that holds its size and sha256 (written after the library is complete)."""
+    return lib.with_name(lib.name + ".sha256")
+
+
+def _digest(lib: Path) -> str:
+    return f"{lib.stat().st_size} {hashlib.sha256(lib.read_bytes()).hexdigest()}"
+
+
+def library_intact(lib: Path) -> bool:
+    """True when ``lib`` is the file its build left: same size and sha256 as its marker. A cached library that was
+    cut short or overwritten (a full disk, another tool) would crash the process in dlopen (SIGBUS) instead of
+    raising, so it is rebuilt rather than loaded."""
+    try:
+        return lib.is_file() and marker_path(lib).read_text().strip() == _digest(lib)
+    except OSError:
+        return False
+
+
+def _build(cxx: str, lib: Path) -> None:
+    """Compile the kernels into ``lib`` and write its marker. Raises FastMatcherUnavailable if the build fails."""
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    # Build under a temporary name and rename: concurrent first uses (test workers) never load a partial file.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
+    os.close(fd)
+    r = subprocess.run([cxx, *CXX_FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
+    if r.returncode != 0:
+        Path(tmp).unlink(missing_ok=True)
+        tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        raise FastMatcherUnavailable(f"fast matcher: {cxx} failed to build {SOURCES[0].name}: {tail}")
+    digest = _digest(Path(tmp))
+    fd, tmp_marker = tempfile.mkstemp(suffix=".sha256", dir=lib.parent)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(digest + "\n")
+    os.replace(tmp, lib)
+    os.replace(tmp_marker, marker_path(lib))
+
+
+@functools.cache
+def load_kernel() -> ctypes.CDLL:
+    """The compiled kernel, built on first use and cached on disk.
+
+    Raises:
+        FastMatcherUnavailable: if there is no compiler or the build fails.
+    """
+    cxx = _compiler()
+    lib = _library_path(cxx)
+    if not library_intact(lib):
+        _build(cxx, lib)
+    so = ctypes.CDLL(str(lib))
+    i64, dbl, ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+    for name in KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 7 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
+    for name in KERNELS.values():
+        fn = getattr(so, name + "_prepared")
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 9 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
+    for name in BACKWARD_KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 16 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
+    return so
+
+
+_BUILD_FAILURES: list[str] = []
+# The last few references prepared (standardised, padded, block statistics): a pipeline passes the same cached
+# references every frame. Keyed by identity and version; the entry holds the tensor, so its id is not reused.
+_REFS_CACHE: dict[tuple, tuple] = {}
+REFS_CACHE_SIZE = 4
+
+
+def _prepared_refs(refs: torch.Tensor, dtype: torch.dtype, block: int):
+    key = (id(refs), refs._version, dtype, block)
+    hit = _REFS_CACHE.get(key)
+    if hit is None:
+        if len(_REFS_CACHE) >= REFS_CACHE_SIZE:
+            _REFS_CACHE.pop(next(iter(_REFS_CACHE)))
+        with torch.no_grad():
+            hit = (refs, prepare_refs(refs.detach(), dtype, block))
+        _REFS_CACHE[key] = hit
+    return hit[1]
+
+
+def kernel_available() -> bool:
+    """Whether the kernel builds and loads here; on failure warns once and stays False (no retried builds)."""
+    if _BUILD_FAILURES:
+        return False
+    try:
+        load_kernel()
+    except FastMatcherUnavailable as exc:
+        _BUILD_FAILURES.append(str(exc))
+        warnings.warn(f"{exc}; falling back to the torch matcher", RuntimeWarning, stacklevel=2)
+        return False
+    return True
+
+
+class _FusedSoftMatch(torch.autograd.Function):
+    """(disparity, peak) of the fused kernel from the padded image, references and block statistics (the arguments
+    of matching._band_reduce, for the whole image); backward by the fused backward kernel, which recomputes each
+    tile's costs (nothing of the volume is stored)."""
+
+    @staticmethod
+    def forward(ctx, ir_p, refs_p, mc, vc, mo, vo, beta, cand, geometry, threads):
+        dtype = ir_p.dtype
+        b, _, h, w = mc.shape
+        disp = torch.empty((b, 1, h, w), dtype=dtype)
+        peak = torch.empty((b, 1, h, w), dtype=dtype)
+        beta_v = float(beta)
+        kernel = getattr(load_kernel(), KERNELS[dtype] + "_prepared")
+        pointers = (t.data_ptr() for t in (ir_p, mc, vc, refs_p, mo, vo, cand, disp, peak))
+        _check_rc(kernel(*pointers, *_kernel_scalars(mc.shape, refs_p, geometry, beta_v, threads)))
+        ctx.save_for_backward(ir_p, refs_p, mc, vc, mo, vo, cand)
+        ctx.geometry, ctx.beta, ctx.threads = geometry, beta_v, threads
+        return disp, peak
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_disp, g_peak):
+        ir_p, refs_p, mc, vc, mo, vo, cand = ctx.saved_tensors
+        dtype = ir_p.dtype
+        g_disp = torch.zeros_like(mc) if g_disp is None else g_disp.to(dtype).contiguous()
+        g_peak = torch.zeros_like(mc) if g_peak is None else g_peak.to(dtype).contiguous()
+        grads = [torch.zeros_like(t) for t in (ir_p, refs_p, mc, vc, mo, vo)]
+        g_beta = torch.zeros((), dtype=dtype)
+        kernel = getattr(load_kernel(), BACKWARD_KERNELS[dtype])
+        pointers = (t.data_ptr() for t in (ir_p, refs_p, mc, vc, mo, vo, cand, g_disp, g_peak, *grads, g_beta))
+        _check_rc(kernel(*pointers, *_kernel_scalars(mc.shape, refs_p, ctx.geometry, ctx.beta, ctx.threads)))
+        return (*grads, g_beta, None, None, None)
+
+
+def _kernel_scalars(shape, refs_p: torch.Tensor, geometry: tuple, beta: float, threads: int) -> tuple:
+    """The kernels' arguments after their pointers, in the C entries' order: sizes, the candidates' geometry
+    (first_col, n_d, block, eps, gauss), the constants. ``shape`` is the image's (B, 1, H, W)."""
+    first_col, n_d, block, eps, gauss = geometry
+    b, _, h, w = shape
+    n_sub, ref_w = int(refs_p.shape[0]), int(refs_p.shape[-1])
+    return b, h, w, n_sub, ref_w, first_col, n_d, block, eps, 1.0 / (block * block), beta, LOCATE_BETA, gauss, threads
+
+
+def _check_rc(rc: int) -> None:
+    if rc != 0:
+        raise FastMatcherUnavailable(f"fast matcher: kernel refused its input ({KERNEL_ERRORS.get(rc, rc)})")
+
+
+def _fused_with_grad(ir, refs, d_min, n_d, block, beta, eps, first_shift, gauss, threads):
+    """(disparity, peak) with gradients for ir, refs and beta: the shift-independent parts (standardisation,
+    padding, block statistics) in torch autograd, the volume and soft-argmax in _FusedSoftMatch."""
+    prep = prepare_match(ir, refs, d_min, n_d, block, first_shift)
+    beta_t = torch.as_tensor(beta, dtype=ir.dtype)
+    geometry = (prep.first_col, n_d, block, float(eps), gauss)
+    tensors = (prep.ir_p, prep.refs_p, prep.mc, prep.vc, prep.mo, prep.vo)
+    return _FusedSoftMatch.apply(*(t.contiguous() for t in tensors), beta_t, prep.cand, geometry, threads)
+
+
+def fast_soft_block_match(
+    ir: torch.Tensor,
+    refs: torch.Tensor,
+    d_min: float,
+    n_d: int,
+    block: int,
+    beta: torch.Tensor | float,
+    min_zncc: float = 0.6,
+    eps: float = 1e-10,
+    first_shift: int = 0,
+    window_px: float = 0.0,
+    threads: int | None = None,
+) -> MatchResult:
+    """soft_block_match, fused (same arguments; no band_rows: the kernels tile by themselves); differentiable in ir,
+    refs and beta.
+
+    Args:
+        ir: (B, 1, H, W) captured image I_c, float32 or float64.
+        refs: (n_sub, H, W + P) references (see soft_block_match).
+        d_min, n_d, block, beta, min_zncc, eps, first_shift, window_px: see soft_block_match.
+        threads: worker threads (default: torch.get_num_threads()).
+    Returns:
+        MatchResult with (B, 1, H, W) disparity (px), peak ZNCC and validity, equal to soft_block_match's: the peak
+        and validity exactly, the disparity to float rounding (the softmax's exp and sums round differently).
+    Raises:
+        ShapeError: on bad shapes or dtypes (float16 / bfloat16 are not supported).
+        FastMatcherUnavailable: if the kernel cannot be built.
+    """
+    check_match_inputs(ir, refs, n_d, block, first_shift)
+    dtype = ir.dtype
+    if dtype not in KERNELS:
+        raise ShapeError(f"ir: the fast matcher takes float32 or float64, got {dtype}")
+    threads = threads or torch.get_num_threads()
+    gauss = 0.5 / window_px**2 if window_px > 0 else 0.0
+    beta_t = torch.as_tensor(beta, dtype=dtype)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (ir, refs, beta_t)):
+        disp, peak = _fused_with_grad(ir, refs, d_min, n_d, block, beta_t, eps, first_shift, gauss, threads)
+        return finish_match(disp, peak, block, min_zncc)
+    kernel = getattr(load_kernel(), KERNELS[dtype])
+    with torch.no_grad():
+        ir_s = standardise_image(ir.detach()).contiguous()
+        refs_p, mo, vo = _prepared_refs(refs, dtype, block)
+        first_col, cand = candidates(ir, refs, d_min, n_d, block, first_shift)
+        b, _, h, w = ir.shape
+        disp = torch.empty((b, 1, h, w), dtype=dtype)
+        peak = torch.empty((b, 1, h, w), dtype=dtype)
+        # The reference multiplies by these as tensors of ir's dtype; the kernel casts them the same way.
+        pointers = (t.data_ptr() for t in (ir_s, refs_p, mo, vo, cand, disp, peak))
+        geometry = (first_col, n_d, block, eps, gauss)
+        _check_rc(kernel(*pointers, *_kernel_scalars(ir.shape, refs_p, geometry, float(beta_t.detach()), threads)))
+    return finish_match(disp, peak, block, min_zncc)

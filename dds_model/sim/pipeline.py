@@ -1,0 +1,241 @@
+"""The DDS pipeline: capture -> sensed IR -> soft block matching with sub-pixel references -> depth -> post-process.
+
+Each stage returns a frozen result (``Captured``, ``Sensed``, ``Matched``, ``Depth``, ``SimResult``), and
+``DDSPipeline.run`` is the one place that orders them: the torch path (``forward``, ``sense``), the onnxruntime path
+(``export.ort_backend``, which swaps ``after_sensing`` for its exported graph of it) and the benchmark all call it.
+Only composes the stages (like PyTorch3D's ``MeshRenderer(rasterizer, shader)``). Every learnable parameter is a torch
+parameter: ``capture.xi``, ``capture.eta_c``, ``capture.mu_n``, ``capture.sigma_n``, ``capture.pattern.image``,
+``matcher.beta`` and the post-process's (``post.sigma_m`` or the conv weights).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from dds_model.base.conventions import disparity_to_depth
+from dds_model.config import SensorConfig
+from dds_model.sim import extensions
+from dds_model.sim.capture import Capture
+from dds_model.sim.matcher import SoftBlockMatcher
+from dds_model.sim.postprocess import PostProcess
+from dds_model.sim.refine import References
+from dds_model.sim.scene import MitsubaScene
+
+# A pixel whose centre is more likely shadowed than lit gets no depth (the device sees no pattern there).
+SHADOW_INVALID_ABOVE = 0.5
+
+
+@dataclass(frozen=True)
+class Captured:
+    """Stage 1, the geometry (ray tracing and shading): noise-free maps, each (B, 1, H, W)."""
+
+    ir_clean: torch.Tensor  # noise-free IR image, intensity units
+    depth_clean: torch.Tensor  # noise-free depth, metres, 0 where no surface
+    shadow: torch.Tensor  # soft shadow probability
+
+
+@dataclass(frozen=True)
+class Sensed:
+    """Stage 2, what the camera records: the IR image after the ``ir`` stage extensions and f_n (B, 1, H, W), with the
+    maps the later stages read. ``depth_clean`` is None only inside an export whose post-process does not read it."""
+
+    ir: torch.Tensor  # captured IR image I_c, intensity units
+    shadow: torch.Tensor  # soft shadow probability
+    depth_clean: torch.Tensor | None  # noise-free depth, metres (the conv post-process reads it, A.1)
+
+
+@dataclass(frozen=True)
+class Matched:
+    """Stage 3, soft block matching and validity, each (B, 1, H, W)."""
+
+    disparity: torch.Tensor  # the matcher's soft disparity, px, 0 where it did not match
+    valid: torch.Tensor  # bool: matched, lit, in range
+    peak: torch.Tensor  # best ZNCC
+
+
+@dataclass(frozen=True)
+class Depth:
+    """Stage 4, depth through the ``disparity`` and ``depth`` stage extensions, each (B, 1, H, W), 0 where invalid."""
+
+    depth: torch.Tensor  # metres
+    disparity: torch.Tensor  # px, after the disparity extensions
+    valid: torch.Tensor  # bool
+    peak: torch.Tensor  # best ZNCC
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """Stage 5, the post-processed frame batch. Every tensor is (B, 1, H, W)."""
+
+    depth: torch.Tensor  # simulated depth, metres, 0 where invalid
+    valid: torch.Tensor  # bool
+    ir: torch.Tensor  # captured IR image I_c, intensity units
+    depth_clean: torch.Tensor  # noise-free depth, metres, 0 where no surface
+    shadow: torch.Tensor  # soft shadow probability
+    disparity: torch.Tensor  # soft disparity, px, 0 where invalid
+    peak: torch.Tensor  # best ZNCC
+
+
+# What runs after the IR stage: (sensed, window, time_s, generator) -> SimResult. ``DDSPipeline.after_sensing`` in
+# torch; an exported graph of that same method in onnxruntime (export.ort_backend.OrtMatcher.after_sensing).
+AfterSensing = Callable[[Sensed, "tuple[int, int]", "torch.Tensor | None", "torch.Generator | None"], SimResult]
+
+
+class DDSPipeline(nn.Module):
+    """Z = G(Phi): a scene and a camera pose in, a realistic depth scan out.
+
+    Args:
+        cfg: the sensor.
+    """
+
+    def __init__(self, cfg: SensorConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.d_min, self.d_max = cfg.disparity_range
+        self.n_d = self.d_max - self.d_min + 1
+        m = cfg.matching
+        self.capture = Capture(cfg)
+        self.references = References(cfg, self.d_min, self.n_d)
+        self.matcher = SoftBlockMatcher(
+            self.d_min, self.n_d, cfg.block_size_px, cfg.beta, m.min_zncc, m.eps, m.band_rows, m.window_px
+        )
+        self.post = PostProcess(cfg.postprocess)
+        self.extensions = extensions.build(cfg)
+
+    def search_window(self, depth_clean: torch.Tensor) -> tuple[int, int]:
+        """(first shift, shifts) covering the frame's z-buffer range (paper 3.1.1), or the full range."""
+        if not self.cfg.matching.zbuffer_range:
+            return 0, self.n_d
+        surface = depth_clean > 0
+        if not bool(surface.any()):
+            return 0, self.n_d
+        z_max = float(depth_clean.detach().amax())  # misses are 0: below any surface
+        z_min = float(torch.where(surface, depth_clean.detach(), torch.full_like(depth_clean, math.inf)).amin())
+        fb = self.cfg.focal_baseline
+        lo = max(self.d_min, math.floor(fb / z_max) - 1)
+        hi = min(self.d_max, math.ceil(fb / z_min) + 1)
+        return lo - self.d_min, max(1, hi - lo + 1)
+
+    # ---- the stages, in order: capture -> sense -> match -> depth -> post. ``run`` is the one place that orders
+    # them (``after_sensing`` the part an export bakes); every other method here is one stage or a view of them.
+
+    def run(
+        self,
+        cap: Captured,
+        time_s: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        after_sensing: AfterSensing | None = None,
+    ) -> SimResult:
+        """Everything after the geometry: the IR stage (extensions, f_n), then matching, depth and post-process.
+
+        Args:
+            cap: noise-free captures (``capture_stage``).
+            time_s: optional (B,) seconds since the capture started (time-dependent extensions).
+            generator: torch generator for all noise (determinism).
+            after_sensing: what runs matching + depth + post-process (default: this pipeline's torch stages; the
+                onnxruntime backend passes its exported graph of the same method).
+        Returns:
+            SimResult with (B, 1, H, W) tensors.
+        """
+        sensed = self.sense_stage(cap, generator)
+        window = self.search_window(cap.depth_clean)
+        return (after_sensing or self.after_sensing)(sensed, window, time_s, generator)
+
+    def after_sensing(self, sensed: Sensed, window=None, time_s=None, generator=None, refs=None) -> SimResult:
+        """Matching -> depth -> post-process of sensed images (what ``dds export`` bakes into a graph).
+
+        Args:
+            sensed: the IR stage's output.
+            window: (first shift, shifts) search window, or a (2,) int64 tensor of them (an exported graph's input);
+                None: the full range.
+            time_s: optional (B,) seconds (time-dependent extensions).
+            generator: noise of the ``normal`` post-process.
+            refs: (n_sub, H, W + P) references (default: rendered from the current parameters).
+        """
+        matched = self.match_stage(sensed, window, refs)
+        return self.post_stage(self.depth_stage(matched, time_s), sensed, generator)
+
+    def capture_stage(self, scene: MitsubaScene, rotation, translation, offsets=None) -> Captured:
+        """Stage 1: noise-free captures of frames ((3, 3) or (B, 3, 3) rotations, (3,) or (B, 3) translations, m)."""
+        rots = rotation.reshape(-1, 3, 3)
+        trans = translation.reshape(-1, 3)
+        caps = [self.capture(scene, r, t, offsets, noise=False) for r, t in zip(rots, trans, strict=True)]
+        return Captured(*(torch.cat([getattr(c, k) for c in caps]) for k in ("ir", "depth_clean", "shadow")))
+
+    def sense_stage(self, cap: Captured, generator: torch.Generator | None = None) -> Sensed:
+        """Stage 2: what the camera records, the ``ir`` stage extensions then f_n.
+
+        Frames are drawn one after another, so a batch gets the same noise as the frames one by one.
+        """
+        ctx = extensions.StageContext(None, generator)
+        out = []
+        for b in range(cap.ir_clean.shape[0]):
+            x = extensions.apply_stage(self.extensions, "ir", cap.ir_clean[b : b + 1], None, ctx)
+            out.append(self.capture.add_noise(x, generator))
+        return Sensed(torch.cat(out), cap.shadow, cap.depth_clean)
+
+    def match_stage(self, sensed: Sensed, window=None, refs: torch.Tensor | None = None) -> Matched:
+        """Stage 3: soft block matching (within ``window``, see ``after_sensing``) and validity."""
+        refs = self.references(self.capture) if refs is None else refs
+        m = self.matcher(sensed.ir, refs, window)
+        return Matched(m.disparity, self.validity(m.valid, m.disparity, sensed.shadow), m.peak)
+
+    def depth_stage(self, matched: Matched, time_s=None) -> Depth:
+        """Stage 4: the matcher's disparity (px) -> depth (m) through the ``disparity`` and ``depth`` extensions."""
+        depth, disparity = self.to_depth(matched.disparity, matched.valid, time_s)
+        return Depth(depth, disparity, matched.valid, matched.peak)
+
+    def post_stage(self, d: Depth, sensed: Sensed, generator=None) -> SimResult:
+        """Stage 5: the post-process (validity is the matcher's decision: 0 where invalid)."""
+        depth = self.post(d.depth, sensed.depth_clean, sensed.shadow, d.valid, generator)
+        depth = torch.where(d.valid, depth, torch.zeros_like(depth))
+        return SimResult(depth, d.valid, sensed.ir, sensed.depth_clean, sensed.shadow, d.disparity, d.peak)
+
+    # ---- the stages' parts, and matching against given references (the benchmark) as a view of the stages.
+
+    def validity(self, matched: torch.Tensor, disparity: torch.Tensor, shadow: torch.Tensor) -> torch.Tensor:
+        """A pixel has depth when it matched, is lit and its disparity is in range (all (B, 1, H, W))."""
+        in_range = (disparity >= self.d_min) & (disparity <= self.d_max + 1.0)
+        return matched & (shadow <= SHADOW_INVALID_ABOVE) & in_range
+
+    def to_depth(self, disparity: torch.Tensor, valid: torch.Tensor, time_s=None):
+        """The matcher's disparity (px) -> (depth m, disparity px) through the ``disparity`` and ``depth`` stage
+        extensions; both 0 where invalid. (B, 1, H, W)."""
+        ctx = extensions.StageContext(time_s)
+        disparity = extensions.apply_stage(self.extensions, "disparity", disparity, valid, ctx)
+        disparity = torch.where(valid, disparity, torch.zeros_like(disparity))
+        depth = disparity_to_depth(disparity, self.cfg.focal_baseline)
+        return extensions.apply_stage(self.extensions, "depth", depth, valid, ctx), disparity
+
+    def match_with(self, refs: torch.Tensor, ir: torch.Tensor, shadow: torch.Tensor, window=None, time_s=None):
+        """Stages 3-4 against given references: (depth, valid, disparity, peak), (B, 1, H, W)."""
+        d = self.depth_stage(self.match_stage(Sensed(ir, shadow, None), window, refs), time_s)
+        return d.depth, d.valid, d.disparity, d.peak
+
+    def forward(
+        self,
+        scene: MitsubaScene,
+        rotation: torch.Tensor,
+        translation: torch.Tensor,
+        offsets: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        time_s: torch.Tensor | None = None,
+    ) -> SimResult:
+        """Simulate frames: ``run`` on ``capture_stage``.
+
+        Args:
+            scene: the Mitsuba scene.
+            rotation: (3, 3) or (B, 3, 3) camera optical frame to world.
+            translation: (3,) or (B, 3) camera centre, world frame, metres.
+            offsets: optional ObjectMotion (or (N_obj, 3) object translations) to differentiate the scene through.
+            generator: torch generator for all noise (determinism).
+            time_s: optional (B,) seconds since the capture started (time-dependent extensions).
+        Returns:
+            SimResult with (B, 1, H, W) tensors.
+        """
+        return self.run(self.capture_stage(scene, rotation, translation, offsets), time_s, generator)

@@ -1,0 +1,1 @@
+"""Studies above the node: the noise study, the stereo evaluation and the benchmark."""

@@ -1,0 +1,413 @@
+"""``dds bench`` (DESIGN section 9): DDS side by side with OpenCV StereoBM, in one process, on the same inputs.
+
+On one capture of the tabletop scene (Kinect V1 preset, 640 x 480 unless told otherwise) it times, as medians over
+repeated runs after a warm-up: OpenCV ``StereoBM`` (block 9, the same disparity range, on the same IR / reference pair),
+the torch soft matcher, the onnxruntime soft matcher, the Mitsuba capture, a full frame with each backend and with the
+search restricted to the frame's z-buffer range with each backend (and what that restriction changes; every frame goes
+through ``DDSPipeline.run``, onnxruntime's with its exported graph after the IR stage, whose window is an input), and
+one training step (forward + backward of a depth loss through every parameter) with the process's peak memory during
+it; then the whole process's peak memory. It prints a table and writes JSON with each figure, the ratios to StereoBM
+and the machine's core count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from dds_model.base.atomic import atomic_write, check_outputs
+from dds_model.base.errors import DDSError
+from dds_model.config import SensorConfig, load_scene, load_sensor
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_SENSOR = ROOT / "configs" / "sensors" / "kinect_v1.yaml"
+SCENE = ROOT / "configs" / "scenes" / "tabletop.yaml"
+QUICK_SCALE = 4  # --quick: 1/4 resolution (160 x 120 for the Kinect)
+MAX_REPEATS = 1000  # --repeats
+STEREOBM_DISPARITY_STEP = 16  # StereoBM's numDisparities must be a multiple of 16
+
+
+def scaled(cfg: SensorConfig, scale: int) -> SensorConfig:
+    """``cfg`` at 1/scale resolution with the same fields of view (f, principal point and emitter focal scaled)."""
+    if scale == 1:
+        return cfg
+    w, h = cfg.width_px // scale, cfg.height_px // scale
+    pattern = cfg.pattern.__class__(**{**cfg.pattern.__dict__, "focal_px": cfg.pattern.focal_px / scale})
+    return cfg.replace(width_px=w, height_px=h, fx_px=cfg.fx_px / scale, fy_px=cfg.fy_px / scale,
+                       cx_px=(w - 1) / 2, cy_px=(h - 1) / 2, pattern=pattern)  # fmt: skip
+
+
+def interleaved_medians_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 1) -> dict[str, float]:
+    """Median wall time (ms) of each function, the functions run in turn, round after round: a machine whose speed
+    drifts during the run (a shared or frequency-scaled CPU) shifts every figure alike, so their ratios hold."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append((time.perf_counter() - t0) * 1e3)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    """Median wall time of ``fn`` in ms over ``repeats`` runs after ``warmup`` untimed runs."""
+    return interleaved_medians_ms({"fn": fn}, repeats, warmup)["fn"]
+
+
+def to_u8(x: np.ndarray, hi: float) -> np.ndarray:
+    return (np.clip(x / hi, 0, 1) * 255).astype(np.uint8)
+
+
+def stereobm_inputs(pipe: DDSPipeline, ir: torch.Tensor, refs: torch.Tensor):
+    """The IR image (left) and reference I_o,0 cropped to the image (right), as uint8, and the matcher for them.
+
+    I_c(u) = I_o(u - d) is StereoBM's convention (x_right = x_left - d) with the reference as the right image; the
+    shift searched, d - d_min, runs over the same range as the soft matcher's.
+    """
+    cfg = pipe.cfg
+    pad = refs.shape[-1] - cfg.width_px
+    ref0 = refs[0, :, pad:].numpy()
+    ir_np = ir[0, 0].numpy()
+    left, right = to_u8(ir_np, float(np.percentile(ir_np, 99.5))), to_u8(ref0, float(np.percentile(ref0, 99.5)))
+    n = -(-pipe.n_d // STEREOBM_DISPARITY_STEP) * STEREOBM_DISPARITY_STEP
+    bm = cv2.StereoBM_create(numDisparities=n, blockSize=cfg.block_size_px)
+    return bm, left, right
+
+
+def zbuffer_sensor(sensor: SensorConfig, on: bool = True) -> SensorConfig:
+    """``sensor`` with the search restricted to each frame's z-buffer range (paper 3.1.1; ``zbuffer_range: true``),
+    or, ``on`` False, over the full range."""
+    return sensor.replace(matching=dataclasses.replace(sensor.matching, zbuffer_range=on))
+
+
+def zbuffer_changed_share(pipe: DDSPipeline, refs, cap, window) -> float:
+    """What the z-buffer window costs in realism: the share of pixels whose validity changes, or whose depth moves
+    by more than 1 mm, against the full search (the gross mismatches the window rules out)."""
+    full_depth, full_valid, _, _ = pipe.match_with(refs, cap.ir, cap.shadow)
+    zb_depth, zb_valid, _, _ = pipe.match_with(refs, cap.ir, cap.shadow, tuple(window))
+    changed = (full_valid != zb_valid) | ((full_depth - zb_depth).abs() > 1e-3)
+    return float(changed.float().mean())
+
+
+def peak_rss_mb() -> float | None:
+    """The process's RSS high-water mark so far (Linux: VmHWM), MB; None where it cannot be read."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def node_fps(sensor: SensorConfig, seconds: float) -> dict[str, float]:
+    """Frames per second the virtual camera node sustains (dds_node.bench), at half and full width, both backends."""
+    from dds_node.bench import measure_fps, scaled_sensor
+
+    scene = load_scene(SCENE)
+    out = {}
+    for width in (sensor.width_px // 2, sensor.width_px):
+        cfg = scaled_sensor(sensor, width)
+        for backend in ("torch", "onnxruntime"):
+            out[f"{cfg.width_px}x{cfg.height_px}_{backend}"] = measure_fps(cfg, scene, seconds, backend)
+    return out
+
+
+def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: float = 0.0) -> dict:
+    from export.ort_backend import OrtMatcher
+
+    torch.manual_seed(0)
+    pipe = DDSPipeline(sensor).eval()
+    scene = MitsubaScene(load_scene(SCENE))
+    eye, zero = torch.eye(3), torch.zeros(3)
+    with torch.no_grad():
+        cap = pipe.capture(scene, eye, zero)
+        refs = pipe.references(pipe.capture)
+    bm, left, right = stereobm_inputs(pipe, cap.ir, refs)
+
+    def torch_match():
+        with torch.no_grad():
+            return pipe.match_with(refs, cap.ir, cap.shadow)
+
+    def capture():
+        with torch.no_grad():
+            return pipe.capture(scene, eye, zero)
+
+    def frame_torch():
+        with torch.no_grad():
+            return pipe(scene, eye, zero)
+
+    zb_pipe = DDSPipeline(zbuffer_sensor(sensor)).eval()
+    zb_pipe.load_state_dict(pipe.state_dict())
+    full_pipe = DDSPipeline(zbuffer_sensor(sensor, False)).eval()  # frame_onnxruntime_ms: the full search
+    full_pipe.load_state_dict(pipe.state_dict())
+
+    def frame_ort(frame_pipe=full_pipe):
+        # The staged API with the exported graph after the IR stage: the torch frame's stages, in its order.
+        with torch.no_grad():
+            return frame_pipe.run(frame_pipe.capture_stage(scene, eye, zero), after_sensing=ort_matcher.after_sensing)
+
+    def frame_zbuffer():
+        with torch.no_grad():
+            return zb_pipe(scene, eye, zero)
+
+    train_pipe = DDSPipeline(sensor)
+    target = cap.depth_clean
+
+    def train_step():
+        res = train_pipe(scene, eye, zero)
+        both = res.valid & (target > 0)
+        loss = torch.nn.functional.huber_loss(res.depth[both], target[both], delta=0.05)
+        train_pipe.zero_grad()
+        loss.backward()
+
+    # The training step first, while the process holds only what a training process holds (torch, Mitsuba, the
+    # scene): the high-water mark is then the training's (memory freed later is not handed back to the system).
+    out = {"train_step_ms": median_ms(train_step, train_repeats)}
+    train_peak = peak_rss_mb()
+    if train_peak is not None:  # Linux only; the table leaves the row out otherwise
+        out["train_peak_rss_mb"] = train_peak
+    ort_matcher = OrtMatcher(pipe)  # after: the export traces the torch reference's whole volume (gigabytes)
+    # StereoBM and the torch stages in turn (their ratios are the headline), then onnxruntime's (seconds each).
+    stages = {"stereobm_ms": lambda: bm.compute(left, right), "matcher_torch_ms": torch_match, "capture_ms": capture,
+              "frame_ms": frame_torch, "frame_zbuffer_ms": frame_zbuffer}  # fmt: skip
+    out |= interleaved_medians_ms(stages, max(repeats, 5))
+    out |= {
+        "matcher_onnxruntime_ms": median_ms(lambda: ort_matcher(cap.ir, cap.shadow), repeats),
+    }
+    # The same graph (its window is an input) searching only the frame's z-buffer range, beside the full search.
+    out |= interleaved_medians_ms(
+        {"frame_onnxruntime_ms": frame_ort, "frame_ort_zbuffer_ms": lambda: frame_ort(zb_pipe)}, repeats
+    )
+    with torch.no_grad():
+        out["zbuffer_window"] = list(zb_pipe.search_window(cap.depth_clean))
+        out["zbuffer_changed_share"] = zbuffer_changed_share(pipe, refs, cap, out["zbuffer_window"])
+    # getrusage's high-water mark is never reset; VmHWM counts a little differently: the larger of the two.
+    out["peak_rss_mb"] = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, peak_rss_mb() or 0.0)
+    if node_seconds > 0:
+        out["node_fps"] = node_fps(sensor, node_seconds)
+    out["ratios"] = {
+        "matcher_torch_vs_stereobm": out["matcher_torch_ms"] / out["stereobm_ms"],
+        "matcher_onnxruntime_vs_stereobm": out["matcher_onnxruntime_ms"] / out["stereobm_ms"],
+        "frame_vs_stereobm": out["frame_ms"] / out["stereobm_ms"],
+    }
+    out["setup"] = {
+        "sensor": sensor.name,
+        "image": [sensor.width_px, sensor.height_px],
+        "disparities": pipe.n_d,
+        "n_sub": sensor.n_sub,
+        "block_px": sensor.block_size_px,
+        "stereobm_num_disparities": int(bm.getNumDisparities()),
+        "repeats": repeats,
+        "train_repeats": train_repeats,
+        "cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "torch": torch.__version__,
+        "opencv": cv2.__version__,
+    }
+    return out
+
+
+TABLE_ROWS = [
+    ("OpenCV StereoBM", "stereobm_ms"),
+    ("soft matcher, torch", "matcher_torch_ms"),
+    ("soft matcher, onnxruntime", "matcher_onnxruntime_ms"),
+    ("Mitsuba capture", "capture_ms"),
+    ("full frame, torch", "frame_ms"),
+    ("full frame, onnxruntime matcher", "frame_onnxruntime_ms"),
+    ("full frame, torch, z-buffer search window", "frame_zbuffer_ms"),
+    ("full frame, onnxruntime, z-buffer search window", "frame_ort_zbuffer_ms"),
+    ("training step (fwd + bwd)", "train_step_ms"),
+]
+
+
+def table(result: dict) -> str:
+    """The markdown table the README shows."""
+    s = result["setup"]
+    lines = [
+        f"{s['sensor']} {s['image'][0]} x {s['image'][1]}, {s['disparities']} disparities x n_sub {s['n_sub']}, "
+        f"block {s['block_px']}; {s['cores']} cores ({s['machine']}); medians of {s['repeats']} runs",
+        f"z-buffer window: shifts {result['zbuffer_window'][0]} .. "
+        f"{result['zbuffer_window'][0] + result['zbuffer_window'][1] - 1} of {s['disparities']}; it changes "
+        f"{100 * result['zbuffer_changed_share']:.2f} % of the pixels (validity, or depth by > 1 mm) against the full "
+        "search",
+        "",
+        "| stage | ms | x StereoBM |",
+        "|---|---:|---:|",
+    ]
+    for label, key in TABLE_ROWS:
+        lines.append(f"| {label} | {result[key]:.1f} | {result[key] / result['stereobm_ms']:.1f} |")
+    if "train_peak_rss_mb" in result:
+        lines.append(f"| peak memory (RSS) during the training steps | {result['train_peak_rss_mb']:.0f} MB | |")
+    lines.append(f"| peak memory (RSS), the whole benchmark | {result['peak_rss_mb']:.0f} MB | |")
+    for key, fps in result.get("node_fps", {}).items():
+        size, backend = key.split("_", 1)
+        lines.append(f"| dds node, {size}, {backend} | {fps:.2f} fps | |")
+    return "\n".join(lines)
+
+
+SCALING_SIZES = ((320, 240), (640, 480), (1280, 960))  # at SCALING_BASE_DISPARITIES
+SCALING_DISPARITIES = (48, 97, 194)  # at 640 x 480
+SCALING_BASE_DISPARITIES = 97
+SCALING_TRUE_SHIFT = 0.4  # the synthetic scene's disparity, as a share of the searched range
+SCALING_PLOT = ROOT / "docs" / "images" / "bench_scaling.png"
+
+
+def scaling_inputs(width: int, height: int, n_d: int, block: int, n_sub: int, seed: int = 0):
+    """A synthetic matched pair: a sparse-dot texture (as a speckle pattern) as references, shifted and noisy as I_c.
+
+    Returns ir (1, 1, H, W) and refs (n_sub, H, W + P), float32; reference i is the texture shifted by i / n_sub px.
+    """
+    from dds_model.sim.matching import reference_padding
+
+    g = torch.Generator().manual_seed(seed)
+    pad = reference_padding(n_d, block)
+    dots = (torch.rand(height, width + pad + 2, generator=g) < 0.08).float()
+    tex = torch.nn.functional.avg_pool2d(dots[None, None], 3, stride=1, padding=1)[0, 0] + 0.05
+    view = tex[:, 1 : 1 + width + pad]
+    refs = torch.stack([(1 - i / n_sub) * view + (i / n_sub) * tex[:, : width + pad] for i in range(n_sub)])
+    shift = int(SCALING_TRUE_SHIFT * n_d)
+    ir = view[:, pad - shift : pad - shift + width][None, None]
+    return (ir + 0.02 * torch.rand(ir.shape, generator=g)).contiguous(), refs.contiguous()
+
+
+def scaling(sensor: SensorConfig, repeats: int) -> dict:
+    """The fused torch matcher and StereoBM (same images, same range) over image sizes and disparity counts."""
+    from dds_model.sim.matching_fast import fast_soft_block_match
+
+    m = sensor.matching
+    cases = [(w, h, SCALING_BASE_DISPARITIES) for w, h in SCALING_SIZES]
+    cases += [(640, 480, n) for n in SCALING_DISPARITIES if n != SCALING_BASE_DISPARITIES]
+    rows = []
+    for w, h, n_d in cases:
+        ir, refs = scaling_inputs(w, h, n_d, sensor.block_size_px, sensor.n_sub)
+        pad = refs.shape[-1] - w
+        left, right = to_u8(ir[0, 0].numpy(), 1.0), to_u8(refs[0, :, pad:].numpy(), 1.0)
+        n16 = -(-n_d // STEREOBM_DISPARITY_STEP) * STEREOBM_DISPARITY_STEP
+        bm = cv2.StereoBM_create(numDisparities=n16, blockSize=sensor.block_size_px)
+
+        def fast(ir=ir, refs=refs, n_d=n_d):
+            with torch.no_grad():
+                return fast_soft_block_match(ir, refs, 10, n_d, sensor.block_size_px, sensor.beta, m.min_zncc, m.eps,
+                                             0, m.window_px)  # fmt: skip
+
+        row = {"width": w, "height": h, "disparities": n_d, "stereobm_disparities": n16}
+        pair = {"stereobm_ms": lambda bm=bm, left=left, right=right: bm.compute(left, right), "matcher_torch_ms": fast}
+        row |= interleaved_medians_ms(pair, max(repeats, 5))
+        row["ratio"] = row["matcher_torch_ms"] / row["stereobm_ms"]
+        row["torch_ns_per_entry"] = row["matcher_torch_ms"] * 1e6 / (w * h * n_d * sensor.n_sub)
+        rows.append(row)
+    return {"rows": rows, "n_sub": sensor.n_sub, "block_px": sensor.block_size_px, "repeats": repeats}
+
+
+def plot_scaling(result: dict, out: Path) -> Path:
+    """Two panels: time against pixels (97 disparities) and against disparities (640 x 480), both matchers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["rows"]
+    by_size = sorted((r for r in rows if r["disparities"] == SCALING_BASE_DISPARITIES), key=lambda r: r["width"])
+    by_disp = sorted((r for r in rows if (r["width"], r["height"]) == (640, 480)), key=lambda r: r["disparities"])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, sel, x_of, label in (
+        (axes[0], by_size, lambda r: r["width"] * r["height"] / 1e6, "megapixels (97 disparities)"),
+        (axes[1], by_disp, lambda r: r["disparities"], "disparities (640 x 480)"),
+    ):
+        xs = [x_of(r) for r in sel]
+        for key, name in (("matcher_torch_ms", "DDS soft matcher (fused, torch)"), ("stereobm_ms", "OpenCV StereoBM")):
+            ax.plot(xs, [r[key] for r in sel], "o-", label=name)
+        ax.set_xlabel(label)
+        ax.set_ylabel("ms (median)")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(f"matching time, n_sub {result['n_sub']}, block {result['block_px']}, {os.cpu_count()} cores")
+    fig.tight_layout()
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=100))
+    plt.close(fig)
+    return out
+
+
+def scaling_table(result: dict) -> str:
+    lines = ["| image | disparities | StereoBM ms | soft matcher ms | x StereoBM | ns / volume entry |",
+             "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for r in result["rows"]:
+        lines.append(f"| {r['width']} x {r['height']} | {r['disparities']} | {r['stereobm_ms']:.1f} | "
+                     f"{r['matcher_torch_ms']:.1f} | {r['ratio']:.1f} | {r['torch_ns_per_entry']:.2f} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def check_bench_outputs(args: argparse.Namespace, sensor: SensorConfig, scaling_plot: bool) -> None:
+    """The JSON file (and plot) may be written: not an input, replaced only with --overwrite, its folder writable."""
+    outputs = [Path(args.out)] + ([Path(getattr(args, "plot", SCALING_PLOT))] if scaling_plot else [])
+    inputs = [args.sensor or DEFAULT_SENSOR, SCENE, sensor.pattern.path]
+    check_outputs(outputs, inputs, overwrite=getattr(args, "overwrite", False))
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    sensor = load_sensor(args.sensor or DEFAULT_SENSOR)
+    repeats = args.repeats if args.repeats is not None else (2 if args.quick else 5)
+    if not 1 <= repeats <= MAX_REPEATS:
+        raise DDSError(f"--repeats: must be in 1..{MAX_REPEATS}, got {repeats}")
+    check_bench_outputs(args, sensor, getattr(args, "scaling", False))  # before minutes of timing
+    if args.quick:
+        sensor = scaled(sensor, QUICK_SCALE)
+    # The node's fps at half and full size, both backends (a few frames each; skipped in --quick).
+    result = run(sensor, repeats, train_repeats=1 if args.quick else 3, node_seconds=0.0 if args.quick else 8.0)
+    result["quick"] = bool(args.quick)
+    if getattr(args, "scaling", False):  # --scaling: the full-size sweep (never in --quick: seconds per case)
+        result["scaling"] = scaling(load_sensor(args.sensor or DEFAULT_SENSOR), max(3, repeats // 2))
+        result["scaling"]["plot"] = str(plot_scaling(result["scaling"], Path(getattr(args, "plot", SCALING_PLOT))))
+    out = atomic_write(args.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
+    print(table(result))
+    if "scaling" in result:
+        print("\n" + scaling_table(result["scaling"]) + f"\n\nwrote {result['scaling']['plot']}")
+    print(f"\nwrote {out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m dds_model.studies.bench``: ``dds bench``'s options plus ``--scaling`` (until the CLI carries it)."""
+    p = argparse.ArgumentParser(prog="python -m dds_model.studies.bench")
+    p.add_argument("--out", required=True)
+    p.add_argument("--sensor", default=None)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--scaling", action="store_true", help="also sweep image size and disparities (writes a plot)")
+    p.add_argument("--scaling-only", action="store_true", help="only the sweep (JSON and plot)")
+    p.add_argument("--plot", default=str(SCALING_PLOT), help="where --scaling writes its plot")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing JSON file and plot")
+    args = p.parse_args(argv)
+    if not args.scaling_only:
+        return run_bench(args)
+    sensor = load_sensor(args.sensor or DEFAULT_SENSOR)
+    check_bench_outputs(args, sensor, True)
+    result = scaling(sensor, args.repeats or 3)
+    result["plot"] = str(plot_scaling(result, Path(args.plot)))
+    result["load_average"] = os.getloadavg()
+    atomic_write(args.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
+    print(scaling_table(result) + f"\n\nwrote {result['plot']} and {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

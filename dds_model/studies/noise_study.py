@@ -1,0 +1,534 @@
+"""``dds noise-study``: the sensor-noise protocol of paper 4.1 / Figure 5 with the published Kinect V1 models.
+
+A flat wall at distance z (fronto-parallel) and, at 1.5 m and 2.5 m, tilted by alpha about the camera's y axis, is
+simulated; the depth error is measured against the exact noise-free depth of the same frame (so no plane fit is
+needed); its spread is reported as a function of z, alpha and the image radius r. Spread = standard deviation after
+removing gross mismatches (farther from the median than 5 robust sigmas, the MAD's 1.4826 scaling, and than half a
+pixel of disparity, 0.5 z^2 / (f b): a wrong correlation peak), whose share is reported beside it. A sensor that
+quantises disparity gives one wall at one distance a spread that depends on where its disparity falls between two
+lattice values (and the references' 1 / n_sub px grid); each distance is therefore the RMS over PHASES walls spread
+over one reference period (1 / n_sub px of disparity) around it, as a measured wall of finite flatness averages it.
+A tilted wall's spread is taken on its pixels within TILT_BAND of z (the whole frame's is reported beside it: a wall
+that fills the frame spans a wide range of depths once tilted).
+Besides: the lateral noise at a vertical depth edge against tilt (the edge's column per row, simulated minus true),
+the hole share of the walls, and the real NYU frame's floor per 0.25 m band (``nyu_frame``: its residual spread and
+hole share beside the simulation of that plane). Published models (DESIGN section 10) are drawn on the same axes:
+
+- Nguyen et al. 2012: sigma_z = 0.0012 + 0.0019 (z - 0.4)^2 + 0.0001 / sqrt(z) * theta^2 / (pi/2 - theta)^2 m;
+- Khoshelham and Oude Elberink 2012: sigma_z = 1.425e-3 z^2 m;
+- Nguyen et al. 2012 lateral: sigma_L = 0.8 + 0.035 theta / (pi/2 - theta) px.
+
+With ``--quantized`` the study also runs the sensor with ``disparity_quantization`` at 1/8 px on the real Kinect's
+lattice and compares the emitted depth steps with the real device's (``shared/data/kinect_depth_levels``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dds_model.base.atomic import atomic_folder, check_outputs
+from dds_model.base.conventions import depth_m_to_mm_u16
+from dds_model.base.errors import ConfigError
+from dds_model.base.progress import progress
+from dds_model.config import SensorConfig, load_sensor, parse_scene
+from dds_model.data import nyu_frame
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+
+ROOT = Path(__file__).resolve().parents[2]
+LATTICE_FILE = ROOT.parent / "shared" / "data" / "kinect_depth_levels" / "depth_lattice_values.json"
+Z_VALUES_M = tuple(np.round(np.arange(0.5, 4.01, 0.25), 3))
+TILTS_DEG = (0, 10, 20, 30, 40, 50, 60, 70, 80)
+TILT_DISTANCES_M = (1.5, 2.5)
+TILT_BAND = 0.05  # a tilted wall's sigma_z is measured on its pixels within 5 % of z (see tilt_row)
+PHASES = 4  # walls per distance, spread over one reference period of disparity
+MISMATCH_PX = 0.5  # a disparity error above this is a wrong correlation peak, not noise
+EDGE_DISTANCE_M = 1.5  # the lateral-noise target
+EDGE_TARGET_WIDTH_M = 0.8
+EDGE_MAX_DEG = 60
+EDGE_SEARCH_PX = 12  # how far beyond the true edge a fattened edge is looked for
+EDGE_OFFSET_M = -0.3  # target centre left of the axis: its right edge near the image centre
+OUTPUT_FILES = tuple(f"sigma_vs_{axis}.csv" for axis in ("distance", "tilt", "radius", "lateral", "nyu_floor")) + (
+    "quantization_steps.csv", "real_kinect_steps.csv", "noise_study.png", "summary.json")  # fmt: skip
+NYU_BAND_M = 0.25
+NYU_MIN_PIXELS = 300
+NYU_CROP_MARGIN_ROWS = 8
+RADIUS_DISTANCE_M = 2.0
+RADIUS_BIN_PX = 40
+BORDER_PX = 12  # block half-width plus a margin
+OUTLIER_SIGMAS = 5.0
+MAD_TO_SIGMA = 1.4826
+NGUYEN_RANGE_M = (0.75, 3.5)  # where [kinect] compares with the Nguyen model (fronto-parallel)
+# The real Kinect's lattice (kinect_depth_levels/SOURCE.md): 1/z = 1/1200 - k * 0.1042/36000 per mm.
+LATTICE_INV0_PER_MM = 1.0 / 1200.0
+LATTICE_STEP_PER_MM = 0.1042 / 36000.0
+LATTICE_STEPS_PER_PX = 8
+
+
+def nguyen_sigma_m(z_m, theta_rad=0.0):
+    """Nguyen et al. 2012 axial noise, metres (DESIGN section 10)."""
+    z = np.asarray(z_m, dtype=float)
+    th = np.asarray(theta_rad, dtype=float)
+    return 0.0012 + 0.0019 * (z - 0.4) ** 2 + 0.0001 / np.sqrt(z) * th**2 / (math.pi / 2 - th) ** 2
+
+
+def nguyen_lateral_px(theta_rad):
+    """Nguyen et al. 2012 lateral noise at a depth edge, pixels."""
+    th = np.asarray(theta_rad, dtype=float)
+    return 0.8 + 0.035 * th / (math.pi / 2 - th)
+
+
+def mismatch_floor_m(z_m: float, focal_baseline: float) -> float:
+    """Half a pixel of disparity as depth at z: errors within it are never called mismatches."""
+    return MISMATCH_PX * z_m * z_m / focal_baseline
+
+
+def khoshelham_sigma_m(z_m):
+    """Khoshelham and Oude Elberink 2012 axial noise, metres."""
+    return 1.425e-3 * np.asarray(z_m, dtype=float) ** 2
+
+
+def robust_spread(err: np.ndarray, floor_m: float = 0.0) -> tuple[float, float]:
+    """(std after removing gross mismatches, share removed).
+
+    A mismatch is an error farther from the median than OUTLIER_SIGMAS robust sigmas (MAD) and than ``floor_m``. The
+    floor matters for quantised depth, where most pixels share one value and the MAD collapses to 0.
+    """
+    if err.size == 0:
+        return float("nan"), float("nan")
+    med = np.median(err)
+    mad = MAD_TO_SIGMA * np.median(np.abs(err - med))
+    keep = np.abs(err - med) <= max(OUTLIER_SIGMAS * mad, floor_m, 1e-9)
+    return float(np.std(err[keep])), float(1.0 - keep.mean())
+
+
+def kinect_lattice_mm(z_max_mm: int = 10000) -> np.ndarray:
+    """Every depth value (mm) of the real Kinect's lattice up to z_max_mm: floor(1 / (1/1200 - k 0.1042/36000))."""
+    k = np.arange(-4000, 4000)
+    inv = LATTICE_INV0_PER_MM - k * LATTICE_STEP_PER_MM
+    z = np.floor(1.0 / inv[inv > 1.0 / z_max_mm]).astype(np.int64)
+    return np.unique(z[z > 0])
+
+
+def kinect_lattice_sensor(cfg: SensorConfig) -> SensorConfig:
+    """``cfg`` with the real device's f b (43,186 px mm, f = 575.8 px) and disparity_quantization on its lattice."""
+    fb_mm = 1.0 / (LATTICE_STEP_PER_MM * LATTICE_STEPS_PER_PX)
+    f = fb_mm / (cfg.baseline_m * 1000.0)
+    offset = ((fb_mm * LATTICE_INV0_PER_MM * LATTICE_STEPS_PER_PX) % 1.0) / LATTICE_STEPS_PER_PX
+    ext = {"steps_per_px": LATTICE_STEPS_PER_PX, "offset_px": offset, "depth_rounding": "floor"}
+    return cfg.replace(fx_px=f, fy_px=f, extensions={**cfg.extensions, "disparity_quantization": ext})
+
+
+def wall(z_m: float, tilt_deg: float = 0.0):
+    return parse_scene(
+        {"objects": [{"name": "wall", "primitive": "plane", "size": [30.0, 30.0],
+                      "pose": {"translation": [0.0, 0.0, z_m], "rotation_rpy_deg": [0.0, tilt_deg, 0.0]}}]},
+        "noise-study wall",
+    )  # fmt: skip
+
+
+def simulate_wall(pipe: DDSPipeline, z_m: float, tilt_deg: float, seed: int):
+    """Errors (m), radii (px) and true depths (m) of the valid pixels of one wall frame, the emitted mm, and the share
+    of the wall's pixels inside the BORDER_PX border that have depth."""
+    cfg = pipe.cfg
+    with torch.no_grad():
+        res = pipe(MitsubaScene(wall(z_m, tilt_deg)), torch.eye(3), torch.zeros(3),
+                   generator=torch.Generator().manual_seed(seed))  # fmt: skip
+    b = BORDER_PX
+    valid = res.valid[0, 0].numpy().copy()
+    valid[:b], valid[-b:], valid[:, :b], valid[:, -b:] = False, False, False, False
+    depth, truth = res.depth[0, 0].numpy(), res.depth_clean[0, 0].numpy()
+    valid &= truth > 0
+    surface = np.zeros_like(valid)
+    surface[b:-b, b:-b] = truth[b:-b, b:-b] > 0
+    v, u = np.nonzero(valid)
+    radius = np.hypot(u - cfg.cx_px, v - cfg.cy_px)
+    mm = depth_m_to_mm_u16(depth, valid)
+    share = float(valid.sum() / max(int(surface.sum()), 1))
+    return depth[valid] - truth[valid], radius, truth[valid], mm[mm > 0], share
+
+
+def phase_offsets_m(cfg: SensorConfig, z_m: float, phases: int = PHASES) -> list[float]:
+    """Distances around z whose disparities are spread evenly over one reference period (1 / n_sub px)."""
+    fb = cfg.focal_baseline
+    d = fb / z_m
+    period = 1.0 / cfg.n_sub
+    return [fb / (d + (k + 0.5) / phases * period - period / 2) for k in range(phases)]
+
+
+def distance_row(pipe: DDSPipeline, label: str, z: float, seed: int, phases: int = PHASES) -> dict:
+    """sigma_z at z: the RMS of the spreads of ``phases`` fronto-parallel walls around z."""
+    fb = pipe.cfg.focal_baseline
+    var, out, med, valid = [], [], [], []
+    for k, zk in enumerate(phase_offsets_m(pipe.cfg, z, phases)):
+        err, _, _, _, share = simulate_wall(pipe, zk, 0.0, seed + k)
+        s, o = robust_spread(err, mismatch_floor_m(zk, fb))
+        var.append(s * s)
+        out.append(o)
+        med.append(float(np.median(err)) if err.size else float("nan"))
+        valid.append(share)
+    return {"sensor": label, "z_m": float(z), "sigma_m": float(math.sqrt(np.mean(var))), "bias_m": float(np.mean(med)),
+            "outliers": float(np.mean(out)), "valid": float(np.mean(valid)),
+            "nguyen_m": float(nguyen_sigma_m(z)), "khoshelham_m": float(khoshelham_sigma_m(z))}  # fmt: skip
+
+
+def tilt_row(pipe: DDSPipeline, label: str, z: float, alpha: float, seed: int) -> dict:
+    """sigma_z of a wall at z tilted by alpha, on its pixels within TILT_BAND of z (``sigma_m``) and on all of them
+    (``sigma_whole_m``).
+
+    Nguyen's model is a function of the distance and the angle; the wall fills the frame, so tilted by 40 deg it spans
+    1.0 .. 2.8 m of depth across the image at z = 1.5 m, and its whole spread is mostly the far side's larger
+    distance noise (x1.8 of Nguyen at z, against x1.3 in the band). The band is the part of the wall at the distance
+    the model is evaluated at, as Nguyen's target of finite size around the optical axis was.
+    """
+    err, _, truth, _, share = simulate_wall(pipe, z, alpha, seed)
+    floor = mismatch_floor_m(z, pipe.cfg.focal_baseline)
+    band = np.abs(truth - z) <= TILT_BAND * z
+    s, out = robust_spread(err[band], floor)
+    whole, _ = robust_spread(err, floor)
+    theta = min(math.radians(alpha), math.radians(89))
+    return {"sensor": label, "z_m": float(z), "alpha_deg": float(alpha), "sigma_m": s, "sigma_whole_m": whole,
+            "outliers": out, "valid": share, "band_pixels": int(band.sum()),
+            "nguyen_m": float(nguyen_sigma_m(z, theta))}  # fmt: skip
+
+
+def edge_scene(theta_deg: float):
+    """A target plate at EDGE_DISTANCE_M, turned by theta about its vertical axis, its right edge near the centre."""
+    return parse_scene(
+        {"objects": [{"name": "target", "primitive": "plane", "size": [EDGE_TARGET_WIDTH_M, 30.0],
+                      "pose": {"translation": [EDGE_OFFSET_M, 0.0, EDGE_DISTANCE_M],
+                               "rotation_rpy_deg": [0.0, theta_deg, 0.0]}}]},
+        "noise-study edge",
+    )  # fmt: skip
+
+
+def edge_columns(on_target: np.ndarray, start: np.ndarray, stop: np.ndarray | None = None) -> np.ndarray:
+    """Per row, the last ``on_target`` column in [start, stop) (the whole row from start without stop; -1: none)."""
+    out = np.full(on_target.shape[0], -1, dtype=np.int64)
+    for v in range(on_target.shape[0]):
+        row = on_target[v, start[v] : None if stop is None else max(start[v], stop[v])]
+        if row.any():
+            out[v] = start[v] + row.size - 1 - int(np.argmax(row[::-1]))
+    return out
+
+
+def lateral_row(pipe: DDSPipeline, label: str, theta: float, seed: int) -> dict:
+    """Nguyen's lateral noise: the spread over rows of the simulated edge column minus the true one, px."""
+    with torch.no_grad():
+        res = pipe(MitsubaScene(edge_scene(theta)), torch.eye(3), torch.zeros(3),
+                   generator=torch.Generator().manual_seed(seed))  # fmt: skip
+    truth, depth = res.depth_clean[0, 0].numpy(), res.depth[0, 0].numpy()
+    valid = res.valid[0, 0].numpy()
+    rows = slice(BORDER_PX, truth.shape[0] - BORDER_PX)
+    truth, depth, valid = truth[rows], depth[rows], valid[rows]
+    hit = truth > 0
+    # Start each row's run well inside the target (a third of the way from its left edge to its right edge).
+    left = np.argmax(hit, axis=1)
+    right = edge_columns(hit, left)
+    start = left + (right - left) // 3
+    # The simulated edge: the last pixel with the target's depth up to EDGE_SEARCH_PX beyond the true edge (holes
+    # inside the target do not end it; edge fattening and erosion both count).
+    on_target = valid & (np.abs(depth - truth) < 0.05 * EDGE_DISTANCE_M) | valid & ~hit
+    on_target &= np.abs(depth - EDGE_DISTANCE_M) < 0.5 * EDGE_DISTANCE_M
+    sim = edge_columns(on_target, start, right + EDGE_SEARCH_PX)
+    ok = (right > 0) & (sim > 0) & (right < truth.shape[1] - BORDER_PX)
+    diff = (sim - right)[ok].astype(float)
+    th = math.radians(theta)
+    return {"sensor": label, "theta_deg": float(theta),
+            "sigma_l_px": float(np.std(diff)) if diff.size else float("nan"),
+            "bias_px": float(np.mean(diff)) if diff.size else float("nan"), "rows": int(ok.sum()),
+            "nguyen_px": float(nguyen_lateral_px(th))}  # fmt: skip
+
+
+def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int) -> dict:
+    """The curves for one sensor: distance, tilt (two distances), radius, lateral noise, the real floor."""
+    pipe = DDSPipeline(cfg).eval()
+    rows_z = [distance_row(pipe, label, float(z), seed) for z in progress(z_values, f"{label}: distance")]
+    rows_tilt = [tilt_row(pipe, label, zt, float(a), seed) for zt in TILT_DISTANCES_M
+                 for a in progress(tilts, f"{label}: tilt at {zt} m")]  # fmt: skip
+    # Up to 60 deg: beyond, the turned plate itself is mostly holes and its edge cannot be told from them.
+    rows_edge = [lateral_row(pipe, label, float(a), seed) for a in progress(
+        [a for a in tilts if a <= EDGE_MAX_DEG], f"{label}: edge")]  # fmt: skip
+    rows_r = []
+    err, radius, _, _, _ = simulate_wall(pipe, RADIUS_DISTANCE_M, 0.0, seed)
+    for r0 in np.arange(0, radius.max() if radius.size else 0, RADIUS_BIN_PX):
+        sel = (radius >= r0) & (radius < r0 + RADIUS_BIN_PX)
+        if sel.sum() >= 50:
+            s, out = robust_spread(err[sel], mismatch_floor_m(RADIUS_DISTANCE_M, cfg.focal_baseline))
+            rows_r.append({"sensor": label, "r_px": float(r0 + RADIUS_BIN_PX / 2), "sigma_m": s, "outliers": out})
+    out = {"distance": rows_z, "tilt": rows_tilt, "radius": rows_r, "lateral": rows_edge}
+    if nyu_frame.FRAME.is_file() and (cfg.width_px, cfg.height_px) == nyu_frame.FRAME_SIZE:
+        out["nyu_floor"] = nyu_floor_rows(cfg, label, seed)
+    return out
+
+
+def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame=None) -> list[dict]:
+    """The real frame's floor per 0.25 m band of plane depth: the residual spread (depth - plane, on floor pixels) and
+    the hole share (no depth, among the pixels that are floor or holes) of the real frame and of the sensor's
+    simulation of that plane (NYU Depth V2's intrinsics; the rows above the floor are cropped, rays unchanged).
+    ``seed`` is the simulation's noise; the floor plane is the frame's own (one fit, whatever the seed)."""
+    z, zp, floor, n, d = nyu_frame.nyu_floor(frame or nyu_frame.FRAME)
+    region = np.isfinite(zp) & (floor | ~np.isfinite(z))
+    region &= np.cumsum(floor.any(1))[:, None] > 0  # rows from the floor's first one down
+    r0 = max(0, int(np.nonzero(floor.any(1))[0].min()) - NYU_CROP_MARGIN_ROWS)
+    sensor = cfg.replace(**nyu_frame.NYU_INTRINSICS)
+    sensor = sensor.replace(height_px=sensor.height_px - r0, cy_px=sensor.cy_px - r0)
+    scene = parse_scene(
+        {"objects": [{"name": "floor", "primitive": "plane", "size": [40.0, 40.0],
+                      "pose": nyu_frame.plane_pose(n, d)}]},
+        "noise-study NYU floor",
+    )  # fmt: skip
+    pipe = DDSPipeline(sensor).eval()
+    with torch.no_grad():
+        res = pipe(MitsubaScene(scene), torch.eye(3), torch.zeros(3), generator=torch.Generator().manual_seed(seed))
+    sim_depth, sim_valid = res.depth[0, 0].numpy().astype(float), res.valid[0, 0].numpy()
+    b = BORDER_PX
+    inside = np.zeros_like(region)
+    inside[r0 + b : -b, b:-b] = True
+    region &= inside
+    sim_r = np.full(z.shape, np.nan)
+    sim_r[r0:] = np.where(sim_valid, sim_depth - np.nan_to_num(zp[r0:]), np.nan)
+    sim_ok = np.zeros_like(floor)
+    sim_ok[r0:] = sim_valid
+    real_r = z - zp
+    rows = []
+    lo = math.floor(np.nanmin(zp[floor]) / NYU_BAND_M) * NYU_BAND_M
+    while lo < min(float(np.nanmax(zp[floor])), cfg.z_max_m):
+        band = region & (zp >= lo) & (zp < lo + NYU_BAND_M)
+        real_floor = band & floor
+        if real_floor.sum() >= NYU_MIN_PIXELS:
+            sim_floor = real_floor & sim_ok & (np.abs(np.nan_to_num(sim_r, nan=1.0)) < nyu_frame.FLOOR_BAND_M)
+            fb = cfg.focal_baseline
+            real_s, _ = robust_spread(real_r[real_floor], mismatch_floor_m(lo, fb))
+            sim_s, _ = robust_spread(sim_r[sim_floor], mismatch_floor_m(lo, fb))
+            rows.append({"sensor": label, "z_m": float(lo + NYU_BAND_M / 2), "pixels": int(band.sum()),
+                         "real_sigma_m": real_s, "sigma_m": sim_s,
+                         "real_holes": float(1 - floor[band].mean()),
+                         "holes": float(1 - sim_ok[band].mean())})  # fmt: skip
+        lo += NYU_BAND_M
+    return rows
+
+
+def quantization_steps(cfg: SensorConfig, z_values, seed: int) -> list[dict]:
+    """Median step between the distinct depths emitted on a slightly tilted wall, per distance, vs the lattice's."""
+    pipe = DDSPipeline(cfg).eval()
+    lattice = kinect_lattice_mm()
+    rows = []
+    for z in progress(z_values, "quantised"):
+        # A 20 degree tilt spreads the wall over a band of depths, so several lattice steps are emitted per frame.
+        _, _, _, mm, _ = simulate_wall(pipe, float(z), 20.0, seed)
+        near = mm[np.abs(mm.astype(float) - z * 1000) < 0.05 * z * 1000]
+        values = np.unique(near)
+        steps = np.diff(values)
+        on_lattice = float(np.isin(mm, lattice).mean()) if mm.size else float("nan")
+        lat_near = lattice[np.abs(lattice - z * 1000) < 0.05 * z * 1000]
+        rows.append({"z_m": float(z), "sim_step_mm": float(np.median(steps)) if steps.size else float("nan"),
+                     "lattice_step_mm": float(np.median(np.diff(lat_near))) if lat_near.size > 1 else float("nan"),
+                     "formula_step_mm": float((z * 1000) ** 2 / 345489.0), "on_lattice": on_lattice})  # fmt: skip
+    return rows
+
+
+def real_steps() -> list[dict]:
+    """Steps between the real Kinect's consecutive emitted values (within runs of adjacent lattice values)."""
+    values = np.array(json.loads(LATTICE_FILE.read_text())["values_mm"])
+    lattice = kinect_lattice_mm()
+    rows = []
+    for a, b in zip(values[:-1], values[1:], strict=True):
+        ia, ib = np.searchsorted(lattice, a), np.searchsorted(lattice, b)
+        if ib == ia + 1:  # adjacent on the lattice: the step is the device's quantum there
+            rows.append({"z_m": float((a + b) / 2000.0), "step_mm": float(b - a)})
+    return rows
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        return
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def plot(results: dict, quant: list[dict] | None, real: list[dict] | None, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
+    axes = axes.ravel()
+    zs = np.linspace(0.5, 4.0, 100)
+    ax = axes[0]
+    ax.plot(zs, nguyen_sigma_m(zs) * 1000, "k--", label="Nguyen 2012")
+    ax.plot(zs, khoshelham_sigma_m(zs) * 1000, "k:", label="Khoshelham 2012")
+    for label, res in results.items():
+        d = res["distance"]
+        ax.plot([r["z_m"] for r in d], [r["sigma_m"] * 1000 for r in d], "o-", ms=3, label=f"DDS {label}")
+    ax.set(xlabel="distance z (m)", ylabel="sigma_z (mm)", title="fronto-parallel wall")
+    ax.legend(fontsize=7)
+    ax = axes[1]
+    al = np.linspace(0, 80, 81)
+    for zt, style in zip(TILT_DISTANCES_M, ("--", "-."), strict=True):
+        ax.plot(al, nguyen_sigma_m(zt, np.radians(al)) * 1000, "k" + style, label=f"Nguyen 2012, {zt} m")
+    for label, res in results.items():
+        for zt, mark in zip(TILT_DISTANCES_M, ("o-", "s:"), strict=True):
+            t = [r for r in res["tilt"] if r["z_m"] == zt]
+            ax.plot(
+                [r["alpha_deg"] for r in t], [r["sigma_m"] * 1000 for r in t], mark, ms=3, label=f"DDS {label}, {zt} m"
+            )
+    ax.set(xlabel="tilt alpha (deg)", ylabel="sigma_z (mm)", title="tilted wall", yscale="log")
+    ax.legend(fontsize=7)
+    ax = axes[2]
+    th = np.linspace(0, EDGE_MAX_DEG, 61)
+    ax.plot(th, nguyen_lateral_px(np.radians(th)), "k--", label="Nguyen 2012")
+    for label, res in results.items():
+        e = res["lateral"]
+        ax.plot([r["theta_deg"] for r in e], [r["sigma_l_px"] for r in e], "o-", ms=3, label=f"DDS {label}")
+    ax.set(
+        xlabel="target angle theta (deg)", ylabel="sigma_L (px)", title=f"lateral noise at an edge, {EDGE_DISTANCE_M} m"
+    )
+    ax.legend(fontsize=7)
+    ax = axes[3]
+    for label, res in results.items():
+        d = res["distance"]
+        ax.plot([r["z_m"] for r in d], [(1 - r["valid"]) * 100 for r in d], "o-", ms=3, label=f"DDS {label}, wall")
+        t = [r for r in res["tilt"] if r["z_m"] == TILT_DISTANCES_M[0]]
+        ax.plot([r["alpha_deg"] / 20 for r in t], [(1 - r["valid"]) * 100 for r in t], "s:", ms=3,
+                label=f"DDS {label}, tilt/20 deg at {TILT_DISTANCES_M[0]} m")  # fmt: skip
+    ax.set(xlabel="distance z (m), or tilt / 20 deg", ylabel="no depth (%)",
+           title=f"no depth on the wall (inside a {BORDER_PX} px border)")  # fmt: skip
+    ax.legend(fontsize=7)
+    ax = axes[4]
+    first = True
+    for label, res in results.items():
+        f = res.get("nyu_floor", [])
+        if f and first:
+            ax.plot(
+                [r["z_m"] for r in f], [r["real_sigma_m"] * 1000 for r in f], "ko-", ms=4, label="real Kinect (NYU)"
+            )
+            first = False
+        ax.plot([r["z_m"] for r in f], [r["sigma_m"] * 1000 for r in f], "o-", ms=3, label=f"DDS {label}")
+    ax2 = ax.twinx()
+    first = True
+    for label, res in results.items():
+        f = res.get("nyu_floor", [])
+        if f and first:
+            ax2.plot([r["z_m"] for r in f], [r["real_holes"] * 100 for r in f], "k.:", label="real holes")
+            first = False
+        ax2.plot([r["z_m"] for r in f], [r["holes"] * 100 for r in f], ".:", label=f"holes {label}")
+    ax2.set_ylabel("no depth on the floor (%), dotted")
+    ax.set(xlabel="floor depth band centre (m)", ylabel="floor residual spread (mm)", title="real NYU frame's floor")
+    ax.legend(fontsize=7, loc="upper left")
+    ax = axes[5]
+    if quant:
+        ax.plot(zs, zs**2 * 1e6 / 345489.0, "k--", label="z^2 / 345,489 (1/8 px)")
+        ax.plot([r["z_m"] for r in real], [r["step_mm"] for r in real], "k.", label="real Kinect")
+        ax.plot([r["z_m"] for r in quant], [r["sim_step_mm"] for r in quant], "o", mfc="none", label="DDS, 1/8 px")
+        ax.set(xlabel="distance z (m)", ylabel="depth step (mm)", title="quantisation steps")
+        ax.legend(fontsize=7)
+    else:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+
+
+def _ratio_range(values) -> dict:
+    v = [x for x in values if np.isfinite(x)]
+    return {"min": float(min(v)), "max": float(max(v))} if v else {"min": None, "max": None}
+
+
+def summary(results: dict) -> dict:
+    """Per sensor: the ratios to Nguyen (distance 0.75 .. 3.5 m, tilt 0 .. 70 deg, lateral), and on the real floor
+    the spread ratio per band and the hole shares."""
+    out = {}
+    for label, res in results.items():
+        dist = [r for r in res["distance"] if NGUYEN_RANGE_M[0] <= r["z_m"] <= NGUYEN_RANGE_M[1]]
+        tilt = [r for r in res["tilt"] if r["alpha_deg"] <= 70]
+        entry = {
+            "distance_ratio_to_nguyen": {f"{r['z_m']:.2f}": r["sigma_m"] / r["nguyen_m"] for r in dist},
+            "distance_ratio_range": _ratio_range([r["sigma_m"] / r["nguyen_m"] for r in dist]),
+            "tilt_ratio_to_nguyen": {
+                f"{r['z_m']:.1f} m, {r['alpha_deg']:.0f} deg": r["sigma_m"] / r["nguyen_m"] for r in tilt
+            },  # fmt: skip
+            "lateral_ratio_to_nguyen": {
+                f"{r['theta_deg']:.0f} deg": r["sigma_l_px"] / r["nguyen_px"] for r in res["lateral"]
+            },  # fmt: skip
+            "wall_hole_share_max": float(max(1 - r["valid"] for r in res["distance"])),
+        }
+        floor = res.get("nyu_floor", [])
+        if floor:
+            entry["nyu_floor_ratio"] = {f"{r['z_m']:.3f}": r["sigma_m"] / r["real_sigma_m"] for r in floor}
+            w = np.array([r["pixels"] for r in floor], dtype=float)
+            entry["nyu_floor_holes"] = {
+                "real": float(np.average([r["real_holes"] for r in floor], weights=w)),
+                "sim": float(np.average([r["holes"] for r in floor], weights=w)),
+            }
+        out[label] = entry
+    return out
+
+
+def run_noise_study(sensors: dict[str, SensorConfig], out: Path, z_values=Z_VALUES_M, tilts=TILTS_DEG,
+                    quantized: bool = True, seed: int = 0) -> dict:  # fmt: skip
+    """Run the study for every labelled sensor; write CSVs, noise_study.png and summary.json to ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    results = {label: study_sensor(label, cfg, z_values, tilts, seed) for label, cfg in sensors.items()}
+    for axis in ("distance", "tilt", "radius", "lateral", "nyu_floor"):
+        write_csv(out / f"sigma_vs_{axis}.csv", [r for res in results.values() for r in res.get(axis, [])])
+    quant = real = None
+    if quantized:
+        first = next(iter(sensors.values()))
+        if "disparity_quantization" not in first.extensions:
+            first = kinect_lattice_sensor(first)
+        quant = quantization_steps(first, [z for z in z_values if z >= 0.8], seed)
+        real = real_steps()
+        write_csv(out / "quantization_steps.csv", quant)
+        write_csv(out / "real_kinect_steps.csv", real)
+    plot(results, quant, real, out / "noise_study.png")
+    summ = {"sensors": summary(results), "quantized_on_lattice_min": min(r["on_lattice"] for r in quant)
+            if quant else None}  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summ, indent=2) + "\n")
+    return summ
+
+
+def add_noise_study_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sensor", required=True, help="sensor file (the first row)")
+    p.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="SENSOR",
+        help="another sensor file to add as a row, labelled by its name (e.g. the paper preset); repeatable",
+    )
+    p.add_argument("--fitted", action="append", default=[], metavar="SENSOR",
+                   help="a fitted sensor file (from dds train) to add as a row; repeatable")  # fmt: skip
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--no-quantized", action="store_true", help="skip the 1/8 px lattice part")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def run_noise_study_cli(args: argparse.Namespace) -> int:
+    first = load_sensor(args.sensor)
+    sensors = {first.name: first}
+    for path in args.compare:
+        cfg = load_sensor(path)
+        sensors[cfg.name if cfg.name not in sensors else Path(path).stem] = cfg
+    for path in args.fitted:
+        sensors[f"fitted ({Path(path).stem})"] = load_sensor(path)
+    if not args.no_quantized and not LATTICE_FILE.is_file():
+        raise ConfigError(LATTICE_FILE, "", "the real Kinect's depth levels are needed for the lattice part")
+    out = Path(args.out)
+    inputs = [args.sensor, *args.compare, *args.fitted, LATTICE_FILE, nyu_frame.FRAME]
+    check_outputs([out], inputs, overwrite=args.overwrite, folder=True, owned=OUTPUT_FILES)
+    with atomic_folder(out, overwrite=args.overwrite, owned=OUTPUT_FILES) as tmp:  # every file, or none
+        summ = run_noise_study(sensors, tmp, quantized=not args.no_quantized, seed=args.seed)
+    print(json.dumps(summ, indent=2))
+    print(f"wrote {out}")
+    return 0

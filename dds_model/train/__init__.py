@@ -1,0 +1,1 @@
+"""Training against measured scans: the loop, the losses, the fitted parameters."""

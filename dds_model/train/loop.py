@@ -1,0 +1,401 @@
+"""``dds train`` (paper 4.2, A.1): fit sensor parameters to a measured capture folder.
+
+Every frame's scene and pose is simulated (``samples`` times, with independent noise) and compared with the measured
+depth by the losses of ``losses.py``; Adam moves the chosen parameters in the coordinates of ``fitting.py``. Frames are
+split once into fitting and held-out frames (every ``heldout_every``-th frame is held out); after each epoch the
+held-out loss is evaluated with fixed noise seeds, the best parameters so far are kept, and training stops when the
+held-out loss has not improved for ``patience`` epochs.
+
+All randomness comes from the seed: the frame order of epoch e from (seed, e), the noise of step k from (seed, k), the
+held-out noise of frame i from (seed, i). Nothing depends on a generator's running state, so a run resumed from a
+checkpoint (which stores the step, the coordinates and Adam's state) continues exactly as an uninterrupted one.
+
+Outputs, both written atomically after every epoch: CKPT (``checkpoint.save_checkpoint``: the fitted sensor, the best
+parameters, and in ``meta`` the history and the resume state) and CKPT's stem + ``.sensor.yaml`` (the nominal sensor
+with the fitted values, for ``dds simulate --sensor``; a fitted pattern goes to stem + ``.pattern.png`` beside it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from dds_model.base.atomic import atomic_write, check_outputs
+from dds_model.base.conventions import MM_PER_M, UINT16_MAX
+from dds_model.base.errors import ConfigError, DDSError, brief
+from dds_model.config import PostprocessConfig, SensorConfig, load_sensor, save_sensor
+from dds_model.data.checkpoint import read_checkpoint, save_checkpoint
+from dds_model.data.io import check_valid_depth, input_files, read_capture
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+from dds_model.train.fitting import PARAMS, FitParams, fitted_sensor, parse_params
+from dds_model.train.losses import LossConfig, frame_losses
+
+META_KIND = "dds-train-1"
+EVAL_STREAM = 1  # seed stream of the held-out noise (stream 0 is the training steps, 2 the frame order)
+ORDER_STREAM = 2
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
+    p.add_argument("--sensor", required=True, help="nominal sensor file to start from")
+    p.add_argument("--params", required=True, help=f"comma-separated parameters to fit: {', '.join(PARAMS)}")
+    p.add_argument("--out", required=True, help="checkpoint to write (the fitted sensor goes to STEM.sensor.yaml)")
+    p.add_argument("--epochs", type=int, default=20, help="passes over the fitting frames (default 20)")
+    p.add_argument("--batch", type=int, default=1, help="frames per step (default 1)")
+    p.add_argument("--samples", type=int, default=2, choices=(1, 2), help="simulations per frame (default 2)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam lr of the pattern and conv weights (default 1e-3)")
+    p.add_argument("--lr-physics", type=float, default=0.02, help="Adam lr of the physical scalars (default 0.02)")
+    p.add_argument("--lr-decay", type=float, default=1.0, help="both lrs times this after each epoch (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of all noise and of the frame order (default 0)")
+    p.add_argument("--heldout-every", type=int, default=4, help="hold out every k-th frame; 0 = none (default 4)")
+    p.add_argument("--patience", type=int, default=5, help="epochs without held-out improvement (default 5)")
+    p.add_argument("--postprocess", choices=("none", "normal", "conv"), default=None, help="post-process kind")
+    p.add_argument("--resume", action="store_true", help="continue the run stored in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint (and its sensor file)")
+    p.add_argument(
+        "--huber-delta-mm",
+        type=float,
+        default=LossConfig.huber_delta_m * MM_PER_M,
+        help="pseudo-Huber delta of the depth term, mm (default 20)",
+    )
+    p.add_argument("--w-grad", type=float, default=LossConfig.w_grad, help="weight of the Sobel-gradient term")
+    p.add_argument("--w-valid", type=float, default=LossConfig.w_valid, help="weight of the validity term")
+
+
+@dataclass(frozen=True)
+class Measured:
+    """The measured frames of a capture folder as tensors."""
+
+    depth: torch.Tensor  # (N, 1, H, W) metres, 0 invalid
+    rotation: torch.Tensor  # (N, 3, 3) camera optical frame to world
+    translation: torch.Tensor  # (N, 3) metres
+
+
+def load_measured(capture, sensor: SensorConfig, sensor_source: str) -> Measured:
+    """Read every frame's depth (validated: file, type, size) before anything is written."""
+    h, w = capture.sensor.height_px, capture.sensor.width_px
+    if (sensor.height_px, sensor.width_px) != (h, w):
+        raise ConfigError(
+            sensor_source, "image", f"is {sensor.width_px} x {sensor.height_px}, the capture's frames are {w} x {h}"
+        )
+    depth = np.stack([capture.depth_mm(i).astype(np.float32) / MM_PER_M for i in range(len(capture.frames))])
+    check_valid_depth(capture, depth, sensor)  # all zeros would train to a checkpoint of NaN losses
+    rot = np.stack([f.rotation for f in capture.frames])
+    trans = np.stack([f.translation for f in capture.frames])
+    return Measured(torch.from_numpy(depth)[:, None], torch.from_numpy(rot).float(), torch.from_numpy(trans).float())
+
+
+def split_frames(n: int, heldout_every: int) -> tuple[list[int], list[int]]:
+    """(fitting, held-out) frame indices: index i is held out when (i + 1) % heldout_every == 0."""
+    held = [i for i in range(n) if heldout_every > 0 and (i + 1) % heldout_every == 0]
+    fit = [i for i in range(n) if i not in held]
+    if not fit:
+        raise ConfigError("--heldout-every", "", f"leaves no fitting frame out of {n}")
+    return fit, held
+
+
+def seed_of(seed: int, stream: int, index: int) -> int:
+    """A 63-bit seed for (seed, stream, index), independent across streams and indices."""
+    return int(np.random.SeedSequence([seed, stream, index]).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+def mean_rows(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Per key, the mean of the finite values (NaN if none: e.g. an RMSE where no pixel was valid in both)."""
+    out = {}
+    for k in rows[0] if rows else ():
+        finite = [r[k] for r in rows if math.isfinite(r[k])]
+        out[k] = sum(finite) / len(finite) if finite else math.nan
+    return out
+
+
+def simulate_batch(pipe, scene, data: Measured, frames: list[int], samples: int, seed: int):
+    """Simulate ``samples`` noise draws of each frame: SimResult with S * F frames, sample s of frame f at s * F + f."""
+    idx = torch.tensor(frames * samples)
+    gen = torch.Generator().manual_seed(seed)
+    return pipe(scene, data.rotation[idx], data.translation[idx], generator=gen)
+
+
+def batch_losses(pipe, res, data: Measured, frames: list[int], samples: int, loss_cfg: LossConfig):
+    m = pipe.cfg.matching
+    return frame_losses(
+        res.depth,
+        res.valid,
+        res.peak,
+        res.shadow,
+        data.depth[frames],
+        samples,
+        m.min_zncc,
+        pipe.cfg.block_size_px,
+        loss_cfg,
+    )
+
+
+@torch.no_grad()
+def evaluate(pipe, scene, data, frames, args, loss_cfg) -> dict[str, float]:
+    """Mean loss terms over ``frames``, each simulated with its own fixed seed (comparable across epochs)."""
+    rows = []
+    for i in frames:
+        res = simulate_batch(pipe, scene, data, [i], args.samples, seed_of(args.seed, EVAL_STREAM, i))
+        rows.append(batch_losses(pipe, res, data, [i], args.samples, loss_cfg).as_floats())
+    return mean_rows(rows)
+
+
+def sensor_path_for(out: Path) -> Path:
+    return out.with_name(out.stem + ".sensor.yaml")
+
+
+def pattern_path_for(out: Path) -> Path:
+    return out.with_name(out.stem + ".pattern.png")
+
+
+def write_outputs(out: Path, nominal: SensorConfig, pipe, fp: FitParams, best, meta: dict) -> SensorConfig:
+    """Write CKPT (best parameters) and the fitted sensor file (plus the pattern image when it is fitted)."""
+    current = fp.snapshot()
+    fp.push(best)
+    cfg = fitted_sensor(nominal, fp.scalar_values(best))
+    snap = DDSPipeline(cfg)
+    snap.load_state_dict(pipe.state_dict())
+    fp.push(current)
+    save_checkpoint(out, snap, meta)
+    file_cfg = cfg
+    if "pattern" in fp.names:
+        png = pattern_path_for(out)
+        img = np.rint(snap.capture.pattern.image.detach().clamp(0, 1).numpy() * UINT16_MAX).astype(np.uint16)
+        atomic_write(png, lambda p: _write_png(p, img))
+        file_cfg = cfg.replace(pattern=replace(cfg.pattern, source="image", path=str(png.resolve())))
+    atomic_write(sensor_path_for(out), lambda p: save_sensor(file_cfg, p))
+    return cfg
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), img):
+        raise OSError(f"{path}: could not write PNG")
+
+
+def _check_args(args) -> None:
+    for name, value, lo in (
+        ("--epochs", args.epochs, 1),
+        ("--batch", args.batch, 1),
+        ("--patience", args.patience, 1),
+        ("--heldout-every", args.heldout_every, 0),
+    ):
+        if value < lo:
+            raise DDSError(f"{name}: must be >= {lo}, got {value}")
+    positive = (
+        ("--lr", args.lr),
+        ("--lr-physics", args.lr_physics),
+        ("--huber-delta-mm", args.huber_delta_mm),
+        ("--lr-decay", args.lr_decay),
+    )
+    for name, value in positive:
+        if not (math.isfinite(value) and value > 0):
+            raise DDSError(f"{name}: must be a positive number, got {value}")
+    if Path(args.out).is_dir():
+        raise ConfigError(args.out, "--out", "is a folder; give a checkpoint file name")
+
+
+def nominal_sensor(args, names: list[str]) -> SensorConfig:
+    """The --sensor file, with the post-process kind that --postprocess or the fitted parameters ask for."""
+    sensor = load_sensor(args.sensor)
+    kind = args.postprocess or ("conv" if "conv" in names else sensor.postprocess.kind)
+    if kind != sensor.postprocess.kind:
+        sensor = sensor.replace(
+            postprocess=PostprocessConfig(
+                kind=kind, sigma_m=sensor.postprocess.sigma_m, hidden=sensor.postprocess.hidden
+            )
+        )
+    for name in names:
+        need = PARAMS[name].needs_postprocess
+        if need is not None and need != kind:
+            raise ConfigError(args.sensor, "postprocess.kind", f"is {kind}; fitting {name} needs {need}")
+    return sensor
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """The ``dds train`` command. Returns 0; raises DDSError (the CLI prints it) on bad input."""
+    _check_args(args)
+    names = parse_params(args.params)
+    sensor = nominal_sensor(args, names)
+    capture = read_capture(args.capture)
+    out = Path(args.out)
+    outputs = [out, sensor_path_for(out)] + ([pattern_path_for(out)] if "pattern" in names else [])
+    inputs = [args.sensor, sensor.pattern.path, *input_files(capture)]
+    check_outputs(outputs, inputs, overwrite=args.overwrite, replaceable=outputs if args.resume else ())
+    data = load_measured(capture, sensor, args.sensor)
+    fit, held = split_frames(len(capture.frames), args.heldout_every)
+    loss_cfg = LossConfig(huber_delta_m=args.huber_delta_mm / MM_PER_M, w_grad=args.w_grad, w_valid=args.w_valid)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    scene = MitsubaScene(capture.scene)
+    pipe = DDSPipeline(sensor)
+    fp = FitParams(pipe, names)
+    opt = torch.optim.Adam(fp.groups(args.lr, args.lr_physics))
+    config = {
+        "params": names,
+        "seed": args.seed,
+        "batch": args.batch,
+        "samples": args.samples,
+        "heldout_every": args.heldout_every,
+        "lr": args.lr,
+        "lr_physics": args.lr_physics,
+        "lr_decay": args.lr_decay,
+        "loss": loss_cfg.to_dict(),
+        "postprocess": sensor.postprocess.kind,
+    }
+    state = {"step": 0, "epoch": 0, "best_loss": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
+    best = fp.snapshot()
+    if args.resume:
+        best = _resume(out, config, fp, opt, state)
+    else:
+        state["start"] = evaluate(pipe, scene, data, held or fit, args, loss_cfg)
+    report = _Reporter(args.epochs * math.ceil(len(fit) / args.batch))
+    report.start(state["start"], bool(held))
+    while state["epoch"] < args.epochs and state["bad_epochs"] < args.patience:
+        epoch = state["epoch"]
+        for group in opt.param_groups:  # a function of the epoch only, so a resumed run follows the same schedule
+            group["lr"] = (args.lr_physics if group["name"] == "physics" else args.lr) * args.lr_decay**epoch
+        order = np.random.default_rng(seed_of(args.seed, ORDER_STREAM, epoch)).permutation(fit).tolist()
+        fit_mean = _fit_epoch(pipe, scene, data, fp, opt, order, args, loss_cfg, state, report)
+        ev = evaluate(pipe, scene, data, held, args, loss_cfg) if held else {}
+        score = ev["loss"] if ev else fit_mean["loss"]
+        state["epoch"] += 1
+        if score < state["best_loss"] or not held:
+            state.update(best_loss=score, best_epoch=epoch, bad_epochs=0)
+            best = fp.snapshot()
+        else:
+            state["bad_epochs"] += 1
+        values = fp.scalar_values()
+        state["history"].append(
+            {"epoch": epoch, "step": state["step"], "fit": fit_mean, "heldout": ev, "values": values}
+        )
+        report.epoch(state, args.epochs, fit_mean, ev, values)
+        write_outputs(out, sensor, pipe, fp, best, _meta(args, capture, fit, held, config, state, fp, opt, best))
+    stopped = state["bad_epochs"] >= args.patience
+    values = fp.scalar_values(best)
+    shown = ", ".join(f"{k} = {v:.6g}" for k, v in values.items()) or "network weights"
+    print(
+        f"fitted {shown} (best held-out loss {state['best_loss']:.5g} at epoch {state['best_epoch'] + 1}"
+        f"{', stopped early' if stopped else ''})"
+    )
+    print(f"wrote {out} and {sensor_path_for(out)}")
+    return 0
+
+
+def _fit_epoch(pipe, scene, data, fp, opt, order, args, loss_cfg, state, report) -> dict[str, float]:
+    """One pass over ``order`` in batches of ``args.batch`` frames; returns the mean loss terms."""
+    rows = []
+    for b in range(0, len(order), args.batch):
+        frames = order[b : b + args.batch]
+        pipe.zero_grad(set_to_none=True)
+        fp.push()
+        res = simulate_batch(pipe, scene, data, frames, args.samples, seed_of(args.seed, 0, state["step"]))
+        terms = batch_losses(pipe, res, data, frames, args.samples, loss_cfg)
+        if terms.total.requires_grad:  # False only when no pixel is valid anywhere (nothing to learn from)
+            terms.total.backward()
+            fp.pull_grads()
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            fp.project()
+        state["step"] += 1
+        rows.append(terms.as_floats())
+        report.step(state["step"], state["epoch"], rows[-1]["loss"])
+    fp.push()
+    return mean_rows(rows)
+
+
+def _meta(args, capture, fit, held, config, state, fp, opt, best) -> dict:
+    return {
+        "kind": META_KIND,
+        "capture": str(Path(args.capture).resolve()),
+        "nominal_sensor": str(Path(args.sensor).resolve()),
+        "fit_frames": [capture.frames[i].frame for i in fit],
+        "heldout_frames": [capture.frames[i].frame for i in held],
+        "config": config,
+        "fitted": fp.scalar_values(best),
+        "best_epoch": state["best_epoch"],
+        "best_heldout_loss": state["best_loss"],
+        "heldout_start": state["start"],
+        "history": state["history"],
+        # Resume state: the current (not the best) coordinates, Adam's state and the counters. Tensors load under
+        # weights_only=True like the state_dict's.
+        "train_state": {
+            "step": state["step"],
+            "epoch": state["epoch"],
+            "bad_epochs": state["bad_epochs"],
+            "coordinates": fp.snapshot(),
+            "best_coordinates": [b.clone() for b in best],
+            "optimizer": opt.state_dict(),
+        },
+    }
+
+
+def _resume(out: Path, config: dict, fp: FitParams, opt, state: dict) -> list[torch.Tensor]:
+    """Restore coordinates, Adam's state and counters from ``out``; returns the best coordinates so far."""
+    if not out.is_file():
+        raise ConfigError(out, "--resume", "no checkpoint to resume from")
+    meta = read_checkpoint(out).get("meta", {})
+    if not isinstance(meta, dict) or meta.get("kind") != META_KIND or not isinstance(meta.get("train_state"), dict):
+        raise ConfigError(out, "meta.kind", "not a checkpoint written by dds train")
+    if not isinstance(meta.get("config"), dict):
+        raise ConfigError(out, "meta.config", "missing or not a mapping: not a checkpoint written by dds train")
+    for key, value in config.items():
+        if meta["config"].get(key) != value:
+            got = brief(meta["config"].get(key))
+            raise ConfigError(out, f"meta.config.{key}", f"is {got}, this run asks {brief(value)}")
+    ts = meta["train_state"]
+    try:
+        counters = {k: ts[k] for k in ("step", "epoch", "bad_epochs")}
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in counters.values()):
+            raise TypeError("counters must be integers >= 0")
+        best = [b.clone() for b in ts["best_coordinates"]]
+        fp.load(ts["coordinates"])
+        opt.load_state_dict(ts["optimizer"])
+        state.update(
+            **counters,
+            history=list(meta["history"]),
+            best_loss=float(meta["best_heldout_loss"]),
+            best_epoch=int(meta["best_epoch"]),
+            start=dict(meta["heldout_start"]),
+        )
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as exc:
+        what = f"missing {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {brief(str(exc), 80)}"
+        raise ConfigError(out, "meta.train_state", f"malformed resume state ({what})") from None
+    return best
+
+
+class _Reporter:
+    """Progress on stderr: a redrawn step line on a terminal (or with DDS_PROGRESS=1), one line per epoch always."""
+
+    def __init__(self, total_steps: int, stream=None):
+        self.stream = stream or sys.stderr
+        self.total = total_steps
+        self.live = self.stream.isatty() or os.environ.get("DDS_PROGRESS") == "1"
+
+    def step(self, step: int, epoch: int, loss: float) -> None:
+        if self.live:
+            done = int(30 * step / max(self.total, 1))
+            bar = "#" * min(done, 30) + " " * max(0, 30 - done)
+            self.stream.write(f"\rtrain [{bar}] step {step}/{self.total} epoch {epoch + 1}  loss {loss:.4g}")
+            self.stream.flush()
+
+    def start(self, ev: dict, held: bool) -> None:
+        which = "held-out" if held else "fitting"
+        self.stream.write(f"nominal: {which} loss {ev['loss']:.4g} (rmse {ev['rmse_mm']:.1f} mm)\n")
+        self.stream.flush()
+
+    def epoch(self, state: dict, epochs: int, fit: dict, ev: dict, values: dict) -> None:
+        held = f"  held-out {ev['loss']:.4g} (rmse {ev['rmse_mm']:.1f} mm)" if ev else ""
+        vals = "  ".join(f"{k} {v:.4g}" for k, v in values.items())
+        self.stream.write(
+            f"{chr(13) if self.live else ''}epoch {state['epoch']}/{epochs}  fit {fit['loss']:.4g}{held}  "
+            f"valid {fit['valid_sim']:.3f}/{fit['valid_meas']:.3f}  {vals}\n"
+        )
+        self.stream.flush()
