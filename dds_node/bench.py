@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import time
@@ -16,27 +15,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor
+from dds_model.config.rescale import scaled_sensor
 from dds_node.backend import make_renderer
 from dds_node.messages import frame_messages
 
 DEFAULT_SENSOR = "configs/sensors/kinect_v1.yaml"
 DEFAULT_SCENE = "configs/scenes/tabletop.yaml"
-
-
-def scaled_sensor(sensor: SensorConfig, width_px: int) -> SensorConfig:
-    """The sensor at another width (same fields of view: f, c and the pattern's focal length scale with the width)."""
-    s = width_px / sensor.width_px
-    height = round(sensor.height_px * s)
-    return dataclasses.replace(
-        sensor,
-        width_px=width_px,
-        height_px=height,
-        fx_px=sensor.fx_px * s,
-        fy_px=sensor.fy_px * s,
-        cx_px=(width_px - 1) / 2.0,
-        cy_px=(height - 1) / 2.0,
-        pattern=dataclasses.replace(sensor.pattern, focal_px=sensor.pattern.focal_px * s),
-    )
 
 
 @dataclass(frozen=True)
@@ -103,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     sensor, scene = load_sensor(args.sensor), load_scene(args.scene)
     for backend in args.backends.split(","):
         for w in (int(v) for v in args.widths.split(",")):
-            s = scaled_sensor(sensor, w)
+            s = scaled_sensor(sensor, width_px=w)
             r = measure(s, scene, args.seconds, backend)
             print(
                 f"{backend:12s} {s.width_px}x{s.height_px}: {r.fps:.2f} fps ({1000.0 / r.fps:.0f} ms per frame, "

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from dds_model.config import load_sensor, parse_scene
+from dds_model.config.rescale import scaled_sensor
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
@@ -59,22 +60,7 @@ def free_port() -> int:
 def small_kinect(cfg, scale: int = 4, **changes):
     """The Kinect preset at 1/scale resolution (same fields of view; f and disparities scale by 1/scale; a disparity
     lattice keeps its depth values: scale times the steps per pixel, its offset / scale)."""
-    extensions = dict(cfg.extensions)
-    if "disparity_quantization" in extensions:
-        q = extensions["disparity_quantization"]
-        extensions["disparity_quantization"] = {**q, "steps_per_px": q["steps_per_px"] * scale,
-                                                "offset_px": q["offset_px"] / scale}  # fmt: skip
-    changes = {"extensions": extensions, **changes}
-    return cfg.replace(
-        width_px=cfg.width_px // scale,
-        height_px=cfg.height_px // scale,
-        fx_px=cfg.fx_px / scale,
-        fy_px=cfg.fy_px / scale,
-        cx_px=(cfg.width_px // scale - 1) / 2,
-        cy_px=(cfg.height_px // scale - 1) / 2,
-        pattern=cfg.pattern.__class__(**{**cfg.pattern.__dict__, "focal_px": cfg.pattern.focal_px / scale}),
-        **changes,
-    )
+    return scaled_sensor(cfg, scale, scale_lattice=True, **changes)
 
 
 def wall_scene(z: float, rpy=(0.0, 0.0, 0.0), size=(20.0, 20.0)):

@@ -18,9 +18,6 @@ import json
 import os
 import platform
 import resource
-import statistics
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -29,7 +26,9 @@ import torch
 
 from dds_model.base.atomic import atomic_write, check_outputs
 from dds_model.base.errors import DDSError
+from dds_model.base.timing import interleaved_medians_ms, median_ms
 from dds_model.config import SensorConfig, load_scene, load_sensor
+from dds_model.config.rescale import scaled_sensor
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 
@@ -43,32 +42,7 @@ STEREOBM_DISPARITY_STEP = 16  # StereoBM's numDisparities must be a multiple of 
 
 def scaled(cfg: SensorConfig, scale: int) -> SensorConfig:
     """``cfg`` at 1/scale resolution with the same fields of view (f, principal point and emitter focal scaled)."""
-    if scale == 1:
-        return cfg
-    w, h = cfg.width_px // scale, cfg.height_px // scale
-    pattern = cfg.pattern.__class__(**{**cfg.pattern.__dict__, "focal_px": cfg.pattern.focal_px / scale})
-    return cfg.replace(width_px=w, height_px=h, fx_px=cfg.fx_px / scale, fy_px=cfg.fy_px / scale,
-                       cx_px=(w - 1) / 2, cy_px=(h - 1) / 2, pattern=pattern)  # fmt: skip
-
-
-def interleaved_medians_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 1) -> dict[str, float]:
-    """Median wall time (ms) of each function, the functions run in turn, round after round: a machine whose speed
-    drifts during the run (a shared or frequency-scaled CPU) shifts every figure alike, so their ratios hold."""
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[k].append((time.perf_counter() - t0) * 1e3)
-    return {k: statistics.median(v) for k, v in times.items()}
-
-
-def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
-    """Median wall time of ``fn`` in ms over ``repeats`` runs after ``warmup`` untimed runs."""
-    return interleaved_medians_ms({"fn": fn}, repeats, warmup)["fn"]
+    return cfg if scale == 1 else scaled_sensor(cfg, scale)
 
 
 def to_u8(x: np.ndarray, hi: float) -> np.ndarray:
@@ -119,12 +93,12 @@ def peak_rss_mb() -> float | None:
 
 def node_fps(sensor: SensorConfig, seconds: float) -> dict[str, float]:
     """Frames per second the virtual camera node sustains (dds_node.bench), at half and full width, both backends."""
-    from dds_node.bench import measure_fps, scaled_sensor
+    from dds_node.bench import measure_fps
 
     scene = load_scene(SCENE)
     out = {}
     for width in (sensor.width_px // 2, sensor.width_px):
-        cfg = scaled_sensor(sensor, width)
+        cfg = scaled_sensor(sensor, width_px=width)
         for backend in ("torch", "onnxruntime"):
             out[f"{cfg.width_px}x{cfg.height_px}_{backend}"] = measure_fps(cfg, scene, seconds, backend)
     return out

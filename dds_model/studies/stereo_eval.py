@@ -19,7 +19,6 @@ import json
 import os
 import platform
 import statistics
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ import torch
 
 from dds_model.base.atomic import atomic_folder, check_outputs
 from dds_model.base.errors import ConfigError, DDSError, ShapeError
+from dds_model.base.timing import round_robin
 from dds_model.sim.matching import reference_padding, soft_block_match
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -248,27 +248,6 @@ def methods(beta: float, min_zncc: float) -> list[Method]:
     return out
 
 
-def timed_round_robin(fns: list[Callable[[], object]], repeats: int, warmup: int = WARMUP_RUNS):
-    """Run every ``fn`` ``warmup`` times untimed, then ``repeats`` rounds of one timed run of each.
-
-    Interleaving the methods spreads the load of other processes on a shared machine over all of them alike, instead
-    of charging a busy minute to whichever method ran in it.
-
-    Returns:
-        The last result of each ``fn`` and, per ``fn``, its ``repeats`` wall times, ms.
-    """
-    results = [None] * len(fns)
-    for _ in range(warmup):
-        results = [fn() for fn in fns]
-    times: list[list[float]] = [[] for _ in fns]
-    for _ in range(repeats):
-        for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
-            results[i] = fn()
-            times[i].append((time.perf_counter() - t0) * 1e3)
-    return results, times
-
-
 def evaluate(pairs: list[StereoPair], methods_: list[Method], repeats: int) -> tuple[dict, dict]:
     """Scores and times of every method on every pair.
 
@@ -293,7 +272,7 @@ def evaluate(pairs: list[StereoPair], methods_: list[Method], repeats: int) -> t
         entry["inner_first_col"] = p0
         entry["gt_share_left_of_inner"] = float((pair.gt[:, :p0] > 0).sum() / known.size)
         maps[pair.name] = {}
-        outputs, all_times = timed_round_robin([lambda m=m, pair=pair: m.run(pair) for m in methods_], repeats)
+        outputs, all_times = round_robin([lambda m=m, pair=pair: m.run(pair) for m in methods_], repeats, WARMUP_RUNS)
         for m, (disp, valid), times in zip(methods_, outputs, all_times, strict=True):
             maps[pair.name][m.key] = (disp, valid)
             inner = bad_pixel_rates(disp[:, p0:], valid[:, p0:], pair.gt[:, p0:])

@@ -1,0 +1,67 @@
+"""A sensor at another image size with the same fields of view (torch-free, like the rest of ``config``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dds_model.config import SensorConfig
+
+
+def scaled_sensor(
+    sensor: SensorConfig,
+    scale: int | None = None,
+    *,
+    width_px: int | None = None,
+    scale_lattice: bool = False,
+    **changes,
+) -> SensorConfig:
+    """``sensor`` at 1/``scale`` resolution, or at ``width_px`` wide, with the same fields of view.
+
+    The focal lengths and the pattern's focal length scale with the image; the principal point is put at the image
+    centre, ((W - 1) / 2, (H - 1) / 2); disparities in pixels scale likewise.
+
+    Args:
+        sensor: the sensor to rescale.
+        scale: integer divisor: W // scale x H // scale, f / scale. Exactly one of ``scale`` and ``width_px``.
+        width_px: the new width; the height keeps the aspect ratio (rounded), f x width_px / W.
+        scale_lattice: also rescale a ``disparity_quantization`` extension so that it keeps its depth values
+            (scale times the steps per pixel, its offset / scale); off, the lattice stays per pixel of the new image.
+        changes: further ``SensorConfig`` fields to set (they win over the rescaled ones).
+    Returns:
+        The rescaled sensor.
+    Raises:
+        ValueError: neither or both of ``scale`` and ``width_px`` given.
+    """
+    if (scale is None) == (width_px is None):
+        raise ValueError("scaled_sensor: give exactly one of scale and width_px")
+    if scale is not None:
+        w, h, k = sensor.width_px // scale, sensor.height_px // scale, scale
+
+        def f(v: float) -> float:
+            return v / scale
+    else:
+        s = width_px / sensor.width_px
+        w, h, k = width_px, round(sensor.height_px * s), 1.0 / s
+
+        def f(v: float) -> float:
+            return v * s
+
+    if scale_lattice:
+        extensions = dict(sensor.extensions)
+        if "disparity_quantization" in extensions:
+            q = extensions["disparity_quantization"]
+            extensions["disparity_quantization"] = {**q, "steps_per_px": q["steps_per_px"] * k,
+                                                    "offset_px": q["offset_px"] / k}  # fmt: skip
+        changes = {"extensions": extensions, **changes}
+    return sensor.replace(
+        width_px=w,
+        height_px=h,
+        fx_px=f(sensor.fx_px),
+        fy_px=f(sensor.fy_px),
+        cx_px=(w - 1) / 2,
+        cy_px=(h - 1) / 2,
+        pattern=dataclasses.replace(sensor.pattern, focal_px=f(sensor.pattern.focal_px)),
+        **changes,
+    )
