@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dds_model.base.errors import ShapeError, check_image
 from dds_model.config import PostprocessConfig
 
 
@@ -17,6 +18,19 @@ def normal_depth_noise(depth, valid, sigma_m, generator=None):
     """depth + eps * sigma_m on valid pixels (reparameterised), (B, 1, H, W) metres."""
     eps = torch.randn(depth.shape, generator=generator, dtype=depth.dtype)
     return torch.where(valid, depth + eps * sigma_m, depth)
+
+
+def check_inputs(depth, depth_clean, shadow, valid) -> None:
+    """Raise ShapeError unless depth, depth_clean and shadow are floating (B, 1, H, W) of one shape and valid a bool
+    tensor of that shape."""
+    check_image("depth", depth)
+    for name, x in (("depth_clean", depth_clean), ("shadow", shadow)):
+        check_image(name, x)
+        if x.shape != depth.shape:
+            raise ShapeError(f"{name}: expected depth's shape {tuple(depth.shape)}, got {tuple(x.shape)}")
+    check_image("valid", valid, dtype=torch.bool)
+    if valid.shape != depth.shape:
+        raise ShapeError(f"valid: expected depth's shape {tuple(depth.shape)}, got {tuple(valid.shape)}")
 
 
 class PostProcess(nn.Module):
@@ -34,6 +48,13 @@ class PostProcess(nn.Module):
             nn.init.zeros_(self.conv2.bias)
 
     def forward(self, depth, depth_clean, shadow, valid, generator=None):
+        """Args: depth, depth_clean (B, 1, H, W) metres; shadow (B, 1, H, W) in 0..1; valid (B, 1, H, W) bool.
+
+        Raises:
+            ShapeError: an input is not (B, 1, H, W), or not all of depth's shape, or valid is not bool.
+        """
+        if not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):  # an exported graph checks nothing
+            check_inputs(depth, depth_clean, shadow, valid)
         if self.kind == "normal":
             return normal_depth_noise(depth, valid, self.sigma_m, generator)
         if self.kind == "conv":

@@ -15,8 +15,22 @@ from dds_model.sim.capture import Capture, wall_intensity
 from dds_model.sim.matching import reference_padding
 
 
+def check_search(d_min: int, n_d: int) -> None:
+    """Raise ValueError unless the disparity search starts at >= 1 px (a reference at d = 0 lies at infinity) and
+    has at least one shift."""
+    if isinstance(d_min, bool) or not isinstance(d_min, int) or d_min < 1:
+        raise ValueError(f"d_min: expected an int >= 1 (px), got {d_min!r}")
+    if isinstance(n_d, bool) or not isinstance(n_d, int) or n_d < 1:
+        raise ValueError(f"n_d: expected an int >= 1 (shifts), got {n_d!r}")
+
+
 def reference_depths(cfg: SensorConfig, d_min: int) -> list[float]:
-    """z_i = f b / (d_min + i / n_sub), i = 0 .. n_sub - 1, metres."""
+    """z_i = f b / (d_min + i / n_sub), i = 0 .. n_sub - 1, metres.
+
+    Raises:
+        ValueError: d_min < 1.
+    """
+    check_search(d_min, 1)
     return [cfg.focal_baseline / (d_min + i / cfg.n_sub) for i in range(cfg.n_sub)]
 
 
@@ -24,7 +38,11 @@ def render_references(cfg: SensorConfig, capture: Capture, d_min: int, n_d: int)
     """The n_sub references, noise-free, scaled to unit mean: (n_sub, H, W + P), P = reference_padding(n_d, w).
 
     Differentiable in the pattern (and eta_c, xi, although ZNCC does not see a global intensity scale).
+
+    Raises:
+        ValueError: d_min < 1 or n_d < 1.
     """
+    check_search(d_min, n_d)
     pad = reference_padding(n_d, cfg.block_size_px)
     pattern = capture.pattern()
     refs = [
@@ -41,6 +59,7 @@ class References(nn.Module):
 
     def __init__(self, cfg: SensorConfig, d_min: int, n_d: int):
         super().__init__()
+        check_search(d_min, n_d)
         self.cfg, self.d_min, self.n_d = cfg, d_min, n_d
         self._cache: tuple | None = None
 
