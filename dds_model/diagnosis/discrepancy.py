@@ -29,6 +29,8 @@ import torch
 import torch.nn.functional as F
 
 from dds_model.base.conventions import MM_PER_M
+from dds_model.sim.matching import border_mask
+from dds_model.train.losses import two_sample_score
 
 HOLE_WEIGHT_MM = 100.0  # mm of score per unit of hole-share error (a 10 % hole mismatch weighs 10 mm)
 TIE_WEIGHT_MM = 20.0  # mm of score per unit of tie-share error
@@ -67,7 +69,7 @@ def crps_map(measured, ok_m, simulated, ok_s, mask):
     """Per-pixel CRPS (m) from the first two draws, and where it is defined. Shapes (N, 1 | S, H, W)."""
     x1, x2 = simulated[:, :1], simulated[:, 1:2]
     ok = ok_m & ok_s[:, :1] & ok_s[:, 1:2] & mask
-    s = 0.5 * (pseudo_abs(x1 - measured) + pseudo_abs(x2 - measured)) - 0.5 * pseudo_abs(x1 - x2)
+    s = two_sample_score(x1, x2, measured, pseudo_abs)
     return s, ok
 
 
@@ -175,8 +177,7 @@ def comparison_mask(clean: torch.Tensor, shadow: torch.Tensor, block: int, z_ran
     jump[..., :-1, :] |= dy
     near_edge = F.max_pool2d(jump.to(z.dtype), k, stride=1, padding=r) > 0
     near_shadow = F.max_pool2d(shadow, k, stride=1, padding=r) > 0.05
-    inside = torch.zeros_like(clean, dtype=torch.bool)
-    inside[..., r : clean.shape[-2] - r, r : clean.shape[-1] - r] = True
+    inside = border_mask(clean.shape, block, clean.device)
     in_range = (clean >= z_range[0]) & (clean <= z_range[1])
     return inside & in_range & ~near_edge & ~near_shadow
 

@@ -22,8 +22,9 @@ from dds_model.config import SensorConfig
 from dds_model.diagnosis import discrepancy
 from dds_model.diagnosis.discrepancy import Score, TileStats
 from dds_model.sim import extensions
+from dds_model.sim.matching import border_mask
 from dds_model.sim.pipeline import Captured, DDSPipeline, Sensed
-from dds_model.train.losses import border_mask, soft_validity
+from dds_model.train.losses import soft_validity
 
 DRAWS = 2  # simulated noise draws per frame (pooled per tile)
 # Adam's step in every extension's coordinate (units put an effect's plausible range at a few units; a log

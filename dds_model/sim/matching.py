@@ -252,12 +252,19 @@ def prepare_match(ir, refs, d_min: float, n_d: int, block: int, first_shift: int
     return MatchInputs(ir_p, refs_p, mc, vc, mo, vo, first_col, cand)
 
 
+def border_mask(shape, block: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """(1, 1, H, W) bool for an image of ``shape`` (..., H, W): the pixels at least block // 2 from every edge, where
+    a whole block fits in the image (the matcher's border rule; nothing outside it is ever valid)."""
+    h, w = int(shape[-2]), int(shape[-1])
+    r = block // 2
+    inside = torch.zeros(1, 1, h, w, dtype=torch.bool, device=device)
+    inside[..., r : h - r, r : w - r] = True
+    return inside
+
+
 def finish_match(disp: torch.Tensor, peak: torch.Tensor, block: int, min_zncc: float) -> MatchResult:
     """Validity (inside the border, peak >= min_zncc) and the masked disparity from (B, 1, H, W) disparity / peak."""
-    h, w, r = int(disp.shape[2]), int(disp.shape[3]), block // 2
-    rows, cols_ = torch.arange(h).view(h, 1), torch.arange(w).view(1, w)
-    inside = (rows >= r) & (rows < h - r) & (cols_ >= r) & (cols_ < w - r)
-    valid = inside & (peak >= min_zncc)
+    valid = border_mask(disp.shape, block, peak.device) & (peak >= min_zncc)
     return MatchResult(disparity=torch.where(valid, disp, torch.zeros_like(disp)), peak=peak, valid=valid)
 
 

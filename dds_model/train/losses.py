@@ -24,12 +24,14 @@ up the difference with a wrong parameter.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 
 from dds_model.base.errors import check_image
+from dds_model.sim.matching import border_mask
 
 # Sobel kernels scaled by 1/8, so they give the depth difference per pixel (m / px) on a plane.
 SOBEL_X = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8.0
@@ -103,21 +105,19 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return per[has].mean() if bool(has.any()) else x.sum() * 0.0
 
 
+def two_sample_score(x1: torch.Tensor, x2: torch.Tensor, y: torch.Tensor, rho: Callable) -> torch.Tensor:
+    """Per-element kernel score 0.5 (rho(x1 - y) + rho(x2 - y)) - 0.5 rho(x1 - x2) of two independent samples x1, x2
+    of a distribution against the observation y (Gneiting and Raftery 2007): an unbiased estimate of
+    E rho(X - y) - 0.5 E rho(X - X'), proper for a conditionally negative definite rho (|e| gives the CRPS).
+    Shapes broadcast; the result has their common shape."""
+    return 0.5 * (rho(x1 - y) + rho(x2 - y)) - 0.5 * rho(x1 - x2)
+
+
 def kernel_score(x1, x2, y, mask, delta: float) -> torch.Tensor:
     """Pseudo-Huber kernel score of samples x1 (and x2, or None) against y over ``mask``; all (B, C, H, W)."""
     if x2 is None:
         return _masked_mean(pseudo_huber(x1 - y, delta), mask)
-    s = 0.5 * (pseudo_huber(x1 - y, delta) + pseudo_huber(x2 - y, delta)) - 0.5 * pseudo_huber(x1 - x2, delta)
-    return _masked_mean(s, mask)
-
-
-def border_mask(shape, block: int) -> torch.Tensor:
-    """(1, 1, H, W) bool: pixels at least block // 2 from every edge (the matcher's own border rule)."""
-    h, w = shape[-2:]
-    r = block // 2
-    inside = torch.zeros(1, 1, h, w, dtype=torch.bool)
-    inside[..., r : h - r, r : w - r] = True
-    return inside
+    return _masked_mean(two_sample_score(x1, x2, y, lambda e: pseudo_huber(e, delta)), mask)
 
 
 def soft_validity(peak: torch.Tensor, shadow: torch.Tensor, min_zncc: float, temperature: float, inside):
