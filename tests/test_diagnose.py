@@ -8,24 +8,19 @@ only that folder. The diagnosis never sees the generator's sensor, seed or effec
 
 from __future__ import annotations
 
-import importlib.util
 import io
 import json
-import math
 import shutil
-from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
-from dds_model.base.conventions import matrix_to_quaternion_xyzw
 from dds_model.base.errors import ConfigError
 from dds_model.cli import main
-from dds_model.config import load_sensor, parse_scene, save_sensor
-from dds_model.data.io import CaptureWriter, read_png_u16, write_png_u16
-from dds_model.data.simulate import Simulator, simulate_capture
-from dds_model.diagnosis import discrepancy
+from dds_model.config import load_sensor, save_sensor
+from dds_model.data.io import read_png_u16, write_png_u16
+from dds_model.diagnosis import discrepancy, scenarios
 from dds_model.diagnosis.diagnose import diagnose
 from dds_model.diagnosis.discrepancy import TileStats, crps_map
 from dds_model.diagnosis.rule import (
@@ -37,117 +32,34 @@ from dds_model.diagnosis.rule import (
     paired,
     significant,
 )
+from dds_model.diagnosis.scenarios import (
+    HIDDEN,
+    NUMPY_HIDDEN,
+    apply_in_numpy,
+    bilinear,
+    column_ripple,
+    draw,
+    make_measured,
+    nominal,
+    scene,
+    scene_b,
+)
 from dds_model.sim.extensions import registry
 from dds_model.sim.extensions.depth_distortion_field import KNOTS
 from dds_model.sim.extensions.disparity_quantization import STEP_CHOICES
+from dds_model.studies.real_frame import make_floor_capture
 from tests.conftest import REAL_PATTERN, ROOT, SHARED_DATA, small_kinect
 
 KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's values (does not change)
 
-FRAMES = 4
-FRAME_PERIOD_NS = 20_000_000_000  # 20 s between frames: a warm-up recording, so a drift shows
-# Magnitude ranges the hidden effects are drawn from (160 x 120 sensor: 1 px here is 4 px of the full Kinect).
-HIDDEN = {
-    "depth_scale": {"scale": (1.015, 1.03)},
-    "disparity_offset": {"offset_px": (0.1, 0.2)},
-    "lens_distortion": {"k1": (0.01, 0.02)},
-    "disparity_quantization": {"steps_per_px": (32, 32), "offset_px": (0.0, 0.02)},
-    "ir_noise": {"speckle_shape": (3.5, 5.5), "read_sigma_counts": (8.0, 12.0)},
-    "pattern_blur": {"sigma_px": (0.8, 1.2)},
-    "ambient_ir": {"level": (0.8, 1.5)},
-    "temporal_drift": {"rate_per_min": (0.008, 0.015)},
-}
 RELATIVE_TOLERANCE = 0.2  # fitted effect vs hidden effect (for a scale: of scale - 1)
 NO_EFFECT = {"depth_scale": {"scale": 1.0}}  # the parameter values at which each effect vanishes
-
-
-def nominal():
-    return small_kinect(load_sensor(KINECT_PAPER), 4)
 
 
 @pytest.fixture(scope="module")
 def kinect_paper():
     """The nominal sensor of every test here: the paper's Kinect V1 at 160 x 120."""
     return nominal()
-
-
-def scene(reflectance: float = 1.0):
-    """Wall, floor, a turned box and a ball; ``reflectance`` scales every material's reflectance."""
-    return _scaled(_scene_a(), reflectance)
-
-
-def _scaled(doc: dict, reflectance: float):
-    for obj in doc["objects"]:
-        obj["material"]["reflectance"] *= reflectance
-    return parse_scene(doc, "diagnose-scene")
-
-
-def scene_b(reflectance: float = 1.0):
-    """A second room: a wall turned 15 deg, a floor, a cylinder and two boxes at 0.9 .. 1.9 m."""
-    return _scaled(
-        {"objects": [
-            {"name": "wall", "primitive": "plane", "size": [8.0, 6.0],
-             "pose": {"translation": [0.2, 0.0, 2.6], "rotation_rpy_deg": [0.0, 15.0, 0.0]},
-             "material": {"reflectance": 0.75}},
-            {"name": "floor", "primitive": "plane", "size": [8.0, 8.0],
-             "pose": {"translation": [0.0, 0.45, 1.5], "rotation_rpy_deg": [90.0, 0.0, 0.0]},
-             "material": {"reflectance": 0.5}},
-            {"name": "pillar", "primitive": "cylinder", "size": [0.15, 1.2],
-             "pose": {"translation": [0.45, 0.0, 1.9], "rotation_rpy_deg": [90.0, 0.0, 0.0]},
-             "material": {"reflectance": 0.8}},
-            {"name": "crate", "primitive": "box", "size": [0.5, 0.3, 0.3],
-             "pose": {"translation": [-0.3, 0.25, 1.2], "rotation_rpy_deg": [0.0, -25.0, 0.0]},
-             "material": {"reflectance": 0.65}},
-            {"name": "block", "primitive": "box", "size": [0.2, 0.2, 0.2],
-             "pose": {"translation": [0.1, 0.2, 0.9]}, "material": {"reflectance": 0.85}},
-        ]},
-        reflectance,
-    )  # fmt: skip
-
-
-def _scene_a() -> dict:
-    return (
-        {"objects": [
-            {"name": "wall", "primitive": "plane", "size": [8.0, 6.0], "pose": {"translation": [0.0, 0.0, 2.3]},
-             "material": {"reflectance": 0.8}},
-            {"name": "floor", "primitive": "plane", "size": [8.0, 8.0],
-             "pose": {"translation": [0.0, 0.35, 1.5], "rotation_rpy_deg": [90.0, 0.0, 0.0]},
-             "material": {"reflectance": 0.6}},
-            {"name": "box", "primitive": "box", "size": [0.4, 0.4, 0.4],
-             "pose": {"translation": [-0.35, 0.15, 0.95], "rotation_rpy_deg": [0.0, 20.0, 0.0]},
-             "material": {"reflectance": 0.7}},
-            {"name": "ball", "primitive": "sphere", "size": [0.25], "pose": {"translation": [0.4, 0.1, 1.5]},
-             "material": {"reflectance": 0.9}},
-        ]}
-    )  # fmt: skip
-
-
-def poses():
-    out = []
-    for i in range(FRAMES):
-        yaw = math.radians(-6 + 4 * i)
-        c, s = math.cos(yaw), math.sin(yaw)
-        out.append((np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.array([0.05 * (i - 1.5), 0.0, -0.1 * (i % 2)])))
-    return out
-
-
-def draw(effect: str) -> dict:
-    """The hidden effect's parameters, drawn from HIDDEN's ranges with a seed of the effect's name."""
-    rng = np.random.default_rng(sum(map(ord, effect)))
-    out = {}
-    for k, (lo, hi) in HIDDEN[effect].items():
-        out[k] = int(lo) if isinstance(lo, int) else float(rng.uniform(lo, hi))
-    return out
-
-
-def make_measured(folder, effects: dict, seed: int = 123):
-    """A capture folder measured by a sensor with ``effects``; its sensor.yaml is the nominal sensor."""
-    cfg = nominal()
-    blocks = {n: {**registry()[n].defaults, **p} for n, p in effects.items()}
-    simulate_capture(cfg.replace(extensions=blocks), scene(), folder, poses=poses(), seed=seed,
-                     stamps_ns=[i * FRAME_PERIOD_NS for i in range(FRAMES)])  # fmt: skip
-    save_sensor(cfg, folder / "sensor.yaml")
-    return folder
 
 
 def effect_size(effect: str, params: dict) -> float:
@@ -187,12 +99,7 @@ def test_nothing_hidden_gives_none(tmp_path):
 
 def test_an_effect_outside_the_registry_is_unexplained_and_its_factor_named(tmp_path):
     """A periodic ripple of depth across the image columns (no extension models it)."""
-    data = make_measured(tmp_path / "data", {})
-    for png in sorted((data / "depth").glob("*.png")):
-        z = read_png_u16(png, png, "depth").astype(np.float64)
-        cols = np.arange(z.shape[1])
-        ripple = 1.0 + 0.02 * np.sin(2 * np.pi * cols / 20.0)
-        write_png_u16(png, np.where(z > 0, np.round(z * ripple[None]), 0).astype(np.uint16))
+    data = column_ripple(make_measured(tmp_path / "data", {}))
     result = diagnose(data, tmp_path / "report")
     assert result["cause"] == "unexplained", result["candidates"][:3]
     assert result["correlates_with"] == "column", result["structure"]["correlations"]
@@ -207,17 +114,11 @@ def test_two_effects_the_larger_first_the_other_as_next_gain(tmp_path):
     assert set(load_sensor(tmp_path / "report" / "sensor_extended.yaml").extensions) == set(effects)
 
 
-def _real_script():
-    spec = importlib.util.spec_from_file_location("real_kinect_diagnose", ROOT / "scripts" / "real_kinect_diagnose.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_the_real_kinect_frame_is_diagnosed_as_its_disparity_lattice(tmp_path):
     """The real NYU Kinect frame's floor at half size: the device's 1/8 px lattice (1/16 px of the half-size image)."""
-    assert (SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm").is_file()
-    cap = _real_script().make_floor_capture(tmp_path / "real", scale=2)
+    frame = SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm"
+    assert frame.is_file()
+    cap = make_floor_capture(tmp_path / "real", frame, scale=2)
     result = diagnose(cap, tmp_path / "report")
     assert result["structure"]["distinct_values"]["lattice"]["steps_per_px"] == 16
     assert result["cause"] == "disparity_quantization", result["candidates"][:3]
@@ -252,87 +153,12 @@ def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys
 # The data's sensor and scene differ from the nominal ones in ways no extension names (a nuisance mismatch: the real
 # Kinect pattern, focal 460 px at full size, where the nominal sensor has the generated one; more IR noise; darker
 # materials; pose errors), and the hidden effect is applied by numpy to the depth PNGs, outside the registry's code.
-NUISANCE_NOISE = 1.3  # the data's IR noise sigma_n over the nominal one
-NUISANCE_REFLECTANCE = 0.9  # the data's materials 10 % darker than the scene file says
-JITTER_M, JITTER_DEG = 0.002, 0.2  # every frame's true pose is off the recorded one by this much
-
-
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
 
 
 def make_mismatched(folder, seed: int = 0, room=scene):
-    """A capture folder rendered with the nuisance mismatch; it holds the nominal sensor, scene and poses."""
+    """``scenarios.make_mismatched`` with the real Kinect pattern of ../shared/data."""
     assert REAL_PATTERN.is_file(), f"real pattern missing: {REAL_PATTERN}"
-    cfg = nominal()
-    real = cfg.pattern.__class__(source="image", path=str(REAL_PATTERN), focal_px=cfg.pattern.focal_px)
-    data_sensor = cfg.replace(noise=replace(cfg.noise, sigma_n=cfg.noise.sigma_n * NUISANCE_NOISE), pattern=real)
-    sim = Simulator(data_sensor, room(NUISANCE_REFLECTANCE), seed)
-    rng = np.random.default_rng(seed)
-    unit = lambda: (lambda v: v / np.linalg.norm(v))(rng.normal(size=3))  # noqa: E731
-    with CaptureWriter(folder, cfg, room()) as writer:
-        for i, (rot, trans) in enumerate(poses()):
-            true_rot = _rotation(unit(), math.radians(JITTER_DEG)) @ rot
-            true_trans = trans + JITTER_M * unit()
-            f = sim.render(true_rot, true_trans, i * FRAME_PERIOD_NS * 1e-9)
-            writer.add(i, i * FRAME_PERIOD_NS, f.depth_mm, rot, trans, matrix_to_quaternion_xyzw(rot))
-    return folder
-
-
-def apply_in_numpy(folder, effect: str, p: dict):
-    """Apply a hidden effect to the folder's depth PNGs with numpy (whole mm, 0 stays invalid)."""
-    cfg = nominal()
-    fb_mm = cfg.focal_baseline * 1000.0  # px mm
-    for i, png in enumerate(sorted((folder / "depth").glob("*.png"))):
-        z = read_png_u16(png, png, "depth").astype(np.float64)
-        ok = z > 0
-        d = fb_mm / np.where(ok, z, 1.0)
-        if effect == "depth_scale":
-            z2 = z * p["scale"]
-        elif effect == "disparity_offset":
-            z2 = fb_mm / (d + p["offset_px"])  # z' = fb / (fb / z + delta)
-        elif effect == "lens_distortion":  # the radial displacement seen as disparity: d - x fx k1 r^2
-            v, u = np.mgrid[: z.shape[0], : z.shape[1]]
-            x, y = (u - cfg.cx_px) / cfg.fx_px, (v - cfg.cy_px) / cfg.fy_px
-            z2 = fb_mm / (d - x * cfg.fx_px * p["k1"] * (x * x + y * y))
-        elif effect == "disparity_quantization":
-            n, off = p["steps_per_px"], p["offset_px"]
-            z2 = fb_mm / (np.round((d - off) * n) / n + off)
-        elif effect == "temporal_drift":
-            z2 = z * (1.0 + p["rate_per_min"] * i * FRAME_PERIOD_NS * 1e-9 / 60.0)
-        elif effect == "depth_distortion_field":
-            z2 = z * bilinear(np.asarray(p["knots"]), *z.shape)
-        else:
-            raise ValueError(effect)
-        write_png_u16(png, np.where(ok, np.round(z2), 0).astype(np.uint16))
-    return folder
-
-
-def bilinear(knots: np.ndarray, h: int, w: int) -> np.ndarray:
-    """A (rows, cols) knot grid upsampled bilinearly to (h, w), corner knots on the corner pixels."""
-    rows, cols = knots.shape
-    y, x = np.linspace(0, rows - 1, h)[:, None], np.linspace(0, cols - 1, w)[None, :]
-    r0, c0 = np.minimum(y.astype(int), rows - 2), np.minimum(x.astype(int), cols - 2)
-    fy, fx = y - r0, x - c0
-    top = (1 - fx) * knots[r0, c0] + fx * knots[r0, c0 + 1]
-    return (1 - fy) * top + fy * ((1 - fx) * knots[r0 + 1, c0] + fx * knots[r0 + 1, c0 + 1])
-
-
-# 1/32 px at 160 x 120 is the Kinect's 1/8 px at 640 x 480.
-NUMPY_HIDDEN = {
-    "depth_scale": {"scale": 1.025},
-    "disparity_offset": {"offset_px": 0.15},
-    "lens_distortion": {"k1": 0.015},
-    "disparity_quantization": {"steps_per_px": 32, "offset_px": 0.011},
-    # Under the nuisance (pose errors, the real pattern) a rate fitted from two frames 40 s apart is not within 20 %
-    # at every size: 0.012 / min came out 0.0154 (+28 %), 0.02 / min came out 0.0199.
-    "temporal_drift": {"rate_per_min": 0.02},
-    # A column structure (as the real NYU frame shows) on a 3 x 4 knot grid, +-2 %.
-    "depth_distortion_field": {
-        "knots": [[0.985, 1.01, 1.02, 0.995], [0.98, 1.005, 1.02, 0.99], [0.985, 1.01, 1.015, 0.99]]
-    },
-}
+    return scenarios.make_mismatched(folder, REAL_PATTERN, seed, room)
 
 
 @pytest.mark.parametrize("effect", list(NUMPY_HIDDEN))
