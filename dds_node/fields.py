@@ -6,15 +6,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from dds_model import config
 from dds_model.base.errors import ConfigError, brief
+from dds_model.config import schema
 
-REQUIRED = ...  # marks a field without a default (the sensor and scene reader's marker)
+REQUIRED = ...  # marks a field without a default (the schema reader's marker)
 
 
-class Fields(config.Fields):
-    """The sensor and scene files' reader (``dds_model.config.Fields``) with the launch file's rules: a null value
-    counts as absent, nested mappings are optional unless asked for, and paths are relative to the launch file.
+class Fields(schema.Fields):
+    """The sensor and scene files' reader (``dds_model.config.schema.Fields``, the same number rules) with the launch
+    file's rules: a null value counts as absent, nested mappings are optional unless asked for, and paths are relative
+    to the launch file.
 
     Args:
         data: the mapping as YAML gave it.

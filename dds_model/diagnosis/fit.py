@@ -186,7 +186,7 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
         p.requires_grad_(True)
     if params:
         _descend([(pipe, o, pt) for pipe, (_, o, pt) in zip(pipes, views, strict=True)], ext, seed)
-    fitted = ext.block()
+    fitted = pipes[0].to_sensor().extensions[name]
     return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in (*cls.fittable, *cls.prefitted)},
                   len(cls.fittable) + len(cls.prefitted))  # fmt: skip
 

@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from dds_model.base.conventions import MM_PER_M
-from dds_model.config import SensorConfig
+from dds_model.config import SensorConfig, parameters
 from dds_model.diagnosis import discrepancy
 from dds_model.diagnosis.fit import Observed, Part, _views, simulate, windowed
 from dds_model.sim.pipeline import DDSPipeline
@@ -107,7 +107,7 @@ def fit_nuisance(nominal: SensorConfig, obs: Observed, part: Part, seed: int) ->
         sigma = s0 * 2.0**lg
         loss = 0.0
         for band, o, pt in views:
-            sensor = band.replace(noise=band.noise.__class__(mu_n=band.noise.mu_n, sigma_n=sigma))
+            sensor = parameters.with_values(band, {"noise.sigma_n": sigma})
             f = pt.frames
             mask = o.mask[f] & pt.mask
             with torch.no_grad():
@@ -124,5 +124,5 @@ def fit_nuisance(nominal: SensorConfig, obs: Observed, part: Part, seed: int) ->
         if curv > 0:
             best += 0.5 * (a - c) / curv / GRID_STEPS_PER_OCTAVE
     fitted = s0 * 2.0**best
-    sensor = nominal.replace(noise=nominal.noise.__class__(mu_n=nominal.noise.mu_n, sigma_n=fitted))
+    sensor = parameters.with_values(nominal, {"noise.sigma_n": fitted})
     return Nuisance(sensor, {"sigma_n": {"nominal": float(nominal.noise.sigma_n), "fitted": round(fitted, 6)}})

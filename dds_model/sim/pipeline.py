@@ -4,8 +4,10 @@ Each stage returns a frozen result (``Captured``, ``Sensed``, ``Matched``, ``Dep
 ``DDSPipeline.run`` is the one place that orders them: the torch path (``forward``, ``sense``), the onnxruntime path
 (``export.ort_backend``, which swaps ``after_sensing`` for its exported graph of it) and the benchmark all call it.
 Only composes the stages (like PyTorch3D's ``MeshRenderer(rasterizer, shader)``). Every learnable parameter is a torch
-parameter: ``capture.xi``, ``capture.eta_c``, ``capture.mu_n``, ``capture.sigma_n``, ``capture.pattern.image``,
-``matcher.beta`` and the post-process's (``post.sigma_m`` or the conv weights).
+parameter, each a row of the parameter table (``dds_model.config.parameters``: its name, file key and coordinate):
+``capture.xi``, ``capture.eta_c``, ``capture.mu_n``, ``capture.sigma_n``, ``capture.pattern.image``, ``matcher.beta``,
+the post-process's (``post.sigma_m`` or the conv weights) and the extensions' (``extensions.NAME.coords.KEY``);
+``to_sensor`` writes the scalar ones back into a sensor.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import torch
 from torch import nn
 
 from dds_model.base.conventions import disparity_to_depth
-from dds_model.config import SensorConfig
+from dds_model.config import SensorConfig, parameters
 from dds_model.sim import extensions
 from dds_model.sim.capture import Capture
 from dds_model.sim.matcher import SoftBlockMatcher
@@ -106,6 +108,29 @@ class DDSPipeline(nn.Module):
         )
         self.post = PostProcess(cfg.postprocess)
         self.extensions = extensions.build(cfg)
+
+    def to_sensor(self) -> SensorConfig:
+        """The sensor this pipeline now is: ``DDSPipeline(sensor)``'s inverse, every scalar parameter of the table
+        (extensions included) written back by its file key.
+
+        A tensor that still holds the sensor's value (exactly, or as the float32 it was built as) keeps the sensor's
+        exact value, so ``DDSPipeline(sensor).to_sensor() == sensor``. Images and network weights (the pattern, the
+        conv post-process) are not sensor-file values: a checkpoint holds them.
+        """
+        values = {}
+        for row in parameters.PARAMETERS.values():
+            if row.file_key is None or (row.extension is not None and row.extension not in self.extensions):
+                continue
+            try:
+                tensor = self.get_parameter(row.module[0]).detach()
+            except AttributeError:  # not part of this pipeline (sigma_m of a post-process that is not "normal")
+                continue
+            nominal = parameters.value_of(self.cfg, row.file_key)
+            built = nominal if row.holds == parameters.VALUE else row.start(float(nominal))
+            if float(tensor) in (built, float(torch.tensor(built, dtype=torch.float32))):
+                continue
+            values[row.file_key] = float(tensor if row.holds == parameters.VALUE else row.from_coordinate(tensor))
+        return parameters.with_values(self.cfg, values)
 
     def search_window(self, depth_clean: torch.Tensor) -> tuple[int, int]:
         """(first shift, shifts) covering the frame's z-buffer range (paper 3.1.1), or the full range."""

@@ -1,66 +1,24 @@
 """Which pipeline parameters ``dds train`` can fit, and the coordinates Adam moves them in.
 
-Adam's step is about ``lr`` in whatever coordinate it sees, whatever the gradient's size, so each parameter is
-optimised in a coordinate where a step of 0.01 means something:
-
-| name      | pipeline parameter(s)          | coordinate                       | learning rate |
-|-----------|--------------------------------|----------------------------------|---------------|
-| xi        | capture.xi (m)                 | xi / 10 mm                       | lr_physics    |
-| eta_c     | capture.eta_c (1.5e6 nominal)  | log(eta_c)                       | lr_physics    |
-| beta      | matcher.beta                   | log(beta)                        | lr_physics    |
-| mu_n      | capture.mu_n (intensity)       | mu_n / 0.1                       | lr_physics    |
-| sigma_n   | capture.sigma_n (intensity)    | log(sigma_n)                     | lr_physics    |
-| sigma_m   | post.sigma_m (m, kind normal)  | log(sigma_m)                     | lr_physics    |
-| pattern   | capture.pattern.image          | the image itself, kept in 0..1   | lr            |
-| conv      | post.conv1.*, post.conv2.*     | the weights themselves (A.1)     | lr            |
-
-A log coordinate keeps a positive parameter positive and makes lr_physics a relative change per step (eta_c = 1.5e6
-moves by the same share as beta = 15). Gradients reach the coordinates by the chain rule on the pipeline's own
-parameters, so the pipeline (and its checkpoint layout) is unchanged.
+The parameters are the parameter table's (``dds_model.config.parameters``: name, module path, file key, coordinate;
+the extensions' rows are fitted by ``dds diagnose``). Adam's step is about ``lr`` in whatever coordinate it sees, so
+each parameter is optimised in the coordinate the table gives it (``dds_model.config.coordinates``): physical scalars
+at ``lr_physics``, the pattern image and the conv weights at ``lr``. Gradients reach the coordinates by the chain
+rule on the pipeline's own parameters, so the pipeline (and its checkpoint layout) is unchanged.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 
 from dds_model.base.errors import ConfigError
-from dds_model.config import NoiseConfig, SensorConfig
+from dds_model.config import SensorConfig
+from dds_model.config.coordinates import LOG, slope
+from dds_model.config.parameters import TRAIN_PARAMETERS, Parameter, with_values
 
-LOG, LINEAR = "log", "linear"
-# A log coordinate needs a positive start: a parameter that is 0 in the sensor file starts here instead.
-LOG_START_FLOOR = {"sigma_n": 1e-4, "sigma_m": 1e-4}
-
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """One fittable parameter name."""
-
-    targets: tuple[str, ...]  # pipeline parameter names
-    coordinate: str  # "log" or "linear"
-    unit: float = 1.0  # linear coordinate = value / unit
-    group: str = "physics"  # "physics" (lr_physics) or "network" (lr)
-    needs_postprocess: str | None = None  # the post-process kind the parameter belongs to
-    clamp: tuple[float, float] | None = None  # projected back into this range after each step
-
-
-PARAMS: dict[str, ParamSpec] = {
-    "xi": ParamSpec(("capture.xi",), LINEAR, unit=1e-2),
-    "eta_c": ParamSpec(("capture.eta_c",), LOG),
-    "beta": ParamSpec(("matcher.beta",), LOG),
-    "mu_n": ParamSpec(("capture.mu_n",), LINEAR, unit=0.1),
-    "sigma_n": ParamSpec(("capture.sigma_n",), LOG),
-    "sigma_m": ParamSpec(("post.sigma_m",), LOG, needs_postprocess="normal"),
-    "pattern": ParamSpec(("capture.pattern.image",), LINEAR, group="network", clamp=(0.0, 1.0)),
-    "conv": ParamSpec(
-        ("post.conv1.weight", "post.conv1.bias", "post.conv2.weight", "post.conv2.bias"),
-        LINEAR,
-        group="network",
-        needs_postprocess="conv",
-    ),
-}
+PARAMS: dict[str, Parameter] = TRAIN_PARAMETERS
 
 
 def parse_params(text: str) -> list[str]:
@@ -95,7 +53,7 @@ class FitParams:
     def __init__(self, pipeline, names: list[str]):
         self.names = list(names)
         self.named = dict(pipeline.named_parameters())
-        self.entries: list[tuple[str, str, ParamSpec, torch.Tensor]] = []  # (name, target, spec, coordinate)
+        self.entries: list[tuple[str, str, Parameter, torch.Tensor]] = []  # (name, target, row, coordinate)
         wanted = {t for n in self.names for t in PARAMS[n].targets}
         for target, p in self.named.items():
             p.requires_grad_(target in wanted)
@@ -105,19 +63,11 @@ class FitParams:
                 p = self.named[target]
                 value = p.detach().clone()
                 if spec.coordinate == LOG:
-                    value = value.clamp_min(LOG_START_FLOOR.get(name, 0.0))
+                    value = value.clamp_min(spec.start_floor)
                     if bool((value <= 0).any()):
                         raise ConfigError("--params", name, f"must be > 0 to be fitted in log scale, got {p.item()}")
-                self.entries.append((name, target, spec, self._to_coord(spec, value)))
+                self.entries.append((name, target, spec, spec.to_coordinate(value)))
         self.push()
-
-    @staticmethod
-    def _to_coord(spec: ParamSpec, value: torch.Tensor) -> torch.Tensor:
-        return torch.log(value) if spec.coordinate == LOG else value / spec.unit
-
-    @staticmethod
-    def _from_coord(spec: ParamSpec, coord: torch.Tensor) -> torch.Tensor:
-        return torch.exp(coord) if spec.coordinate == LOG else coord * spec.unit
 
     def groups(self, lr: float, lr_physics: float) -> list[dict]:
         """Adam parameter groups: physical scalars at ``lr_physics``, images and network weights at ``lr``."""
@@ -133,7 +83,7 @@ class FitParams:
         """Write the values of ``coords`` (default: the current coordinates) into the pipeline."""
         coords = coords if coords is not None else self.coordinates()
         for (_, target, spec, _), c in zip(self.entries, coords, strict=True):
-            self.named[target].copy_(self._from_coord(spec, c))
+            self.named[target].copy_(spec.from_coordinate(c))
 
     def pull_grads(self) -> None:
         """coordinate.grad = d loss / d value * d value / d coordinate (0 where the pipeline got no gradient)."""
@@ -142,8 +92,7 @@ class FitParams:
             if g is None:
                 coord.grad = torch.zeros_like(coord)
                 continue
-            scale = self.named[target].detach() if spec.coordinate == LOG else spec.unit
-            coord.grad = g.detach() * scale
+            coord.grad = g.detach() * slope(spec.coordinate, spec.unit, self.named[target].detach())
 
     @torch.no_grad()
     def project(self) -> None:
@@ -172,29 +121,20 @@ class FitParams:
         """Physical values of the scalar parameters (for reports), e.g. {"xi": 0.012, "beta": 25.0}."""
         coords = coords if coords is not None else self.coordinates()
         return {
-            name: float(self._from_coord(spec, c))
+            name: float(spec.from_coordinate(c))
             for (name, _, spec, _), c in zip(self.entries, coords, strict=True)
             if spec.group == "physics"
         }
 
 
 def fitted_sensor(nominal: SensorConfig, values: dict[str, float]) -> SensorConfig:
-    """The nominal sensor with fitted scalar values written into their fields (others keep their exact values)."""
-    changes = {}
-    if "xi" in values:
-        changes["xi_m"] = values["xi"]
-    if "eta_c" in values:
-        changes["eta_c"] = values["eta_c"]
-    if "beta" in values:
-        changes["beta"] = values["beta"]
-    if "mu_n" in values or "sigma_n" in values:
-        changes["noise"] = NoiseConfig(
-            mu_n=values.get("mu_n", nominal.noise.mu_n), sigma_n=values.get("sigma_n", nominal.noise.sigma_n)
-        )
-    if "sigma_m" in values:
-        post = nominal.postprocess
-        changes["postprocess"] = post.__class__(kind=post.kind, sigma_m=values["sigma_m"], hidden=post.hidden)
+    """The nominal sensor with fitted scalar values (by ``--params`` name) written into their file keys through the
+    parameter table (others keep their exact values), as ``DDSPipeline.to_sensor`` writes them.
+
+    Raises:
+        ConfigError: a value is not finite (field ``--params``).
+    """
     for key, v in values.items():
         if not math.isfinite(v):
             raise ConfigError("--params", key, f"fitted to a non-finite value ({v}); lower --lr-physics")
-    return nominal.replace(**changes)
+    return with_values(nominal, {PARAMS[name].file_key: v for name, v in values.items()})

@@ -15,6 +15,8 @@ applies the exact effect and passes gradients through a stated surrogate.
 
 from __future__ import annotations
 
+from dds_model.config.coordinates import LINEAR, LOG
+
 # The extensions register themselves when imported (one file per extension, DESIGN section 6): importing them here
 # makes the registry complete whenever the package is imported. Each imports only ``base``.
 from dds_model.sim.extensions import (
@@ -29,8 +31,6 @@ from dds_model.sim.extensions import (
     temporal_drift,
 )
 from dds_model.sim.extensions.base import (
-    LINEAR,
-    LOG,
     MODULES,
     REGISTRY,
     STAGES,

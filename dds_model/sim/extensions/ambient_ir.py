@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from dds_model.sim.extensions.base import LOG, Extension, StageContext, register
+from dds_model.sim.extensions.base import Extension, StageContext, register
 
 
 @register
@@ -19,10 +19,6 @@ class AmbientIR(Extension):
     name = "ambient_ir"
     stage = "ir"
     order = 1
-    defaults = {"level": 0.5}
-    fittable = {"level": (LOG, 1.0)}
-    fit_start = {"level": 0.1}
-    positive = ("level",)
 
     def forward(self, ir: torch.Tensor, valid, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) noise-free IR -> the same image with ambient light, exposure-normalised."""

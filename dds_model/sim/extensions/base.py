@@ -7,37 +7,29 @@ Each extension lives in its own file, registers itself under its name, validates
 - ``disparity``: on the soft disparity (px) before z = f b / d;
 - ``depth``: on the depth (m) after it.
 
-The parameters an extension can fit (``fittable``: name -> (coordinate, unit)) are held as torch parameters in the
-coordinate Adam moves (``log``: log(value); ``linear``: value / unit), so ``dds diagnose`` fits any extension by
-gradient descent without knowing which it is. Where an effect is not differentiable as such (rounding), ``forward``
-applies the exact effect and passes gradients through a stated surrogate.
+The declarative parts of each extension (``defaults``, ``fittable``: name -> (coordinate, unit), ``fit_start``,
+``positive``, ``prefitted``) come from the config layer's table (``dds_model.config.extensions``, read by
+``register``), which also validates a sensor file's blocks without torch. The fittable parameters are held as torch
+parameters in the coordinate Adam moves (``dds_model.config.coordinates``: ``log``: log(value); ``linear``:
+value / unit), so ``dds diagnose`` fits any extension by gradient descent without knowing which it is. Where an
+effect is not differentiable as such (rounding), ``forward`` applies the exact effect and passes gradients through a
+stated surrogate.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
-from dds_model.base.errors import ConfigError, brief
+from dds_model.config import extensions as table
+from dds_model.config.parameters import Parameter, of_extension
 
 STAGES = ("ir", "disparity", "depth")
 REGISTRY: dict[str, type[Extension]] = {}
-LOG, LINEAR = "log", "linear"
-MODULES = (
-    "depth_scale",
-    "disparity_offset",
-    "lens_distortion",
-    "disparity_quantization",
-    "ir_noise",
-    "pattern_blur",
-    "ambient_ir",
-    "temporal_drift",
-    "depth_distortion_field",
-)
+MODULES = tuple(table.EXTENSIONS)  # the registry's order
 
 
 @dataclass(frozen=True)
@@ -49,9 +41,10 @@ class StageContext:
 
 
 class Extension(nn.Module):
-    """Base class. Subclasses set ``name``, ``stage``, ``defaults`` (parameter -> default value), ``fittable``
-    (parameter -> (coordinate, unit)), ``fit_start`` (where a fit starts: the effect small but non-zero where a log
-    coordinate needs it) and, for ``ir`` extensions, ``order`` (optics before light before sensor noise).
+    """Base class. Subclasses set ``name``, ``stage`` and, for ``ir`` extensions, ``order`` (optics before light
+    before sensor noise); ``register`` fills ``defaults`` (parameter -> default value), ``fittable`` (parameter ->
+    (coordinate, unit)), ``fit_start`` (where a fit starts: the effect small but non-zero where a log coordinate
+    needs it), ``positive`` and ``prefitted`` from the config layer's table.
     """
 
     name: ClassVar[str]
@@ -62,26 +55,21 @@ class Extension(nn.Module):
     order: ClassVar[int] = 0
     positive: ClassVar[tuple[str, ...]] = ()  # parameters that must be > 0 in a sensor file
     prefitted: ClassVar[tuple[str, ...]] = ()  # parameters ``prefit_depths`` fits from measured values (no gradient)
+    rows: ClassVar[dict[str, Parameter]] = {}  # the parameter table's rows of the fittable parameters
 
     def __init__(self, params: dict[str, Any], sensor):
         super().__init__()
         self.params = dict(params)
         self.sensor = sensor
         self.coords = nn.ParameterDict(
-            {k: nn.Parameter(torch.tensor(self._to_coord(k, float(params[k])))) for k in self.fittable}
+            {k: nn.Parameter(torch.tensor(row.start(float(params[k])))) for k, row in self.rows.items()}
         )
-
-    def _to_coord(self, key: str, value: float) -> float:
-        coordinate, unit = self.fittable[key]
-        return math.log(max(value, 1e-12)) if coordinate == LOG else value / unit
 
     def value(self, key: str) -> torch.Tensor | Any:
         """A parameter's current value (a tensor for fittable parameters, a plain value otherwise)."""
         if key not in self.coords:
             return self.params[key]
-        coordinate, unit = self.fittable[key]
-        c = self.coords[key]
-        return c.exp() if coordinate == LOG else c * unit
+        return self.rows[key].from_coordinate(self.coords[key])
 
     def block(self) -> dict[str, Any]:
         """The parameters as a sensor-file block (current fitted values)."""
@@ -92,24 +80,9 @@ class Extension(nn.Module):
 
     @classmethod
     def validate(cls, block: dict[str, Any], source: str, field: str) -> dict[str, Any]:
-        """Check a sensor-file block; returns the parameters with defaults filled in. Raises ConfigError."""
-        unknown = sorted(set(block) - set(cls.defaults))
-        if unknown:
-            raise ConfigError(source, f"{field}.{unknown[0]}", f"unknown key (allowed: {', '.join(cls.defaults)})")
-        out = dict(cls.defaults)
-        for key, value in block.items():
-            default = cls.defaults[key]
-            if isinstance(default, bool) or isinstance(default, str):
-                if type(value) is not type(default):
-                    raise ConfigError(
-                        source, f"{field}.{key}", f"expected {type(default).__name__}, got {brief(value)}"
-                    )
-            elif isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-                raise ConfigError(source, f"{field}.{key}", f"expected a finite number, got {brief(value)}")
-            elif key in cls.positive and value <= 0:
-                raise ConfigError(source, f"{field}.{key}", f"must be > 0, got {brief(value)}")
-            out[key] = value
-        return out
+        """Check a sensor-file block (``field`` is ``extensions.NAME``); returns the parameters with defaults filled
+        in. Raises ConfigError."""
+        return table.validate_block(cls.name, block, source)
 
     @classmethod
     def prefit_depths(cls, depth_m: torch.Tensor, focal_baseline: float) -> dict:
@@ -121,9 +94,18 @@ class Extension(nn.Module):
 
 
 def register(cls: type[Extension]) -> type[Extension]:
-    """Class decorator: add an extension to the registry."""
+    """Class decorator: add an extension to the registry, its declarative parts from the config layer's table."""
     if cls.stage not in STAGES:
         raise ValueError(f"{cls.__name__}: stage must be one of {STAGES}")
+    if cls.name not in table.EXTENSIONS:
+        raise ValueError(f"{cls.__name__}: no block {cls.name!r} in dds_model.config.extensions.EXTENSIONS")
+    params = table.EXTENSIONS[cls.name].params
+    cls.defaults = {p.key: p.default for p in params}
+    cls.rows = of_extension(cls.name)
+    cls.fittable = {k: (row.coordinate, row.unit) for k, row in cls.rows.items()}
+    cls.fit_start = {k: row.fit_start for k, row in cls.rows.items()}
+    cls.positive = tuple(p.key for p in params if p.positive)
+    cls.prefitted = tuple(p.key for p in params if p.prefitted)
     REGISTRY[cls.name] = cls
     return cls
 
@@ -134,10 +116,8 @@ def registry() -> dict[str, type[Extension]]:
 
 
 def validate_block(name: str, block: dict[str, Any], source: str) -> dict[str, Any]:
-    """Validate the sensor file's ``extensions.NAME`` block (name must be registered)."""
-    if name not in REGISTRY:
-        raise ConfigError(source, f"extensions.{name}", f"unknown extension (known: {', '.join(sorted(REGISTRY))})")
-    return REGISTRY[name].validate(block, source, f"extensions.{name}")
+    """Validate the sensor file's ``extensions.NAME`` block (``dds_model.config.extensions.validate_block``)."""
+    return table.validate_block(name, block, source)
 
 
 def build(sensor) -> nn.ModuleDict:

@@ -16,20 +16,16 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from dds_model.sim.extensions.base import LINEAR, Extension, StageContext, register
+from dds_model.config.extensions import GRID_COLS, GRID_ROWS, KNOTS
+from dds_model.sim.extensions.base import Extension, StageContext, register
 
-GRID_ROWS, GRID_COLS = 3, 4  # knots of the multiplier grid (the column structure needs more columns than rows)
-KNOTS = tuple(f"m_{r}_{c}" for r in range(GRID_ROWS) for c in range(GRID_COLS))
+__all__ = ["GRID_COLS", "GRID_ROWS", "KNOTS", "DepthDistortionField"]
 
 
 @register
 class DepthDistortionField(Extension):
     name = "depth_distortion_field"
     stage = "depth"
-    defaults = dict.fromkeys(KNOTS, 1.0)
-    fittable = dict.fromkeys(KNOTS, (LINEAR, 0.01))  # a unit of the coordinate is 1 % of depth
-    fit_start = dict.fromkeys(KNOTS, 1.0)
-    positive = KNOTS
     whole_image = True  # the knots span the image: ``dds diagnose`` fits it on whole frames, not on bands of rows
 
     def grid(self) -> torch.Tensor:

@@ -7,17 +7,13 @@ from __future__ import annotations
 
 import torch
 
-from dds_model.sim.extensions.base import LINEAR, Extension, StageContext, register
+from dds_model.sim.extensions.base import Extension, StageContext, register
 
 
 @register
 class DepthScale(Extension):
     name = "depth_scale"
     stage = "depth"
-    defaults = {"scale": 1.0}
-    fittable = {"scale": (LINEAR, 0.01)}  # a step of 0.01 in the coordinate is 0.01 % of depth
-    fit_start = {"scale": 1.0}
-    positive = ("scale",)
 
     def forward(self, depth: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) depth, m -> scale * depth (invalid pixels untouched)."""

@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import torch
 
-from dds_model.sim.extensions.base import LINEAR, Extension, StageContext, register
+from dds_model.sim.extensions.base import Extension, StageContext, register
 
 
 @register
 class DisparityOffset(Extension):
     name = "disparity_offset"
     stage = "disparity"
-    defaults = {"offset_px": 0.0}
-    fittable = {"offset_px": (LINEAR, 0.1)}
-    fit_start = {"offset_px": 0.0}
 
     def forward(self, disparity: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) disparity, px -> disparity + offset_px on valid pixels."""

@@ -17,7 +17,6 @@ import math
 
 import torch
 
-from dds_model.base.errors import ConfigError
 from dds_model.sim.extensions.base import Extension, StageContext, register
 
 STEP_CHOICES = (1, 2, 4, 8, 16, 32, 64)
@@ -30,17 +29,6 @@ MIN_PERIODS = 4.0  # the values must span this many lattice periods for the latt
 class DisparityQuantization(Extension):
     name = "disparity_quantization"
     stage = "disparity"
-    defaults = {"steps_per_px": 8, "offset_px": 0.0, "depth_rounding": "none"}
-    prefitted = ("steps_per_px", "offset_px")
-
-    @classmethod
-    def validate(cls, block, source, field):
-        out = super().validate(block, source, field)
-        if not isinstance(out["steps_per_px"], int) or out["steps_per_px"] < 1:
-            raise ConfigError(source, f"{field}.steps_per_px", f"must be an integer >= 1, got {out['steps_per_px']!r}")
-        if out["depth_rounding"] not in ("none", "floor"):
-            raise ConfigError(source, f"{field}.depth_rounding", "must be one of none, floor")
-        return out
 
     def forward(self, disparity: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) disparity, px -> the nearest lattice value (straight-through gradient)."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from dds_model.sim.extensions.base import LOG, Extension, StageContext, register
+from dds_model.sim.extensions.base import Extension, StageContext, register
 
 SATURATION_SHARPNESS = 5.0  # per count: the soft clip is within ln(2) / 5 = 0.14 counts of min(x, full scale)
 
@@ -26,17 +26,6 @@ class IRNoise(Extension):
     name = "ir_noise"
     stage = "ir"
     order = 2
-    defaults = {
-        "speckle_shape": 4.54,
-        "speckle_scale": 0.196,
-        "read_mean_counts": -0.126,
-        "read_sigma_counts": 10.4,
-        "counts_per_unit": 500.0,
-        "full_scale_counts": 0.0,
-    }
-    fittable = {"speckle_shape": (LOG, 1.0), "read_sigma_counts": (LOG, 1.0)}
-    fit_start = {"speckle_shape": 20.0, "read_sigma_counts": 2.0}
-    positive = ("speckle_shape", "speckle_scale", "read_sigma_counts", "counts_per_unit")
 
     def forward(self, ir: torch.Tensor, valid, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) noise-free IR -> IR with speckle and read noise (intensity units)."""

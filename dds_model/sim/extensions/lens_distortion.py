@@ -14,16 +14,13 @@ from __future__ import annotations
 
 import torch
 
-from dds_model.sim.extensions.base import LINEAR, Extension, StageContext, pixel_grid, register
+from dds_model.sim.extensions.base import Extension, StageContext, pixel_grid, register
 
 
 @register
 class LensDistortion(Extension):
     name = "lens_distortion"
     stage = "disparity"
-    defaults = {"k1": 0.0, "k2": 0.0}
-    fittable = {"k1": (LINEAR, 0.05), "k2": (LINEAR, 0.05)}
-    fit_start = {"k1": 0.0, "k2": 0.0}
 
     def shift_px(self, like: torch.Tensor) -> torch.Tensor:
         """(1, 1, H, W) horizontal displacement du of every pixel, px."""

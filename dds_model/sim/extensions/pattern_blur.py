@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from dds_model.sim.extensions.base import LOG, Extension, StageContext, register
+from dds_model.sim.extensions.base import Extension, StageContext, register
 
 KERNEL_RADIUS_PX = 4  # fixed support, so sigma stays differentiable; covers sigma up to ~1.3 px to 3 sigma
 
@@ -20,10 +20,6 @@ class PatternBlur(Extension):
     name = "pattern_blur"
     stage = "ir"
     order = 0
-    defaults = {"sigma_px": 0.5}
-    fittable = {"sigma_px": (LOG, 1.0)}
-    fit_start = {"sigma_px": 0.5}
-    positive = ("sigma_px",)
 
     def kernel(self, dtype: torch.dtype) -> torch.Tensor:
         """(2R+1,) normalised Gaussian taps."""

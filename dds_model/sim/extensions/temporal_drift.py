@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from dds_model.sim.extensions.base import LINEAR, Extension, StageContext, register
+from dds_model.sim.extensions.base import Extension, StageContext, register
 
 SECONDS_PER_MINUTE = 60.0
 
@@ -17,9 +17,6 @@ SECONDS_PER_MINUTE = 60.0
 class TemporalDrift(Extension):
     name = "temporal_drift"
     stage = "depth"
-    defaults = {"rate_per_min": 0.0}
-    fittable = {"rate_per_min": (LINEAR, 0.001)}
-    fit_start = {"rate_per_min": 0.0}
 
     def forward(self, depth: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) depth, m, of frames at ``ctx.time_s`` (B,) -> drifted depth."""
