@@ -1,16 +1,7 @@
 """Model extensions: named, differentiable, off-by-default parts of the sensor model (DESIGN section 6).
 
-Each extension lives in its own file, registers itself under its name, validates its block of the sensor file
-(``extensions: {NAME: {param: value}}``) and acts at one stage of the pipeline:
-
-- ``ir``: on the noise-free captured IR image (intensity units) before the sensor's own noise f_n;
-- ``disparity``: on the soft disparity (px) before z = f b / d;
-- ``depth``: on the depth (m) after it.
-
-The parameters an extension can fit (``fittable``: name -> (coordinate, unit)) are held as torch parameters in the
-coordinate Adam moves (``log``: log(value); ``linear``: value / unit), so ``dds diagnose`` fits any extension by
-gradient descent without knowing which it is. Where an effect is not differentiable as such (rounding), ``forward``
-applies the exact effect and passes gradients through a stated surrogate.
+One file per extension; what an extension is, its stages and its fitting coordinates are in ``base``. Importing this
+package registers every extension and re-exports the registry's functions.
 """
 
 from __future__ import annotations
