@@ -83,6 +83,9 @@ def recover_mcap(src: str | Path, dst: str | Path) -> Recovery:
     """
     src, dst = Path(src), Path(dst)
     check_not_source(src, dst)
+    # Not base.atomic.atomic_write: a recovery's temporary has one fixed name per destination (the next run finds
+    # and reuses a killed run's), a second recovery into the same file is refused rather than waited for, and the
+    # file and its folder are fsynced (the source is what a power loss left; the copy must survive the next one).
     with open(src, "rb") as fin:
         tmp = temporary_path(dst)
         fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)

@@ -109,7 +109,10 @@ def library_intact(lib: Path) -> bool:
 def _build(cxx: str, lib: Path) -> None:
     """Compile the kernels into ``lib`` and write its marker. Raises FastMatcherUnavailable if the build fails."""
     lib.parent.mkdir(parents=True, exist_ok=True)
-    # Build under a temporary name and rename: concurrent first uses (test workers) never load a partial file.
+    # Build under a temporary name and rename: concurrent first uses (test workers) never load a partial file. Not
+    # base.atomic.atomic_write: the linker replaces its output file (unlink and create), so a lock held on the
+    # temporary would not cover the file it writes, and atomic_write's chmod to the umask's 0o666 would drop the
+    # library's executable bits.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
     os.close(fd)
     r = subprocess.run([cxx, *CXX_FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
