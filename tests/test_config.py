@@ -17,7 +17,7 @@ def test_presets_hold_the_papers_values():
     assert (k.z_min_m, k.z_max_m, k.block_size_px, k.eta_c, k.xi_m, k.beta, k.n_sub) == (
         0.4, 4.0, 9, 1.5e6, 0.005, 15.0, 2
     )  # fmt: skip
-    assert k.disparity_range == (11, 107)  # 97 disparities, as [speed] counts them
+    assert k.disparity_range == (11, 107)  # 97 disparities, as docs/speed.md counts them
     p = load_sensor(PRO2)
     assert p.height_px / p.width_px == 5 / 4
     assert (p.fx_px, p.z_max_m, p.block_size_px, p.eta_c, p.xi_m, p.beta, p.n_sub) == (

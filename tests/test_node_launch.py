@@ -315,7 +315,7 @@ def same_arrays(a, b):
 
 
 def test_an_unknown_backend_is_refused_in_one_line():
-    # (export is part of this distribution, so the old "onnxruntime backend not available yet" case cannot arise.)
+    # Both backends ship with the package (export is part of this distribution): only an unknown name is refused.
     from dds_node.backend import make_renderer
 
     with pytest.raises(ConfigError, match="backend: must be one of torch, onnxruntime"):
