@@ -243,6 +243,6 @@ def extension_key_rows() -> list[tuple[str, str, str, str]]:
     for e in EXTENSIONS.values():
         for p in e.params:
             default = f"{p.default:g}" if isinstance(p.default, float) else str(p.default)
-            extra = f" ({' | '.join(p.choices)})" if p.choices else (" (> 0)" if p.positive else "")
+            extra = f" (one of {', '.join(p.choices)})" if p.choices else (" (> 0)" if p.positive else "")
             rows.append((f"extensions.{e.name}.{p.key}", default, p.unit, f"{e.name}: {p.doc}{extra}"))
     return rows

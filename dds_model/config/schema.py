@@ -310,7 +310,7 @@ def describe_default(fl: dataclasses.Field, s: Setting) -> str:
 
 def describe_range(s: Setting) -> str:
     if s.choices is not None:
-        return f" ({' | '.join(s.choices)})"
+        return f" (one of {', '.join(s.choices)})"
     parts = []
     if s.lo is not None:
         parts.append(f"{'>' if s.lo_open else '>='} {s.lo:g}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dds_model.config import MatchingConfig
 from dds_model.sim.matching import MatchResult, soft_block_match
 from dds_model.sim.matching_fast import fast_soft_block_match, kernel_available
 
@@ -25,7 +26,15 @@ class SoftBlockMatcher(nn.Module):
     """
 
     def __init__(
-        self, d_min: int, n_d: int, block: int, beta: float, min_zncc=0.6, eps=1e-10, band_rows=48, window_px=2.0
+        self,
+        d_min: int,
+        n_d: int,
+        block: int,
+        beta: float,
+        min_zncc=0.6,
+        eps=1e-10,
+        band_rows=48,
+        window_px=MatchingConfig.window_px,
     ):
         super().__init__()
         self.d_min, self.n_d, self.block, self.window_px = d_min, n_d, block, window_px

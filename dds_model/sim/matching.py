@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from dds_model.base.errors import ShapeError, check_image
+from dds_model.config import MatchingConfig
 
 
 @dataclass(frozen=True)
@@ -279,7 +280,7 @@ def soft_block_match(
     eps: float = 1e-10,
     band_rows: int = 48,
     first_shift: int = 0,
-    window_px: float = 0.0,
+    window_px: float = MatchingConfig.window_px,
     search: torch.Tensor | None = None,
 ) -> MatchResult:
     """Soft block matching of I_c against n_sub interlaced references.
@@ -296,7 +297,7 @@ def soft_block_match(
         eps: added to the variance product under the square root (flat blocks get cost 0, not NaN).
         band_rows: rows per band.
         window_px: width (std) of the local soft-argmax's Gaussian window around the located peak, px; 0 = all
-            candidates alike (the paper's eq. as written). See soft_argmax.
+            candidates alike (the paper's eq. as written). See soft_argmax. Default: the sensor file's.
         first_shift: search shifts first_shift .. first_shift + n_d - 1 (a z-buffer-restricted window, paper 3.1.1).
         search: optional (2,) int64 tensor (first shift, shifts) within 0 .. n_d - 1, in place of first_shift and
             n_d: an exported graph's window input (the volume's size then follows it at run time).

@@ -32,6 +32,7 @@ import torch
 from torch.utils.cpp_extension import get_default_build_root
 
 from dds_model.base.errors import DDSError, ShapeError
+from dds_model.config import MatchingConfig
 from dds_model.sim.matching import (
     LOCATE_BETA,
     MatchResult,
@@ -256,7 +257,7 @@ def fast_soft_block_match(
     min_zncc: float = 0.6,
     eps: float = 1e-10,
     first_shift: int = 0,
-    window_px: float = 0.0,
+    window_px: float = MatchingConfig.window_px,
     threads: int | None = None,
 ) -> MatchResult:
     """soft_block_match, fused (same arguments; no band_rows: the kernels tile by themselves); differentiable in ir,
