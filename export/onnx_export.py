@@ -18,12 +18,12 @@ base64: the capture stage, which stays in torch + Mitsuba, is rebuilt from it), 
 
 from __future__ import annotations
 
-import argparse
 import base64
 import hashlib
 import io
 import json
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import onnx
@@ -157,13 +157,29 @@ def check_finite(pipeline: DDSPipeline, source: str) -> None:
             raise DDSError(f"{source}: state_dict.{name}: holds NaN or inf values; refusing to export it")
 
 
-def run_export(args: argparse.Namespace) -> int:
-    pipeline = pipeline_from_args(args.checkpoint, args.sensor)
-    inputs = [args.checkpoint, args.sensor, pipeline.cfg.pattern.path]
-    check_outputs([args.out], inputs, overwrite=getattr(args, "overwrite", False))
-    check_finite(pipeline, args.checkpoint or args.sensor)
-    model = export_onnx(pipeline, args.opset)
-    out = save_model(model, args.out)
+@dataclass(frozen=True)
+class ExportOptions:
+    """What ``dds export`` is asked to do."""
+
+    out: str | Path  # the ONNX file to write
+    checkpoint: str | Path | None = None  # a dds train checkpoint to export; exactly one of this and ``sensor``
+    sensor: str | Path | None = None  # a sensor file whose nominal pipeline is exported, instead of a checkpoint
+    opset: int = DEFAULT_OPSET  # the ONNX opset
+    overwrite: bool = False  # replace an existing ONNX file
+
+
+def run_export(opts: ExportOptions) -> int:
+    """Export the checkpoint's (or the sensor's nominal) pipeline to ``opts.out``; print what was written.
+
+    Raises:
+        DDSError: not exactly one of checkpoint and sensor, an output that may not be written, or NaN parameters.
+    """
+    pipeline = pipeline_from_args(opts.checkpoint, opts.sensor)
+    inputs = [opts.checkpoint, opts.sensor, pipeline.cfg.pattern.path]
+    check_outputs([opts.out], inputs, overwrite=opts.overwrite)
+    check_finite(pipeline, str(opts.checkpoint or opts.sensor))
+    model = export_onnx(pipeline, opts.opset)
+    out = save_model(model, opts.out)
     inputs = ", ".join(i.name for i in model.graph.input)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, inputs {inputs} -> "
           f"{', '.join(OUTPUTS)})")  # fmt: skip

@@ -13,6 +13,8 @@ from dds_model.config.rescale import scaled_sensor
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
+NYU_FRAME = SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm"  # the real Kinect frame (dds_model.data.nyu_frame)
+LATTICE_FILE = SHARED_DATA / "kinect_depth_levels" / "depth_lattice_values.json"  # the real Kinect's depth values
 REAL_PATTERN = SHARED_DATA / "kinect_pattern" / "kinect_v1_pattern_3x3.png"
 KINECT = ROOT / "configs" / "sensors" / "kinect_v1.yaml"
 KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's A.3 values, no device effects

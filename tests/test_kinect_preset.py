@@ -14,7 +14,7 @@ from dds_model.base.conventions import depth_m_to_mm_u16
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from dds_model.studies.noise_study import distance_row, kinect_lattice_mm, lateral_row, nyu_floor_rows, tilt_row
-from tests.conftest import KINECT, ROOT, SHARED_DATA, wall_scene
+from tests.conftest import KINECT, NYU_FRAME, ROOT, SHARED_DATA, wall_scene
 
 PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
 
@@ -105,7 +105,7 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
     residual holds the frame's column distortion): within [0.75, 1.2]. The hole share within 3 points of the real one
     (the ZNCC threshold is fitted to it; the spread is not fitted: the speckle and read noise are Landau's)."""
     assert (SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm").is_file()
-    runs = [nyu_floor_rows(kinect, "preset", seed=s) for s in (0, 1)]
+    runs = [nyu_floor_rows(kinect, "preset", seed=s, frame=NYU_FRAME) for s in (0, 1)]
     rows = runs[0]
     assert len(rows) >= 6 and all(len(r) == len(rows) for r in runs)
     for i, r in enumerate(rows):

@@ -19,14 +19,13 @@ from dds_model.config import load_sensor, parse_sensor, sensor_to_dict
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from dds_model.studies.noise_study import (
-    LATTICE_FILE,
     khoshelham_sigma_m,
     kinect_lattice_mm,
     kinect_lattice_sensor,
     nguyen_sigma_m,
     robust_spread,
 )
-from tests.conftest import KINECT, KINECT_PAPER, ROOT, wall_scene
+from tests.conftest import KINECT, KINECT_PAPER, LATTICE_FILE, ROOT, wall_scene
 
 
 def test_published_models_known_values():

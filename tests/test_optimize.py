@@ -13,7 +13,7 @@ import yaml
 from dds_model.cli import main
 from dds_model.config import save_sensor
 from dds_model.data.io import CaptureWriter
-from tests.conftest import small_kinect
+from tests.conftest import NYU_FRAME, small_kinect
 
 WALL_Z = 1.6
 BOX = {"size": [0.3, 0.25, 0.2], "translation": [0.05, -0.02, 1.15], "rpy": [15.0, 35.0, 10.0]}
@@ -132,7 +132,7 @@ def test_pose_from_scan_recovers_the_real_nyu_floor(tmp_path, kinect):
     from dds_model.config import parse_scene
     from dds_model.data import nyu_frame
 
-    z, _, floor, n, d = nyu_frame.nyu_floor()
+    z, _, floor, n, d = nyu_frame.nyu_floor(NYU_FRAME)
     cfg = kinect.replace(**nyu_frame.NYU_INTRINSICS)
     mm = np.where(np.isfinite(z), np.round(z * 1000.0), 0).astype(np.uint16)
     pose = nyu_frame.plane_pose(n, d)

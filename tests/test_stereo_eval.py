@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 
 from dds_model.base.errors import ConfigError, DDSError, ShapeError
+from dds_model.cli.stereo_eval import DEFAULT_DATA, add_arguments, stereo_eval_options
 from dds_model.studies.stereo_eval import (
     BLOCK_PX,
-    DEFAULT_DATA,
     FIGURE_COLUMNS,
     FIGURE_TILE_W,
     PAIRS,
+    StereoEvalOptions,
     StereoPair,
-    add_stereo_eval_arguments,
     bad_pixel_rates,
     evaluate,
     load_pair,
@@ -41,10 +41,10 @@ DOCUMENTED = {
 }
 
 
-def parse(*argv: str) -> argparse.Namespace:
+def parse(*argv: str) -> StereoEvalOptions:
     p = argparse.ArgumentParser()
-    add_stereo_eval_arguments(p)
-    return p.parse_args(list(argv))
+    add_arguments(p)
+    return stereo_eval_options(p.parse_args(list(argv)))
 
 
 def test_default_data_is_the_shared_folder():

@@ -13,7 +13,6 @@ import numpy as np
 
 from dds_model.base.conventions import matrix_to_rpy_deg, pixel_rays_optical
 
-FRAME = Path(__file__).resolve().parents[3] / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
 FRAME_SIZE = (640, 480)  # width, height
 PGM_HEADER_BYTES = 17
 NYU_NO_DATA = 2047
@@ -79,8 +78,9 @@ def plane_pose(n: np.ndarray, d: float) -> dict:
     return {"translation": (n * d).tolist(), "rotation_rpy_deg": matrix_to_rpy_deg(r).tolist()}
 
 
-def nyu_floor(path: Path = FRAME, seed: int = 0):
-    """(depth, plane depth, floor mask, plane normal, plane offset) of the real frame: (480, 640) arrays, metres,
+def nyu_floor(path: str | Path, seed: int = 0):
+    """(depth, plane depth, floor mask, plane normal, plane offset) of the real frame ``path`` (NYU_depth.pgm of
+    ``shared/data/real_kinect_frames``): (480, 640) arrays, metres,
     NaN where no data / no plane; floor pixels are real depths within FLOOR_BAND_M of the plane. ``seed``: RANSAC's.
     The fit is done once per file and seed (the arrays returned are copies)."""
     return tuple(a.copy() for a in _nyu_floor(str(Path(path).resolve()), seed))

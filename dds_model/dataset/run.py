@@ -9,7 +9,6 @@ so a crash, Ctrl-C or SIGTERM loses at most the shards in flight.
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import sys
@@ -41,17 +40,20 @@ SCENE_SUFFIXES = (".yaml", ".yml")
 LOOPBACK = "127.0.0.1"
 
 
-def add_render_dataset_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--sensor", help="sensor file (configs/sensors/*.yaml); with --model it must be the model's")
-    p.add_argument("--model", help="a dds train checkpoint or dds export ONNX file to render with (torch backend)")
-    p.add_argument("--scenes", required=True, help="a folder of scene files (*.yaml), or a text file listing them")
-    p.add_argument("--views", type=int, required=True, help="views per scene")
-    p.add_argument("--views-config", help="viewpoint sampler YAML (orbit / hemisphere / poses; default hemisphere)")
-    p.add_argument("--out", required=True, help="dataset folder (created, or resumed when it holds a manifest)")
-    p.add_argument("--workers", type=int, default=None, help="Ray workers, one CPU each (default: the CPU count)")
-    p.add_argument("--address", help="an existing Ray cluster's address (default: a local instance on 127.0.0.1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the viewpoints and the noise (default 0)")
-    p.add_argument("--shard-views", type=int, default=8, help="views per shard (default 8)")
+@dataclass(frozen=True)
+class DatasetOptions:
+    """What ``dds render-dataset`` is asked to do (the option names of the command line, whose errors name them)."""
+
+    scenes: str | Path  # a folder of scene files (*.yaml), or a text file listing them (``list_scenes``)
+    views: int  # views per scene, 1..MAX_VIEWS
+    out: str | Path  # dataset folder: created, or resumed when it holds a manifest
+    sensor: str | Path | None = None  # sensor file; with ``model`` it must be the model's; one of the two is needed
+    model: str | Path | None = None  # a dds train checkpoint or dds export ONNX file to render with (torch backend)
+    views_config: str | Path | None = None  # viewpoint sampler YAML (orbit / hemisphere / poses); None: hemisphere
+    workers: int | None = None  # Ray workers, one CPU each, 1..MAX_WORKERS; None: the CPU count
+    address: str | None = None  # an existing Ray cluster's address; None: a local instance on 127.0.0.1
+    seed: int = 0  # seed of the viewpoints and the noise
+    shard_views: int = 8  # views per shard, 1..MAX_SHARD_VIEWS
 
 
 @dataclass(frozen=True)
@@ -168,27 +170,27 @@ def _worker_error(exc: BaseException) -> DDSError:
     return DDSError(f"a render worker failed: {type(cause).__name__}: {' '.join(str(cause).split())[:200]}")
 
 
-def render_dataset(args: argparse.Namespace, stream=None) -> dict:
-    """Render (or finish) the dataset ``args`` describe; returns the final manifest. See the module's doc."""
+def render_dataset(opts: DatasetOptions, stream=None) -> dict:
+    """Render (or finish) the dataset ``opts`` describe; returns the final manifest. See the module's doc."""
     stream = stream or sys.stderr
-    if args.sensor is None and args.model is None:
+    if opts.sensor is None and opts.model is None:
         raise DDSError("dds render-dataset: give --sensor, --model, or both (they must agree)")
-    for flag, value, lo, hi in (("--views", args.views, 1, MAX_VIEWS), ("--shard-views", args.shard_views, 1,
-                                MAX_SHARD_VIEWS), ("--workers", args.workers, 1, MAX_WORKERS)):  # fmt: skip
+    for flag, value, lo, hi in (("--views", opts.views, 1, MAX_VIEWS), ("--shard-views", opts.shard_views, 1,
+                                MAX_SHARD_VIEWS), ("--workers", opts.workers, 1, MAX_WORKERS)):  # fmt: skip
         if value is not None and not lo <= value <= hi:
             raise DDSError(f"{flag}: must be in {lo}..{hi}, got {value}")
     from export.onnx_export import parameter_hash, sensor_hash
 
     pipeline, model_hash = None, None
-    if args.model is not None:
+    if opts.model is not None:
         from export.model_file import check_sensor_agrees, load_model
 
-        model = load_model(args.model)
-        sensor = model.sensor if args.sensor is None else check_sensor_agrees(model, args.sensor)
+        model = load_model(opts.model)
+        sensor = model.sensor if opts.sensor is None else check_sensor_agrees(model, opts.sensor)
         pipeline, model_hash = model.pipeline, parameter_hash(model.pipeline)
     else:
-        sensor = load_sensor(args.sensor)
-    paths = list_scenes(args.scenes)
+        sensor = load_sensor(opts.sensor)
+    paths = list_scenes(opts.scenes)
     scenes, digests = {}, {}
     for p in paths:
         key = scene_key(p)
@@ -197,16 +199,16 @@ def render_dataset(args: argparse.Namespace, stream=None) -> dict:
                               "differ in more than their suffix and punctuation")  # fmt: skip
         scenes[key] = load_scene(p)
         digests[key] = _scene_digest(p, scenes[key])
-    views_cfg = load_views(args.views_config)
-    out = Path(args.out)
+    views_cfg = load_views(opts.views_config)
+    out = Path(opts.out)
     if out.is_dir():
         clean_stale(out / MANIFEST)  # a killed run's temporary manifest is not a foreign file
-    inputs = [args.sensor, args.model, args.views_config, views_cfg.poses_file, args.scenes, *paths,
+    inputs = [opts.sensor, opts.model, opts.views_config, views_cfg.poses_file, opts.scenes, *paths,
               *(o.mesh for s in scenes.values() for o in s.objects)]  # fmt: skip
     check_outputs([out], inputs, overwrite=True, folder=True, owned=DATASET_ENTRIES)
     classes = ["background", *sorted({object_class(o) for s in scenes.values() for o in s.objects})]
     identity = {"sensor": sensor.name, "sensor_hash": sensor_hash(sensor), "model_hash": model_hash,
-                "seed": args.seed, "views_per_scene": args.views, "shard_views": args.shard_views,
+                "seed": opts.seed, "views_per_scene": opts.views, "shard_views": opts.shard_views,
                 "views_config": views_cfg.to_dict(),
                 "scenes": [{"key": k, "sha256": digests[k]} for k in scenes]}  # fmt: skip
     old = read_manifest(out)
@@ -214,7 +216,7 @@ def render_dataset(args: argparse.Namespace, stream=None) -> dict:
         raise ConfigError(out, "--out", f"holds files but no {MANIFEST}; give a new or empty folder")
     if old is not None:
         _check_same(old, identity, out / MANIFEST)
-    plan = plan_shards(list(scenes), views_cfg, args.seed, args.views, args.shard_views)
+    plan = plan_shards(list(scenes), views_cfg, opts.seed, opts.views, opts.shard_views)
     recorded = {s["file"]: s for s in (old or {}).get("shards", []) if isinstance(s, dict) and "file" in s}
     done, todo = {}, []
     for shard in plan:
@@ -245,9 +247,9 @@ def render_dataset(args: argparse.Namespace, stream=None) -> dict:
         save()
         manifest["stats"] = stats
         return manifest
-    workers = min(args.workers or os.cpu_count() or 1, len(todo))
+    workers = min(opts.workers or os.cpu_count() or 1, len(todo))
     t0 = time.monotonic()
-    ray = start_ray(args.address, workers)
+    ray = start_ray(opts.address, workers)
     try:
         stats["ray_start_s"] = time.monotonic() - t0
         from dds_model.dataset.render import ShardRenderer
@@ -304,12 +306,13 @@ def _dispatch(ray, actors: list, todo: list[Shard]):
         yield shard, result
 
 
-def run_render_dataset_cli(args: argparse.Namespace) -> int:
-    m = render_dataset(args)
+def run_render_dataset_cli(opts: DatasetOptions) -> int:
+    """``dds render-dataset``: render, then print one line of what was rendered and kept."""
+    m = render_dataset(opts)
     st = m["stats"]
     n_views = sum(len(s["views"]) for s in m["shards"])
     rate = f", {st['views_rendered'] / st['render_s']:.2f} views/s after {st['ray_start_s']:.1f} s of Ray start-up" \
         if st["rendered"] else ""  # fmt: skip
-    print(f"{args.out}: {len(m['shards'])} shard(s), {n_views} view(s); rendered {st['rendered']} shard(s) "
+    print(f"{opts.out}: {len(m['shards'])} shard(s), {n_views} view(s); rendered {st['rendered']} shard(s) "
           f"({st['views_rendered']} views{rate}), kept {st['kept']}")  # fmt: skip
     return 0

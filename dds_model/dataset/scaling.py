@@ -13,6 +13,7 @@ is one process and caps the total, shown as a horizontal line from its measured 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 import time
@@ -26,12 +27,12 @@ import numpy as np  # noqa: E402
 
 from dds_model.config import load_scene, load_sensor  # noqa: E402
 from dds_model.dataset.render import ShardRenderer, ViewJob, object_class, scene_key  # noqa: E402
-from dds_model.dataset.run import add_render_dataset_arguments, list_scenes, render_dataset  # noqa: E402
+from dds_model.dataset.run import DatasetOptions, list_scenes, render_dataset  # noqa: E402
 from dds_model.dataset.shards import sha256_bytes, write_shard  # noqa: E402
 from dds_model.dataset.viewpoints import load_views, sample_viewpoints  # noqa: E402
 
 
-def per_view_cost(args) -> tuple[float, float]:
+def per_view_cost(args: DatasetOptions) -> tuple[float, float]:
     """(render seconds per view in one process with a warm Simulator, driver seconds per view to hash and write)."""
     sensor = load_sensor(args.sensor)
     paths = list_scenes(args.scenes)
@@ -56,20 +57,25 @@ def per_view_cost(args) -> tuple[float, float]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_render_dataset_arguments(p)
+    p.add_argument("--sensor", required=True, help="sensor file")
+    p.add_argument("--scenes", required=True, help="a folder of scene files (*.yaml), or a text file listing them")
+    p.add_argument("--views", type=int, required=True, help="views per scene")
+    p.add_argument("--views-config", help="viewpoint sampler YAML (default hemisphere)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the viewpoints and the noise (default 0)")
+    p.add_argument("--shard-views", type=int, default=8, help="views per shard (default 8)")
+    p.add_argument("--out", required=True, help="the figure to write (PNG)")
     p.add_argument("--cores", type=int, default=2, help="workers per machine in the projection")
     p.add_argument("--json", help="also write the numbers here")
-    p.set_defaults(out="docs/images/dataset_scaling.png", workers=None)
     args = p.parse_args()
     figure = Path(args.out)
-    t_view, t_write = per_view_cost(args)
+    dataset = DatasetOptions(args.scenes, args.views, args.out, sensor=args.sensor, views_config=args.views_config,
+                             seed=args.seed, shard_views=args.shard_views)  # fmt: skip
+    t_view, t_write = per_view_cost(dataset)
     runs = []
     for w in (1, 2):
         with tempfile.TemporaryDirectory() as tmp:
-            a = argparse.Namespace(**{**vars(args), "out": str(Path(tmp) / "ds"), "workers": w, "model": None,
-                                      "address": None})  # fmt: skip
             t = time.perf_counter()
-            st = render_dataset(a)["stats"]
+            st = render_dataset(dataclasses.replace(dataset, out=str(Path(tmp) / "ds"), workers=w))["stats"]
             wall = time.perf_counter() - t
         # Steady state: after the first shard (whose time holds the actors' start-up: imports, Simulator, JIT).
         steady = (st["views_rendered"] - st["first_shard_views"]) / (st["render_s"] - st["first_shard_s"])

@@ -24,22 +24,21 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from dds_model.base.atomic import atomic_folder
+from dds_model.base.atomic import atomic_folder, check_outputs
 from dds_model.base.conventions import MM_PER_M
-from dds_model.base.errors import ConfigError
+from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import note, progress
 from dds_model.config import SensorConfig, load_sensor, save_sensor
-from dds_model.data.io import read_capture
+from dds_model.data.io import check_valid_depth, input_files, read_capture
 from dds_model.diagnosis import discrepancy
 from dds_model.diagnosis.fit import (
     EVAL_SEED_STREAM,
@@ -98,24 +97,68 @@ def _round(params: dict) -> dict:
     return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in params.items()}
 
 
-def add_diagnose_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
-    p.add_argument(
-        "--out", required=True, help="report folder to create (diagnosis.json, sensor_extended.yaml, report.md)"
-    )
-    p.add_argument("--sensor", help="nominal sensor file (default: the capture folder's sensor.yaml)")
-    p.add_argument(
-        "--tile",
-        type=int,
-        default=DEFAULT_TILE_PX,
-        help=f"tile size of the one-frame checkerboard split, px ({DEFAULT_TILE_PX})",
-    )
-    p.add_argument("--seed", type=int, default=0, help="seed of every simulated noise draw (default 0)")
-    p.add_argument("--effects", help="comma-separated extensions to consider (default: all registered)")
-    p.add_argument(
-        "--nuisance", action="store_true", help="fit the IR noise level first and compare effects against that "
-        "baseline (diagnose_nuisance; off by default: on the tests' data it doubled the floor and halved true gains)"
-    )  # fmt: skip
+@dataclass(frozen=True)
+class DiagnoseOptions:
+    """What ``dds diagnose`` is asked to do (the option names of the command line, whose errors name them)."""
+
+    capture: str | Path  # measured capture folder (DESIGN section 4)
+    out: str | Path  # report folder to create (diagnosis.json, sensor_extended.yaml, report.md)
+    sensor: str | Path | None = None  # nominal sensor file; None: the capture folder's sensor.yaml
+    tile: int = DEFAULT_TILE_PX  # tile size of the one-frame checkerboard split, px, >= 4
+    seed: int = 0  # seed of every simulated noise draw
+    effects: str | None = None  # comma-separated extensions to consider; None: all registered
+    nuisance: bool = False  # fit the IR noise level first and compare effects against that baseline
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """What ``diagnose`` found: the contents of R/diagnosis.json (DESIGN section 7), in its key order.
+
+    Scores and RMSEs are held-out figures in mm (None where no pixel was comparable); rows of candidates are
+    ``Candidate.row`` mappings.
+    """
+
+    cause: str  # the first named effect, or "none" (the nominal model explains the data) or "unexplained"
+    parameters: dict  # the cause's fitted parameters ({} unless an effect is named)
+    significance: dict | None  # the cause's paired gain over the nominal model (``rule.Significance``), or None
+    alternatives: list[dict]  # significant candidates the data does not tell from the cause
+    heldout_rmse_mm: dict  # {"before", "after"}: pixel-wise RMSE of the nominal and the extended model
+    heldout_score_mm: dict  # {"before", "after", "floor", "floor_after"}: the proper score and each model's floor
+    nominal_heldout_score_mm: float | None  # the nominal model's score before any nuisance is absorbed
+    nuisance: dict | None  # the nuisance fit ({"parameters", "heldout_score_mm"}) with --nuisance, else None
+    excess_over_floor: dict  # the nominal model's paired excess over its floor (``rule.Significance``)
+    gain: float  # share of the score above its floor the cause removes (0 when nothing is named)
+    heldout: dict  # {"before", "after", "floor", "floor_after"}: ``discrepancy.Score.as_dict`` of each
+    candidates: list[dict]  # every candidate of the first round, best-ranked first
+    named: list[dict]  # the effects named in order (cause, next, ...), each with its gain and alternatives
+    next: dict | None  # the second named effect, or None
+    next_candidates: list[dict]  # the candidates of the second round (fitted on top of the cause)
+    fit_frames: list[int]  # frame indices the extensions were fitted on
+    heldout_frames: list[int]  # frame indices they were scored on
+    split: str  # how the frames were split (alternate frames, or a checkerboard of tiles)
+    criterion: dict  # the decision rule's constants (``rule.criterion`` plus this module's)
+    structure: dict  # the residual's structure (``structure.structure``)
+    rejected: dict | None = None  # a best candidate rejected for leaving the repeatable residual; None: not in JSON
+    correlates_with: str | None = None  # with "unexplained": the factor the residual correlates with most, else None
+
+    def to_dict(self) -> dict:
+        """The mapping of diagnosis.json: every field in order, ``rejected`` and ``correlates_with`` only when set."""
+        optional = ("rejected", "correlates_with")
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if not (f.name in optional and getattr(self, f.name) is None)}  # fmt: skip
+
+    def to_json(self) -> str:
+        """The text of diagnosis.json."""
+        return json_text(self.to_dict())
+
+    def __getitem__(self, key: str):
+        """``diagnosis["cause"]``: a key of diagnosis.json, read as a reader of that file reads it (KeyError for
+        ``rejected`` or ``correlates_with`` when they are not in it)."""
+        return self.to_dict()[key]
+
+
+def json_text(result: dict) -> str:
+    return json.dumps(result, indent=1) + "\n"
 
 
 def observe(capture, sensor: SensorConfig, sensor_source: str) -> Observed:
@@ -245,8 +288,9 @@ def candidate_floor(nominal, c: Candidate | None, obs, part, seed) -> discrepanc
 
 def diagnose(
     capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, seed: int = 0, effects=None, nuisance: bool = False
-) -> dict:
-    """Run the diagnosis and write R/diagnosis.json, R/sensor_extended.yaml, R/report.md (+ figures).
+) -> Diagnosis:
+    """Run the diagnosis and write R/diagnosis.json (``Diagnosis.to_json``), R/sensor_extended.yaml, R/report.md
+    (+ figures).
 
     With ``nuisance`` the nominal model's IR noise level is fitted first (``diagnose_nuisance``) and every effect is
     compared against that nuisance-absorbed baseline (off by default: see that module for what it cost).
@@ -319,70 +363,61 @@ def diagnose(
     for c, c_floor, alt in zip(named, named_floors, alike, strict=True):
         chain.append({**c.row(), "gain": _r(_gain(prev, c.score, prev_floor, c_floor), 3), "alternatives": alt})
         prev, prev_floor = c.score, c_floor
-    result = {
-        "cause": cause,
-        "parameters": _round(winner.fitted.parameters) if winner else {},
-        "significance": winner.significance.as_dict() if winner else None,
-        "alternatives": chain[0]["alternatives"] if chain else [],
-        "heldout_rmse_mm": {"before": _r(before.rmse_mm), "after": _r(after.rmse_mm)},
-        "heldout_score_mm": {
-            "before": _r(before.score_mm),
-            "after": _r(after.score_mm),
-            "floor": _r(floor.score_mm),
-            "floor_after": _r(after_floor.score_mm),
-        },
-        "nominal_heldout_score_mm": _r(nominal_score.score_mm),
-        "nuisance": nuisance_row,
-        "excess_over_floor": excess.as_dict(),
-        "gain": chain[0]["gain"] if chain else 0.0,
-        "heldout": {
-            "before": before.as_dict(),
-            "after": after.as_dict(),
-            "floor": floor.as_dict(),
-            "floor_after": after_floor.as_dict(),
-        },
-        "candidates": [c.row() for c in rounds[0]],
-        "named": chain,
-        "next": chain[1] if len(chain) > 1 else None,
-        "next_candidates": [c.row() for c in rounds[1]] if len(rounds) > 1 else [],
-        "fit_frames": fit_part.frames,
-        "heldout_frames": held_part.frames,
-        "split": how,
-        "criterion": {
-            **criterion(),
-            "explained_ratio": EXPLAINED_RATIO,
-            "param_penalty": PARAM_PENALTY,
-            "max_named": MAX_NAMED,
-            "tile_px": tile,
-        },  # fmt: skip
-    }
     note(f"diagnose: named {[c.fitted.name for c in named] or cause} ({time.monotonic() - start:.0f} s); residual "
          "structure and report")  # fmt: skip
     with torch.no_grad():
         every = list(range(len(capture.frames)))
         sim_before = simulate(pipe, obs, every, seed + EVAL_SEED_STREAM)[:2]
         sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
-    result["structure"], arrays = structure(obs, nominal, sim_before, sim_after, held_part)
-    if winner is not None and leaves_repeatable(result["structure"]["repeatable_mm2"]):
+    residual, arrays = structure(obs, nominal, sim_before, sim_after, held_part)
+    rejected = None
+    if winner is not None and leaves_repeatable(residual["repeatable_mm2"]):
         # The winner fits the distribution but leaves the frame-to-frame repeatable residual: it absorbed a
         # deterministic error as noise. Not a cause; the extended sensor stays nominal.
-        result["cause"] = cause = "unexplained"
-        result["parameters"], result["next"], result["named"], result["significance"] = {}, None, [], None
-        result["alternatives"] = []
-        result["rejected"] = {
-            "effect": winner.fitted.name,
-            "why": "leaves the repeatable residual",
-            "heldout_score_mm": result["heldout_score_mm"]["after"],
-            "gain": result["gain"],
-        }
-        result["heldout_score_mm"].update(after=result["heldout_score_mm"]["before"], floor_after=_r(floor.score_mm))
-        result["heldout_rmse_mm"]["after"] = result["heldout_rmse_mm"]["before"]
-        result["heldout"].update(after=before.as_dict(), floor_after=floor.as_dict())
-        result["gain"] = 0.0
-        extended = nominal
-    if cause == "unexplained":
-        result["correlates_with"] = result["structure"]["correlations"][0]["factor"]
-    _write(out, result, extended, lambda d: write_report(d, result, arrays, obs))
+        rejected = {"effect": winner.fitted.name, "why": "leaves the repeatable residual",
+                    "heldout_score_mm": _r(after.score_mm), "gain": chain[0]["gain"]}  # fmt: skip
+        cause, winner, chain, after, after_floor, extended = "unexplained", None, [], before, floor, nominal
+    result = Diagnosis(
+        cause=cause,
+        parameters=_round(winner.fitted.parameters) if winner else {},
+        significance=winner.significance.as_dict() if winner else None,
+        alternatives=chain[0]["alternatives"] if chain else [],
+        heldout_rmse_mm={"before": _r(before.rmse_mm), "after": _r(after.rmse_mm)},
+        heldout_score_mm={
+            "before": _r(before.score_mm),
+            "after": _r(after.score_mm),
+            "floor": _r(floor.score_mm),
+            "floor_after": _r(after_floor.score_mm),
+        },
+        nominal_heldout_score_mm=_r(nominal_score.score_mm),
+        nuisance=nuisance_row,
+        excess_over_floor=excess.as_dict(),
+        gain=chain[0]["gain"] if chain else 0.0,
+        heldout={
+            "before": before.as_dict(),
+            "after": after.as_dict(),
+            "floor": floor.as_dict(),
+            "floor_after": after_floor.as_dict(),
+        },
+        candidates=[c.row() for c in rounds[0]],
+        named=chain,
+        next=chain[1] if len(chain) > 1 else None,
+        next_candidates=[c.row() for c in rounds[1]] if len(rounds) > 1 else [],
+        fit_frames=fit_part.frames,
+        heldout_frames=held_part.frames,
+        split=how,
+        criterion={
+            **criterion(),
+            "explained_ratio": EXPLAINED_RATIO,
+            "param_penalty": PARAM_PENALTY,
+            "max_named": MAX_NAMED,
+            "tile_px": tile,
+        },
+        structure=residual,
+        rejected=rejected,
+        correlates_with=residual["correlations"][0]["factor"] if cause == "unexplained" else None,
+    )
+    _write(out, result.to_dict(), extended, lambda d: write_report(d, result.to_dict(), arrays, obs))
     return result
 
 
@@ -412,14 +447,36 @@ def _write(out: Path, result: dict, extended: SensorConfig, report) -> None:
     """Write everything into a temporary folder beside ``out`` and rename it into place (all or nothing; a killed
     run's temporary is removed by the next run on the same ``out``: ``atomic.atomic_folder``)."""
     with atomic_folder(out) as tmp:
-        (tmp / "diagnosis.json").write_text(json.dumps(result, indent=1) + "\n")
+        (tmp / "diagnosis.json").write_text(json_text(result))
         save_sensor(extended, tmp / "sensor_extended.yaml")
         report(tmp)
 
 
-def run_diagnose_cli(args: argparse.Namespace) -> int:
-    result = diagnose(args.capture, args.out, args.sensor, args.tile, args.seed, args.effects, nuisance=args.nuisance)
-    rm = result["heldout_score_mm"]
-    print(f"cause: {result['cause']} {json.dumps(result['parameters'])}  held-out score {rm['before']} -> "
-          f"{rm['after']} mm (floor {rm['floor']} mm)  report: {Path(args.out) / 'report.md'}")  # fmt: skip
-    return 0
+def check_inputs(opts: DiagnoseOptions) -> None:
+    """What ``dds diagnose`` refuses before its minutes of fitting: an output folder that is an input or cannot be
+    written, a tile that leaves one frame no held-out part, measured depth with no pixel in the sensor's range.
+
+    Raises:
+        ConfigError: naming the file (or option) and field.
+    """
+    capture = read_capture(opts.capture)
+    sensor = load_sensor(opts.sensor) if opts.sensor else capture.sensor
+    # diagnose itself refuses a non-empty folder; here the inputs and the folder's writability.
+    check_outputs([opts.out], [opts.sensor, *input_files(capture)], overwrite=True, folder=True)
+    longest = max(capture.sensor.width_px, capture.sensor.height_px)
+    if len(capture.frames) == 1 and opts.tile > longest // 2:
+        raise DDSError(f"--tile: must be at most {longest // 2} px (half the image's longer side), so that the one "
+                       f"frame splits into fitting and held-out tiles; got {opts.tile}")  # fmt: skip
+    depth = np.stack([capture.depth_mm(i) for i in range(len(capture.frames))]).astype(np.float32) / MM_PER_M
+    check_valid_depth(capture, depth, sensor)
+
+
+def run_diagnose(opts: DiagnoseOptions) -> Diagnosis:
+    """``dds diagnose``: ``check_inputs``, then ``diagnose``.
+
+    The checks are not inside ``diagnose`` because they come before its own and so decide which error a bad capture
+    gets: an all-zero capture is refused here for its depth range, by ``diagnose`` alone (after ray tracing) for
+    having no comparable pixel; both messages are kept as they are.
+    """
+    check_inputs(opts)
+    return diagnose(opts.capture, opts.out, opts.sensor, opts.tile, opts.seed, opts.effects, nuisance=opts.nuisance)

@@ -459,27 +459,26 @@ def _yaml(data: dict) -> str:
     return yaml.safe_dump(data, sort_keys=False)
 
 
-def add_optimize_arguments(p) -> None:
-    p.add_argument("--sensor", required=True, help="sensor file")
-    p.add_argument("--scene", required=True, help="scene file (the starting poses)")
-    p.add_argument("--task", required=True, choices=TASKS, help="what to optimise")
-    p.add_argument("--out", required=True, help="output folder (scene.yaml, sensor.yaml, history.csv, figures)")
-    p.add_argument("--capture", help="pose-from-scan: the measured capture folder (frame 0 and its camera pose)")
-    p.add_argument("--object", help="the object to move (default: the scene's only object)")
-    p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per task)")
-    p.add_argument(
-        "--lr",
-        type=float,
-        default=None,
-        help="Adam's learning rate: degrees per step for poses, intensity for the pattern (default per task)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="noise seed (pose-for-precision)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+@dataclass(frozen=True)
+class OptimizeOptions:
+    """What ``dds optimize`` is asked to do (the option names of the command line, whose errors name them)."""
+
+    sensor: str | Path  # sensor file
+    scene: str | Path  # scene file: the starting poses
+    task: str  # what to optimise, one of TASKS
+    out: str | Path  # output folder (scene.yaml, sensor.yaml, history.csv, figures, result.json)
+    capture: str | Path | None = None  # pose-from-scan: the measured capture folder (frame 0 and its camera pose)
+    object: str | None = None  # the object to move; None: the scene's only object
+    steps: int | None = None  # optimisation steps, 1..MAX_STEPS; None: the task's default (DEFAULTS)
+    lr: float | None = None  # Adam's rate: degrees per step for poses, intensity for the pattern; None: per task
+    seed: int = 0  # noise seed (pose-for-precision)
+    overwrite: bool = False  # replace an existing output folder
 
 
-def run_optimize_cli(args) -> int:
-    problem = load_problem(args.task, args.sensor, args.scene, args.capture, args.object)
-    result = run_optimize(problem, args.task, args.out, args.steps, args.lr, args.seed, args.overwrite)
+def run_optimize_cli(opts: OptimizeOptions) -> int:
+    """``dds optimize``: load the problem, run the task, print the losses and errors as one JSON line."""
+    problem = load_problem(opts.task, opts.sensor, opts.scene, opts.capture, opts.object)
+    result = run_optimize(problem, opts.task, opts.out, opts.steps, opts.lr, opts.seed, opts.overwrite)
     keys = ("loss", "facing", "rotation_error", "translation_error")
     summary = {k: v for k, v in result.items() if k.startswith(keys)}
     print(json.dumps(summary))

@@ -12,7 +12,6 @@ and the machine's core count.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -32,9 +31,6 @@ from dds_model.config.rescale import scaled_sensor
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_SENSOR = ROOT / "configs" / "sensors" / "kinect_v1.yaml"
-SCENE = ROOT / "configs" / "scenes" / "tabletop.yaml"
 QUICK_SCALE = 4  # --quick: 1/4 resolution (160 x 120 for the Kinect)
 MAX_REPEATS = 1000  # --repeats
 STEREOBM_DISPARITY_STEP = 16  # StereoBM's numDisparities must be a multiple of 16
@@ -91,11 +87,11 @@ def peak_rss_mb() -> float | None:
     return None
 
 
-def node_fps(sensor: SensorConfig, seconds: float) -> dict[str, float]:
+def node_fps(sensor: SensorConfig, scene_path: str | Path, seconds: float) -> dict[str, float]:
     """Frames per second the virtual camera node sustains (dds_node.bench), at half and full width, both backends."""
     from dds_node.bench import measure_fps
 
-    scene = load_scene(SCENE)
+    scene = load_scene(scene_path)
     out = {}
     for width in (sensor.width_px // 2, sensor.width_px):
         cfg = scaled_sensor(sensor, width_px=width)
@@ -104,12 +100,15 @@ def node_fps(sensor: SensorConfig, seconds: float) -> dict[str, float]:
     return out
 
 
-def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: float = 0.0) -> dict:
+def run(
+    sensor: SensorConfig, scene_path: str | Path, repeats: int, train_repeats: int, node_seconds: float = 0.0
+) -> dict:
+    """Every figure of the benchmark on one capture of the scene file ``scene_path`` (see the module's doc)."""
     from export.ort_backend import OrtMatcher
 
     torch.manual_seed(0)
     pipe = DDSPipeline(sensor).eval()
-    scene = MitsubaScene(load_scene(SCENE))
+    scene = MitsubaScene(load_scene(scene_path))
     eye, zero = torch.eye(3), torch.zeros(3)
     with torch.no_grad():
         cap = pipe.capture(scene, eye, zero)
@@ -176,7 +175,7 @@ def run(sensor: SensorConfig, repeats: int, train_repeats: int, node_seconds: fl
     # getrusage's high-water mark is never reset; VmHWM counts a little differently: the larger of the two.
     out["peak_rss_mb"] = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, peak_rss_mb() or 0.0)
     if node_seconds > 0:
-        out["node_fps"] = node_fps(sensor, node_seconds)
+        out["node_fps"] = node_fps(sensor, scene_path, node_seconds)
     out["ratios"] = {
         "matcher_torch_vs_stereobm": out["matcher_torch_ms"] / out["stereobm_ms"],
         "matcher_onnxruntime_vs_stereobm": out["matcher_onnxruntime_ms"] / out["stereobm_ms"],
@@ -242,7 +241,6 @@ SCALING_SIZES = ((320, 240), (640, 480), (1280, 960))  # at SCALING_BASE_DISPARI
 SCALING_DISPARITIES = (48, 97, 194)  # at 640 x 480
 SCALING_BASE_DISPARITIES = 97
 SCALING_TRUE_SHIFT = 0.4  # the synthetic scene's disparity, as a share of the searched range
-SCALING_PLOT = ROOT / "docs" / "images" / "bench_scaling.png"
 
 
 def scaling_inputs(width: int, height: int, n_d: int, block: int, n_sub: int, seed: int = 0):
@@ -330,28 +328,50 @@ def scaling_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def check_bench_outputs(args: argparse.Namespace, sensor: SensorConfig, scaling_plot: bool) -> None:
+@dataclasses.dataclass(frozen=True)
+class BenchOptions:
+    """What ``dds bench`` is asked to do."""
+
+    out: str | Path  # the JSON file to write
+    sensor: str | Path  # the sensor file (the command's default: the Kinect V1 preset)
+    scene: str | Path  # the scene file every figure is measured on (the command's: the tabletop)
+    quick: bool = False  # 1/QUICK_SCALE resolution and few repeats (CI)
+    repeats: int | None = None  # timed repeats per figure, 1..MAX_REPEATS; None: 2 with ``quick``, else 5
+    scaling: bool = False  # also sweep image size and disparities (never with ``quick``)
+    plot: str | Path | None = None  # where the sweep's plot goes; needed with ``scaling``
+    overwrite: bool = False  # replace an existing JSON file (and plot)
+
+
+def check_bench_outputs(opts: BenchOptions, sensor: SensorConfig, scaling_plot: bool) -> None:
     """The JSON file (and plot) may be written: not an input, replaced only with --overwrite, its folder writable."""
-    outputs = [Path(args.out)] + ([Path(getattr(args, "plot", SCALING_PLOT))] if scaling_plot else [])
-    inputs = [args.sensor or DEFAULT_SENSOR, SCENE, sensor.pattern.path]
-    check_outputs(outputs, inputs, overwrite=getattr(args, "overwrite", False))
+    outputs = [Path(opts.out)] + ([Path(opts.plot)] if scaling_plot else [])
+    inputs = [opts.sensor, opts.scene, sensor.pattern.path]
+    check_outputs(outputs, inputs, overwrite=opts.overwrite)
 
 
-def run_bench(args: argparse.Namespace) -> int:
-    sensor = load_sensor(args.sensor or DEFAULT_SENSOR)
-    repeats = args.repeats if args.repeats is not None else (2 if args.quick else 5)
+def run_bench(opts: BenchOptions) -> int:
+    """Time every figure, print the table and write the JSON (and with ``scaling`` the sweep and its plot).
+
+    Raises:
+        DDSError: a repeat count out of range, or an output that may not be written (before any timing).
+    """
+    if opts.scaling and opts.plot is None:
+        raise ValueError("BenchOptions.plot: needed with scaling")
+    sensor = load_sensor(opts.sensor)
+    repeats = opts.repeats if opts.repeats is not None else (2 if opts.quick else 5)
     if not 1 <= repeats <= MAX_REPEATS:
         raise DDSError(f"--repeats: must be in 1..{MAX_REPEATS}, got {repeats}")
-    check_bench_outputs(args, sensor, getattr(args, "scaling", False))  # before minutes of timing
-    if args.quick:
+    check_bench_outputs(opts, sensor, opts.scaling)  # before minutes of timing
+    if opts.quick:
         sensor = scaled(sensor, QUICK_SCALE)
     # The node's fps at half and full size, both backends (a few frames each; skipped in --quick).
-    result = run(sensor, repeats, train_repeats=1 if args.quick else 3, node_seconds=0.0 if args.quick else 8.0)
-    result["quick"] = bool(args.quick)
-    if getattr(args, "scaling", False):  # --scaling: the full-size sweep (never in --quick: seconds per case)
-        result["scaling"] = scaling(load_sensor(args.sensor or DEFAULT_SENSOR), max(3, repeats // 2))
-        result["scaling"]["plot"] = str(plot_scaling(result["scaling"], Path(getattr(args, "plot", SCALING_PLOT))))
-    out = atomic_write(args.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
+    result = run(sensor, opts.scene, repeats, train_repeats=1 if opts.quick else 3,
+                 node_seconds=0.0 if opts.quick else 8.0)  # fmt: skip
+    result["quick"] = bool(opts.quick)
+    if opts.scaling:  # the full-size sweep (never in --quick: seconds per case)
+        result["scaling"] = scaling(load_sensor(opts.sensor), max(3, repeats // 2))
+        result["scaling"]["plot"] = str(plot_scaling(result["scaling"], Path(opts.plot)))
+    out = atomic_write(opts.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
     print(table(result))
     if "scaling" in result:
         print("\n" + scaling_table(result["scaling"]) + f"\n\nwrote {result['scaling']['plot']}")
@@ -359,29 +379,15 @@ def run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m dds_model.studies.bench``: ``dds bench``'s options plus ``--scaling`` (until the CLI carries it)."""
-    p = argparse.ArgumentParser(prog="python -m dds_model.studies.bench")
-    p.add_argument("--out", required=True)
-    p.add_argument("--sensor", default=None)
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--repeats", type=int, default=None)
-    p.add_argument("--scaling", action="store_true", help="also sweep image size and disparities (writes a plot)")
-    p.add_argument("--scaling-only", action="store_true", help="only the sweep (JSON and plot)")
-    p.add_argument("--plot", default=str(SCALING_PLOT), help="where --scaling writes its plot")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing JSON file and plot")
-    args = p.parse_args(argv)
-    if not args.scaling_only:
-        return run_bench(args)
-    sensor = load_sensor(args.sensor or DEFAULT_SENSOR)
-    check_bench_outputs(args, sensor, True)
-    result = scaling(sensor, args.repeats or 3)
-    result["plot"] = str(plot_scaling(result, Path(args.plot)))
+def run_scaling_only(opts: BenchOptions) -> int:
+    """Only the sweep: its JSON (with the load average) and its plot; ``opts.repeats`` defaults to 3 here."""
+    if opts.plot is None:
+        raise ValueError("BenchOptions.plot: needed for the sweep")
+    sensor = load_sensor(opts.sensor)
+    check_bench_outputs(opts, sensor, True)
+    result = scaling(sensor, opts.repeats or 3)
+    result["plot"] = str(plot_scaling(result, Path(opts.plot)))
     result["load_average"] = os.getloadavg()
-    atomic_write(args.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
-    print(scaling_table(result) + f"\n\nwrote {result['plot']} and {args.out}")
+    atomic_write(opts.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
+    print(scaling_table(result) + f"\n\nwrote {result['plot']} and {opts.out}")
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

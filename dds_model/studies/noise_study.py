@@ -24,10 +24,10 @@ lattice and compares the emitted depth steps with the real device's (``shared/da
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,8 +42,6 @@ from dds_model.data import nyu_frame
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 
-ROOT = Path(__file__).resolve().parents[2]
-LATTICE_FILE = ROOT.parent / "shared" / "data" / "kinect_depth_levels" / "depth_lattice_values.json"
 Z_VALUES_M = tuple(np.round(np.arange(0.5, 4.01, 0.25), 3))
 TILTS_DEG = (0, 10, 20, 30, 40, 50, 60, 70, 80)
 TILT_DISTANCES_M = (1.5, 2.5)
@@ -247,8 +245,9 @@ def lateral_row(pipe: DDSPipeline, label: str, theta: float, seed: int) -> dict:
             "nguyen_px": float(nguyen_lateral_px(th))}  # fmt: skip
 
 
-def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int) -> dict:
-    """The curves for one sensor: distance, tilt (two distances), radius, lateral noise, the real floor."""
+def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int, nyu_frame_path=None) -> dict:
+    """The curves for one sensor: distance, tilt (two distances), radius, lateral noise, and the real floor of
+    ``nyu_frame_path`` (the NYU frame) when that file exists and the sensor has its size."""
     pipe = DDSPipeline(cfg).eval()
     rows_z = [distance_row(pipe, label, float(z), seed) for z in progress(z_values, f"{label}: distance")]
     rows_tilt = [tilt_row(pipe, label, zt, float(a), seed) for zt in TILT_DISTANCES_M
@@ -264,17 +263,19 @@ def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int) -> d
             s, out = robust_spread(err[sel], mismatch_floor_m(RADIUS_DISTANCE_M, cfg.focal_baseline))
             rows_r.append({"sensor": label, "r_px": float(r0 + RADIUS_BIN_PX / 2), "sigma_m": s, "outliers": out})
     out = {"distance": rows_z, "tilt": rows_tilt, "radius": rows_r, "lateral": rows_edge}
-    if nyu_frame.FRAME.is_file() and (cfg.width_px, cfg.height_px) == nyu_frame.FRAME_SIZE:
-        out["nyu_floor"] = nyu_floor_rows(cfg, label, seed)
+    real_frame = nyu_frame_path is not None and Path(nyu_frame_path).is_file()
+    if real_frame and (cfg.width_px, cfg.height_px) == nyu_frame.FRAME_SIZE:
+        out["nyu_floor"] = nyu_floor_rows(cfg, label, seed, nyu_frame_path)
     return out
 
 
-def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame=None) -> list[dict]:
+def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame: str | Path) -> list[dict]:
     """The real frame's floor per 0.25 m band of plane depth: the residual spread (depth - plane, on floor pixels) and
     the hole share (no depth, among the pixels that are floor or holes) of the real frame and of the sensor's
     simulation of that plane (NYU Depth V2's intrinsics; the rows above the floor are cropped, rays unchanged).
-    ``seed`` is the simulation's noise; the floor plane is the frame's own (one fit, whatever the seed)."""
-    z, zp, floor, n, d = nyu_frame.nyu_floor(frame or nyu_frame.FRAME)
+    ``seed`` is the simulation's noise; the floor plane is the frame's own (one fit, whatever the seed). ``frame``:
+    the NYU frame's file (``nyu_frame.nyu_floor``)."""
+    z, zp, floor, n, d = nyu_frame.nyu_floor(frame)
     region = np.isfinite(zp) & (floor | ~np.isfinite(z))
     region &= np.cumsum(floor.any(1))[:, None] > 0  # rows from the floor's first one down
     r0 = max(0, int(np.nonzero(floor.any(1))[0].min()) - NYU_CROP_MARGIN_ROWS)
@@ -335,9 +336,10 @@ def quantization_steps(cfg: SensorConfig, z_values, seed: int) -> list[dict]:
     return rows
 
 
-def real_steps() -> list[dict]:
-    """Steps between the real Kinect's consecutive emitted values (within runs of adjacent lattice values)."""
-    values = np.array(json.loads(LATTICE_FILE.read_text())["values_mm"])
+def real_steps(lattice_file: str | Path) -> list[dict]:
+    """Steps between the real Kinect's consecutive emitted values (within runs of adjacent lattice values), read from
+    ``lattice_file`` (depth_lattice_values.json of ``shared/data/kinect_depth_levels``)."""
+    values = np.array(json.loads(Path(lattice_file).read_text())["values_mm"])
     lattice = kinect_lattice_mm()
     rows = []
     for a, b in zip(values[:-1], values[1:], strict=True):
@@ -476,10 +478,14 @@ def summary(results: dict) -> dict:
 
 
 def run_noise_study(sensors: dict[str, SensorConfig], out: Path, z_values=Z_VALUES_M, tilts=TILTS_DEG,
-                    quantized: bool = True, seed: int = 0) -> dict:  # fmt: skip
-    """Run the study for every labelled sensor; write CSVs, noise_study.png and summary.json to ``out``."""
+                    quantized: bool = True, seed: int = 0, lattice_file=None, nyu_frame_path=None) -> dict:  # fmt: skip
+    """Run the study for every labelled sensor; write CSVs, noise_study.png and summary.json to ``out``.
+    ``lattice_file`` (the real Kinect's depth values) is read with ``quantized``; ``nyu_frame_path``: see
+    ``study_sensor``."""
+    if quantized and lattice_file is None:
+        raise ValueError("run_noise_study: quantized needs lattice_file")
     out.mkdir(parents=True, exist_ok=True)
-    results = {label: study_sensor(label, cfg, z_values, tilts, seed) for label, cfg in sensors.items()}
+    results = {label: study_sensor(label, cfg, z_values, tilts, seed, nyu_frame_path) for label, cfg in sensors.items()}
     for axis in ("distance", "tilt", "radius", "lateral", "nyu_floor"):
         write_csv(out / f"sigma_vs_{axis}.csv", [r for res in results.values() for r in res.get(axis, [])])
     quant = real = None
@@ -488,7 +494,7 @@ def run_noise_study(sensors: dict[str, SensorConfig], out: Path, z_values=Z_VALU
         if "disparity_quantization" not in first.extensions:
             first = kinect_lattice_sensor(first)
         quant = quantization_steps(first, [z for z in z_values if z >= 0.8], seed)
-        real = real_steps()
+        real = real_steps(lattice_file)
         write_csv(out / "quantization_steps.csv", quant)
         write_csv(out / "real_kinect_steps.csv", real)
     plot(results, quant, real, out / "noise_study.png")
@@ -498,37 +504,43 @@ def run_noise_study(sensors: dict[str, SensorConfig], out: Path, z_values=Z_VALU
     return summ
 
 
-def add_noise_study_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--sensor", required=True, help="sensor file (the first row)")
-    p.add_argument(
-        "--compare",
-        action="append",
-        default=[],
-        metavar="SENSOR",
-        help="another sensor file to add as a row, labelled by its name (e.g. the paper preset); repeatable",
-    )
-    p.add_argument("--fitted", action="append", default=[], metavar="SENSOR",
-                   help="a fitted sensor file (from dds train) to add as a row; repeatable")  # fmt: skip
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--no-quantized", action="store_true", help="skip the 1/8 px lattice part")
-    p.add_argument("--seed", type=int, default=0)
+@dataclass(frozen=True)
+class NoiseStudyOptions:
+    """What ``dds noise-study`` is asked to do."""
+
+    sensor: str | Path  # sensor file of the first row
+    out: str | Path  # output folder (created complete or not at all)
+    lattice_file: str | Path  # the real Kinect's depth values (kinect_depth_levels/depth_lattice_values.json)
+    nyu_frame: str | Path | None = None  # the NYU frame (real_kinect_frames/NYU_depth.pgm); None: no real floor rows
+    compare: tuple[str | Path, ...] = ()  # more sensor files, one row each, labelled by their names
+    fitted: tuple[str | Path, ...] = ()  # fitted sensor files (from dds train), one row each
+    quantized: bool = True  # also run the 1/8 px lattice part (needs ``lattice_file``)
+    seed: int = 0  # noise seed of every simulation
+    overwrite: bool = False  # replace an existing output folder
 
 
-def run_noise_study_cli(args: argparse.Namespace) -> int:
-    first = load_sensor(args.sensor)
+def run_noise_study_cli(opts: NoiseStudyOptions) -> int:
+    """``dds noise-study``: load the sensors, run the study into ``opts.out``, print the summary.
+
+    Raises:
+        ConfigError: a bad sensor file, a missing lattice file (with ``quantized``), an output that may not be written.
+    """
+    first = load_sensor(opts.sensor)
     sensors = {first.name: first}
-    for path in args.compare:
+    for path in opts.compare:
         cfg = load_sensor(path)
         sensors[cfg.name if cfg.name not in sensors else Path(path).stem] = cfg
-    for path in args.fitted:
+    for path in opts.fitted:
         sensors[f"fitted ({Path(path).stem})"] = load_sensor(path)
-    if not args.no_quantized and not LATTICE_FILE.is_file():
-        raise ConfigError(LATTICE_FILE, "", "the real Kinect's depth levels are needed for the lattice part")
-    out = Path(args.out)
-    inputs = [args.sensor, *args.compare, *args.fitted, LATTICE_FILE, nyu_frame.FRAME]
-    check_outputs([out], inputs, overwrite=args.overwrite, folder=True, owned=OUTPUT_FILES)
-    with atomic_folder(out, overwrite=args.overwrite, owned=OUTPUT_FILES) as tmp:  # every file, or none
-        summ = run_noise_study(sensors, tmp, quantized=not args.no_quantized, seed=args.seed)
+    lattice = Path(opts.lattice_file)
+    if opts.quantized and not lattice.is_file():
+        raise ConfigError(lattice, "", "the real Kinect's depth levels are needed for the lattice part")
+    out = Path(opts.out)
+    inputs = [opts.sensor, *opts.compare, *opts.fitted, lattice, opts.nyu_frame]
+    check_outputs([out], inputs, overwrite=opts.overwrite, folder=True, owned=OUTPUT_FILES)
+    with atomic_folder(out, overwrite=opts.overwrite, owned=OUTPUT_FILES) as tmp:  # every file, or none
+        summ = run_noise_study(sensors, tmp, quantized=opts.quantized, seed=opts.seed, lattice_file=lattice,
+                               nyu_frame_path=opts.nyu_frame)  # fmt: skip
     print(json.dumps(summ, indent=2))
     print(f"wrote {out}")
     return 0

@@ -14,7 +14,6 @@ padded on its left by ``reference_padding(n_d, block)`` columns by edge replicat
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -32,8 +31,6 @@ from dds_model.base.errors import ConfigError, DDSError, ShapeError
 from dds_model.base.timing import round_robin
 from dds_model.sim.matching import reference_padding, soft_block_match
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "middlebury"
 CLI_SOURCE = "dds stereo-eval"  # what errors on command-line values name as their source
 
 
@@ -395,53 +392,46 @@ def disparity_figure(pairs: list[StereoPair], maps: dict, results: dict) -> np.n
     return np.vstack(rows)
 
 
-def add_stereo_eval_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``dds stereo-eval``."""
-    parser.add_argument("--data", default=str(DEFAULT_DATA), help=f"Middlebury folder (default {DEFAULT_DATA})")
-    parser.add_argument("--out", required=True, help="folder to write stereo_eval.{md,json,png} to")
-    parser.add_argument("--beta", type=float, default=DEFAULT_BETA, help=f"softargmax beta (default {DEFAULT_BETA})")
-    parser.add_argument(
-        "--min-zncc",
-        type=float,
-        default=DEFAULT_MIN_ZNCC,
-        help=f"soft matcher validity threshold (default {DEFAULT_MIN_ZNCC})",
-    )
-    parser.add_argument("--pairs", nargs="+", default=list(PAIRS), help=f"subset of {', '.join(PAIRS)} (default all)")
-    parser.add_argument(
-        "--repeats",
-        type=int,
-        default=DEFAULT_REPEATS,
-        help=f"timed runs per method and pair (default {DEFAULT_REPEATS})",
-    )
+@dataclass(frozen=True)
+class StereoEvalOptions:
+    """What ``dds stereo-eval`` is asked to do (the option names of the command line, whose errors name them)."""
+
+    out: str | Path  # folder to write stereo_eval.{md,json,png} to
+    data: str | Path  # the Middlebury folder (one subfolder per pair, as SOURCE.md lays them out)
+    beta: float = DEFAULT_BETA  # softargmax inverse temperature, > 0
+    min_zncc: float = DEFAULT_MIN_ZNCC  # soft matcher validity threshold on the best ZNCC, in [-1, 1]
+    pairs: tuple[str, ...] = tuple(PAIRS)  # the pairs to evaluate, of PAIRS (repeats are dropped)
+    repeats: int = DEFAULT_REPEATS  # timed runs per method and pair (median reported), >= 1
+    overwrite: bool = False  # replace an existing output folder
 
 
-def run_stereo_eval(args: argparse.Namespace) -> int:
+def run_stereo_eval(opts: StereoEvalOptions) -> int:
     """Run every method on every pair; write OUT/stereo_eval.md, .json and .png; print the table.
 
     Raises:
         ConfigError: a bad option value (``--out`` a file), an unknown pair, or a missing or unreadable data file.
     """
-    if not args.beta > 0:
-        raise ConfigError(CLI_SOURCE, "--beta", f"must be > 0, got {args.beta}")
-    if not -1.0 <= args.min_zncc <= 1.0:
-        raise ConfigError(CLI_SOURCE, "--min-zncc", f"must be in [-1, 1], got {args.min_zncc}")
-    if args.repeats < 1:
-        raise ConfigError(CLI_SOURCE, "--repeats", f"must be >= 1, got {args.repeats}")
-    out = Path(args.out)
-    overwrite = getattr(args, "overwrite", False)
-    check_outputs([out], [args.data], overwrite=overwrite, folder=True, owned=OUTPUT_FILES)
-    names = list(dict.fromkeys(args.pairs))
+    if not opts.beta > 0:
+        raise ConfigError(CLI_SOURCE, "--beta", f"must be > 0, got {opts.beta}")
+    if not -1.0 <= opts.min_zncc <= 1.0:
+        raise ConfigError(CLI_SOURCE, "--min-zncc", f"must be in [-1, 1], got {opts.min_zncc}")
+    if opts.repeats < 1:
+        raise ConfigError(CLI_SOURCE, "--repeats", f"must be >= 1, got {opts.repeats}")
+    out = Path(opts.out)
+    overwrite = opts.overwrite
+    check_outputs([out], [opts.data], overwrite=overwrite, folder=True, owned=OUTPUT_FILES)
+    names = list(dict.fromkeys(opts.pairs))
     load_before = os.getloadavg()[0]
-    pairs = [load_pair(args.data, n) for n in names]  # every file is checked before anything is written
-    results, maps = evaluate(pairs, methods(args.beta, args.min_zncc), args.repeats)
+    pairs = [load_pair(opts.data, n) for n in names]  # every file is checked before anything is written
+    results, maps = evaluate(pairs, methods(opts.beta, opts.min_zncc), opts.repeats)
     bm = cv2.StereoBM_create(numDisparities=16, blockSize=BLOCK_PX)
     result = {
         "pairs": names,
         "setup": {
-            "data": str(Path(args.data).resolve()),
+            "data": str(Path(opts.data).resolve()),
             "block_px": BLOCK_PX,
-            "beta": args.beta,
-            "min_zncc": args.min_zncc,
+            "beta": opts.beta,
+            "min_zncc": opts.min_zncc,
             "dense_min_zncc": DENSE_MIN_ZNCC,
             "local_window_px": LOCAL_WINDOW_PX,
             "n_sub": 1,
@@ -458,7 +448,7 @@ def run_stereo_eval(args: argparse.Namespace) -> int:
                 "input": "grey",
             },
             "stereosgbm": {**SGBM_SETTINGS, "input": "colour (BGR)"},
-            "repeats": args.repeats,
+            "repeats": opts.repeats,
             "warmup": WARMUP_RUNS,
             "cores": os.cpu_count(),
             "torch_threads": torch.get_num_threads(),

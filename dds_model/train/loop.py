@@ -17,7 +17,6 @@ with the fitted values, for ``dds simulate --sensor``; a fitted pattern goes to 
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -44,31 +43,29 @@ EVAL_STREAM = 1  # seed stream of the held-out noise (stream 0 is the training s
 ORDER_STREAM = 2
 
 
-def add_train_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
-    p.add_argument("--sensor", required=True, help="nominal sensor file to start from")
-    p.add_argument("--params", required=True, help=f"comma-separated parameters to fit: {', '.join(PARAMS)}")
-    p.add_argument("--out", required=True, help="checkpoint to write (the fitted sensor goes to STEM.sensor.yaml)")
-    p.add_argument("--epochs", type=int, default=20, help="passes over the fitting frames (default 20)")
-    p.add_argument("--batch", type=int, default=1, help="frames per step (default 1)")
-    p.add_argument("--samples", type=int, default=2, choices=(1, 2), help="simulations per frame (default 2)")
-    p.add_argument("--lr", type=float, default=1e-3, help="Adam lr of the pattern and conv weights (default 1e-3)")
-    p.add_argument("--lr-physics", type=float, default=0.02, help="Adam lr of the physical scalars (default 0.02)")
-    p.add_argument("--lr-decay", type=float, default=1.0, help="both lrs times this after each epoch (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of all noise and of the frame order (default 0)")
-    p.add_argument("--heldout-every", type=int, default=4, help="hold out every k-th frame; 0 = none (default 4)")
-    p.add_argument("--patience", type=int, default=5, help="epochs without held-out improvement (default 5)")
-    p.add_argument("--postprocess", choices=("none", "normal", "conv"), default=None, help="post-process kind")
-    p.add_argument("--resume", action="store_true", help="continue the run stored in --out")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint (and its sensor file)")
-    p.add_argument(
-        "--huber-delta-mm",
-        type=float,
-        default=LossConfig.huber_delta_m * MM_PER_M,
-        help="pseudo-Huber delta of the depth term, mm (default 20)",
-    )
-    p.add_argument("--w-grad", type=float, default=LossConfig.w_grad, help="weight of the Sobel-gradient term")
-    p.add_argument("--w-valid", type=float, default=LossConfig.w_valid, help="weight of the validity term")
+@dataclass(frozen=True)
+class TrainOptions:
+    """What ``dds train`` is asked to do (the option names of the command line, whose errors name them)."""
+
+    capture: str | Path  # measured capture folder (DESIGN section 4)
+    sensor: str | Path  # nominal sensor file to start from
+    params: str  # comma-separated parameters to fit (``fitting.PARAMS``)
+    out: str | Path  # checkpoint to write; the fitted sensor goes to STEM.sensor.yaml beside it
+    epochs: int = 20  # passes over the fitting frames, >= 1
+    batch: int = 1  # frames per step, >= 1
+    samples: int = 2  # simulations (noise draws) per frame, 1 or 2
+    lr: float = 1e-3  # Adam learning rate of the pattern and conv weights, > 0
+    lr_physics: float = 0.02  # Adam learning rate of the physical scalars, > 0
+    lr_decay: float = 1.0  # both learning rates times this after each epoch, > 0
+    seed: int = 0  # seed of all noise and of the frame order
+    heldout_every: int = 4  # hold out every k-th frame; 0 = none
+    patience: int = 5  # epochs without held-out improvement before stopping, >= 1
+    postprocess: str | None = None  # post-process kind (none, normal, conv); None: the sensor's, or conv if fitted
+    resume: bool = False  # continue the run stored in ``out``
+    overwrite: bool = False  # replace an existing checkpoint (and its sensor file)
+    huber_delta_mm: float = LossConfig.huber_delta_m * MM_PER_M  # pseudo-Huber delta of the depth term, mm, > 0
+    w_grad: float = LossConfig.w_grad  # weight of the Sobel-gradient term
+    w_valid: float = LossConfig.w_valid  # weight of the validity term
 
 
 @dataclass(frozen=True)
@@ -140,12 +137,12 @@ def batch_losses(pipe, res, data: Measured, frames: list[int], samples: int, los
 
 
 @torch.no_grad()
-def evaluate(pipe, scene, data, frames, args, loss_cfg) -> dict[str, float]:
+def evaluate(pipe, scene, data, frames, opts, loss_cfg) -> dict[str, float]:
     """Mean loss terms over ``frames``, each simulated with its own fixed seed (comparable across epochs)."""
     rows = []
     for i in frames:
-        res = simulate_batch(pipe, scene, data, [i], args.samples, seed_of(args.seed, EVAL_STREAM, i))
-        rows.append(batch_losses(pipe, res, data, [i], args.samples, loss_cfg).as_floats())
+        res = simulate_batch(pipe, scene, data, [i], opts.samples, seed_of(opts.seed, EVAL_STREAM, i))
+        rows.append(batch_losses(pipe, res, data, [i], opts.samples, loss_cfg).as_floats())
     return mean_rows(rows)
 
 
@@ -181,32 +178,32 @@ def _write_png(path: Path, img: np.ndarray) -> None:
         raise OSError(f"{path}: could not write PNG")
 
 
-def _check_args(args) -> None:
+def _check_options(opts: TrainOptions) -> None:
     for name, value, lo in (
-        ("--epochs", args.epochs, 1),
-        ("--batch", args.batch, 1),
-        ("--patience", args.patience, 1),
-        ("--heldout-every", args.heldout_every, 0),
+        ("--epochs", opts.epochs, 1),
+        ("--batch", opts.batch, 1),
+        ("--patience", opts.patience, 1),
+        ("--heldout-every", opts.heldout_every, 0),
     ):
         if value < lo:
             raise DDSError(f"{name}: must be >= {lo}, got {value}")
     positive = (
-        ("--lr", args.lr),
-        ("--lr-physics", args.lr_physics),
-        ("--huber-delta-mm", args.huber_delta_mm),
-        ("--lr-decay", args.lr_decay),
+        ("--lr", opts.lr),
+        ("--lr-physics", opts.lr_physics),
+        ("--huber-delta-mm", opts.huber_delta_mm),
+        ("--lr-decay", opts.lr_decay),
     )
     for name, value in positive:
         if not (math.isfinite(value) and value > 0):
             raise DDSError(f"{name}: must be a positive number, got {value}")
-    if Path(args.out).is_dir():
-        raise ConfigError(args.out, "--out", "is a folder; give a checkpoint file name")
+    if Path(opts.out).is_dir():
+        raise ConfigError(opts.out, "--out", "is a folder; give a checkpoint file name")
 
 
-def nominal_sensor(args, names: list[str]) -> SensorConfig:
+def nominal_sensor(opts: TrainOptions, names: list[str]) -> SensorConfig:
     """The --sensor file, with the post-process kind that --postprocess or the fitted parameters ask for."""
-    sensor = load_sensor(args.sensor)
-    kind = args.postprocess or ("conv" if "conv" in names else sensor.postprocess.kind)
+    sensor = load_sensor(opts.sensor)
+    kind = opts.postprocess or ("conv" if "conv" in names else sensor.postprocess.kind)
     if kind != sensor.postprocess.kind:
         sensor = sensor.replace(
             postprocess=PostprocessConfig(
@@ -216,55 +213,55 @@ def nominal_sensor(args, names: list[str]) -> SensorConfig:
     for name in names:
         need = PARAMS[name].needs_postprocess
         if need is not None and need != kind:
-            raise ConfigError(args.sensor, "postprocess.kind", f"is {kind}; fitting {name} needs {need}")
+            raise ConfigError(opts.sensor, "postprocess.kind", f"is {kind}; fitting {name} needs {need}")
     return sensor
 
 
-def run_train(args: argparse.Namespace) -> int:
+def run_train(opts: TrainOptions) -> int:
     """The ``dds train`` command. Returns 0; raises DDSError (the CLI prints it) on bad input."""
-    _check_args(args)
-    names = parse_params(args.params)
-    sensor = nominal_sensor(args, names)
-    capture = read_capture(args.capture)
-    out = Path(args.out)
+    _check_options(opts)
+    names = parse_params(opts.params)
+    sensor = nominal_sensor(opts, names)
+    capture = read_capture(opts.capture)
+    out = Path(opts.out)
     outputs = [out, sensor_path_for(out)] + ([pattern_path_for(out)] if "pattern" in names else [])
-    inputs = [args.sensor, sensor.pattern.path, *input_files(capture)]
-    check_outputs(outputs, inputs, overwrite=args.overwrite, replaceable=outputs if args.resume else ())
-    data = load_measured(capture, sensor, args.sensor)
-    fit, held = split_frames(len(capture.frames), args.heldout_every)
-    loss_cfg = LossConfig(huber_delta_m=args.huber_delta_mm / MM_PER_M, w_grad=args.w_grad, w_valid=args.w_valid)
+    inputs = [opts.sensor, sensor.pattern.path, *input_files(capture)]
+    check_outputs(outputs, inputs, overwrite=opts.overwrite, replaceable=outputs if opts.resume else ())
+    data = load_measured(capture, sensor, opts.sensor)
+    fit, held = split_frames(len(capture.frames), opts.heldout_every)
+    loss_cfg = LossConfig(huber_delta_m=opts.huber_delta_mm / MM_PER_M, w_grad=opts.w_grad, w_valid=opts.w_valid)
     out.parent.mkdir(parents=True, exist_ok=True)
     scene = MitsubaScene(capture.scene)
     pipe = DDSPipeline(sensor)
     fp = FitParams(pipe, names)
-    opt = torch.optim.Adam(fp.groups(args.lr, args.lr_physics))
+    opt = torch.optim.Adam(fp.groups(opts.lr, opts.lr_physics))
     config = {
         "params": names,
-        "seed": args.seed,
-        "batch": args.batch,
-        "samples": args.samples,
-        "heldout_every": args.heldout_every,
-        "lr": args.lr,
-        "lr_physics": args.lr_physics,
-        "lr_decay": args.lr_decay,
+        "seed": opts.seed,
+        "batch": opts.batch,
+        "samples": opts.samples,
+        "heldout_every": opts.heldout_every,
+        "lr": opts.lr,
+        "lr_physics": opts.lr_physics,
+        "lr_decay": opts.lr_decay,
         "loss": loss_cfg.to_dict(),
         "postprocess": sensor.postprocess.kind,
     }
     state = {"step": 0, "epoch": 0, "best_loss": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
     best = fp.snapshot()
-    if args.resume:
+    if opts.resume:
         best = _resume(out, config, fp, opt, state)
     else:
-        state["start"] = evaluate(pipe, scene, data, held or fit, args, loss_cfg)
-    report = _Reporter(args.epochs * math.ceil(len(fit) / args.batch))
+        state["start"] = evaluate(pipe, scene, data, held or fit, opts, loss_cfg)
+    report = _Reporter(opts.epochs * math.ceil(len(fit) / opts.batch))
     report.start(state["start"], bool(held))
-    while state["epoch"] < args.epochs and state["bad_epochs"] < args.patience:
+    while state["epoch"] < opts.epochs and state["bad_epochs"] < opts.patience:
         epoch = state["epoch"]
         for group in opt.param_groups:  # a function of the epoch only, so a resumed run follows the same schedule
-            group["lr"] = (args.lr_physics if group["name"] == "physics" else args.lr) * args.lr_decay**epoch
-        order = np.random.default_rng(seed_of(args.seed, ORDER_STREAM, epoch)).permutation(fit).tolist()
-        fit_mean = _fit_epoch(pipe, scene, data, fp, opt, order, args, loss_cfg, state, report)
-        ev = evaluate(pipe, scene, data, held, args, loss_cfg) if held else {}
+            group["lr"] = (opts.lr_physics if group["name"] == "physics" else opts.lr) * opts.lr_decay**epoch
+        order = np.random.default_rng(seed_of(opts.seed, ORDER_STREAM, epoch)).permutation(fit).tolist()
+        fit_mean = _fit_epoch(pipe, scene, data, fp, opt, order, opts, loss_cfg, state, report)
+        ev = evaluate(pipe, scene, data, held, opts, loss_cfg) if held else {}
         score = ev["loss"] if ev else fit_mean["loss"]
         state["epoch"] += 1
         if score < state["best_loss"] or not held:
@@ -276,9 +273,9 @@ def run_train(args: argparse.Namespace) -> int:
         state["history"].append(
             {"epoch": epoch, "step": state["step"], "fit": fit_mean, "heldout": ev, "values": values}
         )
-        report.epoch(state, args.epochs, fit_mean, ev, values)
-        write_outputs(out, sensor, pipe, fp, best, _meta(args, capture, fit, held, config, state, fp, opt, best))
-    stopped = state["bad_epochs"] >= args.patience
+        report.epoch(state, opts.epochs, fit_mean, ev, values)
+        write_outputs(out, sensor, pipe, fp, best, _meta(opts, capture, fit, held, config, state, fp, opt, best))
+    stopped = state["bad_epochs"] >= opts.patience
     values = fp.scalar_values(best)
     shown = ", ".join(f"{k} = {v:.6g}" for k, v in values.items()) or "network weights"
     print(
@@ -289,15 +286,15 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fit_epoch(pipe, scene, data, fp, opt, order, args, loss_cfg, state, report) -> dict[str, float]:
-    """One pass over ``order`` in batches of ``args.batch`` frames; returns the mean loss terms."""
+def _fit_epoch(pipe, scene, data, fp, opt, order, opts, loss_cfg, state, report) -> dict[str, float]:
+    """One pass over ``order`` in batches of ``opts.batch`` frames; returns the mean loss terms."""
     rows = []
-    for b in range(0, len(order), args.batch):
-        frames = order[b : b + args.batch]
+    for b in range(0, len(order), opts.batch):
+        frames = order[b : b + opts.batch]
         pipe.zero_grad(set_to_none=True)
         fp.push()
-        res = simulate_batch(pipe, scene, data, frames, args.samples, seed_of(args.seed, 0, state["step"]))
-        terms = batch_losses(pipe, res, data, frames, args.samples, loss_cfg)
+        res = simulate_batch(pipe, scene, data, frames, opts.samples, seed_of(opts.seed, 0, state["step"]))
+        terms = batch_losses(pipe, res, data, frames, opts.samples, loss_cfg)
         if terms.total.requires_grad:  # False only when no pixel is valid anywhere (nothing to learn from)
             terms.total.backward()
             fp.pull_grads()
@@ -311,11 +308,11 @@ def _fit_epoch(pipe, scene, data, fp, opt, order, args, loss_cfg, state, report)
     return mean_rows(rows)
 
 
-def _meta(args, capture, fit, held, config, state, fp, opt, best) -> dict:
+def _meta(opts, capture, fit, held, config, state, fp, opt, best) -> dict:
     return {
         "kind": META_KIND,
-        "capture": str(Path(args.capture).resolve()),
-        "nominal_sensor": str(Path(args.sensor).resolve()),
+        "capture": str(Path(opts.capture).resolve()),
+        "nominal_sensor": str(Path(opts.sensor).resolve()),
         "fit_frames": [capture.frames[i].frame for i in fit],
         "heldout_frames": [capture.frames[i].frame for i in held],
         "config": config,

@@ -1,0 +1,45 @@
+"""``dds diagnose``: what the simulation gets wrong on measured data (DESIGN section 7)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from dds_model.cli.common import options
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    from dds_model.diagnosis.diagnose import DEFAULT_TILE_PX
+
+    p = subparsers.add_parser(
+        "diagnose", help="what the simulation gets wrong on measured data: residuals, cause, gain"
+    )
+    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
+    p.add_argument(
+        "--out", required=True, help="report folder to create (diagnosis.json, sensor_extended.yaml, report.md)"
+    )
+    p.add_argument("--sensor", help="nominal sensor file (default: the capture folder's sensor.yaml)")
+    p.add_argument(
+        "--tile",
+        type=int,
+        default=DEFAULT_TILE_PX,
+        help=f"tile size of the one-frame checkerboard split, px ({DEFAULT_TILE_PX})",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of every simulated noise draw (default 0)")
+    p.add_argument("--effects", help="comma-separated extensions to consider (default: all registered)")
+    p.add_argument(
+        "--nuisance", action="store_true", help="fit the IR noise level first and compare effects against that "
+        "baseline (diagnose_nuisance; off by default: on the tests' data it doubled the floor and halved true gains)"
+    )  # fmt: skip
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from dds_model.diagnosis.diagnose import DiagnoseOptions, run_diagnose
+
+    result = run_diagnose(options(DiagnoseOptions, args))
+    rm = result.heldout_score_mm
+    print(f"cause: {result.cause} {json.dumps(result.parameters)}  held-out score {rm['before']} -> "
+          f"{rm['after']} mm (floor {rm['floor']} mm)  report: {Path(args.out) / 'report.md'}")  # fmt: skip
+    return 0

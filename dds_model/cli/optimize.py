@@ -1,0 +1,35 @@
+"""``dds optimize``: inverse problems through the simulator (paper 4.3, DESIGN section 12)."""
+
+from __future__ import annotations
+
+import argparse
+
+from dds_model.cli.common import options
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    from dds_model.inverse.optimize import TASKS
+
+    p = subparsers.add_parser("optimize", help="solve an inverse problem through the simulator (scene pose, paper 4.3)")
+    p.add_argument("--sensor", required=True, help="sensor file")
+    p.add_argument("--scene", required=True, help="scene file (the starting poses)")
+    p.add_argument("--task", required=True, choices=TASKS, help="what to optimise")
+    p.add_argument("--out", required=True, help="output folder (scene.yaml, sensor.yaml, history.csv, figures)")
+    p.add_argument("--capture", help="pose-from-scan: the measured capture folder (frame 0 and its camera pose)")
+    p.add_argument("--object", help="the object to move (default: the scene's only object)")
+    p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per task)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=None,
+        help="Adam's learning rate: degrees per step for poses, intensity for the pattern (default per task)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed (pose-for-precision)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from dds_model.inverse.optimize import OptimizeOptions, run_optimize_cli
+
+    return run_optimize_cli(options(OptimizeOptions, args))

@@ -1,0 +1,30 @@
+"""``dds render-dataset``: a labelled dataset of many scenes and views, rendered on Ray (DESIGN section 13)."""
+
+from __future__ import annotations
+
+import argparse
+
+from dds_model.cli.common import options
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "render-dataset", help="render a labelled dataset of many scenes and views on Ray (shards)"
+    )
+    p.add_argument("--sensor", help="sensor file (configs/sensors/*.yaml); with --model it must be the model's")
+    p.add_argument("--model", help="a dds train checkpoint or dds export ONNX file to render with (torch backend)")
+    p.add_argument("--scenes", required=True, help="a folder of scene files (*.yaml), or a text file listing them")
+    p.add_argument("--views", type=int, required=True, help="views per scene")
+    p.add_argument("--views-config", help="viewpoint sampler YAML (orbit / hemisphere / poses; default hemisphere)")
+    p.add_argument("--out", required=True, help="dataset folder (created, or resumed when it holds a manifest)")
+    p.add_argument("--workers", type=int, default=None, help="Ray workers, one CPU each (default: the CPU count)")
+    p.add_argument("--address", help="an existing Ray cluster's address (default: a local instance on 127.0.0.1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the viewpoints and the noise (default 0)")
+    p.add_argument("--shard-views", type=int, default=8, help="views per shard (default 8)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from dds_model.dataset.run import DatasetOptions, run_render_dataset_cli
+
+    return run_render_dataset_cli(options(DatasetOptions, args))

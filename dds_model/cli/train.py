@@ -1,0 +1,47 @@
+"""``dds train``: fit sensor parameters to a measured capture folder (paper 4.2)."""
+
+from __future__ import annotations
+
+import argparse
+
+from dds_model.cli.common import options
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    from dds_model.train.fitting import PARAMS
+    from dds_model.train.loop import TrainOptions as T
+
+    p = subparsers.add_parser("train", help="fit sensor parameters to a measured capture folder")
+    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
+    p.add_argument("--sensor", required=True, help="nominal sensor file to start from")
+    p.add_argument("--params", required=True, help=f"comma-separated parameters to fit: {', '.join(PARAMS)}")
+    p.add_argument("--out", required=True, help="checkpoint to write (the fitted sensor goes to STEM.sensor.yaml)")
+    p.add_argument("--epochs", type=int, default=T.epochs, help=f"passes over the fitting frames (default {T.epochs})")
+    p.add_argument("--batch", type=int, default=T.batch, help=f"frames per step (default {T.batch})")
+    p.add_argument("--samples", type=int, default=T.samples, choices=(1, 2),
+                   help=f"simulations per frame (default {T.samples})")  # fmt: skip
+    p.add_argument("--lr", type=float, default=T.lr, help="Adam lr of the pattern and conv weights (default 1e-3)")
+    p.add_argument("--lr-physics", type=float, default=T.lr_physics,
+                   help=f"Adam lr of the physical scalars (default {T.lr_physics:g})")  # fmt: skip
+    p.add_argument("--lr-decay", type=float, default=T.lr_decay,
+                   help=f"both lrs times this after each epoch (default {T.lr_decay:g})")  # fmt: skip
+    p.add_argument("--seed", type=int, default=T.seed,
+                   help=f"seed of all noise and of the frame order (default {T.seed})")  # fmt: skip
+    p.add_argument("--heldout-every", type=int, default=T.heldout_every,
+                   help=f"hold out every k-th frame; 0 = none (default {T.heldout_every})")  # fmt: skip
+    p.add_argument("--patience", type=int, default=T.patience,
+                   help=f"epochs without held-out improvement (default {T.patience})")  # fmt: skip
+    p.add_argument("--postprocess", choices=("none", "normal", "conv"), default=None, help="post-process kind")
+    p.add_argument("--resume", action="store_true", help="continue the run stored in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint (and its sensor file)")
+    p.add_argument("--huber-delta-mm", type=float, default=T.huber_delta_mm,
+                   help=f"pseudo-Huber delta of the depth term, mm (default {T.huber_delta_mm:g})")  # fmt: skip
+    p.add_argument("--w-grad", type=float, default=T.w_grad, help="weight of the Sobel-gradient term")
+    p.add_argument("--w-valid", type=float, default=T.w_valid, help="weight of the validity term")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from dds_model.train.loop import TrainOptions, run_train
+
+    return run_train(options(TrainOptions, args))
