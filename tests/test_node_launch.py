@@ -56,6 +56,13 @@ def test_shipped_launch_files_load(name):
         assert len(read_poses_file(cfg.trajectory.path).stamps_ns) == 60
 
 
+def test_launch_numbers_follow_the_sensor_files_rules(tmp_path):
+    # One reader for sensor, scene and launch files: 1e1 (no dot, no exponent sign) is a number, as YAML 1.2 has it.
+    path = write_launch(tmp_path)
+    path.write_text(path.read_text().replace("fps: 10", "fps: 1e1"))
+    assert load_launch(path).fps == 10.0
+
+
 def test_defaults_and_relative_paths(tmp_path):
     (tmp_path / "scenes").mkdir()
     (tmp_path / "scenes" / "w.yaml").write_text(WALL.read_text())
