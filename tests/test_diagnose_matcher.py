@@ -21,22 +21,22 @@ from dds_model.base.conventions import matrix_to_quaternion_xyzw
 from dds_model.data.io import CaptureWriter
 from dds_model.diagnosis.diagnose import diagnose
 from dds_model.diagnosis.rule import P_MAX
-from dds_model.sim.extensions import registry
-from dds_model.sim.pipeline import DDSPipeline
-from dds_model.sim.scene import MitsubaScene
-from tests.conftest import REAL_PATTERN, wall_scene
-from tests.test_diagnose import (
+from dds_model.diagnosis.scenarios import (
     FRAME_PERIOD_NS,
     JITTER_DEG,
     JITTER_M,
     NUISANCE_NOISE,
     NUISANCE_REFLECTANCE,
-    RELATIVE_TOLERANCE,
-    _rotation,
+    axis_angle_rotation,
     nominal,
     poses,
     scene,
 )
+from dds_model.sim.extensions import registry
+from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.scene import MitsubaScene
+from tests.conftest import REAL_PATTERN, wall_scene
+from tests.test_diagnose import RELATIVE_TOLERANCE
 
 ALIKE = {n for n, cls in registry().items() if cls.stage == "ir"}  # each lowers the IR's signal to noise
 SUB_STEPS = 4  # references per px of the independent matcher (walls rendered at d_min + j / 4)
@@ -114,7 +114,7 @@ def make_independent(folder, blur_sigma_px: float, seed: int = 5):
     unit = lambda: (lambda v: v / np.linalg.norm(v))(rng.normal(size=3))  # noqa: E731
     with CaptureWriter(folder, cfg, scene()) as writer:
         for i, (rot, trans) in enumerate(poses()):
-            true_rot = _rotation(unit(), math.radians(JITTER_DEG)) @ rot
+            true_rot = axis_angle_rotation(unit(), math.radians(JITTER_DEG)) @ rot
             ir, _ = _noise_free(data, room, true_rot, trans + JITTER_M * unit())
             if blur_sigma_px > 0:
                 ir = cv2.GaussianBlur(ir, (0, 0), blur_sigma_px, borderType=cv2.BORDER_REPLICATE)

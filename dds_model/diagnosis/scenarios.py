@@ -151,7 +151,7 @@ def make_measured(folder: Path, effects: dict, seed: int = 123) -> Path:
     return folder
 
 
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+def axis_angle_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
 
@@ -177,7 +177,7 @@ def make_mismatched(folder: Path, real_pattern: Path, seed: int = 0, room=scene)
     unit = lambda: (lambda v: v / np.linalg.norm(v))(rng.normal(size=3))  # noqa: E731
     with CaptureWriter(folder, cfg, room()) as writer:
         for i, (rot, trans) in enumerate(poses()):
-            true_rot = _rotation(unit(), math.radians(JITTER_DEG)) @ rot
+            true_rot = axis_angle_rotation(unit(), math.radians(JITTER_DEG)) @ rot
             true_trans = trans + JITTER_M * unit()
             f = sim.render(true_rot, true_trans, i * FRAME_PERIOD_NS * 1e-9)
             writer.add(i, i * FRAME_PERIOD_NS, f.depth_mm, rot, trans, matrix_to_quaternion_xyzw(rot))
