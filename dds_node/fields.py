@@ -41,6 +41,10 @@ class Fields(schema.Fields):
         rel = self.string(key, default)
         if rel is default and default is not REQUIRED:
             return rel
+        return self.resolve(key, rel, base_dir, must_exist=must_exist)
+
+    def resolve(self, key: str, rel: str, base_dir: Path, *, must_exist: str | None = None) -> Path:
+        """``rel`` (the string read at ``key``) relative to ``base_dir``, resolved; checked as for ``path_value``."""
         p = Path(rel).expanduser()
         p = (p if p.is_absolute() else base_dir / p).resolve()
         if must_exist == "file" and not p.is_file():

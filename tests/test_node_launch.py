@@ -19,6 +19,7 @@ from dds_node.launch import (
     PosesFileTrajectory,
     StaticTrajectory,
     is_loopback,
+    launch_key_table,
     load_launch,
 )
 from dds_node.pacing import Pacer, RateMeter
@@ -76,6 +77,28 @@ def test_defaults_and_relative_paths(tmp_path):
     assert cfg.outputs.mcap.flush_period_s == McapOutput.flush_period_s
     assert cfg.outputs.ir and not cfg.outputs.pointcloud and not cfg.outputs.foxglove.enabled
     assert cfg.trajectory == StaticTrajectory()
+
+
+def test_docs_node_md_launch_key_table_is_the_schema_s():
+    begin, end = "<!-- launch-keys:", "<!-- launch-keys: end -->"
+    text = (ROOT / "docs" / "node.md").read_text()
+    start = text.index(begin)
+    body = text[text.index("\n", start) + 1 : text.index(end)].strip().splitlines()
+    regenerate = "python -c 'from dds_node.launch import launch_key_table; print(*launch_key_table(), sep=chr(10))'"
+    assert body == launch_key_table(), f"docs/node.md: launch key table out of date; regenerate it with {regenerate}"
+
+
+def test_the_launch_key_table_lists_every_key_of_the_shipped_launch_files():
+    rows = launch_key_table()
+    listed = [row.split("|")[1].strip().strip("`") for row in rows[2:]]
+    assert len(listed) == len(set(listed)) and all(row.split("|")[4].strip() for row in rows[2:])
+
+    def flat(mapping, prefix=""):
+        return {k for key, v in mapping.items() for k in (flat(v, f"{prefix}{key}.") if isinstance(v, dict) else
+                                                          [f"{prefix}{key}"])}  # fmt: skip
+
+    for path in sorted((ROOT / "launch").glob("*.yaml")):
+        assert flat(yaml.safe_load(path.read_text())) <= set(listed), path
 
 
 @pytest.mark.parametrize(

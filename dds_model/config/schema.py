@@ -1,8 +1,8 @@
 """The schema machinery of the files people write (sensor, scene and launch files, DESIGN section 4).
 
 A config dataclass field says once what its file key holds: ``number``, ``integer``, ``string``, ``boolean``,
-``vector`` and ``section`` return a ``dataclasses.field`` with its default, unit, range or allowed values and one
-line of doc. That one description drives reading a file (``read_settings``, through ``Fields``), writing one
+``strings``, ``vector`` and ``section`` return a ``dataclasses.field`` with its default, unit, range or allowed values
+and one line of doc. That one description drives reading a file (``read_settings``, through ``Fields``), writing one
 (``settings_to_dict``) and the documentation (``key_rows``). Rules across fields (a block size smaller than the
 image) stay with the parser of their file, beside the messages they give.
 """
@@ -20,7 +20,7 @@ from dds_model.base.errors import ConfigError, brief
 
 REQUIRED = ...  # the default of a field the file must give
 SETTING = "dds.setting"  # the metadata key of a field's Setting
-KINDS = ("number", "integer", "string", "boolean", "vector", "section")
+KINDS = ("number", "integer", "string", "boolean", "vector", "strings", "section")
 
 
 def finite(x: int | float) -> bool:
@@ -88,6 +88,11 @@ def vector(doc: str, length: int, default: Any = REQUIRED, *, unit="", key="", p
     """A list of ``length`` finite numbers, read as a tuple."""
     return _field("vector", default, doc, unit=unit, key=key, length=length, positive=positive, bound=bound,
                   integer=integer, save_if=save_if)  # fmt: skip
+
+
+def strings(doc: str, default: Any = REQUIRED, *, key="", save_if=None):
+    """A list of strings whose entries its file's parser checks (hosts, names): described here, read there."""
+    return _field("strings", default, doc, key=key, save_if=save_if)
 
 
 def section(doc: str, default: Any, *, save_if=None):
@@ -209,7 +214,7 @@ class Fields:
             return self.boolean(key, default)
         if s.kind == "vector":
             return self.vector(key, s.length, default, positive=s.positive, bound=s.bound, integer=s.integer)
-        raise ValueError(f"{key}: a {s.kind} setting is read by read_settings")  # pragma: no cover - schema bug
+        raise ValueError(f"{key}: a {s.kind} setting is read by its parser")  # pragma: no cover - schema bug
 
 
 SectionParser = Callable[[Fields], Any]
