@@ -1,7 +1,7 @@
 """The scaling figure of ``dds render-dataset``: views/s against Ray workers on this machine, and a projection for
 N machines from the per-view cost and Ray's overhead.
 
-    python -m dds_model.dataset.scaling --sensor S --scenes SCENES --views V --out docs/images/dataset_scaling.png
+    python -m dds_model.cli.dataset_scaling --sensor S --scenes SCENES --views V --out docs/images/dataset_scaling.png
 
 Measured: the per-view cost in one process (a warm Simulator, no Ray), then the whole command at each worker count
 (Ray's start-up, the actors' start-up and the render, each timed). Projected: M machines of ``--cores`` workers each
@@ -12,9 +12,7 @@ is one process and caps the total, shown as a horizontal line from its measured 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -55,21 +53,15 @@ def per_view_cost(args: DatasetOptions) -> tuple[float, float]:
     return t_view, t_write
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sensor", required=True, help="sensor file")
-    p.add_argument("--scenes", required=True, help="a folder of scene files (*.yaml), or a text file listing them")
-    p.add_argument("--views", type=int, required=True, help="views per scene")
-    p.add_argument("--views-config", help="viewpoint sampler YAML (default hemisphere)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the viewpoints and the noise (default 0)")
-    p.add_argument("--shard-views", type=int, default=8, help="views per shard (default 8)")
-    p.add_argument("--out", required=True, help="the figure to write (PNG)")
-    p.add_argument("--cores", type=int, default=2, help="workers per machine in the projection")
-    p.add_argument("--json", help="also write the numbers here")
-    args = p.parse_args()
-    figure = Path(args.out)
-    dataset = DatasetOptions(args.scenes, args.views, args.out, sensor=args.sensor, views_config=args.views_config,
-                             seed=args.seed, shard_views=args.shard_views)  # fmt: skip
+def measure_scaling(dataset: DatasetOptions) -> dict:
+    """The numbers behind the figure: per-view costs (``per_view_cost``) and ``render_dataset`` at 1 and 2 workers.
+
+    Args:
+        dataset: what to render (its ``out`` and ``workers`` are replaced: each run renders into a temporary folder).
+    Returns:
+        t_view_s, t_ray_overhead_s, t_driver_write_s (seconds per view), runs (one mapping per worker count) and
+        driver_cap_views_per_s.
+    """
     t_view, t_write = per_view_cost(dataset)
     runs = []
     for w in (1, 2):
@@ -83,35 +75,35 @@ def main() -> None:
                      "first_shard_s": st["first_shard_s"], "render_s": st["render_s"], "wall_s": wall,
                      "views_per_s": steady, "views_per_s_all": st["views_rendered"] / st["render_s"]})  # fmt: skip
     t_ray = max(1.0 / runs[0]["views_per_s"] - t_view, 0.0)
+    return {"t_view_s": t_view, "t_ray_overhead_s": t_ray, "t_driver_write_s": t_write, "runs": runs,
+            "driver_cap_views_per_s": 1.0 / t_write}  # fmt: skip
+
+
+def plot_scaling(numbers: dict, dataset: DatasetOptions, figure: str | Path, cores: int = 2) -> None:
+    """Draw ``measure_scaling``'s numbers with the projection for machines of ``cores`` workers into ``figure``."""
+    t_view, t_ray, runs = numbers["t_view_s"], numbers["t_ray_overhead_s"], numbers["runs"]
+    cap = numbers["driver_cap_views_per_s"]
     workers = np.arange(1, 129)
     projected = workers / (t_view + t_ray)
-    cap = 1.0 / t_write
-    numbers = {"t_view_s": t_view, "t_ray_overhead_s": t_ray, "t_driver_write_s": t_write, "runs": runs,
-               "driver_cap_views_per_s": cap}  # fmt: skip
-    print(json.dumps(numbers, indent=1))
-    if args.json:
-        Path(args.json).write_text(json.dumps(numbers, indent=1) + "\n")
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     ax.loglog(workers, workers / t_view, "--", color="0.6", label=f"ideal: workers / t_view ({t_view * 1e3:.0f} ms)")
     ax.loglog(workers, np.minimum(projected, cap), "-", color="C0",
-              label=f"projected, M machines x {args.cores} workers (Ray +{t_ray * 1e3:.0f} ms/view)")  # fmt: skip
+              label=f"projected, M machines x {cores} workers (Ray +{t_ray * 1e3:.0f} ms/view)")  # fmt: skip
     ax.axhline(cap, color="C3", lw=0.8, ls=":", label=f"driver writes shards: {cap:.0f} views/s")
     ax.loglog([r["workers"] for r in runs], [r["views_per_s"] for r in runs], "o", color="C1",
               label="measured here (2 cores, shared), steady state")  # fmt: skip
     for m in (1, 4, 16, 64):
-        ax.annotate(f"{m} machine{'s' if m > 1 else ''}", (m * args.cores, min(m * args.cores / (t_view + t_ray), cap)),
+        ax.annotate(f"{m} machine{'s' if m > 1 else ''}", (m * cores, min(m * cores / (t_view + t_ray), cap)),
                     textcoords="offset points", xytext=(4, -12), fontsize=7)  # fmt: skip
-    s, n_scenes = load_sensor(args.sensor), len(list_scenes(args.scenes))
+    s, n_scenes = load_sensor(dataset.sensor), len(list_scenes(dataset.scenes))
     ax.set(xlabel="Ray workers (one CPU each)", ylabel="views / s",
-           title=f"dds render-dataset, {s.width_px} x {s.height_px}, {n_scenes} scenes x {args.views} views; "
+           title=f"dds render-dataset, {s.width_px} x {s.height_px}, {n_scenes} scenes x {dataset.views} views; "
            f"Ray start-up {runs[0]['ray_start_s']:.1f} s")  # fmt: skip
     ax.title.set_fontsize(8)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
+    figure = Path(figure)
     figure.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(figure, dpi=120)
-
-
-if __name__ == "__main__":
-    main()
+    plt.close(fig)

@@ -127,6 +127,13 @@ class FitParams:
         }
 
 
+def check_finite(values: dict[str, float]) -> None:
+    """Raises ConfigError (field ``--params``) when a fitted scalar (by ``--params`` name) is not finite."""
+    for key, v in values.items():
+        if not math.isfinite(v):
+            raise ConfigError("--params", key, f"fitted to a non-finite value ({v}); lower --lr-physics")
+
+
 def fitted_sensor(nominal: SensorConfig, values: dict[str, float]) -> SensorConfig:
     """The nominal sensor with fitted scalar values (by ``--params`` name) written into their file keys through the
     parameter table (others keep their exact values), as ``DDSPipeline.to_sensor`` writes them.
@@ -134,7 +141,5 @@ def fitted_sensor(nominal: SensorConfig, values: dict[str, float]) -> SensorConf
     Raises:
         ConfigError: a value is not finite (field ``--params``).
     """
-    for key, v in values.items():
-        if not math.isfinite(v):
-            raise ConfigError("--params", key, f"fitted to a non-finite value ({v}); lower --lr-physics")
+    check_finite(values)
     return with_values(nominal, {PARAMS[name].file_key: v for name, v in values.items()})

@@ -18,8 +18,6 @@ with the fitted values, for ``dds simulate --sensor``; a fitted pattern goes to 
 from __future__ import annotations
 
 import math
-import os
-import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -30,12 +28,13 @@ import torch
 from dds_model.base.atomic import atomic_write, check_outputs
 from dds_model.base.conventions import MM_PER_M, UINT16_MAX
 from dds_model.base.errors import ConfigError, DDSError, brief
+from dds_model.base.progress import Progress
 from dds_model.config import PostprocessConfig, SensorConfig, load_sensor, save_sensor
 from dds_model.data.checkpoint import read_checkpoint, save_checkpoint
 from dds_model.data.io import check_valid_depth, input_files, read_capture
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
-from dds_model.train.fitting import PARAMS, FitParams, fitted_sensor, parse_params
+from dds_model.train.fitting import PARAMS, FitParams, check_finite, parse_params
 from dds_model.train.losses import LossConfig, frame_losses
 
 META_KIND = "dds-train-1"
@@ -154,11 +153,13 @@ def pattern_path_for(out: Path) -> Path:
     return out.with_name(out.stem + ".pattern.png")
 
 
-def write_outputs(out: Path, nominal: SensorConfig, pipe, fp: FitParams, best, meta: dict) -> SensorConfig:
-    """Write CKPT (best parameters) and the fitted sensor file (plus the pattern image when it is fitted)."""
+def write_outputs(out: Path, pipe: DDSPipeline, fp: FitParams, best, meta: dict) -> SensorConfig:
+    """Write CKPT (best parameters) and the fitted sensor file (plus the pattern image when it is fitted): the
+    pipeline's nominal sensor with the best values, written back through the parameter table (``to_sensor``)."""
     current = fp.snapshot()
     fp.push(best)
-    cfg = fitted_sensor(nominal, fp.scalar_values(best))
+    check_finite(fp.scalar_values(best))
+    cfg = pipe.to_sensor()
     snap = DDSPipeline(cfg)
     snap.load_state_dict(pipe.state_dict())
     fp.push(current)
@@ -253,14 +254,17 @@ def run_train(opts: TrainOptions) -> int:
         best = _resume(out, config, fp, opt, state)
     else:
         state["start"] = evaluate(pipe, scene, data, held or fit, opts, loss_cfg)
-    report = _Reporter(opts.epochs * math.ceil(len(fit) / opts.batch))
-    report.start(state["start"], bool(held))
+    last = {"loss": math.nan}
+    report = Progress("train", opts.epochs * math.ceil(len(fit) / opts.batch),
+                      status=lambda: f"epoch {state['epoch'] + 1}  loss {last['loss']:.4g}")  # fmt: skip
+    which = "held-out" if held else "fitting"
+    report.line(f"nominal: {which} loss {state['start']['loss']:.4g} (rmse {state['start']['rmse_mm']:.1f} mm)")
     while state["epoch"] < opts.epochs and state["bad_epochs"] < opts.patience:
         epoch = state["epoch"]
         for group in opt.param_groups:  # a function of the epoch only, so a resumed run follows the same schedule
             group["lr"] = (opts.lr_physics if group["name"] == "physics" else opts.lr) * opts.lr_decay**epoch
         order = np.random.default_rng(seed_of(opts.seed, ORDER_STREAM, epoch)).permutation(fit).tolist()
-        fit_mean = _fit_epoch(pipe, scene, data, fp, opt, order, opts, loss_cfg, state, report)
+        fit_mean = _fit_epoch(pipe, scene, data, fp, opt, order, opts, loss_cfg, state, report, last)
         ev = evaluate(pipe, scene, data, held, opts, loss_cfg) if held else {}
         score = ev["loss"] if ev else fit_mean["loss"]
         state["epoch"] += 1
@@ -273,8 +277,9 @@ def run_train(opts: TrainOptions) -> int:
         state["history"].append(
             {"epoch": epoch, "step": state["step"], "fit": fit_mean, "heldout": ev, "values": values}
         )
-        report.epoch(state, opts.epochs, fit_mean, ev, values)
-        write_outputs(out, sensor, pipe, fp, best, _meta(opts, capture, fit, held, config, state, fp, opt, best))
+        report.line(epoch_line(state, opts.epochs, fit_mean, ev, values))
+        write_outputs(out, pipe, fp, best, _meta(opts, capture, fit, held, config, state, fp, opt, best))
+    report.close()
     stopped = state["bad_epochs"] >= opts.patience
     values = fp.scalar_values(best)
     shown = ", ".join(f"{k} = {v:.6g}" for k, v in values.items()) or "network weights"
@@ -286,8 +291,9 @@ def run_train(opts: TrainOptions) -> int:
     return 0
 
 
-def _fit_epoch(pipe, scene, data, fp, opt, order, opts, loss_cfg, state, report) -> dict[str, float]:
-    """One pass over ``order`` in batches of ``opts.batch`` frames; returns the mean loss terms."""
+def _fit_epoch(pipe, scene, data, fp, opt, order, opts, loss_cfg, state, report, last) -> dict[str, float]:
+    """One pass over ``order`` in batches of ``opts.batch`` frames; returns the mean loss terms (``last["loss"]``:
+    the latest step's loss, for the progress bar)."""
     rows = []
     for b in range(0, len(order), opts.batch):
         frames = order[b : b + opts.batch]
@@ -303,9 +309,20 @@ def _fit_epoch(pipe, scene, data, fp, opt, order, opts, loss_cfg, state, report)
             fp.project()
         state["step"] += 1
         rows.append(terms.as_floats())
-        report.step(state["step"], state["epoch"], rows[-1]["loss"])
+        last["loss"] = rows[-1]["loss"]
+        report.update(state["step"])
     fp.push()
     return mean_rows(rows)
+
+
+def epoch_line(state: dict, epochs: int, fit: dict, ev: dict, values: dict) -> str:
+    """The line each epoch leaves on stderr: the losses, the valid shares and the fitted values."""
+    held = f"  held-out {ev['loss']:.4g} (rmse {ev['rmse_mm']:.1f} mm)" if ev else ""
+    vals = "  ".join(f"{k} {v:.4g}" for k, v in values.items())
+    return (
+        f"epoch {state['epoch']}/{epochs}  fit {fit['loss']:.4g}{held}  "
+        f"valid {fit['valid_sim']:.3f}/{fit['valid_meas']:.3f}  {vals}"
+    )
 
 
 def _meta(opts, capture, fit, held, config, state, fp, opt, best) -> dict:
@@ -366,33 +383,3 @@ def _resume(out: Path, config: dict, fp: FitParams, opt, state: dict) -> list[to
         what = f"missing {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {brief(str(exc), 80)}"
         raise ConfigError(out, "meta.train_state", f"malformed resume state ({what})") from None
     return best
-
-
-class _Reporter:
-    """Progress on stderr: a redrawn step line on a terminal (or with DDS_PROGRESS=1), one line per epoch always."""
-
-    def __init__(self, total_steps: int, stream=None):
-        self.stream = stream or sys.stderr
-        self.total = total_steps
-        self.live = self.stream.isatty() or os.environ.get("DDS_PROGRESS") == "1"
-
-    def step(self, step: int, epoch: int, loss: float) -> None:
-        if self.live:
-            done = int(30 * step / max(self.total, 1))
-            bar = "#" * min(done, 30) + " " * max(0, 30 - done)
-            self.stream.write(f"\rtrain [{bar}] step {step}/{self.total} epoch {epoch + 1}  loss {loss:.4g}")
-            self.stream.flush()
-
-    def start(self, ev: dict, held: bool) -> None:
-        which = "held-out" if held else "fitting"
-        self.stream.write(f"nominal: {which} loss {ev['loss']:.4g} (rmse {ev['rmse_mm']:.1f} mm)\n")
-        self.stream.flush()
-
-    def epoch(self, state: dict, epochs: int, fit: dict, ev: dict, values: dict) -> None:
-        held = f"  held-out {ev['loss']:.4g} (rmse {ev['rmse_mm']:.1f} mm)" if ev else ""
-        vals = "  ".join(f"{k} {v:.4g}" for k, v in values.items())
-        self.stream.write(
-            f"{chr(13) if self.live else ''}epoch {state['epoch']}/{epochs}  fit {fit['loss']:.4g}{held}  "
-            f"valid {fit['valid_sim']:.3f}/{fit['valid_meas']:.3f}  {vals}\n"
-        )
-        self.stream.flush()
