@@ -1,26 +1,20 @@
 """The node's achievable frame rate: render + build and serialise every message of a frame, no transport, no pacing.
 
 ``measure_fps`` is what ``dds bench`` calls for its ``node_fps`` figures (the table of docs/node.md);
-``python -m dds_node.bench`` prints it for the Kinect preset at 320 x 240 and 640 x 480 on the tabletop scene.
+``python -m dds_model.cli.node_bench`` prints it for the Kinect preset at 320 x 240 and 640 x 480 on the tabletop
+scene.
 """
 
 from __future__ import annotations
 
-import argparse
-import os
-import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor
-from dds_model.config.rescale import scaled_sensor
+from dds_model.config import SceneConfig, SensorConfig
 from dds_node.backend import make_renderer
 from dds_node.messages import frame_messages
-
-DEFAULT_SENSOR = "configs/sensors/kinect_v1.yaml"
-DEFAULT_SCENE = "configs/scenes/tabletop.yaml"
 
 
 @dataclass(frozen=True)
@@ -74,27 +68,3 @@ def measure(
 def measure_fps(sensor: SensorConfig, scene: SceneConfig, seconds: float, backend: str = "torch", **options) -> float:
     """Frames per second the node can sustain (``measure(...).fps``); options as for ``measure``."""
     return measure(sensor, scene, seconds, backend, **options).fps
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dds_node.bench", description=__doc__.split("\n\n")[0])
-    p.add_argument("--sensor", default=DEFAULT_SENSOR)
-    p.add_argument("--scene", default=DEFAULT_SCENE)
-    p.add_argument("--widths", default="320,640", help="image widths to measure (height keeps the aspect ratio)")
-    p.add_argument("--seconds", type=float, default=20.0)
-    p.add_argument("--backends", default="torch", help="comma-separated: torch,onnxruntime")
-    args = p.parse_args(argv)
-    sensor, scene = load_sensor(args.sensor), load_scene(args.scene)
-    for backend in args.backends.split(","):
-        for w in (int(v) for v in args.widths.split(",")):
-            s = scaled_sensor(sensor, width_px=w)
-            r = measure(s, scene, args.seconds, backend)
-            print(
-                f"{backend:12s} {s.width_px}x{s.height_px}: {r.fps:.2f} fps ({1000.0 / r.fps:.0f} ms per frame, "
-                f"{r.cpu_s_per_frame:.2f} CPU s per frame, {r.frames} frames; load {os.getloadavg()[0]:.1f})"
-            )
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

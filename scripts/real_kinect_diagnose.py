@@ -19,6 +19,7 @@ from dds_model.studies.real_frame import make_floor_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAME = ROOT.parent / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
+PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
 
 
 def main(argv=None) -> int:
@@ -27,9 +28,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "out" / "real_kinect_diagnosis"), help="report folder (replaced)")
     ap.add_argument("--scale", type=int, default=2, help="keep every k-th pixel (default 2)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--sensor", default=str(PRESET), help="the sensor the capture holds (NYU's intrinsics replace its own)"
+    )
     args = ap.parse_args(argv)
     out = Path(args.out)
-    cap = make_floor_capture(out.with_name(out.name + "_capture"), Path(args.frame), args.scale)
+    cap = make_floor_capture(
+        out.with_name(out.name + "_capture"), Path(args.frame), args.scale, preset=Path(args.sensor)
+    )
     if out.exists():
         shutil.rmtree(out)
     result = diagnose(cap, out, seed=args.seed)

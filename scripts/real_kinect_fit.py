@@ -18,6 +18,7 @@ from dds_model.studies.real_frame_fit import fit_real_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAME = ROOT.parent / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
+PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
 
 
 def main(argv=None) -> int:
@@ -27,12 +28,17 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=40, help="Adam steps of the noise fit")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam lr on log sigma_n")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--sensor", default=str(PRESET), help="the sensor the capture holds (NYU's intrinsics replace its own)"
+    )
     ap.add_argument("--plot", default=str(ROOT / "docs" / "images" / "train_real_frame.png"))
     ap.add_argument("--doc", default=None, help="markdown file whose real-frame table to replace")
     args = ap.parse_args(argv)
     out = Path(args.out)
     doc = Path(args.doc) if args.doc else None
-    print(fit_real_frame(Path(args.frame), out, Path(args.plot), args.steps, args.lr, args.seed, doc))
+    print(
+        fit_real_frame(Path(args.frame), out, Path(args.plot), Path(args.sensor), args.steps, args.lr, args.seed, doc)
+    )
     print(f"wrote {out / 'real_frame.md'}, {out / 'real_frame.json'}, {out}/fitted_*.sensor.yaml, {args.plot}")
     return 0
 

@@ -27,6 +27,8 @@ from dds_model.data.io import CaptureWriter, read_png_u16, write_png_u16
 from dds_model.data.simulate import Simulator, simulate_capture
 from dds_model.sim.extensions import registry
 
+# The scenarios' default preset, from the checkout (they serve its tests and studies; an installed package has no
+# configs/): every function that reads it also takes the sensor as an argument.
 KINECT_PAPER = Path(__file__).resolve().parents[2] / "configs" / "sensors" / "kinect_v1_paper.yaml"
 NOMINAL_SCALE = 4  # the nominal sensor is the paper's Kinect at 1/4 resolution, 160 x 120
 
@@ -141,9 +143,10 @@ def draw(effect: str) -> dict:
     return out
 
 
-def make_measured(folder: Path, effects: dict, seed: int = 123) -> Path:
-    """A capture folder measured by a sensor with ``effects``; its sensor.yaml is the nominal sensor."""
-    cfg = nominal()
+def make_measured(folder: Path, effects: dict, seed: int = 123, preset: str | Path = KINECT_PAPER) -> Path:
+    """A capture folder measured by a sensor with ``effects``; its sensor.yaml is the nominal sensor (``preset``'s,
+    ``nominal``)."""
+    cfg = nominal(preset)
     blocks = {n: {**registry()[n].defaults, **p} for n, p in effects.items()}
     simulate_capture(cfg.replace(extensions=blocks), scene(), folder, poses=poses(), seed=seed,
                      stamps_ns=[i * FRAME_PERIOD_NS for i in range(FRAMES)])  # fmt: skip
@@ -156,7 +159,8 @@ def axis_angle_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
 
 
-def make_mismatched(folder: Path, real_pattern: Path, seed: int = 0, room=scene) -> Path:
+def make_mismatched(folder: Path, real_pattern: Path, seed: int = 0, room=scene,
+                    preset: str | Path = KINECT_PAPER) -> Path:  # fmt: skip
     """A capture folder rendered with the nuisance mismatch; it holds the nominal sensor, scene and poses.
 
     Args:
@@ -164,12 +168,13 @@ def make_mismatched(folder: Path, real_pattern: Path, seed: int = 0, room=scene)
         real_pattern: the real Kinect pattern image the data is rendered with (focal as the nominal pattern's).
         seed: the render's noise and the pose errors.
         room: ``scene`` or ``scene_b``.
+        preset: the sensor file of the nominal sensor (``nominal``).
     Raises:
         FileNotFoundError: ``real_pattern`` is missing.
     """
     if not Path(real_pattern).is_file():
         raise FileNotFoundError(f"real pattern missing: {real_pattern}")
-    cfg = nominal()
+    cfg = nominal(preset)
     real = cfg.pattern.__class__(source="image", path=str(real_pattern), focal_px=cfg.pattern.focal_px)
     data_sensor = cfg.replace(noise=replace(cfg.noise, sigma_n=cfg.noise.sigma_n * NUISANCE_NOISE), pattern=real)
     sim = Simulator(data_sensor, room(NUISANCE_REFLECTANCE), seed)

@@ -22,8 +22,8 @@ from dds_model.config import SceneConfig, load_sensor, parse_scene
 from dds_model.config.rescale import scaled_sensor
 from dds_model.data.io import CaptureWriter
 from dds_model.data.nyu_frame import FLOOR_BAND_M, NYU_INTRINSICS, fit_floor, plane_depth, plane_pose, read_nyu_depth
+from dds_model.diagnosis.scenarios import KINECT_PAPER
 
-KINECT_PAPER = Path(__file__).resolve().parents[2] / "configs" / "sensors" / "kinect_v1_paper.yaml"
 PLANE_SIZE_M = 40.0  # the scene's floor plane, metres (much larger than what the camera sees)
 FLOOR_ROW_SHARE = 0.8  # make_floor_capture keeps a row when this share of its pixels is floor
 
@@ -46,7 +46,7 @@ def floor_pixels(z: np.ndarray, seed: int = 0) -> tuple[np.ndarray, float, np.nd
     return n, d, zp, floor
 
 
-def make_capture(out: Path, z: np.ndarray, n: np.ndarray, d: float, floor: np.ndarray, preset=KINECT_PAPER) -> Path:
+def make_capture(out: Path, z: np.ndarray, n: np.ndarray, d: float, floor: np.ndarray, preset: str | Path) -> Path:
     """Write the real frame as a capture folder whose scene is the fitted floor plane: the real depth, ``preset``
     (the paper's Kinect V1) with NYU Depth V2's intrinsics, and ``floor_mask.png`` marking the floor pixels."""
     sensor = load_sensor(preset).replace(name="kinect_v1_nyu", **NYU_INTRINSICS)
@@ -57,7 +57,9 @@ def make_capture(out: Path, z: np.ndarray, n: np.ndarray, d: float, floor: np.nd
     return out
 
 
-def make_floor_capture(out: Path, frame: Path, scale: int = 1, seed: int = 0, preset=KINECT_PAPER) -> Path:
+def make_floor_capture(
+    out: Path, frame: Path, scale: int = 1, seed: int = 0, preset: str | Path = KINECT_PAPER
+) -> Path:
     """Write the real frame's floor rows as a capture folder (see the module doc; ``out`` is replaced).
 
     Args:

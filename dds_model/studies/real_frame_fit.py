@@ -239,7 +239,7 @@ def write_report(out: Path, plot: Path, sim: FloorSim, use, measured: dict, reco
     return table
 
 
-def fit_real_frame(frame: Path, out: Path, plot: Path, steps: int = 40, lr: float = 0.05, seed: int = 0,
+def fit_real_frame(frame: Path, out: Path, plot: Path, preset: Path, steps: int = 40, lr: float = 0.05, seed: int = 0,
                    doc: Path | None = None) -> str:  # fmt: skip
     """The whole measurement (see the module doc). Returns the markdown table.
 
@@ -247,6 +247,7 @@ def fit_real_frame(frame: Path, out: Path, plot: Path, steps: int = 40, lr: floa
         frame: the raw NYU Depth V2 Kinect frame (PGM).
         out: the output folder (its ``capture`` subfolder is replaced).
         plot: the figure's PNG.
+        preset: the sensor file whose model the capture holds (the paper's Kinect V1; NYU's intrinsics replace its own).
         steps, lr: Adam steps and learning rate (on log sigma_n) of each noise fit.
         seed: the floor fit's and the simulations' seed.
         doc: a markdown file whose real-frame table to replace, or None.
@@ -257,7 +258,7 @@ def fit_real_frame(frame: Path, out: Path, plot: Path, steps: int = 40, lr: floa
     cap_dir = out / "capture"
     if cap_dir.exists():
         shutil.rmtree(cap_dir)
-    capture = read_capture(make_capture(cap_dir, z, n, d, floor))
+    capture = read_capture(make_capture(cap_dir, z, n, d, floor, preset))
     print(f"floor plane n = {np.round(n, 4).tolist()}, d = {d:.4f} m; {int(floor.sum())} floor pixels")
 
     sim = FloorSim(capture, z, zp, floor)
