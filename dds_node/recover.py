@@ -5,7 +5,7 @@ its first message, so a killed recording holds every message up to its last comp
 footer. This reads the file front to back, stops at the first truncated record, and writes the messages it found to a
 new, complete MCAP (summary and index included)::
 
-    python -m dds_node.recover killed.mcap recovered.mcap
+    python -m dds_model.cli.recover killed.mcap recovered.mcap
 
 The new file is written under a hidden temporary name beside the destination (``.NAME.recovering``) and renamed onto
 it only when complete, so a garbage source or a killed run never leaves a partial file under the destination's name
@@ -17,11 +17,9 @@ destination may not be the source itself (the same path, a symlink or a hard lin
 
 from __future__ import annotations
 
-import argparse
 import fcntl
 import os
 import signal
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,31 +161,3 @@ def _fsync_dir(folder: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-
-
-def _raise_interrupted(signum, frame) -> None:
-    raise Interrupted(signum)
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dds_node.recover", description=__doc__.split("\n\n")[0])
-    p.add_argument("src", help="the unfinished MCAP file")
-    p.add_argument("dst", help="the complete MCAP file to write (not the source)")
-    args = p.parse_args(argv)
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, _raise_interrupted)  # the temporary is removed on the way out, as for any error
-    try:
-        r = recover_mcap(args.src, args.dst)
-    except (OSError, McapError, RecoverError) as exc:
-        print(f"recover: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return EXIT_USAGE
-    except Interrupted as exc:
-        print(f"recover: interrupted ({exc}); {args.dst} left as it was", file=sys.stderr)
-        return 128 + exc.signum
-    state = "was complete" if r.complete else f"stopped: {r.stopped_at}"
-    print(f"recovered {r.messages} messages on {r.channels} channels into {args.dst} ({state})")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
