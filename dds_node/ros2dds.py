@@ -6,7 +6,7 @@ little endian, 4-byte encapsulation header): byte for byte the ROS 2 CDR the nod
 (``messages.serialize``). The IDL structs below declare the types to Cyclone DDS (names, members, XTypes type
 information); the node writes its CDR bytes through them unchanged rather than rebuilding each message as IDL objects
 only to serialise it again (a 640 x 480 depth image would be a 614 400-element Python list per frame). That the
-bytes are what Cyclone itself produces from these structs is tested (tests/test_node_ros2.py).
+bytes are what Cyclone itself produces from these structs is tested (tests/node/test_node_ros2.py).
 
 Discovery is loopback-only unless the launch file widens it: the loopback interface, multicast off, SPDP sent by
 unicast to the peers (127.0.0.1 by default) on the ports of participant indices 0 .. ``MAX_PARTICIPANT_INDEX``.

@@ -894,7 +894,7 @@ def test_a_stalled_subscriber_leaves_the_other_clients_gaps_within_two_periods(t
     import zenoh
 
     from dds_node.transport import client_config
-    from tests.test_node_e2e import free_port, running
+    from tests.node.test_node_e2e import free_port, running
 
     fps, watch_s = 2.0, 12.0
     endpoint = f"tcp/127.0.0.1:{free_port()}"  # loopback only; client_config turns scouting off

@@ -12,7 +12,7 @@ from tests.conftest import KINECT, KINECT_PAPER, PRO2, ROOT
 
 
 def test_presets_hold_the_papers_values():
-    k = load_sensor(KINECT_PAPER)  # the shipped kinect_v1.yaml is the device: tests/test_kinect_preset.py
+    k = load_sensor(KINECT_PAPER)  # the shipped kinect_v1.yaml is the device: tests/sim/test_kinect_preset.py
     assert (k.width_px, k.height_px, k.fx_px, k.baseline_m) == (640, 480, 572.41, 0.075)
     assert (k.z_min_m, k.z_max_m, k.block_size_px, k.eta_c, k.xi_m, k.beta, k.n_sub) == (
         0.4, 4.0, 9, 1.5e6, 0.005, 15.0, 2

@@ -1,9 +1,10 @@
-"""A pyrealsense2 script as robotics code writes it, run against the virtual camera by tests/test_client_rs_script.py.
+"""A pyrealsense2 script as robotics code writes it, run against the virtual camera by
+tests/node/test_client_rs_script.py.
 
 With a RealSense it runs as it stands after two changes: ``import pyrealsense2 as rs`` instead of the first import,
 and ``rs.pipeline()`` instead of ``rs.pipeline(endpoint=ENDPOINT)``. Everything else is pyrealsense2's API.
 
-Usage: python tests/rs_script.py ENDPOINT WALL_M. Prints one JSON line with what it measured; exits non-zero on any
+Usage: python tests/node/rs_script.py ENDPOINT WALL_M. Prints one JSON line with what it measured; exits non-zero on any
 failed check.
 """
 

@@ -22,7 +22,7 @@ from dds_model.sim.matching_fast import FastMatcherUnavailable, fast_soft_block_
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from tests.conftest import ROOT, small_kinect
-from tests.test_matching import shifted_pair
+from tests.sim.test_matching import shifted_pair
 
 F64_TOL_PX = 1e-9
 F32_MAX_TOL_PX = 2e-4

@@ -52,7 +52,7 @@ def test_formula_lattice_reproduces_the_real_kinects_levels():
 
 
 def test_quantized_kinect_emits_values_on_the_real_lattice():
-    # The paper's sensor with the extension on (the shipped preset has it on: tests/test_kinect_preset.py).
+    # The paper's sensor with the extension on (the shipped preset has it on: tests/sim/test_kinect_preset.py).
     cfg = kinect_lattice_sensor(load_sensor(KINECT_PAPER))
     lattice = kinect_lattice_mm()
     pipe = DDSPipeline(cfg)

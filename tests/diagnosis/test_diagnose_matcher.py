@@ -36,7 +36,7 @@ from dds_model.sim.extensions import registry
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from tests.conftest import REAL_PATTERN, wall_scene
-from tests.test_diagnose import RELATIVE_TOLERANCE
+from tests.diagnosis.test_diagnose import RELATIVE_TOLERANCE
 
 ALIKE = {n for n, cls in registry().items() if cls.stage == "ir"}  # each lowers the IR's signal to noise
 SUB_STEPS = 4  # references per px of the independent matcher (walls rendered at d_min + j / 4)

@@ -12,7 +12,7 @@ import torch
 from dds_model.data.io import read_capture
 from dds_model.diagnosis.diagnose import observe, split
 from dds_model.diagnosis.nuisance import HIGHPASS_PX, fit_nuisance, highpass
-from tests.test_diagnose import apply_in_numpy, make_mismatched
+from tests.diagnosis.test_diagnose import apply_in_numpy, make_mismatched
 
 
 def test_the_high_pass_removes_a_smooth_field_and_keeps_the_noise():

@@ -1,6 +1,6 @@
-"""A pyrealsense2-style script (tests/rs_script.py) runs unchanged, but for its import and endpoint, against a running
-node: a 64 x 48 Kinect looking at a wall 1.5 m away, at 2 fps, over Zenoh on a loopback port picked at test time.
-The same node also answers the client's request checks (stream index, size, format, serial)."""
+"""A pyrealsense2-style script (tests/node/rs_script.py) runs unchanged, but for its import and endpoint, against a
+running node: a 64 x 48 Kinect looking at a wall 1.5 m away, at 2 fps, over Zenoh on a loopback port picked at test
+time. The same node also answers the client's request checks (stream index, size, format, serial)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from tests.conftest import KINECT, ROOT, free_port, small_kinect
 
 WALL_M = 1.5
 STARTUP_MS = 90_000  # the node imports torch and Mitsuba first; the machine is shared
-SCRIPT = ROOT / "tests" / "rs_script.py"
+SCRIPT = ROOT / "tests" / "node" / "rs_script.py"
 SCRIPT_TIMEOUT_S = 120
 MIN_CALLS = 80
 NOT_RS = {"np", "json", "sys"}  # calls on these are the script's own, not the camera API

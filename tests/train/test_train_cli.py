@@ -18,7 +18,7 @@ from dds_model.config import NoiseConfig, load_sensor
 from dds_model.data.checkpoint import load_pipeline, read_checkpoint
 from dds_model.data.io import read_capture
 from dds_model.sim.pipeline import DDSPipeline
-from tests.test_train import make_capture, train_sensor
+from tests.train.test_train import make_capture, train_sensor
 
 
 @pytest.fixture(scope="module")

@@ -233,7 +233,7 @@ def stop_node(proc: subprocess.Popen) -> None:
 def test_node_running_a_model_agrees_with_the_checkpoint(chain, tmp_path, model, backend):
     from dds_node import client as rs
     from dds_node import messages as m
-    from tests.test_node_e2e import read_mcap
+    from tests.node.test_node_e2e import read_mcap
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     mcap = tmp_path / "rec.mcap"

@@ -1,0 +1,1 @@
+"""Tests of ONNX export, onnxruntime and the model chain."""

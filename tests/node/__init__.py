@@ -1,0 +1,1 @@
+"""Tests of the virtual depth camera and its client."""

@@ -1,0 +1,1 @@
+"""Tests of the simulator's stages and the pipeline."""

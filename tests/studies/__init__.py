@@ -1,0 +1,1 @@
+"""Tests of the noise study and the stereo evaluation."""
