@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=2 .venv/bin/python scripts/diagnose_nuisance.py [--out out/diagnose_nuisance] [--only a,b]
         [--nuisance] [--seed-data K] [--effect-seed K] [--effect-room R] [--trim SHARE] [--circular] [--pattern P]
+        [--sensor S]
 
 Runs ``dds diagnose`` on the diagnosis scenarios' data the diagnosis did not make (the nuisance mismatch: real
 pattern in the data, IR noise x1.3, reflectance -10 %, pose jitter; effects applied by numpy to the depth PNGs) and
@@ -28,6 +29,7 @@ from dds_model.studies.diagnose_tables import nuisance_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL_PATTERN = ROOT.parent / "shared" / "data" / "kinect_pattern" / "kinect_v1_pattern_3x3.png"
+PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
 
 
 def main(argv=None) -> int:
@@ -35,19 +37,23 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "out" / "diagnose_nuisance"))
     ap.add_argument("--only", help="comma-separated case labels")
     ap.add_argument("--nuisance", action="store_true", help="fit the IR noise level first")
-    ap.add_argument("--seed-data", type=int, help="first seed of the four nuisance-only captures")
+    ap.add_argument(
+        "--seed-data", type=int, help="first seed of the nuisance-only captures (one per case of NOTHING_HIDDEN)"
+    )
     ap.add_argument("--trim", type=float, default=diagnose_fit.FIT_TRIM)
     ap.add_argument("--circular", action="store_true")
     ap.add_argument("--effect-seed", type=int, default=5, help="seed of the captures the effects are applied to")
     ap.add_argument("--effect-room", choices=("scene", "scene_b"), default="scene")
     ap.add_argument("--pattern", default=str(REAL_PATTERN), help="the real Kinect pattern image of the data")
+    ap.add_argument("--sensor", default=str(PRESET), help="the nominal sensor file (default: the paper's Kinect V1)")
     args = ap.parse_args(argv)
     diagnose_fit.FIT_TRIM = args.trim  # the effect fits read it at call time
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    rows = nuisance_rows(out, Path(args.pattern), only=args.only, nuisance=args.nuisance, seed_data=args.seed_data,
-                         effect_seed=args.effect_seed, effect_room=scene_b if args.effect_room == "scene_b" else scene,
+    rows = nuisance_rows(out, Path(args.pattern), Path(args.sensor), only=args.only, nuisance=args.nuisance,
+                         seed_data=args.seed_data, effect_seed=args.effect_seed,
+                         effect_room=scene_b if args.effect_room == "scene_b" else scene,
                          circular=args.circular)  # fmt: skip
     (out / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     return 0

@@ -1,12 +1,14 @@
 """How long ``dds diagnose`` takes on a real-size capture: 640 x 480, 8 frames, an effect applied with numpy.
 
     OMP_NUM_THREADS=2 .venv/bin/python scripts/diagnose_speed.py [--scale 1] [--frames 8] [--effect E] [--out D]
+        [--sensor S]
 
-Uses the paper's Kinect V1 (configs/sensors/kinect_v1_paper.yaml) at 1/scale resolution and the room of the
-diagnosis scenarios, with a hidden effect applied by numpy to the depth PNGs (``dds_model.studies.diagnose_speed``).
-Prints the simulation time, the diagnosis time, the cause and its parameters, the torch thread count (the target is
-on 2 cores) and the load average before and after (the machine is shared). ``--nuisance`` adds the nuisance fit. A
-benchmark, not a test: the time depends on the machine and on what else runs on it.
+Uses ``--sensor`` (default the paper's Kinect V1, configs/sensors/kinect_v1_paper.yaml) at 1/scale resolution and
+the room of the diagnosis scenarios, with a hidden effect applied by numpy to the depth PNGs
+(``dds_model.studies.diagnose_speed``). Prints the simulation time, the diagnosis time, the cause and its
+parameters, the torch thread count (the target is on 2 cores) and the load average before and after (the machine is
+shared). ``--nuisance`` adds the nuisance fit. A benchmark, not a test: the time depends on the machine and on what
+else runs on it.
 
 Measured (the shared 2-core machine, OMP_NUM_THREADS=2, 640 x 480, 8 frames, no nuisance), under load 1.7 .. 3.5:
 the lattice 79 s, the time ramp 173 s, the radial field 275 s; with the machine nearly idle (load 0.3 .. 1.6): 43 s,
@@ -22,6 +24,7 @@ from pathlib import Path
 from dds_model.studies.diagnose_speed import SPEED_HIDDEN, diagnose_speed
 
 ROOT = Path(__file__).resolve().parents[1]
+PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
 
 
 def main(argv=None) -> int:
@@ -31,9 +34,9 @@ def main(argv=None) -> int:
     ap.add_argument("--effect", choices=sorted(SPEED_HIDDEN), default="depth_scale", help="the hidden effect")
     ap.add_argument("--out", default=str(ROOT / "out" / "diagnose_speed"))
     ap.add_argument("--nuisance", action="store_true", help="fit the IR noise level first")
-    ap.add_argument("--preset", default=str(ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"))
+    ap.add_argument("--sensor", default=str(PRESET), help="the sensor file (default: the paper's Kinect V1)")
     args = ap.parse_args(argv)
-    print(diagnose_speed(Path(args.out), args.scale, args.frames, args.effect, args.nuisance, Path(args.preset)))
+    print(diagnose_speed(Path(args.out), Path(args.sensor), args.scale, args.frames, args.effect, args.nuisance))
     return 0
 
 

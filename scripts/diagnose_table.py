@@ -1,12 +1,12 @@
 """The hidden-effect table of the README: run ``dds diagnose`` on the test suite's scenarios and print markdown.
 
-    .venv/bin/python scripts/diagnose_table.py [--out out/diagnose_table] [--mismatch] [--pattern P]
+    .venv/bin/python scripts/diagnose_table.py [--out out/diagnose_table] [--mismatch] [--pattern P] [--sensor S]
 
 Uses the diagnosis scenarios (``dds_model.diagnosis.scenarios``: 160 x 120 Kinect, four frames of a floor / wall /
 box / ball scene, 20 s apart) and their seeded magnitudes: one row per hidden effect, nothing hidden, the ripple and
 two effects. With ``--mismatch``, the table of data the diagnosis did not make: the nuisance mismatch (IR noise x1.3,
 reflectance -10 %, pose jitter 2 mm / 0.2 deg, the real Kinect pattern of ``--pattern``) with each effect applied by
-numpy to the depth PNGs, nothing hidden (two rooms, two seeds each) and a 1/12 px lattice (not a step choice).
+numpy to the depth PNGs, nothing hidden (two rooms, five seeds each) and a 1/12 px lattice (not a step choice).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from dds_model.studies.diagnose_tables import hidden_table, mismatch_table
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL_PATTERN = ROOT.parent / "shared" / "data" / "kinect_pattern" / "kinect_v1_pattern_3x3.png"
+PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
 
 
 def main(argv=None) -> int:
@@ -28,11 +29,13 @@ def main(argv=None) -> int:
     ap.add_argument("--only", help="comma-separated case labels (prefixes) to run")
     ap.add_argument("--mismatch", action="store_true", help="the table of data the diagnosis did not make")
     ap.add_argument("--pattern", default=str(REAL_PATTERN), help="the real Kinect pattern image (--mismatch)")
+    ap.add_argument("--sensor", default=str(PRESET), help="the nominal sensor file (default: the paper's Kinect V1)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    rows = mismatch_table(out, Path(args.pattern)) if args.mismatch else hidden_table(out, args.only)
+    preset = Path(args.sensor)
+    rows = mismatch_table(out, Path(args.pattern), preset) if args.mismatch else hidden_table(out, preset, args.only)
     (out / "table.md").write_text("\n".join(rows) + "\n")
     print("\n".join(rows))
     return 0

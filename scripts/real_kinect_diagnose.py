@@ -33,9 +33,7 @@ def main(argv=None) -> int:
     )
     args = ap.parse_args(argv)
     out = Path(args.out)
-    cap = make_floor_capture(
-        out.with_name(out.name + "_capture"), Path(args.frame), args.scale, preset=Path(args.sensor)
-    )
+    cap = make_floor_capture(out.with_name(out.name + "_capture"), Path(args.frame), Path(args.sensor), args.scale)
     if out.exists():
         shutil.rmtree(out)
     result = diagnose(cap, out, seed=args.seed)

@@ -83,23 +83,29 @@ def depth_bins(clean: torch.Tensor, mask: torch.Tensor, bins: int = DEPTH_BINS) 
     return torch.bucketize(z, edges[1:-1].contiguous())
 
 
-def hole_terms(ok_m, ok_s, clean, mask, bins: int = DEPTH_BINS, idx: torch.Tensor | None = None):
+def hole_terms(ok_m, ok_s, clean, mask, bins: int = DEPTH_BINS, idx: torch.Tensor | None = None, measured=None):
     """(simulated - measured) share of failed pixels per noise-free-depth bin (equal-count bins over the masked
     pixels): (K,) tensor. Failures cluster, so shares of small tiles are noisy; a few thousand pixels per depth bin
     are not, and how the failure rate grows with depth is what tells a loss of signal from a loss of contrast.
 
     ``ok_s`` (N, S, H, W) may be a soft (float) "did not fail": the term is then differentiable. ``idx``: the bins
-    from ``depth_bins`` if already computed.
+    from ``depth_bins`` if already computed; ``measured``: ``measured_shares(ok_m, mask, idx)`` if already computed
+    (a fit's measured side does not change from step to step).
     """
     idx = depth_bins(clean, mask, bins) if idx is None else idx
     if idx is None:
         return clean.new_zeros(0)
-    om = ok_m[mask].to(torch.float32)
+    fm, count = measured_shares(ok_m, mask, idx, bins) if measured is None else measured
     os_ = ok_s.to(torch.float32).mean(1, keepdim=True)[mask]
-    count = torch.bincount(idx, minlength=bins).to(torch.float32)
-    fm = torch.zeros(bins).index_add(0, idx, om) / count.clamp_min(1)
     fs = torch.zeros(bins, dtype=os_.dtype).index_add(0, idx, os_) / count.clamp_min(1)
     return (fm - fs)[count >= MIN_BIN_PIXELS]
+
+
+def measured_shares(ok_m, mask, idx: torch.Tensor, bins: int = DEPTH_BINS) -> tuple[torch.Tensor, torch.Tensor]:
+    """(measured share of pixels that did not fail, masked pixels) per depth bin ``idx``: (K,) float32 each."""
+    om = ok_m[mask].to(torch.float32)
+    count = torch.bincount(idx, minlength=bins).to(torch.float32)
+    return torch.zeros(bins).index_add(0, idx, om) / count.clamp_min(1), count
 
 
 def tie_share(depth_mm: torch.Tensor, valid: torch.Tensor, mask: torch.Tensor) -> float:
@@ -140,15 +146,37 @@ def trimmed_mean(x: torch.Tensor, trim: float) -> torch.Tensor:
     return x[x <= cut].mean()
 
 
-def loss(measured, valid_m, simulated, soft_valid, valid_s, clean, mask, bins=None, trim: float = 0.0) -> torch.Tensor:
+@dataclass(frozen=True)
+class MeasuredTerms:
+    """What ``loss`` reads of the measured frames alone (``measured_terms``): a fit computes it once, not per step."""
+
+    ok_m: torch.Tensor  # ``good`` of the measured depth
+    bins: torch.Tensor | None  # ``depth_bins(clean, mask)``
+    shares: tuple[torch.Tensor, torch.Tensor] | None  # ``measured_shares`` per bin, None without bins
+
+
+def measured_terms(measured, valid_m, clean, mask) -> MeasuredTerms:
+    ok_m = good(measured, valid_m, clean)
+    bins = depth_bins(clean, mask)
+    return MeasuredTerms(ok_m, bins, None if bins is None else measured_shares(ok_m, mask, bins))
+
+
+def loss(
+    measured, valid_m, simulated, soft_valid, valid_s, clean, mask, bins=None, trim: float = 0.0, fixed=None
+) -> torch.Tensor:
     """Differentiable fitting loss (m): mean CRPS + HOLE_WEIGHT x RMS failed-share term (soft validity); ``bins``:
     ``depth_bins(clean, mask)`` if already computed; ``trim``: share of the pixels with the largest CRPS left out
-    of its mean (a robust fit: a few pixels the model cannot explain do not pull it)."""
-    ok_m, ok_s = good(measured, valid_m, clean), good(simulated, valid_s, clean)
+    of its mean (a robust fit: a few pixels the model cannot explain do not pull it); ``fixed``: the
+    ``measured_terms`` of these measured frames (then ``bins`` is its own), the same loss without recomputing them."""
+    ok_m = good(measured, valid_m, clean) if fixed is None else fixed.ok_m
+    bins = bins if fixed is None else fixed.bins
+    ok_s = good(simulated, valid_s, clean)
     s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)
     crps = trimmed_mean(s[ok], trim) if bool(ok.any()) else simulated.sum() * 0.0
     not_gross = ((simulated - clean).abs() <= GROSS_REL * clean).to(simulated.dtype)
-    h = hole_terms(ok_m, soft_valid * not_gross, clean, mask, idx=bins)
+    h = hole_terms(
+        ok_m, soft_valid * not_gross, clean, mask, idx=bins, measured=None if fixed is None else fixed.shares
+    )
     holes = (h**2).mean().sqrt() if h.numel() else crps * 0.0
     return crps + HOLE_WEIGHT_MM / MM_PER_M * holes
 

@@ -237,15 +237,15 @@ def _descend(views, ext, seed: int) -> None:
         data = [obs.measured[f], obs.valid[f], obs.depth_clean[f]]
         data = [_gather(x, pick) for x in data] if pick is not None else data
         mask = torch.ones_like(data[1]) if pick is not None else mask
-        cached = _match_cache(pipe, obs, f, seed) if after_matcher else None
-        prepared.append((pipe, obs, f, data, mask, discrepancy.depth_bins(data[2], mask), cached, pick))
+        cached = (_match_cache(pipe, obs, f, seed), _sensed(obs, f)) if after_matcher else None
+        prepared.append((pipe, obs, f, data, mask, discrepancy.measured_terms(*data, mask), cached, pick))
     total = sum(float(p[4].sum()) for p in prepared)
     for _ in range(steps):
         opt.zero_grad()
         loss = 0.0
-        for pipe, obs, f, (measured, valid_m, clean), mask, bins, cached, pick in prepared:
+        for pipe, obs, f, (measured, valid_m, clean), mask, fixed, cached, pick in prepared:
             if after_matcher:
-                depth, valid = _after_matcher(pipe, cached, obs, f)
+                depth, valid = _after_matcher(pipe, *cached, obs.time_s[f])
                 if pick is not None:
                     depth, valid = _gather(depth, pick), _gather(valid, pick)
                 soft = valid.to(depth.dtype)
@@ -253,7 +253,7 @@ def _descend(views, ext, seed: int) -> None:
                 # The same noise draws at every step (common random numbers): the loss is then a smooth function of
                 # the parameters and its gradient does not flip sign with the draw.
                 depth, valid, soft = simulate(pipe, obs, f, seed, soft=True)
-            part_loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, bins, FIT_TRIM)
+            part_loss = discrepancy.loss(measured, valid_m, depth, soft, valid, clean, mask, trim=FIT_TRIM, fixed=fixed)
             loss = loss + part_loss * (float(mask.sum()) / max(total, 1.0))
         if not isinstance(loss, torch.Tensor) or not loss.requires_grad:
             return
@@ -288,11 +288,13 @@ def _match_cache(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int)
     return out
 
 
-def _after_matcher(pipe: DDSPipeline, cached, obs: Observed, frames: list[int]):
+def _after_matcher(pipe: DDSPipeline, cached, sensed: Sensed, time_s: torch.Tensor):
+    """Depth and validity (F, DRAWS, H, W) of the matcher's cached outputs through the disparity, depth and
+    post-process stages (``sensed``: ``_sensed`` of the frames)."""
     depth, valid = [], []
     for s, matched in enumerate(cached):
         gen = torch.Generator().manual_seed(s)  # the post-process's own noise, if any, fixed per draw
-        res = pipe.post_stage(pipe.depth_stage(matched, obs.time_s[frames]), _sensed(obs, frames), gen)
+        res = pipe.post_stage(pipe.depth_stage(matched, time_s), sensed, gen)
         depth.append(res.depth)
         valid.append(res.valid)
     return torch.cat(depth, 1), torch.cat(valid, 1)

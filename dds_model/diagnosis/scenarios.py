@@ -8,8 +8,9 @@ extension names (a nuisance mismatch: the real Kinect pattern, focal 460 px at f
 has the generated one; more IR noise; darker materials; pose errors); ``apply_in_numpy`` then applies a hidden effect
 to its depth PNGs, outside the registry's code (``NUMPY_HIDDEN``).
 
-Every capture is the paper's Kinect V1 at 160 x 120 (``nominal``): four frames of a floor / wall / box / ball room
-(``scene``; ``scene_b`` is a second room), 20 s apart.
+Every capture is a sensor file's sensor at 1/4 size (``nominal``; the tests, studies and scripts pass the paper's
+Kinect V1, 160 x 120): four frames of a floor / wall / box / ball room (``scene``; ``scene_b`` is a second room),
+20 s apart. The sensor file is always an argument: the library does not know where a checkout keeps its configs.
 """
 
 from __future__ import annotations
@@ -27,9 +28,6 @@ from dds_model.data.io import CaptureWriter, read_png_u16, write_png_u16
 from dds_model.data.simulate import Simulator, simulate_capture
 from dds_model.sim.extensions import registry
 
-# The scenarios' default preset, from the checkout (they serve its tests and studies; an installed package has no
-# configs/): every function that reads it also takes the sensor as an argument.
-KINECT_PAPER = Path(__file__).resolve().parents[2] / "configs" / "sensors" / "kinect_v1_paper.yaml"
 NOMINAL_SCALE = 4  # the nominal sensor is the paper's Kinect at 1/4 resolution, 160 x 120
 
 FRAMES = 4
@@ -68,8 +66,9 @@ NUMPY_HIDDEN = {
 RIPPLE_AMPLITUDE, RIPPLE_PERIOD_PX = 0.02, 20.0  # ``column_ripple``: depth x (1 + a sin(2 pi u / period))
 
 
-def nominal(preset: str | Path = KINECT_PAPER) -> SensorConfig:
-    """The nominal sensor: ``preset`` (the paper's Kinect V1) at 160 x 120."""
+def nominal(preset: str | Path) -> SensorConfig:
+    """The nominal sensor: ``preset`` (a sensor file: the scenarios use the paper's Kinect V1,
+    configs/sensors/kinect_v1_paper.yaml) at 160 x 120."""
     return scaled_sensor(load_sensor(preset), NOMINAL_SCALE, scale_lattice=True)
 
 
@@ -105,6 +104,12 @@ def scene_b(reflectance: float = 1.0) -> SceneConfig:
         ]},
         reflectance,
     )  # fmt: skip
+
+
+# The nothing-hidden captures of the false-positive test (``make_mismatched``: the nuisance mismatch alone), 5 seeds
+# in each room, (room, seed). Seeds 15 .. 20 were taken as the next free numbers, before any of them was diagnosed (the
+# rule's minimum effect was calibrated on 11 .. 14, and checked on 21 .. 24).
+NOTHING_HIDDEN = tuple((scene, s) for s in (11, 12, 15, 16, 17)) + tuple((scene_b, s) for s in (13, 14, 18, 19, 20))
 
 
 def _scene_a() -> dict:
@@ -143,7 +148,7 @@ def draw(effect: str) -> dict:
     return out
 
 
-def make_measured(folder: Path, effects: dict, seed: int = 123, preset: str | Path = KINECT_PAPER) -> Path:
+def make_measured(folder: Path, effects: dict, *, preset: str | Path, seed: int = 123) -> Path:
     """A capture folder measured by a sensor with ``effects``; its sensor.yaml is the nominal sensor (``preset``'s,
     ``nominal``)."""
     cfg = nominal(preset)
@@ -159,8 +164,7 @@ def axis_angle_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
 
 
-def make_mismatched(folder: Path, real_pattern: Path, seed: int = 0, room=scene,
-                    preset: str | Path = KINECT_PAPER) -> Path:  # fmt: skip
+def make_mismatched(folder: Path, real_pattern: Path, seed: int = 0, room=scene, *, preset: str | Path) -> Path:
     """A capture folder rendered with the nuisance mismatch; it holds the nominal sensor, scene and poses.
 
     Args:
@@ -189,10 +193,10 @@ def make_mismatched(folder: Path, real_pattern: Path, seed: int = 0, room=scene,
     return folder
 
 
-def apply_in_numpy(folder: Path, effect: str, p: dict, sensor: SensorConfig | None = None) -> Path:
+def apply_in_numpy(folder: Path, effect: str, p: dict, sensor: SensorConfig) -> Path:
     """Apply a hidden effect to the folder's depth PNGs with numpy (whole mm, 0 stays invalid); frame i of the
-    sorted PNGs is i FRAME_PERIOD_NS after the first. ``sensor``: the capture's (default ``nominal()``)."""
-    cfg = nominal() if sensor is None else sensor
+    sorted PNGs is i FRAME_PERIOD_NS after the first. ``sensor``: the capture's (its intrinsics and f b)."""
+    cfg = sensor
     for i, png in enumerate(sorted((folder / "depth").glob("*.png"))):
         z = read_png_u16(png, png, "depth").astype(np.float64)
         z2 = depth_effect(z, effect, p, cfg, i)

@@ -23,7 +23,7 @@ from dds_model.config import load_sensor, save_sensor
 from dds_model.config.rescale import scaled_sensor
 from dds_model.data.simulate import simulate_capture
 from dds_model.diagnosis.diagnose import diagnose
-from dds_model.diagnosis.scenarios import FRAME_PERIOD_NS, KINECT_PAPER, apply_in_numpy, scene
+from dds_model.diagnosis.scenarios import FRAME_PERIOD_NS, apply_in_numpy, scene
 
 SPEED_HIDDEN = {
     "depth_scale": {"scale": 1.02},
@@ -56,11 +56,11 @@ def effect_parameters(effect: str, scale: int) -> dict:
 
 
 def diagnose_speed(
-    out: Path, scale: int = 1, frames: int = 8, effect: str = "depth_scale", nuisance: bool = False,
-    preset: Path = KINECT_PAPER,
-) -> str:  # fmt: skip
-    """Simulate the capture into ``out``/data, hide ``effect``, diagnose into ``out``/report (``out`` replaced);
-    returns one line: the times, the thread count, the load average before and after, and what was found."""
+    out: Path, preset: str | Path, scale: int = 1, frames: int = 8, effect: str = "depth_scale", nuisance: bool = False
+) -> str:
+    """Simulate the capture by ``preset``'s sensor (a sensor file; at 1/``scale`` size) into ``out``/data, hide
+    ``effect``, diagnose into ``out``/report (``out`` replaced); returns one line: the times, the thread count, the
+    load average before and after, and what was found."""
     shutil.rmtree(out, ignore_errors=True)
     sensor = load_sensor(preset)
     if scale > 1:

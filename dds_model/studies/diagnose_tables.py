@@ -3,7 +3,7 @@ nuisance measurement (``scripts/diagnose_table.py`` and ``scripts/diagnose_nuisa
 
 ``hidden_table``: one row per hidden effect (drawn magnitudes), nothing hidden, a column ripple (not in the
 registry) and two effects. ``mismatch_table``: data the diagnosis did not make (the nuisance mismatch) with each
-effect applied by numpy to the depth PNGs, nothing hidden (two rooms, two seeds each) and a 1/12 px lattice (not a
+effect applied by numpy to the depth PNGs, nothing hidden (two rooms, five seeds each) and a 1/12 px lattice (not a
 step choice). ``nuisance_rows``: the same cases as JSON rows with what the nuisance fit and the rule's gains in
 floors say. Measurements, not tests.
 """
@@ -20,19 +20,19 @@ import numpy as np
 from dds_model.diagnosis.diagnose import diagnose
 from dds_model.diagnosis.scenarios import (
     HIDDEN,
+    NOTHING_HIDDEN,
     NUMPY_HIDDEN,
     apply_in_numpy,
     column_ripple,
     draw,
     make_measured,
     make_mismatched,
+    nominal,
     scene,
-    scene_b,
 )
 
 # A lattice of 1/12 px (no step choice of disparity_quantization), applied by numpy as disparity_quantization.
 OFF_CHOICE_LATTICE = {"steps_per_px": 12, "offset_px": 0.02}
-NOTHING_HIDDEN = ((scene, 11), (scene, 12), (scene_b, 13), (scene_b, 14))  # (room, seed) of the mismatch-only cases
 CIRCULAR = ("ir_noise", "pattern_blur", "ambient_ir")  # nuisance_rows(circular=True): the simulator's own IR effects
 
 
@@ -44,9 +44,12 @@ def fmt(params: dict) -> str:
     return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in params.items())
 
 
-def hidden_table(out: Path, only: str | None = None, on_row: Callable[[str], object] | None = None) -> list[str]:
-    """The markdown table of the hidden effects on the project's own simulation; ``only``: comma-separated label
-    prefixes to run. Each row is passed to ``on_row`` as it is done."""
+def hidden_table(
+    out: Path, preset: str | Path, only: str | None = None, on_row: Callable[[str], object] | None = None
+) -> list[str]:
+    """The markdown table of the hidden effects on the project's own simulation by ``preset``'s sensor (a sensor
+    file, ``scenarios.nominal``); ``only``: comma-separated label prefixes to run. Each row is passed to ``on_row``
+    as it is done."""
     cases = [(e, {e: draw(e)}) for e in HIDDEN]
     cases += [("nothing", {}), ("column ripple (not in the registry)", {}),
               ("two: depth_scale 1.03 + temporal_drift 0.01/min",
@@ -56,7 +59,7 @@ def hidden_table(out: Path, only: str | None = None, on_row: Callable[[str], obj
     for i, (label, effects) in enumerate(cases):
         if only and not any(label.startswith(p) for p in only.split(",")):
             continue
-        data = make_measured(out / f"data{i}", effects)
+        data = make_measured(out / f"data{i}", effects, preset=preset)
         if label.startswith("column"):
             column_ripple(data)
         r = diagnose(data, out / f"report{i}")
@@ -72,18 +75,20 @@ def hidden_table(out: Path, only: str | None = None, on_row: Callable[[str], obj
     return rows
 
 
-def mismatch_table(out: Path, real_pattern: Path, on_row: Callable[[str], object] | None = None) -> list[str]:
+def mismatch_table(
+    out: Path, real_pattern: Path, preset: str | Path, on_row: Callable[[str], object] | None = None
+) -> list[str]:
     """The markdown table of data the diagnosis did not make (see the module doc); ``real_pattern``: the real Kinect
-    pattern image the data is rendered with."""
+    pattern image the data is rendered with; ``preset``: the nominal sensor's file (``scenarios.nominal``)."""
     cases = [(e, p, 5, scene) for e, p in NUMPY_HIDDEN.items()]
     cases.append(("disparity_quantization", OFF_CHOICE_LATTICE, 5, scene))
     cases += [("-", {}, seed, room) for room, seed in NOTHING_HIDDEN]
     rows = ["| hidden (numpy) | its parameters | room, seed | named (in order) | fitted | paired gain mm (sd) | p | "
             "score D before -> after (floor) mm |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for i, (effect, params, seed, room) in enumerate(cases):
-        data = make_mismatched(out / f"data{i}", real_pattern, seed, room)
+        data = make_mismatched(out / f"data{i}", real_pattern, seed, room, preset=preset)
         if effect != "-":
-            apply_in_numpy(data, effect, params)
+            apply_in_numpy(data, effect, params, nominal(preset))
         r = diagnose(data, out / f"report{i}")
         s = r["heldout_score_mm"]
         named = " then ".join(n["effect"] for n in r["named"]) or r["cause"]
@@ -100,11 +105,15 @@ def mismatch_table(out: Path, real_pattern: Path, on_row: Callable[[str], object
 
 def nuisance_cases(seed_data: int | None, effect_seed: int = 5, effect_room=scene) -> list[tuple]:
     """(label, parameters, seed, room) of ``nuisance_rows``: each NUMPY_HIDDEN effect and the 1/12 px lattice
-    (``lattice_1_12``) on captures of ``effect_seed`` / ``effect_room``; four nothing-hidden captures (seeds 11 .. 14,
-    or ``seed_data`` .. + 3)."""
+    (``lattice_1_12``) on captures of ``effect_seed`` / ``effect_room``; the nothing-hidden captures of
+    ``scenarios.NOTHING_HIDDEN`` (its rooms with its seeds, or with ``seed_data``, ``seed_data`` + 1, ...)."""
     out = [(e, p, effect_seed, effect_room) for e, p in NUMPY_HIDDEN.items()]
     out.append(("lattice_1_12", dict(OFF_CHOICE_LATTICE), effect_seed, effect_room))
-    seeds = tuple(s for _, s in NOTHING_HIDDEN) if seed_data is None else tuple(seed_data + k for k in range(4))
+    seeds = (
+        tuple(s for _, s in NOTHING_HIDDEN)
+        if seed_data is None
+        else tuple(seed_data + k for k in range(len(NOTHING_HIDDEN)))
+    )
     out += [("-", {}, s, room) for (room, _), s in zip(NOTHING_HIDDEN, seeds, strict=True)]
     return out
 
@@ -112,6 +121,7 @@ def nuisance_cases(seed_data: int | None, effect_seed: int = 5, effect_room=scen
 def nuisance_rows(
     out: Path,
     real_pattern: Path,
+    preset: str | Path,
     *,
     only: str | None = None,
     nuisance: bool = False,
@@ -128,6 +138,7 @@ def nuisance_rows(
     Args:
         out: the working folder (data and reports).
         real_pattern: the real Kinect pattern image of the mismatched data.
+        preset: the nominal sensor's file (``scenarios.nominal``).
         only: comma-separated case labels to run.
         nuisance: fit the IR noise level first.
         seed_data, effect_seed, effect_room: as for ``nuisance_cases``.
@@ -144,11 +155,12 @@ def nuisance_rows(
             continue
         t0 = time.monotonic()
         if circular:
-            data = make_measured(out / f"data{i}", {effect: params})
+            data = make_measured(out / f"data{i}", {effect: params}, preset=preset)
         else:
-            data = make_mismatched(out / f"data{i}", real_pattern, seed, room)
+            data = make_mismatched(out / f"data{i}", real_pattern, seed, room, preset=preset)
             if effect != "-":
-                apply_in_numpy(data, "disparity_quantization" if effect == "lattice_1_12" else effect, params)
+                name = "disparity_quantization" if effect == "lattice_1_12" else effect
+                apply_in_numpy(data, name, params, nominal(preset))
         r = diagnose(data, out / f"report{i}", nuisance=nuisance)
         floor = r["heldout_score_mm"]["floor"]
         gains = {c["effect"]: round(c["significance"]["gain_mm"] / floor, 3) for c in r["candidates"]}

@@ -22,7 +22,6 @@ from dds_model.config import SceneConfig, load_sensor, parse_scene
 from dds_model.config.rescale import scaled_sensor
 from dds_model.data.io import CaptureWriter
 from dds_model.data.nyu_frame import FLOOR_BAND_M, NYU_INTRINSICS, fit_floor, plane_depth, plane_pose, read_nyu_depth
-from dds_model.diagnosis.scenarios import KINECT_PAPER
 
 PLANE_SIZE_M = 40.0  # the scene's floor plane, metres (much larger than what the camera sees)
 FLOOR_ROW_SHARE = 0.8  # make_floor_capture keeps a row when this share of its pixels is floor
@@ -57,17 +56,16 @@ def make_capture(out: Path, z: np.ndarray, n: np.ndarray, d: float, floor: np.nd
     return out
 
 
-def make_floor_capture(
-    out: Path, frame: Path, scale: int = 1, seed: int = 0, preset: str | Path = KINECT_PAPER
-) -> Path:
+def make_floor_capture(out: Path, frame: Path, preset: str | Path, scale: int = 1, seed: int = 0) -> Path:
     """Write the real frame's floor rows as a capture folder (see the module doc; ``out`` is replaced).
 
     Args:
         out: the capture folder.
         frame: the raw NYU Depth V2 Kinect frame (PGM).
+        preset: the sensor file whose model the capture holds (NYU's intrinsics replace its own; the scripts and
+            tests pass the paper's Kinect V1).
         scale: keep every ``scale``-th pixel of every ``scale``-th row.
         seed: the floor fit's RANSAC seed.
-        preset: the sensor file whose model the capture holds (NYU's intrinsics replace its own).
     Returns:
         ``out``.
     """

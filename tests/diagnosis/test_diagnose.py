@@ -34,32 +34,35 @@ from dds_model.diagnosis.rule import (
 )
 from dds_model.diagnosis.scenarios import (
     HIDDEN,
+    NOTHING_HIDDEN,
     NUMPY_HIDDEN,
-    apply_in_numpy,
     bilinear,
     column_ripple,
     draw,
-    make_measured,
     nominal,
     scene,
-    scene_b,
 )
 from dds_model.sim.extensions import registry
 from dds_model.sim.extensions.depth_distortion_field import KNOTS
 from dds_model.sim.extensions.disparity_quantization import STEP_CHOICES
 from dds_model.studies.real_frame import make_floor_capture
-from tests.conftest import REAL_PATTERN, ROOT, SHARED_DATA, small_kinect
-
-KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's values (does not change)
+from tests.conftest import KINECT_PAPER, REAL_PATTERN, SHARED_DATA, small_kinect
 
 RELATIVE_TOLERANCE = 0.2  # fitted effect vs hidden effect (for a scale: of scale - 1)
-NO_EFFECT = {"depth_scale": {"scale": 1.0}}  # the parameter values at which each effect vanishes
+# diagnosis.json rounds a gain to 1e-3 mm and the floor to 1e-2 mm: the rule's minimum gain read back from it is off by
+# up to 0.0005 + MIN_EFFECT_OF_FLOOR x 0.005 mm.
+ROUNDING_MM = 0.002
+NOMINAL = nominal(KINECT_PAPER)  # the nominal sensor of every capture here: the paper's Kinect V1 at 160 x 120
 
 
-@pytest.fixture(scope="module")
-def kinect_paper():
-    """The nominal sensor of every test here: the paper's Kinect V1 at 160 x 120."""
-    return nominal()
+def make_measured(folder, effects: dict):
+    """``scenarios.make_measured`` by the paper's Kinect V1."""
+    return scenarios.make_measured(folder, effects, preset=KINECT_PAPER)
+
+
+def apply_in_numpy(folder, effect: str, p: dict):
+    """``scenarios.apply_in_numpy`` on a capture by the nominal sensor."""
+    return scenarios.apply_in_numpy(folder, effect, p, NOMINAL)
 
 
 def effect_size(effect: str, params: dict) -> float:
@@ -118,7 +121,7 @@ def test_the_real_kinect_frame_is_diagnosed_as_its_disparity_lattice(tmp_path):
     """The real NYU Kinect frame's floor at half size: the device's 1/8 px lattice (1/16 px of the half-size image)."""
     frame = SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm"
     assert frame.is_file()
-    cap = make_floor_capture(tmp_path / "real", frame, scale=2)
+    cap = make_floor_capture(tmp_path / "real", frame, KINECT_PAPER, scale=2)
     result = diagnose(cap, tmp_path / "report")
     assert result["structure"]["distinct_values"]["lattice"]["steps_per_px"] == 16
     assert result["cause"] == "disparity_quantization", result["candidates"][:3]
@@ -158,19 +161,21 @@ def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys
 def make_mismatched(folder, seed: int = 0, room=scene):
     """``scenarios.make_mismatched`` with the real Kinect pattern of ../shared/data."""
     assert REAL_PATTERN.is_file(), f"real pattern missing: {REAL_PATTERN}"
-    return scenarios.make_mismatched(folder, REAL_PATTERN, seed, room)
+    return scenarios.make_mismatched(folder, REAL_PATTERN, seed, room, preset=KINECT_PAPER)
 
 
 @pytest.mark.parametrize("effect", list(NUMPY_HIDDEN))
-def test_an_effect_applied_outside_the_registry_on_mismatched_data_is_found(tmp_path, effect):
+def test_an_effect_applied_outside_the_registry_on_mismatched_data_is_found(
+    tmp_path, effect, mismatched_effect_capture
+):
     hidden = NUMPY_HIDDEN[effect]
-    data = apply_in_numpy(make_mismatched(tmp_path / "data", seed=5), effect, hidden)
+    data = apply_in_numpy(mismatched_effect_capture(tmp_path / "data"), effect, hidden)
     result = diagnose(data, tmp_path / "report")
     assert result["cause"] == effect, [(c["effect"], c["significance"]) for c in result["candidates"][:4]]
     if effect == "depth_distortion_field":
         # The fields where the data has depth: their RMS difference within the tolerance of the field's own RMS (a
         # knot whose neighbourhood is all border or shadow is not comparable).
-        h, w = nominal().height_px, nominal().width_px
+        h, w = NOMINAL.height_px, NOMINAL.width_px
         seen = np.any([read_png_u16(f, f, "depth") > 0 for f in sorted((data / "depth").glob("*.png"))], axis=0)
         want = bilinear(np.asarray(hidden["knots"]), h, w)[seen]
         knots = np.array([result["parameters"][k] for k in KNOTS]).reshape(np.shape(hidden["knots"]))
@@ -184,21 +189,24 @@ def test_an_effect_applied_outside_the_registry_on_mismatched_data_is_found(tmp_
     assert result["named"][0]["effect"] == effect
 
 
-@pytest.mark.parametrize("room, seed", [(scene, 11), (scene, 12), (scene_b, 13), (scene_b, 14)])
+@pytest.mark.parametrize("room, seed", NOTHING_HIDDEN, ids=[f"{room.__name__}-{seed}" for room, seed in NOTHING_HIDDEN])
 def test_nothing_hidden_on_mismatched_data_names_no_deterministic_effect(tmp_path, room, seed):
-    """The nuisance mismatch alone: the nominal model misses the data (noise, reflectance, poses), but no effect of
-    the depth's geometry is named; only an extension that lowers the IR's signal to noise, as the data's noise
-    does, may be, and only with the rule's significance."""
+    """The nuisance mismatch alone (#13: 5 seeds x 2 rooms): the nominal model misses the data (noise, reflectance,
+    poses), but no effect of the depth's geometry is named; only an extension that lowers the IR's signal to noise,
+    as the data's noise does, may be, and never one below the rule's significance (p <= P_MAX and a gain of at
+    least MIN_EFFECT_OF_FLOOR of the floor)."""
     result = diagnose(make_mismatched(tmp_path / "data", seed, room), tmp_path / "report")
     snr_like = {n for n, cls in registry().items() if cls.stage == "ir"}
+    floor = result["heldout_score_mm"]["floor"]
     for named in result["named"]:
+        sig = named["significance"]
         assert named["effect"] in snr_like, result["named"]
-        assert named["significance"]["p"] <= P_MAX, named
+        assert sig["p"] <= P_MAX and sig["gain_mm"] >= MIN_EFFECT_OF_FLOOR * floor - ROUNDING_MM, (named, floor)
     assert result["cause"] in {"none", "unexplained"} | snr_like
 
 
-def test_a_lattice_that_is_not_a_step_choice_is_not_reported_as_one(tmp_path):
-    data = apply_in_numpy(make_mismatched(tmp_path / "data", seed=5), "disparity_quantization",
+def test_a_lattice_that_is_not_a_step_choice_is_not_reported_as_one(tmp_path, mismatched_effect_capture):
+    data = apply_in_numpy(mismatched_effect_capture(tmp_path / "data"), "disparity_quantization",
                           {"steps_per_px": 12, "offset_px": 0.02})  # fmt: skip
     result = diagnose(data, tmp_path / "report")
     assert 12 not in STEP_CHOICES

@@ -35,7 +35,7 @@ from dds_model.diagnosis.scenarios import (
 from dds_model.sim.extensions import registry
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
-from tests.conftest import REAL_PATTERN, wall_scene
+from tests.conftest import KINECT_PAPER, REAL_PATTERN, wall_scene
 from tests.diagnosis.test_diagnose import RELATIVE_TOLERANCE
 
 ALIKE = {n for n, cls in registry().items() if cls.stage == "ir"}  # each lowers the IR's signal to noise
@@ -105,7 +105,7 @@ class ZnccMatcher:
 def make_independent(folder, blur_sigma_px: float, seed: int = 5):
     """A capture folder whose depth the independent matcher made (see the module doc); it holds the nominal sensor,
     scene and poses."""
-    cfg = nominal()
+    cfg = nominal(KINECT_PAPER)
     data = cfg.replace(pattern=cfg.pattern.__class__(source="image", path=str(REAL_PATTERN),
                                                      focal_px=cfg.pattern.focal_px))  # fmt: skip
     matcher = ZnccMatcher(data)
@@ -129,7 +129,7 @@ def make_independent(folder, blur_sigma_px: float, seed: int = 5):
 
 def test_the_independent_matcher_measures_a_wall(tmp_path):
     """The test's own matcher is a depth sensor: a fronto-parallel wall at z comes out at z (0.2 %)."""
-    cfg = nominal()
+    cfg = nominal(KINECT_PAPER)
     matcher = ZnccMatcher(cfg)
     for z in (0.9, 1.6, 2.3):
         d, ok = matcher.disparity(_noise_free(cfg, wall_scene(z))[0])

@@ -12,7 +12,7 @@ import torch
 from dds_model.data.io import read_capture
 from dds_model.diagnosis.diagnose import observe, split
 from dds_model.diagnosis.nuisance import HIGHPASS_PX, fit_nuisance, highpass
-from tests.diagnosis.test_diagnose import apply_in_numpy, make_mismatched
+from tests.diagnosis.test_diagnose import apply_in_numpy
 
 
 def test_the_high_pass_removes_a_smooth_field_and_keeps_the_noise():
@@ -38,12 +38,12 @@ def test_the_high_pass_removes_a_smooth_field_and_keeps_the_noise():
     assert float(hp[0][inside].std()) == pytest.approx(want, rel=0.1)
 
 
-def test_the_noise_level_is_the_same_with_and_without_a_deterministic_error(tmp_path):
+def test_the_noise_level_is_the_same_with_and_without_a_deterministic_error(tmp_path, mismatched_effect_capture):
     """The same mismatched capture with and without a depth scale of 2.5 % applied by numpy: the fitted noise
     level moves by less than 5 % (a noise level fitted on the whole residual grows with a deterministic error: the
     previous failed-share term, gross against the nominal depth, counted the scaled pixels as failures), and it is
     above the nominal one (the data's IR is noisier and darker, its pattern the real one)."""
-    plain = make_mismatched(tmp_path / "plain", seed=5)
+    plain = mismatched_effect_capture(tmp_path / "plain")
     scaled = tmp_path / "scaled"
     shutil.copytree(plain, scaled)
     apply_in_numpy(scaled, "depth_scale", {"scale": 1.025})
