@@ -296,19 +296,19 @@ def diagnose(
     compared against that nuisance-absorbed baseline (off by default: see that module for what it cost).
 
     Raises:
-        ConfigError: bad capture folder, sensor, options or data (nothing is written then).
+        ConfigError: bad capture folder, sensor, options or data (``check_inputs``; nothing is written then).
+        DDSError: a tile too large to split a one-frame capture.
     """
     from dds_model.diagnosis.report import write_report
     from dds_model.diagnosis.structure import structure
 
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ConfigError(out, "", "output folder exists and is not empty")
     if tile < 4:
         raise ConfigError("--tile", "", f"must be >= 4 px, got {tile}")
     capture = read_capture(capture_dir)
     source = str(sensor_path) if sensor_path else str(Path(capture_dir) / "sensor.yaml")
     nominal = load_sensor(sensor_path) if sensor_path else capture.sensor
+    check_inputs(capture, nominal, out, sensor_path, tile)
     names = _effect_names(effects, nominal)
     start = time.monotonic()
     obs = observe(capture, nominal, source)
@@ -452,31 +452,30 @@ def _write(out: Path, result: dict, extended: SensorConfig, report) -> None:
         report(tmp)
 
 
-def check_inputs(opts: DiagnoseOptions) -> None:
-    """What ``dds diagnose`` refuses before its minutes of fitting: an output folder that is an input or cannot be
-    written, a tile that leaves one frame no held-out part, measured depth with no pixel in the sensor's range.
+def check_inputs(capture, sensor: SensorConfig, out: Path, sensor_path, tile: int) -> None:
+    """What ``diagnose`` refuses before its minutes of fitting: an output folder that is an input, cannot be written
+    or is not empty, a tile that leaves one frame no held-out part, measured depth with no pixel in the sensor's
+    range (an all-zero capture among them).
 
+    Args:
+        capture: the read capture folder (``data.io.read_capture``).
+        sensor: the nominal sensor; ``sensor_path``: its file when it is not the capture's sensor.yaml, else None.
+        out: the report folder to create.
+        tile: the one-frame checkerboard's tile, px.
     Raises:
         ConfigError: naming the file (or option) and field.
     """
-    capture = read_capture(opts.capture)
-    sensor = load_sensor(opts.sensor) if opts.sensor else capture.sensor
-    # diagnose itself refuses a non-empty folder; here the inputs and the folder's writability.
-    check_outputs([opts.out], [opts.sensor, *input_files(capture)], overwrite=True, folder=True)
+    check_outputs([out], [sensor_path, *input_files(capture)], overwrite=True, folder=True)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(out, "", "output folder exists and is not empty")
     longest = max(capture.sensor.width_px, capture.sensor.height_px)
-    if len(capture.frames) == 1 and opts.tile > longest // 2:
+    if len(capture.frames) == 1 and tile > longest // 2:
         raise DDSError(f"--tile: must be at most {longest // 2} px (half the image's longer side), so that the one "
-                       f"frame splits into fitting and held-out tiles; got {opts.tile}")  # fmt: skip
+                       f"frame splits into fitting and held-out tiles; got {tile}")  # fmt: skip
     depth = np.stack([capture.depth_mm(i) for i in range(len(capture.frames))]).astype(np.float32) / MM_PER_M
     check_valid_depth(capture, depth, sensor)
 
 
 def run_diagnose(opts: DiagnoseOptions) -> Diagnosis:
-    """``dds diagnose``: ``check_inputs``, then ``diagnose``.
-
-    The checks are not inside ``diagnose`` because they come before its own and so decide which error a bad capture
-    gets: an all-zero capture is refused here for its depth range, by ``diagnose`` alone (after ray tracing) for
-    having no comparable pixel; both messages are kept as they are.
-    """
-    check_inputs(opts)
+    """``dds diagnose``: ``diagnose`` with the command line's options (it checks its inputs itself)."""
     return diagnose(opts.capture, opts.out, opts.sensor, opts.tile, opts.seed, opts.effects, nuisance=opts.nuisance)

@@ -144,11 +144,12 @@ def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys
     shutil.copytree(data, empty)
     for png in (empty / "depth").glob("*.png"):
         write_png_u16(png, np.zeros((120, 160), np.uint16))
-    with pytest.raises(ConfigError, match="every pixel invalid"):
+    # diagnose and the command line refuse it alike, before ray tracing: no depth in the sensor's range.
+    with pytest.raises(ConfigError, match="frames.csv.*no pixel of any frame has a depth in the sensor's range"):
         diagnose(empty, tmp_path / "r3")
     assert main(["diagnose", str(empty), "--out", str(tmp_path / "r4")]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "frames.csv" in err
+    assert len(err.splitlines()) == 1 and "frames.csv" in err and "no pixel of any frame has a depth" in err
     assert not any(p.name.startswith(("r1", "r2", "r3", "r4", ".r")) for p in tmp_path.iterdir())
 
 
