@@ -42,7 +42,9 @@ P_MAX = 0.001  # one-sided bootstrap p of the paired gain at or below which an i
 # this floor does not bind; the IR effects that absorb the data's lower signal to noise gained up to 0.28 floors
 # (ir_noise, p 0.0005: named, as the false-positive test allows for IR effects), and the smallest true effect was a
 # 1/8 px lattice at 0.59 floors in the other room (1.70 in the first). It cannot be lowered without naming those IR
-# effects more often, nor raised past ~0.5 without missing that lattice.
+# effects more often, nor raised past ~0.5 without missing that lattice. On the false-positive test's ten nuisance-only
+# captures (``scenarios.NOTHING_HIDDEN``, six of them seeds it was not calibrated on) the best candidate gained at most
+# 0.199 floors (ambient_ir, second room, seed 18, p 0.001): there this minimum, not p, keeps it from being named.
 MIN_EFFECT_OF_FLOOR = 0.25
 BOOTSTRAP_REPLICATES = 2000
 BOOTSTRAP_SEED = 12345
