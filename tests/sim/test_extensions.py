@@ -77,7 +77,7 @@ def test_pattern_blur_keeps_the_mean_and_lowers_the_contrast(cfg):
 
 def test_ambient_ir_lowers_the_contrast_by_one_plus_level(cfg):
     img = torch.rand(1, 1, 10, 10, generator=torch.Generator().manual_seed(1))
-    out = make(cfg, "ambient_ir", level=1.5)(img, None, StageContext())
+    out = make(cfg, "ambient_ir", level=1.5)(img, None, StageContext()).detach()
     assert float(out.std()) == pytest.approx(float(img.std()) / 2.5, rel=1e-5)
 
 
