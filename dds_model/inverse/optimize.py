@@ -4,7 +4,9 @@ Tasks (``TASKS``):
 
 - ``pose-for-precision`` (Fig. 6B): an object (a plane, say, tilted by alpha) is rotated about its own origin to
   minimise the L1 error between its simulated depth and its noise-free depth (on the pixels with depth), averaged
-  over ``NOISE_SEEDS`` fixed noise draws, so the objective is one deterministic function. Gradients run through
+  over ``NOISE_SEEDS`` noise draws, fresh at every step (a stochastic gradient: with the same draws at every step the
+  plane stalls 11 .. 21 deg from fronto-parallel, in minima of those draws); the before / after losses are taken on
+  the same draws (``--seed``). Gradients run through
   the whole simulator: Mitsuba's AD of the hit points (``scene.ObjectMotion``), the pattern lookup, the soft block
   matcher and the depth conversion; the noise-free depth's own dependence on the pose is kept too.
 - ``pattern-for-scene`` (Fig. 6C): the scene stays as it is and the projector's pattern image (every cell's
