@@ -208,11 +208,40 @@ def _frozen_pipeline(sensor: SensorConfig) -> DDSPipeline:
     return pipe
 
 
+class OneScaleAdam(torch.optim.Optimizer):
+    """Adam with one second moment for the whole gradient (its squared norm) instead of one per coordinate.
+
+    Adam divides each coordinate by its own gradient scale, so a direction whose gradient is only noise (a plane's
+    rotation about its own normal) takes steps of lr all the same and random-walks: from 40 deg the plane ended with
+    15 .. 17 deg of spurious in-plane yaw. With one scale, a coordinate moves in proportion to its share of the
+    gradient (those directions stayed within 2 deg, the facing angle as before). A step is about lr in norm.
+    """
+
+    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-12):
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps})
+        self._t, self._v = 0, 0.0
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        params = [p for g in self.param_groups for p in g["params"] if p.grad is not None]
+        b1, b2 = self.param_groups[0]["betas"]
+        self._t += 1
+        self._v = b2 * self._v + (1 - b2) * sum(float((p.grad**2).sum()) for p in params)
+        scale = math.sqrt(self._v / (1 - b2**self._t))
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                m = self.state[p].setdefault("m", torch.zeros_like(p))
+                m.mul_(b1).add_(p.grad, alpha=1 - b1)
+                p.sub_(group["lr"] * m / (1 - b1**self._t) / (scale + group["eps"]))
+
+
 def _optimise_pose_for_precision(problem: Problem, steps: int, lr: float, seed: int):
     pipe = _frozen_pipeline(problem.sensor)
     ms = MitsubaScene(problem.scene)
     rpy = torch.zeros(3, requires_grad=True)
-    opt = torch.optim.Adam([rpy], lr=lr)
+    opt = OneScaleAdam([rpy], lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=LR_FLOOR * lr)
     history = []
     state = {"loss": math.nan}

@@ -4,12 +4,14 @@ precision task's descent towards fronto-parallel, the output folder and the bad-
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import open3d as o3d
 import pytest
 import yaml
 
+from dds_model.base.conventions import rpy_deg_to_matrix
 from dds_model.cli import main
 from dds_model.config import save_sensor
 from dds_model.data.io import CaptureWriter
@@ -176,10 +178,12 @@ def tilted_plane_files(folder, kinect, tilt_deg: float):
 
 
 def test_pose_for_precision_turns_a_tilted_plane_towards_the_camera(tmp_path, kinect):
-    """The shipped preset at 160 x 120: from 40 deg the plane turns towards fronto-parallel and its L1 error falls.
-    Measured: 40 -> 4.2 deg, L1 x0.69 on the same noise draws, in the default 60 steps; the issue's 3 deg and x0.5
-    are not met: the sensor's own noise is most of the L1 at every tilt (fronto 11.9 mm against 17.3 at 40 deg), and
-    within about 5 deg of fronto-parallel the L1 changes by less than its draw-to-draw variation."""
+    """The shipped preset at 160 x 120: from 40 deg the plane turns towards fronto-parallel and its L1 error falls,
+    without a spurious turn about its own normal (which changes nothing the loss sees; per-coordinate Adam let it
+    random-walk to 15 deg). Measured: 40 -> 4.5 deg, L1 x0.69 on the same noise draws, in-plane yaw 1.2 deg, in the
+    default 60 steps; the issue's 3 deg and x0.5 are not met: the sensor's own noise is most of the L1 at every tilt
+    (fronto 11.9 mm against 17.3 at 40 deg), and within about 5 deg of fronto-parallel the L1 changes by less than its
+    draw-to-draw variation."""
     sensor, scene = tilted_plane_files(tmp_path, kinect, 40.0)
     out = tmp_path / "out"
     assert main(["optimize", "--sensor", str(sensor), "--scene", str(scene), "--task", "pose-for-precision",
@@ -188,6 +192,9 @@ def test_pose_for_precision_turns_a_tilted_plane_towards_the_camera(tmp_path, ki
     assert r["facing_angle_before_deg"] == pytest.approx(40.0, abs=1e-6)
     assert r["facing_angle_after_deg"] < 8.0, r
     assert r["loss_ratio"] < 0.8, r
+    pose = yaml.safe_load((out / "scene.yaml").read_text())["objects"][0]["pose"]
+    x_axis = rpy_deg_to_matrix(pose["rotation_rpy_deg"])[:, 0]  # the plane's own x axis, tilted about y only at first
+    assert abs(x_axis[1]) < math.sin(math.radians(5.0)), pose  # no turn of the plane about the view axis
 
 
 def test_pattern_for_scene_cuts_the_error_on_held_out_tilts(tmp_path, kinect):
