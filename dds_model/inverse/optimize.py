@@ -237,29 +237,39 @@ class OneScaleAdam(torch.optim.Optimizer):
                 p.sub_(group["lr"] * m / (1 - b1**self._t) / (scale + group["eps"]))
 
 
+def _descend(opt, lr: float, steps: int, task: str, loss_at, columns, project=None) -> list[dict]:
+    """``steps`` optimiser steps on ``loss_at(step)`` (a scalar tensor) with a cosine decay of lr to LR_FLOOR * lr and
+    a progress line with the L1; ``project()`` (no grad) after each step; returns the history rows (step, loss and
+    ``columns()``, taken before the step)."""
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=LR_FLOOR * lr)
+    history = []
+    state = {"loss": math.nan}
+    for step in progress(range(steps), f"optimize {task}", status=lambda: f"L1 {state['loss'] * 1000:.3f} mm"):
+        opt.zero_grad()
+        loss = loss_at(step)
+        loss.backward()
+        state["loss"] = float(loss.detach())
+        history.append({"step": step, "loss": state["loss"], **columns()})
+        opt.step()
+        sched.step()
+        if project is not None:
+            with torch.no_grad():
+                project()
+    return history
+
+
 def _optimise_pose_for_precision(problem: Problem, steps: int, lr: float, seed: int):
     pipe = _frozen_pipeline(problem.sensor)
     ms = MitsubaScene(problem.scene)
     rpy = torch.zeros(3, requires_grad=True)
-    opt = OneScaleAdam([rpy], lr=lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=LR_FLOOR * lr)
-    history = []
-    state = {"loss": math.nan}
-
-    def line() -> str:
-        return f"L1 {state['loss'] * 1000:.3f} mm"
-
     with torch.no_grad():
         before, first_map = precision_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy), seed)
-    for step in progress(range(steps), "optimize pose-for-precision", status=line):
-        opt.zero_grad()
+
+    def loss_at(step: int) -> torch.Tensor:
         motion = _motion(ms.num_objects, problem.index, rpy)
-        loss, _ = precision_loss(pipe, ms, problem, motion, seed + TRAIN_SEED_OFFSET + 2 * step)
-        loss.backward()
-        state["loss"] = float(loss.detach())
-        history.append({"step": step, "loss": float(loss.detach()), **_rpy_columns(rpy)})
-        opt.step()
-        sched.step()
+        return precision_loss(pipe, ms, problem, motion, seed + TRAIN_SEED_OFFSET + 2 * step)[0]
+
+    history = _descend(OneScaleAdam([rpy], lr=lr), lr, steps, "pose-for-precision", loss_at, lambda: _rpy_columns(rpy))
     with torch.no_grad():
         final, last_map = precision_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy), seed)
     evals = {"loss_before": float(before), "loss_after": float(final)}
@@ -291,24 +301,15 @@ def _optimise_pattern_for_scene(problem: Problem, steps: int, lr: float, seed: i
     held_before, valid_before, first_map = _held_out(pipe, ms, problem, seed)
     with torch.no_grad():
         before, _ = precision_loss(pipe, ms, problem, None, seed)
-    opt = torch.optim.Adam([image], lr=lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=LR_FLOOR * lr)
-    history = []
-    state = {"loss": math.nan}
 
-    def line() -> str:
-        return f"L1 {state['loss'] * 1000:.3f} mm"
+    def loss_at(step: int) -> torch.Tensor:
+        return precision_loss(pipe, ms, problem, None, seed + TRAIN_SEED_OFFSET + 2 * step, HOLE_WEIGHT_M)[0]
 
-    for step in progress(range(steps), "optimize pattern-for-scene", status=line):
-        opt.zero_grad()
-        loss, _ = precision_loss(pipe, ms, problem, None, seed + TRAIN_SEED_OFFSET + 2 * step, HOLE_WEIGHT_M)
-        loss.backward()
-        state["loss"] = float(loss.detach())
-        history.append({"step": step, "loss": float(loss.detach()), "pattern_mean": float(image.detach().mean())})
-        opt.step()
-        sched.step()
-        with torch.no_grad():
-            image.clamp_(0.0, 1.0)  # a projector's pattern is an intensity: projected gradient descent
+    def project() -> None:
+        image.clamp_(0.0, 1.0)  # a projector's pattern is an intensity: projected gradient descent
+
+    history = _descend(torch.optim.Adam([image], lr=lr), lr, steps, "pattern-for-scene", loss_at,
+                       lambda: {"pattern_mean": float(image.detach().mean())}, project)  # fmt: skip
     with torch.no_grad():
         final, _ = precision_loss(pipe, ms, problem, None, seed)
     held_after, valid_after, last_map = _held_out(pipe, ms, problem, seed)
