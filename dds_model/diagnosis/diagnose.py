@@ -1,6 +1,6 @@
 """``dds diagnose DIR --out R`` (DESIGN section 7): what the simulation gets wrong on measured data, and why.
 
-1. Every frame of the capture folder is ray traced once with the nominal sensor (``diagnose_fit.Observed``).
+1. Every frame of the capture folder is ray traced once with the nominal sensor (``fit.Observed``).
 2. The frames are split: with two or more frames, alternate frames fit and are held out (time interleaved, so a drift
    is interpolated, not extrapolated); a single frame is split into a checkerboard of tiles.
 3. The nominal simulation is scored on the held-out part (``discrepancy``: a proper score D, mm, that is lowest when
@@ -232,7 +232,7 @@ def judge(cands: list[Candidate], reference: discrepancy.TileStats, weights) -> 
 
 
 def choose(cands: list[Candidate], floor_mm: float, weights) -> Candidate | None:
-    """The best-ranked significant candidate (``diagnose_rule.significant``), unless another significant one beats it
+    """The best-ranked significant candidate (``rule.significant``), unless another significant one beats it
     significantly by the same paired rule: then that one (the best-ranked of those that do), and so on. The rank's
     penalty per parameter only breaks what the data cannot tell apart; it does not overrule a significant
     difference (a 12-knot depth field 0.62 floors above the nuisance lost on rank to ambient light 0.26 above it)."""
@@ -249,7 +249,7 @@ def choose(cands: list[Candidate], floor_mm: float, weights) -> Candidate | None
 
 def alternatives(win: Candidate, cands: list[Candidate], weights, floor_mm: float) -> list[dict]:
     """The other significant candidates the held-out data does not tell from ``win``: the winner's paired gain over
-    each is not significant by the same rule (``diagnose_rule.significant``). The cause is the best-ranked of
+    each is not significant by the same rule (``rule.significant``). The cause is the best-ranked of
     them, but the data supports each about as well (e.g. a blur, speckle or ambient light: each a loss of the IR's
     signal to noise)."""
     out = []
