@@ -121,7 +121,8 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
 
 def test_ir_noise_full_scale_clips_smoothly():
     from dds_model.config import load_sensor
-    from dds_model.sim.extensions import StageContext, validate_block
+    from dds_model.config.extensions import validate_block
+    from dds_model.sim.extensions import StageContext
     from dds_model.sim.extensions.ir_noise import IRNoise
 
     sensor = load_sensor(PAPER)

@@ -10,7 +10,7 @@ from dds_model.config.coordinates import LINEAR, LOG
 
 # The extensions register themselves when imported (one file per extension, DESIGN section 6): importing them here
 # makes the registry complete whenever the package is imported. Each imports only ``base``.
-from dds_model.sim.extensions import (
+from dds_model.sim.extensions import (  # noqa: F401 - imported to register
     ambient_ir,
     depth_distortion_field,
     depth_scale,
@@ -32,7 +32,6 @@ from dds_model.sim.extensions.base import (
     pixel_grid,
     register,
     registry,
-    validate_block,
 )
 
 __all__ = [
@@ -48,7 +47,4 @@ __all__ = [
     "pixel_grid",
     "register",
     "registry",
-    "validate_block",
 ]
-MODULES_IMPORTED = (ambient_ir, depth_distortion_field, depth_scale, disparity_offset, disparity_quantization,
-                    ir_noise, lens_distortion, pattern_blur, temporal_drift)  # fmt: skip

@@ -79,12 +79,6 @@ class Extension(nn.Module):
         return out
 
     @classmethod
-    def validate(cls, block: dict[str, Any], source: str, field: str) -> dict[str, Any]:
-        """Check a sensor-file block (``field`` is ``extensions.NAME``); returns the parameters with defaults filled
-        in. Raises ConfigError."""
-        return table.validate_block(cls.name, block, source)
-
-    @classmethod
     def prefit_depths(cls, depth_m: torch.Tensor, focal_baseline: float) -> dict:
         """Parameters fitted from measured depths (1-D, m) alone, for those without a gradient; {} by default."""
         return {}
@@ -100,7 +94,7 @@ def register(cls: type[Extension]) -> type[Extension]:
     if cls.name not in table.EXTENSIONS:
         raise ValueError(f"{cls.__name__}: no block {cls.name!r} in dds_model.config.extensions.EXTENSIONS")
     params = table.EXTENSIONS[cls.name].params
-    cls.defaults = {p.key: p.default for p in params}
+    cls.defaults = table.EXTENSIONS[cls.name].defaults
     cls.rows = of_extension(cls.name)
     cls.fittable = {k: (row.coordinate, row.unit) for k, row in cls.rows.items()}
     cls.fit_start = {k: row.fit_start for k, row in cls.rows.items()}
@@ -113,11 +107,6 @@ def register(cls: type[Extension]) -> type[Extension]:
 def registry() -> dict[str, type[Extension]]:
     """Every registered extension, by name, in MODULES order."""
     return {n: REGISTRY[n] for n in MODULES if n in REGISTRY}
-
-
-def validate_block(name: str, block: dict[str, Any], source: str) -> dict[str, Any]:
-    """Validate the sensor file's ``extensions.NAME`` block (``dds_model.config.extensions.validate_block``)."""
-    return table.validate_block(name, block, source)
 
 
 def build(sensor) -> nn.ModuleDict:
