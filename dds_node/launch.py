@@ -216,9 +216,14 @@ def _check_endpoint(f: Fields, key: str, ep: str, allow_remote: bool) -> str:
     if m is None or m["proto"] not in ZENOH_PROTOCOLS or not 1 <= int(m["port"]) <= 65535:
         raise f.error(key, f"expected PROTO/HOST:PORT with PROTO one of {', '.join(ZENOH_PROTOCOLS)} and a port in "
                            f"1..65535, got {brief(ep)}")  # fmt: skip
-    if not allow_remote and not is_loopback(m["host"]):
-        raise f.error(key, f"{m['host']} is not a loopback address; set allow_remote: true to publish beyond this host")
+    require_loopback(f, key, m["host"], allow_remote, "publish beyond this host")
     return ep
+
+
+def require_loopback(f: Fields, key: str, host: str, allow_remote: bool, beyond: str) -> None:
+    """The network rule: ``host`` must be a loopback address unless the launch file sets ``allow_remote``."""
+    if not allow_remote and not is_loopback(host):
+        raise f.error(key, f"{host} is not a loopback address; set allow_remote: true to {beyond}")
 
 
 def _parse_zenoh(f: Fields) -> ZenohOutput:
@@ -235,9 +240,7 @@ def _parse_ros2(f: Fields) -> Ros2Output:
     for i, host in enumerate(peers):
         if not isinstance(host, str) or not _HOST_RE.match(host):
             raise f.error(f"peers[{i}]", f"expected an IP address or a host name, got {brief(host)}")
-        if not allow and not is_loopback(host):
-            raise f.error(f"peers[{i}]", f"{host} is not a loopback address; set allow_remote: true to discover beyond "
-                                         "this host")  # fmt: skip
+        require_loopback(f, f"peers[{i}]", host, allow, "discover beyond this host")
     out = Ros2Output(
         enabled=read_field(f, Ros2Output, "enabled", True),
         domain_id=read_field(f, Ros2Output, "domain_id"),
@@ -264,8 +267,7 @@ def _parse_mcap(f: Fields, base_dir: Path) -> McapOutput:
 def _parse_foxglove(f: Fields) -> FoxgloveOutput:
     allow = read_field(f, FoxgloveOutput, "allow_remote")
     host = read_field(f, FoxgloveOutput, "host")
-    if not allow and not is_loopback(host):
-        raise f.error("host", f"{host} is not a loopback address; set allow_remote: true to serve beyond this host")
+    require_loopback(f, "host", host, allow, "serve beyond this host")
     out = FoxgloveOutput(
         enabled=read_field(f, FoxgloveOutput, "enabled", True),
         host=host,
