@@ -35,20 +35,25 @@ pattern:
   focal_px: 460.0              # emitter focal length in spots: field of view 69 x 57 deg, wider than the camera's
 matching:
   window_px: 2.0               # local soft-argmax: Gaussian window (std, px) around the peak (README: departure)
-  # Validity threshold on the best ZNCC: how the chip gives up on weak or stretched texture. Physics leaves it free:
-  # fitted to the real NYU frame's floor, whose pixels 2.25 .. 4 m have no depth in 8.3 % (0.84 gives 7.7 %, and
-  # per 0.25 m band 3 / 5 / 6 / 10 / 10 / 25 / 24 % against the real 2 / 5 / 6 / 9 / 22 / 24 / 20 %; 0.8 gives 1.3 %,
-  # 0.86 15 %; `dds noise-study`).
+  # Validity threshold on the best ZNCC: how the chip gives up on weak or stretched texture. Physics leaves it free.
+  # Every hole of the real NYU frame's floor is the shadow or occlusion of an object on it (its bare floor has none,
+  # noise_study's nyu_bare_floor_holes); 0.84 leaves 2 % of the simulated bare floor without depth and keeps the
+  # lateral noise at a turned plate's edge within Nguyen's bounds at every angle (0.80 / 0.82: 40 deg at x1.7 / x1.8).
   min_zncc: 0.84
   band_rows: 48                # rows per matching band (A.2)
   # Search the frame's z-buffer range only (paper 3.1.1): keeps the 1/4 px references within 1.5x the cost of a
   # 1/2 px full search (dds bench); changes 0.25 % of the tabletop's pixels.
   zbuffer_range: true
-  # Second pass (paper 4.1's block skewing; dds_model/sim/slope.py): a fronto-parallel block reports the disparity of
-  # its dots' centroid, so on a slanted surface it is off by the slope times a random ~0.8 px; the pass takes the
-  # disparity's slope over 15 x 15 px and removes that. Without it a wall at 1.5 m is x1.43 / x1.59 / x1.93 of
-  # Nguyen at 50 / 60 / 70 deg, where the device stays near its fronto-parallel noise to about 60 deg.
+  # Later passes (paper 4.1's block skewing; dds_model/sim/slant.py): a fronto-parallel 9 x 9 block on a slanted
+  # surface compares dots that no longer line up (at 1.5 m and 70 deg its ends are 1.1 px of disparity apart), so its
+  # ZNCC falls below the threshold on most of such a wall and where it stays above, the dots' layout pulls its
+  # disparity about. Each pixel of a steep neighbourhood is matched again with blocks slanted along the plane fitted
+  # over 15 x 15 px, twice (the second refits the planes on the first's results). With the slope pass alone (the
+  # re-centring of sim/slope.py, the previous preset) a wall at 1.5 m is x1.1 / x1.2 / x1.7 of Nguyen at 50 / 60 / 70
+  # deg with two thirds of the 70 deg wall without depth, and a turned plate's edge x3.3 at 60 deg; the device stays
+  # near its fronto-parallel noise.
   slope_window_px: 15
+  slanted_rematch: true
 postprocess: {kind: none}
 extensions:
   # Landau et al. 2016's IR model in 10-bit counts: speckle ~ Gamma(k, scale) x image, read noise N(-0.126, 10.4).
@@ -62,11 +67,11 @@ extensions:
     speckle_scale: 0.111       # mean k x scale = 0.89 as Landau et al.'s (ZNCC does not see the mean)
     read_mean_counts: -0.126   # Landau et al. 2016
     read_sigma_counts: 10.4    # Landau et al. 2016
-    # Exposure: counts per DDS intensity unit (free: eta_c's units are the paper's). At 6000 the brightest spots of a
-    # white wall read ~2600 counts at 1.5 m and ~500 at 3.5 m, so the read noise matters only near the end of the
-    # range. Chosen on the real NYU frame, whose floor has depth out to 4 m: at 3000 the floor's farthest band is
-    # x1.3 .. 1.4 of the real noise, at 500 the simulation loses the floor beyond 3 m.
-    counts_per_unit: 6000.0
+    # Exposure: counts per DDS intensity unit (free: eta_c's units are the paper's). At 8000 the brightest spots of a
+    # white wall read ~3500 counts at 1.5 m and ~650 at 3.5 m, so the read noise matters only near the end of the
+    # range. Chosen on the real NYU frame, whose floor has depth out to 4 m: at 6000 its farthest band's noise is
+    # x1.2 of the real, at 8000 x1.18, at 500 the simulation loses the floor beyond 3 m.
+    counts_per_unit: 8000.0
     full_scale_counts: 0.0     # no ADC clipping: at this exposure a 10-bit clip would cut the spots beyond 1.5 m
   # The device's 1/8 px disparity lattice with its phase and PrimeSense's mm flooring: the emitted depths are the
   # real device's values (shared/data/kinect_depth_levels: z_mm = floor(1 / (1/1200 - n 0.1042/36000))).

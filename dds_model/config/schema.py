@@ -78,9 +78,9 @@ def string(doc: str, default: Any = REQUIRED, *, choices=None, key="", save_if=N
     return _field("string", default, doc, key=key, choices=choices, save_if=save_if)
 
 
-def boolean(doc: str, default: Any = REQUIRED, *, key=""):
+def boolean(doc: str, default: Any = REQUIRED, *, key="", save_if=None):
     """true or false."""
-    return _field("boolean", default, doc, key=key)
+    return _field("boolean", default, doc, key=key, save_if=save_if)
 
 
 def vector(doc: str, length: int, default: Any = REQUIRED, *, unit="", key="", positive=False, bound=None,

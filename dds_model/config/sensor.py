@@ -98,9 +98,13 @@ class MatchingConfig:
     zbuffer_range: bool = boolean("search only the scene's z-buffer range of disparities (paper 3.1.1)", False)
     eps: float = number("added to the ZNCC variance product (both images standardised first)", 1e-10, lo=0.0,
                         lo_open=True)  # fmt: skip
-    slope_window_px: int = integer("second pass: re-centre each block's disparity on the disparity slope fitted over "
-                                   "this odd window (sim/slope.py); 0: off", 0, unit="px", lo=0, hi=255,
+    slope_window_px: int = integer("later passes' odd window: re-centre each block's disparity on the disparity slope "
+                                   "fitted over it (sim/slope.py), or with slanted_rematch re-match along the plane; "
+                                   "0: off", 0, unit="px", lo=0, hi=255,
                                    save_if=lambda m: m.slope_window_px != 0)  # fmt: skip
+    slanted_rematch: bool = boolean("re-match steep surfaces with blocks slanted along the disparity plane fitted over "
+                                    "slope_window_px, in place of the re-centring (sim/slant.py)", False,
+                                    save_if=lambda m: m.slanted_rematch)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -218,6 +222,9 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
     if sw and (sw % 2 == 0 or sw <= w):
         raise ConfigError(source, "matching.slope_window_px", f"must be 0 or odd and larger than block_size_px ({w}), "
                           f"got {sw}")  # fmt: skip
+    if cfg.matching.slanted_rematch and not sw:
+        raise ConfigError(source, "matching.slanted_rematch", "needs matching.slope_window_px (the window its planes "
+                          "are fitted over), which is 0")  # fmt: skip
     if w >= min(width, height):
         raise ConfigError(source, "block_size_px", f"must be smaller than the image ({width} x {height}), got {w}")
     return cfg

@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from dds_model.base.conventions import matrix_to_rpy_deg, pixel_rays_optical
@@ -22,6 +23,7 @@ RANSAC_ITERATIONS = 400
 RANSAC_INLIER_M = 0.03  # point-to-plane distance of a RANSAC inlier
 FLOOR_BAND_M = 0.05  # a pixel is floor if its depth is within this of the plane's depth along its ray
 FLOOR_SEARCH_FROM_ROW = 240  # the floor is searched for in the lower half of the image
+OBJECT_ABOVE_M = 0.10  # a real depth this far off the floor plane is an object standing on or in front of it
 
 
 def read_nyu_depth(path: Path) -> np.ndarray:
@@ -93,3 +95,21 @@ def _nyu_floor(path: str, seed: int):
     zp = plane_depth(n, d, *z.shape)
     floor = np.isfinite(z) & np.isfinite(zp) & (np.abs(z - zp) < FLOOR_BAND_M)
     return z, zp, floor, n, np.float64(d)
+
+
+def holes_at_objects(z: np.ndarray, zp: np.ndarray, floor: np.ndarray, region: np.ndarray, border: int) -> np.ndarray:
+    """The real frame's floor holes that are not the floor's: each connected patch (8-neighbours) of ``region``
+    pixels without data that touches an object (a real depth more than OBJECT_ABOVE_M off the plane), a pixel outside
+    ``region``'s plane (no plane depth) or the ``border`` px frame. (H, W) bool.
+
+    Such a patch is the shadow or the occlusion of something standing on the floor (in the NYU frame: the pole, the
+    boxes, the chair at the right edge), which a simulation of the bare plane cannot show. In that frame it is every
+    hole: the floor itself has none.
+    """
+    holes = region & ~floor
+    objects = (np.isfinite(z) & np.isfinite(zp) & (np.abs(np.nan_to_num(z - zp)) > OBJECT_ABOVE_M)) | ~np.isfinite(zp)
+    objects[: border + 1], objects[-border - 1 :], objects[:, : border + 1], objects[:, -border - 1 :] = (True,) * 4
+    _, labels = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
+    near = cv2.dilate(objects.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    touching = np.unique(labels[near & holes])
+    return holes & np.isin(labels, touching[touching > 0])

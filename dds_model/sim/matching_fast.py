@@ -45,7 +45,9 @@ from dds_model.sim.matching import (
 )
 
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = (CSRC / "soft_match.cpp", CSRC / "soft_match_backward.cpp")  # compiled into one library
+# Compiled into one library: the matcher's forward and backward, and the later passes' window means and slanted
+# costs (sim/slope.py, sim/slant.py).
+SOURCES = (CSRC / "soft_match.cpp", CSRC / "soft_match_backward.cpp", CSRC / "passes.cpp")
 HEADERS = (CSRC / "soft_match.h",)
 # -ffp-contract=off: a fused multiply-add would round the costs differently from torch's separate ops.
 # -fno-math-errno, -fno-trapping-math: let sqrt vectorise (no value changes: errno and FP flags only).
@@ -55,7 +57,11 @@ CXX_FLAGS = (
 )  # fmt: skip
 KERNELS = {torch.float32: "dds_soft_match_f32", torch.float64: "dds_soft_match_f64"}
 BACKWARD_KERNELS = {torch.float32: "dds_soft_match_backward_f32", torch.float64: "dds_soft_match_backward_f64"}
+WINDOW_KERNELS = {torch.float32: "dds_window_means_f32", torch.float64: "dds_window_means_f64"}
+PLANE_KERNELS = {torch.float32: "dds_local_plane_f32", torch.float64: "dds_local_plane_f64"}
+PASS_KERNELS = {torch.float32: "dds_slant_pass_f32", torch.float64: "dds_slant_pass_f64"}
 KERNEL_ERRORS = {1: "bad block, shift count or window", 2: "a window would read past the references"}
+SLANT_ERRORS = {1: "bad block, n_sub or candidate count"}
 
 
 class FastMatcherUnavailable(DDSError):
@@ -154,6 +160,18 @@ def load_kernel() -> ctypes.CDLL:
         fn = getattr(so, name)
         fn.restype = ctypes.c_int
         fn.argtypes = [ptr] * 16 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
+    for name in WINDOW_KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 2 + [i64] * 4 + [ctypes.c_int]
+    for name in PLANE_KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 3 + [i64] * 5 + [ctypes.c_int] * 2
+    for name in PASS_KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 11 + [i64] * 8 + [ptr, ctypes.c_int]
     return so
 
 
@@ -298,3 +316,72 @@ def fast_soft_block_match(
         geometry = (first_col, n_d, block, eps, gauss)
         _check_rc(kernel(*pointers, *_kernel_scalars(ir.shape, refs_p, geometry, float(beta_t.detach()), threads)))
     return finish_match(disp, peak, block, min_zncc)
+
+
+def fast_window_means(x: torch.Tensor, size: int, threads: int | None = None) -> torch.Tensor:
+    """Means over the size x size window centred on each pixel, zero outside, of (..., H, W) float32 / float64 (no
+    gradients): slope._window_means by running sums in double (``csrc/passes.cpp``), equal to it to float rounding.
+
+    Raises:
+        FastMatcherUnavailable: if the kernel cannot be built, or refuses ``size`` (even).
+    """
+    h, w = int(x.shape[-2]), int(x.shape[-1])
+    src = x.detach().contiguous()
+    out = torch.empty_like(src)
+    kernel = getattr(load_kernel(), WINDOW_KERNELS[src.dtype])
+    rc = kernel(src.data_ptr(), out.data_ptr(), src.numel() // max(h * w, 1), h, w, size,
+                threads or torch.get_num_threads())  # fmt: skip
+    if rc != 0:
+        raise FastMatcherUnavailable(f"window means: kernel refused its input (window {size})")
+    return out
+
+
+def fast_local_plane(disparity: torch.Tensor, valid: torch.Tensor, window: int, centre: bool = True, lag: int = 1,
+                     threads: int | None = None):  # fmt: skip
+    """slope.local_plane by the C++ kernel (no gradients): (g_x, g_y, d_c or None, filled, spread), (B, 1, H, W)
+    each, equal to the torch version's to float rounding.
+
+    Raises:
+        FastMatcherUnavailable: if the kernel cannot be built, or refuses ``window`` (even) or ``lag``.
+    """
+    b, _, h, w = disparity.shape
+    d = disparity.detach().contiguous()
+    m = valid.to(torch.uint8).contiguous()
+    out = torch.empty((5, b, 1, h, w), dtype=d.dtype)
+    kernel = getattr(load_kernel(), PLANE_KERNELS[d.dtype])
+    rc = kernel(d.data_ptr(), m.data_ptr(), out.data_ptr(), b, h, w, window, lag, int(centre),
+                threads or torch.get_num_threads())  # fmt: skip
+    if rc != 0:
+        raise FastMatcherUnavailable(f"local plane: kernel refused its input (window {window})")
+    gx, gy, d_c, filled, spread = out.unbind(0)
+    return gx, gy, d_c if centre else None, filled, spread
+
+
+def fast_slant_pass(ir_s, fine, plane, filled_before, disparity, valid, peak, block: int, n_sub: int, pad: int,
+                    n_cand: int, consts, threads: int | None = None):  # fmt: skip
+    """One pass of slant.rematch_slanted after its plane, by the C++ kernel (no gradients): (disparity, peak),
+    (B, 1, H, W), equal to slant._one_pass's torch path to float rounding.
+
+    Args:
+        ir_s: (B, 1, H, W) standardised image; fine: (H, L) fine reference; plane: local_plane's (g_x, g_y, d_c,
+            filled, spread); filled_before: the previous pass's filled share or None; disparity, valid, peak: the
+            pass's inputs; block, n_sub, pad, n_cand: see slant.slanted_costs; consts: slant.pass_constants.
+    Raises:
+        FastMatcherUnavailable: if the kernel cannot be built, or refuses its input.
+    """
+    dtype = ir_s.dtype
+    b, _, h, w = ir_s.shape
+    with torch.no_grad():
+        ins = [t.detach().to(dtype).contiguous() for t in (ir_s, fine, *plane)]
+        before = None if filled_before is None else filled_before.detach().to(dtype).contiguous()
+        m = valid.to(torch.uint8).contiguous()
+        disp = disparity.detach().to(dtype).clone().contiguous()
+        pk = peak.detach().to(dtype).clone().contiguous()
+        c = (ctypes.c_double * len(consts))(*consts)
+        kernel = getattr(load_kernel(), PASS_KERNELS[dtype])
+        pointers = [t.data_ptr() for t in ins] + [None if before is None else before.data_ptr()]
+        rc = kernel(*pointers, m.data_ptr(), disp.data_ptr(), pk.data_ptr(), b, h, w, int(fine.shape[-1]), block,
+                    n_sub, pad, n_cand, c, threads or torch.get_num_threads())  # fmt: skip
+    if rc != 0:
+        raise FastMatcherUnavailable(f"slanted pass: kernel refused its input ({SLANT_ERRORS.get(rc, rc)})")
+    return disp, pk

@@ -24,9 +24,11 @@ from dds_model.config import SensorConfig, parameters
 from dds_model.sim import extensions
 from dds_model.sim.capture import Capture
 from dds_model.sim.matcher import SoftBlockMatcher
+from dds_model.sim.matching import border_mask
 from dds_model.sim.postprocess import PostProcess
 from dds_model.sim.refine import References
 from dds_model.sim.scene import MitsubaScene
+from dds_model.sim.slant import rematch_slanted
 from dds_model.sim.slope import recentre_on_slope
 
 # A pixel whose centre is more likely shadowed than lit gets no depth (the device sees no pattern there).
@@ -102,6 +104,8 @@ class DDSPipeline(nn.Module):
         self.d_min, self.d_max = cfg.disparity_range
         self.n_d = self.d_max - self.d_min + 1
         m = cfg.matching
+        if m.slanted_rematch and not m.slope_window_px:
+            raise ValueError("matching.slanted_rematch needs matching.slope_window_px (its planes' window), which is 0")
         self.capture = Capture(cfg)
         self.references = References(cfg, self.d_min, self.n_d)
         self.matcher = SoftBlockMatcher(
@@ -210,9 +214,15 @@ class DDSPipeline(nn.Module):
         refs = self.references(self.capture) if refs is None else refs
         m = self.matcher(sensed.ir, refs, window)
         disparity, slope_window = m.disparity, self.cfg.matching.slope_window_px
-        if slope_window:
-            disparity = recentre_on_slope(sensed.ir, disparity, m.valid, self.cfg.block_size_px, slope_window)
-        return Matched(disparity, self.validity(m.valid, disparity, sensed.shadow), m.peak)
+        valid, peak, mc = m.valid, m.peak, self.cfg.matching
+        if mc.slanted_rematch:  # supersedes the slope pass (on gentle slopes it changes the noise by < 2 %)
+            disparity, peak = rematch_slanted(sensed.ir, refs, disparity, valid, peak, self.d_min,
+                                              self.cfg.block_size_px, slope_window, self.matcher.beta, mc.window_px,
+                                              mc.min_zncc, mc.eps)  # fmt: skip
+            valid = border_mask(peak.shape, self.cfg.block_size_px, peak.device) & (peak >= mc.min_zncc)
+        elif slope_window:
+            disparity = recentre_on_slope(sensed.ir, disparity, valid, self.cfg.block_size_px, slope_window)
+        return Matched(disparity, self.validity(valid, disparity, sensed.shadow), peak)
 
     def depth_stage(self, matched: Matched, time_s=None) -> Depth:
         """Stage 4: the matcher's disparity (px) -> depth (m) through the ``disparity`` and ``depth`` extensions."""

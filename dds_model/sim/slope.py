@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from dds_model.sim.matching import box_mean
+from dds_model.sim.matching_fast import fast_local_plane, fast_window_means, kernel_available
 
 # A neighbourhood whose central differences spread by more than this (RMS, px / px) about their mean holds a depth
 # edge: a step of more than about 1.2 px (on a wall the disparity noise makes them spread by 0.02 .. 0.05).
@@ -38,9 +39,24 @@ _TINY = 1e-6
 
 def _window_means(x: torch.Tensor, size: int) -> torch.Tensor:
     """Means over the size x size window centred on each pixel (zero outside), (B, C, H, W): the matcher's box_mean
-    of the zero-padded image. The pass only takes ratios of sums over one window, so means serve as well."""
+    of the zero-padded image. The pass only takes ratios of sums over one window, so means serve as well. Without
+    gradients on CPU the C++ kernel computes them (matching_fast.fast_window_means: the same to float rounding)."""
+    if uses_kernels(x):
+        return fast_window_means(x, size)
     r = size // 2
     return box_mean(F.pad(x, (r, r, r, r)), size)
+
+
+def uses_kernels(*tensors: torch.Tensor) -> bool:
+    """Whether the passes run their C++ kernels on these inputs: nothing needs gradients, not exporting or tracing,
+    CPU float32 / float64, and the kernels build here (matching_fast.kernel_available)."""
+    if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return False
+    if any(t.dtype not in (torch.float32, torch.float64) or t.device.type != "cpu" for t in tensors):
+        return False
+    return kernel_available()
 
 
 def block_centroid(ir: torch.Tensor, block: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -58,6 +74,49 @@ def block_centroid(ir: torch.Tensor, block: int) -> tuple[torch.Tensor, torch.Te
     return (sj - j * total) / (total + _TINY), (si - i * total) / (total + _TINY)
 
 
+def local_plane(disparity: torch.Tensor, valid: torch.Tensor, window: int, centre: bool = True, lag: int = 1):
+    """The plane of each window's valid disparities: (g_x, g_y, d_c, filled, spread), each (B, 1, H, W).
+
+    g_x, g_y: the slopes, px / px, the means of the differences (d(q + lag) - d(q - lag)) / (2 lag) between valid
+    pixels ``lag`` on either side (central differences for lag 1); d_c: the plane's disparity at the window's centre
+    (the valid pixels' mean moved along the slopes from their centroid); filled: the share of valid pixels; spread:
+    the larger of the two differences' variances about their means (a depth edge makes a few large ones). d_c is None
+    with ``centre`` False (three window sums fewer). Without gradients on CPU the C++ kernel computes it
+    (matching_fast.fast_local_plane: the same to float rounding).
+    """
+    if uses_kernels(disparity):
+        return fast_local_plane(disparity, valid, window, centre, lag)
+    m = valid.to(disparity.dtype)
+    d = torch.where(valid, disparity, torch.zeros_like(disparity))
+    pairs, diffs = [], []
+    for dim in (3, 2):  # x then y
+        n, k = d.shape[dim], lag
+        both = m.narrow(dim, 0, n - 2 * k) * m.narrow(dim, 2 * k, n - 2 * k)
+        diff = (d.narrow(dim, 2 * k, n - 2 * k) - d.narrow(dim, 0, n - 2 * k)) * (0.5 / k) * both
+        pad = (k, k, 0, 0) if dim == 3 else (0, 0, k, k)
+        pairs.append(F.pad(both, pad))
+        diffs.append(F.pad(diff, pad))
+    h, width = d.shape[-2:]
+    # Indices from the image's centre: the centroid offsets below are differences of them, kept small for float32.
+    j = (torch.arange(width, dtype=d.dtype, device=d.device) - (width - 1) / 2).view(1, 1, 1, width)
+    i = (torch.arange(h, dtype=d.dtype, device=d.device) - (h - 1) / 2).view(1, 1, h, 1)
+    stacked = [m, *pairs, *diffs, diffs[0] * diffs[0], diffs[1] * diffs[1]]
+    if centre:
+        stacked += [d, m * j, m * i]
+    means = _window_means(torch.cat(stacked, dim=1), window).split(1, dim=1)
+    filled, nx, ny, sx, sy, qx, qy = means[:7]
+    at_least_one = 1.0 / (window * window)  # a window's mean of a count of one
+    nx, ny = nx.clamp_min(at_least_one), ny.clamp_min(at_least_one)
+    gx, gy = sx / nx, sy / ny
+    spread = torch.maximum(qx / nx - gx * gx, qy / ny - gy * gy)
+    d_c = None
+    if centre:
+        sd, sj, si = means[7:]
+        n = filled.clamp_min(at_least_one)
+        d_c = sd / n + gx * (j - sj / n) + gy * (i - si / n)
+    return gx, gy, d_c, filled, spread
+
+
 def local_slope(disparity: torch.Tensor, valid: torch.Tensor, window: int):
     """The disparity's slope over each window: the mean of its central differences between valid neighbours.
 
@@ -66,22 +125,7 @@ def local_slope(disparity: torch.Tensor, valid: torch.Tensor, window: int):
     steeper than MAX_SLOPE. ``trust`` is smooth in the disparities, so a float rounding difference (another runtime,
     another thread count) moves the output by as little.
     """
-    m = valid.to(disparity.dtype)
-    d = torch.where(valid, disparity, torch.zeros_like(disparity))
-    pairs, diffs = [], []
-    for dim in (3, 2):  # x then y
-        n = d.shape[dim]
-        both = m.narrow(dim, 0, n - 2) * m.narrow(dim, 2, n - 2)
-        diff = (d.narrow(dim, 2, n - 2) - d.narrow(dim, 0, n - 2)) * 0.5 * both
-        pad = (1, 1, 0, 0) if dim == 3 else (0, 0, 1, 1)
-        pairs.append(F.pad(both, pad))
-        diffs.append(F.pad(diff, pad))
-    means = _window_means(torch.cat([m, *pairs, *diffs, diffs[0] * diffs[0], diffs[1] * diffs[1]], dim=1), window)
-    filled, nx, ny, sx, sy, qx, qy = means.split(1, dim=1)
-    at_least_one = 1.0 / (window * window)  # a window's mean of a count of one
-    nx, ny = nx.clamp_min(at_least_one), ny.clamp_min(at_least_one)
-    gx, gy = sx / nx, sy / ny
-    spread = torch.maximum(qx / nx - gx * gx, qy / ny - gy * gy)
+    gx, gy, _, filled, spread = local_plane(disparity, valid, window, centre=False)
     trust = torch.clamp((filled - FILLED[0]) / (FILLED[1] - FILLED[0]), 0.0, 1.0)
     trust = trust * torch.sigmoid((EDGE_SPREAD**2 - spread) / (GATE_SOFTNESS[0] * EDGE_SPREAD**2))
     steep = torch.maximum(gx.abs(), gy.abs())

@@ -278,6 +278,9 @@ def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame: str | Path) 
     """The real frame's floor per 0.25 m band of plane depth: the residual spread (depth - plane, on floor pixels) and
     the hole share (no depth, among the pixels that are floor or holes) of the real frame and of the sensor's
     simulation of that plane (NYU Depth V2's intrinsics; the rows above the floor are cropped, rays unchanged).
+    ``*floor_holes``: the same among the ``bare_pixels``, those that are not a real hole at an object (the shadows
+    and occlusions of what stands on the real floor, nyu_frame.holes_at_objects): every real hole of the NYU frame is
+    one, so the real share there is 0 and the bare plane's simulation is measured against the floor itself.
     ``*_local_m`` is the spread of the residual minus its local mean (``local_residual``, NYU_LOCAL_PX), real and
     simulated alike: the device's noise. The whole residual of the real floor also holds the floor's unflatness and the
     unit's smooth depth distortion (its spread drops from 16 .. 27 mm to 9 .. 18 mm, 0.74 .. 1.07 of Nguyen's model at
@@ -312,6 +315,8 @@ def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame: str | Path) 
     sim_keep = floor & sim_ok & (np.abs(np.nan_to_num(sim_r, nan=1.0)) < nyu_frame.FLOOR_BAND_M)
     ray = nyu_frame.rays(*z.shape)
     incidence = np.degrees(np.arccos(np.clip(np.abs(ray @ n) / np.linalg.norm(ray, axis=-1), 0.0, 1.0)))
+    # The real holes at objects (their shadows and occlusions) are left out of the second hole share of both frames.
+    bare = region & ~nyu_frame.holes_at_objects(z, zp, floor, region, b)
     real_local = local_residual(np.nan_to_num(real_r), floor)
     sim_local = local_residual(np.nan_to_num(sim_r), sim_keep)
     rows = []
@@ -332,7 +337,10 @@ def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame: str | Path) 
                          "real_sigma_local_m": real_l, "sigma_local_m": sim_l,
                          "incidence_deg": angle, "nguyen_m": float(nguyen_sigma_m(centre, math.radians(angle))),
                          "real_holes": float(1 - floor[band].mean()),
-                         "holes": float(1 - sim_ok[band].mean())})  # fmt: skip
+                         "holes": float(1 - sim_ok[band].mean()),
+                         "bare_pixels": int((band & bare).sum()),
+                         "real_floor_holes": float(1 - floor[band & bare].mean()),
+                         "floor_holes": float(1 - sim_ok[band & bare].mean())})  # fmt: skip
         lo += NYU_BAND_M
     return rows
 
@@ -456,9 +464,11 @@ def plot(results: dict, quant: list[dict] | None, real: list[dict] | None, out: 
     for label, res in results.items():
         f = res.get("nyu_floor", [])
         if f and first:
-            ax2.plot([r["z_m"] for r in f], [r["real_holes"] * 100 for r in f], "k.:", label="real holes")
+            ax2.plot([r["z_m"] for r in f], [r["real_holes"] * 100 for r in f], "k.:", label="real holes, all")
+            ax2.plot([r["z_m"] for r in f], [r["real_floor_holes"] * 100 for r in f], "kx:",
+                     label="real holes, not at objects")  # fmt: skip
             first = False
-        ax2.plot([r["z_m"] for r in f], [r["holes"] * 100 for r in f], ".:", label=f"holes {label}")
+        ax2.plot([r["z_m"] for r in f], [r["floor_holes"] * 100 for r in f], ".:", label=f"holes {label}")
     ax2.set_ylabel("no depth on the floor (%), dotted")
     ax.set(xlabel="floor depth band centre (m)", ylabel="floor residual spread (mm)", title="real NYU frame's floor")
     ax.legend(fontsize=7, loc="upper left")
@@ -509,6 +519,11 @@ def summary(results: dict) -> dict:
             entry["nyu_floor_holes"] = {
                 "real": float(np.average([r["real_holes"] for r in floor], weights=w)),
                 "sim": float(np.average([r["holes"] for r in floor], weights=w)),
+            }
+            wb = np.array([r["bare_pixels"] for r in floor], dtype=float)
+            entry["nyu_bare_floor_holes"] = {  # the real holes at objects left out (nyu_frame.holes_at_objects)
+                "real": float(np.average([r["real_floor_holes"] for r in floor], weights=wb)),
+                "sim": float(np.average([r["floor_holes"] for r in floor], weights=wb)),
             }
         out[label] = entry
     return out

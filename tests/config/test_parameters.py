@@ -147,7 +147,7 @@ def test_the_key_table_lists_every_key(small):
     assert len(listed) == len(set(listed))
     sensor = every_extension(small).replace(
         pattern=small.pattern.__class__(min_gap_cells=1),  # written only if > 0
-        matching=dataclasses.replace(small.matching, slope_window_px=15),
+        matching=dataclasses.replace(small.matching, slope_window_px=15, slanted_rematch=True),  # written if on
     )
     written = flat_keys(sensor_to_dict(sensor))  # a generated pattern: no pattern.path
     assert written | {"pattern.path"} == set(listed)

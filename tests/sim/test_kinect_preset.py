@@ -67,36 +67,34 @@ def test_the_paper_preset_is_far_too_clean_so_the_test_can_fail():
 
 
 def test_tilted_wall_sigma_z(preset_pipe):
-    """Within [0.7, 1.4] of Nguyen from 0 to 60 deg at 1.5 m (full frame: 0.97 .. 1.16), on the wall's pixels within
-    5 % of z (Nguyen's model is per distance; see noise_study.tilt_row); the slope pass (sim/slope.py) is what keeps
-    50 .. 60 deg there (x1.43 / x1.59 without it). At 70 deg the full frame gives 1.66 (the stretched pattern's ZNCC
-    falls: a third of the wall has no depth): bounded so it cannot get worse unseen."""
-    for alpha in (0.0, 20.0, 40.0, 60.0):
+    """Within [0.7, 1.4] of Nguyen from 0 to 70 deg at 1.5 m (full frame: 0.82 .. 1.02), on the wall's pixels within
+    5 % of z (Nguyen's model is per distance; see noise_study.tilt_row). The slanted re-match (sim/slant.py) is what
+    keeps 50 .. 70 deg there (x1.4 / x1.6 / x1.9 without it, and most of the 70 deg wall without depth)."""
+    for alpha in (0.0, 20.0, 40.0, 60.0, 70.0):
         row = tilt_row(preset_pipe, "preset", 1.5, alpha, seed=2)
         assert row["band_pixels"] > 1000 and 0.7 <= row["sigma_m"] / row["nguyen_m"] <= 1.4, (alpha, row)
-    row = tilt_row(preset_pipe, "preset", 1.5, 70.0, seed=2)
-    assert 1.0 <= row["sigma_m"] / row["nguyen_m"] <= 2.0, row
+        assert row["valid"] > 0.9, (alpha, row)
 
 
 def test_lateral_noise_at_an_edge(kinect):
-    """Nguyen's sigma_L = 0.8 + 0.035 theta / (pi/2 - theta) px: within [0.6, 1.6] up to 40 deg (full frame: 1.15 ..
-    1.33); at 60 deg the full frame measures 3.3 (the turned plate's stretched pattern loses its matches near the
-    edge on some rows and not on others), bounded."""
+    """Nguyen's sigma_L = 0.8 + 0.035 theta / (pi/2 - theta) px: within [0.6, 1.6] from 0 to 60 deg (full frame:
+    1.10 .. 1.47; without the slanted re-match x1.7 / x3.3 at 50 / 60 deg: the turned plate's stretched pattern
+    loses its matches near the edge on some rows and not on others)."""
     pipe = DDSPipeline(kinect).eval()
-    for theta in (0.0, 30.0):
+    for theta in (0.0, 30.0, 50.0, 60.0):
         row = lateral_row(pipe, "preset", theta, seed=3)
         assert row["rows"] > 300 and 0.6 <= row["sigma_l_px"] / row["nguyen_px"] <= 1.6, row
-    row = lateral_row(pipe, "preset", 60.0, seed=3)
-    assert row["sigma_l_px"] / row["nguyen_px"] <= 4.5, row
 
 
 def test_the_real_nyu_floor_spread_and_holes(kinect):
     """The real frame's floor per 0.25 m band, two noise seeds. The device's noise is compared: each residual minus
     its local 31 px mean, real and simulated alike (noise_study.nyu_floor_rows: the real whole residual also holds the
-    floor's unflatness and the unit's smooth distortion). Within 20 % of the real one up to 3.75 m (full frame 1.01 ..
-    1.14), the farthest band (3.75 .. 4 m, the fewest pixels) within 30 % (1.21). The whole residual of a perfect
-    simulated plane must stay below the real floor's. The hole share within 3 points of the real one. Fitted to this
-    frame: the speckle's shape (the local spread) and the ZNCC threshold (the holes); nothing else."""
+    floor's unflatness and the unit's smooth distortion). Within 20 % of the real one in every band (full frame
+    0.96 .. 1.18). The whole residual of a perfect simulated plane must stay below the real floor's. Holes: every hole
+    of the real floor is the shadow or occlusion of an object standing on it (nyu_frame.holes_at_objects: 8.3 % of
+    the floor's pixels, none on the bare floor); on the bare floor the simulation's share must be within 3 points of
+    the real 0 (full frame 1.8 %). Fitted to this frame: the speckle's shape (the local spread) and the exposure (the
+    farthest band); nothing else."""
     assert (SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm").is_file()
     runs = [nyu_floor_rows(kinect, "preset", seed=s, frame=NYU_FRAME) for s in (0, 1)]
     rows = runs[0]
@@ -104,14 +102,35 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
     for i, r in enumerate(rows):
         local = math.sqrt(np.mean([run[i]["sigma_local_m"] ** 2 for run in runs]))
         whole = math.sqrt(np.mean([run[i]["sigma_m"] ** 2 for run in runs]))
-        hi = 1.2 if r["z_m"] < 3.75 else 1.3
-        assert 0.8 <= local / r["real_sigma_local_m"] <= hi, (r, local)
+        assert 0.8 <= local / r["real_sigma_local_m"] <= 1.2, (r, local)
         assert whole < r["real_sigma_m"], (r, whole)
     w = np.array([r["pixels"] for r in rows], dtype=float)
-    real = np.average([r["real_holes"] for r in rows], weights=w)
-    sim = np.average([r["holes"] for r in rows], weights=w)
-    assert abs(sim - real) <= 0.03, (sim, real)
-    assert 0.05 < real < 0.12  # the real frame's own share (8.3 %): the mask is the one the issue measured
+    assert 0.05 < np.average([r["real_holes"] for r in rows], weights=w) < 0.12  # the issue's mask: 8.3 %
+    wb = np.array([r["bare_pixels"] for r in rows], dtype=float)
+    assert wb.sum() > 0.85 * w.sum()
+    real = np.average([r["real_floor_holes"] for r in rows], weights=wb)
+    sim = np.average([run[i]["floor_holes"] for run in runs for i in range(len(rows))], weights=np.tile(wb, 2))
+    assert real == 0.0 and sim <= 0.03, (sim, real)
+
+
+def test_holes_at_objects_on_a_made_frame():
+    """nyu_frame.holes_at_objects on a numpy-made floor: a hole patch beside an object (a block of depth well off the
+    plane) and one at the frame's border are the objects'; a patch enclosed by floor is the floor's own."""
+    from dds_model.data.nyu_frame import holes_at_objects
+
+    zp = np.full((60, 80), 2.0)
+    z = zp + np.random.default_rng(0).normal(0, 0.005, zp.shape)
+    floor = np.ones(zp.shape, dtype=bool)
+    z[10:20, 10:20] = 1.2  # an object in front of the floor
+    floor[10:20, 10:20] = False
+    z[20:26, 10:16] = np.nan  # its shadow, touching it
+    z[40:44, 40:46] = np.nan  # a hole in the bare floor
+    z[30:34, 74:80] = np.nan  # a hole at the frame's right border
+    floor &= np.isfinite(z)
+    region = floor | ~np.isfinite(z)
+    out = holes_at_objects(z, zp, floor, region, border=2)
+    assert out[20:26, 10:16].all() and out[30:34, 74:80].all()
+    assert not out[40:44, 40:46].any() and int(out.sum()) == 36 + 24
 
 
 def test_local_residual_removes_a_smooth_field_and_keeps_fine_noise():

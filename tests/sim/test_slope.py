@@ -75,6 +75,7 @@ def test_the_pass_on_a_rendered_wall(kinect, tilt, gain):
     fronto-parallel wall, where no slope is to be undone, it changes the spread by under 3 %."""
     spreads = []
     for window in (0, 15):
-        cfg = crop(kinect.replace(matching=dataclasses.replace(kinect.matching, slope_window_px=window)))
+        m = dataclasses.replace(kinect.matching, slope_window_px=window, slanted_rematch=False)  # the slope pass alone
+        cfg = crop(kinect.replace(matching=m))
         spreads.append(tilt_row(DDSPipeline(cfg).eval(), "pass", 1.5, tilt, seed=4)["sigma_m"])
     assert gain[0] <= spreads[1] / spreads[0] <= gain[1], spreads

@@ -137,16 +137,20 @@ def test_robust_spread_of_quantised_errors_keeps_the_steps():
 
 
 def test_summary_reports_the_floor_s_local_noise_ratio():
-    """summary() on hand-made rows: the local ratio is the simulated over the real local spread, per band."""
+    """summary() on hand-made rows: the local ratio is the simulated over the real local spread, per band; the hole
+    shares weighted by each band's pixels (the bare floor's by its own pixels)."""
     from dds_model.studies.noise_study import summary
 
     floor = [{"z_m": 2.375, "pixels": 100, "sigma_m": 0.010, "real_sigma_m": 0.016, "sigma_local_m": 0.0096,
-              "real_sigma_local_m": 0.0094, "real_holes": 0.02, "holes": 0.03},
+              "real_sigma_local_m": 0.0094, "real_holes": 0.02, "holes": 0.03, "bare_pixels": 90,
+              "real_floor_holes": 0.0, "floor_holes": 0.01},
              {"z_m": 2.625, "pixels": 300, "sigma_m": 0.012, "real_sigma_m": 0.016, "sigma_local_m": 0.0115,
-              "real_sigma_local_m": 0.0107, "real_holes": 0.05, "holes": 0.05}]  # fmt: skip
+              "real_sigma_local_m": 0.0107, "real_holes": 0.05, "holes": 0.05, "bare_pixels": 210,
+              "real_floor_holes": 0.0, "floor_holes": 0.04}]  # fmt: skip
     res = {"distance": [{"z_m": 1.5, "sigma_m": 0.0035, "nguyen_m": 0.0035, "valid": 1.0}], "tilt": [],
            "lateral": [], "nyu_floor": floor}  # fmt: skip
     s = summary({"s": res})["s"]
     assert s["nyu_floor_local_ratio"] == pytest.approx({"2.375": 0.0096 / 0.0094, "2.625": 0.0115 / 0.0107})
     assert s["nyu_floor_ratio"]["2.375"] == pytest.approx(0.010 / 0.016)
     assert s["nyu_floor_holes"]["sim"] == pytest.approx((0.03 * 100 + 0.05 * 300) / 400)
+    assert s["nyu_bare_floor_holes"] == pytest.approx({"real": 0.0, "sim": (0.01 * 90 + 0.04 * 210) / 300})

@@ -1,0 +1,443 @@
+// Kernels of the later matching passes (dds_model/sim/slope.py, slant.py), forward only: the passes run
+// them when nothing needs gradients, their torch versions otherwise.
+//
+// dds_window_means: means over the s x s window centred on each pixel of a stack of planes, zero outside (slope.py's
+// _window_means: box_mean of the zero-padded image), by running sums in double along rows then down columns.
+//
+// dds_local_plane: slope.local_plane (the channels, their window means and the planes in one call).
+//
+// dds_slant_pass: one whole slanted pass after its plane (slant._one_pass): per pixel the weight, the slanted-block
+// ZNCC costs (the w x w block of the standardised image against the fine reference signal sampled along the pixel's
+// disparity plane, for the K candidates one fine sample apart: slant.slanted_costs's arithmetic in its order, so the
+// costs agree to float rounding), the soft-argmax over the candidates and the blend.
+//
+// Built into the fused matcher's library (matching_fast.py: same flags; no fused multiply-add). Plain C ABI.
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <thread>
+#include <utility>
+#include <vector>
+
+#include "soft_match.h"
+
+namespace {
+
+// Candidates per pixel at most: 2 R n_sub + 1 for n_sub <= 16 and R = 1 px.
+constexpr int64_t MAX_CAND = 33;
+// Rows whose running sums window_means advances together.
+constexpr int64_t ROWS = 8;
+
+// body(i) for i = 0 .. n - 1 on `threads` threads, in chunks of `chunk`.
+template <typename Body>
+void parallel_for(int64_t n, int64_t chunk, int threads, Body body) {
+  std::atomic<int64_t> next{0};
+  auto worker = [&]() {
+    for (int64_t c; (c = next.fetch_add(chunk)) < n;)
+      for (int64_t i = c; i < std::min(n, c + chunk); ++i) body(i);
+  };
+  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, (n + chunk - 1) / chunk)));
+  std::vector<std::thread> pool;
+  for (int i = 1; i < threads; ++i) pool.emplace_back(worker);
+  worker();
+  for (auto &t : pool) t.join();
+}
+
+// Up to dds::GROUP (16) candidates (n_sub <= 7) run as one vector of the fused matcher's (soft_match.h), the rest of
+// its lanes idle.
+constexpr int64_t LANES = dds::GROUP;
+template <typename T>
+using Lane = dds::Vec<T>;
+
+// The ZNCC of each candidate from the block's sums (the torch version's order of operations).
+template <typename T>
+void finish_costs(const T *s, const T *ss, const T *cross, T si, T sii, int64_t block, T eps, int64_t kc,
+                  T *__restrict cost, uint8_t *__restrict inside, bool in) {
+  const T norm = T(1) / static_cast<T>(block * block);
+  const T mean_i = si * norm, var_i = std::max(sii * norm - mean_i * mean_i, T(0));
+  for (int64_t k = 0; k < kc; ++k) {
+    const T mean_r = s[k] * norm;
+    const T var_r = std::max(ss[k] * norm - mean_r * mean_r, T(0));
+    const T cov = cross[k] * norm - mean_i * mean_r;
+    cost[k] = cov / std::sqrt(var_i * var_r + eps);
+  }
+  *inside = in;
+}
+
+// Sums of one block's samples (and of the image's) for every candidate: s, ss, cross in LANES-wide vectors where the
+// candidates fit (kc <= LANES), one by one otherwise. The arithmetic per candidate is the same either way.
+template <typename T>
+void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width, int64_t length, int64_t y, int64_t x,
+                 T d_c, T gx, T gy, int64_t block, int64_t n_sub, int64_t pad, T d_min, T eps, int64_t kc,
+                 T *__restrict cost, uint8_t *__restrict inside) {
+  const int64_t r = block / 2, k_half = (kc - 1) / 2;
+  alignas(64) T s[MAX_CAND + LANES] = {}, ss[MAX_CAND + LANES] = {}, cross[MAX_CAND + LANES] = {};
+  Lane<T> vs = Lane<T>{} + T(0), vss = vs, vcross = vs;
+  const bool lanes = kc <= LANES;
+  T si = 0, sii = 0;
+  bool in = true;
+  const T n = static_cast<T>(n_sub), tail = static_cast<T>(n_sub - 1 - k_half), p = static_cast<T>(pad);
+  auto position = [&](int64_t u, int64_t v) {
+    return n * (p + static_cast<T>(x + u) - d_c - gx * static_cast<T>(u) - gy * static_cast<T>(v) + d_min) + tail;
+  };
+  // The position is affine in (u, v), so its extremes are at the block's corners: where they leave a sample of
+  // margin, every sample of every lane is inside the row (`clear`) and the loop skips its checks.
+  T lo_pos = position(-r, -r), hi_pos = lo_pos;
+  for (const auto &[cu, cv] : {std::pair{-r, r}, std::pair{r, -r}, std::pair{r, r}}) {
+    const T q = position(cu, cv);
+    lo_pos = std::min(lo_pos, q), hi_pos = std::max(hi_pos, q);
+  }
+  const bool clear = lo_pos >= T(1) && hi_pos + static_cast<T>(LANES + 2) <= static_cast<T>(length);
+  for (int64_t v = -r; v <= r; ++v) {
+    const T *__restrict frow = fine + (y + v) * length;
+    const T *__restrict irow = ir + (y + v) * width;
+    for (int64_t u = -r; u <= r; ++u) {
+      const T pos = position(u, v);
+      const T lo_f = std::floor(pos);
+      const T frac = pos - lo_f, keep = T(1) - frac;
+      int64_t lo = static_cast<int64_t>(lo_f);
+      if (!clear && (lo < 0 || lo + kc >= length)) {
+        in = false;
+        lo = std::clamp<int64_t>(lo, 0, length - kc - 1);
+      }
+      const T a = irow[x + u];
+      const T *__restrict f = frow + lo;
+      if (lanes && (clear || lo + LANES + 1 <= length)) {  // the lanes beyond kc read the row's next samples, unused
+        const Lane<T> sample = dds::load(f) * keep + dds::load(f + 1) * frac;
+        vs += sample;
+        vss += sample * sample;
+        vcross += a * sample;
+      } else {
+        for (int64_t k = 0; k < kc; ++k) {
+          const T sample = f[k] * keep + f[k + 1] * frac;
+          s[k] += sample;
+          ss[k] += sample * sample;
+          cross[k] += a * sample;
+        }
+      }
+      si += a;
+      sii += a * a;
+    }
+  }
+  if (lanes)
+    for (int64_t k = 0; k < kc; ++k) s[k] += vs[k], ss[k] += vss[k], cross[k] += vcross[k];
+  finish_costs(s, ss, cross, si, sii, block, eps, kc, cost, inside, in);
+}
+
+// Zero-padded s x s window means of n planes of h x w: row sums, then column sums of those, each a running sum in
+// double (the rounding a running sum gathers over a row stays far below the float32 result's).
+template <typename T>
+int window_means(const void *x_v, void *out_v, int64_t n, int64_t h, int64_t w, int64_t size, int threads) {
+  if (size < 1 || size % 2 == 0) return 1;
+  const auto *x = static_cast<const T *>(x_v);
+  auto *out = static_cast<T *>(out_v);
+  const int64_t r = size / 2;
+  const double norm = 1.0 / static_cast<double>(size * size);
+  std::atomic<int64_t> next{0};
+  auto worker = [&]() {
+    static thread_local std::vector<double> rows, col;  // kept between calls, as local_plane's buffers
+    rows.resize(h * w), col.resize(w);
+    for (int64_t k; (k = next.fetch_add(1)) < n;) {
+      const T *plane = x + k * h * w;
+      // rows[y, j] = sum of x[y, j - r .. j + r]; ROWS rows side by side, so their running sums do not wait on each
+      // other.
+      for (int64_t y0 = 0; y0 < h; y0 += ROWS) {
+        const int64_t nr = std::min<int64_t>(ROWS, h - y0);
+        double acc[ROWS] = {};
+        for (int64_t j = 0; j < std::min(r, w); ++j)
+          for (int64_t q = 0; q < nr; ++q) acc[q] += plane[(y0 + q) * w + j];
+        for (int64_t j = 0; j < w; ++j) {
+          for (int64_t q = 0; q < nr; ++q) {
+            const T *src = plane + (y0 + q) * w;
+            if (j + r < w) acc[q] += src[j + r];
+            rows[(y0 + q) * w + j] = acc[q];
+            if (j - r >= 0) acc[q] -= src[j - r];
+          }
+        }
+      }
+      // Then the same down the columns, a row at a time (col[j]: column j's running sum).
+      std::fill(col.begin(), col.end(), 0.0);
+      for (int64_t y = 0; y < std::min(r, h); ++y)
+        for (int64_t j = 0; j < w; ++j) col[j] += rows[y * w + j];
+      T *dst = out + k * h * w;
+      for (int64_t y = 0; y < h; ++y) {
+        if (y + r < h)
+          for (int64_t j = 0; j < w; ++j) col[j] += rows[(y + r) * w + j];
+        for (int64_t j = 0; j < w; ++j) dst[y * w + j] = static_cast<T>(col[j] * norm);
+        if (y - r >= 0)
+          for (int64_t j = 0; j < w; ++j) col[j] -= rows[(y - r) * w + j];
+      }
+    }
+  };
+  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, n)));
+  std::vector<std::thread> pool;
+  for (int i = 1; i < threads; ++i) pool.emplace_back(worker);
+  worker();
+  for (auto &t : pool) t.join();
+  return 0;
+}
+
+// out[x] = sum of src[x - r .. x + r] (zero outside 0 .. n - 1), r = size / 2: window sums by binary doubling as
+// matching.window_sum (partial sums of 1, 2, 4, ... entries, the binary digits of size picking which to add), in
+// double; every loop runs along x, so it vectorises. scratch: at least 4 (n + size) doubles.
+inline void window_row_impl(const double *padded, int64_t n, int64_t size, std::vector<double> &scratch,
+                            double *out) {
+  const int64_t len = n + size - 1;  // the padded row's length
+  double *part = scratch.data(), *next = part + (len + size);
+  std::copy(padded, padded + len, part);
+  std::fill(out, out + n, 0.0);
+  int64_t span = 1, offset = 0, rem = size, plen = len;
+  while (true) {
+    if (rem & 1) {
+      for (int64_t x = 0; x < n; ++x) out[x] += part[offset + x];
+      offset += span;
+    }
+    rem >>= 1;
+    if (!rem) return;
+    const int64_t m = plen - span;
+    for (int64_t x = 0; x < m; ++x) next[x] = part[x] + part[x + span];
+    std::swap(part, next);
+    plen = m, span *= 2;
+  }
+}
+
+template <typename T>
+void window_row(const T *src, int64_t n, int64_t size, std::vector<double> &scratch, double *out) {
+  const int64_t r = size / 2, len = n + size - 1;
+  double *padded = scratch.data() + 2 * (len + size);
+  std::fill(padded, padded + r, 0.0);
+  for (int64_t x = 0; x < n; ++x) padded[r + x] = static_cast<double>(src[x]);
+  std::fill(padded + r + n, padded + len, 0.0);
+  window_row_impl(padded, n, size, scratch, out);
+}
+
+// slope.local_plane's planes of (B, H, W) disparities d and validity m: out = (g_x, g_y, d_c, filled, spread), each
+// (B, H, W) (d_c left as it is without `centre`). The channels (m, the x / y neighbour pairs and central differences,
+// their squares, and with `centre` d, m j, m i, indices from the image's centre) are window-summed as they are made,
+// a band of rows per task: each row's channels summed along x (a running sum in double) go into a ring of the
+// window's rows and into running column sums, so nothing of the channels' size is written to memory.
+template <typename T>
+int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, int64_t h, int64_t w, int64_t size,
+                int64_t lag, int centre, int threads) {
+  if (size < 1 || size % 2 == 0 || lag < 1 || 2 * lag >= std::min(h, w)) return 1;
+  const auto *disp = static_cast<const T *>(d_v);
+  const auto *valid = static_cast<const uint8_t *>(m_v);
+  auto *out = static_cast<T *>(out_v);
+  const int64_t hw = h * w, nc = centre ? 10 : 7, r = size / 2, band = 64, bands = (h + band - 1) / band;
+  const T ci = static_cast<T>(h - 1) / T(2), cj = static_cast<T>(w - 1) / T(2);
+  const T one = T(1) / static_cast<T>(size * size);  // a window's mean of a count of one
+  const double norm = 1.0 / static_cast<double>(size * size);
+  parallel_for(batch * bands, 1, threads, [&](int64_t task) {
+    const int64_t b = task / bands, y0 = (task % bands) * band, y1 = std::min(h, y0 + band);
+    const T *d = disp + b * hw;
+    const uint8_t *m = valid + b * hw;
+    std::vector<T> ch(nc * w);
+    std::vector<double> ring(size * nc * w), col(nc * w, 0.0);
+    std::vector<T> mrow(3 * w), drow(3 * w);  // rows y - lag, y, y + lag: validity as 0 / 1, d where valid
+    std::vector<double> scratch(4 * (w + size));
+    auto add_row = [&](int64_t y) {  // row y's channels, summed along x, into the ring and the column sums
+      for (int64_t k = 0; k < 3; ++k) {
+        const int64_t yy = y + (k - 1) * lag;
+        T *mr = mrow.data() + k * w, *dr = drow.data() + k * w;
+        if (yy < 0 || yy >= h) {
+          std::fill(mr, mr + w, T(0)), std::fill(dr, dr + w, T(0));
+          continue;
+        }
+        for (int64_t x = 0; x < w; ++x) {
+          const bool ok = m[yy * w + x] != 0;
+          mr[x] = ok ? T(1) : T(0);
+          dr[x] = ok ? d[yy * w + x] : T(0);
+        }
+      }
+      const T *mu = mrow.data(), *mc = mu + w, *md = mc + w, *du = drow.data(), *dc0 = du + w, *dd = dc0 + w;
+      std::fill(ch.begin(), ch.end(), T(0));
+      T *c = ch.data();
+      for (int64_t x = 0; x < w; ++x) c[x] = mc[x];
+      const T half = T(0.5) / static_cast<T>(lag);
+      for (int64_t x = lag; x < w - lag; ++x) {
+        const T both = mc[x - lag] * mc[x + lag];
+        const T diff = (dc0[x + lag] - dc0[x - lag]) * half * both;
+        c[w + x] = both, c[3 * w + x] = diff, c[5 * w + x] = diff * diff;
+      }
+      if (y >= lag && y < h - lag)
+        for (int64_t x = 0; x < w; ++x) {
+          const T both = mu[x] * md[x];
+          const T diff = (dd[x] - du[x]) * half * both;
+          c[2 * w + x] = both, c[4 * w + x] = diff, c[6 * w + x] = diff * diff;
+        }
+      if (centre) {
+        const T i = static_cast<T>(y) - ci;
+        for (int64_t x = 0; x < w; ++x)
+          c[7 * w + x] = dc0[x], c[8 * w + x] = mc[x] * (static_cast<T>(x) - cj), c[9 * w + x] = mc[x] * i;
+      }
+      double *slot = ring.data() + (y % size) * nc * w;
+      for (int64_t k = 0; k < nc; ++k) window_row(ch.data() + k * w, w, size, scratch, slot + k * w);
+      for (int64_t i = 0; i < nc * w; ++i) col[i] += slot[i];
+    };
+    auto drop_row = [&](int64_t y) {
+      const double *slot = ring.data() + (y % size) * nc * w;
+      for (int64_t i = 0; i < nc * w; ++i) col[i] -= slot[i];
+    };
+    for (int64_t y = std::max<int64_t>(0, y0 - r); y < std::min(h, y0 + r); ++y) add_row(y);
+    for (int64_t y = y0; y < y1; ++y) {
+      if (y - r - 1 >= 0) drop_row(y - r - 1);
+      if (y + r < h) add_row(y + r);
+      const int64_t r0 = y * w;
+      T *gx = out + b * hw + r0, *gy = out + (batch + b) * hw + r0, *dc = out + (2 * batch + b) * hw + r0;
+      T *filled = out + (3 * batch + b) * hw + r0, *spread = out + (4 * batch + b) * hw + r0;
+      const T i = static_cast<T>(y) - ci;
+      auto q = [&](int64_t k, int64_t x) { return static_cast<T>(col[k * w + x] * norm); };
+      for (int64_t x = 0; x < w; ++x) {
+        const T nx = std::max(q(1, x), one), ny = std::max(q(2, x), one);
+        const T sx = q(3, x) / nx, sy = q(4, x) / ny;
+        gx[x] = sx, gy[x] = sy, filled[x] = q(0, x);
+        spread[x] = std::max(q(5, x) / nx - sx * sx, q(6, x) / ny - sy * sy);
+        if (centre) {
+          const T n = std::max(q(0, x), one);
+          const T j = static_cast<T>(x) - cj;
+          dc[x] = q(7, x) / n + sx * (j - q(8, x) / n) + sy * (i - q(9, x) / n);
+        }
+      }
+    }
+  });
+  return 0;
+}
+
+// matching.soft_argmax over one pixel's candidates (offsets off, descending): with gauss > 0 the peak is located by
+// a sharp softmax (locate per unit of ZNCC), then weighted by a Gaussian window around it. The exps by the fused
+// matcher's exp_nonpos, all candidates in one vector where they fit (the padding lanes weigh 0).
+template <typename T>
+T soft_argmax_offset(const T *cost, const T *off, int64_t kc, T top, T beta, T gauss, T locate) {
+  using V = dds::Vec<T>;
+  if (kc <= LANES) {
+    alignas(64) T c[LANES], o[LANES];
+    for (int64_t k = 0; k < LANES; ++k) c[k] = k < kc ? cost[k] : top, o[k] = k < kc ? off[k] : T(0);
+    V vc, vo, pad;
+    std::memcpy(&vc, c, sizeof(vc)), std::memcpy(&vo, o, sizeof(vo));
+    for (int64_t k = 0; k < LANES; ++k) pad[k] = k < kc ? T(0) : T(1);
+    auto mean = [&](V logit) {  // sum softmax(logit) o over the real lanes
+      T m = -std::numeric_limits<T>::infinity();
+      for (int64_t k = 0; k < kc; ++k) m = std::max(m, logit[k]);
+      V x = logit - m;
+      x = x > T(0) ? T(0) : x;  // the padding lanes may stand above the real ones' largest; they weigh 0 below
+      V e = dds::exp_nonpos<T>(x);
+      e = pad > T(0) ? T(0) : e;
+      T s0 = 0, s1 = 0;
+      for (int64_t k = 0; k < kc; ++k) s0 += e[k], s1 += e[k] * vo[k];
+      return s1 / s0;
+    };
+    const T located = gauss > 0 ? mean(locate * vc) : T(0);
+    return mean(beta * vc - (vo - located) * (vo - located) * gauss);
+  }
+  T located = 0;
+  if (gauss > 0) {
+    T s0 = 0, s1 = 0;
+    for (int64_t k = 0; k < kc; ++k) {
+      const T e = std::exp(locate * (cost[k] - top));
+      s0 += e, s1 += e * off[k];
+    }
+    located = s1 / s0;
+  }
+  T logit[MAX_CAND], lmax = -std::numeric_limits<T>::infinity();
+  for (int64_t k = 0; k < kc; ++k) {
+    logit[k] = beta * cost[k] - (off[k] - located) * (off[k] - located) * gauss;
+    lmax = std::max(lmax, logit[k]);
+  }
+  T s0 = 0, s1 = 0;
+  for (int64_t k = 0; k < kc; ++k) {
+    const T e = std::exp(logit[k] - lmax);
+    s0 += e, s1 += e * off[k];
+  }
+  return s1 / s0;
+}
+
+// One slanted pass (slant._one_pass after its plane): per pixel inside the border, the weight (slant_weight, times
+// the refill ramp when filled_before is given); where it is > 0 the slanted costs, the local soft-argmax over the
+// candidates (matching.soft_argmax) and the blend into disparity / peak (in place). consts: the module constants
+// and the matcher's, in the order of slant.PASS_CONSTANTS.
+template <typename T>
+int slant_pass(const void *ir_v, const void *fine_v, const void *gx_v, const void *gy_v, const void *dc_v,
+               const void *filled_v, const void *spread_v, const void *before_v, const void *valid_v, void *disp_v,
+               void *peak_v, int64_t batch, int64_t h, int64_t width, int64_t length, int64_t block, int64_t n_sub,
+               int64_t pad, int64_t n_cand, const double *consts, int threads) {
+  if (block % 2 == 0 || block < 1 || n_sub < 1 || n_cand < 1 || n_cand > MAX_CAND || length <= n_cand) return 1;
+  auto in = [](const void *x) { return static_cast<const T *>(x); };
+  const T *ir = in(ir_v), *fine = in(fine_v), *gxs = in(gx_v), *gys = in(gy_v), *dcs = in(dc_v);
+  const T *filled = in(filled_v), *spread = in(spread_v), *before = in(before_v);
+  const auto *valid = static_cast<const uint8_t *>(valid_v);
+  T *disp = static_cast<T *>(disp_v), *peak = static_cast<T *>(peak_v);
+  const T d_min = consts[0], eps = consts[1], beta = consts[2], gauss = consts[3], locate = consts[4];
+  const T min_zncc = consts[5], steep_lo = consts[6], steep_hi = consts[7], fill_lo = consts[8], fill_hi = consts[9];
+  const T edge2 = consts[10], edge_soft = consts[11], max_slope = consts[12], slope_soft = consts[13];
+  const T prefer = consts[14], refill_lo = consts[15], refill_hi = consts[16];
+  const int64_t r = block / 2, k_half = (n_cand - 1) / 2, hw = h * width;
+  auto sigmoid = [](T x) { return T(1) / (T(1) + std::exp(-x)); };
+  auto ramp = [](T x, T lo, T hi) { return std::clamp((x - lo) / (hi - lo), T(0), T(1)); };
+  parallel_for(batch * (h - 2 * r), 4, threads, [&](int64_t task) {
+    const int64_t b = task / (h - 2 * r), y = r + task % (h - 2 * r);
+    const T *ir_b = ir + b * hw;
+    T cost[MAX_CAND], off[MAX_CAND];
+    for (int64_t k = 0; k < n_cand; ++k) off[k] = static_cast<T>(k_half - k) / static_cast<T>(n_sub);
+    for (int64_t x = r; x < width - r; ++x) {
+      const int64_t o = b * hw + y * width + x;
+      const T gx = gxs[o], gy = gys[o], steep = std::max(std::abs(gx), std::abs(gy));
+      if (!(steep > steep_lo) || !(filled[o] > fill_lo)) continue;
+      if (before && !(filled[o] - before[o] > refill_lo)) continue;
+      T weight = ramp(steep, steep_lo, steep_hi) * ramp(filled[o], fill_lo, fill_hi) *
+                 sigmoid((edge2 - spread[o]) / (edge_soft * edge2)) *
+                 sigmoid((max_slope - steep) / (slope_soft * max_slope));
+      if (before) weight *= ramp(filled[o] - before[o], refill_lo, refill_hi);
+      if (!(weight > 0)) continue;
+      uint8_t inside = 1;
+      pixel_costs<T>(ir_b, fine, width, length, y, x, dcs[o], gx, gy, block, n_sub, pad, d_min, eps, n_cand, cost,
+                     &inside);
+      T top = -1;
+      for (int64_t k = 0; k < n_cand; ++k) {
+        if (!inside) cost[k] = T(-1);
+        top = std::max(top, cost[k]);
+      }
+      const T found = soft_argmax_offset(cost, off, n_cand, top, beta, gauss, locate) + dcs[o];
+      const T take = weight * sigmoid((top - peak[o]) / prefer);
+      const T d_new = valid[o] ? disp[o] + take * (found - disp[o]) : found;
+      const T p_new = peak[o] + take * (top - peak[o]);
+      disp[o] = p_new >= min_zncc ? d_new : T(0);
+      peak[o] = p_new;
+    }
+  });
+  return 0;
+}
+
+}  // namespace
+
+#define DDS_PASS_ENTRY(NAME, T)                                                                                   \
+  extern "C" int NAME(const void *ir, const void *fine, const void *gx, const void *gy, const void *dc,              \
+                      const void *filled, const void *spread, const void *before, const void *valid, void *disp,       \
+                      void *peak, int64_t batch, int64_t h, int64_t width, int64_t length, int64_t block,              \
+                      int64_t n_sub, int64_t pad, int64_t n_cand, const double *consts, int threads) {                 \
+    return slant_pass<T>(ir, fine, gx, gy, dc, filled, spread, before, valid, disp, peak, batch, h, width, length,     \
+                         block, n_sub, pad, n_cand, consts, threads);                                                  \
+  }
+
+DDS_PASS_ENTRY(dds_slant_pass_f32, float)
+DDS_PASS_ENTRY(dds_slant_pass_f64, double)
+
+extern "C" int dds_local_plane_f32(const void *d, const void *m, void *out, int64_t batch, int64_t h, int64_t w,
+                                   int64_t size, int64_t lag, int centre, int threads) {
+  return local_plane<float>(d, m, out, batch, h, w, size, lag, centre, threads);
+}
+extern "C" int dds_local_plane_f64(const void *d, const void *m, void *out, int64_t batch, int64_t h, int64_t w,
+                                   int64_t size, int64_t lag, int centre, int threads) {
+  return local_plane<double>(d, m, out, batch, h, w, size, lag, centre, threads);
+}
+extern "C" int dds_window_means_f32(const void *x, void *out, int64_t n, int64_t h, int64_t w, int64_t size,
+                                    int threads) {
+  return window_means<float>(x, out, n, h, w, size, threads);
+}
+extern "C" int dds_window_means_f64(const void *x, void *out, int64_t n, int64_t h, int64_t w, int64_t size,
+                                    int threads) {
+  return window_means<double>(x, out, n, h, w, size, threads);
+}
