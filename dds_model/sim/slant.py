@@ -16,7 +16,7 @@ not run (on the gentle slopes it alone would touch, it changes the noise by < 2 
 
 PASSES passes: each later one refits the planes on the one before and re-matches where a window has gained valid
 pixels (REFILLED): near the edge of a turned plate the first planes rest on few pixels; on a 60 deg plate the edge's
-spread over rows is x2.7 .. 2.8 of Nguyen after one pass and x1.3 .. 1.5 after two (two noise seeds).
+spread over rows is x2.7 .. 2.8 of Nguyen after one pass and x1.4 .. 1.5 after two (two noise seeds).
 
 The references are the n_sub sub-pixel references interleaved into one row signal sampled every 1 / n_sub px of
 disparity (``fine_reference``); a slanted sample lies between two of its samples and is interpolated linearly. All
@@ -45,9 +45,10 @@ from dds_model.sim.slope import EDGE_SPREAD, GATE_SOFTNESS, MAX_SLOPE, local_pla
 
 # Candidates delta = -R .. R around the plane's disparity, every 1 / n_sub px.
 CANDIDATE_RADIUS_PX = 1.0
-# Re-matched where the steeper slope |g| exceeds STEEP[0] px / px (at 1.5 m and b = 7.5 cm: 22 deg), fully from
-# STEEP[1] (45 deg); a fronto-parallel block is as good as a slanted one below.
-STEEP = (0.02, 0.05)
+# Re-matched where the steeper slope |g| exceeds STEEP[0] px / px (at 1.5 m and b = 7.5 cm: 31 deg), fully from
+# STEEP[1] (50 deg); below, a fronto-parallel block is about as good (a wall at 1.5 m and 30 deg: x1.08 of Nguyen
+# either way; from 0.02 the tabletop scene re-matches a sixth more pixels).
+STEEP = (0.03, 0.06)
 # Share of the plane's window that must be valid: none trusted below the first, fully from the second (a steep wall
 # keeps a third of its pixels in the first pass).
 FILLED = (0.15, 0.3)
@@ -56,8 +57,9 @@ PREFER_SOFTNESS = 0.01
 # Passes (see the module doc: a turned plate's edge needs the second).
 PASSES = 2
 # A later pass re-matches a pixel whose window's valid share has grown by more than REFILLED[0] since the pass before,
-# fully from REFILLED[1] (on a wall at 70 deg a first pass fills most of the holes; on a fronto-ish table, few).
-REFILLED = (0.02, 0.05)
+# fully from REFILLED[1]: near a turned plate's edge and on a 70 deg wall the first pass fills most of the holes, on
+# the tabletop scene's gentler slopes a few scattered ones (from 0.02 the second pass costs about twice as much there).
+REFILLED = (0.1, 0.2)
 
 
 def fine_reference(refs: torch.Tensor) -> torch.Tensor:

@@ -71,7 +71,7 @@ void finish_costs(const T *s, const T *ss, const T *cross, T si, T sii, int64_t 
 // Sums of one block's samples (and of the image's) for every candidate: s, ss, cross in LANES-wide vectors where the
 // candidates fit (kc <= LANES), one by one otherwise. The arithmetic per candidate is the same either way.
 template <typename T>
-void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width, int64_t length, int64_t y, int64_t x,
+__attribute__((optimize("fp-contract=fast"))) void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width, int64_t length, int64_t y, int64_t x,
                  T d_c, T gx, T gy, int64_t block, int64_t n_sub, int64_t pad, T d_min, T eps, int64_t kc,
                  T *__restrict cost, uint8_t *__restrict inside) {
   const int64_t r = block / 2, k_half = (kc - 1) / 2;
@@ -181,45 +181,11 @@ int window_means(const void *x_v, void *out_v, int64_t n, int64_t h, int64_t w, 
   return 0;
 }
 
-// out[x] = sum of src[x - r .. x + r] (zero outside 0 .. n - 1), r = size / 2: window sums by binary doubling as
-// matching.window_sum (partial sums of 1, 2, 4, ... entries, the binary digits of size picking which to add), in
-// double; every loop runs along x, so it vectorises. scratch: at least 4 (n + size) doubles.
-inline void window_row_impl(const double *padded, int64_t n, int64_t size, std::vector<double> &scratch,
-                            double *out) {
-  const int64_t len = n + size - 1;  // the padded row's length
-  double *part = scratch.data(), *next = part + (len + size);
-  std::copy(padded, padded + len, part);
-  std::fill(out, out + n, 0.0);
-  int64_t span = 1, offset = 0, rem = size, plen = len;
-  while (true) {
-    if (rem & 1) {
-      for (int64_t x = 0; x < n; ++x) out[x] += part[offset + x];
-      offset += span;
-    }
-    rem >>= 1;
-    if (!rem) return;
-    const int64_t m = plen - span;
-    for (int64_t x = 0; x < m; ++x) next[x] = part[x] + part[x + span];
-    std::swap(part, next);
-    plen = m, span *= 2;
-  }
-}
-
-template <typename T>
-void window_row(const T *src, int64_t n, int64_t size, std::vector<double> &scratch, double *out) {
-  const int64_t r = size / 2, len = n + size - 1;
-  double *padded = scratch.data() + 2 * (len + size);
-  std::fill(padded, padded + r, 0.0);
-  for (int64_t x = 0; x < n; ++x) padded[r + x] = static_cast<double>(src[x]);
-  std::fill(padded + r + n, padded + len, 0.0);
-  window_row_impl(padded, n, size, scratch, out);
-}
-
 // slope.local_plane's planes of (B, H, W) disparities d and validity m: out = (g_x, g_y, d_c, filled, spread), each
-// (B, H, W) (d_c left as it is without `centre`). The channels (m, the x / y neighbour pairs and central differences,
-// their squares, and with `centre` d, m j, m i, indices from the image's centre) are window-summed as they are made,
-// a band of rows per task: each row's channels summed along x (a running sum in double) go into a ring of the
-// window's rows and into running column sums, so nothing of the channels' size is written to memory.
+// (B, H, W) (d_c left as it is without `centre`). The channels (m, the x / y neighbour pairs and differences lag
+// apart, their squares, and with `centre` d, m j, m i, indices from the image's centre) are window-summed as they are
+// made, a band of rows per task: each row's channels summed along x (from prefix sums in double) go into a ring of
+// the window's rows and into running column sums, so nothing of the channels' size is written to memory.
 template <typename T>
 int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, int64_t h, int64_t w, int64_t size,
                 int64_t lag, int centre, int threads) {
@@ -238,7 +204,8 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
     std::vector<T> ch(nc * w);
     std::vector<double> ring(size * nc * w), col(nc * w, 0.0);
     std::vector<T> mrow(3 * w), drow(3 * w);  // rows y - lag, y, y + lag: validity as 0 / 1, d where valid
-    std::vector<double> scratch(4 * (w + size));
+    std::vector<double> prefix(nc * (w + 1), 0.0);  // per channel: prefix[x] = sum of the row's first x entries
+    std::vector<T> means(nc * w);
     auto add_row = [&](int64_t y) {  // row y's channels, summed along x, into the ring and the column sums
       for (int64_t k = 0; k < 3; ++k) {
         const int64_t yy = y + (k - 1) * lag;
@@ -254,8 +221,11 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
         }
       }
       const T *mu = mrow.data(), *mc = mu + w, *md = mc + w, *du = drow.data(), *dc0 = du + w, *dd = dc0 + w;
-      std::fill(ch.begin(), ch.end(), T(0));
-      T *c = ch.data();
+      T *c = ch.data();  // every entry is written below (the pairs' and differences' borders as 0)
+      for (int64_t k : {int64_t(1), int64_t(3), int64_t(5)}) {
+        std::fill(c + k * w, c + k * w + std::min(lag, w), T(0));
+        std::fill(c + k * w + std::max<int64_t>(0, w - lag), c + (k + 1) * w, T(0));
+      }
       for (int64_t x = 0; x < w; ++x) c[x] = mc[x];
       const T half = T(0.5) / static_cast<T>(lag);
       for (int64_t x = lag; x < w - lag; ++x) {
@@ -263,19 +233,30 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
         const T diff = (dc0[x + lag] - dc0[x - lag]) * half * both;
         c[w + x] = both, c[3 * w + x] = diff, c[5 * w + x] = diff * diff;
       }
-      if (y >= lag && y < h - lag)
+      if (y >= lag && y < h - lag) {
         for (int64_t x = 0; x < w; ++x) {
           const T both = mu[x] * md[x];
           const T diff = (dd[x] - du[x]) * half * both;
           c[2 * w + x] = both, c[4 * w + x] = diff, c[6 * w + x] = diff * diff;
         }
+      } else {
+        for (int64_t k : {int64_t(2), int64_t(4), int64_t(6)}) std::fill(c + k * w, c + (k + 1) * w, T(0));
+      }
       if (centre) {
         const T i = static_cast<T>(y) - ci;
         for (int64_t x = 0; x < w; ++x)
           c[7 * w + x] = dc0[x], c[8 * w + x] = mc[x] * (static_cast<T>(x) - cj), c[9 * w + x] = mc[x] * i;
       }
+      // Window sums along x from prefix sums in double (the channels' sums side by side: independent chains).
+      double acc[10] = {};
+      for (int64_t x = 0; x < w; ++x)
+        for (int64_t k = 0; k < nc; ++k) prefix[k * (w + 1) + x + 1] = acc[k] += c[k * w + x];
       double *slot = ring.data() + (y % size) * nc * w;
-      for (int64_t k = 0; k < nc; ++k) window_row(ch.data() + k * w, w, size, scratch, slot + k * w);
+      for (int64_t k = 0; k < nc; ++k) {
+        const double *pk = prefix.data() + k * (w + 1);
+        double *dst = slot + k * w;
+        for (int64_t x = 0; x < w; ++x) dst[x] = pk[std::min(x + r + 1, w)] - pk[std::max<int64_t>(x - r, 0)];
+      }
       for (int64_t i = 0; i < nc * w; ++i) col[i] += slot[i];
     };
     auto drop_row = [&](int64_t y) {
@@ -290,18 +271,21 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
       T *gx = out + b * hw + r0, *gy = out + (batch + b) * hw + r0, *dc = out + (2 * batch + b) * hw + r0;
       T *filled = out + (3 * batch + b) * hw + r0, *spread = out + (4 * batch + b) * hw + r0;
       const T i = static_cast<T>(y) - ci;
-      auto q = [&](int64_t k, int64_t x) { return static_cast<T>(col[k * w + x] * norm); };
+      for (int64_t k = 0; k < nc; ++k)  // this row's window means, as T (the arithmetic below then vectorises)
+        for (int64_t x = 0; x < w; ++x) means[k * w + x] = static_cast<T>(col[k * w + x] * norm);
+      const T *q = means.data();
       for (int64_t x = 0; x < w; ++x) {
-        const T nx = std::max(q(1, x), one), ny = std::max(q(2, x), one);
-        const T sx = q(3, x) / nx, sy = q(4, x) / ny;
-        gx[x] = sx, gy[x] = sy, filled[x] = q(0, x);
-        spread[x] = std::max(q(5, x) / nx - sx * sx, q(6, x) / ny - sy * sy);
-        if (centre) {
-          const T n = std::max(q(0, x), one);
-          const T j = static_cast<T>(x) - cj;
-          dc[x] = q(7, x) / n + sx * (j - q(8, x) / n) + sy * (i - q(9, x) / n);
-        }
+        const T nx = std::max(q[w + x], one), ny = std::max(q[2 * w + x], one);
+        const T sx = q[3 * w + x] / nx, sy = q[4 * w + x] / ny;
+        gx[x] = sx, gy[x] = sy, filled[x] = q[x];
+        spread[x] = std::max(q[5 * w + x] / nx - sx * sx, q[6 * w + x] / ny - sy * sy);
       }
+      if (centre)
+        for (int64_t x = 0; x < w; ++x) {
+          const T n = std::max(q[x], one);
+          const T j = static_cast<T>(x) - cj;
+          dc[x] = q[7 * w + x] / n + gx[x] * (j - q[8 * w + x] / n) + gy[x] * (i - q[9 * w + x] / n);
+        }
     }
   });
   return 0;
