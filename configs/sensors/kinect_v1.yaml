@@ -38,7 +38,7 @@ matching:
   # Validity threshold on the best ZNCC: how the chip gives up on weak or stretched texture. Physics leaves it free.
   # Every hole of the real NYU frame's floor is the shadow or occlusion of an object on it (its bare floor has none,
   # noise_study's nyu_bare_floor_holes); 0.84 leaves 2 % of the simulated bare floor without depth and keeps the
-  # lateral noise at a turned plate's edge within Nguyen's bounds at every angle (0.80 / 0.82: 40 deg at x1.7 / x1.8).
+  # lateral noise at a turned plate's edge within Nguyen's bounds at every angle (0.80 / 0.82: up to x1.8 / x1.7 at 40 deg).
   min_zncc: 0.84
   band_rows: 48                # rows per matching band (A.2)
   # Search the frame's z-buffer range only (paper 3.1.1): keeps the 1/4 px references within 1.5x the cost of a

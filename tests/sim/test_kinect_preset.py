@@ -67,7 +67,7 @@ def test_the_paper_preset_is_far_too_clean_so_the_test_can_fail():
 
 
 def test_tilted_wall_sigma_z(preset_pipe):
-    """Within [0.7, 1.4] of Nguyen from 0 to 70 deg at 1.5 m (full frame: 0.82 .. 1.02), on the wall's pixels within
+    """Within [0.7, 1.4] of Nguyen from 0 to 70 deg at 1.5 m (full frame: 0.82 .. 1.04), on the wall's pixels within
     5 % of z (Nguyen's model is per distance; see noise_study.tilt_row). The slanted re-match (sim/slant.py) is what
     keeps 50 .. 70 deg there (x1.4 / x1.6 / x1.9 without it, and most of the 70 deg wall without depth)."""
     for alpha in (0.0, 20.0, 40.0, 60.0, 70.0):
@@ -78,7 +78,7 @@ def test_tilted_wall_sigma_z(preset_pipe):
 
 def test_lateral_noise_at_an_edge(kinect):
     """Nguyen's sigma_L = 0.8 + 0.035 theta / (pi/2 - theta) px: within [0.6, 1.6] from 0 to 60 deg (full frame:
-    1.10 .. 1.47; without the slanted re-match x1.7 / x3.3 at 50 / 60 deg: the turned plate's stretched pattern
+    1.12 .. 1.52; without the slanted re-match x1.7 / x3.3 at 50 / 60 deg: the turned plate's stretched pattern
     loses its matches near the edge on some rows and not on others)."""
     pipe = DDSPipeline(kinect).eval()
     for theta in (0.0, 30.0, 50.0, 60.0):
@@ -90,10 +90,10 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
     """The real frame's floor per 0.25 m band, two noise seeds. The device's noise is compared: each residual minus
     its local 31 px mean, real and simulated alike (noise_study.nyu_floor_rows: the real whole residual also holds the
     floor's unflatness and the unit's smooth distortion). Within 20 % of the real one in every band (full frame
-    0.96 .. 1.18). The whole residual of a perfect simulated plane must stay below the real floor's. Holes: every hole
+    0.99 .. 1.18). The whole residual of a perfect simulated plane must stay below the real floor's. Holes: every hole
     of the real floor is the shadow or occlusion of an object standing on it (nyu_frame.holes_at_objects: 8.3 % of
     the floor's pixels, none on the bare floor); on the bare floor the simulation's share must be within 3 points of
-    the real 0 (full frame 1.8 %). Fitted to this frame: the speckle's shape (the local spread) and the exposure (the
+    the real 0 (full frame 2.2 %). Fitted to this frame: the speckle's shape (the local spread) and the exposure (the
     farthest band); nothing else."""
     assert (SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm").is_file()
     runs = [nyu_floor_rows(kinect, "preset", seed=s, frame=NYU_FRAME) for s in (0, 1)]
