@@ -215,7 +215,7 @@ class DDSPipeline(nn.Module):
         m = self.matcher(sensed.ir, refs, window)
         disparity, slope_window = m.disparity, self.cfg.matching.slope_window_px
         valid, peak, mc = m.valid, m.peak, self.cfg.matching
-        if mc.slanted_rematch:  # supersedes the slope pass (on gentle slopes it changes the noise by < 2 %)
+        if mc.slanted_rematch:  # supersedes the slope pass (alone on gentle slopes, it changes their noise by <= 3 %)
             disparity, peak = rematch_slanted(sensed.ir, refs, disparity, valid, peak, self.d_min,
                                               self.cfg.block_size_px, slope_window, self.matcher.beta, mc.window_px,
                                               mc.min_zncc, mc.eps)  # fmt: skip

@@ -12,7 +12,7 @@ pixel, then the first pass's local soft-argmax. The plane (d_c, g_x, g_y) is fit
 sensor's ``matching.slope_window_px`` (slope.local_plane, with differences between pixels a block apart: the first
 pass's neighbouring blocks share most of their dots, which flattens the disparity between them and made central
 differences 20 % short of a 60 deg plate's slope), so a steep wall's holes are matched too. With it the slope pass is
-not run (on the gentle slopes it alone would touch, it changes the noise by < 2 %).
+not run (on the gentle slopes it alone would touch, it changes the noise by 3 % at most).
 
 PASSES passes: each later one refits the planes on the one before and re-matches where a window has gained valid
 pixels (REFILLED): near the edge of a turned plate the first planes rest on few pixels; on a 60 deg plate the edge's
@@ -193,7 +193,7 @@ def _one_pass(ir_s, fine, refs_shape, disparity, valid, peak, d_min, block, wind
     gx, gy, d_c, filled, spread = plane
     n_cand = 2 * round(CANDIDATE_RADIUS_PX * n_sub) + 1
     grad_beta = torch.is_tensor(beta) and beta.requires_grad and torch.is_grad_enabled()
-    if uses_kernels(ir_s, disparity, peak, *plane) and not grad_beta:
+    if uses_kernels(ir_s, fine, disparity, peak, *plane) and not grad_beta:
         consts = pass_constants(d_min, eps, beta, window_px, min_zncc)
         d_new, p_new = fast_slant_pass(ir_s, fine, plane, filled_before, disparity, valid, peak, block, n_sub, pad,
                                        n_cand, consts)  # fmt: skip
