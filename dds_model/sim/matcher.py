@@ -9,7 +9,7 @@ from torch import nn
 
 from dds_model.config import MatchingConfig
 from dds_model.sim.matching import MatchResult, soft_block_match
-from dds_model.sim.matching_fast import fast_soft_block_match, kernel_available
+from dds_model.sim.matching_fast import fast_soft_block_match, kernels_apply
 
 
 class SoftBlockMatcher(nn.Module):
@@ -44,11 +44,7 @@ class SoftBlockMatcher(nn.Module):
 
     def uses_fast_path(self, ir: torch.Tensor, refs: torch.Tensor) -> bool:
         """Whether forward would run the fused kernels for these inputs (CPU, float32 / float64, not exporting)."""
-        if not self.fast or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
-            return False
-        if ir.dtype not in (torch.float32, torch.float64) or ir.device.type != "cpu":
-            return False
-        return kernel_available()
+        return self.fast and kernels_apply(ir)
 
     def forward(self, ir: torch.Tensor, refs: torch.Tensor, window=None) -> MatchResult:
         """Match ``ir`` (B, 1, H, W) against ``refs``; ``window`` = (first shift, shifts) restricts the search.

@@ -207,6 +207,16 @@ def kernel_available() -> bool:
     return True
 
 
+def kernels_apply(*tensors: torch.Tensor) -> bool:
+    """Whether the C++ kernels can take these inputs: not exporting or tracing (an export records torch ops), CPU
+    float32 / float64, and the kernels build here (kernel_available)."""
+    if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
+        return False
+    if any(t.dtype not in (torch.float32, torch.float64) or t.device.type != "cpu" for t in tensors):
+        return False
+    return kernel_available()
+
+
 class _FusedSoftMatch(torch.autograd.Function):
     """(disparity, peak) of the fused kernel from the padded image, references and block statistics (the arguments
     of matching._band_reduce, for the whole image); backward by the fused backward kernel, which recomputes each

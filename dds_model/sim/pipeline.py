@@ -24,7 +24,7 @@ from dds_model.config import SensorConfig, parameters
 from dds_model.sim import extensions
 from dds_model.sim.capture import Capture
 from dds_model.sim.matcher import SoftBlockMatcher
-from dds_model.sim.matching import border_mask
+from dds_model.sim.matching import finish_match
 from dds_model.sim.postprocess import PostProcess
 from dds_model.sim.refine import References
 from dds_model.sim.scene import MitsubaScene
@@ -219,7 +219,8 @@ class DDSPipeline(nn.Module):
             disparity, peak = rematch_slanted(sensed.ir, refs, disparity, valid, peak, self.d_min,
                                               self.cfg.block_size_px, slope_window, self.matcher.beta, mc.window_px,
                                               mc.min_zncc, mc.eps)  # fmt: skip
-            valid = border_mask(peak.shape, self.cfg.block_size_px, peak.device) & (peak >= mc.min_zncc)
+            m = finish_match(disparity, peak, self.cfg.block_size_px, mc.min_zncc)  # the matcher's validity rule
+            disparity, valid = m.disparity, m.valid
         elif slope_window:
             disparity = recentre_on_slope(sensed.ir, disparity, valid, self.cfg.block_size_px, slope_window)
         return Matched(disparity, self.validity(valid, disparity, sensed.shadow), peak)

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from dds_model.sim.matching import box_mean
-from dds_model.sim.matching_fast import fast_local_plane, fast_window_means, kernel_available
+from dds_model.sim.matching_fast import fast_local_plane, fast_window_means, kernels_apply
 
 # A neighbourhood whose central differences spread by more than this (RMS, px / px) about their mean holds a depth
 # edge: a step of more than about 1.2 px (on a wall the disparity noise makes them spread by 0.02 .. 0.05).
@@ -48,15 +48,11 @@ def _window_means(x: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def uses_kernels(*tensors: torch.Tensor) -> bool:
-    """Whether the passes run their C++ kernels on these inputs: nothing needs gradients, not exporting or tracing,
-    CPU float32 / float64, and the kernels build here (matching_fast.kernel_available)."""
-    if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
-        return False
+    """Whether the passes run their C++ kernels on these inputs (forward only): nothing needs gradients, and
+    matching_fast.kernels_apply (not exporting, CPU float32 / float64, the kernels build here)."""
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return False
-    if any(t.dtype not in (torch.float32, torch.float64) or t.device.type != "cpu" for t in tensors):
-        return False
-    return kernel_available()
+    return kernels_apply(*tensors)
 
 
 def block_centroid(ir: torch.Tensor, block: int) -> tuple[torch.Tensor, torch.Tensor]:
