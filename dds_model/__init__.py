@@ -22,7 +22,20 @@ torch.
 
 from __future__ import annotations
 
+import os
+import sys
 from typing import TYPE_CHECKING, Any
+
+# onnxruntime, when it is imported, writes a device id and an event queue under ~/.cache/Microsoft and looks up its
+# telemetry host through the machine's resolver, unless ORT_DISABLE_TELEMETRY=1 is set before that import
+# (``onnxruntime.disable_telemetry_events()`` afterwards does not stop it). Every package of the project (``export``,
+# ``dds_node``) imports this one first, so it is set before any onnxruntime import the project makes, in library code
+# and in every process it starts (Ray workers, the node's children inherit the environment). Forced, not defaulted:
+# the project never runs onnxruntime with telemetry on.
+# True when the caller imported onnxruntime with telemetry on before the project could switch it off (a warning is
+# given when the project then creates a session: ``export.ort_backend``).
+ORT_IMPORTED_FIRST = "onnxruntime" in sys.modules and os.environ.get("ORT_DISABLE_TELEMETRY") != "1"
+os.environ["ORT_DISABLE_TELEMETRY"] = "1"
 
 if TYPE_CHECKING:
     from dds_model.base.errors import ConfigError, DDSError, ShapeError

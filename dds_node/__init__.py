@@ -6,3 +6,6 @@ One idea per module: ``launch`` (the launch file), ``trajectory`` (poses and sch
 ``backend`` (torch or onnxruntime renderer), ``node`` (the loop), ``client`` and ``frames`` (the pyrealsense2-like
 reader), ``recover`` (MCAP recovery), ``bench``.
 """
+
+# Imported first: it sets ORT_DISABLE_TELEMETRY=1 before the onnxruntime backend can import onnxruntime.
+import dds_model  # noqa: E402, F401

@@ -8,12 +8,14 @@ the capture and the IR stage (extensions, noise) stay in torch + Mitsuba.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 import torch
 
+import dds_model
 from dds_model.config import SceneConfig, SensorConfig
 from dds_model.data.simulate import Simulator
 from dds_model.sim.pipeline import DDSPipeline, Sensed, SimResult
@@ -26,6 +28,12 @@ def session_options(threads: int | None = None) -> ort.SessionOptions:
     onnxruntime's intra-op threads busy-wait after each run by default: on 2 cores that starves the capture and torch
     stages between runs (a full frame after an onnxruntime run: 194 ms spinning, 143 ms not; the run itself is as fast).
     """
+    if dds_model.ORT_IMPORTED_FIRST:
+        warnings.warn(
+            "onnxruntime was imported before dds_model, so its telemetry is on in this process: set "
+            "ORT_DISABLE_TELEMETRY=1 before importing onnxruntime, or import dds_model first",
+            stacklevel=2,
+        )
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
