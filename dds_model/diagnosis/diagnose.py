@@ -39,7 +39,7 @@ from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import note, progress
 from dds_model.config import SensorConfig, load_sensor, save_sensor
 from dds_model.data.io import check_valid_depth, input_files, read_capture
-from dds_model.diagnosis import discrepancy
+from dds_model.diagnosis import discrepancy, explain
 from dds_model.diagnosis.fit import (
     EVAL_SEED_STREAM,
     FLOOR_SEED_STREAM,
@@ -69,8 +69,10 @@ from dds_model.sim.scene import MitsubaScene
 EXPLAINED_RATIO = 1.5  # nominal held-out score <= this x the floor: the nominal model explains the data
 MAX_NAMED = 3  # effects named in order at most (cause, next, ...)
 PARAM_PENALTY = 0.03  # candidates are ranked by score x (1 + PARAM_PENALTY x fitted parameters)
-REPEATABLE_SHARE = 0.3  # share of the nominal residual's mean square that repeats across frames: a deterministic error
-REPEATABLE_KEPT = 0.7  # ... which a cause must not leave mostly in place
+# A significant candidate is named only where it removes at least this share of one of the structures it predicts
+# (``explain``; ``Extension.explains``) from the residual of the model it extends: the cause is what explains the
+# structure, not what lowers the score most.
+EXPLAIN_MIN = 0.5
 DEFAULT_TILE_PX = 12
 MIN_COMPARABLE = 200  # measured valid pixels in the comparison mask needed to diagnose at all
 
@@ -80,13 +82,20 @@ class Candidate:
     fitted: Fitted
     score: discrepancy.Score
     stats: discrepancy.TileStats
+    structure: explain.Structure | None = None  # the residual's structures with this candidate (``explain``)
     significance: Significance | None = None  # against the model it extends (set by ``judge``)
+    explains: dict | None = None  # share of each structure it predicts that it removes (set by ``judge``)
+
+    @property
+    def explained(self) -> float | None:
+        """The largest share it removes of a structure it predicts (None: none of them is present)."""
+        return explain.explained_share(self.explains or {})
 
     def row(self) -> dict:
         sig = None if self.significance is None else self.significance.as_dict()
         return {"effect": self.fitted.name, "parameters": _round(self.fitted.parameters),
                 "heldout_score_mm": _r(self.score.score_mm), "heldout_rmse_mm": _r(self.score.rmse_mm),
-                "significance": sig, "heldout": self.score.as_dict()}  # fmt: skip
+                "significance": sig, "explains": self.explains, "heldout": self.score.as_dict()}  # fmt: skip
 
 
 def _r(x: float, nd: int = 2):
@@ -137,9 +146,10 @@ class Diagnosis:
     heldout_frames: list[int]  # frame indices they were scored on
     split: str  # how the frames were split (alternate frames, or a checkerboard of tiles)
     criterion: dict  # the decision rule's constants (``rule.criterion`` plus this module's)
-    structure: dict  # the residual's structure (``structure.structure``)
-    rejected: dict | None = None  # a best candidate rejected for leaving the repeatable residual; None: not in JSON
-    correlates_with: str | None = None  # with "unexplained": the factor the residual correlates with most, else None
+    structure: dict  # the residual's structure (``structure.structure``, plus ``explained``: ``explain`` measures)
+    remainder: dict  # what the last named model leaves: {"unexplained", "correlates_with", "r2", "excess_over_floor"}
+    rejected: list | None = None  # significant candidates not named: they do not remove their structure; None: absent
+    correlates_with: str | None = None  # the factor an unexplained residual (or remainder) lies along most, else None
 
     def to_dict(self) -> dict:
         """The mapping of diagnosis.json: every field in order, ``rejected`` and ``correlates_with`` only when set."""
@@ -217,26 +227,47 @@ def rank(c: Candidate) -> float:
     return s * (1 + PARAM_PENALTY * c.fitted.n_params) if math.isfinite(s) else math.inf
 
 
-def fit_all(names, nominal, base, obs, fit_part, held_part, seed, label) -> list[Candidate]:
+def fit_all(names, nominal, base, obs, fit_part, held_part, seed, label, maps) -> list[Candidate]:
     out = []
     for name in progress(names, label):
         fitted = fit(name, nominal, base, obs, fit_part, seed)
         pipe = DDSPipeline(sensor_with(nominal, fitted.blocks)).eval()
-        out.append(Candidate(fitted, *evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)))
+        score, stats, sim = evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)
+        structure = explain.measure(obs, maps, held_part.frames, held_part.mask, sim, score)
+        out.append(Candidate(fitted, score, stats, structure))
     return sorted(out, key=rank)
 
 
-def judge(cands: list[Candidate], reference: discrepancy.TileStats, weights) -> list[Candidate]:
-    """The candidates with their paired significance against the reference model's held-out statistics."""
-    return [replace(c, significance=paired(reference, c.stats, weights)) for c in cands]
+def judge(cands: list[Candidate], reference: Candidate, weights) -> list[Candidate]:
+    """The candidates with their paired significance against the reference model's held-out statistics and the
+    share of each structure they predict that they remove from its residual."""
+    out = []
+    for c in cands:
+        predicted = extensions.registry()[c.fitted.name].explains
+        shares = explain.removed(reference.structure, c.structure, predicted)
+        out.append(replace(c, significance=paired(reference.stats, c.stats, weights), explains=shares))
+    return out
 
 
-def choose(cands: list[Candidate], floor_mm: float, weights) -> Candidate | None:
-    """The best-ranked significant candidate (``rule.significant``), unless another significant one beats it
-    significantly by the same paired rule: then that one (the best-ranked of those that do), and so on. The rank's
+def confirmed(c: Candidate) -> bool:
+    """Significant by the rule's terms is not enough: the candidate removes at least EXPLAIN_MIN of a structure it
+    predicts."""
+    return c.explained is not None and c.explained >= EXPLAIN_MIN
+
+
+def choose(cands: list[Candidate], floor_mm: float, weights, dominant: str | None = None) -> Candidate | None:
+    """The best-ranked significant, confirmed candidate (``rule.significant``, ``confirmed``), unless another beats
+    it significantly by the same paired rule: then that one (the best-ranked of those that do), and so on. The rank's
     penalty per parameter only breaks what the data cannot tell apart; it does not overrule a significant
-    difference (a 12-knot depth field 0.62 floors above the nuisance lost on rank to ambient light 0.26 above it)."""
-    ok = [c for c in cands if significant(c.significance, floor_mm)]
+    difference (a 12-knot depth field 0.62 floors above the nuisance lost on rank to ambient light 0.26 above it).
+
+    ``dominant``: the factor along which the reference residual has most structure (``Structure.dominant``). A
+    candidate that predicts it and removes at least EXPLAIN_MIN of it outranks those that only lower the score (a
+    disparity offset lowers the mean error of a drifting capture, but leaves its time ramp)."""
+    ok = [c for c in cands if significant(c.significance, floor_mm) and confirmed(c)]
+    if dominant is not None:
+        first = [c for c in ok if (c.explains or {}).get(dominant) is not None and c.explains[dominant] >= EXPLAIN_MIN]
+        ok = first or ok
     if not ok:
         return None
     win = min(ok, key=rank)
@@ -248,19 +279,26 @@ def choose(cands: list[Candidate], floor_mm: float, weights) -> Candidate | None
 
 
 def alternatives(win: Candidate, cands: list[Candidate], weights, floor_mm: float) -> list[dict]:
-    """The other significant candidates the held-out data does not tell from ``win``: the winner's paired gain over
-    each is not significant by the same rule (``rule.significant``). The cause is the best-ranked of
-    them, but the data supports each about as well (e.g. a blur, speckle or ambient light: each a loss of the IR's
-    signal to noise)."""
+    """The other significant, confirmed candidates the held-out data does not tell from ``win``: the winner's
+    paired gain over each is not significant by the same rule (``rule.significant``). The cause is the best-ranked
+    of them, but the data supports each about as well (e.g. a blur, speckle or ambient light: each a loss of the
+    IR's signal to noise)."""
     out = []
     for c in cands:
-        if c is win or not significant(c.significance, floor_mm):
+        if c is win or not (significant(c.significance, floor_mm) and confirmed(c)):
             continue
         sig = paired(c.stats, win.stats, weights)
         if not significant(sig, floor_mm):
             out.append({"effect": c.fitted.name, "parameters": _round(c.fitted.parameters),
                         "heldout_score_mm": _r(c.score.score_mm), "winner_gain_over_it": sig.as_dict()})  # fmt: skip
     return out
+
+
+def unconfirmed(cands: list[Candidate], floor_mm: float) -> list[dict]:
+    """The significant candidates not named because they do not remove the structure they predict."""
+    return [{"effect": c.fitted.name, "why": "does not remove the structure it predicts", "explains": c.explains,
+             "heldout_score_mm": _r(c.score.score_mm), "significance": c.significance.as_dict()}
+            for c in cands if significant(c.significance, floor_mm) and not confirmed(c)]  # fmt: skip
 
 
 def unnamed_cause(before: float, floor: float, excess: Significance) -> str:
@@ -271,19 +309,53 @@ def unnamed_cause(before: float, floor: float, excess: Significance) -> str:
     return "unexplained"
 
 
-def leaves_repeatable(rep: dict) -> bool:
-    """True when most of the nominal residual repeats from frame to frame (a deterministic error: share >=
-    REPEATABLE_SHARE) and the extended model keeps most of it (>= REPEATABLE_KEPT). Needs two frames or more."""
-    before, after, total = rep["before"], rep["after"], rep["total_before"]
-    if before is None or after is None or not total:
-        return False
-    return before >= REPEATABLE_SHARE * total and after >= REPEATABLE_KEPT * before
+@dataclass(frozen=True)
+class Rounds:
+    """What the rounds of fitting found: every round's judged candidates and the effects named, in order."""
+
+    rounds: list[list[Candidate]]
+    named: list[Candidate]
+    alike: list[list[dict]]  # per named effect, the candidates the data does not tell from it
+    unconfirmed: list[dict]  # the first round's significant candidates that do not explain their structure
 
 
-def candidate_floor(nominal, c: Candidate | None, obs, part, seed) -> discrepancy.Score | None:
-    if c is None:
-        return None
-    return floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, part, seed)
+def name_effects(names, nominal, nominal_c: Candidate, obs, fit_part, held_part, seed, weights, floor_mm, maps):
+    """Rounds: fit every candidate on top of the effects named so far and name the best significant, confirmed one
+    (``choose``, against the residual structure of the model it extends); the next round refits only the
+    candidates that were significant in this one (an effect that does not help on its own is not tried on top: a
+    stated shortcut that saves most of the later rounds)."""
+    rounds, named, alike = [], [], []
+    reference, names_left, base = nominal_c, names, {}
+    for k in range(MAX_NAMED):
+        label = "diagnose" if k == 0 else f"effect {k + 1} on top"
+        fitted = fit_all(names_left, nominal, base, obs, fit_part, held_part, seed, label, maps)
+        cands = judge(fitted, reference, weights)
+        rounds.append(cands)
+        win = choose(cands, floor_mm, weights, reference.structure.dominant())
+        if win is None:
+            break
+        named.append(win)
+        alike.append(alternatives(win, cands, weights, floor_mm))
+        reference, base = win, win.fitted.blocks
+        names_left = [c.fitted.name for c in cands if c is not win and significant(c.significance, floor_mm)]
+        if not names_left:
+            break
+    first = unconfirmed(rounds[0], floor_mm) if rounds else []
+    return Rounds(rounds, named, alike, first)
+
+
+def remainder(last: Candidate, last_floor, weights, floor_mm: float) -> dict:
+    """What the last model (the nominal one, or the last named effect on top of it) leaves: its paired excess over
+    its own floor and, where that is significant, "unexplained" with the factor its residual's structure lies
+    along most (``explain.Structure.dominant``)."""
+    floor_score_, floor_stats = last_floor
+    excess = paired(last.stats, floor_stats, weights)
+    left = significant(excess, floor_mm) and last.score.score_mm > EXPLAINED_RATIO * floor_score_.score_mm
+    factor = last.structure.dominant() if left else None
+    r2 = None
+    if factor is not None and last.structure.total_mm2 > 0:
+        r2 = round(last.structure.along_mm2[factor] / last.structure.total_mm2, 3)
+    return {"unexplained": bool(left), "correlates_with": factor, "r2": r2, "excess_over_floor": excess.as_dict()}
 
 
 def diagnose(
@@ -300,7 +372,7 @@ def diagnose(
         DDSError: a tile too large to split a one-frame capture.
     """
     from dds_model.diagnosis.report import write_report
-    from dds_model.diagnosis.structure import structure
+    from dds_model.diagnosis.structure import factor_maps, structure
 
     out = Path(out)
     if tile < 4:
@@ -313,6 +385,7 @@ def diagnose(
     start = time.monotonic()
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
+    maps = factor_maps(obs, nominal)
     note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - start:.0f} s); scoring the nominal "
          f"model on frames {held_part.frames}")  # fmt: skip
     nominal_score = evaluate(DDSPipeline(nominal).eval(), obs, held_part, seed, STAT_TILE_PX)[0]
@@ -322,7 +395,9 @@ def diagnose(
         nominal = fitted_nuisance.sensor  # from here on "nominal" is the nuisance-absorbed baseline
         nuisance_row = {"parameters": fitted_nuisance.parameters}
     pipe = DDSPipeline(nominal).eval()
-    before, before_stats = evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)
+    before, before_stats, before_sim = evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)
+    before_c = Candidate(Fitted("nominal", {}, {}, 0), before, before_stats,
+                         explain.measure(obs, maps, held_part.frames, held_part.mask, before_sim, before))  # fmt: skip
     floor, floor_stats = floor_score(pipe, obs, held_part, seed)
     if nuisance_row is not None:
         nuisance_row["heldout_score_mm"] = {"nominal": _r(nominal_score.score_mm), "nuisance": _r(before.score_mm)}
@@ -332,35 +407,20 @@ def diagnose(
     units = before_stats.crps_sum.size // len(held_part.frames)
     weights = bootstrap_weights(len(held_part.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
     excess = paired(before_stats, floor_stats, weights)  # how far above its floor the nominal model is
-    # Rounds: fit every candidate on top of the effects named so far, name the best significant one; the next round
-    # refits only the candidates that were significant in this one (an effect that does not help on its own is not
-    # tried on top: a stated shortcut that saves most of the later rounds).
-    rounds, named, alike = [], [], []
-    reference, names_left, base = before_stats, names, {}
-    for k in range(MAX_NAMED):
-        label = "diagnose" if k == 0 else f"effect {k + 1} on top"
-        cands = judge(fit_all(names_left, nominal, base, obs, fit_part, held_part, seed, label), reference, weights)
-        rounds.append(cands)
-        win = choose(cands, floor.score_mm, weights)
-        if win is None:
-            break
-        named.append(win)
-        alike.append(alternatives(win, cands, weights, floor.score_mm))
-        reference, base = win.stats, win.fitted.blocks
-        names_left = [c.fitted.name for c in cands if c is not win and significant(c.significance, floor.score_mm)]
-        if not names_left:
-            break
-    named_floors = [floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, held_part, seed)[0]
+    found = name_effects(names, nominal, before_c, obs, fit_part, held_part, seed, weights, floor.score_mm, maps)
+    named = found.named
+    named_floors = [floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, held_part, seed)
                     for c in named]  # fmt: skip
     cause = named[0].fitted.name if named else unnamed_cause(before.score_mm, floor.score_mm, excess)
     winner = named[0] if named else None
-    final_blocks = named[-1].fitted.blocks if named else {}
-    extended = sensor_with(nominal, final_blocks)
+    extended = sensor_with(nominal, named[-1].fitted.blocks if named else {})
     after = named[-1].score if named else before
-    after_floor = named_floors[-1] if named else floor
+    after_floor = named_floors[-1][0] if named else floor
+    left = remainder(named[-1] if named else before_c, named_floors[-1] if named else (floor, floor_stats), weights,
+                     floor.score_mm)  # fmt: skip
     chain = []
     prev, prev_floor = before, floor
-    for c, c_floor, alt in zip(named, named_floors, alike, strict=True):
+    for c, (c_floor, _), alt in zip(named, named_floors, found.alike, strict=True):
         chain.append({**c.row(), "gain": _r(_gain(prev, c.score, prev_floor, c_floor), 3), "alternatives": alt})
         prev, prev_floor = c.score, c_floor
     note(f"diagnose: named {[c.fitted.name for c in named] or cause} ({time.monotonic() - start:.0f} s); residual "
@@ -370,13 +430,13 @@ def diagnose(
         sim_before = simulate(pipe, obs, every, seed + EVAL_SEED_STREAM)[:2]
         sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
     residual, arrays = structure(obs, nominal, sim_before, sim_after, held_part)
-    rejected = None
-    if winner is not None and leaves_repeatable(residual["repeatable_mm2"]):
-        # The winner fits the distribution but leaves the frame-to-frame repeatable residual: it absorbed a
-        # deterministic error as noise. Not a cause; the extended sensor stays nominal.
-        rejected = {"effect": winner.fitted.name, "why": "leaves the repeatable residual",
-                    "heldout_score_mm": _r(after.score_mm), "gain": chain[0]["gain"]}  # fmt: skip
-        cause, winner, chain, after, after_floor, extended = "unexplained", None, [], before, floor, nominal
+    residual["explained"] = {"nominal": before_c.structure.as_dict(),
+                             **{c.fitted.name: c.structure.as_dict() for c in named}}  # fmt: skip
+    correlates = None
+    if cause == "unexplained":
+        correlates = before_c.structure.dominant() or residual["correlations"][0]["factor"]
+    elif named and left["unexplained"]:
+        correlates = left["correlates_with"]
     result = Diagnosis(
         cause=cause,
         parameters=_round(winner.fitted.parameters) if winner else {},
@@ -399,23 +459,25 @@ def diagnose(
             "floor": floor.as_dict(),
             "floor_after": after_floor.as_dict(),
         },
-        candidates=[c.row() for c in rounds[0]],
+        candidates=[c.row() for c in found.rounds[0]] if found.rounds else [],
         named=chain,
         next=chain[1] if len(chain) > 1 else None,
-        next_candidates=[c.row() for c in rounds[1]] if len(rounds) > 1 else [],
+        next_candidates=[c.row() for c in found.rounds[1]] if len(found.rounds) > 1 else [],
         fit_frames=fit_part.frames,
         heldout_frames=held_part.frames,
         split=how,
         criterion={
             **criterion(),
             "explained_ratio": EXPLAINED_RATIO,
+            "explain_min": EXPLAIN_MIN,
             "param_penalty": PARAM_PENALTY,
             "max_named": MAX_NAMED,
             "tile_px": tile,
         },
         structure=residual,
-        rejected=rejected,
-        correlates_with=residual["correlations"][0]["factor"] if cause == "unexplained" else None,
+        remainder=left,
+        rejected=found.unconfirmed or None,
+        correlates_with=correlates,
     )
     _write(out, result.to_dict(), extended, lambda d: write_report(d, result.to_dict(), arrays, obs))
     return result

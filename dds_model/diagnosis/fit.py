@@ -20,7 +20,6 @@ import torch
 
 from dds_model.config import SensorConfig
 from dds_model.diagnosis import discrepancy
-from dds_model.diagnosis.discrepancy import Score, TileStats
 from dds_model.sim import extensions
 from dds_model.sim.matching import border_mask
 from dds_model.sim.pipeline import Captured, DDSPipeline, Sensed
@@ -147,14 +146,15 @@ def _simulate_cached(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: 
     return torch.cat(depth, 1), torch.cat(valid, 1), None
 
 
-def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int, tile: int) -> tuple[Score, TileStats]:
-    """The discrepancy on ``part`` with fixed noise draws (the same for every candidate), and its per-tile sums
-    (``tile`` px) for the paired comparison of ``diagnose_rule``."""
+def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int, tile: int):
+    """The discrepancy on ``part`` with fixed noise draws (the same for every candidate), its per-tile sums (``tile``
+    px) for the paired comparison of ``diagnose_rule``, and the simulation scored: (Score, TileStats, (depth,
+    valid)), depth and validity (F, DRAWS, H, W)."""
     with torch.no_grad():
         depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
     f = part.frames
     args = (obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], obs.mask[f] & part.mask)
-    return discrepancy.score(*args), discrepancy.tile_stats(*args, tile)
+    return discrepancy.score(*args), discrepancy.tile_stats(*args, tile), (depth, valid)
 
 
 def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig) -> dict:

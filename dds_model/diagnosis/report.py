@@ -107,8 +107,7 @@ def _params(p: dict) -> str:
 
 def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
     """Write out/report.md and its figures."""
-    rejected = result.get("rejected")
-    after_label = f"rejected {rejected['effect']}" if rejected else "extended model"
+    after_label = "extended model"
     residual_maps(out / "residual_maps.png", arrays, result["heldout_frames"], after_label)
     error_curves(out / "error_curves.png", arrays)
     candidate_bars(out / "candidates.png", result)
@@ -131,18 +130,12 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
                      f"{result['criterion']['explained_ratio']}x of the floor ({rm['floor']} mm, the score of one "
                      "nominal simulation against another).")  # fmt: skip
     elif cause == "unexplained":
-        top = st["correlations"][0]
+        top = next(c for c in st["correlations"] if c["factor"] == result["correlates_with"])
         lines.append(f"**Unexplained**: the nominal model misses the data (held-out score {rm['before']} mm, floor "
                      f"{rm['floor']} mm; excess z {result['excess_over_floor']['z']}) and no registered extension "
-                     "improves on it significantly. The residual correlates most with "
-                     f"**{top['factor']}** (binned medians explain {top['r2_before']:.0%} of its variance); see the "
-                     "curves below.")  # fmt: skip
-        if result.get("rejected"):
-            rep = st["repeatable_mm2"]
-            lines.append(f"\nThe best candidate, `{result['rejected']['effect']}`, fits the distribution but leaves "
-                         f"the residual that repeats from frame to frame ({rep['before']} -> {rep['after']} mm^2 of "
-                         f"{rep['total_before']} mm^2): it would absorb a deterministic error as noise, so it is not "
-                         "named.")  # fmt: skip
+                     "improves on it significantly while removing the structure it predicts. The residual "
+                     f"correlates most with **{top['factor']}** (binned medians explain {top['r2_before']:.0%} of its "
+                     "variance); see the curves below.")  # fmt: skip
     else:
         won = result["named"][0]
         sig = won["significance"]
@@ -160,6 +153,16 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
             lines.append(f"\n{'Next' if k == 0 else 'Then'} effect: **`{nx['effect']}`** ({_params(nx['parameters'])}) "
                          f"on top: {nx['heldout_score_mm']} mm, a further gain of {sig['gain_mm']} mm (z {sig['z']}), "
                          f"{nx['gain']:.0%} of the score above the floor.")  # fmt: skip
+    for rej in result.get("rejected") or []:
+        shares = ", ".join(f"{k} {'-' if v is None else f'{v:.0%}'}" for k, v in rej["explains"].items())
+        lines.append(f"\n`{rej['effect']}` improves the held-out score significantly (p {rej['significance']['p']}) "
+                     f"but is not named: it removes too little of the structure it predicts ({shares}; a named "
+                     f"effect removes at least {result['criterion']['explain_min']:.0%} of one).")  # fmt: skip
+    left = result["remainder"]
+    if result["named"] and left["unexplained"]:
+        lines.append(f"\n**Unexplained remainder**: with the named effects the model is still above its floor "
+                     f"(excess z {left['excess_over_floor']['z']}); what is left correlates most with "
+                     f"**{left['correlates_with']}**.")  # fmt: skip
     if result.get("nuisance"):
         nz = result["nuisance"]
         vals = ", ".join(f"{k} {v['nominal']:g} -> {v['fitted']:g}" for k, v in nz["parameters"].items())

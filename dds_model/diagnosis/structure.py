@@ -74,20 +74,26 @@ def factor_maps(obs, sensor: SensorConfig) -> dict[str, np.ndarray]:
 
 
 def curve(x: np.ndarray, r: np.ndarray, bins: int = BINS) -> dict:
-    """Median residual (mm) per bin of x (equal-count bins), and the share of the residual variance the binned
-    medians explain."""
+    """Median residual (mm) per bin of x (equal-count bins), the share of the residual variance the binned medians
+    explain (``r2``), that variance (``total_mm2``, after trimming gross mismatches) and the part of it explained
+    (``explained_mm2``)."""
     ok = np.isfinite(r) & np.isfinite(x)
     x, r = x[ok], r[ok]
     if r.size < 2 * bins:
-        return {"centres": [], "median_mm": [], "count": [], "r2": float("nan")}
+        return {"centres": [], "median_mm": [], "count": [], "r2": float("nan"), "explained_mm2": 0.0, "total_mm2": 0.0}
     med = np.median(r)
     mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
     keep = np.abs(r - med) <= TRIM_MADS * mad
     x, r = x[keep], r[keep]
-    edges = np.unique(np.quantile(x, np.linspace(0, 1, bins + 1)))
+    values = np.unique(x)
+    if 2 <= values.size <= bins:  # a discrete factor (time over a few frames): one bin per value
+        edges = np.append(values, np.inf)
+    else:
+        edges = np.unique(np.quantile(x, np.linspace(0, 1, bins + 1)))
+    variance_mm2 = float(np.var(r)) * MM_PER_M**2
     if edges.size < 3:  # a factor that does not vary (time in a single frame)
         return {"centres": [float(x.mean())], "median_mm": [float(np.median(r)) * MM_PER_M], "count": [int(r.size)],
-                "r2": 0.0}  # fmt: skip
+                "r2": 0.0, "explained_mm2": 0.0, "total_mm2": variance_mm2}  # fmt: skip
     idx = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, edges.size - 2)
     centres, medians, counts = [], [], []
     fitted = np.zeros_like(r)
@@ -102,7 +108,9 @@ def curve(x: np.ndarray, r: np.ndarray, bins: int = BINS) -> dict:
         counts.append(int(sel.sum()))
     total = float(((r - r.mean()) ** 2).sum())
     r2 = 1.0 - float(((r - fitted) ** 2).sum()) / total if total > 0 else 0.0
-    return {"centres": centres, "median_mm": medians, "count": counts, "r2": max(0.0, r2)}
+    r2 = max(0.0, r2)
+    return {"centres": centres, "median_mm": medians, "count": counts, "r2": r2, "explained_mm2": r2 * variance_mm2,
+            "total_mm2": variance_mm2}  # fmt: skip
 
 
 def hole_rates(obs, sim) -> dict:

@@ -326,7 +326,8 @@ def test_alternatives_are_the_significant_candidates_the_winner_does_not_beat():
     def cand(name, per_unit):
         stats = _crps_stats(per_unit)
         score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
-        return Candidate(Fitted(name, {}, {}, 1), score, stats, paired(_crps_stats(ref), stats, w))
+        sig = paired(_crps_stats(ref), stats, w)
+        return Candidate(Fitted(name, {}, {}, 1), score, stats, significance=sig, explains={"depth_m": 0.9})
 
     win = cand("a", ref - 0.004 + 0.0002 * rng.normal(size=ref.size))
     alike = cand("b", ref - 0.004 + 0.0002 * rng.normal(size=ref.size))
@@ -353,7 +354,8 @@ def test_a_candidate_that_beats_the_best_ranked_one_significantly_is_chosen():
     def cand(name, per_unit, n_params):
         stats = _crps_stats(per_unit)
         score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
-        return Candidate(Fitted(name, {}, {}, n_params), score, stats, paired(_crps_stats(ref), stats, w))
+        sig = paired(_crps_stats(ref), stats, w)
+        return Candidate(Fitted(name, {}, {}, n_params), score, stats, significance=sig, explains={"depth_m": 0.9})
 
     small = cand("small", ref - 0.002 + 0.0002 * rng.normal(size=ref.size), 1)
     large = cand("large", ref - 0.006 + 0.0002 * rng.normal(size=ref.size), 12)

@@ -55,6 +55,9 @@ class Extension(nn.Module):
     order: ClassVar[int] = 0
     positive: ClassVar[tuple[str, ...]] = ()  # parameters that must be > 0 in a sensor file
     prefitted: ClassVar[tuple[str, ...]] = ()  # parameters ``prefit_depths`` fits from measured values (no gradient)
+    # The structures of the residual this effect makes (``dds_model.diagnosis.explain``: a factor of
+    # ``diagnosis.structure.FACTORS``, or "ties", "holes", "spread"): a diagnosis names it only where it removes them.
+    explains: ClassVar[tuple[str, ...]] = ()
     rows: ClassVar[dict[str, Parameter]] = {}  # the parameter table's rows of the fittable parameters
 
     def __init__(self, params: dict[str, Any], sensor):

@@ -26,6 +26,7 @@ __all__ = ["GRID_COLS", "GRID_ROWS", "KNOTS", "DepthDistortionField"]
 class DepthDistortionField(Extension):
     name = "depth_distortion_field"
     stage = "depth"
+    explains = ("row", "column", "radius")
     whole_image = True  # the knots span the image: ``dds diagnose`` fits it on whole frames, not on bands of rows
 
     def grid(self) -> torch.Tensor:

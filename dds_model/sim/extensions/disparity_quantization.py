@@ -29,6 +29,7 @@ MIN_PERIODS = 4.0  # the values must span this many lattice periods for the latt
 class DisparityQuantization(Extension):
     name = "disparity_quantization"
     stage = "disparity"
+    explains = ("ties",)
 
     def forward(self, disparity: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) disparity, px -> the nearest lattice value (straight-through gradient)."""

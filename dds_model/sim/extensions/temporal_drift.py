@@ -17,6 +17,7 @@ SECONDS_PER_MINUTE = 60.0
 class TemporalDrift(Extension):
     name = "temporal_drift"
     stage = "depth"
+    explains = ("time_s",)
 
     def forward(self, depth: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) depth, m, of frames at ``ctx.time_s`` (B,) -> drifted depth."""

@@ -1,0 +1,130 @@
+"""Which structure of the residual a candidate removes: a named effect must explain what it is named for.
+
+A significant held-out gain says that a candidate improves the score; it does not say that it is the cause. A
+proper score rewards any change that brings the simulated distribution nearer the measured one: a disparity offset
+lowers the mean error of a capture whose depth drifts with time, an IR noise level fits the holes of a blur. What
+tells causes apart is the *structure* each predicts. Every extension names the structures it makes
+(``Extension.explains``); this module measures them on the held-out part, for the model a candidate extends and for
+the candidate, and says what share of each the candidate removes.
+
+Structures (all on the held-out pixels of the comparison mask, every ``PIXEL_STRIDE``-th row and column):
+
+- along a factor (``structure.FACTORS``: depth, image radius, incidence, row, column, time): the variance of the
+  residual r = measured - mean simulated depth that the binned medians of r along the factor explain (mm^2;
+  ``structure.curve``'s R^2 times the trimmed variance). A depth scale makes structure along depth, a drift along
+  time, a lens distortion along the radius;
+- ``ties``: |measured - simulated| share of horizontally adjacent pixels with equal whole-mm depth (a lattice of
+  depth values, ``disparity_quantization``);
+- ``holes``: the RMS over depth bins of the measured - simulated share of failed pixels (``discrepancy.Score``);
+- ``spread``: |log| of the ratio of the measured and simulated depth's pixel-to-pixel spread (the MAD of the
+  difference of horizontal neighbours, less the noise-free depth's), the fine-grained noise an IR effect changes.
+
+A structure the reference model's residual hardly has (below ``MIN_STRUCTURE`` of what it would need to be seen)
+cannot be removed, so its share is None.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dds_model.diagnosis.discrepancy import Score
+from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve
+
+PIXEL_STRIDE = 2  # the structure is measured on every 2nd row and column (a smooth structure loses nothing)
+STRUCTURES = (*FACTORS, "ties", "holes", "spread")
+# Below these a structure is not there to be removed (its share is None): a factor's curve explaining less than
+# MIN_FACTOR_SHARE of the residual's variance, a tie-share gap under MIN_TIES (the tie share of a continuous
+# simulation is a few %), a hole gap under MIN_HOLES, a spread ratio within MIN_SPREAD_LOG (5 %).
+MIN_FACTOR_SHARE = 0.02
+MIN_TIES = 0.01
+MIN_HOLES = 0.005
+MIN_SPREAD_LOG = 0.05
+
+
+@dataclass(frozen=True)
+class Structure:
+    """The residual's structures of one model on the held-out part (see the module doc)."""
+
+    along_mm2: dict[str, float]  # factor -> residual variance its binned medians explain, mm^2
+    total_mm2: float  # the trimmed residual's variance, mm^2
+    ties: float  # |measured - simulated tie share|
+    holes: float  # RMS failed-share gap over depth bins
+    spread: float  # |log(measured spread / simulated spread)|
+
+    def size(self, name: str) -> float:
+        if name in FACTORS:
+            return self.along_mm2[name]
+        return getattr(self, name)
+
+    def present(self, name: str) -> bool:
+        """Whether the structure is there to be removed (above the module's minimum)."""
+        if name in FACTORS:
+            return self.total_mm2 > 0 and self.along_mm2[name] >= MIN_FACTOR_SHARE * self.total_mm2
+        return self.size(name) >= {"ties": MIN_TIES, "holes": MIN_HOLES, "spread": MIN_SPREAD_LOG}[name]
+
+    def dominant(self) -> str | None:
+        """The factor whose curve explains most of the residual's variance, if it is present."""
+        name = max(FACTORS, key=lambda f: self.along_mm2[f])
+        return name if self.present(name) else None
+
+    def as_dict(self) -> dict:
+        r = lambda x: None if not math.isfinite(x) else round(float(x), 4)  # noqa: E731
+        return {**{f: r(v) for f, v in self.along_mm2.items()}, "total_mm2": r(self.total_mm2),
+                "ties": r(self.ties), "holes": r(self.holes), "spread": r(self.spread)}  # fmt: skip
+
+
+def removed(before: Structure, after: Structure, names) -> dict[str, float | None]:
+    """The share of each structure in ``names`` that ``after`` removes from ``before`` (1: all of it; negative: it
+    added some), None where ``before`` does not have it."""
+    out = {}
+    for name in names:
+        b = before.size(name)
+        out[name] = round(1.0 - after.size(name) / b, 3) if before.present(name) and b > 0 else None
+    return out
+
+
+def spread(depth: torch.Tensor, valid: torch.Tensor, clean: torch.Tensor, mask: torch.Tensor) -> float:
+    """The MAD (m) of the pixel-to-pixel depth difference less the noise-free one, over horizontally adjacent pairs
+    valid and in the mask; shapes (N, 1, H, W)."""
+    ok = (valid & mask)[..., 1:] & (valid & mask)[..., :-1]
+    d = (depth[..., 1:] - depth[..., :-1]) - (clean[..., 1:] - clean[..., :-1])
+    d = d[ok]
+    if d.numel() < 100:
+        return float("nan")
+    return float((d - d.median()).abs().median()) * 1.4826
+
+
+def measure(obs, maps: dict[str, np.ndarray], frames: list[int], part_mask, sim, score: Score) -> Structure:
+    """The structures of a simulation ``sim`` = (depth, valid), each (F, S, H, W), of the frames ``frames`` of
+    ``obs`` (``fit.Observed``) against its measured depth, over ``obs.mask & part_mask`` ((F, 1, H, W) bool);
+    ``maps``: ``structure.factor_maps`` of every frame; ``score``: the simulation's ``discrepancy.Score``."""
+    depth, valid = sim
+    v = valid.to(depth.dtype)
+    mean = (depth * v).sum(1, keepdim=True) / v.sum(1, keepdim=True).clamp_min(1)
+    measured, clean = obs.measured[frames], obs.depth_clean[frames]
+    mask = obs.mask[frames] & part_mask
+    ok = mask & (measured > 0) & valid.any(1, keepdim=True)
+    s = (slice(None), 0, slice(None, None, PIXEL_STRIDE), slice(None, None, PIXEL_STRIDE))
+    r = torch.where(ok, measured - mean, torch.full_like(mean, float("nan")))[s].numpy()
+    along, total = {}, 0.0
+    h, w = obs.measured.shape[-2:]
+    for f in FACTORS:
+        bins = {"row": h, "column": w}.get(f, BINS * PIXEL_BIN_PX) // (PIXEL_BIN_PX * PIXEL_STRIDE)
+        c = curve(maps[f][frames][:, ::PIXEL_STRIDE, ::PIXEL_STRIDE], r, max(bins, 2))
+        along[f] = c["explained_mm2"]
+        total = max(total, c["total_mm2"])
+    s_m = spread(measured, measured > 0, clean, mask)
+    s_s = spread(depth[:, :1], valid[:, :1], clean, mask)
+    gap = abs(math.log(s_m / s_s)) if s_m > 0 and s_s > 0 else float("nan")
+    ties = abs(score.ties_measured - score.ties_simulated)
+    return Structure(along, total, ties if math.isfinite(ties) else 0.0, score.hole_error, gap)
+
+
+def explained_share(shares: dict[str, float | None]) -> float | None:
+    """The largest share a candidate removes of the structures it predicts (None: none of them is present)."""
+    known = [s for s in shares.values() if s is not None]
+    return max(known) if known else None

@@ -1,0 +1,108 @@
+"""``diagnosis.explain``: the structures of a residual made with numpy, and the share a model removes of each.
+
+The measured frames are a noise-free depth (a tilted plane) times an effect written here in numpy; the "simulations"
+are that depth with and without a correction, plus numpy noise. Nothing comes from the simulator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dds_model.config import SensorConfig, load_sensor
+from dds_model.diagnosis import discrepancy, explain
+from dds_model.diagnosis.fit import Observed
+from dds_model.diagnosis.structure import FACTORS, curve, factor_maps
+from dds_model.sim.extensions import registry
+from tests.conftest import KINECT_PAPER
+
+H, W, N = 60, 80, 4
+PERIOD_S = 20.0
+
+
+def plane(n: int = N) -> torch.Tensor:
+    v, u = np.mgrid[:H, :W]
+    z = 1.5 + 0.004 * v + 0.002 * u
+    return torch.from_numpy(np.broadcast_to(z, (n, 1, H, W)).copy()).float()
+
+
+def observed(measured: torch.Tensor) -> Observed:
+    clean = plane(measured.shape[0])
+    t = torch.arange(measured.shape[0], dtype=torch.float32) * PERIOD_S
+    mask = torch.ones_like(clean, dtype=torch.bool)
+    return Observed(measured, clean.clone(), clean, torch.zeros_like(clean), t, mask)
+
+
+def sensor() -> SensorConfig:
+    return load_sensor(KINECT_PAPER).replace(width_px=W, height_px=H, fx_px=70.0, fy_px=70.0, cx_px=39.5, cy_px=29.5)
+
+
+def noisy(z: torch.Tensor, seed: int, draws: int = 2, sigma: float = 0.001) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    depth = z.repeat(1, draws, 1, 1) + sigma * torch.randn(z.shape[0], draws, H, W, generator=g)
+    return depth, torch.ones_like(depth, dtype=torch.bool)
+
+
+def structure_of(obs: Observed, sim) -> explain.Structure:
+    frames = list(range(obs.measured.shape[0]))
+    mask = torch.ones_like(obs.measured, dtype=torch.bool)
+    score = discrepancy.score(obs.measured, obs.valid, sim[0], sim[1], obs.depth_clean, mask)
+    return explain.measure(obs, factor_maps(obs, sensor()), frames, mask, sim, score)
+
+
+def drifting(rate_per_frame: float, seed: int = 0) -> torch.Tensor:
+    clean = plane()
+    drift = 1.0 + rate_per_frame * torch.arange(N, dtype=torch.float32).view(N, 1, 1, 1)
+    return noisy(clean * drift, seed, draws=1)[0]
+
+
+def test_a_time_ramp_is_the_dominant_structure_and_only_a_drift_removes_it():
+    obs = observed(drifting(0.01))
+    nominal = structure_of(obs, noisy(plane(), 1))
+    assert nominal.dominant() == "time_s", nominal.as_dict()
+    # A constant scale that takes out the mean error leaves the ramp; a drift of the same size removes it.
+    scaled = structure_of(obs, noisy(plane() * 1.015, 2))
+    drift = 1.0 + 0.01 * torch.arange(N, dtype=torch.float32).view(N, 1, 1, 1)
+    drifted = structure_of(obs, noisy(plane() * drift, 3))
+    assert explain.removed(nominal, scaled, ["time_s"])["time_s"] < 0.1
+    assert explain.removed(nominal, drifted, ["time_s"])["time_s"] > 0.9
+
+
+def test_a_structure_the_residual_lacks_has_no_share():
+    obs = observed(noisy(plane(), 0, draws=1)[0])
+    nominal = structure_of(obs, noisy(plane(), 1))
+    shares = explain.removed(nominal, structure_of(obs, noisy(plane(), 2)), FACTORS)
+    assert all(v is None for v in shares.values()), (shares, nominal.as_dict())
+    assert explain.explained_share(shares) is None
+
+
+def test_a_lattice_of_depth_values_is_the_ties_structure():
+    lattice = torch.round(plane() * 200.0) / 200.0  # 5 mm steps: many equal neighbours
+    obs = observed(lattice)
+    nominal = structure_of(obs, noisy(plane(), 1))
+    assert nominal.present("ties") and nominal.ties > 0.3, nominal.as_dict()
+    quantised = structure_of(obs, (lambda d, v: (torch.round(d * 200.0) / 200.0, v))(*noisy(plane(), 2, sigma=1e-4)))
+    assert explain.removed(nominal, quantised, ["ties"])["ties"] > 0.8
+
+
+def test_noise_of_the_wrong_size_is_the_spread_structure():
+    obs = observed(noisy(plane(), 0, draws=1, sigma=0.004)[0])
+    nominal = structure_of(obs, noisy(plane(), 1, sigma=0.001))
+    assert nominal.present("spread") and nominal.spread > 1.0, nominal.as_dict()
+    right = structure_of(obs, noisy(plane(), 2, sigma=0.004))
+    assert explain.removed(nominal, right, ["spread"])["spread"] > 0.8
+
+
+def test_a_discrete_factor_gets_one_bin_per_value():
+    """Two held-out frames: time takes two values, and its curve still explains a step between them."""
+    x = np.repeat([0.0, 40.0], 500)
+    r = np.where(x > 0, 0.01, 0.0) + np.random.default_rng(0).normal(0, 0.001, x.size)
+    c = curve(x, r, 12)
+    assert len(c["centres"]) == 2 and c["r2"] > 0.9, c
+
+
+@pytest.mark.parametrize("name", list(registry()))
+def test_every_extension_names_structures_the_diagnosis_measures(name):
+    predicted = registry()[name].explains
+    assert predicted and set(predicted) <= set(explain.STRUCTURES), (name, predicted)
