@@ -1,4 +1,4 @@
-"""The virtual depth camera (DESIGN section 8): ``dds node --launch F`` renders DDS frames on a trajectory and publishes
+"""The virtual depth camera (docs/node.md): ``dds node --launch F`` renders DDS frames on a trajectory and publishes
 them as ROS 2 messages over Zenoh, to MCAP and to Foxglove; ``dds_node.client`` reads them like pyrealsense2.
 
 One idea per module: ``launch`` (the launch file), ``trajectory`` (poses and schedule), ``pacing`` (frame timing),

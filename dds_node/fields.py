@@ -1,5 +1,5 @@
 """Checked reading of one YAML mapping of a launch file: every error names the file and the dotted field, and keys that
-were never read are rejected by name (the same rules as the sensor and scene files, DESIGN section 4)."""
+were never read are rejected by name (the same rules as the sensor and scene files, docs/formats.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Launch files of the virtual depth camera (DESIGN section 8), loaded into typed, validated, frozen dataclasses.
+"""Launch files of the virtual depth camera (docs/node.md), loaded into typed, validated, frozen dataclasses.
 
 Each key is described once, by the field that holds it (``dds_model.config.schema``): its default, unit, range and
 doc drive the reading below and ``launch_key_table`` (the table of docs/node.md). The rules across keys (sensor or
@@ -77,7 +77,7 @@ class StaticTrajectory:
 
 @dataclass(frozen=True, kw_only=True)
 class OrbitTrajectory:
-    """A camera on a horizontal circle around ``centre_m``, always looking at it (world "up" is -y, DESIGN 4).
+    """A camera on a horizontal circle around ``centre_m``, always looking at it (world "up" is -y, docs/formats.md).
 
     At angle 0 the camera sits at centre + (0, -height, -radius), looking along +z; the angle grows towards +x.
     With ``arc_deg`` < 360 the camera swings back and forth over +-arc/2 (sinusoidally) instead of circling.
@@ -96,7 +96,7 @@ class OrbitTrajectory:
 
 @dataclass(frozen=True)
 class PosesFileTrajectory:
-    """Poses and stamps read from a capture folder's ``frames.csv`` (DESIGN 4), played at their own stamps."""
+    """Poses and stamps read from a capture folder's ``frames.csv`` (docs/formats.md), played at their own stamps."""
 
     path: str = string("a capture folder or its frames.csv (relative to this file; absolute once loaded)")
     speed: float = number("playback speed: 2.0 plays twice as fast", 1.0, lo=MIN_SPEED, hi=MAX_SPEED)
@@ -180,11 +180,11 @@ class LaunchConfig:
     """A launch file, validated, with its files loaded: ``sensor``, ``scene`` and ``model`` hold what the file's
     paths name (a SensorConfig, a SceneConfig, a Model), the other fields the file's values."""
 
-    sensor: SensorConfig = string("a sensor file (DESIGN section 4); may be left out with model: (then it is the "
+    sensor: SensorConfig = string("a sensor file (docs/formats.md); may be left out with model: (then it is the "
                                   "model's)")  # fmt: skip
     model: Model | None = string("a dds train checkpoint or dds export ONNX file; given with sensor:, they must "
                                  "agree; null: the sensor's nominal model", None)  # fmt: skip
-    scene: SceneConfig = string("a scene file (DESIGN section 4)")
+    scene: SceneConfig = string("a scene file (docs/formats.md)")
     fps: float | None = number("frames per second; not given with a poses_file trajectory (its stamps set the pace)",
                                unit="Hz", lo=MIN_FPS, hi=MAX_FPS)  # fmt: skip
     backend: str = string("the simulator's backend (onnxruntime: export.ort_backend.OrtSimulator)", "torch",

@@ -4,7 +4,7 @@ Every builder returns a rosbags message object; ``serialize`` turns it into ROS 
 encapsulation header), exactly what ``ros2 bag`` and rmw implementations exchange, and ``schema_text`` gives the
 ``ros2msg`` definition that MCAP and Foxglove want beside it.
 
-Conventions (DESIGN section 3): depth images are ``16UC1`` millimetres with 0 = invalid (REP 118); camera info shares
+Conventions (docs/formats.md): depth images are ``16UC1`` millimetres with 0 = invalid (REP 118); camera info shares
 the image's stamp and frame_id (``camera_depth_optical_frame``), ``plumb_bob`` with the sensor's K and P. Point clouds
 are organised (H x W), x, y, z float32 metres in the optical frame, NaN where the depth is invalid.
 """
@@ -35,7 +35,7 @@ DISTORTION_MODEL = "plumb_bob"
 PLUMB_BOB_COEFFS = 5  # k1, k2, t1, t2, k3
 CAMERA_LINK_FRAME_ID = "camera_link"  # the device body: x forward, y left, z up (REP 103)
 WORLD_FRAME_ID = "world"  # REP 103: x forward, y left, z up (with world_z_up: false, the scene file's frame)
-SCENE_FRAME_ID = "scene"  # the scene file's frame: y down (DESIGN 4), x right, z forward: a camera at the origin
+SCENE_FRAME_ID = "scene"  # the scene file's frame: y down (docs/formats.md), x right, z forward: a camera at the origin
 # camera_link -> optical frame (x right, y down, z forward): the fixed REP 103 rotation, quaternion (x, y, z, w).
 LINK_TO_OPTICAL_XYZW = (-0.5, 0.5, -0.5, 0.5)
 # world (z up) -> scene (y down): the same rotation, since the scene's axes are an optical frame's (scene z = world x,
@@ -247,7 +247,7 @@ def diagnostics(report: RateReport, stamp_ns: int, name: str = "dds_node: depth"
     return _T[DIAGNOSTIC_ARRAY](header=header(stamp_ns, ""), status=[status])
 
 
-# Topics (DESIGN section 8): relative names resolve under the namespace, absolute ones stay as they are.
+# Topics (docs/node.md, "Topics"): relative names resolve under the namespace, absolute ones stay as they are.
 DEPTH_TOPIC = "depth/image_rect_raw"
 CAMERA_INFO_TOPIC = "depth/camera_info"
 IR_TOPIC = "ir/image_raw"

@@ -1,4 +1,4 @@
-"""``dds node --launch F``: the virtual depth camera (DESIGN section 8).
+"""``dds node --launch F``: the virtual depth camera (docs/node.md).
 
 Loads the launch file, builds the renderer (a sensor, scene or backend that fails to build leaves no file behind), opens
 its sinks (a port in use fails here, before anything renders), then renders and publishes frames on the trajectory's

@@ -1,4 +1,4 @@
-# The virtual Kinect V1 (DESIGN section 2) looking at the tabletop scene from a camera that swings +-25 deg around the
+# The virtual Kinect V1 (docs/kinect_v1.md) looking at the tabletop scene from a camera that swings +-25 deg around the
 # table every 30 s. Run: dds node --launch launch/kinect_v1_demo.yaml (stop with Ctrl-C; the MCAP is finalised).
 # A 640 x 480 frame takes seconds on 2 CPU cores: the node publishes as fast as it renders, up to fps, and reports
 # the achieved rate on /diagnostics and in its log.

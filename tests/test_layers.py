@@ -1,4 +1,4 @@
-"""The dependency rule (docs/architecture.md, DESIGN section 14), checked from the source's import statements.
+"""The dependency rule (docs/architecture.md), checked from the source's import statements.
 
 Every module belongs to one layer; an import (at module level or inside a function) may go to the module's own layer
 or a lower one, never up; modules do not import each other in a circle; nothing is imported by string; the library

@@ -1,6 +1,6 @@
-# Microsoft Kinect V1 as the real device (DESIGN section 2, turn 2). Lengths in metres, image coordinates in pixels.
+# Microsoft Kinect V1 as the real device (docs/kinect_v1.md). Lengths in metres, image coordinates in pixels.
 # Every value says where it comes from. The paper's own values (A.3) are in kinect_v1_paper.yaml.
-# What this preset models and what it does not: README, "The Kinect V1 preset"; measured against Nguyen 2012 and the
+# What this preset models and what it does not: docs/kinect_v1.md; measured against Nguyen 2012 and the
 # real NYU frame by `dds noise-study` (docs/images/noise_study.png).
 name: kinect_v1
 image: {width_px: 640, height_px: 480}     # the device's depth / IR stream (paper A.3)
@@ -21,7 +21,7 @@ ambient: 0.0                   # ambient IR: none indoors (the device's band-pas
 # The sensor's read noise is ir_noise's Landau model below; the paper's extra normal noise is off.
 noise: {mu_n: 0.0, sigma_n: 0.0}
 pattern:
-  # Kinect-like generated pattern (3 x 3 tiles, 11 % fill, 633 x 495 spots: the real pattern's statistics, DESIGN 2).
+  # Kinect-like generated pattern (3 x 3 tiles, 11 % fill, 633 x 495 spots: the real pattern's statistics).
   # The real one: {source: image, path: ../../../shared/data/kinect_pattern/kinect_v1_pattern_3x3.png, focal_px: 460.0}
   source: generate
   width_px: 633
@@ -34,7 +34,7 @@ pattern:
   seed: 0
   focal_px: 460.0              # emitter focal length in spots: field of view 69 x 57 deg, wider than the camera's
 matching:
-  window_px: 2.0               # local soft-argmax: Gaussian window (std, px) around the peak (README: departure)
+  window_px: 2.0               # local soft-argmax: Gaussian window (std, px) around the peak (docs/simulation.md)
   # Validity threshold on the best ZNCC: how the chip gives up on weak or stretched texture. Physics leaves it free.
   # Every hole of the real NYU frame's floor is the shadow or occlusion of an object on it (its bare floor has none,
   # noise_study's nyu_bare_floor_holes); 0.84 leaves 2 % of the simulated bare floor without depth and keeps the

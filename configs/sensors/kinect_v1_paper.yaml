@@ -1,4 +1,5 @@
-# Microsoft Kinect V1 with the paper's own values (A.3; DESIGN section 2), kept so the paper's setting stays reproducible.
+# Microsoft Kinect V1 with the paper's own values (A.3; docs/formats.md, "Sensor presets"), kept so the paper's
+# setting stays reproducible.
 # The shipped preset modelled on the real device is kinect_v1.yaml. Lengths in metres, image coordinates in pixels.
 name: kinect_v1_paper
 image: {width_px: 640, height_px: 480}

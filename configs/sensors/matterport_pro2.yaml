@@ -1,4 +1,5 @@
-# Matterport Pro2 (paper A.3; DESIGN section 2). Each of its three PrimeSense-class depth sensors stands in portrait:
+# Matterport Pro2 (paper A.3; docs/formats.md, "Sensor presets"). Each of its three PrimeSense-class depth sensors
+# stands in portrait:
 # 1024 x 1280 px is the 5:4 PrimeSense IR resolution turned upright, the size at which f = 1075.43 px gives the
 # usual ~60 deg field of view along the long side.
 name: matterport_pro2

@@ -1,4 +1,4 @@
-"""The ``dds`` command line (DESIGN section 5): one module per subcommand, each with ``add_parser(subparsers)`` and
+"""The ``dds`` command line (docs/cli.md): one module per subcommand, each with ``add_parser(subparsers)`` and
 ``run(args) -> int``, which turns the parsed options into the library's typed options object. The top layer: it
 imports the library, nothing imports it.
 

@@ -1,4 +1,4 @@
-"""``dds bench``: DDS side by side with OpenCV StereoBM (DESIGN section 9).
+"""``dds bench``: DDS side by side with OpenCV StereoBM (docs/bench.md).
 
 ``python -m dds_model.cli.bench`` takes ``dds bench``'s options plus ``--scaling-only`` (only the size / disparity
 sweep) and ``--plot`` (where the sweep's plot goes).

@@ -23,7 +23,7 @@ EXPECTED_ERRORS = (OSError, UnicodeError, OverflowError, RecursionError, MemoryE
 ROOT = Path(__file__).resolve().parents[2]  # the repository: configs/ and docs/ are the commands' defaults
 CONFIGS = ROOT / "configs"
 DOCS = ROOT / "docs"
-DATA = ROOT.parent / "shared" / "data"  # the real data sets, read in place (DESIGN section 10)
+DATA = ROOT.parent / "shared" / "data"  # the real data sets, read in place (docs/data.md)
 
 Options = TypeVar("Options")
 

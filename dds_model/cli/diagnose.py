@@ -1,4 +1,4 @@
-"""``dds diagnose``: what the simulation gets wrong on measured data (DESIGN section 7)."""
+"""``dds diagnose``: what the simulation gets wrong on measured data (docs/diagnosis.md)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "diagnose", help="what the simulation gets wrong on measured data: residuals, cause, gain"
     )
-    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
+    p.add_argument("capture", help="measured capture folder (docs/formats.md)")
     p.add_argument(
         "--out", required=True, help="report folder to create (diagnosis.json, sensor_extended.yaml, report.md)"
     )

@@ -1,4 +1,4 @@
-"""``dds node``: the virtual depth camera from a launch file (DESIGN section 8)."""
+"""``dds node``: the virtual depth camera from a launch file (docs/node.md)."""
 
 from __future__ import annotations
 

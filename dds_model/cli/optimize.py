@@ -1,4 +1,4 @@
-"""``dds optimize``: inverse problems through the simulator (paper 4.3, DESIGN section 12)."""
+"""``dds optimize``: inverse problems through the simulator (paper 4.3, docs/inverse.md)."""
 
 from __future__ import annotations
 

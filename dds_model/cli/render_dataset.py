@@ -1,4 +1,4 @@
-"""``dds render-dataset``: a labelled dataset of many scenes and views, rendered on Ray (DESIGN section 13)."""
+"""``dds render-dataset``: a labelled dataset of many scenes and views, rendered on Ray (docs/dataset.md)."""
 
 from __future__ import annotations
 

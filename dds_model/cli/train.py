@@ -12,7 +12,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     from dds_model.train.loop import TrainOptions as T
 
     p = subparsers.add_parser("train", help="fit sensor parameters to a measured capture folder")
-    p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
+    p.add_argument("capture", help="measured capture folder (docs/formats.md)")
     p.add_argument("--sensor", required=True, help="nominal sensor file to start from")
     p.add_argument("--params", required=True, help=f"comma-separated parameters to fit: {', '.join(PARAMS)}")
     p.add_argument("--out", required=True, help="checkpoint to write (the fitted sensor goes to STEM.sensor.yaml)")

@@ -1,4 +1,4 @@
-"""Sensor and scene files (DESIGN section 4) loaded into typed, validated, frozen dataclasses, and the table of the
+"""Sensor and scene files (docs/formats.md) loaded into typed, validated, frozen dataclasses, and the table of the
 parameters a fit moves.
 
 - ``schema``: the field machinery (each field's default, unit, range and doc, once) and the reader ``Fields``;

@@ -1,4 +1,4 @@
-"""The sensor file's ``extensions:`` blocks (DESIGN section 6): every model extension's parameters, each with its
+"""The sensor file's ``extensions:`` blocks (docs/formats.md): every model extension's parameters, each with its
 default, unit, allowed values, one line of doc and, where it is fitted, its fitting coordinate.
 
 The simulator's extension classes (``dds_model.sim.extensions``) take their declarative parts (``defaults``,

@@ -1,4 +1,4 @@
-"""The scene file (DESIGN section 4): objects in the world frame, each a primitive or a mesh file, with a pose and
+"""The scene file (docs/formats.md): objects in the world frame, each a primitive or a mesh file, with a pose and
 an IR reflectance. Each field is described once (schema.py); the rules across fields stay with ``parse_scene``."""
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ def parse_scene(data: Any, source: Path | str, base_dir: Path | None = None) -> 
 
 
 def load_scene(path: str | Path) -> SceneConfig:
-    """Load and validate a scene file (DESIGN section 4). Raises ConfigError naming the file and field."""
+    """Load and validate a scene file (docs/formats.md). Raises ConfigError naming the file and field."""
     path = Path(path)
     return parse_scene(read_yaml(path), path, path.parent)
 

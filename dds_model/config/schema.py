@@ -1,4 +1,4 @@
-"""The schema machinery of the files people write (sensor, scene and launch files, DESIGN section 4).
+"""The schema machinery of the files people write (sensor, scene and launch files: docs/formats.md, docs/node.md).
 
 A config dataclass field says once what its file key holds: ``number``, ``integer``, ``string``, ``boolean``,
 ``strings``, ``vector`` and ``section`` return a ``dataclasses.field`` with its default, unit, range or allowed values

@@ -1,4 +1,4 @@
-"""The sensor file (DESIGN sections 2 and 4): ``SensorConfig`` and its parts, each field described once (schema.py),
+"""The sensor file (docs/formats.md): ``SensorConfig`` and its parts, each field described once (schema.py),
 and the rules across fields with their messages. Lengths in metres, pixels in px."""
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ class MatchingConfig:
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """A structured-light depth sensor (DESIGN section 2 and 4). Lengths in metres, pixels in px."""
+    """A structured-light depth sensor (docs/formats.md). Lengths in metres, pixels in px."""
 
     name: str = string("the sensor's name")
     width_px: int = integer("image width", key="image.width_px", unit="px", lo=16, hi=MAX_IMAGE_SIDE_PX)
@@ -231,7 +231,7 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
 
 
 def load_sensor(path: str | Path) -> SensorConfig:
-    """Load and validate a sensor file (DESIGN section 4). Raises ConfigError naming the file and field."""
+    """Load and validate a sensor file (docs/formats.md). Raises ConfigError naming the file and field."""
     path = Path(path)
     return parse_sensor(read_yaml(path), path, path.parent)
 

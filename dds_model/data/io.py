@@ -1,4 +1,4 @@
-"""Capture folders (DESIGN section 4): written by ``dds simulate``, read by ``dds train`` / ``dds diagnose``.
+"""Capture folders (docs/formats.md): written by ``dds simulate``, read by ``dds train`` / ``dds diagnose``.
 
 ```
 DIR/sensor.yaml      the sensor as the data's owner believes it to be

@@ -88,7 +88,7 @@ def simulate_capture(
     overwrite: bool = False,
     simulator: Simulator | None = None,
 ) -> Path:
-    """Render ``frames`` frames into a capture folder (DESIGN section 4) plus ``preview.png`` of the first frame.
+    """Render ``frames`` frames into a capture folder (docs/formats.md) plus ``preview.png`` of the first frame.
 
     Args:
         sensor, scene: what to simulate.

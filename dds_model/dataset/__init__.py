@@ -1,4 +1,4 @@
-"""Synthetic datasets at scale (DESIGN section 13): ``dds render-dataset`` on Ray and a torch Dataset of its shards.
+"""Synthetic datasets at scale (docs/dataset.md): ``dds render-dataset`` on Ray and a torch Dataset of its shards.
 
 ``viewpoints`` (the sampler), ``render`` (a view to images and labels, a shard to tar bytes), ``shards`` (the layout
 and the manifest), ``run`` (the command: planning, resuming, Ray), ``loader`` (``ShardDataset`` for torch's DataLoader).

@@ -4,7 +4,7 @@ All objects go into a single Mitsuba mesh; the face index of a hit tells the obj
 reflectance the trace kernel gathers per hit. Objects can be moved by torch tensors with gradients (``ObjectMotion``:
 a translation, a rotation about the object's origin and a scale, per object; or a plain (N_obj, 3) translation): the
 vertex positions are then computed in torch and set inside a ``dr.wrap``-ed function, so Mitsuba's AD carries
-d(hit point)/d(vertex) back into torch and on to the motion's parameters (DESIGN section 11).
+d(hit point)/d(vertex) back into torch and on to the motion's parameters (docs/inverse.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``dds bench`` (DESIGN section 9): DDS side by side with OpenCV StereoBM, in one process, on the same inputs.
+"""``dds bench`` (docs/bench.md): DDS side by side with OpenCV StereoBM, in one process, on the same inputs.
 
 On one capture of the tabletop scene (Kinect V1 preset, 640 x 480 unless told otherwise) it times, as medians over
 repeated runs after a warm-up: OpenCV ``StereoBM`` (block 9, the same disparity range, on the same IR / reference pair),
@@ -213,7 +213,7 @@ TABLE_ROWS = [
 
 
 def table(result: dict) -> str:
-    """The markdown table the README shows."""
+    """The markdown table of the README and docs/bench.md."""
     s = result["setup"]
     lines = [
         f"{s['sensor']} {s['image'][0]} x {s['image'][1]}, {s['disparities']} disparities x n_sub {s['n_sub']}, "

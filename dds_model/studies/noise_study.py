@@ -13,7 +13,7 @@ that fills the frame spans a wide range of depths once tilted).
 Besides: the lateral noise at a vertical depth edge against tilt (the edge's column per row, simulated minus true),
 the hole share of the walls, and the real NYU frame's floor per 0.25 m band (``nyu_frame``: its residual spread, whole
 and local (the device's noise, ``local_residual``), and hole share beside the simulation of that plane, with Nguyen's
-model at the floor's incidence). Published models (DESIGN section 10) are drawn on the same axes:
+model at the floor's incidence). Published models (docs/data.md) are drawn on the same axes:
 
 - Nguyen et al. 2012: sigma_z = 0.0012 + 0.0019 (z - 0.4)^2 + 0.0001 / sqrt(z) * theta^2 / (pi/2 - theta)^2 m;
 - Khoshelham and Oude Elberink 2012: sigma_z = 1.425e-3 z^2 m;
@@ -76,7 +76,7 @@ LATTICE_STEPS_PER_PX = 8
 
 
 def nguyen_sigma_m(z_m, theta_rad=0.0):
-    """Nguyen et al. 2012 axial noise, metres (DESIGN section 10)."""
+    """Nguyen et al. 2012 axial noise, metres (docs/data.md)."""
     z = np.asarray(z_m, dtype=float)
     th = np.asarray(theta_rad, dtype=float)
     return 0.0012 + 0.0019 * (z - 0.4) ** 2 + 0.0001 / np.sqrt(z) * th**2 / (math.pi / 2 - th) ** 2

@@ -3,7 +3,7 @@
 ``fit_real_frame`` (``scripts/real_kinect_fit.py`` runs it; the table and figure of docs/train.md come from it):
 
 1. Reads the raw NYU Depth V2 frame (``data.nyu_frame.read_nyu_depth``), fits the floor plane robustly (RANSAC on
-   the lower image half, then least squares on the inliers) and writes a capture folder (DESIGN section 4): the real
+   the lower image half, then least squares on the inliers) and writes a capture folder (docs/formats.md): the real
    depth, the Kinect V1 preset with NYU Depth V2's intrinsics, and a scene that is that plane
    (``real_frame.make_capture``). ``floor_mask.png`` marks the floor pixels.
 2. Simulates the frame with the preset and measures the residual depth - plane depth on floor pixels, per 0.25 m band
@@ -137,7 +137,7 @@ def fit_noise(sim: FloorSim, cfg, names, use, steps: int, lr: float, seed: int):
 
 # The fits (the changes to the preset, the parameters fitted): IR noise alone (the physical parameter); plus the
 # post-process's normal depth noise (paper 3.1.1); IR noise with the device's disparity lattice of 1/8 px (the
-# disparity_quantization extension, DESIGN section 6), which the real frame's raw values show directly.
+# disparity_quantization extension, docs/formats.md), which the real frame's raw values show directly.
 VARIANT_LABELS = {"sigma_n": "", "sigma_m": " + depth noise", "lattice": " + 1/8 px disparity lattice"}
 PLOT_COLOURS = [(40, 40, 220), (200, 110, 20), (40, 160, 40), (160, 40, 160)]  # BGR
 

@@ -46,7 +46,7 @@ ORDER_STREAM = 2
 class TrainOptions:
     """What ``dds train`` is asked to do (the option names of the command line, whose errors name them)."""
 
-    capture: str | Path  # measured capture folder (DESIGN section 4)
+    capture: str | Path  # measured capture folder (docs/formats.md)
     sensor: str | Path  # nominal sensor file to start from
     params: str  # comma-separated parameters to fit (``fitting.PARAMS``)
     out: str | Path  # checkpoint to write; the fitted sensor goes to STEM.sensor.yaml beside it

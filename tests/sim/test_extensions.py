@@ -1,4 +1,4 @@
-"""Model extensions (DESIGN section 6): each one's known answer, its gradient, and its sensor-file block."""
+"""Model extensions (docs/formats.md): each one's known answer, its gradient, and its sensor-file block."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Model extensions: named, differentiable, off-by-default parts of the sensor model (DESIGN section 6).
+"""Model extensions: named, differentiable, off-by-default parts of the sensor model (docs/formats.md).
 
 One file per extension; what an extension is, its stages and its fitting coordinates are in ``base``. Importing this
 package registers every extension and re-exports the registry's functions.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dds_model.config.coordinates import LINEAR, LOG
 
-# The extensions register themselves when imported (one file per extension, DESIGN section 6): importing them here
+# The extensions register themselves when imported (one file per extension, docs/formats.md): importing them here
 # makes the registry complete whenever the package is imported. Each imports only ``base``.
 from dds_model.sim.extensions import (  # noqa: F401 - imported to register
     ambient_ir,

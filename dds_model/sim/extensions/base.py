@@ -1,4 +1,4 @@
-"""Model extensions, the base: named, differentiable, off-by-default parts of the sensor model (DESIGN section 6).
+"""Model extensions, the base: named, differentiable, off-by-default parts of the sensor model (docs/formats.md).
 
 Each extension lives in its own file, registers itself under its name, validates its block of the sensor file
 (``extensions: {NAME: {param: value}}``) and acts at one stage of the pipeline:

@@ -1,5 +1,5 @@
 """``ir_noise``: Landau et al.'s Kinect IR noise: speckle ~ Gamma(shape, scale) times the image, plus read noise
-N(read_mean, read_sigma) in 10-bit counts (DESIGN section 6: Gamma(4.54, 0.196), N(-0.126, 10.4)).
+N(read_mean, read_sigma) in 10-bit counts (Landau et al. 2016: Gamma(4.54, 0.196), N(-0.126, 10.4); docs/formats.md).
 
 ``counts_per_unit`` maps DDS's intensity units to counts (a lit spot of a wall at 1.5 m is ~0.7 units, ~350 counts).
 Gamma samples use the Wilson-Hilferty transform of a standard normal, G = shape (1 - 1/(9 shape) +
