@@ -1,7 +1,8 @@
-# The chain's last step (README, "One model, training to node"): the virtual camera running a trained model. model: is
-# a dds export ONNX file (run as it is by onnxruntime) or a dds train checkpoint (exported in memory for onnxruntime);
-# its sensor comes from the model. A sensor: given as well must be the model's own (same dds.sensor_hash).
-# Run: dds node --launch launch/trained_model.yaml, then read frames with dds_node.client (see the README).
+# The chain's last step (docs/cli.md, "One model, training to node"): the virtual camera running a trained model.
+# model: is a dds export ONNX file (run as it is by onnxruntime) or a dds train checkpoint (exported in memory for
+# onnxruntime); its sensor comes from the model. A sensor: given as well must be the model's own (same
+# dds.sensor_hash).
+# Run: dds node --launch launch/trained_model.yaml, then read frames with dds_node.client (see the README's example).
 model: ../out/chain/model.onnx
 scene: ../configs/scenes/tabletop.yaml
 fps: 5.0
