@@ -1,4 +1,4 @@
-"""``dds diagnose DIR --out R`` (DESIGN section 7): what the simulation gets wrong on measured data, and why.
+"""``dds diagnose DIR --out R`` (docs/diagnosis.md): what the simulation gets wrong on measured data, and why.
 
 1. Every frame of the capture folder is ray traced once with the nominal sensor (``fit.Observed``).
 2. The frames are split: with two or more frames, alternate frames fit and are held out (time interleaved, so a drift
@@ -110,7 +110,7 @@ def _round(params: dict) -> dict:
 class DiagnoseOptions:
     """What ``dds diagnose`` is asked to do (the option names of the command line, whose errors name them)."""
 
-    capture: str | Path  # measured capture folder (DESIGN section 4)
+    capture: str | Path  # measured capture folder (docs/formats.md, "Capture folder")
     out: str | Path  # report folder to create (diagnosis.json, sensor_extended.yaml, report.md)
     sensor: str | Path | None = None  # nominal sensor file; None: the capture folder's sensor.yaml
     tile: int = DEFAULT_TILE_PX  # tile size of the one-frame checkerboard split, px, >= 4
@@ -121,7 +121,7 @@ class DiagnoseOptions:
 
 @dataclass(frozen=True)
 class Diagnosis:
-    """What ``diagnose`` found: the contents of R/diagnosis.json (DESIGN section 7), in its key order.
+    """What ``diagnose`` found: the contents of R/diagnosis.json (docs/diagnosis.md), in its key order.
 
     Scores and RMSEs are held-out figures in mm (None where no pixel was comparable); rows of candidates are
     ``Candidate.row`` mappings.

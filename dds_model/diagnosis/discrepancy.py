@@ -17,7 +17,8 @@ little noise) and cannot see a lattice of depth values. DDS's decision score ``D
   simulation (``disparity_quantization``), which no distribution distance sees under noise.
 
 When the model is right, D is not 0 but the *floor*: the score of one nominal simulation against another. The
-pixel-wise RMSE of measured - simulated mean is reported beside it (DESIGN's ``heldout_rmse_mm``).
+pixel-wise RMSE of measured - simulated mean is reported beside it (diagnosis.json's ``heldout_rmse_mm``,
+docs/diagnosis.md).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import torch.nn.functional as F
 
 from dds_model.base.conventions import MM_PER_M
 from dds_model.sim.matching import border_mask
-from dds_model.train.losses import two_sample_score
+from dds_model.sim.scores import two_sample_score
 
 HOLE_WEIGHT_MM = 100.0  # mm of score per unit of hole-share error (a 10 % hole mismatch weighs 10 mm)
 TIE_WEIGHT_MM = 20.0  # mm of score per unit of tie-share error

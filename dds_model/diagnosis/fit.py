@@ -23,7 +23,7 @@ from dds_model.diagnosis import discrepancy
 from dds_model.sim import extensions
 from dds_model.sim.matching import border_mask
 from dds_model.sim.pipeline import Captured, DDSPipeline, Sensed
-from dds_model.train.losses import soft_validity
+from dds_model.sim.scores import soft_validity
 
 DRAWS = 2  # simulated noise draws per frame (pooled per tile)
 # Adam's step in every extension's coordinate (units put an effect's plausible range at a few units; a log
@@ -167,10 +167,11 @@ def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig) -> dict:
     return {k: out[k] for k in cls.prefitted}
 
 
-def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part, seed: int) -> Fitted:
-    """Fit extension ``name`` on top of the extension blocks ``base`` (earlier winners, kept fixed)."""
+def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part, seed: int, start=None) -> Fitted:
+    """Fit extension ``name`` on top of the extension blocks ``base`` (earlier winners, kept fixed), from the
+    table's ``fit_start`` or from ``start`` ({parameter: value} of its fittable parameters)."""
     cls = extensions.registry()[name]
-    block = {**cls.defaults, **cls.fit_start}
+    block = {**cls.defaults, **cls.fit_start, **(start or {})}
     block.update(prefit_block(cls, obs, part, nominal))
     sensor = windowed(sensor_with(nominal, {**base, name: block}))
     views = _views(sensor, obs, part, rows=not getattr(cls, "whole_image", False))

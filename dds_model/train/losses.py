@@ -24,14 +24,13 @@ up the difference with a wrong parameter.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 
-from dds_model.base.errors import check_image
 from dds_model.sim.matching import border_mask
+from dds_model.sim.scores import soft_validity, two_sample_score
 
 # Sobel kernels scaled by 1/8, so they give the depth difference per pixel (m / px) on a plane.
 SOBEL_X = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8.0
@@ -105,28 +104,11 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return per[has].mean() if bool(has.any()) else x.sum() * 0.0
 
 
-def two_sample_score(x1: torch.Tensor, x2: torch.Tensor, y: torch.Tensor, rho: Callable) -> torch.Tensor:
-    """Per-element kernel score 0.5 (rho(x1 - y) + rho(x2 - y)) - 0.5 rho(x1 - x2) of two independent samples x1, x2
-    of a distribution against the observation y (Gneiting and Raftery 2007): an unbiased estimate of
-    E rho(X - y) - 0.5 E rho(X - X'), proper for a conditionally negative definite rho (|e| gives the CRPS).
-    Shapes broadcast; the result has their common shape."""
-    return 0.5 * (rho(x1 - y) + rho(x2 - y)) - 0.5 * rho(x1 - x2)
-
-
 def kernel_score(x1, x2, y, mask, delta: float) -> torch.Tensor:
     """Pseudo-Huber kernel score of samples x1 (and x2, or None) against y over ``mask``; all (B, C, H, W)."""
     if x2 is None:
         return _masked_mean(pseudo_huber(x1 - y, delta), mask)
     return _masked_mean(two_sample_score(x1, x2, y, lambda e: pseudo_huber(e, delta)), mask)
-
-
-def soft_validity(peak: torch.Tensor, shadow: torch.Tensor, min_zncc: float, temperature: float, inside):
-    """Differentiable validity p = sigmoid((peak - min_zncc) / t) * (1 - shadow) * inside, (B, 1, H, W) in 0..1.
-
-    It is 0.5 where the hard rule flips (peak = min_zncc, or shadow = 0.5), so it follows ``SimResult.valid``.
-    """
-    check_image("peak", peak)
-    return torch.sigmoid((peak - min_zncc) / temperature) * (1.0 - shadow) * inside.to(peak.dtype)
 
 
 def validity_term(p1, p2, measured_valid: torch.Tensor, tile: int) -> torch.Tensor:
