@@ -1,0 +1,34 @@
+"""``dds diagnose`` on captures another simulator made (``indep_sim``: open3d ray casting, its own dot pattern,
+speckle, shot and read noise, a hard ZNCC matcher), the shipped presets as the nominal sensor.
+
+The nominal model misses such data by several times its own floor before any effect is hidden (another pattern,
+another matcher): these cases check that the rule names the effect that explains the residual's structure, and
+reports what it leaves as an unexplained remainder, instead of naming the effect that lowers the mean most or
+throwing a true effect away because a general mismatch remains. Each case is a full diagnosis of 8 frames of
+320 x 240 (minutes on 2 cores), so the suite runs a few; ``examples/diagnose_independent.py`` runs the whole table
+(every registered effect, the two outside effects, nothing hidden in several seeds and rooms, both presets).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from dds_model.diagnosis.diagnose import diagnose
+from tests.diagnosis import indep_sim
+
+SCALE = 2  # 320 x 240
+RELATIVE_TOLERANCE = 0.2
+
+
+@pytest.mark.parametrize("effect", ["temporal_drift"])
+def test_a_drift_is_named_with_its_rate_and_the_general_mismatch_left_as_remainder(tmp_path, effect):
+    """The case the rule got wrong: a depth scale drifting with time was named ``disparity_offset`` (it lowers the
+    mean error); the drift is what removes the time ramp of the residual."""
+    data = indep_sim.make_capture(tmp_path / "data", effect, preset="kinect_v1_paper", scale=SCALE, seed=0)
+    result = diagnose(data, tmp_path / "report")
+    assert result["cause"] == effect, (result["candidates"][:3], result.get("rejected"))
+    want = indep_sim.expected_fit(effect, indep_sim.HIDDEN[effect], SCALE)["rate_per_min"]
+    got = result["parameters"]["rate_per_min"]
+    assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want)
+    assert result["named"][0]["explains"]["time_s"] >= 0.5, result["named"][0]
+    assert result["remainder"]["excess_over_floor"]["gain_mm"] > 0, result["remainder"]
