@@ -1,4 +1,4 @@
-"""Shared fixtures. Real data is read from ../shared/data (never copied into the project)."""
+"""Shared fixtures. Real data is read from the package's own copy (``dds_model.resources``, DESIGN section 10)."""
 
 from __future__ import annotations
 
@@ -8,14 +8,15 @@ from pathlib import Path
 import pytest
 import torch
 
+from dds_model import resources
 from dds_model.config import load_sensor, parse_scene
 from dds_model.config.rescale import scaled_sensor
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
-NYU_FRAME = SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm"  # the real Kinect frame (dds_model.data.nyu_frame)
-LATTICE_FILE = SHARED_DATA / "kinect_depth_levels" / "depth_lattice_values.json"  # the real Kinect's depth values
-REAL_PATTERN = SHARED_DATA / "kinect_pattern" / "kinect_v1_pattern_3x3.png"
+NYU_FRAME = resources.path(resources.NYU_FRAME)  # the real Kinect frame (dds_model.data.nyu_frame)
+LATTICE_FILE = resources.path(resources.LATTICE_FILE)  # the real Kinect's depth values
+REAL_PATTERN = resources.path(resources.KINECT_PATTERN)
+MIDDLEBURY = resources.path(resources.MIDDLEBURY)  # the four stereo pairs with ground truth
 KINECT = ROOT / "configs" / "sensors" / "kinect_v1.yaml"
 KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the paper's A.3 values, no device effects
 PRO2 = ROOT / "configs" / "sensors" / "matterport_pro2.yaml"

@@ -2,7 +2,7 @@
 
 Every module belongs to one layer; an import (at module level or inside a function) may go to the module's own layer
 or a lower one, never up; modules do not import each other in a circle; nothing is imported by string; the library
-never imports ``tests`` or ``scripts``.
+never imports ``tests`` or ``examples``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ PACKAGES = ("dds_model", "dds_node", "export")
 
 # Lowest first. A module's layer is that of the longest prefix listed here.
 LAYERS = (
-    ("dds_model.base",),
+    ("dds_model.base", "dds_model.resources"),  # resources: the package's data files, imports nothing
     ("dds_model.config",),
     ("dds_model.sim", "dds_model"),  # dds_model/__init__ re-exports config and the pipeline (lazily)
     ("dds_model.data",),
@@ -65,7 +65,7 @@ def imports_of(path: Path, module: str, known: dict[str, Path]) -> list[tuple[in
             for a in node.names:  # `from pkg import submodule` imports the submodule
                 sub = f"{base}.{a.name}"
                 out.append((node.lineno, sub if sub in known else base))
-    return [(line, m) for line, m in out if m.split(".")[0] in PACKAGES + ("tests", "scripts")]
+    return [(line, m) for line, m in out if m.split(".")[0] in PACKAGES + ("tests", "examples")]
 
 
 MODULES = project_modules()
@@ -76,7 +76,7 @@ def test_imports_go_down_the_layers(module):
     path = MODULES[module]
     mine = layer_of(module)
     for line, target in imports_of(path, module, MODULES):
-        assert target.split(".")[0] not in ("tests", "scripts"), f"{path}:{line}: the library imports {target}"
+        assert target.split(".")[0] not in ("tests", "examples"), f"{path}:{line}: the library imports {target}"
         assert layer_of(target) <= mine, (
             f"{path}:{line}: {module} (layer {mine}) imports {target} (layer {layer_of(target)}), an upper layer"
         )

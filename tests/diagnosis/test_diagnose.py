@@ -46,7 +46,7 @@ from dds_model.sim.extensions import registry
 from dds_model.sim.extensions.depth_distortion_field import KNOTS
 from dds_model.sim.extensions.disparity_quantization import STEP_CHOICES
 from dds_model.studies.real_frame import make_floor_capture
-from tests.conftest import KINECT_PAPER, REAL_PATTERN, SHARED_DATA, small_kinect
+from tests.conftest import KINECT_PAPER, NYU_FRAME, REAL_PATTERN, small_kinect
 
 RELATIVE_TOLERANCE = 0.2  # fitted effect vs hidden effect (for a scale: of scale - 1)
 # diagnosis.json rounds a gain to 1e-3 mm and the floor to 1e-2 mm: the rule's minimum gain read back from it is off by
@@ -119,7 +119,7 @@ def test_two_effects_the_larger_first_the_other_as_next_gain(tmp_path):
 
 def test_the_real_kinect_frame_is_diagnosed_as_its_disparity_lattice(tmp_path):
     """The real NYU Kinect frame's floor at half size: the device's 1/8 px lattice (1/16 px of the half-size image)."""
-    frame = SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm"
+    frame = NYU_FRAME
     assert frame.is_file()
     cap = make_floor_capture(tmp_path / "real", frame, KINECT_PAPER, scale=2)
     result = diagnose(cap, tmp_path / "report")
@@ -160,7 +160,7 @@ def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys
 
 
 def make_mismatched(folder, seed: int = 0, room=scene):
-    """``scenarios.make_mismatched`` with the real Kinect pattern of ../shared/data."""
+    """``scenarios.make_mismatched`` with the real Kinect pattern (the package's data)."""
     assert REAL_PATTERN.is_file(), f"real pattern missing: {REAL_PATTERN}"
     return scenarios.make_mismatched(folder, REAL_PATTERN, seed, room, preset=KINECT_PAPER)
 

@@ -14,7 +14,7 @@ from dds_model.base.conventions import depth_m_to_mm_u16
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from dds_model.studies.noise_study import distance_row, kinect_lattice_mm, lateral_row, nyu_floor_rows, tilt_row
-from tests.conftest import KINECT, NYU_FRAME, ROOT, SHARED_DATA, crop, wall_scene
+from tests.conftest import KINECT, NYU_FRAME, ROOT, crop, wall_scene
 
 PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
 
@@ -95,7 +95,7 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
     the floor's pixels, none on the bare floor); on the bare floor the simulation's share must be within 3 points of
     the real 0 (full frame 2.2 %). Fitted to this frame: the speckle's shape (the local spread) and the exposure (the
     farthest band); nothing else."""
-    assert (SHARED_DATA / "real_kinect_frames" / "NYU_depth.pgm").is_file()
+    assert NYU_FRAME.is_file()
     runs = [nyu_floor_rows(kinect, "preset", seed=s, frame=NYU_FRAME) for s in (0, 1)]
     rows = runs[0]
     assert len(rows) >= 6 and all(len(r) == len(rows) for r in runs)

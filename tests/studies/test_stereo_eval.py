@@ -1,6 +1,6 @@
 """dds stereo-eval: reading the Middlebury pairs, the bad-pixel metric, the soft matcher's code path, the command.
 
-The real pairs are read from ../shared/data/middlebury at run time (never copied into the project).
+The real pairs are the package's own copy (dds_model/resources/middlebury, see its NOTICE.md).
 """
 
 from __future__ import annotations
@@ -28,11 +28,9 @@ from dds_model.studies.stereo_eval import (
     methods,
     run_stereo_eval,
 )
-from tests.conftest import SHARED_DATA
+from tests.conftest import MIDDLEBURY
 
-MIDDLEBURY = SHARED_DATA / "middlebury"
-
-# SOURCE.md: size (W, H), GT range (px), share of pixels with unknown GT (0).
+# NOTICE.md: size (W, H), GT range (px), share of pixels with unknown GT (0).
 DOCUMENTED = {
     "tsukuba": ((384, 288), (5.0, 14.0), 0.207),
     "venus": ((434, 383), (3.0, 19.75), 0.0),
@@ -47,7 +45,7 @@ def parse(*argv: str) -> StereoEvalOptions:
     return stereo_eval_options(p.parse_args(list(argv)))
 
 
-def test_default_data_is_the_shared_folder():
+def test_default_data_is_the_packaged_folder():
     assert DEFAULT_DATA.resolve() == MIDDLEBURY.resolve()
 
 
