@@ -17,6 +17,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	@# torch first and pinned, so nothing later pulls a CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
+	@# dev: every extra (node, ros, dataset: the node, MCAP recovery, ROS 2 output, Ray) plus pytest and ruff.
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 

@@ -5,7 +5,13 @@ One idea per module: ``launch`` (the launch file), ``trajectory`` (poses and sch
 ``messages`` (pure numpy-to-ROS 2 builders), ``transport`` (Zenoh conventions), ``sinks`` (Zenoh, MCAP, Foxglove),
 ``backend`` (torch or onnxruntime renderer), ``node`` (the loop), ``client`` and ``frames`` (the pyrealsense2-like
 reader), ``recover`` (MCAP recovery), ``bench``.
+
+Needs the ``node`` extra (``pip install 'dds[node]'``: Zenoh, MCAP, Foxglove, rosbags, pyrealsense2); without it,
+importing the package raises ``dds_model.base.extras.MissingExtra`` naming the extra (the CLI prints it in one line).
 """
 
 # Imported first: it sets ORT_DISABLE_TELEMETRY=1 before the onnxruntime backend can import onnxruntime.
 import dds_model  # noqa: E402, F401
+from dds_model.base.extras import require
+
+require("node", "dds_node (the virtual depth camera)")

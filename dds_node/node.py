@@ -14,6 +14,7 @@ import threading
 import time
 from contextlib import contextmanager
 
+from dds_model.base.extras import require
 from dds_node.backend import make_renderer
 from dds_node.launch import LaunchConfig, load_launch
 from dds_node.messages import (
@@ -202,6 +203,8 @@ def run_node(launch_path: str) -> int:
     stop = threading.Event()
     with stop_on_signals(stop):
         cfg = load_launch(launch_path)
+        if cfg.outputs.ros2.enabled:  # Cyclone DDS: the [ros] extra, checked before anything starts
+            require("ros", f"{launch_path}: outputs.ros2")
         schedule = Schedule(cfg.trajectory, cfg.fps, cfg.source)  # reads a poses file before any port is opened
         # The renderer (and a model's graph) before any output opens.
         renderer = make_renderer(cfg.backend, cfg.sensor, cfg.scene, cfg.seed, cfg.source, cfg.model)

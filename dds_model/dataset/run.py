@@ -18,6 +18,7 @@ from pathlib import Path
 
 from dds_model.base.atomic import check_outputs, clean_stale
 from dds_model.base.errors import ConfigError, DDSError
+from dds_model.base.extras import require
 from dds_model.base.progress import note, progress
 from dds_model.config import SceneConfig, load_scene, load_sensor
 from dds_model.dataset.render import ViewJob, object_class, scene_key
@@ -150,6 +151,7 @@ def start_ray(address: str | None, workers: int):
         os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
     import logging
 
+    require("dataset", "dds render-dataset (Ray)")
     import ray
 
     handler = signal.getsignal(signal.SIGTERM)

@@ -17,6 +17,7 @@ import json
 import os
 import platform
 import resource
+import sys
 from pathlib import Path
 
 import cv2
@@ -25,6 +26,7 @@ import torch
 
 from dds_model.base.atomic import atomic_write, check_outputs
 from dds_model.base.errors import DDSError
+from dds_model.base.extras import missing
 from dds_model.base.timing import interleaved_medians_ms, median_ms
 from dds_model.config import SensorConfig, load_scene, load_sensor
 from dds_model.config.rescale import scaled_sensor
@@ -174,8 +176,11 @@ def run(
         out["zbuffer_changed_share"] = zbuffer_changed_share(pipe, refs, cap, out["zbuffer_window"])
     # getrusage's high-water mark is never reset; VmHWM counts a little differently: the larger of the two.
     out["peak_rss_mb"] = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, peak_rss_mb() or 0.0)
-    if node_seconds > 0:
+    if node_seconds > 0 and missing("node") is None:
         out["node_fps"] = node_fps(sensor, scene_path, node_seconds)
+    elif node_seconds > 0:  # a core install: the node's figures need the node extra; said in the JSON and on stderr
+        out["node_fps_skipped"] = f"no module {missing('node')!r}: pip install 'dds[node]'"
+        print(f"dds bench: the node's frame rate skipped ({out['node_fps_skipped']})", file=sys.stderr)
     out["ratios"] = {
         "matcher_torch_vs_stereobm": out["matcher_torch_ms"] / out["stereobm_ms"],
         "matcher_onnxruntime_vs_stereobm": out["matcher_onnxruntime_ms"] / out["stereobm_ms"],
