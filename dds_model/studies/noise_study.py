@@ -20,7 +20,9 @@ model at the floor's incidence). Published models (DESIGN section 10) are drawn 
 - Nguyen et al. 2012 lateral: sigma_L = 0.8 + 0.035 theta / (pi/2 - theta) px.
 
 With ``--quantized`` the study also runs the sensor with ``disparity_quantization`` at 1/8 px on the real Kinect's
-lattice and compares the emitted depth steps with the real device's (``shared/data/kinect_depth_levels``).
+lattice and compares the emitted depth steps with the real device's (``kinect_depth_levels``, the package's data).
+``--quick`` runs a reduced study (a check that it runs, not figures to quote): the walls and the lattice part at
+1/QUICK_SCALE size on QUICK_Z_VALUES_M and QUICK_TILTS_DEG, the real floor at full size.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from dds_model.base.conventions import depth_m_to_mm_u16
 from dds_model.base.errors import ConfigError
 from dds_model.base.progress import progress
 from dds_model.config import SensorConfig, load_sensor, parse_scene
+from dds_model.config.rescale import scaled_sensor
 from dds_model.data import nyu_frame
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
@@ -56,6 +59,9 @@ EDGE_SEARCH_PX = 12  # how far beyond the true edge a fattened edge is looked fo
 EDGE_OFFSET_M = -0.3  # target centre left of the axis: its right edge near the image centre
 OUTPUT_FILES = tuple(f"sigma_vs_{axis}.csv" for axis in ("distance", "tilt", "radius", "lateral", "nyu_floor")) + (
     "quantization_steps.csv", "real_kinect_steps.csv", "noise_study.png", "summary.json")  # fmt: skip
+QUICK_Z_VALUES_M = (1.0, 2.0, 3.0)  # --quick: three distances,
+QUICK_TILTS_DEG = (0, 30, 60)  # three tilts,
+QUICK_SCALE = 4  # and the walls at 1/4 size (160 x 120 for the Kinect)
 NYU_BAND_M = 0.25
 NYU_MIN_PIXELS = 300
 NYU_CROP_MARGIN_ROWS = 8
@@ -250,9 +256,12 @@ def lateral_row(pipe: DDSPipeline, label: str, theta: float, seed: int) -> dict:
             "nguyen_px": float(nguyen_lateral_px(th))}  # fmt: skip
 
 
-def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int, nyu_frame_path=None) -> dict:
-    """The curves for one sensor: distance, tilt (two distances), radius, lateral noise, and the real floor of
-    ``nyu_frame_path`` (the NYU frame) when that file exists and the sensor has its size."""
+def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int, nyu_frame_path=None,
+                 scale: int = 1) -> dict:  # fmt: skip
+    """The curves for one sensor: distance, tilt (two distances), radius, lateral noise (the walls at 1/``scale``
+    size), and the real floor of ``nyu_frame_path`` (the NYU frame) when that file exists and the sensor has its
+    size (at full size)."""
+    full, cfg = cfg, (scaled_sensor(cfg, scale, scale_lattice=True) if scale > 1 else cfg)
     pipe = DDSPipeline(cfg).eval()
     rows_z = [distance_row(pipe, label, float(z), seed) for z in progress(z_values, f"{label}: distance")]
     rows_tilt = [tilt_row(pipe, label, zt, float(a), seed) for zt in TILT_DISTANCES_M
@@ -269,8 +278,8 @@ def study_sensor(label: str, cfg: SensorConfig, z_values, tilts, seed: int, nyu_
             rows_r.append({"sensor": label, "r_px": float(r0 + RADIUS_BIN_PX / 2), "sigma_m": s, "outliers": out})
     out = {"distance": rows_z, "tilt": rows_tilt, "radius": rows_r, "lateral": rows_edge}
     real_frame = nyu_frame_path is not None and Path(nyu_frame_path).is_file()
-    if real_frame and (cfg.width_px, cfg.height_px) == nyu_frame.FRAME_SIZE:
-        out["nyu_floor"] = nyu_floor_rows(cfg, label, seed, nyu_frame_path)
+    if real_frame and (full.width_px, full.height_px) == nyu_frame.FRAME_SIZE:
+        out["nyu_floor"] = nyu_floor_rows(full, label, seed, nyu_frame_path)
     return out
 
 
@@ -379,7 +388,7 @@ def quantization_steps(cfg: SensorConfig, z_values, seed: int) -> list[dict]:
 
 def real_steps(lattice_file: str | Path) -> list[dict]:
     """Steps between the real Kinect's consecutive emitted values (within runs of adjacent lattice values), read from
-    ``lattice_file`` (depth_lattice_values.json of ``shared/data/kinect_depth_levels``)."""
+    ``lattice_file`` (depth_lattice_values.json of ``kinect_depth_levels``, the package's data)."""
     values = np.array(json.loads(Path(lattice_file).read_text())["values_mm"])
     lattice = kinect_lattice_mm()
     rows = []
@@ -530,14 +539,16 @@ def summary(results: dict) -> dict:
 
 
 def run_noise_study(sensors: dict[str, SensorConfig], out: Path, z_values=Z_VALUES_M, tilts=TILTS_DEG,
-                    quantized: bool = True, seed: int = 0, lattice_file=None, nyu_frame_path=None) -> dict:  # fmt: skip
+                    quantized: bool = True, seed: int = 0, lattice_file=None, nyu_frame_path=None,
+                    scale: int = 1) -> dict:  # fmt: skip
     """Run the study for every labelled sensor; write CSVs, noise_study.png and summary.json to ``out``.
-    ``lattice_file`` (the real Kinect's depth values) is read with ``quantized``; ``nyu_frame_path``: see
-    ``study_sensor``."""
+    ``lattice_file`` (the real Kinect's depth values) is read with ``quantized``; ``nyu_frame_path`` and ``scale``
+    (the walls' and the lattice part's 1/scale size): see ``study_sensor``."""
     if quantized and lattice_file is None:
         raise ValueError("run_noise_study: quantized needs lattice_file")
     out.mkdir(parents=True, exist_ok=True)
-    results = {label: study_sensor(label, cfg, z_values, tilts, seed, nyu_frame_path) for label, cfg in sensors.items()}
+    results = {label: study_sensor(label, cfg, z_values, tilts, seed, nyu_frame_path, scale)
+               for label, cfg in sensors.items()}  # fmt: skip
     for axis in ("distance", "tilt", "radius", "lateral", "nyu_floor"):
         write_csv(out / f"sigma_vs_{axis}.csv", [r for res in results.values() for r in res.get(axis, [])])
     quant = real = None
@@ -545,6 +556,8 @@ def run_noise_study(sensors: dict[str, SensorConfig], out: Path, z_values=Z_VALU
         first = next(iter(sensors.values()))
         if "disparity_quantization" not in first.extensions:
             first = kinect_lattice_sensor(first)
+        if scale > 1:  # the lattice keeps its depth values at 1/scale size (scale_lattice)
+            first = scaled_sensor(first, scale, scale_lattice=True)
         quant = quantization_steps(first, [z for z in z_values if z >= 0.8], seed)
         real = real_steps(lattice_file)
         write_csv(out / "quantization_steps.csv", quant)
@@ -567,6 +580,7 @@ class NoiseStudyOptions:
     compare: tuple[str | Path, ...] = ()  # more sensor files, one row each, labelled by their names
     fitted: tuple[str | Path, ...] = ()  # fitted sensor files (from dds train), one row each
     quantized: bool = True  # also run the 1/8 px lattice part (needs ``lattice_file``)
+    quick: bool = False  # a reduced study (QUICK_Z_VALUES_M, QUICK_TILTS_DEG, walls at 1/QUICK_SCALE size)
     seed: int = 0  # noise seed of every simulation
     overwrite: bool = False  # replace an existing output folder
 
@@ -591,8 +605,9 @@ def run_noise_study_cli(opts: NoiseStudyOptions) -> int:
     inputs = [opts.sensor, *opts.compare, *opts.fitted, lattice, opts.nyu_frame]
     check_outputs([out], inputs, overwrite=opts.overwrite, folder=True, owned=OUTPUT_FILES)
     with atomic_folder(out, overwrite=opts.overwrite, owned=OUTPUT_FILES) as tmp:  # every file, or none
+        reduced = {"z_values": QUICK_Z_VALUES_M, "tilts": QUICK_TILTS_DEG, "scale": QUICK_SCALE} if opts.quick else {}
         summ = run_noise_study(sensors, tmp, quantized=opts.quantized, seed=opts.seed, lattice_file=lattice,
-                               nyu_frame_path=opts.nyu_frame)  # fmt: skip
+                               nyu_frame_path=opts.nyu_frame, **reduced)  # fmt: skip
     print(json.dumps(summ, indent=2))
     print(f"wrote {out}")
     return 0
