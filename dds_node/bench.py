@@ -1,8 +1,7 @@
 """The node's achievable frame rate: render + build and serialise every message of a frame, no transport, no pacing.
 
 ``measure_fps`` is what ``dds bench`` calls for its ``node_fps`` figures (the table of docs/node.md);
-``python -m dds_model.cli.node_bench`` prints it for the Kinect preset at 320 x 240 and 640 x 480 on the tabletop
-scene.
+``dds bench-node`` prints it for the Kinect preset at 320 x 240 and 640 x 480 on the tabletop scene.
 """
 
 from __future__ import annotations

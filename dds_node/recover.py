@@ -5,7 +5,7 @@ its first message, so a killed recording holds every message up to its last comp
 footer. This reads the file front to back, stops at the first truncated record, and writes the messages it found to a
 new, complete MCAP (summary and index included)::
 
-    python -m dds_model.cli.recover killed.mcap recovered.mcap
+    dds recover killed.mcap recovered.mcap
 
 The new file is written under a hidden temporary name beside the destination (``.NAME.recovering``) and renamed onto
 it only when complete, so a garbage source or a killed run never leaves a partial file under the destination's name

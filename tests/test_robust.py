@@ -67,7 +67,7 @@ def test_recover_refuses_to_write_onto_its_source(tmp_path, link):
         dst.symlink_to(src)
     elif link == "hardlink":
         os.link(src, dst)
-    line = one_error_line(run_module("dds_model.cli.recover", str(src), str(dst)))
+    line = one_error_line(run_module("dds_model.cli", "recover", str(src), str(dst)))
     assert "source" in line and str(dst) in line
     assert src.read_bytes() == before
     assert not temporary_path(dst).exists()
@@ -89,10 +89,10 @@ def test_recover_writes_atomically_and_follows_the_umask(tmp_path):
 def test_a_garbage_source_leaves_the_destination_as_it_was(tmp_path):
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(os.urandom(4096))
-    one_error_line(run_module("dds_model.cli.recover", str(garbage), str(tmp_path / "new.mcap")))
+    one_error_line(run_module("dds_model.cli", "recover", str(garbage), str(tmp_path / "new.mcap")))
     existing = tmp_path / "old.mcap"
     existing.write_bytes(b"an earlier recovery")
-    one_error_line(run_module("dds_model.cli.recover", str(garbage), str(existing)))
+    one_error_line(run_module("dds_model.cli", "recover", str(garbage), str(existing)))
     assert existing.read_bytes() == b"an earlier recovery"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["garbage.mcap", "old.mcap"]
 
@@ -102,7 +102,7 @@ def _stalled_recover(tmp_path, dst):
     file exists (it is then mid-recovery)."""
     fifo = tmp_path / "live.mcap"
     os.mkfifo(fifo)
-    proc = subprocess.Popen([sys.executable, "-m", "dds_model.cli.recover", str(fifo), str(dst)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "dds_model.cli", "recover", str(fifo), str(dst)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     feed = open(fifo, "wb")  # noqa: SIM115 - held open (and stalled) until the test closes it
     feed.write(write_mcap(tmp_path / "first.mcap", 2)[:200])
@@ -138,13 +138,13 @@ def test_the_next_recover_removes_a_killed_runs_temporary(tmp_path):
     assert temporary_path(dst).exists() and not dst.exists()  # what SIGKILL leaves
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"\0" * 100)
-    one_error_line(run_module("dds_model.cli.recover", str(garbage), str(dst)))
+    one_error_line(run_module("dds_model.cli", "recover", str(garbage), str(dst)))
     assert not temporary_path(dst).exists() and not dst.exists()
     temporary_path(dst).write_bytes(b"stale")
     os.chmod(temporary_path(dst), 0o600)
     src = tmp_path / "k.mcap"
     write_mcap(src, 4)
-    assert run_module("dds_model.cli.recover", str(src), str(dst)).returncode == 0
+    assert run_module("dds_model.cli", "recover", str(src), str(dst)).returncode == 0
     assert message_count(dst) == 4 and not temporary_path(dst).exists()
     assert stat.S_IMODE(dst.stat().st_mode) == 0o666 & ~_current_umask()
 

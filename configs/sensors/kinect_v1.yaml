@@ -5,7 +5,7 @@
 name: kinect_v1
 image: {width_px: 640, height_px: 480}     # the device's depth / IR stream (paper A.3)
 # f = f*b / b of the device's own disparity lattice: 1/8 px of disparity is 0.1042/36000 per mm in 1/z
-# (shared/data/kinect_depth_levels, PrimeSense's table), so f*b = 43,186 px mm and f = 575.8 px at b = 75 mm.
+# (dds_model/resources/kinect_depth_levels, PrimeSense's table), so f*b = 43,186 px mm and f = 575.8 px at b = 75 mm.
 intrinsics: {fx_px: 575.8157, fy_px: 575.8157, cx_px: 319.5, cy_px: 239.5}
 baseline_m: 0.075              # emitter at +x of the IR camera (paper A.3; the device's 7.5 cm)
 depth_range_m: {min: 0.4, max: 4.0}   # paper A.3
@@ -22,7 +22,8 @@ ambient: 0.0                   # ambient IR: none indoors (the device's band-pas
 noise: {mu_n: 0.0, sigma_n: 0.0}
 pattern:
   # Kinect-like generated pattern (3 x 3 tiles, 11 % fill, 633 x 495 spots: the real pattern's statistics, DESIGN 2).
-  # The real one: {source: image, path: ../../../shared/data/kinect_pattern/kinect_v1_pattern_3x3.png, focal_px: 460.0}
+  # The real one ships with the package (dds_model/resources/kinect_pattern, BSD 3-clause); from this folder in a checkout:
+  # {source: image, path: ../../dds_model/resources/kinect_pattern/kinect_v1_pattern_3x3.png, focal_px: 460.0}
   source: generate
   width_px: 633
   height_px: 495
@@ -74,5 +75,5 @@ extensions:
     counts_per_unit: 8000.0
     full_scale_counts: 0.0     # no ADC clipping: at this exposure a 10-bit clip would cut the spots beyond 1.5 m
   # The device's 1/8 px disparity lattice with its phase and PrimeSense's mm flooring: the emitted depths are the
-  # real device's values (shared/data/kinect_depth_levels: z_mm = floor(1 / (1/1200 - n 0.1042/36000))).
+  # real device's values (dds_model/resources/kinect_depth_levels: z_mm = floor(1 / (1/1200 - n 0.1042/36000))).
   disparity_quantization: {steps_per_px: 8, offset_px: 0.11348, depth_rounding: floor}

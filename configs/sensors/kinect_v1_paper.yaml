@@ -15,7 +15,7 @@ ambient: 0.0                   # ambient IR, intensity units
 noise: {mu_n: 0.0, sigma_n: 0.01}   # IR noise f_n(I) = I + eps * sigma_n + mu_n, intensity units
 pattern:
   # Kinect-like generated pattern (3 x 3 tiles, 11 % fill, 633 x 495 spots). To use the real one:
-  # {source: image, path: ../../../shared/data/kinect_pattern/kinect_v1_pattern_3x3.png, focal_px: 460.0}
+  # {source: image, path: ../../dds_model/resources/kinect_pattern/kinect_v1_pattern_3x3.png, focal_px: 460.0}
   source: generate
   width_px: 633
   height_px: 495

@@ -1,11 +1,14 @@
 """The ``dds`` command line (DESIGN section 5): one module per subcommand, each with ``add_parser(subparsers)`` and
 ``run(args) -> int``, which turns the parsed options into the library's typed options object. The top layer: it
-imports the library, nothing imports it.
+imports the library, nothing imports it. Every command a user runs is a ``dds`` subcommand (no ``python -m``
+entry points, no scripts); the parsers import no torch (the work's imports are inside ``run``), so ``dds --help`` and
+``dds SUB --help`` answer at once.
 
-One error path: every command's expected failures (DDSError; OSError such as a read-only or vanished folder; text
-that is not UTF-8; a value too large for a float or for memory) end in ``main`` as one line and exit 2; bad option
-values are one line too (the parser's own errors included), checked before any work. SIGTERM is handled like SIGINT:
-the work stops, temporaries are removed on the way out, and the exit status is 128 + the signal's number.
+One error path: every command's expected failures (DDSError, a missing optional dependency group among them; OSError
+such as a read-only or vanished folder; text that is not UTF-8; a value too large for a float or for memory) end in
+``main`` as one line and exit 2; bad option values are one line too (the parser's own errors included), checked before
+any work. SIGTERM is handled like SIGINT: the work stops, temporaries are removed on the way out, and the exit status is
+128 + the signal's number.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import sys
 import threading
 
 from dds_model.base.errors import DDSError
+from dds_model.base.extras import MissingExtra, extra_of
 from dds_model.cli.common import (
     EXIT_USAGE,
     EXPECTED_ERRORS,
@@ -28,15 +32,16 @@ from dds_model.cli.common import (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    # The subcommand modules are imported here, not at the top, so that ``python -m dds_model.cli.bench`` does not
-    # find its own module imported already.
     from dds_model.cli import (
         bench,
+        bench_dataset,
+        bench_node,
         diagnose,
         export,
         node,
         noise_study,
         optimize,
+        recover,
         render_dataset,
         simulate,
         stereo_eval,
@@ -46,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="dds", description="DDS: differentiable structured-light depth sensor simulation")
     sub = p.add_subparsers(dest="command", required=True)
     for command in (simulate, train, node, export, bench, noise_study, stereo_eval, diagnose, optimize,
-                    render_dataset):  # fmt: skip
+                    render_dataset, recover, bench_node, bench_dataset):  # fmt: skip
         command.add_parser(sub).set_defaults(func=command.run)
     return p
 
@@ -63,6 +68,12 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except DDSError as exc:
         print(f"dds: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_USAGE
+    except ModuleNotFoundError as exc:  # an optional group's module that no ``require`` checked first
+        extra = extra_of(exc.name)
+        if extra is None:
+            raise
+        print(f"dds: error: {MissingExtra(extra, exc.name, 'this command')}", file=sys.stderr)
         return EXIT_USAGE
     except EXPECTED_ERRORS as exc:
         print(f"dds: error: {' '.join(error_line(exc).split())[:300]}", file=sys.stderr)

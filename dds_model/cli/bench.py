@@ -1,26 +1,26 @@
-"""``dds bench``: DDS side by side with OpenCV StereoBM (DESIGN section 9).
-
-``python -m dds_model.cli.bench`` takes ``dds bench``'s options plus ``--scaling-only`` (only the size / disparity
-sweep) and ``--plot`` (where the sweep's plot goes).
-"""
+"""``dds bench``: DDS side by side with OpenCV StereoBM (DESIGN section 9); ``--scaling-only`` runs only the size /
+disparity sweep (its JSON and plot). The node's frame rate (``bench-node``) and the dataset renderer's scaling
+(``bench-dataset``) are subcommands of their own."""
 
 from __future__ import annotations
 
 import argparse
 
-from dds_model.cli.common import CONFIGS, DOCS, options
+from dds_model.cli.common import DOCS, KINECT_PRESET, SENSOR_HELP, TABLETOP_SCENE, options, sensor_file
 
-DEFAULT_SENSOR = CONFIGS / "sensors" / "kinect_v1.yaml"
-SCENE = CONFIGS / "scenes" / "tabletop.yaml"
+DEFAULT_SENSOR = KINECT_PRESET
+SCENE = TABLETOP_SCENE
 SCALING_PLOT = DOCS / "images" / "bench_scaling.png"
 
 
 def add_arguments(b: argparse.ArgumentParser) -> None:
     b.add_argument("--out", required=True, help="JSON file to write")
-    b.add_argument("--sensor", default=None, help="sensor file (default: the Kinect V1 preset)")
+    b.add_argument("--sensor", default=None, type=sensor_file, help=f"{SENSOR_HELP} (default: kinect_v1)")
     b.add_argument("--quick", action="store_true", help="small images and few repeats (CI)")
     b.add_argument("--repeats", type=int, default=None, help="timed repeats per figure")
     b.add_argument("--scaling", action="store_true", help="also sweep image size and disparities (plot)")
+    b.add_argument("--scaling-only", action="store_true", help="only the sweep (JSON and plot)")
+    b.add_argument("--plot", default=str(SCALING_PLOT), help=f"where the sweep's plot goes (default {SCALING_PLOT})")
     b.add_argument("--overwrite", action="store_true", help="replace an existing JSON file (and plot)")
 
 
@@ -33,27 +33,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def bench_options(args: argparse.Namespace):
     from dds_model.studies.bench import BenchOptions
 
-    plot = getattr(args, "plot", SCALING_PLOT)
-    return options(BenchOptions, args, sensor=args.sensor or DEFAULT_SENSOR, scene=SCENE, plot=plot)
+    return options(BenchOptions, args, sensor=args.sensor or DEFAULT_SENSOR, scene=SCENE, plot=args.plot)
 
 
 def run(args: argparse.Namespace) -> int:
-    from dds_model.studies.bench import run_bench
+    from dds_model.studies.bench import run_bench, run_scaling_only
 
-    return run_bench(bench_options(args))
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m dds_model.cli.bench``: errors as a traceback, like any script (``dds bench`` prints one line)."""
-    from dds_model.studies.bench import run_scaling_only
-
-    p = argparse.ArgumentParser(prog="python -m dds_model.cli.bench")
-    add_arguments(p)
-    p.add_argument("--scaling-only", action="store_true", help="only the sweep (JSON and plot)")
-    p.add_argument("--plot", default=str(SCALING_PLOT), help="where --scaling writes its plot")
-    args = p.parse_args(argv)
-    return run_scaling_only(bench_options(args)) if args.scaling_only else run(args)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    opts = bench_options(args)
+    return run_scaling_only(opts) if args.scaling_only else run_bench(opts)

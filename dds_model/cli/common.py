@@ -1,5 +1,9 @@
 """What every ``dds`` subcommand shares: the one-line parser, the bounds of shared options, the error line, the
-default data paths, and turning parsed options into a library's options object."""
+default data paths (the package's own data and presets, ``dds_model.resources``), a sensor option that takes a
+preset's name, and turning parsed options into a library's options object.
+
+Nothing here imports torch, nor does any subcommand module at the top: ``dds --help`` and ``dds SUB --help`` build
+every parser without it (the work's imports are inside each ``run``; tests/cli/test_help.py checks it)."""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any, TypeVar
 
+from dds_model import resources
 from dds_model.base.errors import DDSError
 
 EXIT_USAGE = 2
@@ -20,10 +25,13 @@ MAX_TILE_PX = 4096  # dds diagnose --tile: no image is larger (config.MAX_IMAGE_
 # read-only or removed meanwhile, a full disk), undecodable text, a value no float or allocation holds.
 EXPECTED_ERRORS = (OSError, UnicodeError, OverflowError, RecursionError, MemoryError)
 
-ROOT = Path(__file__).resolve().parents[2]  # the repository: configs/ and docs/ are the commands' defaults
-CONFIGS = ROOT / "configs"
+ROOT = Path(__file__).resolve().parents[2]  # in a checkout, the repository (docs/: where dds bench puts its plot)
 DOCS = ROOT / "docs"
-DATA = ROOT.parent / "shared" / "data"  # the real data sets, read in place (DESIGN section 10)
+# The presets (configs/sensors, configs/scenes) and the real data sets, as shipped in the package: the same files in a
+# checkout and in an installed wheel (DESIGN section 10).
+CONFIGS = resources.path(resources.PRESETS)
+KINECT_PRESET = CONFIGS / "sensors" / "kinect_v1.yaml"
+TABLETOP_SCENE = CONFIGS / "scenes" / "tabletop.yaml"
 
 Options = TypeVar("Options")
 
@@ -46,6 +54,17 @@ class OneLineParser(argparse.ArgumentParser):
     def error(self, message: str):
         print(f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)", file=sys.stderr)
         raise SystemExit(EXIT_USAGE)
+
+
+def sensor_file(value: str) -> str:
+    """An argparse ``type`` for ``--sensor``: a sensor file, or the name of a shipped preset (``kinect_v1``,
+    ``kinect_v1_paper``, ``matterport_pro2``) when no file of that name exists."""
+    if value in resources.SENSOR_PRESETS and not Path(value).exists():
+        return str(resources.sensor_preset(value))
+    return value
+
+
+SENSOR_HELP = f"sensor file, or a preset's name ({', '.join(resources.SENSOR_PRESETS)})"
 
 
 def check_bounds(args: argparse.Namespace) -> None:

@@ -6,12 +6,12 @@ import argparse
 import json
 from pathlib import Path
 
-from dds_model.cli.common import options
+from dds_model.cli.common import SENSOR_HELP, options, sensor_file
+
+DEFAULT_TILE_PX = 12  # dds_model.diagnosis.diagnose.DEFAULT_TILE_PX, without importing torch (tests/cli/test_help.py)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from dds_model.diagnosis.diagnose import DEFAULT_TILE_PX
-
     p = subparsers.add_parser(
         "diagnose", help="what the simulation gets wrong on measured data: residuals, cause, gain"
     )
@@ -19,7 +19,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--out", required=True, help="report folder to create (diagnosis.json, sensor_extended.yaml, report.md)"
     )
-    p.add_argument("--sensor", help="nominal sensor file (default: the capture folder's sensor.yaml)")
+    p.add_argument("--sensor", type=sensor_file,
+                   help=f"nominal {SENSOR_HELP} (default: the capture folder's sensor.yaml)")  # fmt: skip
     p.add_argument(
         "--tile",
         type=int,

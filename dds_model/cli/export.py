@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from dds_model.cli.common import options
+from dds_model.cli.common import SENSOR_HELP, options, sensor_file
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     e = subparsers.add_parser("export", help="export matching + post-processing to ONNX")
     e.add_argument("checkpoint", nargs="?", help="checkpoint written by dds train")
-    e.add_argument("--sensor", help="sensor file, instead of a checkpoint")
+    e.add_argument("--sensor", type=sensor_file, help=f"{SENSOR_HELP}, instead of a checkpoint")
     e.add_argument("--out", required=True, help="ONNX file to write")
     # Not ExportOptions.opset: importing onnx would slow every dds command's start by most of a second.
     e.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")

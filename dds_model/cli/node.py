@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from dds_model.base.extras import require
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     n = subparsers.add_parser("node", help="run the virtual depth camera from a launch file")
@@ -12,6 +14,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    require("node", "dds node")
     from dds_node.node import run_node
 
     return run_node(args.launch)

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from dds_model.cli.common import options
+from dds_model.cli.common import SENSOR_HELP, options, sensor_file
+
+# dds_model.inverse.optimize.TASKS, without importing torch (tests/cli/test_help.py holds them equal).
+TASKS = ("pose-for-precision", "pattern-for-scene", "pose-from-scan")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from dds_model.inverse.optimize import TASKS
-
     p = subparsers.add_parser("optimize", help="solve an inverse problem through the simulator (scene pose, paper 4.3)")
-    p.add_argument("--sensor", required=True, help="sensor file")
+    p.add_argument("--sensor", required=True, type=sensor_file, help=SENSOR_HELP)
     p.add_argument("--scene", required=True, help="scene file (the starting poses)")
     p.add_argument("--task", required=True, choices=TASKS, help="what to optimise")
     p.add_argument("--out", required=True, help="output folder (scene.yaml, sensor.yaml, history.csv, figures)")

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from dds_model.cli.common import options
+from dds_model.base.extras import require
+from dds_model.cli.common import SENSOR_HELP, options, sensor_file
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "render-dataset", help="render a labelled dataset of many scenes and views on Ray (shards)"
     )
-    p.add_argument("--sensor", help="sensor file (configs/sensors/*.yaml); with --model it must be the model's")
+    p.add_argument("--sensor", type=sensor_file, help=f"{SENSOR_HELP}; with --model it must be the model's")
     p.add_argument("--model", help="a dds train checkpoint or dds export ONNX file to render with (torch backend)")
     p.add_argument("--scenes", required=True, help="a folder of scene files (*.yaml), or a text file listing them")
     p.add_argument("--views", type=int, required=True, help="views per scene")
@@ -25,6 +26,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    require("dataset", "dds render-dataset")  # before any work: Ray is what renders
     from dds_model.dataset.run import DatasetOptions, run_render_dataset_cli
 
     return run_render_dataset_cli(options(DatasetOptions, args))

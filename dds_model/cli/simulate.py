@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 
 from dds_model.base.errors import DDSError
+from dds_model.cli.common import SENSOR_HELP, sensor_file
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     s = subparsers.add_parser("simulate", help="render a capture folder from a sensor and a scene file")
-    s.add_argument("--sensor", help="sensor file (configs/sensors/*.yaml); with --model it must be the model's")
+    s.add_argument("--sensor", type=sensor_file, help=f"{SENSOR_HELP}; with --model it must be the model's")
     s.add_argument("--model", help="a dds train checkpoint or a dds export ONNX file (its sensor from its metadata)")
     s.add_argument(
         "--backend",

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-from dds_model.cli.common import DATA, options
+from dds_model import resources
+from dds_model.cli.common import options
 
-DEFAULT_DATA = DATA / "middlebury"
+DEFAULT_DATA = resources.path(resources.MIDDLEBURY)  # the four pairs as shipped in the package (its NOTICE.md)
+# dds_model.studies.stereo_eval's defaults and pair names, without importing torch (tests/cli/test_help.py).
+DEFAULT_BETA, DEFAULT_MIN_ZNCC, DEFAULT_REPEATS = 15.0, 0.6, 5
+PAIRS = ("tsukuba", "venus", "teddy", "cones")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``dds stereo-eval``."""
-    from dds_model.studies.stereo_eval import DEFAULT_BETA, DEFAULT_MIN_ZNCC, DEFAULT_REPEATS, PAIRS
-
     parser.add_argument("--data", default=str(DEFAULT_DATA), help=f"Middlebury folder (default {DEFAULT_DATA})")
     parser.add_argument("--out", required=True, help="folder to write stereo_eval.{md,json,png} to")
     parser.add_argument("--beta", type=float, default=DEFAULT_BETA, help=f"softargmax beta (default {DEFAULT_BETA})")

@@ -4,16 +4,22 @@ from __future__ import annotations
 
 import argparse
 
-from dds_model.cli.common import options
+from dds_model.cli.common import SENSOR_HELP, options, sensor_file
+from dds_model.config.parameters import TRAIN_PARAMETERS as PARAMS  # what train.fitting.PARAMS is, without torch
+
+
+class T:
+    """The defaults of ``dds_model.train.loop.TrainOptions``, here so that building the parser (``dds train --help``)
+    does not import torch; tests/cli/test_help.py holds them to the dataclass's."""
+
+    epochs, batch, samples, lr, lr_physics, lr_decay, seed = 20, 1, 2, 1e-3, 0.02, 1.0, 0
+    heldout_every, patience, huber_delta_mm, w_grad, w_valid = 4, 5, 20.0, 1.0, 10.0
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from dds_model.train.fitting import PARAMS
-    from dds_model.train.loop import TrainOptions as T
-
     p = subparsers.add_parser("train", help="fit sensor parameters to a measured capture folder")
     p.add_argument("capture", help="measured capture folder (DESIGN section 4)")
-    p.add_argument("--sensor", required=True, help="nominal sensor file to start from")
+    p.add_argument("--sensor", required=True, type=sensor_file, help=f"nominal {SENSOR_HELP}, to start from")
     p.add_argument("--params", required=True, help=f"comma-separated parameters to fit: {', '.join(PARAMS)}")
     p.add_argument("--out", required=True, help="checkpoint to write (the fitted sensor goes to STEM.sensor.yaml)")
     p.add_argument("--epochs", type=int, default=T.epochs, help=f"passes over the fitting frames (default {T.epochs})")

@@ -1,4 +1,4 @@
-"""The real Kinect V1 frame of ``shared/data/real_kinect_frames`` (NYU Depth V2) and the floor plane it shows.
+"""The real Kinect V1 frame of ``dds_model/resources/real_kinect_frames`` (NYU Depth V2) and the floor plane it shows.
 
 The file is read as its SOURCE.md says: little-endian uint16 after the 17-byte header, z = 351.3 / (1092.5 - raw) m,
 2047 = no data. The floor is found by RANSAC on the lower image half and refitted by total least squares.
@@ -82,7 +82,7 @@ def plane_pose(n: np.ndarray, d: float) -> dict:
 
 def nyu_floor(path: str | Path, seed: int = 0):
     """(depth, plane depth, floor mask, plane normal, plane offset) of the real frame ``path`` (NYU_depth.pgm of
-    ``shared/data/real_kinect_frames``): (480, 640) arrays, metres,
+    ``dds_model/resources/real_kinect_frames``): (480, 640) arrays, metres,
     NaN where no data / no plane; floor pixels are real depths within FLOOR_BAND_M of the plane. ``seed``: RANSAC's.
     The fit is done once per file and seed (the arrays returned are copies)."""
     return tuple(a.copy() for a in _nyu_floor(str(Path(path).resolve()), seed))

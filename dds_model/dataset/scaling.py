@@ -1,7 +1,7 @@
 """The scaling figure of ``dds render-dataset``: views/s against Ray workers on this machine, and a projection for
 N machines from the per-view cost and Ray's overhead.
 
-    python -m dds_model.cli.dataset_scaling --sensor S --scenes SCENES --views V --out docs/images/dataset_scaling.png
+    dds bench-dataset --sensor S --scenes SCENES --views V --out docs/images/dataset_scaling.png
 
 Measured: the per-view cost in one process (a warm Simulator, no Ray), then the whole command at each worker count
 (Ray's start-up, the actors' start-up and the render, each timed). Projected: M machines of ``--cores`` workers each

@@ -20,7 +20,7 @@ The fitted ratio (a grid search, ``fit_nuisance``) is bounded to ``[1 / MAX_RATI
 value: a nuisance is a correction of the nominal model, not an effect; a larger loss of signal to noise is left to
 the effects to explain.
 
-Measured (``scripts/diagnose_nuisance.py``, the tests' mismatched captures, 160 x 120), and why ``dds diagnose``
+Measured (``examples/diagnose_nuisance.py``, the tests' mismatched captures, 160 x 120), and why ``dds diagnose``
 leaves it off unless asked (``--nuisance``): the fitted level is the same with and without a deterministic error
 (2.13x vs 2.13x nominal, scale 1.025), but it is 2.0 - 2.2x nominal in the first room and 1.0 - 1.3x in the second
 (the real pattern's depth is noisier than the generated one's at equal sigma_n, more so in one room than the

@@ -36,7 +36,7 @@ P_MAX = 0.001  # one-sided bootstrap p of the paired gain at or below which an i
 # diagnosis did not make (tests/diagnosis/test_diagnose.py): with the nuisance mismatch alone the best significant
 # gains were 0.17 - 0.20 floors (ambient_ir absorbing the darker, noisier data; a depth field after a lattice), the
 # smallest hidden effect 0.53 (ambient_ir), every deterministic one >= 1.1. Checked on captures it was not calibrated on
-# (scripts/diagnose_nuisance.py --seed-data 21 --effect-seed 6 --effect-room scene_b: the real pattern in the data,
+# (examples/diagnose_nuisance.py --seed-data 21 --effect-seed 6 --effect-room scene_b: the real pattern in the data,
 # the generated one in the nominal sensor, other seeds and the other room): effects of the depth's geometry on
 # nuisance-only data gain <= 0.02 floors and are never significant (p >= 0.16), so for them the p rule decides and
 # this floor does not bind; the IR effects that absorb the data's lower signal to noise gained up to 0.28 floors

@@ -5,7 +5,7 @@ The hidden effects (``SPEED_HIDDEN``, applied by ``scenarios.apply_in_numpy`` to
 lens distortion k1 0.015 as a radial disparity field; the device's 1/8 px disparity lattice (offset 0.05 px; the
 steps are per px of the full-size image, scaled with ``scale``); a time ramp of the depth scale, 0.02 / min; a
 radial depth field, z (1 + 0.02 r^2) with r the normalised image radius. A benchmark, not a test: the time depends
-on the machine and on what else runs on it (``scripts/diagnose_speed.py`` prints it with the load average).
+on the machine and on what else runs on it (``examples/diagnose_speed.py`` prints it with the load average).
 """
 
 from __future__ import annotations

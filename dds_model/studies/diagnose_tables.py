@@ -1,5 +1,5 @@
 """What ``dds diagnose`` finds on the scenarios of ``diagnosis.scenarios``: the README's hidden-effect tables and the
-nuisance measurement (``scripts/diagnose_table.py`` and ``scripts/diagnose_nuisance.py`` print them).
+nuisance measurement (``examples/diagnose_table.py`` and ``examples/diagnose_nuisance.py`` print them).
 
 ``hidden_table``: one row per hidden effect (drawn magnitudes), nothing hidden, a column ripple (not in the
 registry) and two effects. ``mismatch_table``: data the diagnosis did not make (the nuisance mismatch) with each

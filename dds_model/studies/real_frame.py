@@ -1,9 +1,9 @@
 """The real Kinect V1 frame (NYU Depth V2) as a capture folder whose scene is the frame's fitted floor plane.
 
-``make_capture`` keeps the whole frame (``scripts/real_kinect_fit.py`` fits the noise to it); ``make_floor_capture``
+``make_capture`` keeps the whole frame (``examples/real_kinect_fit.py`` fits the noise to it); ``make_floor_capture``
 keeps only the bottom rows where the floor fills at least ``FLOOR_ROW_SHARE`` of the row (rows 391 .. 479; the other
 rows are mostly furniture the scene does not describe), sets the few non-floor pixels there to 0 ("no data"), and can
-subsample (``scripts/real_kinect_diagnose.py`` diagnoses it): ``scale`` k keeps every k-th pixel of every k-th row
+subsample (``examples/real_kinect_diagnose.py`` diagnoses it): ``scale`` k keeps every k-th pixel of every k-th row
 (the depth values are untouched, so the device's disparity lattice survives: 1/8 px of the full image is 1/(8k) px
 of the subsampled one) and scales the intrinsics and the pattern's focal length to match; the rows above the floor
 are cropped (only cy moves).

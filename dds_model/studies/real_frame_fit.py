@@ -1,6 +1,6 @@
 """Fit DDS's noise to a real Kinect V1 frame: the floor's residual standard deviation per 0.25 m depth band.
 
-``fit_real_frame`` (``scripts/real_kinect_fit.py`` runs it; the table and figure of docs/train.md come from it):
+``fit_real_frame`` (``examples/real_kinect_fit.py`` runs it; the table and figure of docs/train.md come from it):
 
 1. Reads the raw NYU Depth V2 frame (``data.nyu_frame.read_nyu_depth``), fits the floor plane robustly (RANSAC on
    the lower image half, then least squares on the inliers) and writes a capture folder (DESIGN section 4): the real

@@ -1,7 +1,7 @@
 """``dds stereo-eval`` (issue 8; paper B.1, Figure S1): the soft block matcher alone on real Middlebury pairs.
 
 The DDS soft matcher (paper 3.1.1, eq. 5) without sub-pixel references (n_sub = 1, as in Figure S1) is run on the four
-Middlebury pairs of ``../shared/data/middlebury/`` (tsukuba, venus, teddy, cones; see its SOURCE.md) next to OpenCV
+Middlebury pairs of ``dds_model/resources/middlebury/`` (tsukuba, venus, teddy, cones; see its NOTICE.md) next to OpenCV
 ``StereoBM`` (Konolige's block matcher, the paper's baseline) and ``StereoSGBM`` (semi-global matching), on the same
 disparity range. Scores: the bad-pixel rates at 1 and 2 px over the pixels with ground truth (GT > 0), where a pixel
 without a valid estimate counts as bad; each method's density (share of GT pixels with a valid estimate); the rates

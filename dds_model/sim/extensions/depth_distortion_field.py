@@ -2,7 +2,7 @@
 
 A real PrimeSense / Kinect V1 depth image is off by a factor that varies smoothly across the image (a few tenths of a
 per cent at the centre, percents towards the corners): Teichman et al. (CLAMS) and Choi, Zhou and Koltun calibrated
-it per 8 x 6 px cell (``shared/data/redwood_depth_model``; undistort with z_u = z / f). Here the multiplier is held
+it per 8 x 6 px cell (Redwood's table, Choi et al. 2015; undistort with z_u = z / f). Here the multiplier is held
 on a coarse grid of ``GRID_ROWS`` x ``GRID_COLS`` knots spanning the image, corner knots on the corner pixels, and
 bilinearly upsampled to every pixel, so it is smooth, has few parameters and a fit cannot follow the noise. (The
 table also varies with depth; a single field is its value at the depths of one capture.)

@@ -2,7 +2,7 @@
 
 The lattice is d_k = offset_px + k / steps_per_px. With ``depth_rounding: floor`` the depth is then floored to whole
 millimetres as the PrimeSense table does, so the simulated Kinect emits exactly the real one's depth values:
-z_mm = floor(f b / d_k) (``shared/data/kinect_depth_levels``: z_mm = floor(1 / (1/1200 - k 0.1042/36000)), which is
+z_mm = floor(f b / d_k) (``resources/kinect_depth_levels``: z_mm = floor(1 / (1/1200 - k 0.1042/36000)), which is
 this lattice for f b = 43,186 px mm, i.e. f = 575.8 px, and offset_px = 0.1135).
 
 Rounding has no useful derivative: forward applies it exactly, backward passes the gradient straight through

@@ -1,6 +1,6 @@
 """The hidden-effect table of the README: run ``dds diagnose`` on the test suite's scenarios and print markdown.
 
-    .venv/bin/python scripts/diagnose_table.py [--out out/diagnose_table] [--mismatch] [--pattern P] [--sensor S]
+    .venv/bin/python examples/diagnose_table.py [--out out/diagnose_table] [--mismatch] [--pattern P] [--sensor S]
 
 Uses the diagnosis scenarios (``dds_model.diagnosis.scenarios``: 160 x 120 Kinect, four frames of a floor / wall /
 box / ball scene, 20 s apart) and their seeded magnitudes: one row per hidden effect, nothing hidden, the ripple and
@@ -16,11 +16,12 @@ import shutil
 import sys
 from pathlib import Path
 
+from dds_model import resources
 from dds_model.studies.diagnose_tables import hidden_table, mismatch_table
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL_PATTERN = ROOT.parent / "shared" / "data" / "kinect_pattern" / "kinect_v1_pattern_3x3.png"
-PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
+REAL_PATTERN = resources.path(resources.KINECT_PATTERN)
+PRESET = resources.sensor_preset("kinect_v1_paper")
 
 
 def main(argv=None) -> int:

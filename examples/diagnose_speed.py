@@ -1,6 +1,6 @@
 """How long ``dds diagnose`` takes on a real-size capture: 640 x 480, 8 frames, an effect applied with numpy.
 
-    OMP_NUM_THREADS=2 .venv/bin/python scripts/diagnose_speed.py [--scale 1] [--frames 8] [--effect E] [--out D]
+    OMP_NUM_THREADS=2 .venv/bin/python examples/diagnose_speed.py [--scale 1] [--frames 8] [--effect E] [--out D]
         [--sensor S]
 
 Uses ``--sensor`` (default the paper's Kinect V1, configs/sensors/kinect_v1_paper.yaml) at 1/scale resolution and
@@ -21,10 +21,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dds_model import resources
 from dds_model.studies.diagnose_speed import SPEED_HIDDEN, diagnose_speed
 
 ROOT = Path(__file__).resolve().parents[1]
-PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
+PRESET = resources.sensor_preset("kinect_v1_paper")
 
 
 def main(argv=None) -> int:

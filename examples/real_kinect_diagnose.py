@@ -1,6 +1,6 @@
-"""Run ``dds diagnose`` on the real Kinect V1 frame (NYU Depth V2, ``../shared/data/real_kinect_frames``).
+"""Run ``dds diagnose`` on the real Kinect V1 frame (NYU Depth V2, the package's ``real_kinect_frames``).
 
-    .venv/bin/python scripts/real_kinect_diagnose.py [--frame F] [--out out/real_kinect_diagnosis] [--scale 2]
+    .venv/bin/python examples/real_kinect_diagnose.py [--frame F] [--out out/real_kinect_diagnosis] [--scale 2]
 
 The frame's scene model is its floor plane, so the capture folder keeps the bottom rows where the floor fills most
 of the row; ``--scale k`` keeps every k-th pixel of every k-th row (``dds_model.studies.real_frame``).
@@ -14,12 +14,13 @@ import shutil
 import sys
 from pathlib import Path
 
+from dds_model import resources
 from dds_model.diagnosis.diagnose import diagnose
 from dds_model.studies.real_frame import make_floor_capture
 
 ROOT = Path(__file__).resolve().parents[1]
-FRAME = ROOT.parent / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
-PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
+FRAME = resources.path(resources.NYU_FRAME)
+PRESET = resources.sensor_preset("kinect_v1_paper")
 
 
 def main(argv=None) -> int:

@@ -1,6 +1,6 @@
 """What the nuisance fit and a robust loss buy: the mismatched test scenarios, gains in floors of the score.
 
-    OMP_NUM_THREADS=2 .venv/bin/python scripts/diagnose_nuisance.py [--out out/diagnose_nuisance] [--only a,b]
+    OMP_NUM_THREADS=2 .venv/bin/python examples/diagnose_nuisance.py [--out out/diagnose_nuisance] [--only a,b]
         [--nuisance] [--seed-data K] [--effect-seed K] [--effect-room R] [--trim SHARE] [--circular] [--pattern P]
         [--sensor S]
 
@@ -23,13 +23,14 @@ import shutil
 import sys
 from pathlib import Path
 
+from dds_model import resources
 from dds_model.diagnosis import fit as diagnose_fit
 from dds_model.diagnosis.scenarios import scene, scene_b
 from dds_model.studies.diagnose_tables import nuisance_rows
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL_PATTERN = ROOT.parent / "shared" / "data" / "kinect_pattern" / "kinect_v1_pattern_3x3.png"
-PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
+REAL_PATTERN = resources.path(resources.KINECT_PATTERN)
+PRESET = resources.sensor_preset("kinect_v1_paper")
 
 
 def main(argv=None) -> int:

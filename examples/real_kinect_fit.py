@@ -1,11 +1,11 @@
 """Fit DDS's noise to a real Kinect V1 frame: the floor's residual standard deviation per 0.25 m depth band.
 
-    .venv/bin/python scripts/real_kinect_fit.py [--frame F] [--out out/real_kinect] [--steps 40] [--doc docs/train.md]
+    .venv/bin/python examples/real_kinect_fit.py [--frame F] [--out out/real_kinect] [--steps 40] [--doc docs/train.md]
 
-Reads the raw NYU Depth V2 frame (default ``../shared/data/real_kinect_frames/NYU_depth.pgm``, relative to the
-repository root; never copied into the project), fits the floor plane, the noise three ways, and writes
-``OUT/real_frame.md``, ``OUT/real_frame.json``, ``OUT/fitted_*.sensor.yaml`` and the plot; with ``--doc``, replaces
-the table between the markers in that file. What it does, step by step: ``dds_model.studies.real_frame_fit``.
+Reads the raw NYU Depth V2 frame (default: the package's copy, ``dds_model/resources/real_kinect_frames``), fits the
+floor plane, the noise three ways, and writes ``OUT/real_frame.md``, ``OUT/real_frame.json``,
+``OUT/fitted_*.sensor.yaml`` and the plot; with ``--doc``, replaces the table between the markers in that file. What it
+does, step by step: ``dds_model.studies.real_frame_fit``.
 """
 
 from __future__ import annotations
@@ -14,11 +14,12 @@ import argparse
 import sys
 from pathlib import Path
 
+from dds_model import resources
 from dds_model.studies.real_frame_fit import fit_real_frame
 
 ROOT = Path(__file__).resolve().parents[1]
-FRAME = ROOT.parent / "shared" / "data" / "real_kinect_frames" / "NYU_depth.pgm"
-PRESET = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
+FRAME = resources.path(resources.NYU_FRAME)
+PRESET = resources.sensor_preset("kinect_v1_paper")
 
 
 def main(argv=None) -> int:
