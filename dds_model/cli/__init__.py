@@ -1,8 +1,8 @@
 """The ``dds`` command line (DESIGN section 5): one module per subcommand, each with ``add_parser(subparsers)`` and
-``run(args) -> int``, which turns the parsed options into the library's typed options object. The top layer: it
-imports the library, nothing imports it. Every command a user runs is a ``dds`` subcommand (no ``python -m``
-entry points, no scripts); the parsers import no torch (the work's imports are inside ``run``), so ``dds --help`` and
-``dds SUB --help`` answer at once.
+``run(args) -> int``, which turns the parsed options into the library's typed options object. The top layer: it imports
+the library, nothing imports it. Every command a user runs is a ``dds`` subcommand (no ``python -m`` entry points; the
+studies' own scripts are examples/); the parsers import no torch (the work's imports are inside ``run``), so ``dds
+--help`` and ``dds SUB --help`` answer at once.
 
 One error path: every command's expected failures (DDSError, a missing optional dependency group among them; OSError
 such as a read-only or vanished folder; text that is not UTF-8; a value too large for a float or for memory) end in

@@ -62,7 +62,7 @@ def make_floor_capture(out: Path, frame: Path, preset: str | Path, scale: int = 
     Args:
         out: the capture folder.
         frame: the raw NYU Depth V2 Kinect frame (PGM).
-        preset: the sensor file whose model the capture holds (NYU's intrinsics replace its own; the scripts and
+        preset: the sensor file whose model the capture holds (NYU's intrinsics replace its own; the examples and
             tests pass the paper's Kinect V1).
         scale: keep every ``scale``-th pixel of every ``scale``-th row.
         seed: the floor fit's RANSAC seed.
