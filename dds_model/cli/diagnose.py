@@ -41,6 +41,12 @@ def run(args: argparse.Namespace) -> int:
 
     result = run_diagnose(options(DiagnoseOptions, args))
     rm = result.heldout_score_mm
-    print(f"cause: {result.cause} {json.dumps(result.parameters)}  held-out score {rm['before']} -> "
-          f"{rm['after']} mm (floor {rm['floor']} mm)  report: {Path(args.out) / 'report.md'}")  # fmt: skip
+    named = " then ".join(n["effect"] for n in result.named)
+    left = result.remainder
+    rest = ""
+    if named and left["unexplained"]:
+        rest = f"; unexplained remainder, correlates with {left['correlates_with']}"
+    print(f"cause: {result.cause} {json.dumps(result.parameters)}{' (named: ' + named + ')' if named else ''}{rest}  "
+          f"held-out score {rm['before']} -> {rm['after']} mm (floor {rm['floor']} mm)  report: "
+          f"{Path(args.out) / 'report.md'}")  # fmt: skip
     return 0
