@@ -96,9 +96,31 @@ def shift_windows(x: torch.Tensor, first: int, count: int, width: int) -> torch.
 
 
 def _standardise(x: torch.Tensor, dims) -> torch.Tensor:
-    mean = x.mean(dim=dims, keepdim=True).detach()
-    std = x.std(dim=dims, keepdim=True).detach().clamp_min(torch.finfo(x.dtype).tiny)
-    return (x - mean) / std
+    """(x - mean) / std over ``dims`` (which end with the last), the mean and std detached and computed in float64 by
+    fixed_sum: the same values for any batch size and thread count, and in onnxruntime as in torch."""
+    xd = x.detach().double()
+    n = 1
+    for d in dims:
+        n *= int(x.shape[d])
+    mean = fixed_sum(xd, dims) / n
+    std = (fixed_sum((xd - mean) ** 2, dims) / max(n - 1, 1)).sqrt()
+    return (x - mean.to(x.dtype)) / std.to(x.dtype).clamp_min(torch.finfo(x.dtype).tiny)
+
+
+def fixed_sum(x: torch.Tensor, dims) -> torch.Tensor:
+    """Sum over ``dims`` (keepdim; they must include the last): along the last dim first, then over the rest.
+
+    A plain ``x.sum(dims)`` adds in an order that depends on the batch: with one output (a batch of one) torch splits
+    the sum between its threads and adds their partial sums (a 224 x 168 frame's mean moved by 1 ulp against the same
+    frame in a batch of two, 2 threads); with several it gives each output a thread. Here every output is the sum of
+    its rows' sums, each row summed by one thread, whatever the batch.
+    """
+    last = x.dim() - 1
+    rest = tuple(d % x.dim() for d in dims if d % x.dim() != last)
+    if len(rest) == len(tuple(dims)):
+        raise ValueError(f"fixed_sum: dims {dims} must include the last")
+    rows = x.sum(dim=-1, keepdim=True)
+    return rows.sum(dim=rest, keepdim=True) if rest else rows
 
 
 def reference_padding(n_d: int, block: int) -> int:

@@ -6,8 +6,9 @@ the torch soft matcher, the onnxruntime soft matcher, the Mitsuba capture, a ful
 search restricted to the frame's z-buffer range with each backend (and what that restriction changes; every frame goes
 through ``DDSPipeline.run``, onnxruntime's with its exported graph after the IR stage, whose window is an input), and
 one training step (forward + backward of a depth loss through every parameter) with the process's peak memory during
-it; then the whole process's peak memory. It prints a table and writes JSON with each figure, the ratios to StereoBM
-and the machine's core count.
+it; then the whole process's peak memory. It prints a table and writes JSON with each figure, the ratios to StereoBM,
+the machine's core count and its CPU (``cpu_info``: model and vector extensions; timings of the C++ kernels and of
+torch's and onnxruntime's own depend on AVX2 against AVX-512).
 """
 
 from __future__ import annotations
@@ -39,6 +40,44 @@ STEREOBM_DISPARITY_STEP = 16  # StereoBM's numDisparities must be a multiple of 
 def scaled(cfg: SensorConfig, scale: int) -> SensorConfig:
     """``cfg`` at 1/scale resolution with the same fields of view (f, principal point and emitter focal scaled)."""
     return cfg if scale == 1 else scaled_sensor(cfg, scale)
+
+
+# The /proc/cpuinfo flags that decide which vector code runs (x86: the kernels' -march=native build, torch's and
+# onnxruntime's dispatch; arm: NEON / SVE), in this order.
+VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx512_bf16",
+                "amx_tile", "asimd", "sve", "sve2")  # fmt: skip
+
+
+def cpu_info(cpuinfo: str | None = None) -> dict:
+    """The CPU: ``model`` (/proc/cpuinfo's first "model name", else platform.processor() or the architecture),
+    ``vector_extensions`` (which of VECTOR_FLAGS its first "flags" / "Features" line holds) and ``torch_capability``
+    (torch.backends.cpu.get_cpu_capability(): the vector code torch dispatches to, e.g. AVX2, AVX512).
+
+    Args:
+        cpuinfo: /proc/cpuinfo's text (default: read it; empty where it cannot be read).
+    """
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep:
+            fields.setdefault(key.strip(), value.strip())
+    flags = set((fields.get("flags") or fields.get("Features") or "").split())
+    return {
+        "model": fields.get("model name") or platform.processor() or platform.machine(),
+        "vector_extensions": [f for f in VECTOR_FLAGS if f in flags],
+        "torch_capability": torch.backends.cpu.get_cpu_capability(),
+    }
+
+
+def cpu_line(cpu: dict) -> str:
+    """One line for the tables: model, vector extensions, torch's dispatch."""
+    ext = " ".join(cpu["vector_extensions"]) or "no vector extensions listed"
+    return f"CPU {cpu['model']} ({ext}; torch dispatches {cpu['torch_capability']})"
 
 
 def to_u8(x: np.ndarray, hi: float) -> np.ndarray:
@@ -193,6 +232,7 @@ def run(
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "cpu": cpu_info(),
         "torch": torch.__version__,
         "opencv": cv2.__version__,
     }
@@ -218,6 +258,7 @@ def table(result: dict) -> str:
     lines = [
         f"{s['sensor']} {s['image'][0]} x {s['image'][1]}, {s['disparities']} disparities x n_sub {s['n_sub']}, "
         f"block {s['block_px']}; {s['cores']} cores ({s['machine']}); medians of {s['repeats']} runs",
+        cpu_line(s["cpu"]),
         f"z-buffer window: shifts {result['zbuffer_window'][0]} .. "
         f"{result['zbuffer_window'][0] + result['zbuffer_window'][1] - 1} of {s['disparities']}; it changes "
         f"{100 * result['zbuffer_changed_share']:.2f} % of the pixels (validity, or depth by > 1 mm) against the full "
@@ -388,6 +429,7 @@ def run_scaling_only(opts: BenchOptions) -> int:
     result = scaling(sensor, opts.repeats or 3)
     result["plot"] = str(plot_scaling(result, Path(opts.plot)))
     result["load_average"] = os.getloadavg()
+    result["cpu"] = cpu_info()
     atomic_write(opts.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
-    print(scaling_table(result) + f"\n\nwrote {result['plot']} and {opts.out}")
+    print(cpu_line(result["cpu"]) + "\n\n" + scaling_table(result) + f"\n\nwrote {result['plot']} and {opts.out}")
     return 0

@@ -26,6 +26,14 @@ DEPTH_TOL_M = 1e-4
 # At a near-tied, low-ZNCC match the two runtimes' float32 sums (in an order that also depends on the thread count) can
 # tip a pixel's soft-argmax by a hair more: 1.03e-4 m on one pixel of the conv test at OMP_NUM_THREADS=1. Such pixels
 # may reach NEAR_TIE_TOL_M, and at most NEAR_TIE_SHARE of the pixels may be beyond DEPTH_TOL_M.
+# Measured on the 2-core AMD EPYC (AVX2, no AVX-512; onnxruntime at 1 and 2 threads alike), tabletop scene, since the
+# images' standardisation takes its mean and std in float64 (matching._standardise): the Pro2 at 1/4 has no pixel
+# beyond DEPTH_TOL_M (largest gap 1.8e-6 m, 1.9e-5 px); the Kinect with the real pattern at full resolution 1 of
+# 264,751 (one 3 mm lattice step; every other pixel equal), and the same with torch's scalar kernels
+# (ATEN_CPU_CAPABILITY=default) and the C++ kernels built for the x86-64 baseline (bit-identical to the AVX2 build).
+# Before, the two runtimes' float32 means and stds (torch split between threads, onnxruntime's own kernels) differed by
+# ~1e-5 (the Pro2's IR is ~1e5), which near-flat reference blocks (variance pure rounding: 6e-8 in torch, 0 in
+# onnxruntime) turned into ZNCCs of up to 13: 28 (Pro2, up to 4.1 m) and 33 (Kinect, up to 1.8 m) pixels apart.
 NEAR_TIE_TOL_M = 5e-4
 NEAR_TIE_SHARE = 1e-4
 AGREE_MIN = 0.999
@@ -178,4 +186,7 @@ def test_bench_quick_writes_every_figure(tmp_path):
     assert res["ratios"]["matcher_torch_vs_stereobm"] == pytest.approx(res["matcher_torch_ms"] / res["stereobm_ms"])
     assert res["ratios"]["matcher_onnxruntime_vs_stereobm"] > 0
     assert res["setup"]["cores"] >= 1
-    assert "| OpenCV StereoBM |" in r.stdout
+    cpu = res["setup"]["cpu"]  # the CPU and its vector extensions (tests/studies/test_bench_cpu.py)
+    assert cpu["model"] and cpu["vector_extensions"]
+    assert cpu["torch_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert "| OpenCV StereoBM |" in r.stdout and f"CPU {cpu['model']} (" in r.stdout

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from dds_model.base.errors import ShapeError
-from dds_model.sim.matching import box_mean, reference_padding, soft_argmax, soft_block_match
+from dds_model.sim.matching import box_mean, reference_padding, soft_argmax, soft_block_match, standardise_image
 
 
 def shifted_pair(h=24, w=40, n_d=6, block=5, shift=3, n_sub=1, seed=0, dtype=torch.float64):
@@ -101,3 +102,26 @@ def test_bad_input_raises_shape_error():
         soft_block_match(ir, refs, 10, 6, 4, 10.0)
     with pytest.raises(ShapeError, match="floating dtype"):
         soft_block_match(ir.long(), refs, 10, 6, 5, 10.0)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_standardisation_is_the_same_for_any_batch_and_thread_count(threads):
+    """A frame is standardised alike alone and in a batch, on any thread count, with numpy's float64 mean and std.
+    168 x 224 (more than torch's 32,768-entry grain: torch splits a one-output float32 sum between its threads) of
+    values up to 1e5 (the Pro2's IR) and up to 1. (With float32 means and stds, 2 of these 6 frames were standardised
+    differently alone and in the batch at 2 and 3 threads, and 2 differed from numpy's at any thread count.)"""
+    g = torch.Generator().manual_seed(0)
+    frames = torch.cat([1e5 * torch.rand(3, 1, 168, 224, generator=g) ** 4, torch.rand(3, 1, 168, 224, generator=g)])
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        batch = standardise_image(frames)
+        alone = [standardise_image(frames[i : i + 1]) for i in range(len(frames))]
+    finally:
+        torch.set_num_threads(before)
+    for i in range(len(frames)):
+        assert torch.equal(batch[i : i + 1], alone[i])
+        x = frames[i].numpy().astype(np.float64)
+        mean, std = np.float32(x.mean()), np.float32(x.std(ddof=1))
+        expect = (frames[i].numpy() - mean) / std  # float32 arithmetic, as the matcher's
+        assert np.array_equal(alone[i][0].numpy(), expect)

@@ -141,6 +141,8 @@ def test_gradients_reach_the_image_through_the_pipeline(kinect):
 
 
 def test_a_batch_is_its_frames_one_by_one(steep_wall):
+    """Exactly: nothing of a frame's result depends on the batch beside it. (It once did: a float32 mean over one frame
+    is split between torch's threads, over a batch of two it is not; the 224 x 168 frame's mean moved by 1 ulp.)"""
     pipe, sensed, refs, first = steep_wall
     flip = lambda t: t.flip(-1)  # noqa: E731
     two = [torch.cat([t, flip(t)]) for t in (sensed.ir, first.disparity, first.valid, first.peak)]

@@ -70,8 +70,15 @@ void finish_costs(const T *s, const T *ss, const T *cross, T si, T sii, int64_t 
 
 // Sums of one block's samples (and of the image's) for every candidate: s, ss, cross in LANES-wide vectors where the
 // candidates fit (kc <= LANES), one by one otherwise. The arithmetic per candidate is the same either way.
+// No fused multiply-add here either (the library's -ffp-contract=off): with contraction (-ffp-contract=fast) the
+// compiler picks which products to fuse by -march, and znver3 and x86-64-v3 builds gave different slanted costs on
+// the same AVX2 machine (the SSE2 baseline, which has no FMA, differed from both). Without it the x86-64, x86-64-v3
+// and -march=native (znver3) builds give bit-identical results in every kernel. Contraction was at most a few
+// percent faster on this pass (interleaved A/B, 2-core AVX2 EPYC: paired median x1.07 without, quartiles 1.01 ..
+// 1.09; the fastest runs alike); an explicit FMA through _mm256_fmadd_ps on the 2 x 8 halves made GCC 12 shuffle
+// the 16-lane vectors through the stack (x2.2 slower).
 template <typename T>
-__attribute__((optimize("fp-contract=fast"))) void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width, int64_t length, int64_t y, int64_t x,
+void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width, int64_t length, int64_t y, int64_t x,
                  T d_c, T gx, T gy, int64_t block, int64_t n_sub, int64_t pad, T d_min, T eps, int64_t kc,
                  T *__restrict cost, uint8_t *__restrict inside) {
   const int64_t r = block / 2, k_half = (kc - 1) / 2;
