@@ -16,15 +16,25 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--task", required=True, choices=TASKS, help="what to optimise")
     p.add_argument("--out", required=True, help="output folder (scene.yaml, sensor.yaml, history.csv, figures)")
     p.add_argument("--capture", help="pose-from-scan: the measured capture folder (frame 0 and its camera pose)")
-    p.add_argument("--object", help="the object to move (default: the scene's only object)")
+    p.add_argument(
+        "--object",
+        action="append",
+        help="the object to move (default: the scene's only object); pose-from-scan: repeat it for several",
+    )
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per task)")
     p.add_argument(
         "--lr",
         type=float,
         default=None,
-        help="Adam's learning rate: degrees per step for poses, intensity for the pattern (default per task)",
+        help="Adam's learning rate: degrees per step for poses, intensity for the pattern (default per task; "
+        "not pose-from-scan, whose steps are Gauss-Newton's)",
     )
-    p.add_argument("--seed", type=int, default=0, help="noise seed (pose-for-precision)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (pose-for-precision; pose-from-scan's simulation)")
+    p.add_argument(
+        "--no-global",
+        action="store_true",
+        help="pose-from-scan: no global stage over the rotation (a local descent from the start only)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     return p
 

@@ -15,13 +15,13 @@ Tasks (``TASKS``):
   the objects turned by HELD_OUT_TILTS_DEG about the world's y axis, under other noise draws. One band only: the
   capture is monochrome (one IR band, one reflectance per object), so the paper's spectral variant does not apply.
   The optimised pattern is written as ``pattern.png`` (16-bit) and the sensor file names it.
-- ``pose-from-scan``: the pose of a known object is recovered from a measured depth frame (``--capture``: frame 0 and
-  its camera pose) by matching the simulation's ray-traced (noise-free) depth of the scene to the measured depth, with
-  a robust loss over the pixels valid in the measurement: Geman-McClure, rho(r) = r^2 / (r^2 + c^2), bounded, so
-  pixels the wrong pose puts on another surface (silhouettes, which carry no gradient through a ray trace) stop
-  pulling; coarse to fine: every ``stride``-th pixel with a wide c first, then denser pixels and a narrower c
-  (``POSE_SCHEDULE``). The object's translation and rotation are fitted together (Adam, the rotation in degrees).
-  When the capture's own scene.yaml holds the object, the rotation and translation errors against it are reported.
+- ``pose-from-scan``: the poses of known objects (``--object``, repeated for several, each with its own pose) are
+  recovered from a measured depth frame (``--capture``: frame 0 and its camera pose): a global stage over each
+  object's rotation, Gauss-Newton steps of a robust point-to-plane objective between the objects' visible surface
+  (the simulator's ray trace) and the scan, then rounds against the measurement less the simulated sensor's error
+  (``pose_from_scan``, ``scan_fit``; docs/inverse.md). The best poses are kept (never worse than the start by the
+  loss); result.json says whether it ``converged``, and stderr says so when it did not. When the capture's own
+  scene.yaml holds the objects, the rotation and translation errors against it are reported.
 
 The scene's camera is the capture's first pose for ``pose-from-scan`` and the origin (identity) otherwise, as in
 ``dds simulate``. Every run writes ``scene.yaml`` and ``sensor.yaml`` (the optimised files, the formats of the
@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from dds_model.base.atomic import atomic_folder, check_outputs
-from dds_model.base.conventions import matrix_to_rpy_deg, pixel_rays_optical, rpy_deg_to_matrix
+from dds_model.base.conventions import matrix_to_rpy_deg, rpy_deg_to_matrix
 from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import progress
 from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor, save_sensor, scene_to_dict
@@ -52,7 +52,8 @@ from dds_model.sim.scene import MitsubaScene, ObjectMotion
 TASKS = ("pose-for-precision", "pattern-for-scene", "pose-from-scan")
 OUTPUT_FILES = ("scene.yaml", "sensor.yaml", "pattern.png", "history.csv", "before.png", "after.png", "result.json")
 # (steps, learning rate) per task: Adam's step is about lr per parameter unit (degrees; metres for translations).
-DEFAULTS = {"pose-for-precision": (60, 2.0), "pattern-for-scene": (60, 0.05), "pose-from-scan": (60, 0.5)}
+# pose-from-scan takes Gauss-Newton steps (no learning rate).
+DEFAULTS = {"pose-for-precision": (60, 2.0), "pattern-for-scene": (60, 0.05), "pose-from-scan": (30, None)}
 MAX_STEPS = 10_000
 LR_FLOOR = 0.05  # the learning rate decays (cosine) to this share of --lr by the last step
 MAX_LR = 100.0
@@ -67,10 +68,7 @@ TRAIN_SEED_OFFSET = 1000
 HOLE_WEIGHT_M = 0.2  # metres of loss per unit of mean ZNCC deficit below min_zncc + HOLE_MARGIN
 HOLE_MARGIN = 0.05
 PATTERN_PNG_MAX = 65535
-TRANSLATION_LR_PER_DEG = 0.01  # pose-from-scan: metres of translation step per degree of rotation step
 RESIDUAL_INLIER_M = 0.05  # pose-from-scan's report: pixels within this of the fitted surface are its inliers
-# pose-from-scan's coarse-to-fine schedule: (share of the steps, pixel stride, Geman-McClure scale c in metres).
-POSE_SCHEDULE = ((0.3, 4, 0.10), (0.4, 2, 0.10), (0.3, 1, 0.05))
 
 
 @dataclass(frozen=True)
@@ -80,11 +78,13 @@ class Problem:
 
     sensor: SensorConfig
     scene: SceneConfig
-    index: int
+    index: int  # the (first) object to move
     rotation: torch.Tensor
     translation: torch.Tensor
     measured: np.ndarray | None = None
     truth: tuple[np.ndarray, np.ndarray] | None = None  # (rotation (3, 3), translation (3,)) of the object
+    indices: tuple[int, ...] = ()  # pose-from-scan: every object to move (index first)
+    truths: tuple = ()  # pose-from-scan: each one's true pose, or None
 
 
 def object_index(scene: SceneConfig, name: str | None) -> int:
@@ -163,22 +163,6 @@ def precision_loss(pipe: DDSPipeline, scene: MitsubaScene, problem: Problem, mot
             total = total + hole_weight * deficit / NOISE_SEEDS
         err_map = torch.where(valid, err, torch.full_like(err, math.nan))[0, 0].detach().numpy()
     return total, err_map
-
-
-def scan_loss(rays: torch.Tensor, scene: MitsubaScene, problem: Problem, motion: ObjectMotion, stride: int, c: float):
-    """Geman-McClure loss between the ray-traced depth and the measured one on every ``stride``-th pixel valid in
-    the measurement; and the (H, W) residual map (m, NaN where not compared) at that stride. ``rays``: the sensor's
-    (H, W, 3) pixel rays, optical frame."""
-    rays = rays[::stride, ::stride]
-    measured = torch.from_numpy(problem.measured[::stride, ::stride].astype(np.float32))
-    hits = scene.trace_camera(rays.reshape(-1, 3), problem.rotation, problem.translation, problem.sensor.baseline_m,
-                              motion)  # fmt: skip
-    z = hits.points[:, 2].reshape(measured.shape)
-    use = (measured > 0) & hits.hit.reshape(measured.shape)
-    r = torch.where(use, z - measured, torch.zeros_like(z))
-    rho = r * r / (r * r + c * c)
-    loss = (rho * use).sum() / use.sum().clamp_min(1)
-    return loss, torch.where(use, r, torch.full_like(r, math.nan)).detach().numpy()
 
 
 def _figure(err_m: np.ndarray, title: str, path: Path, signed: bool = False) -> None:
@@ -320,52 +304,6 @@ def _optimise_pattern_for_scene(problem: Problem, steps: int, lr: float, seed: i
                                                                         "loss_after": float(final)}  # fmt: skip
 
 
-def _optimise_pose_from_scan(problem: Problem, steps: int, lr: float, seed: int):
-    del seed  # the ray trace has no noise
-    cfg = problem.sensor
-    rays = pixel_rays_optical(cfg.width_px, cfg.height_px, cfg.fx_px, cfg.fy_px, cfg.cx_px, cfg.cy_px).to(torch.float32)
-    ms = MitsubaScene(problem.scene)
-    rpy = torch.zeros(3, requires_grad=True)
-    trans = torch.zeros(3, requires_grad=True)
-    stages = [(max(1, round(share * steps)), stride, c) for share, stride, c in POSE_SCHEDULE]
-    stages[-1] = (max(1, steps - sum(n for n, _, _ in stages[:-1])), *stages[-1][1:])
-    history = []
-    state = {"loss": math.nan, "stride": stages[0][1]}
-
-    def line() -> str:
-        return f"loss {state['loss']:.4f} (stride {state['stride']})"
-
-    plan = [(k, stride, c) for k, (n, stride, c) in enumerate(stages) for _ in range(n)][:steps]
-    with torch.no_grad():
-        first_map = scan_loss(rays, ms, problem, _motion(ms.num_objects, problem.index, rpy, trans), 1, plan[0][2])[1]
-    opt = sched = None
-    for step, (k, stride, c) in enumerate(progress(plan, "optimize pose-from-scan", status=line)):
-        if step == 0 or plan[step - 1][0] != k:
-            # A new stage: the steps shrink with the loss's scale c (a step of lr at c = 0.1 m would overshoot the
-            # narrow basin at 1 cm), from lr degrees and lr x TRANSLATION_LR_PER_DEG metres at the first stage.
-            stage_lr = lr * c / POSE_SCHEDULE[0][2]
-            opt = torch.optim.Adam([{"params": [rpy], "lr": stage_lr},
-                                    {"params": [trans], "lr": stage_lr * TRANSLATION_LR_PER_DEG}])  # fmt: skip
-            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=stages[k][0], eta_min=LR_FLOOR * stage_lr)
-        opt.zero_grad()
-        loss, _ = scan_loss(rays, ms, problem, _motion(ms.num_objects, problem.index, rpy, trans), stride, c)
-        loss.backward()
-        state.update(loss=float(loss.detach()), stride=stride)
-        history.append({"step": step, "loss": float(loss.detach()), "stride": stride, "c_m": c, **_rpy_columns(rpy),
-                        **_translation_columns(trans)})  # fmt: skip
-        opt.step()
-        sched.step()
-    c_last = POSE_SCHEDULE[-1][2]
-    with torch.no_grad():
-        motion = _motion(ms.num_objects, problem.index, rpy, trans)
-        final, last_map = scan_loss(rays, ms, problem, motion, 1, c_last)
-    history.append({"step": len(plan), "loss": float(final), "stride": 1, "c_m": c_last, **_rpy_columns(rpy),
-                    **_translation_columns(trans)})  # fmt: skip
-    evals = {"loss_before": history[0]["loss"], "loss_after": float(final)}
-    return (rpy.detach().numpy().astype(np.float64), trans.detach().numpy().astype(np.float64), history, first_map,
-            last_map, evals)  # fmt: skip
-
-
 def _rpy_columns(rpy: torch.Tensor) -> dict:
     r = rpy.detach().tolist()
     return {"d_roll_deg": r[0], "d_pitch_deg": r[1], "d_yaw_deg": r[2]}
@@ -377,12 +315,19 @@ def _translation_columns(t: torch.Tensor) -> dict:
 
 
 def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_name=None) -> Problem:
-    """Read and check a task's inputs (one-line errors naming the file / option)."""
+    """Read and check a task's inputs (one-line errors naming the file / option). ``object_name``: a name, None,
+    or (pose-from-scan) a list of names."""
     if task not in TASKS:
         raise DDSError(f"--task: unknown task {task!r} (choose from {', '.join(TASKS)})")
     sensor = load_sensor(sensor_path)
     scene = load_scene(scene_path)
-    index = object_index(scene, object_name)
+    names = list(object_name) if isinstance(object_name, (list, tuple)) else [object_name]
+    if len(names) > 1 and task != "pose-from-scan":
+        raise DDSError(f"--object: task {task} moves one object, got {len(names)}")
+    if len(set(names)) != len(names):
+        raise DDSError("--object: an object is named twice")
+    indices = tuple(object_index(scene, n) for n in names)
+    index = indices[0]
     rotation, translation = torch.eye(3), torch.zeros(3)
     measured = truth = None
     if task == "pose-from-scan":
@@ -397,23 +342,28 @@ def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_n
             raise ConfigError(Path(capture_path) / cap.frames[0].depth_path, "depth", "no valid pixel in frame 0")
         rotation = torch.from_numpy(cap.frames[0].rotation.astype(np.float32))
         translation = torch.from_numpy(cap.frames[0].translation.astype(np.float32))
-        name = scene.objects[index].name
-        known = [i for i, o in enumerate(cap.scene.objects) if o.name == name]
-        truth = object_pose(cap.scene, known[0]) if known else None
+        truths = []
+        for i in indices:
+            known = [k for k, o in enumerate(cap.scene.objects) if o.name == scene.objects[i].name]
+            truths.append(object_pose(cap.scene, known[0]) if known else None)
+        return Problem(sensor, scene, index, rotation, translation, measured, truths[0], indices, tuple(truths))
     elif capture_path is not None:
         raise DDSError(f"--capture: task {task} takes no capture")
-    return Problem(sensor, scene, index, rotation, translation, measured, truth)
+    return Problem(sensor, scene, index, rotation, translation, measured, truth, indices)
 
 
 def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None = None, lr: float | None = None,
-                 seed: int = 0, overwrite: bool = False) -> dict:  # fmt: skip
-    """Run ``task`` on ``problem`` and write the output folder ``out`` (complete or not at all). Returns result.json."""
+                 seed: int = 0, overwrite: bool = False, global_search: bool = True) -> dict:  # fmt: skip
+    """Run ``task`` on ``problem`` and write the output folder ``out`` (complete or not at all). Returns result.json.
+    ``global_search``: pose-from-scan's global stage over the rotation (off: the local descent only)."""
     d_steps, d_lr = DEFAULTS[task]
     steps = d_steps if steps is None else steps
+    if task == "pose-from-scan" and lr is not None:
+        raise DDSError("--lr: task pose-from-scan takes Gauss-Newton steps, no learning rate (use --steps)")
     lr = d_lr if lr is None else lr
     if not 1 <= steps <= MAX_STEPS:
         raise DDSError(f"--steps: must be in 1..{MAX_STEPS}, got {steps}")
-    if not (math.isfinite(lr) and 0 < lr <= MAX_LR):
+    if lr is not None and not (math.isfinite(lr) and 0 < lr <= MAX_LR):
         raise DDSError(f"--lr: must be in (0, {MAX_LR:g}], got {lr}")
     check_outputs([out], [Path(problem.scene.source)], overwrite=overwrite, folder=True)
     pattern, held = None, {}
@@ -423,8 +373,16 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
         pattern, held, history, before, after, evals = _optimise_pattern_for_scene(problem, steps, lr, seed)
         rpy, trans = np.zeros(3), np.zeros(3)
     else:
-        rpy, trans, history, before, after, evals = _optimise_pose_from_scan(problem, steps, lr, seed)
+        from dds_model.inverse.pose_from_scan import fit_pose_from_scan
+
+        poses, history, before, after, evals, held = fit_pose_from_scan(
+            problem, problem.indices or (problem.index,), steps, seed, global_search, _frozen_pipeline(problem.sensor)
+        )
+        rpy, trans = poses.rpy_deg(problem.index), poses.translation[problem.index]
     scene = moved_scene(problem.scene, problem.index, rpy, trans)
+    if task == "pose-from-scan":
+        for i in problem.indices[1:]:
+            scene = moved_scene(scene, i, poses.rpy_deg(i), poses.translation[i])
     cam = problem.rotation.numpy().astype(np.float64)
     result = {
         "task": task,
@@ -444,18 +402,19 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
         },
         **held,
     }
-    if task == "pose-from-scan" and problem.truth is not None:
-        r_true, t_true = problem.truth
-        for label, sc in (("before", problem.scene), ("after", scene)):
-            r, t = object_pose(sc, problem.index)
-            result[f"rotation_error_{label}_deg"] = rotation_error_deg(r, r_true)
-            result[f"translation_error_{label}_m"] = float(np.linalg.norm(t - t_true))
-            if problem.scene.objects[problem.index].primitive == "plane":
-                # A plane's in-plane shift and turn about its normal change nothing: its normal and offset do.
-                normal, normal_true = r[:, 2], r_true[:, 2]
-                result[f"normal_error_{label}_deg"] = line_angle_deg(normal, normal_true)
-                result[f"offset_error_{label}_m"] = abs(abs(float(normal @ t)) - abs(float(normal_true @ t_true)))
     if task == "pose-from-scan":
+        result["objects"] = {}
+        for i, truth in zip(problem.indices, problem.truths or (problem.truth,), strict=True):
+            obj = scene.objects[i]
+            entry = {"pose_after": {"translation": list(obj.pose.translation),
+                                    "rotation_rpy_deg": list(obj.pose.rotation_rpy_deg)}}  # fmt: skip
+            if truth is not None:
+                entry.update(_pose_errors(problem.scene, scene, i, truth))
+            result["objects"][obj.name] = entry
+        # The first object's errors at the top (one object: as before); with several, the worst of each.
+        for key in result["objects"][scene.objects[problem.index].name]:
+            if key != "pose_after":
+                result[key] = max(e[key] for e in result["objects"].values() if key in e)
         r = after[np.isfinite(after)]
         inliers = np.abs(r) < RESIDUAL_INLIER_M
         result["residual_inlier_share"] = float(inliers.mean()) if r.size else 0.0
@@ -485,6 +444,21 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
     return result
 
 
+def _pose_errors(start: SceneConfig, after: SceneConfig, i: int, truth) -> dict:
+    r_true, t_true = truth
+    out = {}
+    for label, sc in (("before", start), ("after", after)):
+        r, t = object_pose(sc, i)
+        out[f"rotation_error_{label}_deg"] = rotation_error_deg(r, r_true)
+        out[f"translation_error_{label}_m"] = float(np.linalg.norm(t - t_true))
+        if start.objects[i].primitive == "plane":
+            # A plane's in-plane shift and turn about its normal change nothing: its normal and offset do.
+            normal, normal_true = r[:, 2], r_true[:, 2]
+            out[f"normal_error_{label}_deg"] = line_angle_deg(normal, normal_true)
+            out[f"offset_error_{label}_m"] = abs(abs(float(normal @ t)) - abs(float(normal_true @ t_true)))
+    return out
+
+
 def _yaml(data: dict) -> str:
     import yaml
 
@@ -500,18 +474,21 @@ class OptimizeOptions:
     task: str  # what to optimise, one of TASKS
     out: str | Path  # output folder (scene.yaml, sensor.yaml, history.csv, figures, result.json)
     capture: str | Path | None = None  # pose-from-scan: the measured capture folder (frame 0 and its camera pose)
-    object: str | None = None  # the object to move; None: the scene's only object
+    object: str | list[str] | None = None  # the object(s) to move (several: pose-from-scan); None: the only object
     steps: int | None = None  # optimisation steps, 1..MAX_STEPS; None: the task's default (DEFAULTS)
     lr: float | None = None  # Adam's rate: degrees per step for poses, intensity for the pattern; None: per task
-    seed: int = 0  # noise seed (pose-for-precision)
+    seed: int = 0  # noise seed (pose-for-precision; pose-from-scan's simulated sensor)
     overwrite: bool = False  # replace an existing output folder
+    no_global: bool = False  # pose-from-scan: skip the global stage over the rotation (local descent only)
 
 
 def run_optimize_cli(opts: OptimizeOptions) -> int:
     """``dds optimize``: load the problem, run the task, print the losses and errors as one JSON line."""
-    problem = load_problem(opts.task, opts.sensor, opts.scene, opts.capture, opts.object)
-    result = run_optimize(problem, opts.task, opts.out, opts.steps, opts.lr, opts.seed, opts.overwrite)
-    keys = ("loss", "facing", "rotation_error", "translation_error")
+    name = opts.object[0] if isinstance(opts.object, list) and len(opts.object) == 1 else opts.object
+    problem = load_problem(opts.task, opts.sensor, opts.scene, opts.capture, name)
+    result = run_optimize(problem, opts.task, opts.out, opts.steps, opts.lr, opts.seed, opts.overwrite,
+                          not opts.no_global)  # fmt: skip
+    keys = ("loss", "converged", "facing", "rotation_error", "translation_error")
     summary = {k: v for k, v in result.items() if k.startswith(keys)}
     print(json.dumps(summary))
     return 0

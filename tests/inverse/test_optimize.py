@@ -90,8 +90,8 @@ def fit_scan(scan, out) -> dict:
 def test_pose_from_scan_recovers_the_pose_of_an_open3d_scan(scan, tmp_path):
     out = tmp_path / "fit"
     result = fit_scan(scan, out)
-    # Start: 5.6 cm and 9.7 deg off; measured after: 1.9 mm, 0.04 deg. The scan is mm-rounded with holes; 160 x 120
-    # pixels see the box.
+    # Start: 5.6 cm and 9.7 deg off; measured after: 0.7 mm, 0.47 deg (the sensor stage takes off the simulated
+    # Kinect's errors, which this open3d scan does not have). The scan is mm-rounded with holes.
     assert result["translation_error_before_m"] > 0.05 and result["rotation_error_before_deg"] > 8
     assert result["translation_error_after_m"] < 0.005, result
     assert result["rotation_error_after_deg"] < 1.0, result
@@ -100,7 +100,7 @@ def test_pose_from_scan_recovers_the_pose_of_an_open3d_scan(scan, tmp_path):
     box = next(o for o in fitted["objects"] if o["name"] == "box")
     assert np.allclose(box["pose"]["translation"], BOX["translation"], atol=0.005)
     rows = (out / "history.csv").read_text().splitlines()
-    assert rows[0].startswith("step,loss,stride,c_m,") and len(rows) == 1 + 60 + 1
+    assert rows[0].startswith("step,loss,c_m,stage,d_roll_deg,") and len(rows) > 30
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["after.png", "before.png", "history.csv", "result.json", "scene.yaml", "sensor.yaml"]
     )
@@ -130,7 +130,7 @@ def test_pose_from_scan_recovers_the_real_nyu_floor(tmp_path, kinect):
     loss. A plane's pose is its normal and offset (in-plane shifts change nothing). Measured (150 steps): 0.31 deg
     and 1.4 cm (at the plane's point nearest the camera, 1 m below it) from the RANSAC plane: the robust fit is its
     own estimate of a floor that is not flat (the frame's column distortion): median |residual| on the floor 13.5 mm
-    against the RANSAC plane's 14.1."""
+    against the RANSAC plane's 14.1. Now (Gauss-Newton, every 4th pixel, the sensor stage): see the asserts."""
     from dds_model.config import parse_scene
     from dds_model.data import nyu_frame
 
@@ -150,7 +150,7 @@ def test_pose_from_scan_recovers_the_real_nyu_floor(tmp_path, kinect):
     out = tmp_path / "fit"
     assert main(["optimize", "--sensor", str(tmp_path / "sensor.yaml"), "--scene", str(tmp_path / "wrong.yaml"),
                  "--task", "pose-from-scan", "--capture", str(tmp_path / "cap"), "--object", "floor",
-                 "--out", str(out), "--steps", "150"]) == 0  # fmt: skip
+                 "--out", str(out)]) == 0  # fmt: skip
     r = json.loads((out / "result.json").read_text())
     assert r["normal_error_before_deg"] > 9.0 and r["offset_error_before_m"] > 0.07, r
     assert r["normal_error_after_deg"] < 1.0 and r["offset_error_after_m"] < 0.02, r
@@ -224,6 +224,9 @@ def test_pattern_for_scene_cuts_the_error_on_held_out_tilts(tmp_path, kinect_pap
         (["--task", "pose-from-scan", "--object", "lamp", "--capture", "CAP"], "no object named 'lamp'"),
         (["--task", "pose-for-precision", "--object", "box", "--steps", "0"], "--steps: must be in"),
         (["--task", "pose-for-precision", "--object", "box", "--lr", "nan"], "--lr: must be in"),
+        (["--task", "pose-from-scan", "--object", "box", "--capture", "CAP", "--lr", "0.2"], "--lr: task pose"),
+        (["--task", "pose-for-precision", "--object", "box", "--object", "wall"], "--object: task pose-for"),
+        (["--task", "pose-from-scan", "--object", "box", "--object", "box", "--capture", "CAP"], "named twice"),
         (["--task", "pose-for-precision"], "--object: the scene has 2 objects"),
     ],
 )
