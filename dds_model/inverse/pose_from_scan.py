@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import sys
 
-from dds_model.inverse.scan_fit import CONVERGED_SHARE, FIT_TOLERANCE_M, Poses, ScanFit
+from dds_model.inverse.scan_fit import CONVERGED_SHARE, FIT_TOLERANCE_M, GOF_RATIO, Poses, ScanFit
 from dds_model.sim.scene import MitsubaScene
 
 SENSOR_ROUNDS = 2
@@ -50,20 +50,23 @@ def fit_pose_from_scan(problem, indices, steps: int, seed: int, global_search: b
         best = type(best)(start.copy(), before_loss)
     final_geometry, last_render = fit.loss(best.poses)
     shares = fit.fit_shares(last_render)
+    good = fit.goodness(best.poses)
     fell = best.loss < before_loss
-    fits = all(min(s) >= CONVERGED_SHARE for s in shares.values())
+    fits = all(min(shares[i]) >= CONVERGED_SHARE and good[i][0] <= GOF_RATIO * good[i][1] for i in indices)
     converged = bool(fits and (fell or best.loss == before_loss))
     names = [ms.config.objects[i].name for i in indices]
-    extras["fit_shares"] = {names[k]: {"support": s[0], "coverage": s[1]} for k, s in enumerate(shares.values())}
+    extras["fit"] = {names[k]: {"support": shares[i][0], "coverage": shares[i][1], "loss": good[i][0],
+                                "loss_if_correct": good[i][1]} for k, i in enumerate(indices)}  # fmt: skip
     evals = {"loss_before": before_loss, "loss_after": best.loss, "converged": converged,
              "geometry_loss_before": start_geometry, "geometry_loss_after": final_geometry}  # fmt: skip
     if not converged:
-        worst = min(shares, key=lambda i: min(shares[i]))
+        worst = max(indices, key=lambda i: good[i][0] / max(good[i][1], 1e-9))
         support, coverage = shares[worst]
         why = "the loss did not fall" if not fell else "the fit does not explain the scan"
         print(f"dds optimize: pose-from-scan did not converge ({why}: loss {before_loss:.4g} -> {best.loss:.4g}; "
-              f"object {ms.config.objects[worst].name!r}: {support:.0%} of its pixels and {coverage:.0%} of the scan "
-              f"points near it within {FIT_TOLERANCE_M * 100:.0f} cm); writing the best pose found"
+              f"object {ms.config.objects[worst].name!r}: loss {good[worst][0]:.4g} where a correct pose would give "
+              f"about {good[worst][1]:.4g}, {support:.0%} of its pixels and {coverage:.0%} of the scan points near it "
+              f"within {FIT_TOLERANCE_M * 100:.0f} cm); writing the best pose found"
               f"{' (the start)' if not fell else ''}", file=sys.stderr)  # fmt: skip
     history.append(fit.history_row(len(history), final_geometry, best.poses, "final"))
     for k, row in enumerate(history):

@@ -47,6 +47,8 @@ GLOBAL_STEPS = 8  # descent steps per global candidate
 GLOBAL_TIE = 0.03  # candidates within this share of the best loss count as tied (the smaller turn wins)
 MAX_PIXELS = 20_000  # pixels compared at most (a stride over larger frames)
 LOSS_TIE = 0.005  # a descent keeps its last iterate unless its loss is worse than the best by more than this share
+GOF_SEED_OFFSET = 100  # goodness: the simulated scan's noise seed, past the model's draws
+GOF_RATIO = 3.0  # converged: an object's loss at most this times the loss a correct fit would have (goodness)
 SENSOR_DRAWS = 2  # noise draws averaged for the simulated sensor's depth
 MIN_STEP_DEG, MIN_STEP_M = 0.005, 2e-5  # a step below both ends the descent
 
@@ -259,6 +261,33 @@ class ScanFit:
             near = self._near(render, i) & self.foreground
             coverage = float(close[near].mean()) if near.any() else 0.0
             out[i] = (support, coverage)
+        return out
+
+    def goodness(self, poses: Poses) -> dict[int, tuple[float, float]]:
+        """Per fitted object: (its loss against the measurement, the loss a correct fit would have), both over the
+        object's pixels and the unexplained scan points near it. The second is the simulator's answer: a scan
+        simulated at ``poses`` with other noise draws (seed + GOF_SEED_OFFSET) against the same model depth, so the
+        sensor's noise, lattice and holes are in both."""
+        z, _ = self.sensor_depth(poses)
+        with torch.no_grad():
+            render = self.render(poses)
+            res = self.pipe(self.ms, self.cam_r, self.cam_t, self.motion(poses)[0],
+                            torch.Generator().manual_seed(self.seed + GOF_SEED_OFFSET))  # fmt: skip
+        st = self.stride
+        sim = np.where(res.valid[0, 0, ::st, ::st].reshape(-1).numpy(), res.depth[0, 0, ::st, ::st].reshape(-1).numpy(),
+                       0.0)  # fmt: skip
+        lit = render.hit & ~render.shadowed
+
+        def rho(measured: np.ndarray, where: np.ndarray) -> float:
+            use = where & (measured > 0)
+            r = z - measured
+            v = np.where(lit, r * r / (r * r + LOSS_SCALE_M**2), 1.0)
+            return float(v[use].mean()) if use.any() else 1.0
+
+        out = {}
+        for i in self.indices:
+            own = (render.object_id == i) | (self._near(render, i) & self.foreground)
+            out[i] = (rho(self.measured, own), rho(sim, own))
         return out
 
     def _near(self, render: Render, i: int) -> np.ndarray:

@@ -66,6 +66,7 @@ class Case:
     start_seed: int  # draws the start's direction
     offset_m: float
     turn_deg: float
+    turn_axis: tuple[float, float, float] | None = None  # the object's own axis to turn the start about; None: random
 
 
 CASES = (
@@ -105,6 +106,8 @@ def start_pose(case: Case) -> tuple[np.ndarray, np.ndarray]:
     r, t = true_pose(case)
     rng = np.random.default_rng(case.start_seed)
     d, axis = rng.normal(size=3), rng.normal(size=3)
+    if case.turn_axis is not None:
+        axis = r @ np.asarray(case.turn_axis, dtype=np.float64)
     return axis_angle(axis, case.turn_deg) @ r, t + case.offset_m * d / np.linalg.norm(d)
 
 
@@ -145,8 +148,10 @@ def pose_errors(case: Case, rotation, translation) -> tuple[float, float]:
     return float(np.linalg.norm(np.asarray(translation) - t) * 100), math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
-def scan_points(cap: Path) -> np.ndarray:
-    """The capture's frame 0 as points (camera at the origin, optical frame = world), metres, nearer than 2 m."""
+def scan_points(cap: Path, case: Case | None = None) -> np.ndarray:
+    """The capture's frame 0 as points (camera at the origin, optical frame = world), metres, nearer than 2 m and
+    (given the case) more than 5 cm in front of its wall (the wall's plane, so that ICP cannot slide the object's
+    back face along it)."""
     from dds_model.data.io import read_capture
 
     c = read_capture(cap)
@@ -154,23 +159,26 @@ def scan_points(cap: Path) -> np.ndarray:
     s = c.sensor
     v, u = np.mgrid[0 : z.shape[0], 0 : z.shape[1]].astype(np.float64)
     pts = np.stack([(u - s.cx_px) / s.fx_px * z, (v - s.cy_px) / s.fy_px * z, z], -1).reshape(-1, 3)
-    return pts[(pts[:, 2] > 0) & (pts[:, 2] < 2.0)]
+    keep = (pts[:, 2] > 0) & (pts[:, 2] < 2.0)
+    if case is not None:
+        normal = tilt(case) @ np.array([0.0, 0.0, 1.0])
+        keep &= pts @ normal < normal @ (tilt(case) @ np.asarray(WALL["pose"]["translation"])) - 0.05
+    return pts[keep]
 
 
 def icp(case: Case, root: Path) -> tuple[np.ndarray, np.ndarray]:
-    """open3d point-to-plane ICP from the start: the whole object model (5000 points sampled on it) against the
-    scan's points nearer than 2 m (normals estimated on the scan), 10 cm correspondences."""
+    """open3d point-to-plane ICP from the start: the scan's points nearer than 2 m and off the wall against the
+    whole object model (5000 points sampled on it, its faces' normals), 10 cm correspondences, 60 iterations.
+    (The model against the scan, with the scan's estimated normals, ran away by metres in these cases.)"""
     r0, t0 = start_pose(case)
     model = model_mesh(case).rotate(r0, center=(0, 0, 0)).translate(t0)
     o3d.utility.random.seed(0)
-    src = model.sample_points_uniformly(5000, use_triangle_normal=True)
-    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_points(root / "cap")))
-    dst.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
-    dst.orient_normals_towards_camera_location(np.zeros(3))
+    target = model.sample_points_uniformly(5000, use_triangle_normal=True)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_points(root / "cap", case)))
     reg = o3d.pipelines.registration
-    res = reg.registration_icp(src, dst, 0.1, np.eye(4), reg.TransformationEstimationPointToPlane(),
+    res = reg.registration_icp(source, target, 0.1, np.eye(4), reg.TransformationEstimationPointToPlane(),
                                reg.ICPConvergenceCriteria(max_iteration=60))  # fmt: skip
-    t = np.asarray(res.transformation)
+    t = np.linalg.inv(np.asarray(res.transformation))  # scan -> model, inverted: moves the model onto the scan
     return t[:3, :3] @ r0, t[:3, :3] @ t0 + t[:3, 3]
 
 

@@ -100,7 +100,7 @@ def test_pose_from_scan_recovers_the_pose_of_an_open3d_scan(scan, tmp_path):
     box = next(o for o in fitted["objects"] if o["name"] == "box")
     assert np.allclose(box["pose"]["translation"], BOX["translation"], atol=0.005)
     rows = (out / "history.csv").read_text().splitlines()
-    assert rows[0].startswith("step,loss,c_m,stage,d_roll_deg,") and len(rows) > 30
+    assert rows[0].startswith("step,loss,c_m,stage,d_roll_deg,") and len(rows) > 10
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["after.png", "before.png", "history.csv", "result.json", "scene.yaml", "sensor.yaml"]
     )

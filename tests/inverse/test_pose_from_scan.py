@@ -44,13 +44,13 @@ def _score(errors) -> float:
 @pytest.mark.parametrize("name", [c.name for c in sc.CASES])
 def test_pose_from_scan_recovers_each_case(table, name):
     """8 .. 10 cm and 15 .. 20 deg off at the start (a box and an asymmetric bracket mesh, on a wall and on a
-    table seen from above). Measured (see docs/inverse.md): DDS 0.4 .. 2.1 cm and 0.6 .. 2.9 deg; the issue's 1 cm
-    and 2 deg are met in some cases only: at 160 x 120 the shipped preset's 9 px blocks leave a face of the box a
-    dozen independent depth samples, and the fit from the true pose itself ends 1 .. 2 deg off on other scan
-    seeds (docs/inverse.md). What is asserted is what every case reached, with margin."""
+    table seen from above). Measured (docs/inverse.md): 0.39 .. 2.06 cm and 1.25 .. 2.85 deg; the issue's 1 cm and
+    2 deg hold together in 2 of the 6 only: at 160 x 120 the shipped preset's 9 px blocks leave a face of the box
+    about a dozen independent depth samples, and on other scan seeds the fit from the true pose itself ends 0.5 ..
+    1.3 cm and 0.8 .. 1.8 deg off. What is asserted is what every case reached, with a margin."""
     r = table[name]
-    assert r["start"][0] >= 8.0 and r["start"][1] >= 15.0, r
-    assert r["dds"][0] < 2.5 and r["dds"][1] < 4.0, r
+    assert r["start"][0] > 7.99 and r["start"][1] > 14.99, r
+    assert r["dds"][0] < 2.5 and r["dds"][1] < 3.5, r
     assert r["result"]["converged"] is True, r["result"]
     assert r["result"]["loss_after"] < r["result"]["loss_before"], r["result"]
 
@@ -61,10 +61,11 @@ def test_pose_from_scan_beats_icp_in_at_least_as_many_cases(table):
 
 
 def test_a_start_60_deg_off_without_the_global_stage_is_reported_and_not_made_worse(sensor_file, tmp_path, capsys):
-    """A box (symmetric) turned 60 deg from the truth, no global stage: the local descent cannot reach the truth;
-    result.json says converged false, stderr says so in one line, the written pose's loss is no worse than the
-    start's."""
-    case = sc.Case("box-60", "box", "wall", (10.0, 30.0, 5.0), (0.05, 0.85), 11, 0.02, 60.0)
+    """A box (symmetric) turned 60 deg about its own z axis, no global stage: the local descent goes to the box
+    turned by 90 (its 0.3 x 0.25 face on the 0.25 x 0.3 one: 96 % of its pixels fit within 3 cm). result.json says
+    converged false (the object's loss 0.133 where the simulator says a correct pose gives 0.016), stderr says so
+    in one line, and the written pose's loss is no worse than the start's."""
+    case = sc.Case("box-60", "box", "wall", (10.0, 30.0, 5.0), (0.05, 0.85), 11, 0.02, 60.0, (0.0, 0.0, 1.0))
     root = tmp_path / "c"
     sc.build(case, root, sensor_file)
     out = root / "fit"
@@ -147,8 +148,8 @@ def test_the_ray_traced_losss_ad_gradient_misses_what_silhouettes_carry(start_fi
     """Why the old descent (Adam on the ray-traced depth loss) walked away: Mitsuba's AD of the per-pixel loss
     matches its finite differences on the pixels that keep their surface (the interior, within 5 % of the largest
     component), but the full finite difference, which has the pixels that change surface at the silhouettes and
-    face edges, is another vector (measured: cosine 0.5 .. 0.7 at this start; a translation component off by 2x
-    or of the other sign)."""
+    face edges, is another vector (measured at this start: translation AD (0.667, 0.112, 0.805) per m against the
+    full difference's (0.950, 0.863, 0.502), cosine 0.78, d/d ty an eighth; d/d roll of the other sign)."""
     fit, poses, i = start_fit
     motion, leaves = fit.motion(poses, grad=True)
     render = fit.render(None, motion=motion)
