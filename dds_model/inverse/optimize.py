@@ -34,6 +34,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -256,8 +257,13 @@ def _optimise_pose_for_precision(problem: Problem, steps: int, lr: float, seed: 
     history = _descend(OneScaleAdam([rpy], lr=lr), lr, steps, "pose-for-precision", loss_at, lambda: _rpy_columns(rpy))
     with torch.no_grad():
         final, last_map = precision_loss(pipe, ms, problem, _motion(ms.num_objects, problem.index, rpy), seed)
-    evals = {"loss_before": float(before), "loss_after": float(final)}
-    return rpy.detach().numpy().astype(np.float64), np.zeros(3), history, first_map, last_map, evals
+    result = rpy.detach().numpy().astype(np.float64)
+    if float(final) >= float(before):  # never hand back a worse pose than the start (DESIGN section 12)
+        print(f"dds optimize: pose-for-precision did not lower the L1 ({float(before):.4g} -> {float(final):.4g} m "
+              "on the same noise draws); writing the start's pose", file=sys.stderr)  # fmt: skip
+        result, final, last_map = np.zeros(3), before, first_map
+    evals = {"loss_before": float(before), "loss_after": float(final), "converged": float(final) < float(before)}
+    return result, np.zeros(3), history, first_map, last_map, evals
 
 
 def _tilted(n_obj: int, degrees: float) -> ObjectMotion:
