@@ -1,0 +1,1 @@
+"""Parts of the independent simulator (tests.diagnosis.indep_sim); no dds_model code."""
