@@ -163,7 +163,7 @@ def make_capture(folder, effect=None, params=None, *, preset, scene="room_a", se
             name = f"depth/{i:06d}.png"
             if not cv2.imwrite(str(tmp / name), f["depth_mm"]):
                 raise OSError(f"{tmp / name}: could not write PNG")
-            vals = [*t, *quaternion_xyzw(rot)]
+            vals = [v + 0.0 for v in (*t, *quaternion_xyzw(rot))]  # + 0.0: no "-0" in the file
             lines.append(",".join([str(i), str(stamp), name, *(f"{v:.9g}" for v in vals)]))
         (tmp / "frames.csv").write_text("\n".join(lines) + "\n")
         if folder.exists():

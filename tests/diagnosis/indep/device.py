@@ -15,8 +15,10 @@ from tests.diagnosis.indep import optics
 from tests.diagnosis.indep.geometry import Room
 from tests.diagnosis.indep.matcher import match
 
-MIN_ZNCC = 0.7  # the device's own validity threshold (hard ZNCC; the presets' min_zncc is the project's soft one)
-MIN_STD_READ_SIGMAS = 2.0  # a block needs this many (nominal) read-noise sigmas of contrast
+# The validity threshold on the best ZNCC: the sensor file's matching.min_zncc, at most MAX_ZNCC (a higher one goes
+# with the project's slanted re-matching, which this device does not have: at 0.84 it loses 40 % of a 45 deg floor).
+MIN_ZNCC, MAX_ZNCC = 0.7, 0.75
+MIN_STD_READ_SIGMAS = 1.0  # a block needs this many (nominal) read-noise sigmas of contrast
 TAN2_CAP = 8.0  # incidence_bias stops growing beyond 70.5 deg
 EMITTER_SHADOW_TOL_M = 0.003  # a hit nearer than this before the point along the emitter's ray does not shadow it
 
@@ -74,6 +76,7 @@ class Device:
         self.fb = self.intr["fx"] * self.intr["baseline"]  # px m
         self.z_min, self.z_max = float(sensor["depth_range_m"]["min"]), float(sensor["depth_range_m"]["max"])
         self.block = int(sensor["block_size_px"])
+        self.min_zncc = min(float((sensor.get("matching") or {}).get("min_zncc", MIN_ZNCC)), MAX_ZNCC)
         if float(sensor.get("ambient", 0.0)) != 0.0:
             raise ValueError("sensor.ambient: only 0 is modelled by the independent simulator")
         ext = sensor.get("extensions") or {}
@@ -161,7 +164,7 @@ class Device:
         sigma = self.effects.get("pattern_blur", {}).get("sigma_px", 0.0)
         laser, ambient = optics.blur(laser, sigma), optics.blur(ambient, sigma)
         ir = optics.sensor_noise(laser + ambient, laser, self.noise, rng)
-        shift, _, valid = match(ir, self.ref, self.ref_col0, self.ref_row0, self.shifts, self.block, MIN_ZNCC,
+        shift, _, valid = match(ir, self.ref, self.ref_col0, self.ref_row0, self.shifts, self.block, self.min_zncc,
                                 self.min_std, self.rows)  # fmt: skip
         cos_c = np.clip(np.abs(np.einsum("ij,ij->i", n_c, self.view)), 0.0, 1.0).reshape(h, w)
         depth_mm, valid = self.depth(shift, valid, t_s, cos_c)
