@@ -19,6 +19,7 @@ from tests.diagnosis.indep.matcher import match
 # with the project's slanted re-matching, which this device does not have: at 0.84 it loses 40 % of a 45 deg floor).
 MIN_ZNCC, MAX_ZNCC = 0.7, 0.75
 MIN_STD_READ_SIGMAS = 1.0  # a block needs this many (nominal) read-noise sigmas of contrast
+BAND_ROWS = 24  # rows per band of the lens's 2-D search
 TAN2_CAP = 8.0  # incidence_bias stops growing beyond 70.5 deg
 EMITTER_SHADOW_TOL_M = 0.003  # a hit nearer than this before the point along the emitter's ray does not shadow it
 
@@ -110,11 +111,15 @@ class Device:
         lo = math.floor(self.fb / self.z_max - self.d_ref) - 1
         hi = math.ceil(self.fb / self.z_min - self.d_ref) + 1
         self.shifts = range(lo, hi + 1)
-        # Lens: the rows the distortion moves a pixel by, searched too (the rest of a row lowers the ZNCC).
+        # Lens: the ideal reference row a pixel's pattern sits on is off by dv = fy (y_distorted - y_ideal); bands of
+        # rows search the nearest whole rows of their dv too (the sub-row rest lowers the ZNCC a little).
         y_d = (np.arange(self.intr["height"]) - self.intr["cy"]) / self.intr["fy"]
-        dv = np.abs(self.rays[..., 1] - y_d[:, None]).max() * self.intr["fy"]
-        v = max(0, math.ceil(dv - 0.3))
-        self.rows = tuple(range(-v, v + 1))
+        dv = np.rint((y_d[:, None] - self.rays[..., 1]) * self.intr["fy"]).astype(int)
+        v = int(np.abs(dv).max())
+        self.bands = []
+        for r0 in range(0, self.intr["height"], BAND_ROWS):
+            band = dv[r0 : r0 + BAND_ROWS]
+            self.bands.append((r0, min(r0 + BAND_ROWS, self.intr["height"]), tuple(range(band.min(), band.max() + 1))))
         r = self.block // 2
         self.ref_col0, self.ref_row0 = -hi - r - 1, -v - r - 1
         cols = self.intr["width"] - lo + r + 2 - self.ref_col0
@@ -164,12 +169,25 @@ class Device:
         sigma = self.effects.get("pattern_blur", {}).get("sigma_px", 0.0)
         laser, ambient = optics.blur(laser, sigma), optics.blur(ambient, sigma)
         ir = optics.sensor_noise(laser + ambient, laser, self.noise, rng)
-        shift, _, valid = match(ir, self.ref, self.ref_col0, self.ref_row0, self.shifts, self.block, self.min_zncc,
-                                self.min_std, self.rows)  # fmt: skip
+        shift, valid = self.match(ir)
         cos_c = np.clip(np.abs(np.einsum("ij,ij->i", n_c, self.view)), 0.0, 1.0).reshape(h, w)
         depth_mm, valid = self.depth(shift, valid, t_s, cos_c)
         return {"depth_mm": depth_mm, "ir": ir, "z_true": z.reshape(h, w), "lit": lit.reshape(h, w),
                 "incidence_deg": np.degrees(np.arccos(cos_c))}  # fmt: skip
+
+    def match(self, ir: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The matcher's sub-pixel shifts and validity (H, W), band by band where the lens moves rows."""
+        args = (self.shifts, self.block, self.min_zncc, self.min_std)
+        if len(self.bands) == 1 or all(rows == (0,) for *_, rows in self.bands):
+            shift, _, valid = match(ir, self.ref, self.ref_col0, self.ref_row0, *args)
+            return shift, valid
+        shift, valid = np.zeros(ir.shape), np.zeros(ir.shape, bool)
+        halo = self.block // 2
+        for r0, r1, rows in self.bands:
+            a, b = max(r0 - halo, 0), min(r1 + halo, ir.shape[0])
+            s, _, ok = match(ir[a:b], self.ref, self.ref_col0, self.ref_row0 - a, *args, rows=rows)
+            shift[r0:r1], valid[r0:r1] = s[r0 - a : r1 - a], ok[r0 - a : r1 - a]
+        return shift, valid
 
     def depth(self, shift: np.ndarray, valid: np.ndarray, t_s: float, cos_c: np.ndarray):
         """The device's depth (H, W) uint16 mm from the matcher's shifts, and its validity."""
