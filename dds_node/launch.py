@@ -22,9 +22,11 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from dds_model.base.atomic import check_outputs
 from dds_model.base.errors import ConfigError, brief
 from dds_model.base.yaml_reader import read_yaml
 from dds_model.config import MAX_ANGLE_DEG, MAX_EXTENT_M, SceneConfig, SensorConfig, load_scene, load_sensor
+from dds_model.config.inputs import read_files
 from dds_model.config.schema import (
     REQUIRED,
     boolean,
@@ -342,8 +344,13 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
         sensor = load_sensor(sensor_path)
     else:
         sensor = model.sensor if sensor_path is None else check_sensor_agrees(model, sensor_path)
-    return LaunchConfig(sensor=sensor, model=model, scene=load_scene(scene_path), fps=fps, trajectory=trajectory,
-                        outputs=outputs, source=str(source), **values)  # fmt: skip
+    scene = load_scene(scene_path)
+    if outputs.mcap.enabled:  # the recording never replaces a file the node reads
+        poses = trajectory.path if isinstance(trajectory, PosesFileTrajectory) else None
+        inputs = read_files(source, model_path, sensor_path, sensor, scene, poses)
+        check_outputs([outputs.mcap.path], inputs, overwrite=outputs.mcap.overwrite, field="outputs.mcap.path")
+    return LaunchConfig(sensor=sensor, model=model, scene=scene, fps=fps, trajectory=trajectory, outputs=outputs,
+                        source=str(source), **values)  # fmt: skip
 
 
 def load_launch(path: str | Path) -> LaunchConfig:

@@ -33,6 +33,7 @@ from torch import nn
 from dds_model.base.atomic import atomic_write, check_outputs
 from dds_model.base.errors import DDSError
 from dds_model.config import SensorConfig, load_sensor, sensor_to_dict
+from dds_model.config.inputs import read_files
 from dds_model.sim.pipeline import DDSPipeline, Sensed
 
 DEFAULT_OPSET = 17
@@ -175,7 +176,7 @@ def run_export(opts: ExportOptions) -> int:
         DDSError: not exactly one of checkpoint and sensor, an output that may not be written, or NaN parameters.
     """
     pipeline = pipeline_from_args(opts.checkpoint, opts.sensor)
-    inputs = [opts.checkpoint, opts.sensor, pipeline.cfg.pattern.path]
+    inputs = read_files(opts.checkpoint, opts.sensor, pipeline.cfg)
     check_outputs([opts.out], inputs, overwrite=opts.overwrite)
     check_finite(pipeline, str(opts.checkpoint or opts.sensor))
     model = export_onnx(pipeline, opts.opset)

@@ -189,6 +189,20 @@ def _inside(path: Path, folder: Path) -> bool:
         return False
 
 
+RELATIONS = ("is the input", "holds the input", "lies inside the input folder")
+
+
+def _relation(out: Path, inp: Path, folder: bool) -> str | None:
+    """How output ``out`` would touch input ``inp`` (one of RELATIONS), or None."""
+    if same_path(out, inp):
+        return RELATIONS[0]
+    if folder and _inside(inp, out):
+        return RELATIONS[1]
+    if inp.is_dir() and _inside(out, inp):  # a folder read whole (a capture folder): nothing is added to it
+        return RELATIONS[2]
+    return None
+
+
 def check_outputs(
     outputs: Iterable[str | Path],
     inputs: Iterable[str | Path],
@@ -203,7 +217,9 @@ def check_outputs(
 
     Args:
         outputs: every file (or, with ``folder``, the folder) the command will write.
-        inputs: every file it reads (none of them may be an output, nor, with ``folder``, inside it).
+        inputs: every file it reads, and every folder it reads whole (``config.inputs.read_files`` lists those of a
+            loaded sensor or scene): none may be an output, nor, with ``folder``, inside one; no output may lie
+            inside an input folder. Paths are compared resolved through symlinks (and hard links, for files).
         overwrite: whether an existing output may be replaced (``--overwrite``).
         field: the option named in the messages.
         folder: the outputs are folders.
@@ -214,13 +230,13 @@ def check_outputs(
         ConfigError: naming the output: it is an input, exists without ``overwrite``, lies under a file, or its
             folder cannot be written.
     """
-    inputs = [Path(p) for p in inputs if p is not None]
+    inputs = [Path(p) for p in inputs if p is not None and p != ""]
     replaceable = [Path(p) for p in replaceable]
     for out in map(Path, outputs):
-        for inp in inputs:
-            if same_path(out, inp) or (folder and _inside(inp, out)):
-                what = "holds" if folder and not same_path(out, inp) else "is"
-                raise ConfigError(out, field, f"{what} the input {inp}; give another destination (inputs are kept)")
+        found = [(RELATIONS.index(r), r, inp) for inp in inputs if (r := _relation(out, inp, folder))]
+        if found:  # the closest relation names the input: one that is the output before one inside it
+            _, what, inp = min(found, key=lambda f: f[0])
+            raise ConfigError(out, field, f"{what} {inp}; give another destination (inputs are kept)")
         if folder:
             check_folder_destination(out, overwrite, owned)
         elif out.exists() or out.is_symlink():

@@ -28,6 +28,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from dds_model.base.atomic import check_outputs
     from dds_model.config import load_scene, load_sensor
+    from dds_model.config.inputs import read_files
     from dds_model.data.io import CAPTURE_ENTRIES
     from dds_model.data.simulate import simulate_capture
 
@@ -42,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         sensor = model.sensor if args.sensor is None else check_sensor_agrees(model, args.sensor)
     else:
         sensor = load_sensor(args.sensor)
-    inputs = [args.sensor, args.model, args.scene, sensor.pattern.path, *(o.mesh for o in scene.objects)]
+    inputs = read_files(args.sensor, args.model, sensor, scene)
     check_outputs([args.out], inputs, overwrite=args.overwrite, folder=True, owned=CAPTURE_ENTRIES)
     # Build the Mitsuba scene (validates meshes) and the model's renderer before creating anything on disk.
     if model is not None:

@@ -40,6 +40,7 @@ from dds_model.config import (
     scene_to_dict,
     sensor_to_dict,
 )
+from dds_model.config.inputs import read_files
 
 FRAMES_HEADER = ["frame", "stamp_ns", "depth", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
 # What a capture folder holds: the only names --overwrite replaces (a folder with anything else is left alone).
@@ -296,11 +297,11 @@ def read_capture(root: str | Path) -> CaptureFolder:
 
 
 def input_files(capture: CaptureFolder) -> list[Path]:
-    """Every file a command reads from a capture folder (none of them may be one of its outputs)."""
-    files = [capture.root / n for n in ("sensor.yaml", "scene.yaml", "frames.csv")]
+    """Every file a command reads from a capture folder, the folder itself first (none of them may be one of its
+    outputs, and no output may lie inside the folder)."""
+    files = [capture.root] + [capture.root / n for n in ("sensor.yaml", "scene.yaml", "frames.csv")]
     files += [capture.root / f.depth_path for f in capture.frames]
-    files += [Path(o.mesh) for o in capture.scene.objects if o.mesh is not None]
-    return files + ([Path(capture.sensor.pattern.path)] if capture.sensor.pattern.path else [])
+    return read_files(files, capture.sensor, capture.scene)
 
 
 def check_valid_depth(capture: CaptureFolder, depth_m: np.ndarray, sensor: SensorConfig) -> None:

@@ -20,6 +20,7 @@ from dds_model.base.atomic import check_outputs, clean_stale
 from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import note, progress
 from dds_model.config import SceneConfig, load_scene, load_sensor
+from dds_model.config.inputs import read_files
 from dds_model.dataset.render import ViewJob, object_class, scene_key
 from dds_model.dataset.shards import (
     DATASET_ENTRIES,
@@ -203,8 +204,8 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
     out = Path(opts.out)
     if out.is_dir():
         clean_stale(out / MANIFEST)  # a killed run's temporary manifest is not a foreign file
-    inputs = [opts.sensor, opts.model, opts.views_config, views_cfg.poses_file, opts.scenes, *paths,
-              *(o.mesh for s in scenes.values() for o in s.objects)]  # fmt: skip
+    inputs = read_files(opts.sensor, opts.model, sensor, opts.views_config, views_cfg.poses_file, opts.scenes, paths,
+                        scenes.values())  # fmt: skip
     check_outputs([out], inputs, overwrite=True, folder=True, owned=DATASET_ENTRIES)
     classes = ["background", *sorted({object_class(o) for s in scenes.values() for o in s.objects})]
     identity = {"sensor": sensor.name, "sensor_hash": sensor_hash(sensor), "model_hash": model_hash,

@@ -38,6 +38,7 @@ from dds_model.base.conventions import MM_PER_M
 from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import note, progress
 from dds_model.config import SensorConfig, load_sensor, save_sensor
+from dds_model.config.inputs import read_files
 from dds_model.data.io import check_valid_depth, input_files, read_capture
 from dds_model.diagnosis import discrepancy
 from dds_model.diagnosis.fit import (
@@ -465,7 +466,7 @@ def check_inputs(capture, sensor: SensorConfig, out: Path, sensor_path, tile: in
     Raises:
         ConfigError: naming the file (or option) and field.
     """
-    check_outputs([out], [sensor_path, *input_files(capture)], overwrite=True, folder=True)
+    check_outputs([out], read_files(sensor_path, sensor, input_files(capture)), overwrite=True, folder=True)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(out, "", "output folder exists and is not empty")
     longest = max(capture.sensor.width_px, capture.sensor.height_px)

@@ -45,7 +45,8 @@ from dds_model.base.conventions import matrix_to_rpy_deg, pixel_rays_optical, rp
 from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import progress
 from dds_model.config import SceneConfig, SensorConfig, load_scene, load_sensor, save_sensor, scene_to_dict
-from dds_model.data.io import read_capture, write_png_u16
+from dds_model.config.inputs import read_files
+from dds_model.data.io import input_files, read_capture, write_png_u16
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene, ObjectMotion
 
@@ -85,6 +86,7 @@ class Problem:
     translation: torch.Tensor
     measured: np.ndarray | None = None
     truth: tuple[np.ndarray, np.ndarray] | None = None  # (rotation (3, 3), translation (3,)) of the object
+    inputs: tuple[Path, ...] = ()  # the files read besides the sensor's and scene's (the capture folder's)
 
 
 def object_index(scene: SceneConfig, name: str | None) -> int:
@@ -385,6 +387,7 @@ def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_n
     index = object_index(scene, object_name)
     rotation, translation = torch.eye(3), torch.zeros(3)
     measured = truth = None
+    inputs = ()
     if task == "pose-from-scan":
         if capture_path is None:
             raise DDSError("--capture: required by task pose-from-scan (the measured depth frame)")
@@ -392,6 +395,7 @@ def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_n
         if (cap.sensor.width_px, cap.sensor.height_px) != (sensor.width_px, sensor.height_px):
             raise ConfigError(sensor_path, "width_px", f"{sensor.width_px} x {sensor.height_px} px, but the capture "
                               f"is {cap.sensor.width_px} x {cap.sensor.height_px}")  # fmt: skip
+        inputs = tuple(input_files(cap))
         measured = cap.depth_mm(0).astype(np.float32) / 1000.0
         if not (measured > 0).any():
             raise ConfigError(Path(capture_path) / cap.frames[0].depth_path, "depth", "no valid pixel in frame 0")
@@ -402,7 +406,7 @@ def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_n
         truth = object_pose(cap.scene, known[0]) if known else None
     elif capture_path is not None:
         raise DDSError(f"--capture: task {task} takes no capture")
-    return Problem(sensor, scene, index, rotation, translation, measured, truth)
+    return Problem(sensor, scene, index, rotation, translation, measured, truth, inputs)
 
 
 def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None = None, lr: float | None = None,
@@ -415,7 +419,8 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
         raise DDSError(f"--steps: must be in 1..{MAX_STEPS}, got {steps}")
     if not (math.isfinite(lr) and 0 < lr <= MAX_LR):
         raise DDSError(f"--lr: must be in (0, {MAX_LR:g}], got {lr}")
-    check_outputs([out], [Path(problem.scene.source)], overwrite=overwrite, folder=True)
+    inputs = read_files(problem.sensor, problem.scene, problem.inputs)
+    check_outputs([out], inputs, overwrite=overwrite, folder=True, owned=OUTPUT_FILES)
     pattern, held = None, {}
     if task == "pose-for-precision":
         rpy, trans, history, before, after, evals = _optimise_pose_for_precision(problem, steps, lr, seed)

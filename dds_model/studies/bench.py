@@ -27,6 +27,7 @@ from dds_model.base.atomic import atomic_write, check_outputs
 from dds_model.base.errors import DDSError
 from dds_model.base.timing import interleaved_medians_ms, median_ms
 from dds_model.config import SensorConfig, load_scene, load_sensor
+from dds_model.config.inputs import read_files
 from dds_model.config.rescale import scaled_sensor
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
@@ -345,7 +346,7 @@ class BenchOptions:
 def check_bench_outputs(opts: BenchOptions, sensor: SensorConfig, scaling_plot: bool) -> None:
     """The JSON file (and plot) may be written: not an input, replaced only with --overwrite, its folder writable."""
     outputs = [Path(opts.out)] + ([Path(opts.plot)] if scaling_plot else [])
-    inputs = [opts.sensor, opts.scene, sensor.pattern.path]
+    inputs = read_files(opts.sensor, sensor, load_scene(opts.scene))
     check_outputs(outputs, inputs, overwrite=opts.overwrite)
 
 

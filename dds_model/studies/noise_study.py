@@ -39,6 +39,7 @@ from dds_model.base.conventions import depth_m_to_mm_u16
 from dds_model.base.errors import ConfigError
 from dds_model.base.progress import progress
 from dds_model.config import SensorConfig, load_sensor, parse_scene
+from dds_model.config.inputs import read_files
 from dds_model.data import nyu_frame
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
@@ -588,7 +589,7 @@ def run_noise_study_cli(opts: NoiseStudyOptions) -> int:
     if opts.quantized and not lattice.is_file():
         raise ConfigError(lattice, "", "the real Kinect's depth levels are needed for the lattice part")
     out = Path(opts.out)
-    inputs = [opts.sensor, *opts.compare, *opts.fitted, lattice, opts.nyu_frame]
+    inputs = read_files(opts.sensor, *opts.compare, *opts.fitted, sensors.values(), lattice, opts.nyu_frame)
     check_outputs([out], inputs, overwrite=opts.overwrite, folder=True, owned=OUTPUT_FILES)
     with atomic_folder(out, overwrite=opts.overwrite, owned=OUTPUT_FILES) as tmp:  # every file, or none
         summ = run_noise_study(sensors, tmp, quantized=opts.quantized, seed=opts.seed, lattice_file=lattice,

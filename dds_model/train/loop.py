@@ -30,6 +30,7 @@ from dds_model.base.conventions import MM_PER_M, UINT16_MAX
 from dds_model.base.errors import ConfigError, DDSError, brief
 from dds_model.base.progress import Progress
 from dds_model.config import PostprocessConfig, SensorConfig, load_sensor, save_sensor
+from dds_model.config.inputs import read_files
 from dds_model.data.checkpoint import read_checkpoint, save_checkpoint
 from dds_model.data.io import check_valid_depth, input_files, read_capture
 from dds_model.sim.pipeline import DDSPipeline
@@ -226,7 +227,7 @@ def run_train(opts: TrainOptions) -> int:
     capture = read_capture(opts.capture)
     out = Path(opts.out)
     outputs = [out, sensor_path_for(out)] + ([pattern_path_for(out)] if "pattern" in names else [])
-    inputs = [opts.sensor, sensor.pattern.path, *input_files(capture)]
+    inputs = read_files(opts.sensor, sensor, input_files(capture))
     check_outputs(outputs, inputs, overwrite=opts.overwrite, replaceable=outputs if opts.resume else ())
     data = load_measured(capture, sensor, opts.sensor)
     fit, held = split_frames(len(capture.frames), opts.heldout_every)
