@@ -3,7 +3,9 @@
 
 A checkpoint holds the whole pipeline. An ONNX file holds the stages after the IR stage as a graph, and the whole
 checkpoint in its ``dds.checkpoint`` metadata (the capture and IR stages run in torch + Mitsuba): the file is checked
-to be a DDS export whose embedded pipeline is the one exported (``dds.parameter_hash``). A sensor file given as well
+to be a DDS export whose embedded pipeline is the one exported (``dds.parameter_hash``) and whose graph is that
+pipeline's (``onnx_check``: metadata, inputs and outputs, ops, one probe frame); ``dds simulate``, ``dds node`` and
+``dds render-dataset`` all read a model through ``load_model``. A sensor file given as well
 must be the model's sensor: the same ``dds.sensor_hash`` (sha256 of the sensor mapping; for a ``dds train`` checkpoint
 its STEM.sensor.yaml, the nominal sensor with the fitted scalars), else a one-line error naming both files.
 """
@@ -19,6 +21,7 @@ from dds_model.base.errors import ConfigError
 from dds_model.config import SceneConfig, SensorConfig, load_sensor
 from dds_model.data.checkpoint import load_pipeline
 from dds_model.sim.pipeline import DDSPipeline
+from export.onnx_check import check_graph
 from export.onnx_export import META_CHECKPOINT, parameter_hash, sensor_hash
 
 ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive
@@ -38,7 +41,7 @@ class Model:
         return self.pipeline.cfg
 
 
-def _read_onnx(path: Path) -> tuple[bytes, dict[str, str]]:
+def _read_onnx(path: Path):
     import onnx
     from google.protobuf.message import DecodeError
 
@@ -54,7 +57,7 @@ def _read_onnx(path: Path) -> tuple[bytes, dict[str, str]]:
     if model.producer_name != "dds" or META_CHECKPOINT not in meta or "dds.parameter_hash" not in meta:
         raise ConfigError(path, "metadata", "not a DDS export (no dds.checkpoint / dds.parameter_hash metadata; write "
                           "one with dds export)")  # fmt: skip
-    return data, meta
+    return model, data, meta
 
 
 def load_model(path: str | Path) -> Model:
@@ -71,7 +74,7 @@ def load_model(path: str | Path) -> Model:
         head = f.read(4)
     if head == ZIP_MAGIC:
         return Model(path, load_pipeline(path)[0].eval(), None)
-    data, meta = _read_onnx(path)
+    graph, data, meta = _read_onnx(path)
     try:
         ckpt = base64.b64decode(meta[META_CHECKPOINT], validate=True)
     except (binascii.Error, ValueError):
@@ -79,6 +82,7 @@ def load_model(path: str | Path) -> Model:
     pipe = load_pipeline(f"{path} ({META_CHECKPOINT})", ckpt)[0].eval()
     if parameter_hash(pipe) != meta["dds.parameter_hash"]:
         raise ConfigError(path, "dds.parameter_hash", "does not match the embedded checkpoint (a damaged export)")
+    check_graph(path, graph, data, meta, pipe)  # the graph is the checkpoint's: before anything runs or opens
     return Model(path, pipe, data)
 
 
