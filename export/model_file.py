@@ -26,6 +26,7 @@ from export.onnx_export import META_CHECKPOINT, parameter_hash, sensor_hash
 
 ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive
 BACKENDS = ("torch", "onnxruntime")
+MAX_MODEL_BYTES = 512 * 1024 * 1024  # an export at 640 x 480 is 9 MB; read whole, so bounded before reading
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,9 @@ def _read_onnx(path: Path):
     import onnx
     from google.protobuf.message import DecodeError
 
+    size = path.stat().st_size
+    if size > MAX_MODEL_BYTES:
+        raise ConfigError(path, "", f"{size} bytes: larger than any DDS export (at most {MAX_MODEL_BYTES})")
     data = path.read_bytes()
     try:
         model = onnx.load_from_string(data)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,12 @@ from dds_model.base.errors import ConfigError
 from dds_model.config import SensorConfig, parse_sensor, sensor_to_dict
 
 FORMAT = "dds-checkpoint-1"
+# A checkpoint's bounds, checked on the zip's directory before torch inflates or unpickles anything: a pipeline's
+# tensors are a few MB (the largest, a trained 1900 x 1500 pattern, 11 MB), so 256 MB leaves room for any sensor
+# while a 2 MB zip bomb that inflates to gigabytes is refused. miniz (torch's reader) inflates an entry into a buffer
+# of the size the directory declares, so a lying directory cannot take it past the bound.
+MAX_CHECKPOINT_BYTES = 256 * 1024 * 1024  # the file, and the sum of its entries inflated
+MAX_CHECKPOINT_ENTRIES = 10_000  # one per tensor plus a few
 
 
 def checkpoint_payload(pipeline, meta: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -43,6 +50,7 @@ def read_checkpoint(path: str | Path, data: bytes | None = None) -> dict[str, An
     path = Path(path)
     if data is None and not path.is_file():
         raise ConfigError(path, "", "checkpoint not found")
+    check_archive(path, data)
     try:
         with warnings.catch_warnings():  # torch warns before it raises on a foreign pickle; the error says it all
             warnings.simplefilter("ignore")
@@ -61,6 +69,22 @@ def read_checkpoint(path: str | Path, data: bytes | None = None) -> dict[str, An
     if not isinstance(payload.get("meta", {}), dict):
         raise ConfigError(path, "meta", f"expected a mapping, got {type(payload['meta']).__name__}")
     return payload
+
+
+def check_archive(path: Path, data: bytes | None = None) -> None:
+    """Raise ConfigError unless the checkpoint (the file ``path``, or ``data``) is a zip within the bounds above."""
+    size = path.stat().st_size if data is None else len(data)
+    if size > MAX_CHECKPOINT_BYTES:
+        raise ConfigError(path, "", f"{size} bytes: larger than any DDS checkpoint (at most {MAX_CHECKPOINT_BYTES})")
+    try:
+        with zipfile.ZipFile(path if data is None else io.BytesIO(data)) as z:
+            entries = z.infolist()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError) as exc:
+        raise ConfigError(path, "", f"not a readable checkpoint ({type(exc).__name__})") from None
+    inflated = sum(e.file_size for e in entries)
+    if len(entries) > MAX_CHECKPOINT_ENTRIES or inflated > MAX_CHECKPOINT_BYTES:
+        raise ConfigError(path, "", f"{len(entries)} entries inflating to {inflated} bytes: larger than any DDS "
+                          f"checkpoint (at most {MAX_CHECKPOINT_BYTES} bytes); refused before reading")  # fmt: skip
 
 
 def load_pipeline(path: str | Path, data: bytes | None = None):

@@ -35,7 +35,9 @@ from dds_model.dataset.shards import (
 from dds_model.dataset.viewpoints import load_views, sample_viewpoints
 
 MAX_VIEWS = 1_000_000  # per scene
-MAX_WORKERS = 1024
+MAX_WORKERS = 1024  # on an existing cluster (--address); a local instance is bounded by the machine (local_workers)
+# One actor's peak RSS: torch, Mitsuba and a Simulator at 640 x 480 (650 to 700 MB measured, issue 27).
+WORKER_MEMORY_BYTES = 700 * 1024 * 1024
 MAX_SHARD_VIEWS = 10_000
 SCENE_SUFFIXES = (".yaml", ".yml")
 LOOPBACK = "127.0.0.1"
@@ -140,6 +142,36 @@ def _status(start: float, done_views: list[int], total_views: int):
     return text
 
 
+def available_memory_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo (what can be allocated without swapping), or None where there is none."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def local_workers(asked: int | None) -> int:
+    """The workers of a local Ray instance: ``asked`` (None: as many as fit), refused above the cores this process
+    may run on or the memory available at WORKER_MEMORY_BYTES a worker (more only swap and contend: 3 workers on 2
+    cores peaked at 2.2 GB and ran slower than 1).
+
+    Raises:
+        DDSError: naming ``--workers``, the bound and why.
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    memory = available_memory_bytes()
+    fit = cores if memory is None else max(1, min(cores, memory // WORKER_MEMORY_BYTES))
+    if asked is not None and asked > fit:
+        per = WORKER_MEMORY_BYTES / 2**30
+        room = "" if memory is None else f", {memory / 2**30:.1f} GiB available at {per:.2f} GiB"
+        raise DDSError(f"--workers: at most {fit} on this machine ({cores} cores{room} a worker), got {asked}")
+    return fit if asked is None else asked
+
+
 def start_ray(address: str | None, workers: int):
     """Connect to ``address``'s cluster, or start a local Ray instance bound to 127.0.0.1 (no dashboard, no usage
     statistics). The CLI's SIGTERM handler is put back afterwards (ray.init replaces it)."""
@@ -180,6 +212,7 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
                                 MAX_SHARD_VIEWS), ("--workers", opts.workers, 1, MAX_WORKERS)):  # fmt: skip
         if value is not None and not lo <= value <= hi:
             raise DDSError(f"{flag}: must be in {lo}..{hi}, got {value}")
+    workers = local_workers(opts.workers) if opts.address is None else opts.workers
     from export.onnx_export import parameter_hash, sensor_hash
 
     pipeline, model_hash = None, None
@@ -248,7 +281,7 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
         save()
         manifest["stats"] = stats
         return manifest
-    workers = min(opts.workers or os.cpu_count() or 1, len(todo))
+    workers = min(workers or os.cpu_count() or 1, len(todo))
     t0 = time.monotonic()
     ray = start_ray(opts.address, workers)
     try:
