@@ -12,6 +12,8 @@ whichever comes first; with ``max_bytes`` / ``max_duration_s`` the file is finis
 
 from __future__ import annotations
 
+import fcntl
+import os
 import re
 import time
 from abc import ABC, abstractmethod
@@ -142,6 +144,31 @@ class ZenohSink(Sink):
         self.session = None
 
 
+def open_locked(path: Path, overwrite: bool, source: str):
+    """``path`` opened for writing, held by this process alone: an exclusive ``flock`` taken before the file is
+    truncated, so a second node recording to the same path (``overwrite: true``) is refused and the first's recording
+    kept; the kernel drops the lock when the file is closed or the process dies. Without ``overwrite`` a file that
+    appeared after the launch file was checked is refused (O_EXCL).
+
+    Raises:
+        ConfigError: naming ``outputs.mcap.path``: the file cannot be created, or another process records to it.
+    """
+    flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | (0 if overwrite else os.O_EXCL)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, flags, 0o666)
+    except OSError as exc:
+        raise ConfigError(source, "outputs.mcap.path", f"cannot create {path}: {exc.strerror}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ConfigError(source, "outputs.mcap.path", f"{path} is being recorded by another process (one node per "
+                          "file); give another path") from None  # fmt: skip
+    os.ftruncate(fd, 0)
+    return os.fdopen(fd, "wb")
+
+
 class McapSink(Sink):
     """One MCAP file, ``ros2`` profile: ros2msg schemas, CDR messages, chunked and indexed, finalised on close.
 
@@ -156,12 +183,7 @@ class McapSink(Sink):
 
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         self.path = Path(cfg.path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            # "x" refuses a file that appeared after the launch file was checked.
-            self.file = open(self.path, "wb" if cfg.overwrite else "xb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise ConfigError(source, "outputs.mcap.path", f"cannot create {self.path}: {exc.strerror}") from None
+        self.file = open_locked(self.path, cfg.overwrite, source)
         self.writer = Writer(self.file, chunk_size=cfg.chunk_size_bytes, compression=compression[cfg.compression])
         self.writer.start(profile=MCAP_PROFILE, library=LIBRARY)
         self.max_bytes, self.max_duration_s = cfg.max_bytes, cfg.max_duration_s

@@ -44,6 +44,11 @@ class ConfigError(DDSError, ValueError):
         where = f"{self.source}: {field}" if field else self.source
         super().__init__(f"{where}: {message}")
 
+    def __reduce__(self):
+        # Rebuilt from its three parts (the default passes the one formatted line): a Ray worker's error reaches the
+        # driver as itself, not as an UnserializableException.
+        return type(self), (self.source, self.field, self.message)
+
 
 class ShapeError(DDSError, ValueError):
     """A tensor handed to a public entry point has the wrong shape or dtype."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import tarfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,14 +22,16 @@ from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import note, progress
 from dds_model.config import SceneConfig, load_scene, load_sensor
 from dds_model.config.inputs import read_files
-from dds_model.dataset.render import ViewJob, object_class, scene_key
+from dds_model.dataset.render import ViewJob, object_class, scene_key, view_key
 from dds_model.dataset.shards import (
     DATASET_ENTRIES,
     FORMAT,
     MANIFEST,
     SHARDS,
     read_manifest,
+    sha256_bytes,
     sha256_file,
+    tar_index,
     write_manifest,
     write_shard,
 )
@@ -117,6 +120,25 @@ def plan_shards(keys: list[str], views_cfg, seed: int, views: int, shard_views: 
             jobs = tuple(ViewJob(key, i, vps[i]) for i in range(start, min(start + shard_views, views)))
             shards.append(Shard(f"{SHARDS}/{key}-{c:05d}.tar", key, jobs))
     return shards
+
+
+def entry_matches(path: Path, shard: Shard, entry: dict) -> bool:
+    """Whether a kept shard's manifest entry says what the shard holds: the planned scene, and per planned view its
+    view_id and the sha256 of its depth image (the entry a reader trusts without opening the shard)."""
+    if entry.get("scene") != shard.scene or not isinstance(entry.get("views"), list):
+        return False
+    try:
+        index = tar_index(path)
+        with open(path, "rb") as fh:
+            expected = []
+            for job in shard.jobs:
+                view_id = view_key(job.scene, job.index)
+                offset, size = index[f"{view_id}.depth.png"]
+                fh.seek(offset)
+                expected.append({"view_id": view_id, "sha256": sha256_bytes(fh.read(size))})
+    except (OSError, KeyError, tarfile.TarError):
+        return False
+    return entry["views"] == expected
 
 
 def _check_same(old: dict, new: dict, path: Path) -> None:
@@ -256,11 +278,11 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
     for shard in plan:
         entry, path = recorded.get(shard.file), out / shard.file
         if entry is not None and path.is_file():
-            if sha256_file(path) == entry.get("sha256"):
+            if sha256_file(path) == entry.get("sha256") and entry_matches(path, shard, entry):
                 done[shard.file] = entry
                 continue
-            note(f"render-dataset: {shard.file} is corrupt (sha256 differs from the manifest): rendering it again",
-                 stream)  # fmt: skip
+            note(f"render-dataset: {shard.file} is corrupt (its sha256, scene or views' ids and hashes differ from the "
+                 "manifest): rendering it again", stream)  # fmt: skip
         todo.append(shard)
     manifest = {"format": FORMAT, **identity, "classes": classes, "intrinsics": None, "complete": False,
                 "shards": []}  # fmt: skip
@@ -273,11 +295,11 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
         manifest["complete"] = len(done) == len(plan)
         write_manifest(out, manifest)
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / SHARDS).mkdir(exist_ok=True)
+    created = not out.exists()  # removed again if the run ends before its first shard (nothing to resume)
     stats = {"shards": len(plan), "kept": len(done), "rendered": 0, "views_rendered": 0, "ray_start_s": 0.0,
              "render_s": 0.0, "first_shard_s": 0.0, "first_shard_views": 0}  # fmt: skip
     if not todo:
+        out.mkdir(parents=True, exist_ok=True)
         save()
         manifest["stats"] = stats
         return manifest
@@ -308,6 +330,8 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
         stats["render_s"] = time.monotonic() - t1
     finally:
         ray.shutdown()
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
     manifest["stats"] = stats
     return manifest
 

@@ -42,6 +42,12 @@ META_KIND = "dds-train-1"
 EVAL_STREAM = 1  # seed stream of the held-out noise (stream 0 is the training steps, 2 the frame order)
 ORDER_STREAM = 2
 
+# Bounds of the rates and weights, checked before the capture is read: beyond them a run only diverges (an Adam step
+# of more than 10 in log / linear coordinates, a schedule that grows the rates, a loss term that drowns the rest).
+MAX_LR = 10.0
+MAX_LR_DECAY = 1.0
+MAX_LOSS_WEIGHT = 1e6
+
 
 @dataclass(frozen=True)
 class TrainOptions:
@@ -198,6 +204,13 @@ def _check_options(opts: TrainOptions) -> None:
     for name, value in positive:
         if not (math.isfinite(value) and value > 0):
             raise DDSError(f"{name}: must be a positive number, got {value}")
+    for name, value, hi in (("--lr", opts.lr, MAX_LR), ("--lr-physics", opts.lr_physics, MAX_LR),
+                            ("--lr-decay", opts.lr_decay, MAX_LR_DECAY)):  # fmt: skip
+        if value > hi:
+            raise DDSError(f"{name}: must be at most {hi:g}, got {value}")
+    for name, value in (("--w-grad", opts.w_grad), ("--w-valid", opts.w_valid)):  # 0 turns a term off
+        if not (math.isfinite(value) and 0 <= value <= MAX_LOSS_WEIGHT):
+            raise DDSError(f"{name}: must be a number in 0..{MAX_LOSS_WEIGHT:g}, got {value}")
     if Path(opts.out).is_dir():
         raise ConfigError(opts.out, "--out", "is a folder; give a checkpoint file name")
 
