@@ -10,7 +10,6 @@ so a crash, Ctrl-C or SIGTERM loses at most the shards in flight.
 from __future__ import annotations
 
 import os
-import signal
 import sys
 import tarfile
 import time
@@ -22,6 +21,7 @@ from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import note, progress
 from dds_model.config import SceneConfig, load_scene, load_sensor
 from dds_model.config.inputs import read_files
+from dds_model.dataset.ray_start import check_address, ray_session
 from dds_model.dataset.render import ViewJob, object_class, scene_key, view_key
 from dds_model.dataset.shards import (
     DATASET_ENTRIES,
@@ -43,7 +43,6 @@ MAX_WORKERS = 1024  # on an existing cluster (--address); a local instance is bo
 WORKER_MEMORY_BYTES = 700 * 1024 * 1024
 MAX_SHARD_VIEWS = 10_000
 SCENE_SUFFIXES = (".yaml", ".yml")
-LOOPBACK = "127.0.0.1"
 
 
 @dataclass(frozen=True)
@@ -194,30 +193,6 @@ def local_workers(asked: int | None) -> int:
     return fit if asked is None else asked
 
 
-def start_ray(address: str | None, workers: int):
-    """Connect to ``address``'s cluster, or start a local Ray instance bound to 127.0.0.1 (no dashboard, no usage
-    statistics). The CLI's SIGTERM handler is put back afterwards (ray.init replaces it)."""
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    if address is None:
-        # Ray turns a node IP of 127.0.0.1 into this machine's network address (services.resolve_ip_for_localhost)
-        # unless it runs as a single-node instance, which this switch (meant for macOS / Windows) selects; with it,
-        # every Ray server listens on 127.0.0.1 only.
-        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
-    import logging
-
-    import ray
-
-    handler = signal.getsignal(signal.SIGTERM)
-    kwargs = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
-    if address is None:
-        ray.init(num_cpus=workers, _node_ip_address=LOOPBACK, **kwargs)
-    else:
-        ray.init(address=address, **kwargs)
-    if handler is not None:
-        signal.signal(signal.SIGTERM, handler)
-    return ray
-
-
 def _worker_error(exc: BaseException) -> DDSError:
     cause = getattr(exc, "cause", None) or exc
     if isinstance(cause, DDSError):
@@ -235,6 +210,8 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
         if value is not None and not lo <= value <= hi:
             raise DDSError(f"{flag}: must be in {lo}..{hi}, got {value}")
     workers = local_workers(opts.workers) if opts.address is None else opts.workers
+    if opts.address is not None:
+        check_address(opts.address)  # seconds, not Ray's minutes of retries, and before any work
     from export.onnx_export import parameter_hash, sensor_hash
 
     pipeline, model_hash = None, None
@@ -305,31 +282,32 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
         return manifest
     workers = min(workers or os.cpu_count() or 1, len(todo))
     t0 = time.monotonic()
-    ray = start_ray(opts.address, workers)
     try:
-        stats["ray_start_s"] = time.monotonic() - t0
-        from dds_model.dataset.render import ShardRenderer
+        with ray_session(opts.address, workers) as ray:
+            stats["ray_start_s"] = time.monotonic() - t0
+            from dds_model.dataset.render import ShardRenderer
 
-        actor_cls = ray.remote(num_cpus=1)(ShardRenderer)
-        class_ids = {c: i for i, c in enumerate(classes)}
-        shared = [ray.put(x) for x in (sensor, scenes, class_ids, pipeline)]  # sent once, not once per actor
-        actors = [actor_cls.remote(*shared, threads=1) for _ in range(workers)]
-        t1 = time.monotonic()
-        total_views = sum(len(s.jobs) for s in todo)
-        views_done = [0]
-        for shard, (data, views) in progress(_dispatch(ray, actors, todo), "render-dataset", total=len(todo),
-                                             stream=stream, status=_status(t1, views_done, total_views)):  # fmt: skip
-            sha = write_shard(out / shard.file, data)
-            done[shard.file] = {"file": shard.file, "sha256": sha, "scene": shard.scene, "views": views}
-            save()
-            views_done[0] += len(views)
-            if not stats["rendered"]:  # the actors' start-up (imports, Simulator, JIT) is in the first shard's time
-                stats["first_shard_s"], stats["first_shard_views"] = time.monotonic() - t1, len(views)
-            stats["rendered"] += 1
-            stats["views_rendered"] += len(views)
-        stats["render_s"] = time.monotonic() - t1
+            actor_cls = ray.remote(num_cpus=1)(ShardRenderer)
+            class_ids = {c: i for i, c in enumerate(classes)}
+            shared = [ray.put(x) for x in (sensor, scenes, class_ids, pipeline)]  # sent once, not once per actor
+            actors = [actor_cls.remote(*shared, threads=1) for _ in range(workers)]
+            t1 = time.monotonic()
+            total_views = sum(len(s.jobs) for s in todo)
+            views_done = [0]
+            status = _status(t1, views_done, total_views)
+            rendered = progress(_dispatch(ray, actors, todo), "render-dataset", total=len(todo), stream=stream,
+                                status=status)  # fmt: skip
+            for shard, (data, views) in rendered:
+                sha = write_shard(out / shard.file, data)
+                done[shard.file] = {"file": shard.file, "sha256": sha, "scene": shard.scene, "views": views}
+                save()
+                views_done[0] += len(views)
+                if not stats["rendered"]:  # the actors' start-up (imports, Simulator, JIT) is in the first shard
+                    stats["first_shard_s"], stats["first_shard_views"] = time.monotonic() - t1, len(views)
+                stats["rendered"] += 1
+                stats["views_rendered"] += len(views)
+            stats["render_s"] = time.monotonic() - t1
     finally:
-        ray.shutdown()
         if created and out.is_dir() and not any(out.iterdir()):
             out.rmdir()
     manifest["stats"] = stats
