@@ -259,23 +259,21 @@ class McapSink(Sink):
 
 
 class Ros2DdsSink(Sink):
-    """ROS 2 over DDS: one Cyclone DDS participant, a writer per topic (``rt/<topic>``, ROS 2 type names and QoS).
+    """ROS 2 over DDS: one Cyclone DDS participant, a writer per topic (``rt/<topic>``, ROS 2 type names and QoS), in
+    a child process (``ros2dds_child``) so that its sockets can be held to loopback.
 
     Raises:
         ConfigError: naming ``outputs.ros2`` when Cyclone DDS refuses the domain or cannot open its sockets.
     """
 
     def __init__(self, cfg: Ros2Output, source: str):
-        from cyclonedds.core import DDSException
+        from dds_model.base.errors import DDSError
+        from dds_node.ros2dds_child import Ros2DdsProcess
 
-        from dds_node.ros2dds import Ros2DdsWriter
-
-        try:
-            self.writer = Ros2DdsWriter(cfg.domain_id, cfg.peers, loopback=not cfg.allow_remote)
-        except DDSException as exc:
-            raise ConfigError(
-                source, "outputs.ros2", f"cannot join DDS domain {cfg.domain_id}: {_short(exc)}"
-            ) from None
+        try:  # in a child process whose sockets are all bound to loopback unless allow_remote (bind_shim)
+            self.writer = Ros2DdsProcess(cfg.domain_id, cfg.peers, loopback=not cfg.allow_remote)
+        except DDSError as exc:
+            raise ConfigError(source, "outputs.ros2", _short(exc)) from None
 
     def add_topic(self, topic: str, typename: str, qos: TopicQos) -> None:
         self.writer.add_topic(topic, typename, qos)

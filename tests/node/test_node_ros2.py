@@ -314,6 +314,7 @@ def run(tmp_path_factory, participant):
         while not (static := [s for s in late.take(4) if isinstance(s, TFMessage)]) and time.monotonic() - t0 < 20:
             time.sleep(0.02)
         out["tf_static"], out["tf_static_after_s"] = static, time.monotonic() - t0
+        out["tree"] = process_tree(node.pid)
         out["ss"] = subprocess.run(["ss", "-uanp"], capture_output=True, text=True).stdout
         out["ss_tcp"] = subprocess.run(["ss", "-tlnp"], capture_output=True, text=True).stdout
         out["ws"] = foxglove_depth(fox_port)
@@ -324,6 +325,22 @@ def run(tmp_path_factory, participant):
         log.close()
     out["got"], out["log"] = got, (d / "node.log").read_text()
     return out
+
+
+def process_tree(pid: int) -> set[int]:
+    """``pid`` and its descendants (from /proc's parent ids)."""
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parents[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    tree, grew = {pid}, True
+    while grew:
+        more = {p for p, pp in parents.items() if pp in tree} - tree
+        tree |= more
+        grew = bool(more)
+    return tree
 
 
 def foxglove_depth(port: int) -> dict:
@@ -466,14 +483,13 @@ def test_foxglove_ws_protocol_subprotocol_is_accepted_and_gets_depth(run):
 
 
 def test_the_node_listens_on_loopback_and_sends_from_loopback_only(run):
-    pid = run["node"].pid
-    udp = [ln.split() for ln in run["ss"].splitlines() if f"pid={pid}," in ln]
-    tcp = [ln.split() for ln in run["ss_tcp"].splitlines() if f"pid={pid}," in ln]
+    pids = run["tree"]
+    udp = [ln.split() for ln in run["ss"].splitlines() if any(f"pid={pid}," in ln for pid in pids)]
+    tcp = [ln.split() for ln in run["ss_tcp"].splitlines() if any(f"pid={pid}," in ln for pid in pids)]
     assert udp and tcp
     local = [re.sub(r":\d+$", "", row[3]) for row in udp]
-    # Cyclone DDS sends from a socket bound to 127.0.0.1 (the kernel routes nothing from it off this host) and
-    # receives on its two discovery/data ports, which its UDP transport always binds to the wildcard address.
-    assert local.count("127.0.0.1") >= 1 and set(local) <= {"127.0.0.1", "0.0.0.0"}, run["ss"]
-    assert local.count("0.0.0.0") <= 2, run["ss"]
+    # Cyclone DDS (in the node's child process, its binds to the wildcard address forced to 127.0.0.1 by the bind
+    # shim) receives and sends on 127.0.0.1 only: no socket of the node's process tree takes UDP from other hosts.
+    assert local.count("127.0.0.1") >= 3 and set(local) == {"127.0.0.1"}, run["ss"]
     assert all(row[4] in ("0.0.0.0:*", "*:*") or row[4].startswith("127.") for row in udp), run["ss"]
     assert {re.sub(r":\d+$", "", row[3]) for row in tcp} == {"127.0.0.1"}, run["ss_tcp"]  # Foxglove and its relay
