@@ -102,3 +102,26 @@ def test_sigterm_during_ray_start_up_exits_143_and_leaves_nothing(tmp_path, smal
     assert not (tmp_path / "ds").exists()
     assert [t for t in temps if os.path.exists(t)] == []
     assert ray_processes(temps) == []
+
+
+def test_the_next_start_removes_a_killed_runs_temporary_folder():
+    from dds_model.dataset.ray_start import TEMP_PREFIX, TEMP_ROOT, clean_stale_temps
+
+    def folder(tag):
+        path = os.path.join(TEMP_ROOT, f"{TEMP_PREFIX}{tag}{os.urandom(4).hex()}")
+        os.makedirs(os.path.join(path, "r"), 0o700)
+        return path
+
+    stale, held = folder("killed"), folder("live")  # a SIGKILL-ed run's (its lock went with it), a live run's
+    code = "import fcntl, os, sys, time; fcntl.flock(os.open(sys.argv[1], os.O_RDONLY), fcntl.LOCK_EX); print(1, " \
+        "flush=True); time.sleep(120)"  # fmt: skip
+    live = subprocess.Popen([sys.executable, "-c", code, held], stdout=subprocess.PIPE, text=True)
+    try:
+        assert live.stdout.readline().strip() == "1"
+        removed = clean_stale_temps()
+        assert stale in removed and not os.path.exists(stale)
+        assert os.path.isdir(held)
+    finally:
+        live.kill()
+        live.wait()
+    assert held in clean_stale_temps() and not os.path.exists(held)

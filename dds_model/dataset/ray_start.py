@@ -4,7 +4,8 @@
   (Ray Client, which needs ``ray[client]``) is refused in one line; nothing answering on HOST:PORT is one line after
   at most ADDRESS_TIMEOUT_S (Ray itself retries for minutes, having rewritten 127.0.0.1 to the network address).
 - Ray's temporary folder lies in a private (0700) one made for the command, removed with everything in it when Ray
-  stops, instead of the shared, world-writable ``/tmp/ray``. Its name holds TEMP_PREFIX (its processes name it).
+  stops, instead of the shared, world-writable ``/tmp/ray``. Its name holds TEMP_PREFIX (its processes name it); it is
+  flock-ed while Ray runs, so the next start removes the folder a SIGKILL-ed run left (its lock is free).
 - SIGTERM / SIGINT during ``ray.init`` are held until it returns (Ray's own SIGTERM handler calls ``sys.exit`` from
   wherever the process is, which inside its C++ start-up aborts with a core dump, exit 134); then the signal is raised
   again under the caller's handler (the CLI's: ``Interrupted``), Ray is shut down, and the command exits 128 + signal
@@ -13,6 +14,8 @@
 
 from __future__ import annotations
 
+import fcntl
+import glob
 import ipaddress
 import os
 import shutil
@@ -55,6 +58,40 @@ def check_address(address: str) -> str:
     return address
 
 
+def _lock(folder: str) -> int | None:
+    """An fd holding an exclusive flock on ``folder``, or None when another live process holds it."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def clean_stale_temps() -> list[str]:
+    """Remove this user's TEMP_PREFIX folders that no live run holds (a SIGKILL-ed run's). Returns them."""
+    removed = []
+    for folder in glob.glob(os.path.join(TEMP_ROOT, TEMP_PREFIX + "*")):
+        try:
+            if os.stat(folder).st_uid != os.getuid():
+                continue
+        except OSError:
+            continue
+        fd = _lock(folder)
+        if fd is None:
+            continue
+        try:
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+        finally:
+            os.close(fd)
+    return removed
+
+
 @contextmanager
 def _signals_held() -> Iterator[list[int]]:
     """SIGTERM and SIGINT recorded, not raised, inside the block (and Ray kept from installing its own handler)."""
@@ -95,7 +132,13 @@ def ray_session(address: str | None, workers: int):
         os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
     import ray
 
-    temp = tempfile.mkdtemp(prefix=TEMP_PREFIX, dir=TEMP_ROOT)  # 0700: Ray makes its own folder 0777, so one below
+    clean_stale_temps()
+    # 0700: Ray makes its own folder 0777, so it goes one below. Locked before it gets the name clean_stale_temps
+    # looks for; the lock, held while Ray runs, tells a killed run's folder from a live one's.
+    fresh = tempfile.mkdtemp(prefix="." + TEMP_PREFIX, dir=TEMP_ROOT)
+    lock = _lock(fresh)
+    temp = os.path.join(TEMP_ROOT, os.path.basename(fresh)[1:])
+    os.rename(fresh, temp)
     kwargs = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
     try:
         with _signals_held() as got:
@@ -106,6 +149,9 @@ def ray_session(address: str | None, workers: int):
                     ray.init(address=address, **kwargs)
             except ConnectionError as exc:
                 raise DDSError(f"--address {address}: {' '.join(str(exc).split())[:200]}") from None
+            except Exception as exc:  # noqa: BLE001 - ray.init raises plain Exception on a start-up timeout
+                where = "a local Ray instance" if address is None else f"Ray at {address}"
+                raise DDSError(f"{where} did not start: {' '.join(str(exc).split())[:200]}") from None
         if got:
             signal.raise_signal(got[0])  # the caller's handler now (the CLI's raises; the default ends the process)
         yield ray
@@ -113,5 +159,7 @@ def ray_session(address: str | None, workers: int):
         with _signals_held() as late:  # a signal does not cut the clean-up short
             ray.shutdown()
             shutil.rmtree(temp, ignore_errors=True)
+            if lock is not None:
+                os.close(lock)
         if late:
             signal.raise_signal(late[0])
