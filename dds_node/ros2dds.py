@@ -10,8 +10,9 @@ bytes are what Cyclone itself produces from these structs is tested (tests/node/
 
 Discovery is loopback-only unless the launch file widens it: the loopback interface, multicast off, SPDP sent by
 unicast to the peers (127.0.0.1 by default) on the ports of participant indices 0 .. ``MAX_PARTICIPANT_INDEX``.
-Cyclone DDS binds its two receive sockets to the wildcard address (hard-wired in its UDP transport); everything it
-sends leaves from 127.0.0.1 and goes to 127.0.0.0/8 only, and it advertises 127.0.0.1 locators only.
+Cyclone DDS binds its two receive sockets to the wildcard address (hard-wired in its UDP transport), so the node runs
+this writer in a child process whose binds a shim forces to 127.0.0.1 (``ros2dds_child``, ``bind_shim``); everything
+it sends goes to 127.0.0.0/8 only, and it advertises 127.0.0.1 locators only.
 (No ``from __future__ import annotations`` here: cyclonedds reads the IDL structs' annotations as objects.)
 """
 

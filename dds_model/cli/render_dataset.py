@@ -17,8 +17,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--views", type=int, required=True, help="views per scene")
     p.add_argument("--views-config", help="viewpoint sampler YAML (orbit / hemisphere / poses; default hemisphere)")
     p.add_argument("--out", required=True, help="dataset folder (created, or resumed when it holds a manifest)")
-    p.add_argument("--workers", type=int, default=None, help="Ray workers, one CPU each (default: the CPU count)")
-    p.add_argument("--address", help="an existing Ray cluster's address (default: a local instance on 127.0.0.1)")
+    p.add_argument("--workers", type=int, default=None, help="Ray workers (default: what the cores and memory hold)")
+    p.add_argument("--address", help="a Ray cluster's HOST:PORT on this machine (127.0.0.0/8; default: a local one)")
     p.add_argument("--seed", type=int, default=0, help="seed of the viewpoints and the noise (default 0)")
     p.add_argument("--shard-views", type=int, default=8, help="views per shard (default 8)")
     return p
