@@ -9,8 +9,10 @@ to the depth. ``check_graph`` refuses each, in this order, with one line naming 
 2. the declared inputs and outputs: the names, element types and shapes the exporter writes for that pipeline;
 3. the ops: the standard ONNX domain only (no custom op, no local function), constants and constant shapes bounded;
 4. the graph's behaviour against the embedded pipeline's: one probe frame (a fronto-parallel wall, closed form, no
-   ray tracing) through onnxruntime and through torch must give the same depth. Re-exporting the checkpoint and
-   comparing graphs would be exact but costs minutes (tracing a 640 x 480 matcher); the probe costs one frame.
+   ray tracing), searched over a few shifts around its disparity, through onnxruntime and through torch must give
+   the same depth. Re-exporting the checkpoint and comparing graphs would be exact but costs minutes (tracing a
+   640 x 480 matcher: 120 to 150 s on this loaded 2-core machine); the probe costs about one frame, most of it the
+   references torch renders (cached in the model's pipeline, so its torch backend does not render them again).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ OUTPUT_TYPES = {"depth": ELEM_FLOAT, "valid": ELEM_BOOL, "disparity": ELEM_FLOAT
 # Ops whose output size is read from a constant input (the index of the shape-like input).
 SHAPE_INPUT = {"ConstantOfShape": 0, "Expand": 1, "Reshape": 1, "Tile": 1, "Range": 1}
 PROBE_DISPARITY_FRACTION = 0.43  # the probe wall's disparity: this far into the search range (not on a shift)
+PROBE_HALF_WINDOW = 4  # shifts searched either side of the probe's disparity
 PROBE_DEPTH_TOL_M = 1e-3  # torch and onnxruntime agree to 1e-4 m (tests/export); a different graph does not
 PROBE_AGREE_MIN = 0.99  # share of the probe's pixels whose validity and depth must agree
 
@@ -148,13 +151,17 @@ def check_behaviour(path: Path, data: bytes, pipe: DDSPipeline) -> None:
 
     sensed = probe(pipe)
     time_s = torch.zeros(1)
+    # The shifts around the wall's disparity only: the cost volume, and the probe's time, shrink with the window.
+    centre = round(PROBE_DISPARITY_FRACTION * (pipe.n_d - 1))
+    first = max(0, centre - PROBE_HALF_WINDOW)
+    window = (first, min(pipe.n_d, centre + PROBE_HALF_WINDOW + 1) - first)
     try:
-        got = OrtMatcher(data, threads=1).run(sensed.ir, sensed.shadow, sensed.depth_clean, (0, pipe.n_d), time_s)
+        got = OrtMatcher(data, threads=1).run(sensed.ir, sensed.shadow, sensed.depth_clean, window, time_s)
     except Exception as exc:  # noqa: BLE001 - whatever onnxruntime raises on a foreign graph is the file's fault
         first = (str(exc).splitlines() or [""])[0][:120]
         raise _fail(path, "graph", f"onnxruntime cannot run it ({type(exc).__name__}: {first})") from None
     with torch.no_grad():
-        want = pipe.after_sensing(sensed, (0, pipe.n_d), time_s).depth.numpy()
+        want = pipe.after_sensing(sensed, window, time_s).depth.numpy()
     depth = got["depth"]
     if depth.shape != want.shape or depth.dtype != np.float32:
         raise _fail(path, "graph.output.depth", f"a {depth.dtype} {depth.shape} frame, expected float32 {want.shape}")
