@@ -10,35 +10,39 @@ so a crash, Ctrl-C or SIGTERM loses at most the shards in flight.
 from __future__ import annotations
 
 import os
-import signal
 import sys
+import tarfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from dds_model.base.atomic import check_outputs, clean_stale
 from dds_model.base.errors import ConfigError, DDSError
-from dds_model.base.extras import require
 from dds_model.base.progress import note, progress
 from dds_model.config import SceneConfig, load_scene, load_sensor
-from dds_model.dataset.render import ViewJob, object_class, scene_key
+from dds_model.config.inputs import read_files
+from dds_model.dataset.ray_start import check_address, ray_session
+from dds_model.dataset.render import ViewJob, object_class, scene_key, view_key
 from dds_model.dataset.shards import (
     DATASET_ENTRIES,
     FORMAT,
     MANIFEST,
     SHARDS,
     read_manifest,
+    sha256_bytes,
     sha256_file,
+    tar_index,
     write_manifest,
     write_shard,
 )
 from dds_model.dataset.viewpoints import load_views, sample_viewpoints
 
 MAX_VIEWS = 1_000_000  # per scene
-MAX_WORKERS = 1024
+MAX_WORKERS = 1024  # on an existing cluster (--address); a local instance is bounded by the machine (local_workers)
+# One actor's peak RSS: torch, Mitsuba and a Simulator at 640 x 480 (650 to 700 MB measured, issue 27).
+WORKER_MEMORY_BYTES = 700 * 1024 * 1024
 MAX_SHARD_VIEWS = 10_000
 SCENE_SUFFIXES = (".yaml", ".yml")
-LOOPBACK = "127.0.0.1"
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,25 @@ def plan_shards(keys: list[str], views_cfg, seed: int, views: int, shard_views: 
     return shards
 
 
+def entry_matches(path: Path, shard: Shard, entry: dict) -> bool:
+    """Whether a kept shard's manifest entry says what the shard holds: the planned scene, and per planned view its
+    view_id and the sha256 of its depth image (the entry a reader trusts without opening the shard)."""
+    if entry.get("scene") != shard.scene or not isinstance(entry.get("views"), list):
+        return False
+    try:
+        index = tar_index(path)
+        with open(path, "rb") as fh:
+            expected = []
+            for job in shard.jobs:
+                view_id = view_key(job.scene, job.index)
+                offset, size = index[f"{view_id}.depth.png"]
+                fh.seek(offset)
+                expected.append({"view_id": view_id, "sha256": sha256_bytes(fh.read(size))})
+    except (OSError, KeyError, tarfile.TarError):
+        return False
+    return entry["views"] == expected
+
+
 def _check_same(old: dict, new: dict, path: Path) -> None:
     """A manifest from another run: one line naming what differs."""
     what = {"sensor_hash": "another sensor", "model_hash": "another model (or none)", "seed": "another --seed",
@@ -140,29 +163,34 @@ def _status(start: float, done_views: list[int], total_views: int):
     return text
 
 
-def start_ray(address: str | None, workers: int):
-    """Connect to ``address``'s cluster, or start a local Ray instance bound to 127.0.0.1 (no dashboard, no usage
-    statistics). The CLI's SIGTERM handler is put back afterwards (ray.init replaces it)."""
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    if address is None:
-        # Ray turns a node IP of 127.0.0.1 into this machine's network address (services.resolve_ip_for_localhost)
-        # unless it runs as a single-node instance, which this switch (meant for macOS / Windows) selects; with it,
-        # every Ray server listens on 127.0.0.1 only.
-        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
-    import logging
+def available_memory_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo (what can be allocated without swapping), or None where there is none."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
-    require("dataset", "dds render-dataset (Ray)")
-    import ray
 
-    handler = signal.getsignal(signal.SIGTERM)
-    kwargs = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
-    if address is None:
-        ray.init(num_cpus=workers, _node_ip_address=LOOPBACK, **kwargs)
-    else:
-        ray.init(address=address, **kwargs)
-    if handler is not None:
-        signal.signal(signal.SIGTERM, handler)
-    return ray
+def local_workers(asked: int | None) -> int:
+    """The workers of a local Ray instance: ``asked`` (None: as many as fit), refused above the cores this process
+    may run on or the memory available at WORKER_MEMORY_BYTES a worker (more only swap and contend: 3 workers on 2
+    cores peaked at 2.2 GB and ran slower than 1).
+
+    Raises:
+        DDSError: naming ``--workers``, the bound and why.
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    memory = available_memory_bytes()
+    fit = cores if memory is None else max(1, min(cores, memory // WORKER_MEMORY_BYTES))
+    if asked is not None and asked > fit:
+        per = WORKER_MEMORY_BYTES / 2**30
+        room = "" if memory is None else f", {memory / 2**30:.1f} GiB available at {per:.2f} GiB"
+        raise DDSError(f"--workers: at most {fit} on this machine ({cores} cores{room} a worker), got {asked}")
+    return fit if asked is None else asked
 
 
 def _worker_error(exc: BaseException) -> DDSError:
@@ -181,6 +209,9 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
                                 MAX_SHARD_VIEWS), ("--workers", opts.workers, 1, MAX_WORKERS)):  # fmt: skip
         if value is not None and not lo <= value <= hi:
             raise DDSError(f"{flag}: must be in {lo}..{hi}, got {value}")
+    workers = local_workers(opts.workers) if opts.address is None else opts.workers
+    if opts.address is not None:
+        check_address(opts.address)  # seconds, not Ray's minutes of retries, and before any work
     from export.onnx_export import parameter_hash, sensor_hash
 
     pipeline, model_hash = None, None
@@ -205,8 +236,8 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
     out = Path(opts.out)
     if out.is_dir():
         clean_stale(out / MANIFEST)  # a killed run's temporary manifest is not a foreign file
-    inputs = [opts.sensor, opts.model, opts.views_config, views_cfg.poses_file, opts.scenes, *paths,
-              *(o.mesh for s in scenes.values() for o in s.objects)]  # fmt: skip
+    inputs = read_files(opts.sensor, opts.model, sensor, opts.views_config, views_cfg.poses_file, opts.scenes, paths,
+                        scenes.values())  # fmt: skip
     check_outputs([out], inputs, overwrite=True, folder=True, owned=DATASET_ENTRIES)
     classes = ["background", *sorted({object_class(o) for s in scenes.values() for o in s.objects})]
     identity = {"sensor": sensor.name, "sensor_hash": sensor_hash(sensor), "model_hash": model_hash,
@@ -224,11 +255,11 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
     for shard in plan:
         entry, path = recorded.get(shard.file), out / shard.file
         if entry is not None and path.is_file():
-            if sha256_file(path) == entry.get("sha256"):
+            if sha256_file(path) == entry.get("sha256") and entry_matches(path, shard, entry):
                 done[shard.file] = entry
                 continue
-            note(f"render-dataset: {shard.file} is corrupt (sha256 differs from the manifest): rendering it again",
-                 stream)  # fmt: skip
+            note(f"render-dataset: {shard.file} is corrupt (its sha256, scene or views' ids and hashes differ from the "
+                 "manifest): rendering it again", stream)  # fmt: skip
         todo.append(shard)
     manifest = {"format": FORMAT, **identity, "classes": classes, "intrinsics": None, "complete": False,
                 "shards": []}  # fmt: skip
@@ -241,41 +272,44 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
         manifest["complete"] = len(done) == len(plan)
         write_manifest(out, manifest)
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / SHARDS).mkdir(exist_ok=True)
+    created = not out.exists()  # removed again if the run ends before its first shard (nothing to resume)
     stats = {"shards": len(plan), "kept": len(done), "rendered": 0, "views_rendered": 0, "ray_start_s": 0.0,
              "render_s": 0.0, "first_shard_s": 0.0, "first_shard_views": 0}  # fmt: skip
     if not todo:
+        out.mkdir(parents=True, exist_ok=True)
         save()
         manifest["stats"] = stats
         return manifest
-    workers = min(opts.workers or os.cpu_count() or 1, len(todo))
+    workers = min(workers or os.cpu_count() or 1, len(todo))
     t0 = time.monotonic()
-    ray = start_ray(opts.address, workers)
     try:
-        stats["ray_start_s"] = time.monotonic() - t0
-        from dds_model.dataset.render import ShardRenderer
+        with ray_session(opts.address, workers) as ray:
+            stats["ray_start_s"] = time.monotonic() - t0
+            from dds_model.dataset.render import ShardRenderer
 
-        actor_cls = ray.remote(num_cpus=1)(ShardRenderer)
-        class_ids = {c: i for i, c in enumerate(classes)}
-        shared = [ray.put(x) for x in (sensor, scenes, class_ids, pipeline)]  # sent once, not once per actor
-        actors = [actor_cls.remote(*shared, threads=1) for _ in range(workers)]
-        t1 = time.monotonic()
-        total_views = sum(len(s.jobs) for s in todo)
-        views_done = [0]
-        for shard, (data, views) in progress(_dispatch(ray, actors, todo), "render-dataset", total=len(todo),
-                                             stream=stream, status=_status(t1, views_done, total_views)):  # fmt: skip
-            sha = write_shard(out / shard.file, data)
-            done[shard.file] = {"file": shard.file, "sha256": sha, "scene": shard.scene, "views": views}
-            save()
-            views_done[0] += len(views)
-            if not stats["rendered"]:  # the actors' start-up (imports, Simulator, JIT) is in the first shard's time
-                stats["first_shard_s"], stats["first_shard_views"] = time.monotonic() - t1, len(views)
-            stats["rendered"] += 1
-            stats["views_rendered"] += len(views)
-        stats["render_s"] = time.monotonic() - t1
+            actor_cls = ray.remote(num_cpus=1)(ShardRenderer)
+            class_ids = {c: i for i, c in enumerate(classes)}
+            shared = [ray.put(x) for x in (sensor, scenes, class_ids, pipeline)]  # sent once, not once per actor
+            actors = [actor_cls.remote(*shared, threads=1) for _ in range(workers)]
+            t1 = time.monotonic()
+            total_views = sum(len(s.jobs) for s in todo)
+            views_done = [0]
+            status = _status(t1, views_done, total_views)
+            rendered = progress(_dispatch(ray, actors, todo), "render-dataset", total=len(todo), stream=stream,
+                                status=status)  # fmt: skip
+            for shard, (data, views) in rendered:
+                sha = write_shard(out / shard.file, data)
+                done[shard.file] = {"file": shard.file, "sha256": sha, "scene": shard.scene, "views": views}
+                save()
+                views_done[0] += len(views)
+                if not stats["rendered"]:  # the actors' start-up (imports, Simulator, JIT) is in the first shard
+                    stats["first_shard_s"], stats["first_shard_views"] = time.monotonic() - t1, len(views)
+                stats["rendered"] += 1
+                stats["views_rendered"] += len(views)
+            stats["render_s"] = time.monotonic() - t1
     finally:
-        ray.shutdown()
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
     manifest["stats"] = stats
     return manifest
 

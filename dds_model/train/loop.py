@@ -30,6 +30,7 @@ from dds_model.base.conventions import MM_PER_M, UINT16_MAX
 from dds_model.base.errors import ConfigError, DDSError, brief
 from dds_model.base.progress import Progress
 from dds_model.config import PostprocessConfig, SensorConfig, load_sensor, save_sensor
+from dds_model.config.inputs import read_files
 from dds_model.data.checkpoint import read_checkpoint, save_checkpoint
 from dds_model.data.io import check_valid_depth, input_files, read_capture
 from dds_model.sim.pipeline import DDSPipeline
@@ -40,6 +41,12 @@ from dds_model.train.losses import LossConfig, frame_losses
 META_KIND = "dds-train-1"
 EVAL_STREAM = 1  # seed stream of the held-out noise (stream 0 is the training steps, 2 the frame order)
 ORDER_STREAM = 2
+
+# Bounds of the rates and weights, checked before the capture is read: beyond them a run only diverges (an Adam step
+# of more than 10 in log / linear coordinates, a schedule that grows the rates, a loss term that drowns the rest).
+MAX_LR = 10.0
+MAX_LR_DECAY = 1.0
+MAX_LOSS_WEIGHT = 1e6
 
 
 @dataclass(frozen=True)
@@ -197,6 +204,13 @@ def _check_options(opts: TrainOptions) -> None:
     for name, value in positive:
         if not (math.isfinite(value) and value > 0):
             raise DDSError(f"{name}: must be a positive number, got {value}")
+    for name, value, hi in (("--lr", opts.lr, MAX_LR), ("--lr-physics", opts.lr_physics, MAX_LR),
+                            ("--lr-decay", opts.lr_decay, MAX_LR_DECAY)):  # fmt: skip
+        if value > hi:
+            raise DDSError(f"{name}: must be at most {hi:g}, got {value}")
+    for name, value in (("--w-grad", opts.w_grad), ("--w-valid", opts.w_valid)):  # 0 turns a term off
+        if not (math.isfinite(value) and 0 <= value <= MAX_LOSS_WEIGHT):
+            raise DDSError(f"{name}: must be a number in 0..{MAX_LOSS_WEIGHT:g}, got {value}")
     if Path(opts.out).is_dir():
         raise ConfigError(opts.out, "--out", "is a folder; give a checkpoint file name")
 
@@ -226,7 +240,7 @@ def run_train(opts: TrainOptions) -> int:
     capture = read_capture(opts.capture)
     out = Path(opts.out)
     outputs = [out, sensor_path_for(out)] + ([pattern_path_for(out)] if "pattern" in names else [])
-    inputs = [opts.sensor, sensor.pattern.path, *input_files(capture)]
+    inputs = read_files(opts.sensor, sensor, input_files(capture))
     check_outputs(outputs, inputs, overwrite=opts.overwrite, replaceable=outputs if opts.resume else ())
     data = load_measured(capture, sensor, opts.sensor)
     fit, held = split_frames(len(capture.frames), opts.heldout_every)
