@@ -23,6 +23,12 @@ from dds_model.base.errors import ConfigError
 from dds_model.config import SceneConfig, SceneObject
 
 MITSUBA_VARIANT = "llvm_ad_rgb"
+# Who traces a frame's rays: "mitsuba" (the reference, the only one with gradients, the default), "open3d" (Embree
+# through open3d's RaycastingScene: the same hits, no gradients) or "auto": open3d wherever nothing the trace reads
+# requires grad (no object motion, and grad mode off or no pose tensor that requires grad), Mitsuba otherwise.
+# Mitsuba stays the default: its one fused kernel (both rays, the camera-frame outputs) takes about as long as open3d's
+# two casts alone on 2 cores (docs/bench.md), so open3d buys no time here.
+TRACERS = ("auto", "mitsuba", "open3d")
 SPHERE_RESOLUTION = 64  # open3d sphere resolution: facets subtend < 3 degrees, depth error < 0.1 % of r
 CYLINDER_RESOLUTION = 96
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".gltf", ".glb")  # what open3d reads
@@ -177,12 +183,21 @@ class CameraHits:
 
 
 class MitsubaScene:
-    """A scene file turned into a Mitsuba 3 scene, traced from the IR camera and from the emitter."""
+    """A scene file turned into a Mitsuba 3 scene, traced from the IR camera and from the emitter.
+
+    Args:
+        scene: the scene file.
+        tracer: one of ``TRACERS``: who traces frames (``trace_camera``; "auto": open3d where no gradient is needed).
+    """
 
     KEY = "dds_scene.vertex_positions"
 
-    def __init__(self, scene: SceneConfig):
+    def __init__(self, scene: SceneConfig, tracer: str = "mitsuba"):
+        if tracer not in TRACERS:
+            raise ValueError(f"tracer: must be one of {', '.join(TRACERS)}; got {tracer!r}")
         ensure_variant()
+        self.tracer = tracer
+        self._raycasting = None  # open3d's scene, built on the first trace that uses it
         self.config = scene
         self.geometry = g = scene_geometry(scene)
         mesh = mi.Mesh("dds_scene", len(g.vertices), len(g.faces), has_vertex_normals=False)
@@ -202,6 +217,26 @@ class MitsubaScene:
     def num_objects(self) -> int:
         return len(self.geometry.names)
 
+    def uses_open3d(self, rotation, translation, offsets=None) -> bool:
+        """Whether ``trace_camera`` traces these arguments with open3d (``tracer``; "auto": when no gradient can
+        flow through the trace: no object motion, and grad mode off or no pose tensor requiring grad)."""
+        if self.tracer != "auto":
+            if self.tracer == "open3d" and offsets is not None:
+                raise ValueError("tracer open3d: moves no objects (offsets); use tracer mitsuba or auto")
+            return self.tracer == "open3d"
+        if offsets is not None:
+            return False
+        poses = (t for t in (rotation, translation) if isinstance(t, torch.Tensor))
+        return not (torch.is_grad_enabled() and any(t.requires_grad for t in poses))
+
+    def raycasting_scene(self) -> o3d.t.geometry.RaycastingScene:
+        """open3d's Embree scene of the file pose's triangles (built once)."""
+        if self._raycasting is None:
+            rs = o3d.t.geometry.RaycastingScene()
+            rs.add_triangles(o3d.core.Tensor(self.geometry.vertices), o3d.core.Tensor(self.geometry.faces))
+            self._raycasting = rs
+        return self._raycasting
+
     def trace_camera(self, rays: torch.Tensor, rotation, translation, baseline_m: float, offsets=None) -> CameraHits:
         """Trace the camera's rays and the emitter's shadow rays (one Dr.Jit kernel), results in the camera frame.
 
@@ -214,6 +249,8 @@ class MitsubaScene:
         Returns:
             CameraHits.
         """
+        if self.uses_open3d(rotation, translation, offsets):
+            return trace_open3d(self.raycasting_scene(), self.geometry, rays, rotation, translation, baseline_m)
         # Rebuilding Mitsuba's BVH costs more than the trace: only touch the vertices when they move (or move back).
         verts = None
         if offsets is not None:
@@ -277,6 +314,53 @@ def _trace_wrapped(ms: MitsubaScene, verts, rays, pose, baseline_m):
     points, normals = _interleave(*pc, n_rays), _interleave(*nc, n_rays)
     dr.eval(points, normals)
     return points, normals, hit, refl, occ_z
+
+
+def _cast(rs: o3d.t.geometry.RaycastingScene, origin: np.ndarray, directions: np.ndarray) -> dict:
+    rays = np.empty((len(directions), 6), dtype=np.float32)
+    rays[:, :3], rays[:, 3:] = origin, directions
+    return rs.cast_rays(o3d.core.Tensor.from_numpy(rays))
+
+
+def _rotate(x: np.ndarray, rot: np.ndarray, transpose: bool) -> np.ndarray:
+    # (N, 3) rows times rot (x @ rot) or rot's transpose, by components: no BLAS call, whose threads, waking on a
+    # loaded 2-core machine, cost more than the product.
+    r = rot if transpose else rot.T  # out_j = sum_i x_i r[j, i]
+    return np.stack([x[:, 0] * r[j, 0] + x[:, 1] * r[j, 1] + x[:, 2] * r[j, 2] for j in range(3)], axis=1)
+
+
+def trace_open3d(rs, geometry: SceneGeometry, rays: torch.Tensor, rotation, translation, baseline_m) -> CameraHits:
+    """``MitsubaScene.trace_camera``'s rays traced by open3d's Embree scene (no gradients): the same computation in
+    float32 (world rays normalised, the emitter's ray towards V, a shadow ray that misses occluded by V itself).
+
+    The arithmetic runs in numpy, one thread: torch's thread pool would wake after each trace, which on a shared
+    2-core machine costs tens of ms per operation.
+
+    Args:
+        rs: the scene's ``raycasting_scene()``; geometry: its triangles (per-face reflectance).
+        rays, rotation, translation, baseline_m: as for ``trace_camera``.
+    """
+    rot = torch.as_tensor(rotation).detach().to(torch.float32).reshape(3, 3).numpy()
+    t = torch.as_tensor(translation).detach().to(torch.float32).reshape(3).numpy()
+    dw = _rotate(rays.detach().to(torch.float32).reshape(-1, 3).numpy(), rot, transpose=True)
+    dw /= np.sqrt(np.einsum("ij,ij->i", dw, dw))[:, None]
+    first = _cast(rs, t, dw)
+    t_hit = first["t_hit"].numpy()
+    valid = np.isfinite(t_hit)
+    p = np.where(valid[:, None], t + dw * np.where(valid, t_hit, np.float32(0))[:, None], np.float32(0))
+    e = t + rot[:, 0] * np.float32(baseline_m)
+    to_p = p - e
+    dist = np.sqrt(np.einsum("ij,ij->i", to_p, to_p))
+    dist = np.where(valid & (dist > 0), dist, np.float32(1))
+    t2 = _cast(rs, e, to_p / dist[:, None])["t_hit"].numpy()
+    t2 = np.where(np.isfinite(t2), t2, dist)
+    pc = np.where(valid[:, None], _rotate(p - t, rot, transpose=False), np.float32(0))  # x_cam_j = sum_i R_ij x_i
+    nc = _rotate(np.where(valid[:, None], first["primitive_normals"].numpy(), np.float32(0)), rot, transpose=False)
+    occ_z = np.where(valid, t2 / dist * pc[:, 2], np.float32(0))
+    prim = np.where(valid, first["primitive_ids"].numpy(), 0)
+    refl = np.where(valid, geometry.reflectance[geometry.face_object[prim]], np.float32(0))
+    f32 = [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)) for x in (pc, nc, refl, occ_z)]
+    return CameraHits(f32[0], f32[1], torch.from_numpy(valid), f32[2], f32[3])
 
 
 def trace_object_index(ms: MitsubaScene, rays: torch.Tensor, rotation, translation) -> np.ndarray:

@@ -30,6 +30,7 @@ from dds_model.config import SensorConfig, load_scene, load_sensor
 from dds_model.config.rescale import scaled_sensor
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
+from dds_model.studies import stage_times
 
 QUICK_SCALE = 4  # --quick: 1/4 resolution (160 x 120 for the Kinect)
 MAX_REPEATS = 1000  # --repeats
@@ -368,11 +369,12 @@ def run_bench(opts: BenchOptions) -> int:
     result = run(sensor, opts.scene, repeats, train_repeats=1 if opts.quick else 3,
                  node_seconds=0.0 if opts.quick else 8.0)  # fmt: skip
     result["quick"] = bool(opts.quick)
+    result["stage_times"] = stage_times.measure(sensor, opts.scene, repeats)  # where a frame's time goes
     if opts.scaling:  # the full-size sweep (never in --quick: seconds per case)
         result["scaling"] = scaling(load_sensor(opts.sensor), max(3, repeats // 2))
         result["scaling"]["plot"] = str(plot_scaling(result["scaling"], Path(opts.plot)))
     out = atomic_write(opts.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
-    print(table(result))
+    print(table(result) + "\n\n" + stage_times.table(result["stage_times"]))
     if "scaling" in result:
         print("\n" + scaling_table(result["scaling"]) + f"\n\nwrote {result['scaling']['plot']}")
     print(f"\nwrote {out}")
