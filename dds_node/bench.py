@@ -68,3 +68,53 @@ def measure(
 def measure_fps(sensor: SensorConfig, scene: SceneConfig, seconds: float, backend: str = "torch", **options) -> float:
     """Frames per second the node can sustain (``measure(...).fps``); options as for ``measure``."""
     return measure(sensor, scene, seconds, backend, **options).fps
+
+
+class _Discard:
+    """A publisher that keeps nothing (the node loop without transport)."""
+
+    def send(self, *args, **kwargs) -> None:
+        pass
+
+    def finished(self) -> bool:
+        return False
+
+
+def node_loop_fps(
+    sensor: SensorConfig, scene: SceneConfig, frames: int, overlap: bool, capture_threads: int | None = 1, **options
+) -> FpsMeasurement:
+    """The node's own frame loop (``dds_node.node.run_frames``: pacing at 1000 fps, i.e. as fast as it renders,
+    every message built, none sent), with or without the next frame's capture overlapping this one's matching.
+
+    Args:
+        sensor, scene: what to render (a static camera at the world origin).
+        frames: frames to run (the first, which warms up, is not timed).
+        overlap: ``overlap_capture``; capture_threads: the capture worker's torch threads (``CaptureAhead``).
+        options: renderer options as for ``measure`` (``backend``).
+    Returns:
+        Frames per second from the second frame's start to the last one's end, CPU seconds per frame.
+    """
+    import threading
+
+    from dds_node import node
+    from dds_node.launch import LaunchConfig, Outputs, StaticTrajectory
+    from dds_node.trajectory import Schedule
+
+    renderer = make_renderer(options.get("backend", "torch"), sensor, scene, seed=0)
+    cfg = LaunchConfig(sensor=sensor, scene=scene, fps=1000.0, trajectory=StaticTrajectory(), outputs=Outputs(),
+                       max_frames=frames, overlap_capture=overlap, status_period_s=3600.0)  # fmt: skip
+    starts: list[float] = []
+    inner = renderer.finish if overlap else renderer.render
+
+    def timed(*args):  # the first frame's end starts the clock (warm-up excluded)
+        out = inner(*args)
+        starts.append(time.perf_counter())
+        return out
+
+    setattr(renderer, "finish" if overlap else "render", timed)
+    c0 = time.process_time()
+    node.run_frames(cfg, Schedule(cfg.trajectory, cfg.fps), renderer, _Discard(), threading.Event(),
+                    capture_threads=capture_threads)  # fmt: skip
+    cpu = time.process_time() - c0
+    n = len(starts) - 1
+    return FpsMeasurement(n / (starts[-1] - starts[0]), cpu / len(starts), n)

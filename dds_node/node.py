@@ -38,6 +38,7 @@ from dds_node.messages import (
     serialize,
     tf_static,
 )
+from dds_node.overlap import CAPTURE_THREADS, CaptureAhead, can_overlap
 from dds_node.pacing import Pacer, RateMeter
 from dds_node.sinks import FoxgloveSink, McapSink, Ros2DdsSink, Sink, ZenohSink
 from dds_node.trajectory import Schedule
@@ -151,21 +152,53 @@ def _describe(cfg: LaunchConfig) -> str:
 
 
 def run_frames(
-    cfg: LaunchConfig, schedule: Schedule, renderer, publisher: Publisher, stop: threading.Event
+    cfg: LaunchConfig,
+    schedule: Schedule,
+    renderer,
+    publisher: Publisher,
+    stop: threading.Event,
+    capture_threads: int | None = CAPTURE_THREADS,
 ) -> tuple[int, float, int]:
-    """The frame loop. Returns (frames published, seconds, late frames)."""
+    """The frame loop (``capture_threads``: torch threads of the capture worker, with ``overlap_capture``). Returns
+    (frames published, seconds, late frames)."""
     pacer = Pacer(schedule, stop)
     meter = RateMeter()
     tf_static_cdr = serialize(tf_static(pacer.wall0_ns, cfg.outputs.world_z_up), TF_MESSAGE)
     pose_parent = pose_parent_frame(cfg.outputs.world_z_up)
     publisher.send(TF_STATIC_TOPIC, tf_static_cdr, pacer.wall0_ns, 0)
+    with rendered_frames(cfg, pacer, renderer, capture_threads) as rendered:
+        frames = publish_frames(cfg, pacer, rendered, publisher, meter, tf_static_cdr, pose_parent)
+    return frames, time.monotonic() - pacer.t0, pacer.late_frames
+
+
+@contextmanager
+def rendered_frames(cfg: LaunchConfig, pacer: Pacer, renderer, capture_threads: int | None = CAPTURE_THREADS):
+    """(tick, rotation, translation, frame) of every frame in order: with ``overlap_capture`` (and a renderer that
+    splits, ``dds_node.overlap``) the next frame's capture runs on a worker thread while this one is matched."""
+    if cfg.overlap_capture and can_overlap(renderer):
+        with CaptureAhead(pacer, renderer, cfg.max_frames, capture_threads) as ahead:
+            yield ((tick, rot, trans, renderer.finish(cap, tick.t_s)) for tick, rot, trans, cap in ahead)
+        return
+
+    def one_by_one():
+        n = 0
+        while cfg.max_frames is None or n < cfg.max_frames:
+            tick = pacer.next()
+            if tick is None:
+                return
+            rot, trans = pacer.schedule.pose(tick.index, tick.t_s)
+            yield tick, rot, trans, renderer.render(rot, trans, tick.t_s)  # time since start: extensions drift
+            n += 1
+
+    yield one_by_one()
+
+
+def publish_frames(cfg: LaunchConfig, pacer: Pacer, rendered, publisher: Publisher, meter: RateMeter,
+                   tf_static_cdr: bytes, pose_parent: str) -> int:  # fmt: skip
+    """Publish every rendered frame, with /diagnostics (and /tf_static again) every ``status_period_s``. Returns the
+    frames published."""
     frames = 0
-    while cfg.max_frames is None or frames < cfg.max_frames:
-        tick = pacer.next()
-        if tick is None:
-            break
-        rot, trans = pacer.schedule.pose(tick.index, tick.t_s)
-        frame = renderer.render(rot, trans, tick.t_s)  # time since start: time-dependent extensions drift
+    for tick, rot, trans, frame in rendered:
         msgs = frame_messages(
             frame.depth_mm,
             frame.ir if cfg.outputs.ir else None,
@@ -190,7 +223,7 @@ def run_frames(
             publisher.send(TF_STATIC_TOPIC, tf_static_cdr, tick.stamp_ns, tick.index, live_only=True)
             target = "" if cfg.fps is None else f" (target {cfg.fps:g})"
             log(f"frame {tick.index}: {report.achieved_fps:.2f} fps{target}, {pacer.late_frames} late")
-    return frames, time.monotonic() - pacer.t0, pacer.late_frames
+    return frames
 
 
 def run_node(launch_path: str) -> int:

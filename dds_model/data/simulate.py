@@ -17,7 +17,7 @@ from dds_model.base.conventions import depth_m_to_mm_u16, matrix_to_quaternion_x
 from dds_model.base.progress import progress
 from dds_model.config import SceneConfig, SensorConfig
 from dds_model.data.io import CaptureWriter, preview_image
-from dds_model.sim.pipeline import DDSPipeline, SimResult
+from dds_model.sim.pipeline import Captured, DDSPipeline, SimResult
 from dds_model.sim.scene import MitsubaScene
 
 STAMP_PERIOD_NS = 33_333_333  # frames of a static capture are stamped at 30 Hz
@@ -56,12 +56,23 @@ class Simulator:
     @torch.no_grad()
     def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0) -> Frame:
         """Render one frame from a camera pose (optical frame to world: (3, 3) rotation, (3,) translation in m) at
-        ``time_s`` seconds since the capture started (used by time-dependent extensions)."""
-        cap = self.pipeline.capture_stage(
+        ``time_s`` seconds since the capture started (used by time-dependent extensions): ``finish(capture(...))``."""
+        return self.finish(self.capture(rotation, translation), time_s)
+
+    @torch.no_grad()
+    def capture(self, rotation: np.ndarray, translation: np.ndarray) -> Captured:
+        """The frame's geometry alone (``capture_stage``: no noise, no generator): what the node computes for the
+        next frame while this one is matched (``finish``)."""
+        return self.pipeline.capture_stage(
             self.scene,
             torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
             torch.as_tensor(np.asarray(translation), dtype=torch.float32),
         )
+
+    @torch.no_grad()
+    def finish(self, cap: Captured, time_s: float = 0.0) -> Frame:
+        """Everything after the geometry (``run_stages``: noise drawn from this simulator's generator, so frames
+        finished in order get the same noise however their captures were scheduled)."""
         res = self.run_stages(cap, torch.tensor([float(time_s)]))
         return self.frame_from(res.depth[0, 0].numpy(), res.valid[0, 0].numpy(), res.ir[0, 0].numpy(),
                                res.depth_clean[0, 0].numpy())  # fmt: skip

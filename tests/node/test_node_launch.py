@@ -44,7 +44,7 @@ def write_launch(tmp_path, **changes):
     return path
 
 
-@pytest.mark.parametrize("name", ["kinect_v1_demo.yaml", "replay_capture.yaml"])
+@pytest.mark.parametrize("name", ["kinect_v1_demo.yaml", "kinect_v1_30fps.yaml", "replay_capture.yaml"])
 def test_shipped_launch_files_load(name):
     cfg = load_launch(ROOT / "launch" / name)
     assert cfg.sensor.name == "kinect_v1" and len(cfg.scene.objects) == 6
@@ -52,6 +52,8 @@ def test_shipped_launch_files_load(name):
     assert not cfg.outputs.foxglove.enabled
     if name == "kinect_v1_demo.yaml":
         assert isinstance(cfg.trajectory, OrbitTrajectory) and cfg.fps == 5.0
+    elif name == "kinect_v1_30fps.yaml":
+        assert isinstance(cfg.trajectory, OrbitTrajectory) and cfg.fps == 30.0 and cfg.overlap_capture
     else:
         assert isinstance(cfg.trajectory, PosesFileTrajectory) and cfg.fps is None
         assert len(read_poses_file(cfg.trajectory.path).stamps_ns) == 60
@@ -77,6 +79,7 @@ def test_defaults_and_relative_paths(tmp_path):
     assert cfg.outputs.mcap.flush_period_s == McapOutput.flush_period_s
     assert cfg.outputs.ir and not cfg.outputs.pointcloud and not cfg.outputs.foxglove.enabled
     assert cfg.trajectory == StaticTrajectory()
+    assert cfg.overlap_capture
 
 
 def test_docs_node_md_launch_key_table_is_the_schema_s():
