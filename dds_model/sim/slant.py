@@ -180,6 +180,14 @@ def pass_constants(d_min, eps, beta, window_px, min_zncc) -> list[float]:
             EDGE_SPREAD**2, GATE_SOFTNESS[0], MAX_SLOPE, GATE_SOFTNESS[1], PREFER_SOFTNESS, *REFILLED]  # fmt: skip
 
 
+def _candidates(gx, gy, filled, filled_before=None) -> torch.Tensor:
+    """Where slant_weight (and a later pass's REFILLED ramp) can be non-zero: the only pixels a pass may change."""
+    maybe = (torch.maximum(gx.abs(), gy.abs()) > STEEP[0]) & (filled > FILLED[0])
+    if filled_before is not None:
+        maybe = maybe & (filled - filled_before > REFILLED[0])
+    return maybe
+
+
 def _one_pass(ir_s, fine, refs_shape, disparity, valid, peak, d_min, block, window, beta, window_px, min_zncc, eps,
               filled_before=None):  # fmt: skip
     """One pass: (disparity, peak, the planes' filled share). With ``filled_before`` (the previous pass's), only the
@@ -194,15 +202,13 @@ def _one_pass(ir_s, fine, refs_shape, disparity, valid, peak, d_min, block, wind
     n_cand = 2 * round(CANDIDATE_RADIUS_PX * n_sub) + 1
     grad_beta = torch.is_tensor(beta) and beta.requires_grad and torch.is_grad_enabled()
     if uses_kernels(ir_s, fine, disparity, peak, *plane) and not grad_beta:
+        if not bool(_candidates(gx, gy, filled, filled_before).any()):  # nothing steep: the pass would change nothing
+            return disparity, peak, filled
         consts = pass_constants(d_min, eps, beta, window_px, min_zncc)
         d_new, p_new = fast_slant_pass(ir_s, fine, plane, filled_before, disparity, valid, peak, block, n_sub, pad,
                                        n_cand, consts)  # fmt: skip
         return d_new, p_new, filled
-    # Where slant_weight can be non-zero (it is computed on those pixels only).
-    maybe = (torch.maximum(gx.abs(), gy.abs()) > STEEP[0]) & (filled > FILLED[0])
-    if filled_before is not None:
-        maybe = maybe & (filled - filled_before > REFILLED[0])
-    maybe = maybe & border_mask(maybe.shape, block, maybe.device)
+    maybe = _candidates(gx, gy, filled, filled_before) & border_mask(gx.shape, block, gx.device)
     at = torch.nonzero(maybe.reshape(-1)).reshape(-1)  # flat (B, 1, H, W) indices
     pick = lambda t: t.reshape(-1)[at]  # noqa: E731
     bs, ys, xs = at // (h * w), (at // w) % h, at % w

@@ -186,3 +186,28 @@ def test_standardised_image_is_what_the_pass_reads(steep_wall):
     assert torch.allclose(standardise_image(3.0 * sensed.ir + 0.5), standardise_image(sensed.ir), atol=1e-5)
     valid = (p1 >= 0.84) & (p2 >= 0.84)
     assert float((d1 - d2)[valid].abs().max()) < 1e-3
+
+
+@pytest.mark.parametrize("tilt", [0.0, 70.0])
+def test_skipping_a_pass_without_candidates_changes_nothing(kinect, tilt, monkeypatch):
+    """The kernel path skips a pass where no pixel is steep enough to be re-matched (slant._candidates): a fronto
+    wall's first pass is skipped, a steep wall's is not, and both results equal the kernel's run on every pass."""
+    pipe = DDSPipeline(crop(kinect, 112, 84)).eval()
+    with torch.no_grad():
+        cap = pipe.capture_stage(MitsubaScene(wall(1.5, tilt)), torch.eye(3), torch.zeros(3))
+        sensed = pipe.sense_stage(cap, torch.Generator().manual_seed(4))
+        refs = pipe.references(pipe.capture)
+        first = pipe.matcher(sensed.ir, refs, pipe.search_window(cap.depth_clean))
+        counts, candidates = [], slant._candidates
+
+        def counting(*args):
+            out = candidates(*args)
+            counts.append(int(out.sum()))
+            return out
+
+        monkeypatch.setattr(slant, "_candidates", counting)
+        gated = run_pass(pipe, sensed, refs, first)
+        monkeypatch.setattr(slant, "_candidates", lambda *args: torch.ones((), dtype=torch.bool))  # never skip
+        every = run_pass(pipe, sensed, refs, first)
+    assert (counts[0] == 0) == (tilt == 0.0), counts
+    assert torch.equal(gated[0], every[0]) and torch.equal(gated[1], every[1])
