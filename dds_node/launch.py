@@ -195,6 +195,9 @@ class LaunchConfig:
                                      hi=MAX_COUNT)  # fmt: skip
     overlap_capture: bool = boolean("capture the next frame on a worker thread while this one is matched and "
                                     "published (dds_node/overlap.py; the same frames either way)", True)  # fmt: skip
+    torch_threads: int | None = integer("torch intra-op threads of the node's thread (the matcher); null: torch's "
+                                        "default (the cores). 1 can be faster on a machine other processes load "
+                                        "(docs/node.md#frame-rate)", None, lo=1, hi=1024)  # fmt: skip
     status_period_s: float = number("how often the achieved rate is measured, logged and published", 1.0, unit="s",
                                     lo=0.0, lo_open=True, hi=3600.0)  # fmt: skip
     trajectory: Trajectory = section("the camera's path, pose = camera optical frame to world", REQUIRED)
@@ -334,9 +337,8 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
         fps = read_field(f, LaunchConfig, "fps")
     values = {name: read_field(f, LaunchConfig, name) for name in ("backend", "seed")}
     values["namespace"] = _parse_namespace(f)
-    values.update(
-        {name: read_field(f, LaunchConfig, name) for name in ("max_frames", "status_period_s", "overlap_capture")}
-    )
+    keys = ("max_frames", "status_period_s", "overlap_capture", "torch_threads")
+    values.update({name: read_field(f, LaunchConfig, name) for name in keys})
     outputs = _parse_outputs(f.sub("outputs"), base_dir)
     f.done()
     if not (outputs.zenoh.enabled or outputs.ros2.enabled or outputs.mcap.enabled or outputs.foxglove.enabled):

@@ -237,6 +237,10 @@ def run_node(launch_path: str) -> int:
         cfg = load_launch(launch_path)
         schedule = Schedule(cfg.trajectory, cfg.fps, cfg.source)  # reads a poses file before any port is opened
         # The renderer (and a model's graph) before any output opens.
+        if cfg.torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(cfg.torch_threads)
         renderer = make_renderer(cfg.backend, cfg.sensor, cfg.scene, cfg.seed, cfg.source, cfg.model)
         sinks = open_sinks(cfg)
         try:

@@ -2,7 +2,8 @@
 # dds node --launch launch/kinect_v1_30fps.yaml (stop with Ctrl-C). The next frame's capture overlaps this frame's
 # matching (overlap_capture, dds_node/overlap.py). A 640 x 480 frame takes longer than 33 ms on 2 CPU cores: frames
 # then start late (at once, no burst to catch up) and /diagnostics and the log report the rate achieved (WARN below
-# 95 % of 30) and the late frames counted since the start.
+# 95 % of 30) and the late frames counted since the start. On a machine other processes load, torch_threads: 1 can
+# be several times faster (docs/node.md#frame-rate).
 sensor: ../configs/sensors/kinect_v1.yaml
 scene: ../configs/scenes/tabletop.yaml
 fps: 30.0
@@ -10,6 +11,7 @@ backend: torch
 seed: 0
 namespace: /camera
 overlap_capture: true
+torch_threads: null            # torch's default (the cores)
 status_period_s: 1.0
 trajectory:
   kind: orbit

@@ -79,7 +79,7 @@ def test_defaults_and_relative_paths(tmp_path):
     assert cfg.outputs.mcap.flush_period_s == McapOutput.flush_period_s
     assert cfg.outputs.ir and not cfg.outputs.pointcloud and not cfg.outputs.foxglove.enabled
     assert cfg.trajectory == StaticTrajectory()
-    assert cfg.overlap_capture
+    assert cfg.overlap_capture and cfg.torch_threads is None
 
 
 def test_docs_node_md_launch_key_table_is_the_schema_s():
@@ -119,6 +119,7 @@ def test_the_launch_key_table_lists_every_key_of_the_shipped_launch_files():
         ({"backend": "tensorrt"}, "backend: must be one of torch, onnxruntime"),
         ({"namespace": "camera"}, "namespace: expected an absolute ROS name"),
         ({"max_frames": 0}, "max_frames: must be >= 1"),
+        ({"torch_threads": 0}, "torch_threads: must be >= 1"),
         ({"trajectory": {"kind": "spiral"}}, "trajectory.kind: must be one of static, orbit, poses_file"),
         ({"trajectory": {"kind": "orbit", "centre_m": [0, 0, 1], "radius_m": 1}}, "trajectory.period_s: missing"),
         ({"outputs": {"zenoh": {"endpoint": "tcp/10.1.2.3:7447"}}}, "not a loopback address; set allow_remote"),
