@@ -76,7 +76,7 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="kinect_v1_paper")
     p.add_argument("--scale", type=int, default=2, help="1: 640 x 480, 2: 320 x 240")
@@ -84,7 +84,7 @@ def main() -> int:
     p.add_argument("--seeds", default="0")
     p.add_argument("--rooms", default="room_a")
     p.add_argument("--out", default="out/indep")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -18,9 +18,11 @@ RSS_BOUND_KIB = 1_500_000  # torch + Mitsuba imported are about 0.7 GB; the bomb
 
 
 def rss_run(*argv) -> tuple[subprocess.CompletedProcess, int]:
-    """``dds ARGV`` in a child; (the run, its peak RSS in KiB)."""
-    code = ("import resource, sys; from dds_model.cli import main; rc = main(sys.argv[1:]); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)")  # fmt: skip
+    """``dds ARGV`` in a child; (the run, its peak RSS in KiB: the child's own VmHWM. Not ru_maxrss: a child forked from
+    a large pytest process keeps the parent's resident size as its maximum across exec, 2.4 GB late in the suite)."""
+    code = ("import re, sys; from dds_model.cli import main; rc = main(sys.argv[1:]); "
+            "print(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1), file=sys.stderr); "
+            "sys.exit(rc)")  # fmt: skip
     r = subprocess.run([sys.executable, "-c", code, *map(str, argv)], capture_output=True, text=True, cwd=ROOT,
                        timeout=600)  # fmt: skip
     lines = r.stderr.strip().splitlines()

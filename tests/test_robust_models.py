@@ -122,21 +122,20 @@ def test_a_crafted_model_is_refused_in_one_line_before_any_output(tmp_path, caps
 
 
 def test_the_huge_allocation_is_refused_in_little_memory(tmp_path, genuine):
-    import resource
     import subprocess
     import sys
 
     from tests.conftest import ROOT
 
     model = crafted(genuine, tmp_path, huge_allocation)
-    code = ("import resource, sys; from dds_model.cli import main; rc = main(sys.argv[1:]); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)")  # fmt: skip
+    code = ("import re, sys; from dds_model.cli import main; rc = main(sys.argv[1:]); "
+            "print(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1), file=sys.stderr); "
+            "sys.exit(rc)")  # fmt: skip
     argv = ["simulate", "--model", str(model), "--scene", str(WALL_SCENE), "--out", str(tmp_path / "out")]
     r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=ROOT, timeout=600)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 2 and "not a DDS model" in lines[0], r.stderr[-2000:]
     assert int(lines[1]) < 1_500_000, f"peak RSS {int(lines[1]) / 1e3:.0f} MB"  # KiB; torch + mitsuba alone ~700 MB
-    assert resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss < 1_500_000
     assert not (tmp_path / "out").exists()
 
 

@@ -13,6 +13,8 @@ Structures (all on the held-out pixels of the comparison mask, every ``PIXEL_STR
   residual r = measured - mean simulated depth that the binned medians of r along the factor explain (mm^2;
   ``structure.curve``'s R^2 times the trimmed variance). A depth scale makes structure along depth, a drift along
   time, a lens distortion along the radius;
+- ``mean``: the square of the residual's median (mm^2), a bias the curves (centred) do not see: a depth scale on a
+  wall at one distance;
 - ``ties``: |measured - simulated| share of horizontally adjacent pixels with equal whole-mm depth (a lattice of
   depth values, ``disparity_quantization``);
 - ``holes``: the RMS over depth bins of the measured - simulated share of failed pixels (``discrepancy.Score``);
@@ -35,7 +37,7 @@ from dds_model.diagnosis.discrepancy import Score
 from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve
 
 PIXEL_STRIDE = 2  # the structure is measured on every 2nd row and column (a smooth structure loses nothing)
-STRUCTURES = (*FACTORS, "ties", "holes", "spread")
+STRUCTURES = (*FACTORS, "mean", "ties", "holes", "spread")
 # Below these a structure is not there to be removed (its share is None): a factor's curve explaining less than
 # MIN_FACTOR_SHARE of the residual's variance, a tie-share gap under MIN_TIES (the tie share of a continuous
 # simulation is a few %), a hole gap under MIN_HOLES, a spread ratio within MIN_SPREAD_LOG (5 %).
@@ -51,6 +53,7 @@ class Structure:
 
     along_mm2: dict[str, float]  # factor -> residual variance its binned medians explain, mm^2
     total_mm2: float  # the trimmed residual's variance, mm^2
+    mean: float  # the residual's median squared, mm^2
     ties: float  # |measured - simulated tie share|
     holes: float  # RMS failed-share gap over depth bins
     spread: float  # |log(measured spread / simulated spread)|
@@ -64,6 +67,8 @@ class Structure:
         """Whether the structure is there to be removed (above the module's minimum)."""
         if name in FACTORS:
             return self.total_mm2 > 0 and self.along_mm2[name] >= MIN_FACTOR_SHARE * self.total_mm2
+        if name == "mean":
+            return self.mean > 0 and self.mean >= MIN_FACTOR_SHARE * (self.total_mm2 + self.mean)
         return self.size(name) >= {"ties": MIN_TIES, "holes": MIN_HOLES, "spread": MIN_SPREAD_LOG}[name]
 
     def dominant(self) -> str | None:
@@ -73,7 +78,7 @@ class Structure:
 
     def as_dict(self) -> dict:
         r = lambda x: None if not math.isfinite(x) else round(float(x), 4)  # noqa: E731
-        return {**{f: r(v) for f, v in self.along_mm2.items()}, "total_mm2": r(self.total_mm2),
+        return {**{f: r(v) for f, v in self.along_mm2.items()}, "total_mm2": r(self.total_mm2), "mean": r(self.mean),
                 "ties": r(self.ties), "holes": r(self.holes), "spread": r(self.spread)}  # fmt: skip
 
 
@@ -121,7 +126,9 @@ def measure(obs, maps: dict[str, np.ndarray], frames: list[int], part_mask, sim,
     s_s = spread(depth[:, :1], valid[:, :1], clean, mask)
     gap = abs(math.log(s_m / s_s)) if s_m > 0 and s_s > 0 else float("nan")
     ties = abs(score.ties_measured - score.ties_simulated)
-    return Structure(along, total, ties if math.isfinite(ties) else 0.0, score.hole_error, gap)
+    finite = r[np.isfinite(r)]
+    mean = float(np.median(finite)) ** 2 * 1e6 if finite.size else 0.0
+    return Structure(along, total, mean, ties if math.isfinite(ties) else 0.0, score.hole_error, gap)
 
 
 def explained_share(shares: dict[str, float | None]) -> float | None:

@@ -106,3 +106,14 @@ def test_a_discrete_factor_gets_one_bin_per_value():
 def test_every_extension_names_structures_the_diagnosis_measures(name):
     predicted = registry()[name].explains
     assert predicted and set(predicted) <= set(explain.STRUCTURES), (name, predicted)
+
+
+def test_a_bias_on_a_wall_at_one_distance_is_the_mean_structure():
+    """A depth scale on a fronto wall makes no structure along depth (one distance), only a bias."""
+    wall = torch.full((N, 1, H, W), 2.0)
+    t = torch.arange(N, dtype=torch.float32) * PERIOD_S
+    mask = torch.ones_like(wall, dtype=torch.bool)
+    obs = Observed(noisy(wall * 1.02, 0, draws=1)[0], wall.clone(), wall, torch.zeros_like(wall), t, mask)
+    nominal = structure_of(obs, noisy(wall, 1))
+    assert nominal.present("mean") and not nominal.present("depth_m"), nominal.as_dict()
+    assert explain.removed(nominal, structure_of(obs, noisy(wall * 1.02, 2)), ["mean"])["mean"] > 0.9

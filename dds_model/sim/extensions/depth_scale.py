@@ -14,7 +14,7 @@ from dds_model.sim.extensions.base import Extension, StageContext, register
 class DepthScale(Extension):
     name = "depth_scale"
     stage = "depth"
-    explains = ("depth_m",)
+    explains = ("depth_m", "mean")
 
     def forward(self, depth: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) depth, m -> scale * depth (invalid pixels untouched)."""

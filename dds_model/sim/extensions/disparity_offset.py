@@ -16,7 +16,7 @@ from dds_model.sim.extensions.base import Extension, StageContext, register
 class DisparityOffset(Extension):
     name = "disparity_offset"
     stage = "disparity"
-    explains = ("depth_m",)
+    explains = ("depth_m", "mean")
 
     def forward(self, disparity: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) disparity, px -> disparity + offset_px on valid pixels."""

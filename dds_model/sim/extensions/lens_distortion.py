@@ -21,7 +21,7 @@ from dds_model.sim.extensions.base import Extension, StageContext, pixel_grid, r
 class LensDistortion(Extension):
     name = "lens_distortion"
     stage = "disparity"
-    explains = ("radius",)
+    explains = ("radius", "column")
 
     def shift_px(self, like: torch.Tensor) -> torch.Tensor:
         """(1, 1, H, W) horizontal displacement du of every pixel, px."""
