@@ -68,7 +68,8 @@ def run_child(tmp_path: Path, code: str, namespace: bool) -> tuple[str, Path]:
     home.mkdir()
     script = tmp_path / "child.py"
     script.write_text(code)
-    env = {k: v for k, v in os.environ.items() if k != "ORT_DISABLE_TELEMETRY"}
+    # Without CI: onnxruntime writes no cache when CI is set (as on the CI machine), which would blind the control.
+    env = {k: v for k, v in os.environ.items() if k not in ("ORT_DISABLE_TELEMETRY", "CI")}
     env.update(HOME=str(home), PYTHONPATH=str(ROOT))
     cmd = [sys.executable, str(script)]
     if namespace:
