@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from dds_model import resources
 from dds_model.config import load_sensor, parse_scene
@@ -99,3 +100,15 @@ def box_scene(z_wall: float = 1.5, z_front: float = 1.0, half: float = 0.15, dep
 @pytest.fixture
 def eye():
     return torch.eye(3), torch.zeros(3)
+
+
+def write_small_kinect(folder) -> Path:
+    """The Kinect preset at 80 x 60 (focal and the pattern's focal scaled) written to FOLDER/s80.yaml: the dataset
+    tests' cheap sensor. Returns the file."""
+    data = yaml.safe_load(KINECT.read_text())
+    data["image"] = {"width_px": 80, "height_px": 60}
+    data["intrinsics"] = {"fx_px": 71.55, "fy_px": 71.55, "cx_px": 39.5, "cy_px": 29.5}
+    data["pattern"]["focal_px"] = 57.5
+    path = Path(folder) / "s80.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path

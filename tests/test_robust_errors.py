@@ -12,7 +12,7 @@ import yaml
 
 from dds_model.base.errors import ConfigError
 from dds_model.cli import main
-from tests.conftest import KINECT
+from tests.conftest import write_small_kinect
 from tests.test_robust import cli, message_count
 
 SCENE = {"objects": [{"name": "wall", "primitive": "plane", "size": [20.0, 20.0], "pose": {"translation": [0, 0, 2]}},
@@ -24,11 +24,7 @@ SCENE = {"objects": [{"name": "wall", "primitive": "plane", "size": [20.0, 20.0]
 def dataset(tmp_path_factory):
     """An 80 x 60 sensor, one scene, 2 views in 2 shards, rendered once on local Ray (1 worker)."""
     root = tmp_path_factory.mktemp("ds")
-    data = yaml.safe_load(KINECT.read_text())
-    data["image"] = {"width_px": 80, "height_px": 60}
-    data["intrinsics"] = {"fx_px": 71.55, "fy_px": 71.55, "cx_px": 39.5, "cy_px": 29.5}
-    data["pattern"]["focal_px"] = 57.5
-    (root / "s80.yaml").write_text(yaml.safe_dump(data))
+    write_small_kinect(root)
     (root / "scenes").mkdir()
     (root / "scenes" / "box.yaml").write_text(yaml.safe_dump(SCENE))
     argv = ["render-dataset", "--sensor", str(root / "s80.yaml"), "--scenes", str(root / "scenes"), "--views", "2",

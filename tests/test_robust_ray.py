@@ -14,7 +14,7 @@ import time
 import pytest
 import yaml
 
-from tests.conftest import KINECT, ROOT, free_port
+from tests.conftest import ROOT, free_port, write_small_kinect
 from tests.test_robust import cli
 from tests.test_robust_errors import SCENE
 
@@ -24,11 +24,7 @@ TEMP_GLOB = "/tmp/dds-ray-*"
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     root = tmp_path_factory.mktemp("ray")
-    data = yaml.safe_load(KINECT.read_text())
-    data["image"] = {"width_px": 80, "height_px": 60}
-    data["intrinsics"] = {"fx_px": 71.55, "fy_px": 71.55, "cx_px": 39.5, "cy_px": 29.5}
-    data["pattern"]["focal_px"] = 57.5
-    (root / "s80.yaml").write_text(yaml.safe_dump(data))
+    write_small_kinect(root)
     (root / "scenes").mkdir()
     (root / "scenes" / "box.yaml").write_text(yaml.safe_dump(SCENE))
     return ["render-dataset", "--sensor", str(root / "s80.yaml"), "--scenes", str(root / "scenes"), "--views", "1",

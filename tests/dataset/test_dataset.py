@@ -24,7 +24,7 @@ from dds_model.dataset.loader import ShardDataset
 from dds_model.dataset.render import ShardRenderer, ViewJob, render_view, view_members
 from dds_model.dataset.shards import sha256_file
 from dds_model.dataset.viewpoints import Viewpoint, ViewsConfig, sample_viewpoints
-from tests.conftest import KINECT, box_scene
+from tests.conftest import KINECT, box_scene, write_small_kinect
 
 VIEWS, SHARD_VIEWS = 6, 3
 
@@ -32,12 +32,7 @@ VIEWS, SHARD_VIEWS = 6, 3
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("dataset")
-    data = yaml.safe_load(KINECT.read_text())
-    data["image"] = {"width_px": 80, "height_px": 60}
-    data["intrinsics"] = {"fx_px": 71.55, "fy_px": 71.55, "cx_px": 39.5, "cy_px": 29.5}
-    data["pattern"]["focal_px"] = 57.5
-    sensor = root / "s80.yaml"
-    sensor.write_text(yaml.safe_dump(data))
+    sensor = write_small_kinect(root)
     scenes = root / "scenes"
     scenes.mkdir()
     (scenes / "box.yaml").write_text(yaml.safe_dump({"objects": [
