@@ -38,7 +38,7 @@ def verdict(case: str, result: dict) -> str:
         want = indep_sim.OUTSIDE[case][1]
         if named:
             return "wrong cause"
-        got = result["correlates_with"]
+        got = result.get("correlates_with")
         return "right" if got == want else f"unexplained, correlates with {got}"
     if not named:
         return "missed"
@@ -59,7 +59,7 @@ def run_case(out: Path, case: str, preset: str, scale: int, seed: int, room: str
         hidden = indep_sim.expected_fit(effect, indep_sim.HIDDEN[effect], scale)
     return {"case": case, "preset": preset, "scale": scale, "seed": seed, "room": room,
             "seconds": round(time.monotonic() - start, 1), "named": [n["effect"] for n in result["named"]],
-            "parameters": result["parameters"], "hidden": hidden, "correlates_with": result["correlates_with"],
+            "parameters": result["parameters"], "hidden": hidden, "correlates_with": result.get("correlates_with"),
             "remainder": result["remainder"], "verdict": verdict(case, result),
             "score_mm": result["heldout_score_mm"]}  # fmt: skip
 

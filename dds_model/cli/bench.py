@@ -22,6 +22,8 @@ def add_arguments(b: argparse.ArgumentParser) -> None:
     b.add_argument("--scaling-only", action="store_true", help="only the sweep (JSON and plot)")
     b.add_argument("--plot", default=str(SCALING_PLOT), help=f"where the sweep's plot goes (default {SCALING_PLOT})")
     b.add_argument("--overwrite", action="store_true", help="replace an existing JSON file (and plot)")
+    b.add_argument("--diagnose", action="store_true",
+                   help="also time dds diagnose on an 8-frame capture at the sensor's size (minutes)")  # fmt: skip
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

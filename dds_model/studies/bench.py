@@ -388,6 +388,7 @@ class BenchOptions:
     scaling: bool = False  # also sweep image size and disparities (never with ``quick``)
     plot: str | Path | None = None  # where the sweep's plot goes; needed with ``scaling``
     overwrite: bool = False  # replace an existing JSON file (and plot)
+    diagnose: bool = False  # also time ``dds diagnose`` on an 8-frame capture at the sensor's size (minutes)
 
 
 def check_bench_outputs(opts: BenchOptions, sensor: SensorConfig, scaling_plot: bool) -> None:
@@ -420,12 +421,42 @@ def run_bench(opts: BenchOptions) -> int:
     if opts.scaling:  # the full-size sweep (never in --quick: seconds per case)
         result["scaling"] = scaling(load_sensor(opts.sensor), max(3, repeats // 2))
         result["scaling"]["plot"] = str(plot_scaling(result["scaling"], Path(opts.plot)))
+    if opts.diagnose:
+        result["diagnose"] = diagnose_time(Path(opts.sensor), result["stereobm_ms"], opts.quick)
     out = atomic_write(opts.out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
     print(table(result) + "\n\n" + stage_times.table(result["stage_times"]))
+    if "diagnose" in result:
+        print("\n" + diagnose_line(result["diagnose"]))
     if "scaling" in result:
         print("\n" + scaling_table(result["scaling"]) + f"\n\nwrote {result['scaling']['plot']}")
     print(f"\nwrote {out}")
     return 0
+
+
+DIAGNOSE_TARGET_S = 180.0  # [diagnose]'s target: an 8-frame 640 x 480 capture diagnosed in 3 minutes on 2 cores
+
+
+def diagnose_time(sensor_path: Path, stereobm_ms: float, quick: bool) -> dict:
+    """``dds diagnose``'s wall time on a capture of the diagnosis scenarios' room simulated with the sensor (8
+    frames at its size; ``quick``: 4 frames at 1/QUICK_SCALE), a depth scale hidden by numpy
+    (``studies.diagnose_speed``), with the ratio to the StereoBM frame timed in the same run."""
+    import tempfile
+
+    from dds_model.studies.diagnose_speed import measure_diagnose
+
+    with tempfile.TemporaryDirectory(prefix="dds-bench-diagnose-") as tmp:
+        m = measure_diagnose(Path(tmp) / "run", sensor_path, QUICK_SCALE if quick else 1, 4 if quick else 8)
+    m["target_s"] = DIAGNOSE_TARGET_S
+    m["vs_stereobm_frame"] = m["diagnose_s"] * 1000.0 / stereobm_ms
+    return m
+
+
+def diagnose_line(m: dict) -> str:
+    """One line of ``diagnose_time``'s figures for the printed table."""
+    return (f"dds diagnose, {m['image'][0]} x {m['image'][1]}, {m['frames']} frames: {m['diagnose_s']:.0f} s "
+            f"(target {m['target_s']:.0f} s; {m['vs_stereobm_frame']:.0f} StereoBM frames), cause {m['cause']} "
+            f"({'right' if m['right'] else 'WRONG'}), load average {m['load_before']:.1f} before, "
+            f"{m['load_after']:.1f} after")  # fmt: skip
 
 
 def run_scaling_only(opts: BenchOptions) -> int:

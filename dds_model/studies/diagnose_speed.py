@@ -60,7 +60,20 @@ def diagnose_speed(
 ) -> str:
     """Simulate the capture by ``preset``'s sensor (a sensor file; at 1/``scale`` size) into ``out``/data, hide
     ``effect``, diagnose into ``out``/report (``out`` replaced); returns one line: the times, the thread count, the
-    load average before and after, and what was found."""
+    load average before and after, and what was found (``measure_diagnose``'s figures)."""
+    m = measure_diagnose(out, preset, scale, frames, effect, nuisance)
+    return (f"{m['image'][0]} x {m['image'][1]}, {frames} frames, torch threads {m['torch_threads']}, "
+            f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}: simulate {m['simulate_s']:.0f} s, diagnose "
+            f"{m['diagnose_s']:.0f} s (load average {m['load_before']:.1f} before, {m['load_after']:.1f} after, "
+            f"{m['load_after_5min']:.1f} over 5 min); hidden: {effect} {SPEED_HIDDEN[effect]}; cause {m['cause']} "
+            f"({'right' if m['right'] else 'WRONG'}), named {m['named']}, nuisance {m['nuisance']}")  # fmt: skip
+
+
+def measure_diagnose(
+    out: Path, preset: str | Path, scale: int = 1, frames: int = 8, effect: str = "depth_scale", nuisance: bool = False
+) -> dict:
+    """``diagnose_speed``'s run as figures: {"image", "frames", "effect", "simulate_s", "diagnose_s", "cause",
+    "right", "named", "nuisance", "torch_threads", "load_before", "load_after", "load_after_5min"}."""
     shutil.rmtree(out, ignore_errors=True)
     sensor = load_sensor(preset)
     if scale > 1:
@@ -75,10 +88,9 @@ def diagnose_speed(
     result = diagnose(data, out / "report", nuisance=nuisance)
     t2 = time.monotonic()
     load1 = os.getloadavg()
-    named = [(n["effect"], n["parameters"]) for n in result["named"]]
-    right = result["cause"] in EXPECTED.get(effect, (effect,))
-    return (f"{sensor.width_px} x {sensor.height_px}, {frames} frames, torch threads {torch.get_num_threads()}, "
-            f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}: simulate {t1 - t0:.0f} s, diagnose {t2 - t1:.0f} s "
-            f"(load average {load0[0]:.1f} before, {load1[0]:.1f} after, {load1[1]:.1f} over 5 min); "
-            f"hidden: {effect} {SPEED_HIDDEN[effect]}; cause {result['cause']} ({'right' if right else 'WRONG'}), "
-            f"named {named}, nuisance {(result['nuisance'] or {}).get('parameters')}")  # fmt: skip
+    return {"image": [sensor.width_px, sensor.height_px], "frames": frames, "effect": effect,
+            "simulate_s": round(t1 - t0, 1), "diagnose_s": round(t2 - t1, 1), "cause": result["cause"],
+            "right": result["cause"] in EXPECTED.get(effect, (effect,)),
+            "named": [(n["effect"], n["parameters"]) for n in result["named"]],
+            "nuisance": (result["nuisance"] or {}).get("parameters"), "torch_threads": torch.get_num_threads(),
+            "load_before": load0[0], "load_after": load1[0], "load_after_5min": load1[1]}  # fmt: skip
