@@ -17,9 +17,19 @@ Structures (all on the held-out pixels of the comparison mask, every ``PIXEL_STR
   wall at one distance;
 - ``ties``: |measured - simulated| share of horizontally adjacent pixels with equal whole-mm depth (a lattice of
   depth values, ``disparity_quantization``);
-- ``holes``: the RMS over depth bins of the measured - simulated share of failed pixels (``discrepancy.Score``);
+- ``holes``: the measured - simulated share of failed pixels, RMS over three equal-count bins of the noise-free IR's
+  block contrast (``contrast_map``), among the pixels whose contrast is at least HOLES_MIN_SNR times the nominal
+  sensor's read noise (``read_noise``): an effect that lowers the IR's signal to noise makes blocks fail that the
+  model finds safely valid. The dim blocks are left out because another device's matcher differs there with nothing
+  hidden: on the independent simulator's nothing-hidden captures (tests/diagnosis/indep_sim.py, the paper preset,
+  read noise 0.01) the measured hole share exceeded the model's up to a contrast of ~0.035 (0.50 against 0.25 in
+  the dimmest tenth of a dark room, 0.13 against 0.02 in the next), and above it by at most 0.01, against 0.07 ..
+  0.13 with a hidden IR noise or ambient light and 0.04 .. 0.2 with a 1 px blur at 640 x 480;
 - ``spread``: |log| of the ratio of the measured and simulated depth's pixel-to-pixel spread (the MAD of the
-  difference of horizontal neighbours, less the noise-free depth's), the fine-grained noise an IR effect changes.
+  difference of horizontal neighbours, less the noise-free depth's). Reported, but no extension is named for it:
+  another device's matcher makes it with nothing hidden (e^1.0 at mid contrast on the same captures, its sub-pixel
+  error) more than a hidden IR effect changes it (e^0.04 .. e^0.5), so an IR effect that lowers it may only be
+  absorbing that matcher's noise (a proper score rewards extra noise where the mean is wrong).
 
 A structure the reference model's residual hardly has (below ``MIN_STRUCTURE`` of what it would need to be seen)
 cannot be removed, so its share is None.
@@ -32,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from dds_model.diagnosis.discrepancy import Score
 from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve
@@ -43,7 +54,8 @@ STRUCTURES = (*FACTORS, "mean", "ties", "holes", "spread")
 # simulation is a few %), a hole gap under MIN_HOLES, a spread ratio within MIN_SPREAD_LOG (5 %).
 MIN_FACTOR_SHARE = 0.02
 MIN_TIES = 0.01
-MIN_HOLES = 0.005
+MIN_HOLES = 0.01
+HOLES_MIN_SNR = 5.0  # the holes structure counts blocks of at least this contrast / read noise (see above)
 MIN_SPREAD_LOG = 0.05
 
 
@@ -103,10 +115,50 @@ def spread(depth: torch.Tensor, valid: torch.Tensor, clean: torch.Tensor, mask: 
     return float((d - d.median()).abs().median()) * 1.4826
 
 
+CONTRAST = "ir_contrast"  # the factor maps' key of ``contrast_map``'s array, in read noises (``contrast_maps``)
+
+
+def contrast_maps(obs, sensor) -> dict[str, np.ndarray]:
+    """{CONTRAST: ``contrast_map`` divided by the sensor's ``read_noise``} (the contrast itself without read noise)."""
+    return {CONTRAST: contrast_map(obs, sensor.block_size_px) / (read_noise(sensor) or 1.0)}
+
+
+def contrast_map(obs, block_px: int) -> np.ndarray:
+    """(N, H, W) the noise-free IR's standard deviation over each pixel's block (``block_px``, odd): what a block
+    matcher's signal to noise rests on (an even block: the next odd one)."""
+    ir, k = obs.ir_clean.double(), block_px | 1
+    mean = F.avg_pool2d(ir, k, 1, k // 2, count_include_pad=False)
+    square = F.avg_pool2d(ir * ir, k, 1, k // 2, count_include_pad=False)
+    return (square - mean * mean).clamp_min(0).sqrt()[:, 0].numpy()
+
+
+def read_noise(sensor) -> float:
+    """The nominal sensor's IR read noise std in intensity units: its f_n's sigma_n and ``ir_noise``'s read noise."""
+    irn = sensor.extensions.get("ir_noise") or {}
+    read = float(irn.get("read_sigma_counts", 0.0)) / float(irn.get("counts_per_unit", 1.0)) if irn else 0.0
+    return math.hypot(float(sensor.noise.sigma_n), read)
+
+
+def hole_gap(contrast: np.ndarray, measured_valid: np.ndarray, simulated_valid: np.ndarray, mask: np.ndarray,
+             floor: float) -> float:  # fmt: skip
+    """RMS over three equal-count contrast bins of the masked pixels of contrast >= ``floor`` of the measured -
+    simulated failed share; ``contrast``, ``measured_valid``, ``mask`` (F, H, W), ``simulated_valid`` (F, S, H, W)."""
+    keep = mask & (contrast >= floor)
+    c = contrast[keep]
+    if c.size < 300:
+        return 0.0
+    failed_m = 1.0 - measured_valid[keep].astype(np.float64)
+    failed_s = 1.0 - simulated_valid.mean(1)[keep]
+    which = np.searchsorted(np.quantile(c, [1 / 3, 2 / 3]), c, side="right")
+    gaps = [failed_m[which == q].mean() - failed_s[which == q].mean() for q in range(3) if np.any(which == q)]
+    return float(np.sqrt(np.mean(np.square(gaps))))
+
+
 def measure(obs, maps: dict[str, np.ndarray], frames: list[int], part_mask, sim, score: Score) -> Structure:
     """The structures of a simulation ``sim`` = (depth, valid), each (F, S, H, W), of the frames ``frames`` of
     ``obs`` (``fit.Observed``) against its measured depth, over ``obs.mask & part_mask`` ((F, 1, H, W) bool);
-    ``maps``: ``structure.factor_maps`` of every frame; ``score``: the simulation's ``discrepancy.Score``."""
+    ``maps``: ``structure.factor_maps`` of every frame and ``contrast_maps``; ``score``: the
+    simulation's ``discrepancy.Score``."""
     depth, valid = sim
     v = valid.to(depth.dtype)
     mean = (depth * v).sum(1, keepdim=True) / v.sum(1, keepdim=True).clamp_min(1)
@@ -128,7 +180,9 @@ def measure(obs, maps: dict[str, np.ndarray], frames: list[int], part_mask, sim,
     ties = abs(score.ties_measured - score.ties_simulated)
     finite = r[np.isfinite(r)]
     mean = float(np.median(finite)) ** 2 * 1e6 if finite.size else 0.0
-    return Structure(along, total, mean, ties if math.isfinite(ties) else 0.0, score.hole_error, gap)
+    holes = hole_gap(maps[CONTRAST][frames], (obs.valid[frames])[:, 0].numpy(), valid.double().numpy(),
+                     mask[:, 0].numpy(), HOLES_MIN_SNR)  # fmt: skip
+    return Structure(along, total, mean, ties if math.isfinite(ties) else 0.0, holes, gap)
 
 
 def explained_share(shares: dict[str, float | None]) -> float | None:

@@ -48,7 +48,8 @@ def structure_of(obs: Observed, sim) -> explain.Structure:
     frames = list(range(obs.measured.shape[0]))
     mask = torch.ones_like(obs.measured, dtype=torch.bool)
     score = discrepancy.score(obs.measured, obs.valid, sim[0], sim[1], obs.depth_clean, mask)
-    return explain.measure(obs, factor_maps(obs, sensor()), frames, mask, sim, score)
+    maps = {**factor_maps(obs, sensor()), **explain.contrast_maps(obs, sensor())}
+    return explain.measure(obs, maps, frames, mask, sim, score)
 
 
 def drifting(rate_per_frame: float, seed: int = 0) -> torch.Tensor:
@@ -117,3 +118,39 @@ def test_a_bias_on_a_wall_at_one_distance_is_the_mean_structure():
     nominal = structure_of(obs, noisy(wall, 1))
     assert nominal.present("mean") and not nominal.present("depth_m"), nominal.as_dict()
     assert explain.removed(nominal, structure_of(obs, noisy(wall * 1.02, 2)), ["mean"])["mean"] > 0.9
+
+
+def dotted(seed: int = 0) -> tuple[Observed, np.ndarray]:
+    """A plane whose noise-free IR is random dots under an albedo ramp from left to right (block contrast from ~0
+    to high), and that contrast map."""
+    rng = np.random.default_rng(seed)
+    dots = (rng.random((N, 1, H, W)) < 0.2).astype(np.float32)
+    albedo = np.linspace(0.0, 1.0, W, dtype=np.float32)[None, None, None]
+    clean = plane()
+    t = torch.arange(N, dtype=torch.float32) * PERIOD_S
+    ir = torch.from_numpy(dots * albedo)
+    obs = Observed(clean.clone(), ir, clean, torch.zeros_like(clean), t, torch.ones_like(clean, dtype=torch.bool))
+    return obs, explain.contrast_maps(obs, sensor())[explain.CONTRAST]
+
+
+def failing(obs: Observed, where: np.ndarray) -> Observed:
+    measured = obs.measured.clone()
+    measured[torch.from_numpy(where)[:, None]] = 0.0
+    return Observed(measured, obs.ir_clean, obs.depth_clean, obs.shadow, obs.time_s, obs.mask)
+
+
+def test_holes_are_failures_where_the_ir_contrast_is_not_the_lowest():
+    """Failures a stricter matcher adds at the lowest contrast are not the holes structure; failures across the
+    contrast range (an IR effect's) are, and a model with them removes it."""
+    obs, contrast = dotted()
+    rng = np.random.default_rng(1)
+    low = contrast < explain.HOLES_MIN_SNR
+    strict = structure_of(failing(obs, low & (rng.random(contrast.shape) < 0.5)), noisy(plane(), 1))
+    assert not strict.present("holes"), strict.as_dict()
+    everywhere = rng.random(contrast.shape) < 0.15
+    data = failing(obs, everywhere)
+    nominal = structure_of(data, noisy(plane(), 2))
+    assert nominal.present("holes") and nominal.holes > 0.1, nominal.as_dict()
+    depth, valid = noisy(plane(), 3)
+    valid = valid & torch.from_numpy(rng.random(valid.shape) >= 0.15)
+    assert explain.removed(nominal, structure_of(data, (depth, valid)), ["holes"])["holes"] > 0.8
