@@ -42,7 +42,7 @@ from dds_model.config.schema import (
     vector,
 )
 from dds_node.fields import Fields
-from dds_node.transport import DEFAULT_ZENOH_PORT
+from dds_node.wire import DEFAULT_ZENOH_PORT
 from export.model_file import Model, check_sensor_agrees, load_model
 
 BACKENDS = ("torch", "onnxruntime")

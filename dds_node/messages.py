@@ -1,8 +1,9 @@
 """ROS 2 messages of the virtual camera, built from numpy frames: pure functions, no transport.
 
-Every builder returns a rosbags message object; ``serialize`` turns it into ROS 2 CDR (little endian, with the 4-byte
-encapsulation header), exactly what ``ros2 bag`` and rmw implementations exchange, and ``schema_text`` gives the
-``ros2msg`` definition that MCAP and Foxglove want beside it.
+Every builder returns a rosbags message object; ``dds_node.wire.serialize`` turns it into ROS 2 CDR (little endian,
+with the 4-byte encapsulation header), exactly what ``ros2 bag`` and rmw implementations exchange, and ``schema_text``
+gives the ``ros2msg`` definition that MCAP and Foxglove want beside it. The type names, topics and the decoding the
+client shares are in ``dds_node.wire``.
 
 Conventions (docs/formats.md): depth images are ``16UC1`` millimetres with 0 = invalid (REP 118); camera info shares
 the image's stamp and frame_id (``camera_depth_optical_frame``), ``plumb_bob`` with the sensor's K and P. Point clouds
@@ -14,23 +15,32 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from rosbags.typesys import Stores, get_typestore
 
 from dds_model.base.conventions import DEPTH_FRAME_ID, MM_PER_M, matrix_to_quaternion_xyzw
 from dds_model.config import SensorConfig
 from dds_model.data.io import ir_to_u16
+from dds_node.wire import (
+    BYTES_PER_U16,
+    CAMERA_INFO,
+    CAMERA_INFO_TOPIC,
+    DEPTH_ENCODING,
+    DEPTH_TOPIC,
+    DIAGNOSTIC_ARRAY,
+    IMAGE,
+    IR_CAMERA_INFO_TOPIC,
+    IR_ENCODING,
+    IR_TOPIC,
+    POINT_CLOUD2,
+    POINTS_TOPIC,
+    TF_MESSAGE,
+    TF_TOPIC,
+    TYPESTORE,
+    resolve_topic,
+    serialize,
+)
 
-TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 _T = TYPESTORE.types
 
-IMAGE = "sensor_msgs/msg/Image"
-CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
-POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
-TF_MESSAGE = "tf2_msgs/msg/TFMessage"
-DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
-
-DEPTH_ENCODING = "16UC1"  # REP 118: uint16 millimetres, 0 = invalid
-IR_ENCODING = "mono16"  # IR as uint16 round(I * IR_PNG_SCALE), the capture folder's IR format
 DISTORTION_MODEL = "plumb_bob"
 PLUMB_BOB_COEFFS = 5  # k1, k2, t1, t2, k3
 CAMERA_LINK_FRAME_ID = "camera_link"  # the device body: x forward, y left, z up (REP 103)
@@ -42,7 +52,6 @@ LINK_TO_OPTICAL_XYZW = (-0.5, 0.5, -0.5, 0.5)
 # scene x = world -y, scene y = world -z).
 WORLD_TO_SCENE_XYZW = LINK_TO_OPTICAL_XYZW
 NS_PER_S = 1_000_000_000
-_BYTES_PER_U16 = 2
 
 
 def stamp(stamp_ns: int):
@@ -72,7 +81,7 @@ def _u16_image(image: np.ndarray, encoding: str, stamp_ns: int, frame_id: str):
         width=w,
         encoding=encoding,
         is_bigendian=0,
-        step=w * _BYTES_PER_U16,
+        step=w * BYTES_PER_U16,
         data=data,
     )
 
@@ -92,21 +101,6 @@ def ir_image(ir: np.ndarray, stamp_ns: int, frame_id: str = DEPTH_FRAME_ID):
     The structured-light depth is computed in the IR camera, so the IR image shares the depth's frame and intrinsics.
     """
     return _u16_image(ir_to_u16(np.asarray(ir, dtype=np.float32)), IR_ENCODING, stamp_ns, frame_id)
-
-
-def image_to_array(msg) -> np.ndarray:
-    """(H, W) uint16 array from a 16-bit single-channel sensor_msgs/Image (either byte order).
-
-    Raises:
-        ValueError: for other encodings or a step that does not match.
-    """
-    if msg.encoding not in (DEPTH_ENCODING, IR_ENCODING):
-        raise ValueError(f"expected encoding {DEPTH_ENCODING} or {IR_ENCODING}, got {msg.encoding!r}")
-    if msg.step != msg.width * _BYTES_PER_U16:
-        raise ValueError(f"step {msg.step} does not match width {msg.width} x {_BYTES_PER_U16} bytes")
-    dtype = ">u2" if msg.is_bigendian else "<u2"
-    arr = np.frombuffer(np.asarray(msg.data, dtype=np.uint8).tobytes(), dtype=dtype)
-    return arr.reshape(msg.height, msg.width).astype(np.uint16)
 
 
 def camera_info(sensor: SensorConfig, stamp_ns: int, frame_id: str = DEPTH_FRAME_ID):
@@ -247,24 +241,6 @@ def diagnostics(report: RateReport, stamp_ns: int, name: str = "dds_node: depth"
     return _T[DIAGNOSTIC_ARRAY](header=header(stamp_ns, ""), status=[status])
 
 
-# Topics (docs/node.md, "Topics"): relative names resolve under the namespace, absolute ones stay as they are.
-DEPTH_TOPIC = "depth/image_rect_raw"
-CAMERA_INFO_TOPIC = "depth/camera_info"
-IR_TOPIC = "ir/image_raw"
-IR_CAMERA_INFO_TOPIC = "ir/camera_info"  # image_pipeline expects one camera_info beside each image topic
-POINTS_TOPIC = "depth/points"
-TF_STATIC_TOPIC = "/tf_static"
-TF_TOPIC = "/tf"
-DIAGNOSTICS_TOPIC = "/diagnostics"
-
-
-def resolve_topic(namespace: str, name: str) -> str:
-    """Full topic name: ``name`` if absolute, else ``namespace/name`` (namespace "/" gives "/name")."""
-    if name.startswith("/"):
-        return name
-    return f"{namespace.rstrip('/')}/{name}"
-
-
 @dataclass(frozen=True)
 class Outgoing:
     """One message ready for the sinks."""
@@ -318,16 +294,6 @@ def frame_messages(
     if pose is not None:
         out.append(Outgoing(TF_TOPIC, TF_MESSAGE, serialize(tf_pose(*pose, stamp_ns, pose_parent), TF_MESSAGE)))
     return out
-
-
-def serialize(msg, typename: str) -> bytes:
-    """ROS 2 CDR bytes (little endian, with the encapsulation header) of a message."""
-    return bytes(TYPESTORE.serialize_cdr(msg, typename))
-
-
-def deserialize(data: bytes | memoryview, typename: str):
-    """The message object back from ROS 2 CDR bytes."""
-    return TYPESTORE.deserialize_cdr(bytes(data), typename)
 
 
 def schema_text(typename: str) -> str:

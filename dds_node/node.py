@@ -17,7 +17,13 @@ from contextlib import contextmanager
 from dds_model.base.extras import require
 from dds_node.backend import make_renderer
 from dds_node.launch import LaunchConfig, load_launch
-from dds_node.messages import (
+from dds_node.messages import RateReport, diagnostics, frame_messages, pose_parent_frame, tf_static
+from dds_node.overlap import CAPTURE_THREADS, CaptureAhead, can_overlap
+from dds_node.pacing import Pacer, RateMeter
+from dds_node.sinks import FoxgloveSink, McapSink, Ros2DdsSink, Sink, ZenohSink
+from dds_node.trajectory import Schedule
+from dds_node.transport import LATCHED, RELIABLE, SENSOR_DATA, TopicQos, new_run_id
+from dds_node.wire import (
     CAMERA_INFO,
     CAMERA_INFO_TOPIC,
     DEPTH_TOPIC,
@@ -31,19 +37,10 @@ from dds_node.messages import (
     TF_MESSAGE,
     TF_STATIC_TOPIC,
     TF_TOPIC,
-    RateReport,
-    diagnostics,
-    frame_messages,
-    pose_parent_frame,
+    SampleInfo,
     resolve_topic,
     serialize,
-    tf_static,
 )
-from dds_node.overlap import CAPTURE_THREADS, CaptureAhead, can_overlap
-from dds_node.pacing import Pacer, RateMeter
-from dds_node.sinks import FoxgloveSink, McapSink, Ros2DdsSink, Sink, ZenohSink
-from dds_node.trajectory import Schedule
-from dds_node.transport import LATCHED, RELIABLE, SENSOR_DATA, SampleInfo, TopicQos, new_run_id
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 

@@ -28,8 +28,8 @@ from cyclonedds.pub import DataWriter
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 
-from dds_node.messages import CAMERA_INFO, DIAGNOSTIC_ARRAY, IMAGE, POINT_CLOUD2, TF_MESSAGE
 from dds_node.transport import TopicQos
+from dds_node.wire import CAMERA_INFO, DIAGNOSTIC_ARRAY, IMAGE, POINT_CLOUD2, TF_MESSAGE
 
 ROS_TOPIC_PREFIX = "rt"  # rmw's prefix of ROS topics (services use rq / rr)
 MAX_PARTICIPANT_INDEX = 31  # unicast discovery reaches participants 0 .. 31 per peer (Cyclone's default is 9)

@@ -24,15 +24,8 @@ import yaml
 from dds_model.base.errors import ConfigError
 from dds_node.launch import FoxgloveOutput, McapOutput, Ros2Output, ZenohOutput
 from dds_node.messages import schema_text
-from dds_node.transport import (
-    ROS2_ZENOH_ROUTER_PORT,
-    SampleInfo,
-    TopicQos,
-    cdr_encoding,
-    node_config,
-    pack_attachment,
-    topic_key,
-)
+from dds_node.transport import ROS2_ZENOH_ROUTER_PORT, TopicQos, cdr_encoding, node_config
+from dds_node.wire import SampleInfo, pack_attachment, topic_key
 
 MCAP_PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"

@@ -2,12 +2,15 @@
 
 Every module belongs to one layer; an import (at module level or inside a function) may go to the module's own layer
 or a lower one, never up; modules do not import each other in a circle; nothing is imported by string; the library
-never imports ``tests`` or ``examples``.
+never imports ``tests`` or ``examples``. Inside ``dds_node`` the client (``dds_node.client``, pyrealsense2's API) and
+the server (the node) are two programs: the client reaches nothing of the server, directly or through any chain of
+imports, and what they share (``dds_node.wire``) reaches neither.
 """
 
 from __future__ import annotations
 
 import ast
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -120,3 +123,66 @@ def test_the_rule_catches_an_upward_import(tmp_path):
     fake.write_text("from dds_model.sim.pipeline import DDSPipeline\n")
     found = [t for _, t in imports_of(fake, "dds_model.config.bad", MODULES)]
     assert found == ["dds_model.sim.pipeline"] and layer_of(found[0]) > layer_of("dds_model.config.bad")
+
+
+# --------------------------------------------------------------------------- dds_node: the client apart from the server
+CLIENT = "dds_node.client"
+SHARED = ("dds_node", "dds_node.wire")  # the package's __init__ (the extra's check) and what both ends agree on
+
+
+def is_client(module: str) -> bool:
+    return module == CLIENT or module.startswith(CLIENT + ".")
+
+
+def is_server(module: str) -> bool:
+    return module.startswith("dds_node.") and module not in SHARED and not is_client(module)
+
+
+def project_imports(module: str) -> set[str]:
+    """The project modules one module's import statements load: each target and the packages above it (importing
+    ``a.b.c`` runs ``a`` and ``a.b`` first)."""
+    out = set()
+    for _, target in imports_of(MODULES[module], module, MODULES):
+        parts = target.split(".")
+        out |= {m for i in range(1, len(parts) + 1) if (m := ".".join(parts[:i])) in MODULES}
+    return out
+
+
+def reached(start: str, imports: Callable[[str], set[str]] = project_imports) -> dict[str, list[str]]:
+    """Every module ``start`` loads, directly or through others, with the chain of imports that reaches it."""
+    chains, todo = {start: [start]}, [start]
+    while todo:
+        m = todo.pop()
+        for t in sorted(imports(m)):
+            if t not in chains:
+                chains[t] = chains[m] + [t]
+                todo.append(t)
+    return chains
+
+
+def test_the_client_imports_nothing_of_the_server():
+    client = [m for m in MODULES if is_client(m)]
+    assert "dds_node.client.rs_pipeline" in client and "dds_node.client.frames" in client  # the check sees them
+    bad = [" -> ".join(c) for m in client for t, c in reached(m).items() if is_server(t)]
+    assert not bad, "the client reaches the server: " + "; ".join(bad)
+
+
+def test_what_the_client_and_the_server_share_imports_neither():
+    bad = [" -> ".join(c) for t, c in reached("dds_node.wire").items() if is_server(t) or is_client(t)]
+    assert not bad, "dds_node.wire reaches a side: " + "; ".join(bad)
+
+
+def test_the_client_check_catches_a_server_import_through_a_chain(tmp_path):
+    # A client module importing the CLI's node command reaches the node (dds_model.cli.node -> dds_node.node) although
+    # it names no server module itself.
+    fake = tmp_path / "dds_node" / "client" / "bad.py"
+    fake.parent.mkdir(parents=True)
+    fake.write_text("from dds_node.client import frames\nfrom dds_model.cli.node import run\n")
+    direct = {t for _, t in imports_of(fake, "dds_node.client.bad", MODULES)}
+    assert not any(is_server(t) for t in direct)
+
+    def imports(m):
+        return direct if m == "dds_node.client.bad" else project_imports(m)
+
+    chains = reached("dds_node.client.bad", imports)
+    assert "dds_node.node" in chains and chains["dds_node.node"][-2:] == ["dds_model.cli.node", "dds_node.node"]

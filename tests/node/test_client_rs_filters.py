@@ -14,7 +14,7 @@ import pyrealsense2 as rs2
 import pytest
 
 import dds_node.client as rs
-from dds_node.transport import SampleInfo
+from dds_node.wire import SampleInfo
 
 W, H, F = 16, 12, 20.0
 INTR = rs.intrinsics(W, H, (W - 1) / 2, (H - 1) / 2, F, F, rs.distortion.brown_conrady, [0.0] * 5)
@@ -203,7 +203,7 @@ def test_align_between_depth_and_ir_is_the_identity(target):
 
 
 def test_align_follows_the_extrinsics():
-    from dds_node.rs_align import depth_to_other
+    from dds_node.client.rs_align import depth_to_other
 
     img = np.full((H, W), 2000, np.uint16)
     shifted = rs.extrinsics(translation=[-0.2, 0.0, 0.0])  # the other camera 0.2 m to the right

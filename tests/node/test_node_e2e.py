@@ -30,6 +30,7 @@ from rosbags.rosbag2.storage_mcap import McapReader
 from dds_model.config import load_sensor, save_sensor
 from dds_node import client as rs
 from dds_node import messages as m
+from dds_node import wire as w
 from dds_node.recover import recover_mcap
 from tests.conftest import KINECT, ROOT, free_port, small_kinect
 
@@ -125,7 +126,7 @@ def read_mcap(path: Path):
         summary = reader.get_summary()
         by_topic: dict[str, list] = {}
         for schema, channel, msg in reader.iter_messages():
-            by_topic.setdefault(channel.topic, []).append((msg.log_time, m.deserialize(msg.data, schema.name)))
+            by_topic.setdefault(channel.topic, []).append((msg.log_time, w.deserialize(msg.data, schema.name)))
     return summary, by_topic
 
 
@@ -230,8 +231,8 @@ def test_wall_stream_camera_info_and_a_complete_mcap_after_sigterm(tmp_path, fil
 
     # Foxglove advertised the topics with their ROS 2 schemas.
     img_ch = channels["/camera/depth/image_rect_raw"]
-    assert img_ch["encoding"] == "cdr" and img_ch["schemaName"] == m.IMAGE and img_ch["schemaEncoding"] == "ros2msg"
-    assert channels["/camera/depth/camera_info"]["schemaName"] == m.CAMERA_INFO
+    assert img_ch["encoding"] == "cdr" and img_ch["schemaName"] == w.IMAGE and img_ch["schemaEncoding"] == "ros2msg"
+    assert channels["/camera/depth/camera_info"]["schemaName"] == w.CAMERA_INFO
 
     # SIGTERM finalised the MCAP: summary, statistics and chunk index, ros2msg schemas, CDR messages.
     n = frames_published(log)
@@ -239,7 +240,7 @@ def test_wall_stream_camera_info_and_a_complete_mcap_after_sigterm(tmp_path, fil
     summary, by_topic = read_mcap(rec)
     assert summary is not None and summary.chunk_indexes and summary.statistics.message_count > 3 * n
     schemas = {s.name: s.encoding for s in summary.schemas.values()}
-    assert schemas[m.IMAGE] == "ros2msg" and schemas[m.CAMERA_INFO] == "ros2msg"
+    assert schemas[w.IMAGE] == "ros2msg" and schemas[w.CAMERA_INFO] == "ros2msg"
     assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
     counts = Counter({t: len(v) for t, v in by_topic.items()})
     for topic in ("/camera/depth/image_rect_raw", "/camera/depth/camera_info", "/camera/ir/image_raw",
@@ -252,19 +253,19 @@ def test_wall_stream_camera_info_and_a_complete_mcap_after_sigterm(tmp_path, fil
     for f in depth:
         msg = images[f.get_stamp_ns()]
         assert msg.encoding == "16UC1" and msg.step == 2 * msg.width
-        assert np.array_equal(m.image_to_array(msg), f.get_data())  # what was recorded is what the client got
+        assert np.array_equal(w.image_to_array(msg), f.get_data())  # what was recorded is what the client got
 
     # The rosbags reader agrees on topics, types, counts and content.
     reader = McapReader(rec)
     reader.open()
     try:
         types = {c.topic: c.msgtype for c in reader.connections}
-        assert types["/camera/depth/image_rect_raw"] == m.IMAGE and types["/camera/depth/camera_info"] == m.CAMERA_INFO
+        assert types["/camera/depth/image_rect_raw"] == w.IMAGE and types["/camera/depth/camera_info"] == w.CAMERA_INFO
         got = {}
         for conn, _, data in reader.messages(reader.connections):
             if conn.topic == "/camera/depth/image_rect_raw":
-                msg = m.TYPESTORE.deserialize_cdr(data, conn.msgtype)
-                got[m.stamp_to_ns(msg.header.stamp)] = m.image_to_array(msg)
+                msg = w.TYPESTORE.deserialize_cdr(data, conn.msgtype)
+                got[m.stamp_to_ns(msg.header.stamp)] = w.image_to_array(msg)
     finally:
         reader.close()
     assert len(got) == n and all(np.array_equal(got[f.get_stamp_ns()], f.get_data()) for f in depth)
@@ -310,7 +311,7 @@ def test_client_waits_for_a_late_node_survives_sigkill_and_resumes_after_restart
         assert not r.complete
         summary, by_topic = read_mcap(tmp_path / "a_fixed.mcap")
         assert summary.statistics.message_count == r.messages
-        images = {m.stamp_to_ns(msg.header.stamp): m.image_to_array(msg)
+        images = {m.stamp_to_ns(msg.header.stamp): w.image_to_array(msg)
                   for _, msg in by_topic["/camera/depth/image_rect_raw"]}  # fmt: skip
         assert set(received) <= set(images)  # everything received up to a second before the kill
         assert all(np.array_equal(images[s], received[s]) for s in received)

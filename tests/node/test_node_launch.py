@@ -13,6 +13,7 @@ from mcap.reader import make_reader
 from dds_model.base.conventions import is_rotation
 from dds_model.base.errors import ConfigError
 from dds_node import messages as m
+from dds_node import wire as w
 from dds_node.launch import (
     McapOutput,
     OrbitTrajectory,
@@ -26,7 +27,8 @@ from dds_node.pacing import Pacer, RateMeter
 from dds_node.recover import recover_mcap
 from dds_node.sinks import McapSink
 from dds_node.trajectory import Schedule, orbit_pose, read_poses_file
-from dds_node.transport import LATCHED, SENSOR_DATA, SampleInfo, pack_attachment, topic_key, unpack_attachment
+from dds_node.transport import LATCHED, SENSOR_DATA
+from dds_node.wire import SampleInfo, pack_attachment, topic_key, unpack_attachment
 from tests.conftest import KINECT, ROOT
 
 WALL = ROOT / "configs" / "scenes" / "wall.yaml"
@@ -281,14 +283,14 @@ STAMP_NS = 1_700_000_000_000_000_000
 
 def _write_recording(path, frames, flush_period_s=1e-6):
     sink = McapSink(McapOutput(enabled=True, path=str(path), flush_period_s=flush_period_s), "test")
-    sink.add_topic("/camera/depth/image_rect_raw", m.IMAGE, SENSOR_DATA)
-    sink.add_topic("/tf_static", m.TF_MESSAGE, LATCHED)
-    sink.publish("/tf_static", m.serialize(m.tf_static(STAMP_NS), m.TF_MESSAGE), STAMP_NS, SampleInfo(0, STAMP_NS, 1))
+    sink.add_topic("/camera/depth/image_rect_raw", w.IMAGE, SENSOR_DATA)
+    sink.add_topic("/tf_static", w.TF_MESSAGE, LATCHED)
+    sink.publish("/tf_static", w.serialize(m.tf_static(STAMP_NS), w.TF_MESSAGE), STAMP_NS, SampleInfo(0, STAMP_NS, 1))
     images = []
     for i in range(frames):
         d = np.full((12, 16), 1000 + i, np.uint16)
         stamp = STAMP_NS + i * 10**8
-        sink.publish("/camera/depth/image_rect_raw", m.serialize(m.depth_image(d, stamp), m.IMAGE), stamp,
+        sink.publish("/camera/depth/image_rect_raw", w.serialize(m.depth_image(d, stamp), w.IMAGE), stamp,
                      SampleInfo(i, stamp, 1))  # fmt: skip
         images.append(d)
     return sink, images
@@ -304,12 +306,12 @@ def test_mcap_sink_writes_a_ros2_profile_file_with_summary(tmp_path):
         summary = reader.get_summary()
         assert summary.statistics.message_count == 6 and summary.chunk_indexes
         schemas = {s.name: s for s in summary.schemas.values()}
-        assert set(schemas) == {m.IMAGE, m.TF_MESSAGE} and schemas[m.IMAGE].encoding == "ros2msg"
-        assert schemas[m.IMAGE].data.decode() == m.schema_text(m.IMAGE)
+        assert set(schemas) == {w.IMAGE, w.TF_MESSAGE} and schemas[w.IMAGE].encoding == "ros2msg"
+        assert schemas[w.IMAGE].data.decode() == m.schema_text(w.IMAGE)
         chans = {c.topic: c for c in summary.channels.values()}
         assert chans["/tf_static"].message_encoding == "cdr"
         assert "durability: 1" in chans["/tf_static"].metadata["offered_qos_profiles"]
-        depth = [m.image_to_array(m.deserialize(msg.data, m.IMAGE)) for _, ch, msg in reader.iter_messages()
+        depth = [w.image_to_array(w.deserialize(msg.data, w.IMAGE)) for _, ch, msg in reader.iter_messages()
                  if ch.topic.endswith("image_rect_raw")]  # fmt: skip
     assert all(np.array_equal(a, b) for a, b in zip(depth, images, strict=True))
 
@@ -338,7 +340,7 @@ def _depth_messages(path):
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         count = reader.get_summary().statistics.message_count  # a complete file: summary present
-        out = [m.image_to_array(m.deserialize(msg.data, m.IMAGE)) for _, ch, msg in reader.iter_messages()
+        out = [w.image_to_array(w.deserialize(msg.data, w.IMAGE)) for _, ch, msg in reader.iter_messages()
                if ch.topic.endswith("image_rect_raw")]  # fmt: skip
     assert count == len(out) + 1  # plus /tf_static
     return out

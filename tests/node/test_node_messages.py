@@ -8,6 +8,7 @@ import pytest
 from dds_model.base.conventions import DEPTH_FRAME_ID, IR_PNG_SCALE, quaternion_xyzw_to_matrix, rpy_deg_to_matrix
 from dds_model.config import load_sensor
 from dds_node import messages as m
+from dds_node import wire as w
 from tests.conftest import KINECT, small_kinect
 
 STAMP = 1_700_000_123_456_789_012
@@ -26,14 +27,14 @@ def depth_ramp(h=120, w=160):
 
 
 def round_trip(msg, typename):
-    data = m.serialize(msg, typename)
+    data = w.serialize(msg, typename)
     assert data[:4] == b"\x00\x01\x00\x00"  # CDR little-endian encapsulation header
-    return m.deserialize(data, typename)
+    return w.deserialize(data, typename)
 
 
 def test_depth_image_fields_and_round_trip():
     d = depth_ramp()
-    back = round_trip(m.depth_image(d, STAMP), m.IMAGE)
+    back = round_trip(m.depth_image(d, STAMP), w.IMAGE)
     assert (back.height, back.width) == (120, 160)
     assert back.encoding == "16UC1" and back.is_bigendian == 0 and back.step == 2 * 160
     assert back.header.frame_id == DEPTH_FRAME_ID == "camera_depth_optical_frame"
@@ -42,7 +43,7 @@ def test_depth_image_fields_and_round_trip():
     assert len(back.data) == 2 * d.size
     # Little-endian millimetres, row-major: the first pixel's two bytes, then the whole image.
     assert bytes(back.data[:2]) == int(d[0, 0]).to_bytes(2, "little")
-    out = m.image_to_array(back)
+    out = w.image_to_array(back)
     assert out.dtype == np.uint16 and np.array_equal(out, d)
     assert out[0, 0] == 0 and out[-1, -1] == 65535  # invalid stays 0, the top of the range survives
 
@@ -50,17 +51,17 @@ def test_depth_image_fields_and_round_trip():
 def test_image_to_array_reads_big_endian_and_rejects_other_encodings():
     d = depth_ramp(4, 6)
     msg = m.depth_image(d, 0)
-    big = m._T[m.IMAGE](header=msg.header, height=4, width=6, encoding="16UC1", is_bigendian=1, step=12,
+    big = m._T[w.IMAGE](header=msg.header, height=4, width=6, encoding="16UC1", is_bigendian=1, step=12,
                         data=np.ascontiguousarray(d, dtype=">u2").view(np.uint8).reshape(-1))  # fmt: skip
-    assert np.array_equal(m.image_to_array(big), d)
-    rgb = m._T[m.IMAGE](header=msg.header, height=4, width=6, encoding="rgb8", is_bigendian=0, step=18,
+    assert np.array_equal(w.image_to_array(big), d)
+    rgb = m._T[w.IMAGE](header=msg.header, height=4, width=6, encoding="rgb8", is_bigendian=0, step=18,
                         data=np.zeros(72, np.uint8))  # fmt: skip
     with pytest.raises(ValueError, match="encoding"):
-        m.image_to_array(rgb)
-    bad_step = m._T[m.IMAGE](header=msg.header, height=4, width=6, encoding="16UC1", is_bigendian=0, step=10,
+        w.image_to_array(rgb)
+    bad_step = m._T[w.IMAGE](header=msg.header, height=4, width=6, encoding="16UC1", is_bigendian=0, step=10,
                              data=msg.data)  # fmt: skip
     with pytest.raises(ValueError, match="step"):
-        m.image_to_array(bad_step)
+        w.image_to_array(bad_step)
 
 
 def test_depth_image_rejects_float_or_3d_input():
@@ -72,14 +73,14 @@ def test_depth_image_rejects_float_or_3d_input():
 
 def test_ir_image_is_mono16_of_the_scaled_intensity():
     ir = np.array([[0.0, 0.5], [1.25, 70.0]], dtype=np.float32)
-    back = round_trip(m.ir_image(ir, STAMP), m.IMAGE)
+    back = round_trip(m.ir_image(ir, STAMP), w.IMAGE)
     assert back.encoding == "mono16" and back.step == 4
     expect = np.clip(np.rint(ir * IR_PNG_SCALE), 0, 65535).astype(np.uint16)
-    assert np.array_equal(m.image_to_array(back), expect)
+    assert np.array_equal(w.image_to_array(back), expect)
 
 
 def test_camera_info_matches_the_sensor_and_the_image(sensor):
-    info = round_trip(m.camera_info(sensor, STAMP), m.CAMERA_INFO)
+    info = round_trip(m.camera_info(sensor, STAMP), w.CAMERA_INFO)
     img = m.depth_image(np.zeros((sensor.height_px, sensor.width_px), np.uint16), STAMP)
     assert info.header.frame_id == img.header.frame_id and info.header.stamp == img.header.stamp
     assert (info.width, info.height) == (img.width, img.height) == (160, 120)
@@ -94,7 +95,7 @@ def test_point_cloud_back_projects_through_the_intrinsics(sensor):
     d = np.zeros((sensor.height_px, sensor.width_px), np.uint16)
     d[10, 20] = 1500
     d[100, 150] = 800
-    back = round_trip(m.point_cloud(d, sensor, STAMP), m.POINT_CLOUD2)
+    back = round_trip(m.point_cloud(d, sensor, STAMP), w.POINT_CLOUD2)
     assert (back.height, back.width, back.point_step, back.row_step) == (120, 160, 12, 12 * 160)
     assert [f.name for f in back.fields] == ["x", "y", "z"] and [f.offset for f in back.fields] == [0, 4, 8]
     assert all(f.datatype == m._T["sensor_msgs/msg/PointField"].FLOAT32 and f.count == 1 for f in back.fields)
@@ -107,7 +108,7 @@ def test_point_cloud_back_projects_through_the_intrinsics(sensor):
 
 
 def test_tf_static_is_the_rep103_optical_rotation():
-    msg = round_trip(m.tf_static(STAMP, world_z_up=False), m.TF_MESSAGE)
+    msg = round_trip(m.tf_static(STAMP, world_z_up=False), w.TF_MESSAGE)
     (t,) = msg.transforms
     assert t.header.frame_id == "camera_link" and t.child_frame_id == DEPTH_FRAME_ID
     q = t.transform.rotation
@@ -118,7 +119,7 @@ def test_tf_static_is_the_rep103_optical_rotation():
 
 
 def test_world_is_z_up_above_the_y_down_scene():
-    link, world = round_trip(m.tf_static(STAMP), m.TF_MESSAGE).transforms
+    link, world = round_trip(m.tf_static(STAMP), w.TF_MESSAGE).transforms
     assert link.child_frame_id == DEPTH_FRAME_ID
     assert (world.header.frame_id, world.child_frame_id) == ("world", "scene")
     q = world.transform.rotation
@@ -131,7 +132,7 @@ def test_world_is_z_up_above_the_y_down_scene():
 
 def test_tf_pose_composes_back_to_the_camera_pose():
     rot, trans = rpy_deg_to_matrix([10.0, -20.0, 35.0]), np.array([0.3, -0.1, 1.2])
-    (t,) = round_trip(m.tf_pose(rot, trans, STAMP), m.TF_MESSAGE).transforms
+    (t,) = round_trip(m.tf_pose(rot, trans, STAMP), w.TF_MESSAGE).transforms
     assert t.header.frame_id == "scene" and t.child_frame_id == "camera_link"
     q = t.transform.rotation
     world_link = quaternion_xyzw_to_matrix([q.x, q.y, q.z, q.w])
@@ -141,8 +142,8 @@ def test_tf_pose_composes_back_to_the_camera_pose():
 
 
 def test_diagnostics_warn_when_slower_than_the_target():
-    ok = round_trip(m.diagnostics(m.RateReport(30.0, 29.9, 100, 0), STAMP), m.DIAGNOSTIC_ARRAY).status[0]
-    slow = round_trip(m.diagnostics(m.RateReport(30.0, 0.3, 100, 99), STAMP), m.DIAGNOSTIC_ARRAY).status[0]
+    ok = round_trip(m.diagnostics(m.RateReport(30.0, 29.9, 100, 0), STAMP), w.DIAGNOSTIC_ARRAY).status[0]
+    slow = round_trip(m.diagnostics(m.RateReport(30.0, 0.3, 100, 99), STAMP), w.DIAGNOSTIC_ARRAY).status[0]
     assert ok.level == 0 and slow.level == 1
     assert {kv.key: kv.value for kv in slow.values}["achieved_fps"] == "0.300"
 
@@ -154,18 +155,18 @@ def test_frame_messages_order_topics_and_shared_stamp(sensor):
     assert [o.topic for o in out] == ["/robot/cam/depth/camera_info", "/robot/cam/depth/image_rect_raw",
                                       "/robot/cam/ir/camera_info", "/robot/cam/ir/image_raw",
                                       "/robot/cam/depth/points", "/tf"]  # fmt: skip
-    ir_info = m.deserialize(out[2].data, m.CAMERA_INFO)  # the IR image's calibration is the depth image's
+    ir_info = w.deserialize(out[2].data, w.CAMERA_INFO)  # the IR image's calibration is the depth image's
     assert (ir_info.width, ir_info.height) == (d.shape[1], d.shape[0]) and out[2].data == out[0].data
     for o in out:
-        msg = m.deserialize(o.data, o.typename)
-        stamp = msg.transforms[0].header.stamp if o.typename == m.TF_MESSAGE else msg.header.stamp
+        msg = w.deserialize(o.data, o.typename)
+        stamp = msg.transforms[0].header.stamp if o.typename == w.TF_MESSAGE else msg.header.stamp
         assert m.stamp_to_ns(stamp) == STAMP
     bare = m.frame_messages(d, None, sensor, STAMP, "/")
     assert [o.topic for o in bare] == ["/depth/camera_info", "/depth/image_rect_raw"]
 
 
 def test_schema_text_is_the_ros2msg_definition_with_dependencies():
-    text = m.schema_text(m.IMAGE)
+    text = m.schema_text(w.IMAGE)
     assert text.startswith("std_msgs/Header header\n") and "string encoding" in text and "uint8[] data" in text
     assert "MSG: std_msgs/Header" in text and "MSG: builtin_interfaces/Time" in text
-    assert "MSG: sensor_msgs/RegionOfInterest" in m.schema_text(m.CAMERA_INFO)
+    assert "MSG: sensor_msgs/RegionOfInterest" in m.schema_text(w.CAMERA_INFO)

@@ -15,10 +15,10 @@ from dds_model.config import load_sensor, save_sensor
 from dds_node import node
 from dds_node.backend import make_renderer
 from dds_node.launch import load_launch
-from dds_node.messages import DEPTH_TOPIC, IR_TOPIC
 from dds_node.overlap import CaptureAhead, can_overlap
 from dds_node.pacing import Pacer
 from dds_node.trajectory import Schedule
+from dds_node.wire import DEPTH_TOPIC, IR_TOPIC
 from tests.conftest import KINECT, ROOT, small_kinect
 
 FRAMES = 5

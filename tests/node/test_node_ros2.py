@@ -41,6 +41,7 @@ from mcap_ros2.decoder import DecoderFactory
 from dds_model.base.conventions import quaternion_xyzw_to_matrix
 from dds_model.config import load_sensor, save_sensor
 from dds_node import messages as m
+from dds_node import wire as w
 from tests.conftest import KINECT, ROOT, free_port, small_kinect
 
 DDS = Path(sys.executable).with_name("dds")
@@ -389,15 +390,15 @@ def test_rosbags_cdr_is_what_cyclone_dds_writes_for_ros2_types():
         DiagnosticArray: m.diagnostics(m.RateReport(30.0, 12.5, 40, 3), stamp),
     }
     for idl, msg in msgs.items():
-        cdr = m.serialize(msg, msg.__msgtype__)
+        cdr = w.serialize(msg, msg.__msgtype__)
         back = idl.deserialize(cdr)
         assert back.serialize() == cdr, idl
-    img = Image.deserialize(m.serialize(msgs[Image], m.IMAGE))
+    img = Image.deserialize(w.serialize(msgs[Image], w.IMAGE))
     assert (img.height, img.width, img.encoding, img.step, stamp_ns(img.header)) == (48, 64, "16UC1", 128, stamp)
     assert np.array_equal(np.frombuffer(bytes(img.data), "<u2").reshape(48, 64), depth)
-    info = CameraInfo.deserialize(m.serialize(msgs[CameraInfo], m.CAMERA_INFO))
+    info = CameraInfo.deserialize(w.serialize(msgs[CameraInfo], w.CAMERA_INFO))
     assert np.allclose(info.k, msgs[CameraInfo].k) and info.distortion_model == "plumb_bob"
-    diag = DiagnosticArray.deserialize(m.serialize(msgs[DiagnosticArray], m.DIAGNOSTIC_ARRAY))
+    diag = DiagnosticArray.deserialize(w.serialize(msgs[DiagnosticArray], w.DIAGNOSTIC_ARRAY))
     assert {kv.key: kv.value for kv in diag.status[0].values}["achieved_fps"] == "12.500"
 
 
@@ -427,7 +428,7 @@ def test_a_ros2_subscriber_gets_depth_camera_info_and_tf_with_equal_stamps(run):
     # What DDS delivered is what the MCAP recorded for the same stamp.
     with open(run["dir"] / "rec.mcap", "rb") as fh:
         recorded = {m.stamp_to_ns(msg.header.stamp): msg for msg in
-                    (m.deserialize(r.data, s.name) for s, c, r in make_reader(fh).iter_messages(
+                    (w.deserialize(r.data, s.name) for s, c, r in make_reader(fh).iter_messages(
                         topics=["/camera/depth/image_rect_raw"]))}  # fmt: skip
     for st in common:
         assert np.array_equal(np.frombuffer(bytes(depth[st].data), np.uint8), recorded[st].data)
@@ -475,9 +476,9 @@ def test_mcap_offers_tf_reliable_has_a_z_up_world_and_decodes_with_mcap_ros2(run
 def test_foxglove_ws_protocol_subprotocol_is_accepted_and_gets_depth(run):
     ws = run["ws"]
     assert " 101 " in ws["status"] + " " and ws["protocol"] == "foxglove.websocket.v1", ws
-    assert ws["channel"]["schemaName"] == m.IMAGE and ws["channel"]["encoding"] == "cdr"
+    assert ws["channel"]["schemaName"] == w.IMAGE and ws["channel"]["encoding"] == "cdr"
     sub, log_time, payload = ws["message"]
-    img = m.deserialize(payload, m.IMAGE)
+    img = w.deserialize(payload, w.IMAGE)
     assert sub == 7 and (img.width, img.height, img.encoding) == (64, 48, "16UC1")
     assert m.stamp_to_ns(img.header.stamp) == log_time
 

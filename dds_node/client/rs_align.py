@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from dds_node.frames import DEPTH_SCALE_M, composite_frame, depth_frame, frame, video_frame, video_stream_profile
-from dds_node.rs_geometry import deproject, project, transform
-from dds_node.rs_types import Options, check_enum, stream
+from dds_node.client.frames import DEPTH_SCALE_M, composite_frame, depth_frame, frame, video_frame, video_stream_profile
+from dds_node.client.rs_geometry import deproject, project, transform
+from dds_node.client.rs_types import Options, check_enum, stream
 
 
 def _pixels(intr, x, y, z):

@@ -19,9 +19,9 @@ librealsense's (post-processing-filters.md):
 
 from __future__ import annotations
 
-from dds_node.frames import frame, points
-from dds_node.rs_bridge import from_rs, to_rs
-from dds_node.rs_types import check_enum, option, option_range, pyrealsense2, stream
+from dds_node.client.frames import frame, points
+from dds_node.client.rs_bridge import from_rs, to_rs
+from dds_node.client.rs_types import check_enum, option, option_range, pyrealsense2, stream
 
 POOL_HINT = ("; librealsense keeps at most 16 frames of one block alive (disparity frames stay librealsense's "
              "frames): drop old ones")  # fmt: skip

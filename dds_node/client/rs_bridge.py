@@ -1,5 +1,5 @@
-"""Frames from the node into librealsense and back: the processing blocks (``dds_node.rs_filters``) run librealsense's
-own filters, align and point cloud on the virtual camera's frames.
+"""Frames from the node into librealsense and back: the processing blocks (``dds_node.client.rs_filters``) run
+librealsense's own filters, align and point cloud on the virtual camera's frames.
 
 librealsense 2.59's ``software_device.add_to(context)`` leaves the device out of ``context.query_devices()`` (the
 context keeps a weak reference to a device-info nothing else holds), so ``rs.pipeline(ctx)`` cannot open it. A
@@ -15,7 +15,7 @@ import threading
 
 import numpy as np
 
-from dds_node.frames import (
+from dds_node.client.frames import (
     DEPTH_SCALE_M,
     composite_frame,
     depth_frame,
@@ -25,7 +25,15 @@ from dds_node.frames import (
     video_frame,
     video_stream_profile,
 )
-from dds_node.rs_types import BYTES_PER_PIXEL, STEREO_BASELINE_MM, distortion, format, intrinsics, pyrealsense2, stream
+from dds_node.client.rs_types import (
+    BYTES_PER_PIXEL,
+    STEREO_BASELINE_MM,
+    distortion,
+    format,
+    intrinsics,
+    pyrealsense2,
+    stream,
+)
 
 INJECT_TIMEOUT_MS = 1000  # a software sensor hands an injected frame back at once; this only bounds a failure
 QUEUE_CAPACITY = 4

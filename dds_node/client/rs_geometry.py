@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from dds_node.rs_types import check_enum, distortion, extrinsics, intrinsics
+from dds_node.client.rs_types import check_enum, distortion, extrinsics, intrinsics
 
 UNDISTORT_ITERATIONS = 10  # librealsense's fixed iteration count for the Brown-Conrady inverses
 

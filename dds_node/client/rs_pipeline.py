@@ -1,43 +1,11 @@
-"""pyrealsense2's API for the virtual camera, over Zenoh: ``import dds_node.client as rs`` and a script written for a
-RealSense runs with one more change, the endpoint.
-
-```python
-import dds_node.client as rs  # with a RealSense: import pyrealsense2 as rs
-
-pipeline = rs.pipeline(endpoint="tcp/127.0.0.1:7448", namespace="/camera")  # the node's default endpoint
-config = rs.config()
-config.enable_stream(rs.stream.depth, 640, 480, rs.format.z16, 30)
-config.enable_stream(rs.stream.infrared, 1, 640, 480, rs.format.y8, 30)
-profile = pipeline.start(config)  # RuntimeError "No device connected" if no camera answers within timeout_ms
-intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
-frames = pipeline.wait_for_frames(5000)  # RuntimeError("Frame didn't arrive within 5000")
-depth, ir = frames.get_depth_frame(), frames.get_infrared_frame(1)
-z = depth.get_distance(320, 240)  # metres, 0.0 where invalid; RuntimeError outside the image
-point = rs.rs2_deproject_pixel_to_point(intr, [320, 240], z)
-depth = rs.spatial_filter().process(rs.decimation_filter(2).process(depth))
-vertices = np.asanyarray(rs.pointcloud().calculate(depth).get_vertices()).view(np.float32).reshape(-1, 3)
-pipeline.stop()
-```
-
-What is librealsense's and what is written here:
-- the post-processing blocks (decimation, spatial, temporal, hole filling, threshold, disparity transform), the
-  colorizer and the point cloud are librealsense's own (pyrealsense2), fed through a software sensor
-  (``rs_bridge``): their options, ranges and outputs are the real ones;
-- ``align`` goes through the projection path here (``rs_align``): librealsense's drops rows and columns on this
-  camera's identical depth and IR intrinsics;
-- the pipeline, frames, profiles, device and the projection helpers (``rs2_deproject_pixel_to_point`` etc., the
-  formulas of librealsense's rsutil.h, tested against pyrealsense2's) are written here.
-
-Differences from pyrealsense2: the camera is found by its Zenoh endpoint and namespace (its serial number is the
-namespace, "camera"); ``enable_stream`` checks index, size and format against the camera's and takes the frame rate as
-a hint only; the streams are depth (z16, index 0) and infrared (y16 = round(I x 1000), or y8, index 1); ``get_data``
-gives numpy arrays. Buffers are bounded: ``queue_size`` framesets (default 1, the newest wins), and
-``get_dropped_frames`` counts every frame the consumer never saw (lost in transport or overwritten).
+"""The client's pipeline and config (pyrealsense2's ``rs.pipeline``, ``rs.config``): a Zenoh peer that connects to
+the node, assembles depth and IR of one stamp into a frameset and hands the newest ones out (``dds_node.client``).
 """
 
 from __future__ import annotations
 
 import atexit
+import json
 import threading
 import time
 from collections import OrderedDict, deque
@@ -45,67 +13,42 @@ from collections import OrderedDict, deque
 import numpy as np
 
 from dds_model.base.conventions import IR_PNG_SCALE
-from dds_node.frames import (
-    DEPTH_SCALE_M,
-    DepthFrame,
+from dds_node.client.frames import (
     FrameSet,
-    VideoFrame,
-    VideoStreamProfile,
     composite_frame,
     depth_frame,
-    disparity_frame,
-    frame,
-    frameset,
     intrinsics_from_camera_info,
-    points,
     video_frame,
     video_stream_profile,
 )
-from dds_node.messages import (
+from dds_node.client.rs_device import (
+    device,
+    pipeline_profile,
+)
+from dds_node.client.rs_types import (
+    camera_info,
+    check_enum,
+    format,
+    frame_metadata_value,
+    stream,
+)
+from dds_node.wire import (
     CAMERA_INFO,
     CAMERA_INFO_TOPIC,
+    DEFAULT_ENDPOINT,
     DEPTH_TOPIC,
     DIAGNOSTIC_ARRAY,
     DIAGNOSTICS_TOPIC,
     IMAGE,
     IR_TOPIC,
+    SampleInfo,
     deserialize,
     image_to_array,
+    peer_config,
     resolve_topic,
+    topic_key,
+    unpack_attachment,
 )
-from dds_node.rs_align import align
-from dds_node.rs_device import DepthSensor, Device, PipelineProfile, depth_sensor, device, pipeline_profile, sensor
-from dds_node.rs_filters import (
-    colorizer,
-    decimation_filter,
-    disparity_transform,
-    hole_filling_filter,
-    pointcloud,
-    processing_block,
-    spatial_filter,
-    temporal_filter,
-    threshold_filter,
-)
-from dds_node.rs_geometry import (
-    rs2_deproject_pixel_to_point,
-    rs2_fov,
-    rs2_project_point_to_pixel,
-    rs2_transform_point_to_point,
-)
-from dds_node.rs_types import (
-    camera_info,
-    check_enum,
-    distortion,
-    extrinsics,
-    format,
-    frame_metadata_value,
-    intrinsics,
-    option,
-    option_range,
-    stream,
-    timestamp_domain,
-)
-from dds_node.transport import DEFAULT_ENDPOINT, SampleInfo, client_config, topic_key, unpack_attachment
 
 DEFAULT_TIMEOUT_MS = 5000
 PENDING_STAMPS = 8  # framesets being assembled (depth waiting for its IR) kept at most
@@ -116,6 +59,19 @@ Y8_MAX = 255
 # scaled to 0..255 for I in 0..1 and clamped.
 STREAM_FORMATS = {stream.depth: (format.z16,), stream.infrared: (format.y16, format.y8)}
 STREAM_TOPICS = {stream.depth: DEPTH_TOPIC, stream.infrared: IR_TOPIC}
+# A lost or refused connection is retried with this backoff (ms): quick enough for a node restart in a test.
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
+def client_config(endpoint: str):
+    """Zenoh peer config that connects to the node at ``endpoint`` and keeps retrying (so a client that starts first,
+    or outlives a node restart, gets frames again); it listens nowhere."""
+    c = peer_config()
+    c.insert_json5("listen/endpoints", "[]")
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    c.insert_json5("connect/exit_on_failure", "false")
+    c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    return c
 
 
 def ir_to_y8(ir_u16: np.ndarray) -> np.ndarray:
@@ -428,60 +384,3 @@ class Pipeline:
 def _attachment(sample) -> bytes | None:
     att = sample.attachment
     return None if att is None else att.to_bytes()
-
-
-# pyrealsense2's lower-case names.
-pipeline = Pipeline
-config = Config
-
-__all__ = [
-    "DEFAULT_ENDPOINT",
-    "DEPTH_SCALE_M",
-    "Config",
-    "DepthFrame",
-    "DepthSensor",
-    "Device",
-    "FrameSet",
-    "Pipeline",
-    "PipelineProfile",
-    "VideoFrame",
-    "VideoStreamProfile",
-    "align",
-    "camera_info",
-    "colorizer",
-    "composite_frame",
-    "config",
-    "decimation_filter",
-    "depth_frame",
-    "depth_sensor",
-    "device",
-    "disparity_frame",
-    "disparity_transform",
-    "distortion",
-    "extrinsics",
-    "format",
-    "frame",
-    "frame_metadata_value",
-    "frameset",
-    "hole_filling_filter",
-    "intrinsics",
-    "option",
-    "option_range",
-    "pipeline",
-    "pipeline_profile",
-    "pointcloud",
-    "points",
-    "processing_block",
-    "rs2_deproject_pixel_to_point",
-    "rs2_fov",
-    "rs2_project_point_to_pixel",
-    "rs2_transform_point_to_point",
-    "sensor",
-    "spatial_filter",
-    "stream",
-    "temporal_filter",
-    "threshold_filter",
-    "timestamp_domain",
-    "video_frame",
-    "video_stream_profile",
-]

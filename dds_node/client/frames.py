@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from dds_model.base.conventions import MM_PER_M
-from dds_node.rs_types import (
+from dds_node.client.rs_types import (
     BYTES_PER_PIXEL,
     check_enum,
     distortion,
@@ -25,7 +25,7 @@ from dds_node.rs_types import (
     stream,
     timestamp_domain,
 )
-from dds_node.transport import SampleInfo
+from dds_node.wire import SampleInfo
 
 DEPTH_SCALE_M = 1.0 / MM_PER_M  # metres per depth unit (16UC1 millimetres)
 NS_PER_MS = 1_000_000

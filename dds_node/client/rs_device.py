@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from importlib import metadata
 
-from dds_node.frames import DEPTH_SCALE_M, video_stream_profile
-from dds_node.rs_types import STEREO_BASELINE_MM, Options, camera_info, check_enum, option, option_range, stream
+from dds_node.client.frames import DEPTH_SCALE_M, video_stream_profile
+from dds_node.client.rs_types import STEREO_BASELINE_MM, Options, camera_info, check_enum, option, option_range, stream
 
 DEVICE_NAME = "DDS Virtual Depth Camera"
 PRODUCT_ID = "DD50"  # not a USB product id: the virtual camera's own four hex digits

@@ -1,0 +1,119 @@
+"""What the node (the server) and its client agree on over the wire; the one module both import, importing neither.
+
+- Messages: ROS 2 types (``sensor_msgs/msg/Image`` ...) in ROS 2 CDR (little endian, with the 4-byte encapsulation
+  header), encoded and decoded with one rosbags type store; 16-bit images are ``16UC1`` depth (millimetres, 0 =
+  invalid, REP 118) or ``mono16`` IR (round(I x 1000)).
+- Topics (docs/node.md, "Topics"): relative names resolve under the namespace, absolute ones stay as they are.
+- Zenoh: a ROS topic maps to the key without its leading slash (``/camera/depth/image_rect_raw`` ->
+  ``camera/depth/image_rect_raw``); both ends are peers with multicast and gossip scouting off, so nothing is
+  discovered or announced beyond the configured endpoint (the node listens on it, the client connects to it).
+- Every sample carries a 24-byte little-endian attachment: frame number (uint64), stamp in ns (int64) and the node run's
+  id (uint64, random per start), so a client counts gaps and tells a restart from a drop without decoding the payload.
+
+The node's side (message builders, QoS, sinks) is in ``messages``, ``transport`` and ``sinks``; the client's
+(pyrealsense2's API) in ``dds_node.client``.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+from rosbags.typesys import Stores, get_typestore
+
+TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
+
+IMAGE = "sensor_msgs/msg/Image"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
+
+DEPTH_ENCODING = "16UC1"  # REP 118: uint16 millimetres, 0 = invalid
+IR_ENCODING = "mono16"  # IR as uint16 round(I * IR_PNG_SCALE), the capture folder's IR format
+BYTES_PER_U16 = 2
+
+DEPTH_TOPIC = "depth/image_rect_raw"
+CAMERA_INFO_TOPIC = "depth/camera_info"
+IR_TOPIC = "ir/image_raw"
+IR_CAMERA_INFO_TOPIC = "ir/camera_info"  # image_pipeline expects one camera_info beside each image topic
+POINTS_TOPIC = "depth/points"
+TF_STATIC_TOPIC = "/tf_static"
+TF_TOPIC = "/tf"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+# Not Zenoh's own default (7447): that is the ROS 2 Zenoh router's (rmw_zenohd) port, and a node there would refuse to
+# start on a machine running ROS 2 with rmw_zenoh.
+DEFAULT_ZENOH_PORT = 7448
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ZENOH_PORT}"
+ATTACHMENT = struct.Struct("<QqQ")
+
+
+def serialize(msg, typename: str) -> bytes:
+    """ROS 2 CDR bytes (little endian, with the encapsulation header) of a message."""
+    return bytes(TYPESTORE.serialize_cdr(msg, typename))
+
+
+def deserialize(data: bytes | memoryview, typename: str):
+    """The message object back from ROS 2 CDR bytes."""
+    return TYPESTORE.deserialize_cdr(bytes(data), typename)
+
+
+def image_to_array(msg) -> np.ndarray:
+    """(H, W) uint16 array from a 16-bit single-channel sensor_msgs/Image (either byte order).
+
+    Raises:
+        ValueError: for other encodings or a step that does not match.
+    """
+    if msg.encoding not in (DEPTH_ENCODING, IR_ENCODING):
+        raise ValueError(f"expected encoding {DEPTH_ENCODING} or {IR_ENCODING}, got {msg.encoding!r}")
+    if msg.step != msg.width * BYTES_PER_U16:
+        raise ValueError(f"step {msg.step} does not match width {msg.width} x {BYTES_PER_U16} bytes")
+    dtype = ">u2" if msg.is_bigendian else "<u2"
+    arr = np.frombuffer(np.asarray(msg.data, dtype=np.uint8).tobytes(), dtype=dtype)
+    return arr.reshape(msg.height, msg.width).astype(np.uint16)
+
+
+def resolve_topic(namespace: str, name: str) -> str:
+    """Full topic name: ``name`` if absolute, else ``namespace/name`` (namespace "/" gives "/name")."""
+    if name.startswith("/"):
+        return name
+    return f"{namespace.rstrip('/')}/{name}"
+
+
+def topic_key(topic: str) -> str:
+    """Zenoh key of a ROS topic name."""
+    return topic.strip("/")
+
+
+@dataclass(frozen=True)
+class SampleInfo:
+    """The attachment of one sample."""
+
+    frame_number: int  # 0-based, consecutive for one node run
+    stamp_ns: int  # the frame's stamp (same as its header)
+    run_id: int  # random per node start
+
+
+def pack_attachment(info: SampleInfo) -> bytes:
+    return ATTACHMENT.pack(info.frame_number, info.stamp_ns, info.run_id)
+
+
+def unpack_attachment(data: bytes | None) -> SampleInfo | None:
+    """The attachment back, or None when a sample has none (or not ours)."""
+    if data is None or len(data) != ATTACHMENT.size:
+        return None
+    return SampleInfo(*ATTACHMENT.unpack(data))
+
+
+def peer_config():
+    """Zenoh peer config with multicast and gossip scouting off; each end adds where it listens or connects."""
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps("peer"))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    return c
