@@ -1,13 +1,12 @@
-"""The node as a stock ROS 2 sees it: an independent Cyclone DDS subscriber (its own IDL structs with ROS 2's topic and
-type names, declared here, nothing imported from dds_node's transport) receives depth, camera_info and /tf from a
-running ``dds node``; a reliable, transient-local reader that joins late still gets /tf_static; the MCAP offers /tf
-and /diagnostics reliable, holds a z-up world and decodes with mcap-ros2-support's reader; a WebSocket client that asks
-for ``foxglove.websocket.v1`` (Foxglove's ws-protocol, Lichtblick) gets a depth message; and the node's sockets are
-on loopback.
+"""The node as a stock ROS 2 sees it: an independent Cyclone DDS subscriber (its own IDL structs, built in
+``tests/node/ros2_idl.py`` from ROS 2's message definitions, with ROS 2's topic and type names; nothing imported from
+dds_node's ROS 2 DDS writer) receives depth, camera_info and /tf from a running ``dds node``; a reliable,
+transient-local reader that joins late still gets /tf_static; the MCAP offers /tf and /diagnostics reliable, holds a
+z-up world and decodes with mcap-ros2-support's reader; a WebSocket client that asks for ``foxglove.websocket.v1``
+(Foxglove's ws-protocol, Lichtblick) gets a depth message; and the node's sockets are on loopback.
 
 Discovery stays on 127.0.0.1 (unicast, multicast off) on a random ROS domain, so that nothing here meets a ROS 2 graph
-on the machine, or a test running beside this one. (No ``from __future__ import annotations``: cyclonedds reads the
-IDL structs' annotations as objects.)
+on the machine, or a test running beside this one.
 """
 
 import base64
@@ -21,17 +20,13 @@ import struct
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
-import cyclonedds.idl.types as t
 import numpy as np
 import pytest
 import yaml
 from cyclonedds.core import Policy, Qos
 from cyclonedds.domain import Domain, DomainParticipant
-from cyclonedds.idl import IdlStruct
-from cyclonedds.idl.annotations import final
 from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
@@ -43,6 +38,8 @@ from dds_model.config import load_sensor, save_sensor
 from dds_node import messages as m
 from dds_node import wire as w
 from tests.conftest import KINECT, ROOT, free_port, small_kinect
+from tests.node import ros2_idl
+from tests.node.ros2_idl import CameraInfo, DiagnosticArray, Header, Image, PointCloud2, TFMessage
 
 DDS = Path(sys.executable).with_name("dds")
 STARTUP_S = 90.0  # the node imports torch and Mitsuba and builds its renderer first; the machine is shared
@@ -53,146 +50,6 @@ LOOPBACK_XML = f"""<CycloneDDS><Domain id="{DOMAIN_ID}"><General>
 <Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast></General>
 <Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>31</MaxAutoParticipantIndex>
 <Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"""
-
-
-# --- ROS 2's types as rosidl generates their IDL (module sensor_msgs::msg, DDS name sensor_msgs::msg::dds_::Image_)
-
-
-@final
-@dataclass
-class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
-    sec: t.int32
-    nanosec: t.uint32
-
-
-@final
-@dataclass
-class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
-    stamp: Time
-    frame_id: str
-
-
-@final
-@dataclass
-class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
-    header: Header
-    height: t.uint32
-    width: t.uint32
-    encoding: str
-    is_bigendian: t.uint8
-    step: t.uint32
-    data: t.sequence[t.uint8]
-
-
-@final
-@dataclass
-class RegionOfInterest(IdlStruct, typename="sensor_msgs::msg::dds_::RegionOfInterest_"):
-    x_offset: t.uint32
-    y_offset: t.uint32
-    height: t.uint32
-    width: t.uint32
-    do_rectify: bool
-
-
-@final
-@dataclass
-class CameraInfo(IdlStruct, typename="sensor_msgs::msg::dds_::CameraInfo_"):
-    header: Header
-    height: t.uint32
-    width: t.uint32
-    distortion_model: str
-    d: t.sequence[t.float64]
-    k: t.array[t.float64, 9]
-    r: t.array[t.float64, 9]
-    p: t.array[t.float64, 12]
-    binning_x: t.uint32
-    binning_y: t.uint32
-    roi: RegionOfInterest
-
-
-@final
-@dataclass
-class PointField(IdlStruct, typename="sensor_msgs::msg::dds_::PointField_"):
-    name: str
-    offset: t.uint32
-    datatype: t.uint8
-    count: t.uint32
-
-
-@final
-@dataclass
-class PointCloud2(IdlStruct, typename="sensor_msgs::msg::dds_::PointCloud2_"):
-    header: Header
-    height: t.uint32
-    width: t.uint32
-    fields: t.sequence[PointField]
-    is_bigendian: bool
-    point_step: t.uint32
-    row_step: t.uint32
-    data: t.sequence[t.uint8]
-    is_dense: bool
-
-
-@final
-@dataclass
-class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
-    x: t.float64
-    y: t.float64
-    z: t.float64
-
-
-@final
-@dataclass
-class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
-    x: t.float64
-    y: t.float64
-    z: t.float64
-    w: t.float64
-
-
-@final
-@dataclass
-class Transform(IdlStruct, typename="geometry_msgs::msg::dds_::Transform_"):
-    translation: Vector3
-    rotation: Quaternion
-
-
-@final
-@dataclass
-class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformStamped_"):
-    header: Header
-    child_frame_id: str
-    transform: Transform
-
-
-@final
-@dataclass
-class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
-    transforms: t.sequence[TransformStamped]
-
-
-@final
-@dataclass
-class KeyValue(IdlStruct, typename="diagnostic_msgs::msg::dds_::KeyValue_"):
-    key: str
-    value: str
-
-
-@final
-@dataclass
-class DiagnosticStatus(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticStatus_"):
-    level: t.byte
-    name: str
-    message: str
-    hardware_id: str
-    values: t.sequence[KeyValue]
-
-
-@final
-@dataclass
-class DiagnosticArray(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticArray_"):
-    header: Header
-    status: t.sequence[DiagnosticStatus]
 
 
 SENSOR_QOS = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(5))
@@ -374,6 +231,26 @@ def foxglove_depth(port: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------------------ tests
+
+
+def test_the_readers_idl_lays_out_plain_cdr_as_ros2_defines_it():
+    """The test's IDL (from the .msg definitions) against bytes written out by hand: XCDR1 little endian (encapsulation
+    0x0001), strings as a uint32 length with the NUL, 8-byte alignment for doubles, members in the .msg's order."""
+    tf = ros2_idl.struct("geometry_msgs/TransformStamped")
+    Time, Transform = ros2_idl.struct("builtin_interfaces/Time"), ros2_idl.struct("geometry_msgs/Transform")
+    v3, q = ros2_idl.struct("geometry_msgs/Vector3"), ros2_idl.struct("geometry_msgs/Quaternion")
+    msg = tf(
+        header=Header(stamp=Time(sec=1, nanosec=2), frame_id="w"),
+        child_frame_id="c",
+        transform=Transform(translation=v3(x=0.5, y=-1.0, z=2.0), rotation=q(x=0.0, y=0.0, z=0.0, w=1.0)),
+    )
+    body = struct.pack("<iII2s2xI2s2x7d", 1, 2, 2, b"w", 2, b"c", 0.5, -1.0, 2.0, 0.0, 0.0, 0.0, 1.0)
+    assert msg.serialize() == b"\x00\x01\x00\x00" + body
+    assert Image.__idl_typename__ == "sensor_msgs::msg::dds_::Image_"
+    assert (
+        list(CameraInfo.__annotations__)[-1] == "roi"
+        and "INT8" not in ros2_idl.struct("sensor_msgs/PointField").__annotations__
+    )
 
 
 def test_rosbags_cdr_is_what_cyclone_dds_writes_for_ros2_types():
