@@ -2,7 +2,7 @@
 
 Cyclone DDS binds its two receive sockets to the wildcard address whatever its configuration (its UDP transport
 hard-wires INADDR_ANY; eclipse-cyclonedds #1923, #2090), so a node with ``outputs.ros2`` would accept UDP from any
-host. The DDS participant therefore runs in a child process (``ros2dds_child``) started with this shim in
+host. The Cyclone DDS participant therefore runs in a child process (``ros2dds_child``) started with this shim in
 ``LD_PRELOAD``: a ``bind`` to 0.0.0.0 (or ::) becomes a bind to 127.0.0.1 (or ::1), same port; every other bind is
 passed on unchanged. The C source is compiled with the system's C compiler at first use into a per-user cache
 (``$XDG_CACHE_HOME/dds``, default ``~/.cache/dds``), keyed by the source's hash, written atomically.
@@ -59,7 +59,7 @@ def shim_library() -> Path:
     """The compiled shim (built on first use).
 
     Raises:
-        DDSError: no C compiler, or the build failed (the node cannot keep DDS on loopback without it).
+        DDSError: no C compiler, or the build failed (the node cannot keep ROS 2 DDS on loopback without it).
     """
     digest = hashlib.sha256(SOURCE.encode()).hexdigest()[:16]
     lib = cache_dir() / f"bind_loopback-{digest}.so"

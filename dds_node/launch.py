@@ -122,9 +122,9 @@ class ZenohOutput:
 
 @dataclass(frozen=True)
 class Ros2Output:
-    """Live publishing to ROS 2 over DDS (Cyclone DDS): rt/<topic>, ROS 2 type names and QoS; off unless asked."""
+    """Live publishing over ROS 2 DDS (Cyclone DDS): rt/<topic>, ROS 2 type names and QoS; off unless asked."""
 
-    enabled: bool = boolean("publish to ROS 2 over DDS (Cyclone DDS)" + ON_WHEN_GIVEN, False)
+    enabled: bool = boolean("publish over ROS 2 DDS (Cyclone DDS)" + ON_WHEN_GIVEN, False)
     domain_id: int = integer("the ROS_DOMAIN_ID", 0, lo=0, hi=MAX_DOMAIN_ID)
     peers: tuple[str, ...] = strings(f"1 to {MAX_PEERS} hosts discovery is sent to (unicast; multicast stays off); "
                                      "loopback unless allow_remote", (LOOPBACK_HOST,))  # fmt: skip
@@ -167,7 +167,7 @@ class Outputs:
     """What is published, and where."""
 
     zenoh: ZenohOutput = section("live over Zenoh", ZenohOutput)
-    ros2: Ros2Output = section("live over DDS, as ROS 2 sees it", Ros2Output)
+    ros2: Ros2Output = section("live over ROS 2 DDS, as a stock ROS 2 sees it", Ros2Output)
     mcap: McapOutput = section("a recording", McapOutput)
     foxglove: FoxgloveOutput = section("live viewing", FoxgloveOutput)
     ir: bool = boolean("publish ir/image_raw (and ir/camera_info)", True)

@@ -138,7 +138,7 @@ def _describe(cfg: LaunchConfig) -> str:
     if out.zenoh.enabled:
         parts.append(f"zenoh {out.zenoh.endpoint}")
     if out.ros2.enabled:
-        parts.append(f"ros2 dds domain {out.ros2.domain_id} (peers {', '.join(out.ros2.peers)})")
+        parts.append(f"ROS 2 DDS domain {out.ros2.domain_id} (peers {', '.join(out.ros2.peers)})")
     if out.mcap.enabled:
         parts.append(f"mcap {out.mcap.path}")
     if out.foxglove.enabled:

@@ -1,12 +1,13 @@
-"""ROS 2 over DDS (RTPS), without a ROS install: what a stock ROS 2 (rmw_cyclonedds or rmw_fastrtps) subscribes to.
+"""ROS 2 DDS (RTPS, through Cyclone DDS), without a ROS install: what a stock ROS 2 (rmw_cyclonedds or
+rmw_fastrtps) subscribes to.
 
-ROS 2's DDS mapping (rmw): topic ``/camera/depth/image_rect_raw`` is the DDS topic ``rt/camera/depth/image_rect_raw``,
-``sensor_msgs/msg/Image`` is the DDS type ``sensor_msgs::msg::dds_::Image_``, and the payload is XCDR1 (plain CDR,
-little endian, 4-byte encapsulation header): byte for byte the ROS 2 CDR the node already builds with rosbags
-(``messages.serialize``). The IDL structs below declare the types to Cyclone DDS (names, members, XTypes type
-information); the node writes its CDR bytes through them unchanged rather than rebuilding each message as IDL objects
-only to serialise it again (a 640 x 480 depth image would be a 614 400-element Python list per frame). That the
-bytes are what Cyclone itself produces from these structs is tested (tests/node/test_node_ros2.py).
+ROS 2's DDS mapping (rmw): topic ``/camera/depth/image_rect_raw`` is the ROS 2 DDS topic
+``rt/camera/depth/image_rect_raw``, ``sensor_msgs/msg/Image`` is the ROS 2 DDS type ``sensor_msgs::msg::dds_::Image_``,
+and the payload is XCDR1 (plain CDR, little endian, 4-byte encapsulation header): byte for byte the ROS 2 CDR the node
+already builds with rosbags (``wire.serialize``). The IDL structs below declare the types to Cyclone DDS (names,
+members, XTypes type information); the node writes its CDR bytes through them unchanged rather than rebuilding each
+message as IDL objects only to serialise it again (a 640 x 480 depth image would be a 614 400-element Python list per
+frame). That the bytes are what Cyclone DDS itself produces from these structs is tested (tests/node/test_node_ros2.py).
 
 Discovery is loopback-only unless the launch file widens it: the loopback interface, multicast off, SPDP sent by
 unicast to the peers (127.0.0.1 by default) on the ports of participant indices 0 .. ``MAX_PARTICIPANT_INDEX``.
@@ -38,7 +39,7 @@ MAX_PARTICIPANT_INDEX = 31  # unicast discovery reaches participants 0 .. 31 per
 MAX_BLOCKING_MS = 5
 
 
-# --- ROS 2 message types as DDS sees them (rosidl's IDL: same member names, order and types) -------------------
+# --- ROS 2 message types as ROS 2 DDS sees them (rosidl's IDL: same member names, order and types) -------------------
 
 
 @final
@@ -188,18 +189,18 @@ IDL_TYPES: dict[str, type[IdlStruct]] = {
 
 
 def dds_topic(topic: str) -> str:
-    """DDS topic of a ROS 2 topic: ``/camera/depth/image_rect_raw`` -> ``rt/camera/depth/image_rect_raw``."""
+    """ROS 2 DDS topic of a ROS 2 topic: ``/camera/depth/image_rect_raw`` -> ``rt/camera/depth/image_rect_raw``."""
     return f"{ROS_TOPIC_PREFIX}/{topic.lstrip('/')}"
 
 
 def dds_typename(typename: str) -> str:
-    """DDS type of a ROS 2 type: ``sensor_msgs/msg/Image`` -> ``sensor_msgs::msg::dds_::Image_``."""
+    """ROS 2 DDS type of a ROS 2 type: ``sensor_msgs/msg/Image`` -> ``sensor_msgs::msg::dds_::Image_``."""
     package, kind, name = typename.split("/")
     return f"{package}::{kind}::dds_::{name}_"
 
 
 def writer_qos(qos: TopicQos) -> Qos:
-    """Cyclone QoS of a topic's profile, with the XCDR1 representation ROS 2 exchanges."""
+    """Cyclone DDS QoS of a topic's profile, with the XCDR1 representation ROS 2 exchanges."""
     reliability = (
         Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=MAX_BLOCKING_MS))
         if qos.reliable
@@ -236,7 +237,7 @@ def domain_config(domain_id: int, peers: tuple[str, ...], *, loopback: bool = Tr
 
 
 class Ros2DdsWriter:
-    """One DDS participant with a writer per ROS 2 topic, writing ROS 2 CDR bytes as they are.
+    """One Cyclone DDS participant with a writer per ROS 2 topic, writing ROS 2 CDR bytes as they are.
 
     Raises:
         DDSException: when Cyclone refuses the configuration or cannot create its sockets.

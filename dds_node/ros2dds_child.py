@@ -1,4 +1,4 @@
-"""The node's DDS participant in a child process (``python -m dds_node.ros2dds_child``), started by
+"""The node's ROS 2 DDS participant (Cyclone DDS) in a child process (``python -m dds_node.ros2dds_child``), started by
 ``Ros2DdsProcess`` with the loopback bind shim preloaded (``bind_shim``) unless ``allow_remote``.
 
 Protocol, over the child's stdin / stdout, in ``multiprocessing.connection`` frames: the parent sends a JSON header
@@ -98,7 +98,7 @@ class Ros2DdsProcess:
         reply = self._reply(CHILD_START_TIMEOUT_S)
         if "error" in reply:
             self.close()
-            raise DDSError(f"cannot join DDS domain {domain_id}: {reply['error']}")
+            raise DDSError(f"cannot join ROS 2 DDS domain {domain_id}: {reply['error']}")
         self.pid = reply["pid"]
 
     def _reply(self, timeout_s: float) -> dict:
@@ -107,7 +107,7 @@ class Ros2DdsProcess:
                 return json.loads(self.conn_in.recv_bytes())
         except (EOFError, OSError):
             pass
-        return {"error": f"the DDS child process ended (exit {self.proc.poll()})"}
+        return {"error": f"the ROS 2 DDS child process ended (exit {self.proc.poll()})"}
 
     def add_topic(self, topic: str, typename: str, qos) -> None:
         _send(self.conn_out, {"op": "topic", "topic": topic, "typename": typename,

@@ -1,13 +1,13 @@
-"""Where the node's messages go: Zenoh and ROS 2 over DDS (live), MCAP (recording) and Foxglove WebSocket (viewing),
+"""Where the node's messages go: Zenoh and ROS 2 DDS (live), MCAP (recording) and Foxglove WebSocket (viewing),
 behind one interface.
 
 Each sink takes already serialised ROS 2 CDR messages; none of them queues without bound, and none waits for a consumer.
-DDS writers keep the last few samples of their topic's ROS 2 QoS (best effort for sensor data; a reliable writer gives
-up a sample after ``ros2dds.MAX_BLOCKING_MS`` rather than wait for a stalled reader). Every Zenoh publisher drops under
-congestion (the newest frame wins; /tf_static too: the node re-sends it every
-``status_period_s``, so a late or a dropping subscriber still gets it), Foxglove keeps ``backlog_messages`` per viewer,
-and MCAP holds at most one chunk in memory, written out when it reaches ``chunk_size_bytes`` or ``flush_period_s``,
-whichever comes first; with ``max_bytes`` / ``max_duration_s`` the file is finished before it passes either.
+ROS 2 DDS writers keep the last few samples of their topic's ROS 2 QoS (best effort for sensor data; a reliable writer
+gives up a sample after ``ros2dds.MAX_BLOCKING_MS`` rather than wait for a stalled reader). Every Zenoh publisher drops
+under congestion (the newest frame wins; /tf_static too: the node re-sends it every ``status_period_s``, so a late or a
+dropping subscriber still gets it), Foxglove keeps ``backlog_messages`` per viewer, and MCAP holds at most one chunk in
+memory, written out when it reaches ``chunk_size_bytes`` or ``flush_period_s``, whichever comes first; with
+``max_bytes`` / ``max_duration_s`` the file is finished before it passes either.
 """
 
 from __future__ import annotations
@@ -252,7 +252,7 @@ class McapSink(Sink):
 
 
 class Ros2DdsSink(Sink):
-    """ROS 2 over DDS: one Cyclone DDS participant, a writer per topic (``rt/<topic>``, ROS 2 type names and QoS), in
+    """ROS 2 DDS: one Cyclone DDS participant, a writer per topic (``rt/<topic>``, ROS 2 type names and QoS), in
     a child process (``ros2dds_child``) so that its sockets can be held to loopback.
 
     Raises:

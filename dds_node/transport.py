@@ -19,7 +19,8 @@ ROS2_ZENOH_ROUTER_PORT = 7447
 
 @dataclass(frozen=True)
 class TopicQos:
-    """A topic's ROS 2 QoS profile (what DDS offers live and what the MCAP records as ``offered_qos_profiles``)."""
+    """A topic's ROS 2 QoS profile (what the ROS 2 DDS output offers live and what the MCAP records as
+    ``offered_qos_profiles``)."""
 
     reliable: bool  # RELIABLE, else BEST_EFFORT
     transient_local: bool  # TRANSIENT_LOCAL (latched: a late reader gets the last sample), else VOLATILE

@@ -21,7 +21,7 @@ outputs:
   tf: true
   world_z_up: true              # /tf_static: world (z up, REP 103) -> scene (this file's y-down frame)
   zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7448}   # 7448: 7447 is the ROS 2 Zenoh router's
-  # ROS 2 over DDS: a stock ROS 2 on this machine sees /camera/... (ROS_DOMAIN_ID 0; discovery on 127.0.0.1 only,
+  # ROS 2 DDS: a stock ROS 2 on this machine sees /camera/... (ROS_DOMAIN_ID 0; discovery on 127.0.0.1 only,
   # see docs/node.md for the ROS 2 side's settings)
   ros2: {enabled: true, domain_id: 0, peers: [127.0.0.1]}
   mcap: {enabled: true, path: ../out/kinect_v1_demo.mcap, overwrite: true}

@@ -2,7 +2,7 @@
 
 The core (``dds simulate``, ``train``, ``export``, ``diagnose``, ``optimize``, ``noise-study``, ``stereo-eval``,
 ``bench``) needs only the base install. The rest needs an extra: ``node`` (``dds node``, ``dds recover``,
-``dds bench-node``; the ``dds_node`` package), ``ros`` (the node's ROS 2 over DDS output), ``dataset``
+``dds bench-node``; the ``dds_node`` package), ``ros`` (the node's ROS 2 DDS output), ``dataset``
 (``dds render-dataset``, ``dds bench-dataset``). The packages that need one call ``require`` before importing it, so
 a missing group is one line naming the extra to install (``MissingExtra``, a ``DDSError``: the CLI prints it and exits
 2), not an ImportError from deep inside a sink.

@@ -116,7 +116,7 @@ class WsClient:
 
 @pytest.fixture(scope="module")
 def participant():
-    """The test's own DDS participant: the subscriber a stock ROS 2 would be."""
+    """The test's own Cyclone DDS participant: the subscriber a stock ROS 2 would be."""
     domain = Domain(DOMAIN_ID, LOOPBACK_XML)
     dp = DomainParticipant(DOMAIN_ID)
     yield dp
