@@ -1,13 +1,12 @@
-"""The node as a stock ROS 2 sees it: an independent Cyclone DDS subscriber (its own IDL structs with ROS 2's topic and
-type names, declared here, nothing imported from dds_node's transport) receives depth, camera_info and /tf from a
-running ``dds node``; a reliable, transient-local reader that joins late still gets /tf_static; the MCAP offers /tf
-and /diagnostics reliable, holds a z-up world and decodes with mcap-ros2-support's reader; a WebSocket client that asks
-for ``foxglove.websocket.v1`` (Foxglove's ws-protocol, Lichtblick) gets a depth message; and the node's sockets are
-on loopback.
+"""The node as a stock ROS 2 sees it: an independent Cyclone DDS subscriber (its own IDL structs, built in
+``tests/node/ros2_idl.py`` from ROS 2's message definitions, with ROS 2's topic and type names; nothing imported from
+dds_node's ROS 2 DDS writer) receives depth, camera_info and /tf from a running ``dds node``; a reliable,
+transient-local reader that joins late still gets /tf_static; the MCAP offers /tf and /diagnostics reliable, holds a
+z-up world and decodes with mcap-ros2-support's reader; a WebSocket client that asks for ``foxglove.websocket.v1``
+(Foxglove's ws-protocol, Lichtblick) gets a depth message; and the node's sockets are on loopback.
 
 Discovery stays on 127.0.0.1 (unicast, multicast off) on a random ROS domain, so that nothing here meets a ROS 2 graph
-on the machine, or a test running beside this one. (No ``from __future__ import annotations``: cyclonedds reads the
-IDL structs' annotations as objects.)
+on the machine, or a test running beside this one.
 """
 
 import base64
@@ -21,17 +20,13 @@ import struct
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
-import cyclonedds.idl.types as t
 import numpy as np
 import pytest
 import yaml
 from cyclonedds.core import Policy, Qos
 from cyclonedds.domain import Domain, DomainParticipant
-from cyclonedds.idl import IdlStruct
-from cyclonedds.idl.annotations import final
 from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
@@ -41,7 +36,10 @@ from mcap_ros2.decoder import DecoderFactory
 from dds_model.base.conventions import quaternion_xyzw_to_matrix
 from dds_model.config import load_sensor, save_sensor
 from dds_node import messages as m
+from dds_node import wire as w
 from tests.conftest import KINECT, ROOT, free_port, small_kinect
+from tests.node import ros2_idl
+from tests.node.ros2_idl import CameraInfo, DiagnosticArray, Header, Image, PointCloud2, TFMessage
 
 DDS = Path(sys.executable).with_name("dds")
 STARTUP_S = 90.0  # the node imports torch and Mitsuba and builds its renderer first; the machine is shared
@@ -52,146 +50,6 @@ LOOPBACK_XML = f"""<CycloneDDS><Domain id="{DOMAIN_ID}"><General>
 <Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast></General>
 <Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>31</MaxAutoParticipantIndex>
 <Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"""
-
-
-# --- ROS 2's types as rosidl generates their IDL (module sensor_msgs::msg, DDS name sensor_msgs::msg::dds_::Image_)
-
-
-@final
-@dataclass
-class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
-    sec: t.int32
-    nanosec: t.uint32
-
-
-@final
-@dataclass
-class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
-    stamp: Time
-    frame_id: str
-
-
-@final
-@dataclass
-class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
-    header: Header
-    height: t.uint32
-    width: t.uint32
-    encoding: str
-    is_bigendian: t.uint8
-    step: t.uint32
-    data: t.sequence[t.uint8]
-
-
-@final
-@dataclass
-class RegionOfInterest(IdlStruct, typename="sensor_msgs::msg::dds_::RegionOfInterest_"):
-    x_offset: t.uint32
-    y_offset: t.uint32
-    height: t.uint32
-    width: t.uint32
-    do_rectify: bool
-
-
-@final
-@dataclass
-class CameraInfo(IdlStruct, typename="sensor_msgs::msg::dds_::CameraInfo_"):
-    header: Header
-    height: t.uint32
-    width: t.uint32
-    distortion_model: str
-    d: t.sequence[t.float64]
-    k: t.array[t.float64, 9]
-    r: t.array[t.float64, 9]
-    p: t.array[t.float64, 12]
-    binning_x: t.uint32
-    binning_y: t.uint32
-    roi: RegionOfInterest
-
-
-@final
-@dataclass
-class PointField(IdlStruct, typename="sensor_msgs::msg::dds_::PointField_"):
-    name: str
-    offset: t.uint32
-    datatype: t.uint8
-    count: t.uint32
-
-
-@final
-@dataclass
-class PointCloud2(IdlStruct, typename="sensor_msgs::msg::dds_::PointCloud2_"):
-    header: Header
-    height: t.uint32
-    width: t.uint32
-    fields: t.sequence[PointField]
-    is_bigendian: bool
-    point_step: t.uint32
-    row_step: t.uint32
-    data: t.sequence[t.uint8]
-    is_dense: bool
-
-
-@final
-@dataclass
-class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
-    x: t.float64
-    y: t.float64
-    z: t.float64
-
-
-@final
-@dataclass
-class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
-    x: t.float64
-    y: t.float64
-    z: t.float64
-    w: t.float64
-
-
-@final
-@dataclass
-class Transform(IdlStruct, typename="geometry_msgs::msg::dds_::Transform_"):
-    translation: Vector3
-    rotation: Quaternion
-
-
-@final
-@dataclass
-class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformStamped_"):
-    header: Header
-    child_frame_id: str
-    transform: Transform
-
-
-@final
-@dataclass
-class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
-    transforms: t.sequence[TransformStamped]
-
-
-@final
-@dataclass
-class KeyValue(IdlStruct, typename="diagnostic_msgs::msg::dds_::KeyValue_"):
-    key: str
-    value: str
-
-
-@final
-@dataclass
-class DiagnosticStatus(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticStatus_"):
-    level: t.byte
-    name: str
-    message: str
-    hardware_id: str
-    values: t.sequence[KeyValue]
-
-
-@final
-@dataclass
-class DiagnosticArray(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticArray_"):
-    header: Header
-    status: t.sequence[DiagnosticStatus]
 
 
 SENSOR_QOS = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(5))
@@ -258,7 +116,7 @@ class WsClient:
 
 @pytest.fixture(scope="module")
 def participant():
-    """The test's own DDS participant: the subscriber a stock ROS 2 would be."""
+    """The test's own Cyclone DDS participant: the subscriber a stock ROS 2 would be."""
     domain = Domain(DOMAIN_ID, LOOPBACK_XML)
     dp = DomainParticipant(DOMAIN_ID)
     yield dp
@@ -375,6 +233,26 @@ def foxglove_depth(port: int) -> dict:
 # ------------------------------------------------------------------------------------------------------------ tests
 
 
+def test_the_readers_idl_lays_out_plain_cdr_as_ros2_defines_it():
+    """The test's IDL (from the .msg definitions) against bytes written out by hand: XCDR1 little endian (encapsulation
+    0x0001), strings as a uint32 length with the NUL, 8-byte alignment for doubles, members in the .msg's order."""
+    tf = ros2_idl.struct("geometry_msgs/TransformStamped")
+    Time, Transform = ros2_idl.struct("builtin_interfaces/Time"), ros2_idl.struct("geometry_msgs/Transform")
+    v3, q = ros2_idl.struct("geometry_msgs/Vector3"), ros2_idl.struct("geometry_msgs/Quaternion")
+    msg = tf(
+        header=Header(stamp=Time(sec=1, nanosec=2), frame_id="w"),
+        child_frame_id="c",
+        transform=Transform(translation=v3(x=0.5, y=-1.0, z=2.0), rotation=q(x=0.0, y=0.0, z=0.0, w=1.0)),
+    )
+    body = struct.pack("<iII2s2xI2s2x7d", 1, 2, 2, b"w", 2, b"c", 0.5, -1.0, 2.0, 0.0, 0.0, 0.0, 1.0)
+    assert msg.serialize() == b"\x00\x01\x00\x00" + body
+    assert Image.__idl_typename__ == "sensor_msgs::msg::dds_::Image_"
+    assert (
+        list(CameraInfo.__annotations__)[-1] == "roi"
+        and "INT8" not in ros2_idl.struct("sensor_msgs/PointField").__annotations__
+    )
+
+
 def test_rosbags_cdr_is_what_cyclone_dds_writes_for_ros2_types():
     """The node's payloads (rosbags CDR) are byte for byte what Cyclone DDS serialises from ROS 2's IDL types, and
     Cyclone decodes them into the message's fields."""
@@ -389,15 +267,15 @@ def test_rosbags_cdr_is_what_cyclone_dds_writes_for_ros2_types():
         DiagnosticArray: m.diagnostics(m.RateReport(30.0, 12.5, 40, 3), stamp),
     }
     for idl, msg in msgs.items():
-        cdr = m.serialize(msg, msg.__msgtype__)
+        cdr = w.serialize(msg, msg.__msgtype__)
         back = idl.deserialize(cdr)
         assert back.serialize() == cdr, idl
-    img = Image.deserialize(m.serialize(msgs[Image], m.IMAGE))
+    img = Image.deserialize(w.serialize(msgs[Image], w.IMAGE))
     assert (img.height, img.width, img.encoding, img.step, stamp_ns(img.header)) == (48, 64, "16UC1", 128, stamp)
     assert np.array_equal(np.frombuffer(bytes(img.data), "<u2").reshape(48, 64), depth)
-    info = CameraInfo.deserialize(m.serialize(msgs[CameraInfo], m.CAMERA_INFO))
+    info = CameraInfo.deserialize(w.serialize(msgs[CameraInfo], w.CAMERA_INFO))
     assert np.allclose(info.k, msgs[CameraInfo].k) and info.distortion_model == "plumb_bob"
-    diag = DiagnosticArray.deserialize(m.serialize(msgs[DiagnosticArray], m.DIAGNOSTIC_ARRAY))
+    diag = DiagnosticArray.deserialize(w.serialize(msgs[DiagnosticArray], w.DIAGNOSTIC_ARRAY))
     assert {kv.key: kv.value for kv in diag.status[0].values}["achieved_fps"] == "12.500"
 
 
@@ -427,7 +305,7 @@ def test_a_ros2_subscriber_gets_depth_camera_info_and_tf_with_equal_stamps(run):
     # What DDS delivered is what the MCAP recorded for the same stamp.
     with open(run["dir"] / "rec.mcap", "rb") as fh:
         recorded = {m.stamp_to_ns(msg.header.stamp): msg for msg in
-                    (m.deserialize(r.data, s.name) for s, c, r in make_reader(fh).iter_messages(
+                    (w.deserialize(r.data, s.name) for s, c, r in make_reader(fh).iter_messages(
                         topics=["/camera/depth/image_rect_raw"]))}  # fmt: skip
     for st in common:
         assert np.array_equal(np.frombuffer(bytes(depth[st].data), np.uint8), recorded[st].data)
@@ -475,9 +353,9 @@ def test_mcap_offers_tf_reliable_has_a_z_up_world_and_decodes_with_mcap_ros2(run
 def test_foxglove_ws_protocol_subprotocol_is_accepted_and_gets_depth(run):
     ws = run["ws"]
     assert " 101 " in ws["status"] + " " and ws["protocol"] == "foxglove.websocket.v1", ws
-    assert ws["channel"]["schemaName"] == m.IMAGE and ws["channel"]["encoding"] == "cdr"
+    assert ws["channel"]["schemaName"] == w.IMAGE and ws["channel"]["encoding"] == "cdr"
     sub, log_time, payload = ws["message"]
-    img = m.deserialize(payload, m.IMAGE)
+    img = w.deserialize(payload, w.IMAGE)
     assert sub == 7 and (img.width, img.height, img.encoding) == (64, 48, "16UC1")
     assert m.stamp_to_ns(img.header.stamp) == log_time
 
