@@ -26,10 +26,12 @@ Structures (all on the held-out pixels of the comparison mask, every ``PIXEL_STR
   the dimmest tenth of a dark room, 0.13 against 0.02 in the next), and above it by at most 0.01, against 0.07 ..
   0.13 with a hidden IR noise or ambient light and 0.04 .. 0.2 with a 1 px blur at 640 x 480;
 - ``spread``: |log| of the ratio of the measured and simulated depth's pixel-to-pixel spread (the MAD of the
-  difference of horizontal neighbours, less the noise-free depth's). Reported, but no extension is named for it:
-  another device's matcher makes it with nothing hidden (e^1.0 at mid contrast on the same captures, its sub-pixel
-  error) more than a hidden IR effect changes it (e^0.04 .. e^0.5), so an IR effect that lowers it may only be
-  absorbing that matcher's noise (a proper score rewards extra noise where the mean is wrong).
+  difference of horizontal neighbours, less the noise-free depth's), the fine-grained noise an IR effect changes. A
+  candidate removes it only where it closes it (leaves less than MIN_SPREAD_LOG); a partial reduction counts as
+  none. Another device's matcher makes a spread gap with nothing hidden (e^0.73 .. e^0.76 on the independent
+  simulator's nothing-hidden captures, its sub-pixel error), and any added IR noise narrows such a gap without
+  closing it (a proper score rewards extra noise where the mean is wrong: a blur took 30 and 66 % of it, leaving
+  e^0.26 and more); a hidden IR effect of the project's own simulator is closed to e^0.013 (ambient light, 93 %).
 
 A structure the reference model's residual hardly has (below ``MIN_STRUCTURE`` of what it would need to be seen)
 cannot be removed, so its share is None.
@@ -96,11 +98,14 @@ class Structure:
 
 def removed(before: Structure, after: Structure, names) -> dict[str, float | None]:
     """The share of each structure in ``names`` that ``after`` removes from ``before`` (1: all of it; negative: it
-    added some), None where ``before`` does not have it."""
+    added some), None where ``before`` does not have it; the spread's only where ``after`` closes it, else at most 0."""
     out = {}
     for name in names:
         b = before.size(name)
-        out[name] = round(1.0 - after.size(name) / b, 3) if before.present(name) and b > 0 else None
+        share = round(1.0 - after.size(name) / b, 3) if before.present(name) and b > 0 else None
+        if name == "spread" and share is not None and after.present(name):
+            share = min(share, 0.0)  # narrowed, not closed: see the module doc
+        out[name] = share
     return out
 
 

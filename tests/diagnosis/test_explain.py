@@ -154,3 +154,13 @@ def test_holes_are_failures_where_the_ir_contrast_is_not_the_lowest():
     depth, valid = noisy(plane(), 3)
     valid = valid & torch.from_numpy(rng.random(valid.shape) >= 0.15)
     assert explain.removed(nominal, structure_of(data, (depth, valid)), ["holes"])["holes"] > 0.8
+
+
+def test_a_spread_gap_narrowed_but_not_closed_is_not_removed():
+    """Noise added to a model whose data is noisier for another reason (another matcher's sub-pixel error) narrows
+    the spread gap without closing it: that is not the spread explained."""
+    obs = observed(noisy(plane(), 0, draws=1, sigma=0.004)[0])
+    nominal = structure_of(obs, noisy(plane(), 1, sigma=0.001))
+    half = structure_of(obs, noisy(plane(), 2, sigma=0.002))
+    assert half.present("spread") and half.spread < nominal.spread, (half.as_dict(), nominal.as_dict())
+    assert explain.removed(nominal, half, ["spread"])["spread"] <= 0.0

@@ -18,7 +18,7 @@ from dds_model.sim.extensions.base import Extension, StageContext, register
 class AmbientIR(Extension):
     name = "ambient_ir"
     stage = "ir"
-    explains = ("holes",)  # not the spread: diagnosis/explain.py says why
+    explains = ("holes", "spread")
     order = 1
 
     def forward(self, ir: torch.Tensor, valid, ctx: StageContext) -> torch.Tensor:

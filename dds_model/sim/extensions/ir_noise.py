@@ -25,7 +25,7 @@ SATURATION_SHARPNESS = 5.0  # per count: the soft clip is within ln(2) / 5 = 0.1
 class IRNoise(Extension):
     name = "ir_noise"
     stage = "ir"
-    explains = ("holes",)  # not the spread: diagnosis/explain.py says why
+    explains = ("holes", "spread")
     order = 2
 
     def forward(self, ir: torch.Tensor, valid, ctx: StageContext) -> torch.Tensor:

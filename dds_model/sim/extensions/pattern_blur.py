@@ -19,7 +19,7 @@ KERNEL_RADIUS_PX = 4  # fixed support, so sigma stays differentiable; covers sig
 class PatternBlur(Extension):
     name = "pattern_blur"
     stage = "ir"
-    explains = ("holes",)  # not the spread: diagnosis/explain.py says why
+    explains = ("holes", "spread")
     order = 0
 
     def kernel(self, dtype: torch.dtype) -> torch.Tensor:
