@@ -20,7 +20,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--object",
         action="append",
-        help="the object to move (default: the scene's only object); pose-from-scan: repeat it for several",
+        help="the object to move (default: the scene's only object); pose-from-scan: repeat it for several, or "
+        "'all' for every movable object (every object that is not a plane)",
     )
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per task)")
     p.add_argument(

@@ -70,6 +70,7 @@ TRAIN_SEED_OFFSET = 1000
 HOLE_WEIGHT_M = 0.2  # metres of loss per unit of mean ZNCC deficit below min_zncc + HOLE_MARGIN
 HOLE_MARGIN = 0.05
 PATTERN_PNG_MAX = 65535
+ALL_OBJECTS = "all"  # pose-from-scan's --object all: every movable object (movable_indices)
 RESIDUAL_INLIER_M = 0.05  # pose-from-scan's report: pixels within this of the fitted surface are its inliers
 
 
@@ -88,6 +89,13 @@ class Problem:
     indices: tuple[int, ...] = ()  # pose-from-scan: every object to move (index first)
     truths: tuple = ()  # pose-from-scan: each one's true pose, or None
     inputs: tuple[Path, ...] = ()  # the files read besides the sensor's and scene's (the capture folder's)
+
+
+def movable_indices(scene: SceneConfig) -> tuple[int, ...]:
+    """The objects ``--object all`` fits: every object that is not a plane primitive (a plane is the static
+    background: a wall, a floor; the scene format has no flag for it). A table modelled as a box counts as movable;
+    name the objects to fit instead when it should stay."""
+    return tuple(i for i, o in enumerate(scene.objects) if o.primitive != "plane")
 
 
 def object_index(scene: SceneConfig, name: str | None) -> int:
@@ -334,6 +342,15 @@ def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_n
         raise DDSError(f"--object: task {task} moves one object, got {len(names)}")
     if len(set(names)) != len(names):
         raise DDSError("--object: an object is named twice")
+    if ALL_OBJECTS in names and ALL_OBJECTS not in (o.name for o in scene.objects):
+        if task != "pose-from-scan":
+            raise DDSError(f"--object: {ALL_OBJECTS} is for task pose-from-scan; task {task} moves one object")
+        if len(names) > 1:
+            raise DDSError(f"--object: {ALL_OBJECTS} names every movable object; give it alone")
+        names = [scene.objects[i].name for i in movable_indices(scene)]
+        if not names:
+            raise ConfigError(scene.source, "objects", f"--object {ALL_OBJECTS}: no movable object (every object "
+                              "is a plane, the static background); name one with --object NAME")  # fmt: skip
     indices = tuple(object_index(scene, n) for n in names)
     index = indices[0]
     rotation, translation = torch.eye(3), torch.zeros(3)

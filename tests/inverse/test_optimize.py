@@ -228,6 +228,8 @@ def test_pattern_for_scene_cuts_the_error_on_held_out_tilts(tmp_path, kinect_pap
         (["--task", "pose-for-precision", "--object", "box", "--object", "wall"], "--object: task pose-for"),
         (["--task", "pose-from-scan", "--object", "box", "--object", "box", "--capture", "CAP"], "named twice"),
         (["--task", "pose-for-precision"], "--object: the scene has 2 objects"),
+        (["--task", "pose-for-precision", "--object", "all"], "--object: all is for task pose-from-scan"),
+        (["--task", "pose-from-scan", "--object", "all", "--object", "box", "--capture", "CAP"], "give it alone"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(scan, tmp_path, capsys, extra, message):
@@ -237,4 +239,19 @@ def test_bad_input_is_one_line_and_exit_2(scan, tmp_path, capsys, extra, message
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_object_all_without_a_movable_object_is_one_line_and_exit_2(scan, tmp_path, capsys):
+    """``--object all`` on a scene whose only object is a plane (the static background): nothing to fit."""
+    scene = yaml.safe_load((scan / "wrong.yaml").read_text())
+    scene["objects"] = [o for o in scene["objects"] if o.get("primitive") == "plane"]
+    assert scene["objects"]
+    (tmp_path / "planes.yaml").write_text(yaml.safe_dump(scene))
+    args = ["optimize", "--sensor", str(scan / "sensor.yaml"), "--scene", str(tmp_path / "planes.yaml"),
+            "--task", "pose-from-scan", "--capture", str(scan / "cap"), "--object", "all",
+            "--out", str(tmp_path / "o")]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "planes.yaml: objects:" in err and "no movable object" in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "o").exists()

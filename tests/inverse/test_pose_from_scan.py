@@ -82,8 +82,10 @@ def test_a_start_60_deg_off_without_the_global_stage_is_reported_and_not_made_wo
     assert sc.pose_errors(case, *sc.fitted_pose(out))[1] > 10.0  # not found (so the flag is the truth)
 
 
-def test_two_objects_at_once(sensor_file, tmp_path):
-    """A box and the bracket on one wall, both started off (5 cm / 10 deg): each gets its own pose."""
+@pytest.mark.parametrize("objects", [["--object", "box", "--object", "bracket"], ["--object", "all"]])
+def test_two_objects_at_once(sensor_file, tmp_path, objects):
+    """A box and the bracket on one wall, both started off (5 cm / 10 deg): each gets its own pose, named one by
+    one or as ``--object all`` (every object but the wall, a plane)."""
     rb, tb = sc.rpy_matrix((10.0, 30.0, 5.0)), np.array([-0.17, -0.02, 0.85])
     rk, tk = sc.rpy_matrix((15.0, -30.0, 10.0)), np.array([0.17, 0.0, 0.8])
     mesh = tmp_path / "bracket.ply"
@@ -107,8 +109,8 @@ def test_two_objects_at_once(sensor_file, tmp_path):
                  "--out", str(tmp_path / "cap"), "--seed", str(sc.SCAN_SEED)]) == 0  # fmt: skip
     out = tmp_path / "fit"
     assert main(["optimize", "--sensor", str(sensor_file), "--scene", str(tmp_path / "start.yaml"), "--task",
-                 "pose-from-scan", "--capture", str(tmp_path / "cap"), "--object", "box", "--object", "bracket",
-                 "--out", str(out), "--no-global"]) == 0  # fmt: skip
+                 "pose-from-scan", "--capture", str(tmp_path / "cap"), *objects, "--out", str(out),
+                 "--no-global"]) == 0  # fmt: skip
     r = json.loads((out / "result.json").read_text())
     assert set(r["objects"]) == {"box", "bracket"}
     for name, e in r["objects"].items():
