@@ -8,6 +8,7 @@ from dds_model.cli.common import SENSOR_HELP, options, sensor_file
 
 # dds_model.inverse.optimize.TASKS, without importing torch (tests/cli/test_help.py holds them equal).
 TASKS = ("pose-for-precision", "pattern-for-scene", "pose-from-scan")
+INITIALS = ("file", "icp")  # dds_model.inverse.optimize.INITIALS
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -36,6 +37,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--no-global",
         action="store_true",
         help="pose-from-scan: no global stage over the rotation (a local descent from the start only)",
+    )
+    p.add_argument(
+        "--initial",
+        choices=INITIALS,
+        default="file",
+        help="pose-from-scan: 'icp' adds an open3d point-to-plane ICP start to the global stage's candidates "
+        "(the lowest loss still wins; result.json's start_won says which did)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     return p

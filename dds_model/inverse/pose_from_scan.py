@@ -3,7 +3,8 @@
 Stages, each from the best poses of the one before (the start's own are always among the candidates, so the written
 poses are never worse than the start by the final loss):
 
-1. global (unless ``global_search`` is off): short descents from each object's start turned about its axes;
+1. global (unless ``global_search`` is off): short descents from each object's start turned about its axes, and
+   (``initial`` "icp") from open3d's ICP start;
 2. geometry: ``steps`` Gauss-Newton steps against the measured depth, the ray-traced depth as the model;
 3. sensor: ``SENSOR_ROUNDS`` rounds against the measurement less the simulated sensor's predicted error at the
    current poses (the block matcher's edge fattening, the depth lattice, the slope bias: the simulator's knowledge
@@ -25,8 +26,10 @@ SENSOR_ROUNDS = 2
 SENSOR_STEPS = 10
 
 
-def fit_pose_from_scan(problem, indices, steps: int, seed: int, global_search: bool = True, pipe=None):
-    """Fit the objects ``indices`` of ``problem`` (optimize.Problem) to its measured frame.
+def fit_pose_from_scan(problem, indices, steps: int, seed: int, global_search: bool = True, pipe=None,
+                       initial: str = "file"):  # fmt: skip
+    """Fit the objects ``indices`` of ``problem`` (optimize.Problem) to its measured frame. ``initial`` "icp": an
+    open3d ICP start is one more candidate of the global stage (with ``global_search`` off, the only other one).
 
     Returns:
         (poses: Poses, history rows, before map, after map (H, W) model - measured metres, evals dict, extras dict).
@@ -36,11 +39,12 @@ def fit_pose_from_scan(problem, indices, steps: int, seed: int, global_search: b
     start = Poses.identity(indices)
     before_loss = fit.sensor_loss(start)
     start_geometry, first_render = fit.loss(start)
-    extras: dict = {"global_stage": []}
+    extras: dict = {"initial": initial, "global_stage": [], "start_won": {}}
     poses = start
-    # A plane's turns about its axes are the same plane or a far one: no global stage for planes.
-    if global_search and any(ms.config.objects[i].primitive != "plane" for i in indices):
-        poses, extras["global_stage"] = fit.global_stage(start)
+    # A plane's turns about its axes are the same plane or a far one: no turns for planes.
+    turns = global_search and any(ms.config.objects[i].primitive != "plane" for i in indices)
+    if turns or initial == "icp":
+        poses, extras["global_stage"], extras["start_won"] = fit.global_stage(start, turns, initial == "icp")
     local = fit.descend(poses, steps, label="geometry")
     history = local.history
     best, rows = fit.sensor_stage(local.poses, SENSOR_ROUNDS, SENSOR_STEPS)

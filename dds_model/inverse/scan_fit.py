@@ -51,6 +51,9 @@ GOF_SEED_OFFSET = 100  # goodness: the simulated scan's noise seed, past the mod
 GOF_RATIO = 3.0  # converged: an object's loss at most this times the loss a correct fit would have (goodness)
 SENSOR_DRAWS = 2  # noise draws averaged for the simulated sensor's depth
 MIN_STEP_DEG, MIN_STEP_M = 0.005, 2e-5  # a step below both ends the descent
+ICP_POINTS, ICP_DISTANCE_M, ICP_ITERATIONS = 5000, 0.1, 60  # icp_start: model points, correspondence distance, steps
+ICP_MIN_FITNESS = 0.5  # icp_start: the share of scan points within ICP_DISTANCE_M of the model at ICP's end, at least
+ICP_MIN_POINTS = 10  # icp_start: unexplained scan points near the object, at least
 
 
 def rotation_exp(omega: np.ndarray) -> np.ndarray:
@@ -409,34 +412,94 @@ class ScanFit:
                         f"{prefix}d_tx_m": t[0], f"{prefix}d_ty_m": t[1], f"{prefix}d_tz_m": t[2]})  # fmt: skip
         return row
 
-    def global_stage(self, poses: Poses) -> tuple[Poses, list[dict]]:
+    def global_stage(self, poses: Poses, turns: bool = True, icp: bool = False) -> tuple[Poses, list[dict], dict]:
         """Each fitted object in turn (the others held): a translation start, the file's or the one that puts the
         object's visible centroid on the centroid of the unexplained scan points near it, whichever a short descent
-        fits better; then short descents from it turned about each of the object's axes by GLOBAL_ANGLES_DEG. The
-        lowest loss wins; a near tie (GLOBAL_TIE) goes to the smaller turn."""
-        rows = []
+        fits better; then short descents from it turned about each of the object's axes by GLOBAL_ANGLES_DEG
+        (``turns``); with ``icp``, one more from ``icp_start``. The lowest loss wins (among the candidates that
+        leave the object in sight); a near tie (GLOBAL_TIE) goes to the smaller turn from the start. Without
+        ``turns``: the file's start and ICP's only, and the winner's start (not its short descent) is returned.
+        Returns the poses, a row per candidate and, per object name, the winning candidate's label ("file",
+        "centroid", "turned y 45", "icp")."""
+        rows, won = [], {}
         for i in self.indices:
             name = self.ms.config.objects[i].name
-            shifted = poses.copy()
-            shifted.translation[i] = poses.translation[i] + self._centroid_shift(poses, i)
-            fits = [self._descend_one(p, i) for p in (poses, shifted)]
+            starts = [poses]
+            if turns:
+                starts.append(poses.copy())
+                starts[1].translation[i] = poses.translation[i] + self._centroid_shift(poses, i)
+            fits = [self._descend_one(p, i) for p in starts]
             rows += [{"object": name, "start": s, "axis": "", "turn_deg": 0.0, "loss": f.loss}
-                     for s, f in zip(("file", "centroid"), fits, strict=True)]  # fmt: skip
-            base = poses if fits[0].loss <= fits[1].loss else shifted
-            tried = [(min(f.loss for f in fits), 0.0, min(fits, key=lambda f: f.loss).poses)]
+                     for s, f in zip(("file", "centroid"), fits, strict=False)]  # fmt: skip
+            k = min(range(len(fits)), key=lambda j: (fits[j].loss, j))
+            base = starts[k]
+            # (loss, turn, the short descent's end, label, its start)
+            tried = [(fits[k].loss, 0.0, fits[k].poses, ("file", "centroid")[k], base)]
             r_file = _file_rotation(self.ms, i)
-            for axis in range(3):
+            for axis in range(3 if turns else 0):
                 for angle in GLOBAL_ANGLES_DEG:
                     start = base.copy()
                     start.rotation[i] = base.rotation[i] @ r_file @ rotation_exp(_axis(axis, angle)) @ r_file.T
                     fit = self._descend_one(start, i)
-                    tried.append((fit.loss, abs(angle), fit.poses))
+                    tried.append((fit.loss, abs(angle), fit.poses, f"turned {'xyz'[axis]} {angle:g}", start))
                     rows.append({"object": name, "start": "turned", "axis": "xyz"[axis], "turn_deg": angle,
                                  "loss": fit.loss})  # fmt: skip
+            if icp:
+                start, why = self.icp_start(poses, i)
+                if start is None:
+                    rows.append({"object": name, "start": "icp", "axis": "", "turn_deg": None, "loss": None,
+                                 "rejected": why})  # fmt: skip
+                else:
+                    turn = _turn_deg(start.rotation[i] @ poses.rotation[i].T)
+                    fit = self._descend_one(start, i)
+                    tried.append((fit.loss, turn, fit.poses, "icp", start))
+                    rows.append({"object": name, "start": "icp", "axis": "", "turn_deg": turn, "loss": fit.loss})
+            # A candidate that moved the object out of sight explains nothing of it (its loss can still be lower
+            # than a poor fit's: the object's scan pixels then cost what they cost anyway).
+            seen = [t for t in tried if (self.loss(t[2])[1].object_id == i).any()]
+            tried = seen or tried[:1]
             best = min(t[0] for t in tried)
             tied = [t for t in tried if t[0] <= best * (1 + GLOBAL_TIE) + 1e-4]
-            poses = min(tied, key=lambda t: (t[1], t[0]))[2]
-        return poses, rows
+            _, _, end, won[name], begin = min(tied, key=lambda t: (t[1], t[0]))
+            # Without the turns (--no-global), the local descent starts from the winner's start: the file's start
+            # winning gives the same fit as without ICP.
+            poses = end if turns else begin
+        return poses, rows, won
+
+    def icp_start(self, poses: Poses, i: int) -> tuple[Poses | None, str]:
+        """open3d's point-to-plane ICP of object ``i`` from ``poses``: the unexplained scan points near it (the
+        source) against ICP_POINTS points sampled on its model at ``poses`` (the target, its faces' normals),
+        ICP_DISTANCE_M correspondences, ICP_ITERATIONS iterations; the transform found, inverted, moves the model
+        onto the scan. A start for the global stage, never the answer by itself. (None, why) when there is nothing
+        to register or ICP ran off: fewer than ICP_MIN_FITNESS of the scan points within ICP_DISTANCE_M of the
+        model at its end (on a partial view of flat faces the point-to-plane system can be singular along a face,
+        and its first step then jumps by metres)."""
+        import open3d as o3d
+
+        _, render = self.loss(poses)
+        near = self._near(render, i) & self.foreground
+        if near.sum() < ICP_MIN_POINTS:
+            return None, f"{int(near.sum())} unexplained scan points near the object"
+        g = self.ms.geometry
+        faces = g.faces[g.face_object == i].astype(np.int64)  # (its vertices at the file pose; the others unused)
+        o = np.asarray(self.ms.origins[i].numpy(), dtype=np.float64)
+        moved = o + (g.vertices.astype(np.float64) - o) @ poses.rotation[i].T + poses.translation[i]
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(moved), o3d.utility.Vector3iVector(faces))
+        o3d.utility.random.seed(0)
+        target = mesh.sample_points_uniformly(ICP_POINTS, use_triangle_normal=True)
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.q_world[near]))
+        reg = o3d.pipelines.registration
+        res = reg.registration_icp(source, target, ICP_DISTANCE_M, np.eye(4),
+                                   reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))  # fmt: skip
+        if res.fitness < ICP_MIN_FITNESS:
+            return None, f"ICP ran off (fitness {res.fitness:.2f})"
+        t = np.linalg.inv(np.asarray(res.transformation))  # x -> a x + b moves the model onto the scan
+        a, b = t[:3, :3], t[:3, 3]
+        out = poses.copy()
+        out.rotation[i] = a @ poses.rotation[i]
+        out.translation[i] = a @ (o + poses.translation[i]) + b - o
+        return out, ""
 
     def _centroid_shift(self, poses: Poses, i: int) -> np.ndarray:
         """World translation from the object's visible centroid to that of the unexplained scan points near it."""

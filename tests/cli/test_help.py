@@ -92,11 +92,12 @@ def test_the_parsers_defaults_are_the_librarys(command, options):
 
 def test_the_parsers_choices_are_the_librarys():
     from dds_model.cli import optimize, stereo_eval, train
-    from dds_model.inverse.optimize import TASKS
+    from dds_model.inverse.optimize import INITIALS, TASKS
     from dds_model.studies.stereo_eval import PAIRS
     from dds_model.train.fitting import PARAMS
 
     assert optimize.TASKS == TASKS and stereo_eval.PAIRS == tuple(PAIRS) and train.PARAMS is PARAMS
+    assert optimize.INITIALS == INITIALS
 
 
 def test_a_presets_name_is_its_packaged_file(tmp_path, monkeypatch):
