@@ -45,6 +45,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="pose-from-scan: 'icp' adds an open3d point-to-plane ICP start to the global stage's candidates "
         "(the lowest loss still wins; result.json's start_won says which did)",
     )
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=None,
+        help="pose-from-scan: compare at most this many pixels, every k-th row and column of a larger frame "
+        "(default 20000; 76800 keeps a 320 x 240 frame whole)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     return p
 

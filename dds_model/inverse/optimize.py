@@ -71,6 +71,7 @@ HOLE_WEIGHT_M = 0.2  # metres of loss per unit of mean ZNCC deficit below min_zn
 HOLE_MARGIN = 0.05
 PATTERN_PNG_MAX = 65535
 INITIALS = ("file", "icp")  # pose-from-scan's --initial: the global stage's starts, without or with open3d's ICP
+MAX_PIXELS_LIMIT = 100_000_000  # --max-pixels at most
 ALL_OBJECTS = "all"  # pose-from-scan's --object all: every movable object (movable_indices)
 RESIDUAL_INLIER_M = 0.05  # pose-from-scan's report: pixels within this of the fitted surface are its inliers
 
@@ -382,10 +383,11 @@ def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_n
 
 def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None = None, lr: float | None = None,
                  seed: int = 0, overwrite: bool = False, global_search: bool = True,
-                 initial: str = "file") -> dict:  # fmt: skip
+                 initial: str = "file", max_pixels: int | None = None) -> dict:  # fmt: skip
     """Run ``task`` on ``problem`` and write the output folder ``out`` (complete or not at all). Returns result.json.
     ``global_search``: pose-from-scan's global stage over the rotation (off: the local descent only); ``initial``
-    (one of INITIALS) "icp": an open3d ICP start as one more candidate of that stage."""
+    (one of INITIALS) "icp": an open3d ICP start as one more candidate of that stage; ``max_pixels``: the pixels
+    pose-from-scan compares at most (None: scan_fit.MAX_PIXELS; a stride over larger frames)."""
     d_steps, d_lr = DEFAULTS[task]
     steps = d_steps if steps is None else steps
     if task == "pose-from-scan" and lr is not None:
@@ -394,6 +396,10 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
         raise DDSError(f"--initial: must be one of {', '.join(INITIALS)}, got {initial!r}")
     if initial != "file" and task != "pose-from-scan":
         raise DDSError(f"--initial: {initial} is for task pose-from-scan")
+    if max_pixels is not None and task != "pose-from-scan":
+        raise DDSError("--max-pixels: is for task pose-from-scan")
+    if max_pixels is not None and not 1 <= max_pixels <= MAX_PIXELS_LIMIT:
+        raise DDSError(f"--max-pixels: must be in 1..{MAX_PIXELS_LIMIT}, got {max_pixels}")
     lr = d_lr if lr is None else lr
     if not 1 <= steps <= MAX_STEPS:
         raise DDSError(f"--steps: must be in 1..{MAX_STEPS}, got {steps}")
@@ -409,11 +415,12 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
         rpy, trans = np.zeros(3), np.zeros(3)
     else:
         from dds_model.inverse.pose_from_scan import fit_pose_from_scan
+        from dds_model.inverse.scan_fit import MAX_PIXELS
 
         pipe = _frozen_pipeline(problem.sensor)
         indices = problem.indices or (problem.index,)
         poses, history, before, after, evals, held = fit_pose_from_scan(
-            problem, indices, steps, seed, global_search, pipe, initial
+            problem, indices, steps, seed, global_search, pipe, initial, max_pixels or MAX_PIXELS
         )
         rpy, trans = poses.rpy_deg(problem.index), poses.translation[problem.index]
     scene = moved_scene(problem.scene, problem.index, rpy, trans)
@@ -518,6 +525,7 @@ class OptimizeOptions:
     overwrite: bool = False  # replace an existing output folder
     no_global: bool = False  # pose-from-scan: skip the global stage over the rotation (local descent only)
     initial: str = "file"  # pose-from-scan: "icp" adds an open3d ICP start to the global stage's candidates
+    max_pixels: int | None = None  # pose-from-scan: pixels compared at most; None: scan_fit.MAX_PIXELS
 
 
 def run_optimize_cli(opts: OptimizeOptions) -> int:
@@ -525,7 +533,7 @@ def run_optimize_cli(opts: OptimizeOptions) -> int:
     name = opts.object[0] if isinstance(opts.object, list) and len(opts.object) == 1 else opts.object
     problem = load_problem(opts.task, opts.sensor, opts.scene, opts.capture, name)
     result = run_optimize(problem, opts.task, opts.out, opts.steps, opts.lr, opts.seed, opts.overwrite,
-                          not opts.no_global, opts.initial)  # fmt: skip
+                          not opts.no_global, opts.initial, opts.max_pixels)  # fmt: skip
     keys = ("loss", "converged", "facing", "rotation_error", "translation_error")
     summary = {k: v for k, v in result.items() if k.startswith(keys)}
     print(json.dumps(summary))

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import sys
 
-from dds_model.inverse.scan_fit import CONVERGED_SHARE, FIT_TOLERANCE_M, GOF_RATIO, Poses, ScanFit
+from dds_model.inverse.scan_fit import CONVERGED_SHARE, FIT_TOLERANCE_M, GOF_RATIO, MAX_PIXELS, Poses, ScanFit
 from dds_model.sim.scene import MitsubaScene
 
 SENSOR_ROUNDS = 2
@@ -27,7 +27,7 @@ SENSOR_STEPS = 10
 
 
 def fit_pose_from_scan(problem, indices, steps: int, seed: int, global_search: bool = True, pipe=None,
-                       initial: str = "file"):  # fmt: skip
+                       initial: str = "file", max_pixels: int = MAX_PIXELS):  # fmt: skip
     """Fit the objects ``indices`` of ``problem`` (optimize.Problem) to its measured frame. ``initial`` "icp": an
     open3d ICP start is one more candidate of the global stage (with ``global_search`` off, the only other one).
 
@@ -35,7 +35,8 @@ def fit_pose_from_scan(problem, indices, steps: int, seed: int, global_search: b
         (poses: Poses, history rows, before map, after map (H, W) model - measured metres, evals dict, extras dict).
     """
     ms = MitsubaScene(problem.scene)
-    fit = ScanFit(problem.sensor, ms, indices, problem.rotation, problem.translation, problem.measured, pipe, seed)
+    fit = ScanFit(problem.sensor, ms, indices, problem.rotation, problem.translation, problem.measured, pipe, seed,
+                  max_pixels)  # fmt: skip
     start = Poses.identity(indices)
     before_loss = fit.sensor_loss(start)
     start_geometry, first_render = fit.loss(start)

@@ -114,10 +114,11 @@ class ScanFit:
         ms: the scene; ``indices`` the objects to fit (the others are static).
         rotation, translation: camera optical frame to world, (3, 3) and (3,).
         measured: (H, W) metres, 0 = no data.
+        max_pixels: compare at most this many pixels (every k-th row and column of a larger frame).
     """
 
     def __init__(self, sensor: SensorConfig, ms: MitsubaScene, indices, rotation, translation, measured: np.ndarray,
-                 pipe=None, seed: int = 0):  # fmt: skip
+                 pipe=None, seed: int = 0, max_pixels: int = MAX_PIXELS):  # fmt: skip
         self.sensor, self.ms, self.indices = sensor, ms, tuple(indices)
         self.pipe, self.seed = pipe, seed
         self._sensor_cache: dict = {}
@@ -127,8 +128,8 @@ class ScanFit:
         self._t = self.cam_t.numpy().astype(np.float64)
         rays = pixel_rays_optical(sensor.width_px, sensor.height_px, sensor.fx_px, sensor.fy_px, sensor.cx_px,
                                   sensor.cy_px)  # fmt: skip
-        # Every stride-th pixel, so that at most MAX_PIXELS take part (a 640 x 480 frame: every 4th).
-        self.stride = s = max(1, math.ceil(math.sqrt(measured.size / MAX_PIXELS)))
+        # Every stride-th pixel, so that at most max_pixels take part (MAX_PIXELS: a 640 x 480 frame every 4th).
+        self.stride = s = max(1, math.ceil(math.sqrt(measured.size / max_pixels)))
         self.rays = rays[::s, ::s].reshape(-1, 3).to(torch.float32)
         measured = measured[::s, ::s]
         self.shape = measured.shape

@@ -1,7 +1,8 @@
 """pose-from-scan cases: scans made by ``dds simulate`` (the shipped Kinect preset at 160 x 120, its own noise seed),
 starts 8 .. 10 cm and 15 .. 20 deg off, and open3d's point-to-plane ICP from the same start for comparison.
 
-``python -m tests.inverse.scan_cases`` prints the table (DDS against ICP, cm / deg per case).
+``python -m tests.inverse.scan_cases [--scale 2 --max-pixels 76800] [--scan-seed 8]`` prints the table (DDS against
+ICP, cm / deg per case, and the fit's CPU seconds).
 """
 
 from __future__ import annotations
@@ -126,8 +127,8 @@ def scene_dict(case: Case, mesh_path: Path, rotation, translation) -> dict:
     return {"objects": [*objects, _object(case, mesh_path, rotation, translation)]}
 
 
-def build(case: Case, root: Path, sensor_path: Path) -> Path:
-    """``root``: the mesh, truth.yaml, start.yaml and cap/ (dds simulate of the truth, seed SCAN_SEED)."""
+def build(case: Case, root: Path, sensor_path: Path, scan_seed: int = SCAN_SEED) -> Path:
+    """``root``: the mesh, truth.yaml, start.yaml and cap/ (dds simulate of the truth, noise seed ``scan_seed``)."""
     from dds_model.cli import main
 
     root.mkdir(parents=True, exist_ok=True)
@@ -137,7 +138,7 @@ def build(case: Case, root: Path, sensor_path: Path) -> Path:
     (root / "truth.yaml").write_text(yaml.safe_dump(scene_dict(case, mesh_path, *true_pose(case))))
     (root / "start.yaml").write_text(yaml.safe_dump(scene_dict(case, mesh_path, *start_pose(case))))
     assert main(["simulate", "--sensor", str(sensor_path), "--scene", str(root / "truth.yaml"),
-                 "--out", str(root / "cap"), "--seed", str(SCAN_SEED)]) == 0  # fmt: skip
+                 "--out", str(root / "cap"), "--seed", str(scan_seed)]) == 0  # fmt: skip
     return root
 
 
@@ -187,45 +188,56 @@ def fitted_pose(out: Path) -> tuple[np.ndarray, np.ndarray]:
     return rpy_matrix(obj["pose"]["rotation_rpy_deg"]), np.asarray(obj["pose"]["translation"])
 
 
-def run_case(case: Case, root: Path, sensor_path: Path, extra=()) -> dict:
-    """Build the case, fit it with dds optimize and with ICP; the errors of both and the result.json."""
+def run_case(case: Case, root: Path, sensor_path: Path, extra=(), scan_seed: int = SCAN_SEED) -> dict:
+    """Build the case, fit it with dds optimize and with ICP; the errors of both, the result.json and the fit's
+    CPU seconds (this process's, user + system)."""
+    import resource
+
     from dds_model.cli import main
 
-    build(case, root, sensor_path)
+    build(case, root, sensor_path, scan_seed)
+    before = resource.getrusage(resource.RUSAGE_SELF)
     out = root / "fit"
     rc = main(["optimize", "--sensor", str(sensor_path), "--scene", str(root / "start.yaml"), "--task",
                "pose-from-scan", "--capture", str(root / "cap"), "--object", "object", "--out", str(out),
                *extra])  # fmt: skip
+    after = resource.getrusage(resource.RUSAGE_SELF)
     assert rc == 0
+    cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
     return {"case": case.name, "start": pose_errors(case, *start_pose(case)),
             "dds": pose_errors(case, *fitted_pose(out)), "icp": pose_errors(case, *icp(case, root)),
-            "result": json.loads((out / "result.json").read_text())}  # fmt: skip
+            "result": json.loads((out / "result.json").read_text()), "cpu_s": cpu}  # fmt: skip
 
 
-def small_sensor_file(path: Path) -> Path:
+def small_sensor_file(path: Path, scale: int = 4) -> Path:
+    """The shipped kinect_v1 preset at 1 / ``scale`` of its 640 x 480 (4: 160 x 120), its lattice's depths kept."""
     from dds_model.config import load_sensor, save_sensor
     from dds_model.config.rescale import scaled_sensor
 
     preset = Path(__file__).resolve().parents[2] / "configs" / "sensors" / "kinect_v1.yaml"
-    save_sensor(scaled_sensor(load_sensor(preset), 4, scale_lattice=True), path)
+    save_sensor(scaled_sensor(load_sensor(preset), scale, scale_lattice=True), path)
     return path
 
 
 if __name__ == "__main__":
-    import sys
+    import argparse
     import tempfile
 
+    ap = argparse.ArgumentParser(description="the pose-from-scan cases against open3d's ICP, as a table")
+    ap.add_argument("cases", nargs="*", help="case names (default: all)")
+    ap.add_argument("--scale", type=int, default=4, help="1 / scale of the preset's 640 x 480 (4: 160 x 120)")
+    ap.add_argument("--scan-seed", type=int, default=SCAN_SEED, help="dds simulate's noise seed for the scans")
+    ap.add_argument("--max-pixels", help="dds optimize's --max-pixels (76800: a 320 x 240 frame whole)")
+    args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        sensor = small_sensor_file(Path(tmp) / "small.yaml")
-        names = sys.argv[1:]
-        print("| case | start cm / deg | DDS cm / deg | ICP cm / deg | converged |")
-        print("|---|---|---|---|---|")
+        sensor = small_sensor_file(Path(tmp) / "small.yaml", args.scale)
+        print("| case | start cm / deg | DDS cm / deg | ICP cm / deg | converged | CPU s |")
+        print("|---|---|---|---|---|---|")
         for case in CASES:
-            if names and case.name not in names:
+            if args.cases and case.name not in args.cases:
                 continue
-            r = run_case(case, Path(tmp) / case.name, sensor)
+            extra = ["--max-pixels", args.max_pixels] if args.max_pixels else []
+            r = run_case(case, Path(tmp) / case.name, sensor, extra, scan_seed=args.scan_seed)
             f = "{0:.2f} / {1:.2f}".format
-            print(
-                f"| {r['case']} | {f(*r['start'])} | {f(*r['dds'])} | {f(*r['icp'])} | {r['result']['converged']} |",
-                flush=True,
-            )
+            print(f"| {r['case']} | {f(*r['start'])} | {f(*r['dds'])} | {f(*r['icp'])} | {r['result']['converged']} "
+                  f"| {r['cpu_s']:.1f} |", flush=True)  # fmt: skip

@@ -230,6 +230,10 @@ def test_pattern_for_scene_cuts_the_error_on_held_out_tilts(tmp_path, kinect_pap
         (["--task", "pose-for-precision"], "--object: the scene has 2 objects"),
         (["--task", "pose-for-precision", "--object", "all"], "--object: all is for task pose-from-scan"),
         (["--task", "pose-for-precision", "--object", "box", "--initial", "icp"], "--initial: icp is for task pose"),
+        (
+            ["--task", "pose-from-scan", "--object", "box", "--capture", "CAP", "--max-pixels", "0"],
+            "--max-pixels: must",
+        ),
         (["--task", "pose-from-scan", "--object", "all", "--object", "box", "--capture", "CAP"], "give it alone"),
     ],
 )

@@ -47,7 +47,9 @@ def test_pose_from_scan_recovers_each_case(table, name):
     table seen from above). Measured (docs/inverse.md): 0.39 .. 2.06 cm and 1.25 .. 2.85 deg; the issue's 1 cm and
     2 deg hold together in 2 of the 6 only: at 160 x 120 the shipped preset's 9 px blocks leave a face of the box
     about a dozen independent depth samples, and on other scan seeds the fit from the true pose itself ends 0.5 ..
-    1.3 cm and 0.8 .. 1.8 deg off. What is asserted is what every case reached, with a margin."""
+    1.3 cm and 0.8 .. 1.8 deg off. At 320 x 240 with every pixel compared (--max-pixels 76800) the bound holds in
+    17 of 18 case-seed pairs, at x6 the cost (docs/inverse.md), so the test stays at 160 x 120. What is asserted is
+    what every case reached, with a margin."""
     r = table[name]
     assert r["start"][0] > 7.99 and r["start"][1] > 14.99, r
     assert r["dds"][0] < 2.5 and r["dds"][1] < 3.5, r
