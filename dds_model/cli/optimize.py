@@ -8,6 +8,7 @@ from dds_model.cli.common import SENSOR_HELP, options, sensor_file
 
 # dds_model.inverse.optimize.TASKS, without importing torch (tests/cli/test_help.py holds them equal).
 TASKS = ("pose-for-precision", "pattern-for-scene", "pose-from-scan")
+INITIALS = ("file", "icp")  # dds_model.inverse.optimize.INITIALS
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -20,7 +21,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--object",
         action="append",
-        help="the object to move (default: the scene's only object); pose-from-scan: repeat it for several",
+        help="the object to move (default: the scene's only object); pose-from-scan: repeat it for several, or "
+        "'all' for every movable object (every object that is not a plane)",
     )
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per task)")
     p.add_argument(
@@ -35,6 +37,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--no-global",
         action="store_true",
         help="pose-from-scan: no global stage over the rotation (a local descent from the start only)",
+    )
+    p.add_argument(
+        "--initial",
+        choices=INITIALS,
+        default="file",
+        help="pose-from-scan: 'icp' adds an open3d point-to-plane ICP start to the global stage's candidates "
+        "(the lowest loss still wins; result.json's start_won says which did)",
+    )
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=None,
+        help="pose-from-scan: compare at most this many pixels, every k-th row and column of a larger frame "
+        "(default 20000; 76800 keeps a 320 x 240 frame whole)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     return p

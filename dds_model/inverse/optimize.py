@@ -70,6 +70,9 @@ TRAIN_SEED_OFFSET = 1000
 HOLE_WEIGHT_M = 0.2  # metres of loss per unit of mean ZNCC deficit below min_zncc + HOLE_MARGIN
 HOLE_MARGIN = 0.05
 PATTERN_PNG_MAX = 65535
+INITIALS = ("file", "icp")  # pose-from-scan's --initial: the global stage's starts, without or with open3d's ICP
+MAX_PIXELS_LIMIT = 100_000_000  # --max-pixels at most
+ALL_OBJECTS = "all"  # pose-from-scan's --object all: every movable object (movable_indices)
 RESIDUAL_INLIER_M = 0.05  # pose-from-scan's report: pixels within this of the fitted surface are its inliers
 
 
@@ -88,6 +91,13 @@ class Problem:
     indices: tuple[int, ...] = ()  # pose-from-scan: every object to move (index first)
     truths: tuple = ()  # pose-from-scan: each one's true pose, or None
     inputs: tuple[Path, ...] = ()  # the files read besides the sensor's and scene's (the capture folder's)
+
+
+def movable_indices(scene: SceneConfig) -> tuple[int, ...]:
+    """The objects ``--object all`` fits: every object that is not a plane primitive (a plane is the static
+    background: a wall, a floor; the scene format has no flag for it). A table modelled as a box counts as movable;
+    name the objects to fit instead when it should stay."""
+    return tuple(i for i, o in enumerate(scene.objects) if o.primitive != "plane")
 
 
 def object_index(scene: SceneConfig, name: str | None) -> int:
@@ -334,6 +344,15 @@ def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_n
         raise DDSError(f"--object: task {task} moves one object, got {len(names)}")
     if len(set(names)) != len(names):
         raise DDSError("--object: an object is named twice")
+    if ALL_OBJECTS in names and ALL_OBJECTS not in (o.name for o in scene.objects):
+        if task != "pose-from-scan":
+            raise DDSError(f"--object: {ALL_OBJECTS} is for task pose-from-scan; task {task} moves one object")
+        if len(names) > 1:
+            raise DDSError(f"--object: {ALL_OBJECTS} names every movable object; give it alone")
+        names = [scene.objects[i].name for i in movable_indices(scene)]
+        if not names:
+            raise ConfigError(scene.source, "objects", f"--object {ALL_OBJECTS}: no movable object (every object "
+                              "is a plane, the static background); name one with --object NAME")  # fmt: skip
     indices = tuple(object_index(scene, n) for n in names)
     index = indices[0]
     rotation, translation = torch.eye(3), torch.zeros(3)
@@ -363,13 +382,24 @@ def load_problem(task: str, sensor_path, scene_path, capture_path=None, object_n
 
 
 def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None = None, lr: float | None = None,
-                 seed: int = 0, overwrite: bool = False, global_search: bool = True) -> dict:  # fmt: skip
+                 seed: int = 0, overwrite: bool = False, global_search: bool = True,
+                 initial: str = "file", max_pixels: int | None = None) -> dict:  # fmt: skip
     """Run ``task`` on ``problem`` and write the output folder ``out`` (complete or not at all). Returns result.json.
-    ``global_search``: pose-from-scan's global stage over the rotation (off: the local descent only)."""
+    ``global_search``: pose-from-scan's global stage over the rotation (off: the local descent only); ``initial``
+    (one of INITIALS) "icp": an open3d ICP start as one more candidate of that stage; ``max_pixels``: the pixels
+    pose-from-scan compares at most (None: scan_fit.MAX_PIXELS; a stride over larger frames)."""
     d_steps, d_lr = DEFAULTS[task]
     steps = d_steps if steps is None else steps
     if task == "pose-from-scan" and lr is not None:
         raise DDSError("--lr: task pose-from-scan takes Gauss-Newton steps, no learning rate (use --steps)")
+    if initial not in INITIALS:
+        raise DDSError(f"--initial: must be one of {', '.join(INITIALS)}, got {initial!r}")
+    if initial != "file" and task != "pose-from-scan":
+        raise DDSError(f"--initial: {initial} is for task pose-from-scan")
+    if max_pixels is not None and task != "pose-from-scan":
+        raise DDSError("--max-pixels: is for task pose-from-scan")
+    if max_pixels is not None and not 1 <= max_pixels <= MAX_PIXELS_LIMIT:
+        raise DDSError(f"--max-pixels: must be in 1..{MAX_PIXELS_LIMIT}, got {max_pixels}")
     lr = d_lr if lr is None else lr
     if not 1 <= steps <= MAX_STEPS:
         raise DDSError(f"--steps: must be in 1..{MAX_STEPS}, got {steps}")
@@ -385,9 +415,12 @@ def run_optimize(problem: Problem, task: str, out: str | Path, steps: int | None
         rpy, trans = np.zeros(3), np.zeros(3)
     else:
         from dds_model.inverse.pose_from_scan import fit_pose_from_scan
+        from dds_model.inverse.scan_fit import MAX_PIXELS
 
+        pipe = _frozen_pipeline(problem.sensor)
+        indices = problem.indices or (problem.index,)
         poses, history, before, after, evals, held = fit_pose_from_scan(
-            problem, problem.indices or (problem.index,), steps, seed, global_search, _frozen_pipeline(problem.sensor)
+            problem, indices, steps, seed, global_search, pipe, initial, max_pixels or MAX_PIXELS
         )
         rpy, trans = poses.rpy_deg(problem.index), poses.translation[problem.index]
     scene = moved_scene(problem.scene, problem.index, rpy, trans)
@@ -491,6 +524,8 @@ class OptimizeOptions:
     seed: int = 0  # noise seed (pose-for-precision; pose-from-scan's simulated sensor)
     overwrite: bool = False  # replace an existing output folder
     no_global: bool = False  # pose-from-scan: skip the global stage over the rotation (local descent only)
+    initial: str = "file"  # pose-from-scan: "icp" adds an open3d ICP start to the global stage's candidates
+    max_pixels: int | None = None  # pose-from-scan: pixels compared at most; None: scan_fit.MAX_PIXELS
 
 
 def run_optimize_cli(opts: OptimizeOptions) -> int:
@@ -498,7 +533,7 @@ def run_optimize_cli(opts: OptimizeOptions) -> int:
     name = opts.object[0] if isinstance(opts.object, list) and len(opts.object) == 1 else opts.object
     problem = load_problem(opts.task, opts.sensor, opts.scene, opts.capture, name)
     result = run_optimize(problem, opts.task, opts.out, opts.steps, opts.lr, opts.seed, opts.overwrite,
-                          not opts.no_global)  # fmt: skip
+                          not opts.no_global, opts.initial, opts.max_pixels)  # fmt: skip
     keys = ("loss", "converged", "facing", "rotation_error", "translation_error")
     summary = {k: v for k, v in result.items() if k.startswith(keys)}
     print(json.dumps(summary))

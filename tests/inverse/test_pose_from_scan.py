@@ -47,7 +47,9 @@ def test_pose_from_scan_recovers_each_case(table, name):
     table seen from above). Measured (docs/inverse.md): 0.39 .. 2.06 cm and 1.25 .. 2.85 deg; the issue's 1 cm and
     2 deg hold together in 2 of the 6 only: at 160 x 120 the shipped preset's 9 px blocks leave a face of the box
     about a dozen independent depth samples, and on other scan seeds the fit from the true pose itself ends 0.5 ..
-    1.3 cm and 0.8 .. 1.8 deg off. What is asserted is what every case reached, with a margin."""
+    1.3 cm and 0.8 .. 1.8 deg off. At 320 x 240 with every pixel compared (--max-pixels 76800) the bound holds in
+    17 of 18 case-seed pairs, at x6 the cost (docs/inverse.md), so the test stays at 160 x 120. What is asserted is
+    what every case reached, with a margin."""
     r = table[name]
     assert r["start"][0] > 7.99 and r["start"][1] > 14.99, r
     assert r["dds"][0] < 2.5 and r["dds"][1] < 3.5, r
@@ -82,8 +84,30 @@ def test_a_start_60_deg_off_without_the_global_stage_is_reported_and_not_made_wo
     assert sc.pose_errors(case, *sc.fitted_pose(out))[1] > 10.0  # not found (so the flag is the truth)
 
 
-def test_two_objects_at_once(sensor_file, tmp_path):
-    """A box and the bracket on one wall, both started off (5 cm / 10 deg): each gets its own pose."""
+def test_an_icp_start_is_a_candidate_not_the_answer(sensor_file, tmp_path):
+    """A box 5 cm and 35 deg off, local descent only (``--no-global``), where open3d's ICP from the start lands
+    close (measured: 1.11 cm / 1.61 deg; the descent from the file's start alone 0.50 / 1.76). With ``--initial
+    icp`` the ICP start wins the candidates by the loss (result.json's ``start_won``), the fit from it is at least
+    as good as without it (measured 0.33 / 1.65), and the answer is the descent's, not ICP's pose."""
+    case = sc.Case("box-35", "box", "wall", (10.0, 30.0, 5.0), (0.05, 0.85), 14, 0.05, 35.0)
+    plain = sc.run_case(case, tmp_path / "plain", sensor_file, ["--no-global"])
+    icp = sc.run_case(case, tmp_path / "icp", sensor_file, ["--no-global", "--initial", "icp"])
+    r = icp["result"]
+    assert r["initial"] == "icp" and r["start_won"] == {"object": "icp"}, r
+    assert [g["start"] for g in r["global_stage"]] == ["file", "icp"], r["global_stage"]
+    assert plain["result"]["start_won"] == {} and plain["result"]["initial"] == "file"
+    assert icp["icp"][0] < 2.0 and icp["icp"][1] < 3.0, icp  # ICP's own start is good here
+    assert r["loss_after"] <= plain["result"]["loss_after"] * 1.001, (r, plain["result"])
+    assert icp["dds"][0] <= plain["dds"][0] + 0.1 and icp["dds"][1] <= plain["dds"][1] + 0.2, (icp, plain)
+    assert icp["dds"][0] < 1.0 and icp["dds"][1] < 2.0, icp
+    r_icp, t_icp = sc.icp(case, tmp_path / "icp")
+    assert np.linalg.norm(sc.fitted_pose(tmp_path / "icp" / "fit")[1] - t_icp) > 1e-3  # refined, not ICP's
+
+
+@pytest.mark.parametrize("objects", [["--object", "box", "--object", "bracket"], ["--object", "all"]])
+def test_two_objects_at_once(sensor_file, tmp_path, objects):
+    """A box and the bracket on one wall, both started off (5 cm / 10 deg): each gets its own pose, named one by
+    one or as ``--object all`` (every object but the wall, a plane)."""
     rb, tb = sc.rpy_matrix((10.0, 30.0, 5.0)), np.array([-0.17, -0.02, 0.85])
     rk, tk = sc.rpy_matrix((15.0, -30.0, 10.0)), np.array([0.17, 0.0, 0.8])
     mesh = tmp_path / "bracket.ply"
@@ -107,8 +131,8 @@ def test_two_objects_at_once(sensor_file, tmp_path):
                  "--out", str(tmp_path / "cap"), "--seed", str(sc.SCAN_SEED)]) == 0  # fmt: skip
     out = tmp_path / "fit"
     assert main(["optimize", "--sensor", str(sensor_file), "--scene", str(tmp_path / "start.yaml"), "--task",
-                 "pose-from-scan", "--capture", str(tmp_path / "cap"), "--object", "box", "--object", "bracket",
-                 "--out", str(out), "--no-global"]) == 0  # fmt: skip
+                 "pose-from-scan", "--capture", str(tmp_path / "cap"), *objects, "--out", str(out),
+                 "--no-global"]) == 0  # fmt: skip
     r = json.loads((out / "result.json").read_text())
     assert set(r["objects"]) == {"box", "bracket"}
     for name, e in r["objects"].items():
