@@ -280,18 +280,20 @@ def choose(cands: list[Candidate], floor_mm: float, weights, dominant: str | Non
 
 
 def alternatives(win: Candidate, cands: list[Candidate], weights, floor_mm: float) -> list[dict]:
-    """The other significant, confirmed candidates the held-out data does not tell from ``win``: the winner's
-    paired gain over each is not significant by the same rule (``rule.significant``). The cause is the best-ranked
-    of them, but the data supports each about as well (e.g. a blur, speckle or ambient light: each a loss of the
-    IR's signal to noise)."""
+    """The other significant candidates the held-out score does not tell from ``win``: the winner's paired gain over
+    each is not significant by the same rule (``rule.significant``). The score supports each about as well (e.g. a
+    blur, speckle or ambient light: each a loss of the IR's signal to noise); the winner was chosen because it is
+    confirmed (``confirmed``) and best-ranked. Each row says whether it is confirmed too and what it ``explains``, so
+    that an alternative that does not remove the structure is told from one that does."""
     out = []
     for c in cands:
-        if c is win or not (significant(c.significance, floor_mm) and confirmed(c)):
+        if c is win or not significant(c.significance, floor_mm):
             continue
         sig = paired(c.stats, win.stats, weights)
         if not significant(sig, floor_mm):
             out.append({"effect": c.fitted.name, "parameters": _round(c.fitted.parameters),
-                        "heldout_score_mm": _r(c.score.score_mm), "winner_gain_over_it": sig.as_dict()})  # fmt: skip
+                        "heldout_score_mm": _r(c.score.score_mm), "winner_gain_over_it": sig.as_dict(),
+                        "confirmed": confirmed(c), "explains": c.explains})  # fmt: skip
     return out
 
 

@@ -323,11 +323,11 @@ def test_alternatives_are_the_significant_candidates_the_winner_does_not_beat():
     ref = 0.010 + 0.002 * rng.normal(size=frames * units)
     floor_mm = 1.0
 
-    def cand(name, per_unit):
+    def cand(name, per_unit, share=0.9):
         stats = _crps_stats(per_unit)
         score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
         sig = paired(_crps_stats(ref), stats, w)
-        return Candidate(Fitted(name, {}, {}, 1), score, stats, significance=sig, explains={"depth_m": 0.9})
+        return Candidate(Fitted(name, {}, {}, 1), score, stats, significance=sig, explains={"depth_m": share})
 
     win = cand("a", ref - 0.004 + 0.0002 * rng.normal(size=ref.size))
     alike = cand("b", ref - 0.004 + 0.0002 * rng.normal(size=ref.size))
@@ -337,6 +337,11 @@ def test_alternatives_are_the_significant_candidates_the_winner_does_not_beat():
     assert not significant(null.significance, floor_mm)
     got = alternatives(win, [win, alike, worse, null], w, floor_mm)
     assert [a["effect"] for a in got] == ["b"], got
+    assert got[0]["confirmed"] is True
+    # As good by the score but not removing its structure: listed, and said to be unconfirmed.
+    unconfirmed = cand("e", ref - 0.004 + 0.0002 * rng.normal(size=ref.size), share=0.1)
+    got = alternatives(win, [win, alike, unconfirmed], w, floor_mm)
+    assert [(a["effect"], a["confirmed"]) for a in got] == [("b", True), ("e", False)], got
 
 
 def test_a_candidate_that_beats_the_best_ranked_one_significantly_is_chosen():
