@@ -29,7 +29,7 @@ from dds_model.diagnosis.diagnose import diagnose  # noqa: E402
 from tests.diagnosis import indep_sim  # noqa: E402
 
 
-def verdict(case: str, result: dict) -> str:
+def verdict(case: str, result: dict, scale: int) -> str:
     """'right', 'wrong cause', 'missed' or 'false positive', and for outside effects the correlate."""
     named = [n["effect"] for n in result["named"]]
     if case == "none":
@@ -42,7 +42,28 @@ def verdict(case: str, result: dict) -> str:
         return "right" if got == want else f"unexplained, correlates with {got}"
     if not named:
         return "missed"
-    return "right" if named[0] == case else "wrong cause"
+    if named[0] != case:
+        return "wrong cause"
+    off = parameter_error(case, result["parameters"], indep_sim.expected_fit(case, indep_sim.HIDDEN[case], scale))
+    return "right" if off <= TOLERANCE else f"right, parameters {off:.0%} off"
+
+
+TOLERANCE = 0.2  # the issue's: parameters within 20 %
+
+
+def parameter_error(case: str, fitted: dict, hidden: dict) -> float:
+    """The largest relative error of the fitted parameters that the hidden effect sets: of scale - 1 for a depth
+    scale, of m - 1 (against the largest |m - 1|) for the depth field's knots, of every non-zero one otherwise (a
+    lattice's steps exactly, its offset within a step)."""
+    if case == "depth_scale":
+        return abs(fitted["scale"] - hidden["scale"]) / abs(hidden["scale"] - 1.0)
+    if case == "depth_distortion_field":
+        size = max(abs(v - 1.0) for v in hidden.values())
+        return max(abs(fitted[k] - v) for k, v in hidden.items()) / size
+    if case == "disparity_quantization":
+        return 0.0 if int(fitted["steps_per_px"]) == int(hidden["steps_per_px"]) else 1.0
+    keys = [k for k, v in hidden.items() if abs(v) > 1e-9 and k in fitted]
+    return max(abs(fitted[k] - hidden[k]) / abs(hidden[k]) for k in keys) if keys else 0.0
 
 
 def run_case(out: Path, case: str, preset: str, scale: int, seed: int, room: str) -> dict:
@@ -60,7 +81,7 @@ def run_case(out: Path, case: str, preset: str, scale: int, seed: int, room: str
     return {"case": case, "preset": preset, "scale": scale, "seed": seed, "room": room,
             "seconds": round(time.monotonic() - start, 1), "named": [n["effect"] for n in result["named"]],
             "parameters": result["parameters"], "hidden": hidden, "correlates_with": result.get("correlates_with"),
-            "remainder": result["remainder"], "verdict": verdict(case, result),
+            "remainder": result["remainder"], "verdict": verdict(case, result, scale),
             "score_mm": result["heldout_score_mm"]}  # fmt: skip
 
 

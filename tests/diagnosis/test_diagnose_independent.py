@@ -32,3 +32,14 @@ def test_a_drift_is_named_with_its_rate_and_the_general_mismatch_left_as_remaind
     assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want)
     assert result["named"][0]["explains"]["time_s"] >= 0.5, result["named"][0]
     assert result["remainder"]["excess_over_floor"]["gain_mm"] > 0, result["remainder"]
+
+
+def test_nothing_hidden_names_nothing_and_leaves_the_mismatch_unexplained(tmp_path):
+    """The other device with nothing hidden: its matcher's general mismatch (more failures in dim blocks, a larger
+    sub-pixel spread) used to be named as an IR effect (``pattern_blur``, p 0.0005). No effect is named; the
+    mismatch is reported as unexplained."""
+    data = indep_sim.make_capture(tmp_path / "data", None, preset="kinect_v1_paper", scale=SCALE, seed=0)
+    result = diagnose(data, tmp_path / "report")
+    assert result["named"] == [], (result["named"], result["candidates"][:3])
+    assert result["cause"] == "unexplained", result["cause"]
+    assert result["remainder"]["unexplained"], result["remainder"]
