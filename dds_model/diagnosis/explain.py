@@ -48,6 +48,7 @@ import torch.nn.functional as F
 
 from dds_model.diagnosis.discrepancy import Score
 from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve
+from dds_model.sim.matching import block_stats
 
 PIXEL_STRIDE = 2  # the structure is measured on every 2nd row and column (a smooth structure loses nothing)
 STRUCTURES = (*FACTORS, "mean", "ties", "holes", "spread")
@@ -129,12 +130,12 @@ def contrast_maps(obs, sensor) -> dict[str, np.ndarray]:
 
 
 def contrast_map(obs, block_px: int) -> np.ndarray:
-    """(N, H, W) the noise-free IR's standard deviation over each pixel's block (``block_px``, odd): what a block
-    matcher's signal to noise rests on (an even block: the next odd one)."""
-    ir, k = obs.ir_clean.double(), block_px | 1
-    mean = F.avg_pool2d(ir, k, 1, k // 2, count_include_pad=False)
-    square = F.avg_pool2d(ir * ir, k, 1, k // 2, count_include_pad=False)
-    return (square - mean * mean).clamp_min(0).sqrt()[:, 0].numpy()
+    """(N, H, W) the noise-free IR's standard deviation over each pixel's block (``block_px``, odd; an even block:
+    the next odd one), the matcher's own block statistics (``matching.block_stats``): what a block matcher's signal to
+    noise rests on. 0 within block // 2 of the edge, where no block fits (the comparison mask's border)."""
+    k = block_px | 1
+    _, var = block_stats(obs.ir_clean.double(), k)
+    return F.pad(var.sqrt(), (k // 2,) * 4)[:, 0].numpy()
 
 
 def read_noise(sensor) -> float:
