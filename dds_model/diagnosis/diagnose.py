@@ -86,11 +86,13 @@ class Candidate:
     structure: explain.Structure | None = None  # the residual's structures with this candidate (``explain``)
     significance: Significance | None = None  # against the model it extends (set by ``judge``)
     explains: dict | None = None  # share of each structure it predicts that it removes (set by ``judge``)
+    confirming: dict | None = None  # those of ``explains`` that may confirm it (``explain.confirming``; ``judge``)
 
     @property
     def explained(self) -> float | None:
-        """The largest share it removes of a structure it predicts (None: none of them is present)."""
-        return explain.explained_share(self.explains or {})
+        """The largest share it removes of a structure it predicts and that may confirm it (None: none of them is
+        present)."""
+        return explain.explained_share(self.confirming or {})
 
     def row(self) -> dict:
         sig = None if self.significance is None else self.significance.as_dict()
@@ -246,7 +248,8 @@ def judge(cands: list[Candidate], reference: Candidate, weights) -> list[Candida
     for c in cands:
         predicted = extensions.registry()[c.fitted.name].explains
         shares = explain.removed(reference.structure, c.structure, predicted)
-        out.append(replace(c, significance=paired(reference.stats, c.stats, weights), explains=shares))
+        out.append(replace(c, significance=paired(reference.stats, c.stats, weights), explains=shares,
+                           confirming=explain.confirming(reference.structure, shares)))  # fmt: skip
     return out
 
 
@@ -299,9 +302,16 @@ def alternatives(win: Candidate, cands: list[Candidate], weights, floor_mm: floa
 
 def unconfirmed(cands: list[Candidate], floor_mm: float) -> list[dict]:
     """The significant candidates not named because they do not remove the structure they predict."""
-    return [{"effect": c.fitted.name, "why": "does not remove the structure it predicts", "explains": c.explains,
+    return [{"effect": c.fitted.name, "why": _why(c), "explains": c.explains,
              "heldout_score_mm": _r(c.score.score_mm), "significance": c.significance.as_dict()}
             for c in cands if significant(c.significance, floor_mm) and not confirmed(c)]  # fmt: skip
+
+
+def _why(c: Candidate) -> str:
+    closed = explain.explained_share(c.explains or {})
+    if closed is not None and closed >= EXPLAIN_MIN:
+        return "closes only the spread, beside a deterministic structure the spread does not confirm against"
+    return "does not remove the structure it predicts"
 
 
 def unnamed_cause(before: float, floor: float, excess: Significance) -> str:

@@ -32,6 +32,16 @@ Structures (all on the held-out pixels of the comparison mask, every ``PIXEL_STR
   simulator's nothing-hidden captures, its sub-pixel error), and any added IR noise narrows such a gap without
   closing it (a proper score rewards extra noise where the mean is wrong: a blur took 30 and 66 % of it, leaving
   e^0.26 and more); a hidden IR effect of the project's own simulator is closed to e^0.013 (ambient light, 93 %).
+  A closed spread confirms a candidate (``confirming``) only where the residual of the model it extends has no
+  strong deterministic structure (``Structure.deterministic_share`` under SPREAD_MAX_STRUCTURE): a proper score
+  inflates a noise to cover a wrong mean, and a noise so fitted can close the other device's spread gap by chance.
+  On the independent simulator's slant bias (outside the registry: a depth bias growing with the surface's
+  incidence, whose curve held 0.25 of the residual's variance) a 0.79 px blur closed it (97 %), removed none of
+  the incidence structure (112.9 -> 120.0 mm^2) and was named with p 0.0005; the holes said nothing (0.0021, under
+  MIN_HOLES); on top of a depth field that took most of the bias (a share of 0.079 left) a 0.78 px blur closed it
+  again. The hidden IR effects of the project's own simulator at 160 x 120 (ambient light, which only the spread
+  confirms: 93 %; IR noise; a blur) come with a share of 0.015 .. 0.018, the independent simulator's hidden IR noise
+  with 0.020: the threshold is 2.5 x MIN_FACTOR_SHARE, the least share of a structure that is present at all.
 
 A structure the reference model's residual hardly has (below ``MIN_STRUCTURE`` of what it would need to be seen)
 cannot be removed, so its share is None.
@@ -60,6 +70,7 @@ MIN_TIES = 0.01
 MIN_HOLES = 0.01
 HOLES_MIN_SNR = 5.0  # the holes structure counts blocks of at least this contrast / read noise (see above)
 MIN_SPREAD_LOG = 0.05
+SPREAD_MAX_STRUCTURE = 0.05  # a closed spread confirms only below this deterministic share (see above)
 
 
 @dataclass(frozen=True)
@@ -86,6 +97,13 @@ class Structure:
             return self.mean > 0 and self.mean >= MIN_FACTOR_SHARE * (self.total_mm2 + self.mean)
         return self.size(name) >= {"ties": MIN_TIES, "holes": MIN_HOLES, "spread": MIN_SPREAD_LOG}[name]
 
+    def deterministic_share(self) -> float:
+        """The share of the residual's variance its strongest deterministic structure holds: the dominant factor's
+        curve (of the trimmed variance) or the median's square (of the trimmed variance plus it), the larger."""
+        if self.total_mm2 <= 0:
+            return 0.0
+        return max(max(self.along_mm2.values()) / self.total_mm2, self.mean / (self.total_mm2 + self.mean))
+
     def dominant(self) -> str | None:
         """The factor whose curve explains most of the residual's variance, if it is present."""
         name = max(FACTORS, key=lambda f: self.along_mm2[f])
@@ -94,7 +112,8 @@ class Structure:
     def as_dict(self) -> dict:
         r = lambda x: None if not math.isfinite(x) else round(float(x), 4)  # noqa: E731
         return {**{f: r(v) for f, v in self.along_mm2.items()}, "total_mm2": r(self.total_mm2), "mean": r(self.mean),
-                "ties": r(self.ties), "holes": r(self.holes), "spread": r(self.spread)}  # fmt: skip
+                "ties": r(self.ties), "holes": r(self.holes), "spread": r(self.spread),
+                "deterministic_share": r(self.deterministic_share())}  # fmt: skip
 
 
 def removed(before: Structure, after: Structure, names) -> dict[str, float | None]:
@@ -108,6 +127,15 @@ def removed(before: Structure, after: Structure, names) -> dict[str, float | Non
             share = min(share, 0.0)  # narrowed, not closed: see the module doc
         out[name] = share
     return out
+
+
+def confirming(before: Structure, shares: dict[str, float | None]) -> dict[str, float | None]:
+    """The shares of ``removed`` that may confirm a candidate: all but the spread's where ``before`` has a strong
+    deterministic structure (``Structure.deterministic_share`` of at least SPREAD_MAX_STRUCTURE; see the module
+    doc)."""
+    if before.deterministic_share() < SPREAD_MAX_STRUCTURE:
+        return dict(shares)
+    return {name: share for name, share in shares.items() if name != "spread"}
 
 
 def spread(depth: torch.Tensor, valid: torch.Tensor, clean: torch.Tensor, mask: torch.Tensor) -> float:

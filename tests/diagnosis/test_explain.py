@@ -95,6 +95,22 @@ def test_noise_of_the_wrong_size_is_the_spread_structure():
     assert explain.removed(nominal, right, ["spread"])["spread"] > 0.8
 
 
+def test_a_closed_spread_does_not_confirm_beside_a_deterministic_structure():
+    """Noise of the wrong size and, in the second capture, a depth bias along time on top: noise of the right size
+    closes the spread in both, but only where the residual has no deterministic structure may that confirm it (a
+    proper score inflates a noise to cover a wrong mean)."""
+    measured = noisy(plane(), 0, draws=1, sigma=0.004)[0]
+    for ramp, counts in ((0.0, True), (0.01, False)):
+        drift = 1.0 + ramp * torch.arange(N, dtype=torch.float32).view(N, 1, 1, 1)
+        obs = observed(measured * drift)
+        nominal = structure_of(obs, noisy(plane(), 1, sigma=0.001))
+        right = structure_of(obs, noisy(plane(), 2, sigma=0.004))
+        shares = explain.removed(nominal, right, ["spread"])
+        assert shares["spread"] > 0.8, (ramp, shares, nominal.as_dict(), right.as_dict())
+        assert (nominal.deterministic_share() < explain.SPREAD_MAX_STRUCTURE) == counts, nominal.as_dict()
+        assert ("spread" in explain.confirming(nominal, shares)) == counts
+
+
 def test_a_discrete_factor_gets_one_bin_per_value():
     """Two held-out frames: time takes two values, and its curve still explains a step between them."""
     x = np.repeat([0.0, 40.0], 500)
