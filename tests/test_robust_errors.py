@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import pickle
+from pathlib import Path
 
 import pytest
 import yaml
@@ -24,13 +25,19 @@ SCENE = {"objects": [{"name": "wall", "primitive": "plane", "size": [20.0, 20.0]
 def dataset(tmp_path_factory):
     """An 80 x 60 sensor, one scene, 2 views in 2 shards, rendered once on local Ray (1 worker)."""
     root = tmp_path_factory.mktemp("ds")
+    argv = render_dataset_argv(root, 2) + ["--shard-views", "1", "--out", str(root / "out")]
+    assert main(argv) == 0
+    return root, argv
+
+
+def render_dataset_argv(root: Path, views: int) -> list[str]:
+    """``dds render-dataset``'s arguments for the 80 x 60 sensor and one scene (SCENE) written into ``root``, one
+    local Ray worker (no ``--out``)."""
     write_small_kinect(root)
     (root / "scenes").mkdir()
     (root / "scenes" / "box.yaml").write_text(yaml.safe_dump(SCENE))
-    argv = ["render-dataset", "--sensor", str(root / "s80.yaml"), "--scenes", str(root / "scenes"), "--views", "2",
-            "--shard-views", "1", "--workers", "1", "--out", str(root / "out")]  # fmt: skip
-    assert main(argv) == 0
-    return root, argv
+    return ["render-dataset", "--sensor", str(root / "s80.yaml"), "--scenes", str(root / "scenes"), "--views",
+            str(views), "--workers", "1"]  # fmt: skip
 
 
 def test_a_config_error_survives_pickling():

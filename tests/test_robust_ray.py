@@ -12,23 +12,17 @@ import sys
 import time
 
 import pytest
-import yaml
 
-from tests.conftest import ROOT, free_port, write_small_kinect
+from tests.conftest import ROOT, free_port
 from tests.test_robust import cli
-from tests.test_robust_errors import SCENE
+from tests.test_robust_errors import render_dataset_argv
 
 TEMP_GLOB = "/tmp/dds-ray-*"
 
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ray")
-    write_small_kinect(root)
-    (root / "scenes").mkdir()
-    (root / "scenes" / "box.yaml").write_text(yaml.safe_dump(SCENE))
-    return ["render-dataset", "--sensor", str(root / "s80.yaml"), "--scenes", str(root / "scenes"), "--views", "1",
-            "--workers", "1"]  # fmt: skip
+    return render_dataset_argv(tmp_path_factory.mktemp("ray"), 1)
 
 
 def ray_processes(temps) -> list[int]:

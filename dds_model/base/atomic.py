@@ -52,15 +52,16 @@ def _temporaries(dest: Path) -> Iterator[Path]:
             yield dest.parent / name
 
 
-def _try_lock(path: Path) -> int | None:
-    """An fd holding an exclusive lock on ``path``, or None when another live process holds it."""
+def try_lock(path: str | Path) -> int | None:
+    """An fd holding an exclusive flock on ``path`` (a file or a folder), or None when another live process holds
+    it (or ``path`` cannot be opened)."""
     try:
         fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
     except OSError:
         return None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
+    except OSError:
         os.close(fd)
         return None
     return fd
@@ -70,7 +71,7 @@ def clean_stale(dest: str | Path) -> list[Path]:
     """Remove the temporaries that killed runs left beside ``dest`` (those whose lock is free). Returns them."""
     removed = []
     for tmp in _temporaries(Path(dest)):
-        fd = _try_lock(tmp)
+        fd = try_lock(tmp)
         if fd is None:
             continue  # a live run is writing it
         try:
@@ -132,7 +133,7 @@ def atomic_folder(dest: str | Path, *, overwrite: bool = False, owned: Iterable[
     clean_stale(dest)
     tmp = _temporary_name(dest)
     tmp.mkdir()  # the umask applies
-    fd = _try_lock(tmp)
+    fd = try_lock(tmp)
     try:
         yield tmp
         follow_umask(tmp)

@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import fcntl
 import glob
 import ipaddress
 import os
@@ -25,6 +24,7 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from dds_model.base.atomic import try_lock
 from dds_model.base.errors import DDSError
 from dds_model.base.extras import require
 
@@ -59,20 +59,6 @@ def check_address(address: str) -> str:
     return address
 
 
-def _lock(folder: str) -> int | None:
-    """An fd holding an exclusive flock on ``folder``, or None when another live process holds it."""
-    try:
-        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        return None
-    return fd
-
-
 def clean_stale_temps() -> list[str]:
     """Remove this user's TEMP_PREFIX folders that no live run holds (a SIGKILL-ed run's). Returns them."""
     removed = []
@@ -82,7 +68,7 @@ def clean_stale_temps() -> list[str]:
                 continue
         except OSError:
             continue
-        fd = _lock(folder)
+        fd = try_lock(folder)
         if fd is None:
             continue
         try:
@@ -138,7 +124,7 @@ def ray_session(address: str | None, workers: int):
     # 0700: Ray makes its own folder 0777, so it goes one below. Locked before it gets the name clean_stale_temps
     # looks for; the lock, held while Ray runs, tells a killed run's folder from a live one's.
     fresh = tempfile.mkdtemp(prefix="." + TEMP_PREFIX, dir=TEMP_ROOT)
-    lock = _lock(fresh)
+    lock = try_lock(fresh)
     temp = os.path.join(TEMP_ROOT, os.path.basename(fresh)[1:])
     os.rename(fresh, temp)
     kwargs = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}

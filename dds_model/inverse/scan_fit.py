@@ -99,11 +99,16 @@ class Render:
 
 @dataclass
 class Fit:
-    """A descent's outcome: the best poses, their loss, the history rows."""
+    """A descent's outcome: the best poses, their loss, the history rows, the objects in sight at those poses."""
 
     poses: Poses
     loss: float
     history: list[dict] = field(default_factory=list)
+    in_sight: frozenset[int] = frozenset()  # object indices the render at ``poses`` hits
+
+
+def _fit(poses: Poses, loss: float, render: Render) -> Fit:
+    return Fit(poses.copy(), loss, in_sight=frozenset(np.unique(render.object_id[render.object_id >= 0]).tolist()))
 
 
 class ScanFit:
@@ -379,7 +384,7 @@ class ScanFit:
     def descend(self, poses: Poses, steps: int, label: str = "", history: bool = True) -> Fit:
         """``steps`` Gauss-Newton steps from ``poses``; the best iterate by the loss (the start included)."""
         loss, render = self.loss(poses)
-        best = Fit(poses.copy(), loss)
+        best = _fit(poses, loss, render)
         rows = []
         for k in range(steps):
             c = C_START_M * (C_END_M / C_START_M) ** (k / max(1, steps - 1))
@@ -391,7 +396,7 @@ class ScanFit:
             poses = new
             loss, render = self.loss(poses)
             if loss < best.loss:
-                best = Fit(poses.copy(), loss)
+                best = _fit(poses, loss, render)
             if moved < MIN_STEP_DEG and shift < MIN_STEP_M:
                 break
         if history:
@@ -399,7 +404,7 @@ class ScanFit:
         # The descent's own end unless the loss says it is worse: near the minimum the loss is as flat as the
         # scan's noise, and the Gauss-Newton fixed point is the better estimate there.
         if loss <= best.loss * (1 + LOSS_TIE):
-            best = Fit(poses.copy(), loss)
+            best = _fit(poses, loss, render)
         best.history = rows
         return best
 
@@ -434,15 +439,16 @@ class ScanFit:
                      for s, f in zip(("file", "centroid"), fits, strict=False)]  # fmt: skip
             k = min(range(len(fits)), key=lambda j: (fits[j].loss, j))
             base = starts[k]
-            # (loss, turn, the short descent's end, label, its start)
-            tried = [(fits[k].loss, 0.0, fits[k].poses, ("file", "centroid")[k], base)]
+            # (loss, turn, the short descent's end, label, its start, whether the end leaves the object in sight)
+            tried = [(fits[k].loss, 0.0, fits[k].poses, ("file", "centroid")[k], base, i in fits[k].in_sight)]
             r_file = _file_rotation(self.ms, i)
             for axis in range(3 if turns else 0):
                 for angle in GLOBAL_ANGLES_DEG:
                     start = base.copy()
                     start.rotation[i] = base.rotation[i] @ r_file @ rotation_exp(_axis(axis, angle)) @ r_file.T
                     fit = self._descend_one(start, i)
-                    tried.append((fit.loss, abs(angle), fit.poses, f"turned {'xyz'[axis]} {angle:g}", start))
+                    tried.append((fit.loss, abs(angle), fit.poses, f"turned {'xyz'[axis]} {angle:g}", start,
+                                  i in fit.in_sight))  # fmt: skip
                     rows.append({"object": name, "start": "turned", "axis": "xyz"[axis], "turn_deg": angle,
                                  "loss": fit.loss})  # fmt: skip
             if icp:
@@ -453,15 +459,14 @@ class ScanFit:
                 else:
                     turn = _turn_deg(start.rotation[i] @ poses.rotation[i].T)
                     fit = self._descend_one(start, i)
-                    tried.append((fit.loss, turn, fit.poses, "icp", start))
+                    tried.append((fit.loss, turn, fit.poses, "icp", start, i in fit.in_sight))
                     rows.append({"object": name, "start": "icp", "axis": "", "turn_deg": turn, "loss": fit.loss})
             # A candidate that moved the object out of sight explains nothing of it (its loss can still be lower
             # than a poor fit's: the object's scan pixels then cost what they cost anyway).
-            seen = [t for t in tried if (self.loss(t[2])[1].object_id == i).any()]
-            tried = seen or tried[:1]
+            tried = [t for t in tried if t[5]] or tried[:1]
             best = min(t[0] for t in tried)
             tied = [t for t in tried if t[0] <= best * (1 + GLOBAL_TIE) + 1e-4]
-            _, _, end, won[name], begin = min(tied, key=lambda t: (t[1], t[0]))
+            _, _, end, won[name], begin, _ = min(tied, key=lambda t: (t[1], t[0]))
             # Without the turns (--no-global), the local descent starts from the winner's start: the file's start
             # winning gives the same fit as without ICP.
             poses = end if turns else begin
