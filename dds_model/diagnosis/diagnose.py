@@ -91,8 +91,9 @@ class Candidate:
     @property
     def explained(self) -> float | None:
         """The largest share it removes of a structure it predicts and that may confirm it (None: none of them is
-        present)."""
-        return explain.explained_share(self.confirming or {})
+        present); every share of ``explains`` where ``confirming`` was not set."""
+        shares = self.explains if self.confirming is None else self.confirming
+        return explain.explained_share(shares or {})
 
     def row(self) -> dict:
         sig = None if self.significance is None else self.significance.as_dict()
