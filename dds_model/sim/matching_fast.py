@@ -52,8 +52,9 @@ HEADERS = (CSRC / "soft_match.h",)
 # -ffp-contract=off: a fused multiply-add would round the costs differently from torch's separate ops, and which
 # products the compiler fuses follows -march. Without it the answers do not depend on the build: the x86-64 baseline
 # (SSE2), x86-64-v3 and -march=native (znver3, AVX2) builds gave bit-identical results in every kernel on a 2-core
-# AMD EPYC (their vectors are GROUP = 16 lanes whatever the machine: one AVX-512 register, 2 x 8 on AVX2, where
-# the matcher ran x1.5 faster than the SSE2 build, interleaved in one process).
+# AMD EPYC (with vectors of GROUP = 16 lanes on every build then, where the AVX2 build's matcher ran x1.5 faster
+# than the SSE2 one, interleaved in one process). GROUP is now 16 on AVX-512 builds and 8 elsewhere (soft_match.h):
+# the AVX2 matcher x2.1 faster again, the answers the same.
 # -fno-math-errno, -fno-trapping-math: let sqrt vectorise (no value changes: errno and FP flags only).
 CXX_FLAGS = (
     "-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",

@@ -47,8 +47,9 @@ void parallel_for(int64_t n, int64_t chunk, int threads, Body body) {
   for (auto &t : pool) t.join();
 }
 
-// Up to dds::GROUP (16) candidates (n_sub <= 7) run as one vector of the fused matcher's (soft_match.h), the rest of
-// its lanes idle.
+// Up to dds::GROUP candidates (16 on AVX-512 builds: n_sub <= 7; 8 elsewhere: n_sub <= 3) run as one vector of the
+// fused matcher's (soft_match.h), the rest of its lanes idle; more run one by one (kinect_v1's n_sub 4 on AVX2: that
+// was still x1.2 faster than 16-lane vectors split into 2 x 8).
 constexpr int64_t LANES = dds::GROUP;
 template <typename T>
 using Lane = dds::Vec<T>;

@@ -23,12 +23,20 @@ namespace {  // internal linkage: each translation unit of the library has its o
 // (16 x 64, 32 x 64, 32 x 32 and 8 x 128 timed alike to within the shared machine's noise.)
 constexpr int TILE_H = 16;
 constexpr int TILE_W = 64;
-// Pixels handled together by the soft-argmax (one 512-bit vector of floats); a tile's pixel count is padded to it.
+// Pixels handled together by the soft-argmax; a tile's pixel count is padded to it. One 512-bit vector of floats
+// where the build has AVX-512, else 8 (one AVX register; two SSE ones). 16 lanes on an AVX2 build (2 x 8 registers)
+// made the matcher x2.1 slower and the slanted pass x1.2 slower on a 2-core AMD EPYC with GCC 12 (interleaved runs of
+// studies/stage_times, kinect_v1 640 x 480: 121 against 56 ms), with the same answers: each lane's arithmetic
+// does not depend on how many lanes run together.
+#if defined(__AVX512F__)
 constexpr int64_t GROUP = 16;
+#else
+constexpr int64_t GROUP = 8;
+#endif
 inline int64_t padded(int64_t px) { return (px + GROUP - 1) / GROUP * GROUP; }
 
-// GROUP pixels as one vector (GCC / Clang vector extensions: one 512-bit register of floats on AVX-512, split into
-// narrower ones elsewhere).
+// GROUP pixels as one vector (GCC / Clang vector extensions: one register of floats where the build has AVX-512 or
+// AVX, split into narrower ones elsewhere; doubles take two).
 template <typename T>
 struct Lanes;
 template <>
