@@ -48,8 +48,9 @@ void parallel_for(int64_t n, int64_t chunk, int threads, Body body) {
 }
 
 // Up to dds::GROUP candidates (16 on AVX-512 builds: n_sub <= 7; 8 elsewhere: n_sub <= 3) run as one vector of the
-// fused matcher's (soft_match.h), the rest of its lanes idle; more run one by one (kinect_v1's n_sub 4 on AVX2: that
-// was still x1.2 faster than 16-lane vectors split into 2 x 8).
+// fused matcher's (soft_match.h), the rest of its lanes idle; more run one by one, their soft-argmax with std::exp
+// (kinect_v1's 9 candidates on AVX2: x1.2 faster than 16-lane vectors split into 2 x 8, the re-matched disparity
+// within 3.8e-6 px of theirs on the tabletop frame, 0.002 % of the pixels above 1e-6 px).
 constexpr int64_t LANES = dds::GROUP;
 template <typename T>
 using Lane = dds::Vec<T>;
