@@ -48,9 +48,9 @@ void parallel_for(int64_t n, int64_t chunk, int threads, Body body) {
 }
 
 // Up to dds::GROUP candidates (16 on AVX-512 builds: n_sub <= 7; 8 elsewhere: n_sub <= 3) run as one vector of the
-// fused matcher's (soft_match.h), the rest of its lanes idle; more run one by one, their soft-argmax with std::exp
-// (kinect_v1's 9 candidates on AVX2: x1.2 faster than 16-lane vectors split into 2 x 8, the re-matched disparity
-// within 3.8e-6 px of theirs on the tabletop frame, 0.002 % of the pixels above 1e-6 px).
+// fused matcher's (soft_match.h), the rest of its lanes idle; up to 2 x GROUP as two vectors, with the arithmetic
+// of one vector of 2 x GROUP lanes (kinect_v1's 9 candidates on AVX2: the results of the 16-lane build, bit for bit);
+// more run one by one, their soft-argmax with std::exp.
 constexpr int64_t LANES = dds::GROUP;
 template <typename T>
 using Lane = dds::Vec<T>;
@@ -85,8 +85,9 @@ void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width
                  T *__restrict cost, uint8_t *__restrict inside) {
   const int64_t r = block / 2, k_half = (kc - 1) / 2;
   alignas(64) T s[MAX_CAND + LANES] = {}, ss[MAX_CAND + LANES] = {}, cross[MAX_CAND + LANES] = {};
-  Lane<T> vs = Lane<T>{} + T(0), vss = vs, vcross = vs;
-  const bool lanes = kc <= LANES;
+  Lane<T> vs = Lane<T>{} + T(0), vss = vs, vcross = vs, vs2 = vs, vss2 = vs, vcross2 = vs;
+  const bool lanes = kc <= LANES, lanes2 = !lanes && kc <= 2 * LANES;  // the candidates fill one or two vectors
+  const int64_t reach = lanes ? LANES : lanes2 ? 2 * LANES : LANES;  // samples a vector path reads past lo, less 1
   T si = 0, sii = 0;
   bool in = true;
   const T n = static_cast<T>(n_sub), tail = static_cast<T>(n_sub - 1 - k_half), p = static_cast<T>(pad);
@@ -100,7 +101,7 @@ void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width
     const T q = position(cu, cv);
     lo_pos = std::min(lo_pos, q), hi_pos = std::max(hi_pos, q);
   }
-  const bool clear = lo_pos >= T(1) && hi_pos + static_cast<T>(LANES + 2) <= static_cast<T>(length);
+  const bool clear = lo_pos >= T(1) && hi_pos + static_cast<T>(reach + 2) <= static_cast<T>(length);
   for (int64_t v = -r; v <= r; ++v) {
     const T *__restrict frow = fine + (y + v) * length;
     const T *__restrict irow = ir + (y + v) * width;
@@ -120,6 +121,12 @@ void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width
         vs += sample;
         vss += sample * sample;
         vcross += a * sample;
+      } else if (lanes2 && (clear || lo + 2 * LANES + 1 <= length)) {  // as one vector of 2 x LANES lanes
+        const Lane<T> first = dds::load(f) * keep + dds::load(f + 1) * frac;
+        const Lane<T> second = dds::load(f + LANES) * keep + dds::load(f + LANES + 1) * frac;
+        vs += first, vs2 += second;
+        vss += first * first, vss2 += second * second;
+        vcross += a * first, vcross2 += a * second;
       } else {
         for (int64_t k = 0; k < kc; ++k) {
           const T sample = f[k] * keep + f[k + 1] * frac;
@@ -132,8 +139,11 @@ void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width
       sii += a * a;
     }
   }
-  if (lanes)
-    for (int64_t k = 0; k < kc; ++k) s[k] += vs[k], ss[k] += vss[k], cross[k] += vcross[k];
+  if (lanes || lanes2)
+    for (int64_t k = 0; k < std::min(kc, LANES); ++k) s[k] += vs[k], ss[k] += vss[k], cross[k] += vcross[k];
+  if (lanes2)
+    for (int64_t k = LANES; k < kc; ++k)
+      s[k] += vs2[k - LANES], ss[k] += vss2[k - LANES], cross[k] += vcross2[k - LANES];
   finish_costs(s, ss, cross, si, sii, block, eps, kc, cost, inside, in);
 }
 
@@ -306,25 +316,34 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
 template <typename T>
 T soft_argmax_offset(const T *cost, const T *off, int64_t kc, T top, T beta, T gauss, T locate) {
   using V = dds::Vec<T>;
-  if (kc <= LANES) {
-    alignas(64) T c[LANES], o[LANES];
-    for (int64_t k = 0; k < LANES; ++k) c[k] = k < kc ? cost[k] : top, o[k] = k < kc ? off[k] : T(0);
-    V vc, vo, pad;
-    std::memcpy(&vc, c, sizeof(vc)), std::memcpy(&vo, o, sizeof(vo));
-    for (int64_t k = 0; k < LANES; ++k) pad[k] = k < kc ? T(0) : T(1);
-    auto mean = [&](V logit) {  // sum softmax(logit) o over the real lanes
+  const int64_t nv = kc <= LANES ? 1 : kc <= 2 * LANES ? 2 : 0;  // vectors the candidates fill (0: too many)
+  if (nv > 0) {
+    alignas(64) T c[2 * LANES], o[2 * LANES];
+    for (int64_t k = 0; k < nv * LANES; ++k) c[k] = k < kc ? cost[k] : top, o[k] = k < kc ? off[k] : T(0);
+    V vc[2], vo[2], pad[2];
+    for (int64_t h = 0; h < nv; ++h) {
+      std::memcpy(&vc[h], c + h * LANES, sizeof(V)), std::memcpy(&vo[h], o + h * LANES, sizeof(V));
+      for (int64_t k = 0; k < LANES; ++k) pad[h][k] = h * LANES + k < kc ? T(0) : T(1);
+    }
+    auto mean = [&](auto logit_of) {  // sum softmax(logit) o over the real lanes
+      V logit[2];
+      for (int64_t h = 0; h < nv; ++h) logit[h] = logit_of(h);
       T m = -std::numeric_limits<T>::infinity();
-      for (int64_t k = 0; k < kc; ++k) m = std::max(m, logit[k]);
-      V x = logit - m;
-      x = x > T(0) ? T(0) : x;  // the padding lanes may stand above the real ones' largest; they weigh 0 below
-      V e = dds::exp_nonpos<T>(x);
-      e = pad > T(0) ? T(0) : e;
+      for (int64_t k = 0; k < kc; ++k) m = std::max(m, logit[k / LANES][k % LANES]);
+      alignas(64) T e[2 * LANES];
+      for (int64_t h = 0; h < nv; ++h) {
+        V x = logit[h] - m;
+        x = x > T(0) ? T(0) : x;  // the padding lanes may stand above the real ones' largest; they weigh 0 below
+        V eh = dds::exp_nonpos<T>(x);
+        eh = pad[h] > T(0) ? T(0) : eh;
+        std::memcpy(e + h * LANES, &eh, sizeof(V));
+      }
       T s0 = 0, s1 = 0;
-      for (int64_t k = 0; k < kc; ++k) s0 += e[k], s1 += e[k] * vo[k];
+      for (int64_t k = 0; k < kc; ++k) s0 += e[k], s1 += e[k] * o[k];
       return s1 / s0;
     };
-    const T located = gauss > 0 ? mean(locate * vc) : T(0);
-    return mean(beta * vc - (vo - located) * (vo - located) * gauss);
+    const T located = gauss > 0 ? mean([&](int64_t h) { return locate * vc[h]; }) : T(0);
+    return mean([&](int64_t h) { return beta * vc[h] - (vo[h] - located) * (vo[h] - located) * gauss; });
   }
   T located = 0;
   if (gauss > 0) {
