@@ -14,7 +14,7 @@ import yaml
 from dds_model.config import load_sensor, save_sensor
 from dds_node import node
 from dds_node.backend import make_renderer
-from dds_node.launch import load_launch
+from dds_node.launch import MAX_FPS, load_launch
 from dds_node.overlap import CaptureAhead, can_overlap
 from dds_node.pacing import Pacer
 from dds_node.trajectory import Schedule
@@ -41,7 +41,7 @@ class Recorder:
 def launch_file(tmp_path_factory):
     d = tmp_path_factory.mktemp("overlap")
     save_sensor(small_kinect(load_sensor(KINECT), 10, z_min_m=0.8, z_max_m=3.0), d / "tiny.yaml")
-    data = {"sensor": str(d / "tiny.yaml"), "scene": str(ROOT / "configs/scenes/tabletop.yaml"), "fps": 200.0,
+    data = {"sensor": str(d / "tiny.yaml"), "scene": str(ROOT / "configs/scenes/tabletop.yaml"), "fps": MAX_FPS,
             "seed": 7, "max_frames": FRAMES, "status_period_s": 0.01,
             "trajectory": {"kind": "static"},  # an orbit's poses follow the (run-dependent) start times
             "outputs": {"mcap": {"enabled": True, "path": str(d / "unused.mcap")}}}  # fmt: skip
@@ -64,7 +64,9 @@ def test_overlapped_frames_are_the_frames_one_after_another_in_order(launch_file
     results = {overlap: run(launch_file, overlap) for overlap in (False, True)}
     for overlap, (frames, late, sent) in results.items():
         assert frames == FRAMES
-        assert late >= FRAMES - 1  # at 200 fps every frame after the first starts late (and is counted)
+        # At MAX_FPS (1 ms a frame) every frame after the first starts late (and is counted): even this small
+        # frame takes several ms (at 200 fps, 1 of 4 came in time once the matcher ran x2 faster on AVX2).
+        assert late >= FRAMES - 1
         depth = [(stamp, n) for topic, _, stamp, n in sent if topic.endswith(DEPTH_TOPIC)]
         assert [n for _, n in depth] == list(range(FRAMES)), overlap
         stamps = [s for s, _ in depth]
