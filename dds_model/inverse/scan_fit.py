@@ -104,7 +104,7 @@ class Fit:
     poses: Poses
     loss: float
     history: list[dict] = field(default_factory=list)
-    in_sight: frozenset[int] = frozenset()  # object indices the render at ``poses`` hits
+    in_sight: frozenset[int] = frozenset()  # object indices the render at ``poses`` hits (set by ``descend``)
 
 
 def _fit(poses: Poses, loss: float, render: Render) -> Fit:

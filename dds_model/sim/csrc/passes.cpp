@@ -87,7 +87,7 @@ void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width
   alignas(64) T s[MAX_CAND + LANES] = {}, ss[MAX_CAND + LANES] = {}, cross[MAX_CAND + LANES] = {};
   Lane<T> vs = Lane<T>{} + T(0), vss = vs, vcross = vs, vs2 = vs, vss2 = vs, vcross2 = vs;
   const bool lanes = kc <= LANES, lanes2 = !lanes && kc <= 2 * LANES;  // the candidates fill one or two vectors
-  const int64_t reach = lanes ? LANES : lanes2 ? 2 * LANES : LANES;  // samples a vector path reads past lo, less 1
+  const int64_t reach = lanes2 ? 2 * LANES : LANES;  // samples a vector path reads past lo, less 1
   T si = 0, sii = 0;
   bool in = true;
   const T n = static_cast<T>(n_sub), tail = static_cast<T>(n_sub - 1 - k_half), p = static_cast<T>(pad);

@@ -28,7 +28,7 @@ constexpr int TILE_W = 64;
 // made the matcher x2.1 slower and the slanted pass x1.2 slower on a 2-core AMD EPYC with GCC 12 (interleaved runs of
 // studies/stage_times, kinect_v1 640 x 480: 121 against 56 ms), with the same answers: each lane's arithmetic
 // does not depend on how many lanes run together (the matcher's disparity and peak were bit-identical; the later
-// passes' candidates beyond GROUP take their scalar path, see passes.cpp).
+// passes run up to 2 x GROUP candidates as two vectors, see passes.cpp).
 #if defined(__AVX512F__)
 constexpr int64_t GROUP = 16;
 #else
