@@ -30,6 +30,13 @@ DRAWS = 2  # simulated noise draws per frame (pooled per tile)
 # coordinate moves by e^lr per step); with the cosine decay a fit can travel about steps x lr / 2 units.
 LR_AFTER_MATCHER, STEPS_AFTER_MATCHER = 0.3, 150
 LR_IR, STEPS_IR = 0.25, 30
+# Adam's moment decays for an ir fit. torch's default (0.9, 0.999) remembers squared gradients over ~1000 steps, far
+# beyond a 30-step fit: the steep first steps from a start above the optimum (d loss / d log level 0.018 at an
+# ambient level of 2.3) then shrink every later step (0.0009 at 0.6, below the optimum), and the fit stopped where it
+# overshot (ambient light 0.69 for 1.15 from a start at 2.3, loss 0.0085 against 0.0080 at the optimum). With a short
+# memory a step is ~ lr x the cosine schedule whatever the gradient's size: both starts then land on the loss's
+# optimum (ambient 1.267 / 1.269 from 0.1 / 2.3; pattern_blur 0.941 / 0.939). After-matcher fits keep the default.
+ADAM_BETAS_IR = (0.5, 0.5)
 # What a fit looks at in a large capture (``_views``; the tests' captures are fitted whole): two fitting frames, bands
 # of rows, and an after-matcher fit's loss on a fixed random subset of their pixels.
 FIT_FRAMES = 2
@@ -228,7 +235,7 @@ def _descend(views, ext, seed: int) -> None:
     params = list(ext.coords.values())
     after_matcher = ext.stage != "ir"
     steps, lr = (STEPS_AFTER_MATCHER, LR_AFTER_MATCHER) if after_matcher else (STEPS_IR, LR_IR)
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = torch.optim.Adam(params, lr=lr, betas=(0.9, 0.999) if after_matcher else ADAM_BETAS_IR)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.5 * (1 + math.cos(math.pi * k / steps)) + 0.02)
     prepared = []
     for pipe, obs, part in views:

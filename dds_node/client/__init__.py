@@ -56,6 +56,7 @@ from dds_node.client.frames import (
     video_stream_profile,
 )
 from dds_node.client.rs_align import align
+from dds_node.client.rs_context import context, device_list, pipeline_wrapper
 from dds_node.client.rs_device import (
     DepthSensor,
     Device,
@@ -118,10 +119,12 @@ __all__ = [
     "colorizer",
     "composite_frame",
     "config",
+    "context",
     "decimation_filter",
     "depth_frame",
     "depth_sensor",
     "device",
+    "device_list",
     "disparity_frame",
     "disparity_transform",
     "distortion",
@@ -135,6 +138,7 @@ __all__ = [
     "option",
     "option_range",
     "pipeline",
+    "pipeline_wrapper",
     "pipeline_profile",
     "pointcloud",
     "points",

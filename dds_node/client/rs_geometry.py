@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from dds_node.client.rs_types import check_enum, distortion, extrinsics, intrinsics
 
 UNDISTORT_ITERATIONS = 10  # librealsense's fixed iteration count for the Brown-Conrady inverses
@@ -92,10 +94,12 @@ def rs2_project_point_to_pixel(intrin: intrinsics, point) -> list[float]:
     """The pixel [u, v] where a point [x, y, z] (metres, the stream's optical frame, z > 0) is seen.
 
     Forward distortion for brown_conrady, modified_brown_conrady and inverse_brown_conrady (librealsense applies the
-    forward polynomial for the inverse model too: its coefficients map distorted to undistorted pixels).
+    forward polynomial for the inverse model too: its coefficients map distorted to undistorted pixels). A point at
+    z = 0 (a hole's deprojection) gives what librealsense's C division gives, [nan, nan] or infinities, not an error.
     """
-    x, y, z = _check_len(point, 3, "point")
-    return [float(c) for c in project(intrin, x, y, z)]
+    x, y, z = (np.float64(c) for c in _check_len(point, 3, "point"))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return [float(c) for c in project(intrin, x, y, z)]
 
 
 def rs2_deproject_pixel_to_point(intrin: intrinsics, pixel, depth: float) -> list[float]:

@@ -79,6 +79,20 @@ def ir_to_y8(ir_u16: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(ir_u16.astype(np.float32) * (Y8_MAX / IR_PNG_SCALE)), 0, Y8_MAX).astype(np.uint8)
 
 
+def _requests(config: Config | None) -> dict:
+    """The streams ``config`` enables (depth alone when none), checked against what this camera has."""
+    if config is not None and not isinstance(config, Config):
+        raise TypeError(f"start(): expected an rs.config, got {type(config).__name__}")
+    requests = dict(config.requests) if config is not None and config.requests else {}
+    requests = requests or {stream.depth: (0, 0, 0, None, 0)}
+    if stream.depth not in requests:
+        raise RuntimeError("this camera needs the depth stream enabled (frames are keyed by their depth image)")
+    for s in requests:
+        if s not in STREAM_FORMATS:
+            raise RuntimeError(f"Couldn't resolve requests: this camera has no {s.name} stream")
+    return requests
+
+
 class Config:
     """Which streams to receive (pyrealsense2's ``rs.config``)."""
 
@@ -131,6 +145,25 @@ class Config:
     def enable_device(self, serial: str) -> None:
         """Only a camera whose serial number (its namespace without slashes, e.g. "camera") is ``serial``."""
         self.serial = str(serial)
+
+    def resolve(self, p, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> pipeline_profile:
+        """The profile the wrapped pipeline would start with, from its camera's calibration, without starting it.
+
+        Raises:
+            RuntimeError: "No device connected" when the camera does not answer within ``timeout_ms``, or
+                "Couldn't resolve requests" when it cannot stream what is enabled.
+        """
+        from dds_node.client.rs_context import resolve
+
+        return resolve(self, p, timeout_ms)
+
+    def can_resolve(self, p, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> bool:
+        """Whether ``resolve`` would succeed (False, not an error, when no camera answers)."""
+        try:
+            self.resolve(p, timeout_ms)
+        except RuntimeError:
+            return False
+        return True
 
 
 class Pipeline:
@@ -204,15 +237,7 @@ class Pipeline:
 
         if self._session is not None:
             raise RuntimeError("start() cannot be called before stop()")
-        if config is not None and not isinstance(config, Config):
-            raise TypeError(f"start(): expected an rs.config, got {type(config).__name__}")
-        requests = dict(config.requests) if config is not None and config.requests else {}
-        requests = requests or {stream.depth: (0, 0, 0, None, 0)}
-        if stream.depth not in requests:
-            raise RuntimeError("this camera needs the depth stream enabled (frames are keyed by their depth image)")
-        for s in requests:
-            if s not in STREAM_FORMATS:
-                raise RuntimeError(f"Couldn't resolve requests: this camera has no {s.name} stream")
+        requests = _requests(config)
         self._session = zenoh.open(client_config(self.endpoint))
         # A Zenoh session still open at interpreter exit keeps the process alive: close it on the way out.
         atexit.register(self.stop)
@@ -227,12 +252,8 @@ class Pipeline:
             raise RuntimeError(f"No device connected: no {resolve_topic(ns, CAMERA_INFO_TOPIC)} from {self.endpoint} "
                                f"within {timeout_ms} ms")  # fmt: skip
         try:
-            self._streams = self._resolve(requests, info)
+            self._streams = self._resolve(requests, info, config.serial if config is not None else None)
             self._device = device(ns, self.endpoint, list(self._streams.values()))
-            serial = config.serial if config is not None else None
-            if serial is not None and serial != self._device.get_info(camera_info.serial_number):
-                raise RuntimeError(f"Couldn't resolve requests: no device with serial number {serial!r} (this "
-                                   f"one is {self._device.get_info(camera_info.serial_number)!r})")  # fmt: skip
         except RuntimeError:
             self.stop()
             raise
@@ -241,8 +262,17 @@ class Pipeline:
             self._subs.append(self._subscribe(topic, lambda smp, s=s: self._on_image(s, smp)))
         return self.get_active_profile()
 
-    def _resolve(self, requests: dict, info) -> dict[stream, video_stream_profile]:
-        """The profiles of the requested streams, checked against the camera's camera_info."""
+    def resolve_streams(self, config: Config | None, info) -> dict[stream, video_stream_profile]:
+        """The profiles ``config`` asks for, checked against this camera's CameraInfo ``info`` (what ``start`` and
+        ``config.resolve`` share). RuntimeError "Couldn't resolve requests" when the camera cannot meet them."""
+        return self._resolve(_requests(config), info, config.serial if config is not None else None)
+
+    def _resolve(self, requests: dict, info, serial: str | None) -> dict[stream, video_stream_profile]:
+        """The profiles of the requested streams, checked against the camera's camera_info and serial number."""
+        own_serial = device(self.namespace).get_info(camera_info.serial_number)
+        if serial is not None and serial != own_serial:
+            raise RuntimeError(f"Couldn't resolve requests: no device with serial number {serial!r} (this one is "
+                               f"{own_serial!r})")  # fmt: skip
         intr = intrinsics_from_camera_info(info)
         out = {}
         for uid, (s, (index, w, h, fmt, fps)) in enumerate(requests.items()):

@@ -65,6 +65,22 @@ def apply_in_numpy(folder, effect: str, p: dict):
     return scenarios.apply_in_numpy(folder, effect, p, NOMINAL)
 
 
+# ir_noise's two parameters are not both pinned by a capture this small: a larger speckle shape raises the speckle's
+# mean gain (shape x scale) against the read noise, so shape and read sigma trade along a valley (the hidden 3.99 /
+# 8.46 counts came out 4.88 / 12.6, and fits on the same data from other starts end anywhere from 4.5 / 10.6 to
+# 6.4 / 18.6 at losses within 1 % of each other; tests/diagnosis/test_fit_starts.py). What the data determines is the
+# noise relative to the signal at the intensities it holds: sqrt(1 / shape + (read / (shape scale I))^2) at a dim
+# and at a bright lit dot (35 and 350 counts; a lit spot of a wall at 1.5 m is ~350 counts, ir_noise's doc).
+IR_NOISE_AT_COUNTS = (35.0, 350.0)
+
+
+def relative_ir_noise(params: dict, counts: float) -> float:
+    """The IR noise's standard deviation over the signal at ``counts`` (speckle and read noise together)."""
+    k, read = float(params["speckle_shape"]), float(params["read_sigma_counts"])
+    gain = k * float(registry()["ir_noise"].defaults["speckle_scale"])
+    return float(np.sqrt(1.0 / k + (read / (gain * counts)) ** 2))
+
+
 def effect_size(effect: str, params: dict) -> float:
     """The one number tested within RELATIVE_TOLERANCE: how strong the effect is."""
     key = next(iter(HIDDEN[effect]))
@@ -80,8 +96,13 @@ def test_a_hidden_effect_is_found_fitted_and_halves_the_heldout_score(tmp_path, 
     hidden = draw(effect)
     result = diagnose(make_measured(tmp_path / "data", {effect: hidden}), tmp_path / "report")
     assert result["cause"] == effect, (hidden, result["candidates"][:3])
-    got, want = effect_size(effect, result["parameters"]), effect_size(effect, hidden)
-    assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want, result["parameters"])
+    if effect == "ir_noise":
+        for counts in IR_NOISE_AT_COUNTS:
+            got, want = relative_ir_noise(result["parameters"], counts), relative_ir_noise(hidden, counts)
+            assert abs(got - want) <= RELATIVE_TOLERANCE * want, (counts, got, want, result["parameters"])
+    else:
+        got, want = effect_size(effect, result["parameters"]), effect_size(effect, hidden)
+        assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want, result["parameters"])
     # The score above its floor at least halves (the floor: D of the model against itself, see discrepancy).
     assert result["gain"] >= 0.5, (result["gain"], result["heldout_score_mm"])
     rm = result["heldout_rmse_mm"]

@@ -49,10 +49,19 @@ def captures(tmp_path_factory):
     return get
 
 
-# ir_noise and ambient_ir are left out: their 30-step fits (fit.STEPS_IR) do not reach the hidden value from the
-# second start (measured: ir_noise's speckle shape 6.17 for 3.99 from shape 7.98, read sigma 16.9; ambient_ir's level
-# 0.69 for 1.15 from 2.30). What is left for the diagnosis issue, not a tolerance to widen.
-NOT_REACHED = ("ir_noise", "ambient_ir")
+# An ir fit's answer scatters with the data's own noise draw more than FIT_TOLERANCE on a capture this small (4 frames
+# of 160 x 120, 2 fitting frames): ambient light 1.15 hidden, fitted from both starts to within 0.5 % of each other,
+# came out 1.27, 1.03, 1.07, 1.26 for data seeds 3 .. 6 (-11 .. +10 %), each the loss's own optimum. For them the test
+# of the optimisation is that both starts land on the same optimum (START_AGREEMENT), and the bar on the hidden
+# value is the data's scatter (IR_TOLERANCE).
+START_AGREEMENT = 0.02
+IR_TOLERANCE = 0.15
+# ir_noise is left out: its two parameters trade along a valley (a larger speckle shape raises the signal's mean gain
+# shape x scale, so the read noise must grow with it), and on this data the loss at the hidden value (shape 3.99, read
+# sigma 8.46 counts: 0.016369) is above points far along it ((4.99, 12.5): 0.016177; (6.2, 18.3): 0.016184). The fits
+# from the two starts end at (4.99, 12.5) and (6.20, 18.3): not an optimiser's failure, the data does not pin both.
+# What is left for the diagnosis issue, not a tolerance to widen.
+NOT_REACHED = ("ir_noise",)
 
 
 @pytest.mark.parametrize("effect", [e for e in HIDDEN if e not in NOT_REACHED])
@@ -65,6 +74,11 @@ def test_a_fit_reaches_the_hidden_value_from_two_starts(captures, effect):
     obs = observe(capture, sensor, "sensor.yaml")
     fit_part, _, _ = split(obs, 12)
     want = effect_size(effect, hidden)
+    ir = registry()[effect].stage == "ir"
+    got = []
     for start in (None, second_start(effect, hidden)):
-        got = effect_size(effect, fit(effect, sensor, {}, obs, fit_part, seed=0, start=start).parameters)
-        assert abs(got - want) <= FIT_TOLERANCE * abs(want), (effect, start, got, want)
+        got.append(effect_size(effect, fit(effect, sensor, {}, obs, fit_part, seed=0, start=start).parameters))
+        bar = IR_TOLERANCE if ir else FIT_TOLERANCE
+        assert abs(got[-1] - want) <= bar * abs(want), (effect, start, got[-1], want)
+    if ir:
+        assert abs(got[0] - got[1]) <= START_AGREEMENT * abs(want), (effect, got, want)

@@ -1,8 +1,9 @@
 """A pyrealsense2 script as robotics code writes it, run against the virtual camera by
 tests/node/test_client_rs_script.py.
 
-With a RealSense it runs as it stands after two changes: ``import pyrealsense2 as rs`` instead of the first import,
-and ``rs.pipeline()`` instead of ``rs.pipeline(endpoint=ENDPOINT)``. Everything else is pyrealsense2's API.
+With a RealSense it runs as it stands after three changes: ``import pyrealsense2 as rs`` instead of the first import,
+``rs.context()`` and ``rs.pipeline()`` instead of ``rs.context(ENDPOINT)`` and ``rs.pipeline(endpoint=ENDPOINT)``.
+Everything else is pyrealsense2's API.
 
 Usage: python tests/node/rs_script.py ENDPOINT WALL_M. Prints one JSON line with what it measured; exits non-zero on any
 failed check.
@@ -20,10 +21,22 @@ WALL_M = float(sys.argv[2])
 
 
 def main() -> dict:
+    # ---- the opening of librealsense's examples: is a camera there, and can it stream what is asked for
+    ctx = rs.context(ENDPOINT)  # with a RealSense: rs.context()
+    devices = ctx.query_devices()
+    if len(devices) == 0:
+        raise SystemExit("No device connected")
+    listed = [d.get_info(rs.camera_info.serial_number) for d in devices]
+    assert devices.size() == len(listed) and devices.front().get_info(rs.camera_info.name)
     pipeline = rs.pipeline(endpoint=ENDPOINT)  # with a RealSense: rs.pipeline()
     config = rs.config()
     config.enable_stream(rs.stream.depth, 0, 0, rs.format.z16, 2)
     config.enable_stream(rs.stream.infrared, 1, 0, 0, rs.format.y8, 2)
+    pipeline_wrapper = rs.pipeline_wrapper(pipeline)
+    assert config.can_resolve(pipeline_wrapper)
+    resolved = config.resolve(pipeline_wrapper)
+    product_line = str(resolved.get_device().get_info(rs.camera_info.product_line))
+    assert resolved.get_device().get_info(rs.camera_info.serial_number) in listed
     profile = pipeline.start(config)
 
     # ---- device, sensor, options
@@ -98,6 +111,9 @@ def main() -> dict:
     point = rs.rs2_deproject_pixel_to_point(intr, [cx, cy], distance)
     pixel = rs.rs2_project_point_to_pixel(intr, point)
     assert abs(pixel[0] - cx) < 1e-3 and abs(pixel[1] - cy) < 1e-3 and point[2] == distance
+    # A reprojection loop meets holes: a hole deprojects to (0, 0, 0), which projects to [nan, nan].
+    hole = rs.rs2_deproject_pixel_to_point(intr, [0, 0], 0.0)
+    assert all(np.isnan(rs.rs2_project_point_to_pixel(intr, hole)))
     ir_point = rs.rs2_transform_point_to_point(extrinsics, point)
     assert np.allclose(ir_point, point)
 
@@ -168,7 +184,7 @@ def main() -> dict:
     active = pipeline.get_active_profile()
     assert len(active.get_streams()) == 2
     pipeline.stop()
-    return {"device": name, "sensor": sensor_name, "streams": kinds, "size": [w, h], "distance_m": distance,
+    return {"device": name, "devices": listed, "product_line": product_line, "sensor": sensor_name, "streams": kinds, "size": [w, h], "distance_m": distance,
             "centre_m": centre_m, "filtered_m": filtered_distance, "depth_valid": float(valid.mean()),
             "filtered_valid": float((filtered_image > 0).mean()),
             "colored_max": int(colored.max())}  # fmt: skip

@@ -242,6 +242,11 @@ def test_projection_matches_pyrealsense2(model):
             rs2.rs2_deproject_pixel_to_point(ref, px, z), abs=1e-4)  # fmt: skip
         assert rs.rs2_project_point_to_pixel(ours, pt) == pytest.approx(rs2.rs2_project_point_to_pixel(ref, pt),
                                                                          abs=1e-3)  # fmt: skip
+    # A hole (a point at z = 0, what a reprojection loop meets first) and points on the image plane: IEEE
+    # division as librealsense's C, nan or inf, never an exception.
+    for pt in ([0.0, 0.0, 0.0], [1.0, 2.0, 0.0], [-0.5, 0.0, 0.0], [0.0, 0.0, -0.0]):
+        want = rs2.rs2_project_point_to_pixel(ref, pt)
+        assert np.array_equal(rs.rs2_project_point_to_pixel(ours, pt), want, equal_nan=True), (model, pt, want)
     assert rs.rs2_fov(ours) == pytest.approx(rs2.rs2_fov(ref), abs=1e-4)
 
 

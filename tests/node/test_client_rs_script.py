@@ -79,6 +79,7 @@ def test_pyrealsense2_script_runs_against_the_node(node):
     assert run.returncode == 0, run.stderr
     out = json.loads(run.stdout.strip().splitlines()[-1])
     assert out["streams"] == ["Depth", "Infrared 1"] and out["size"] == [64, 48]
+    assert out["devices"] == ["camera"] and out["product_line"] == "DDS"
     assert abs(out["centre_m"] - WALL_M) < 0.05 * WALL_M and abs(out["filtered_m"] - WALL_M) < 0.1 * WALL_M
     # Hole filling only adds valid pixels (the Kinect's invalid band at the image border has no left neighbour).
     assert out["filtered_valid"] >= out["depth_valid"] > 0.5 and out["colored_max"] > 0
@@ -101,6 +102,23 @@ def test_requests_the_camera_cannot_serve_are_refused(node, args, needle):
     assert needle in str(err.value)
     with pytest.raises(RuntimeError, match="between a start"):
         pipe.get_active_profile()
+    # config.resolve refuses the same requests without starting anything, and can_resolve says so.
+    wrapper = rs.pipeline_wrapper(pipe)
+    with pytest.raises(RuntimeError, match="Couldn't resolve requests") as err:
+        cfg.resolve(wrapper, timeout_ms=STARTUP_MS)
+    assert needle in str(err.value)
+    assert not cfg.can_resolve(wrapper, timeout_ms=STARTUP_MS)
+
+
+def test_no_camera_at_an_endpoint_is_an_empty_device_list_and_no_device_connected():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    assert len(rs.context(endpoint, timeout_ms=200).query_devices()) == 0
+    cfg = rs.config()
+    with pytest.raises(RuntimeError, match="No device connected"):
+        cfg.resolve(rs.pipeline_wrapper(rs.pipeline(endpoint=endpoint)), timeout_ms=200)
+    assert not cfg.can_resolve(rs.pipeline_wrapper(rs.pipeline(endpoint=endpoint)), timeout_ms=200)
+    with pytest.raises(TypeError, match="pipeline_wrapper"):
+        rs.pipeline_wrapper("not a pipeline")
 
 
 def test_enable_device_checks_the_serial(node):

@@ -1,0 +1,144 @@
+"""Finding cameras before streaming (pyrealsense2's ``rs.context``, ``rs.pipeline_wrapper`` and ``config.resolve``):
+the opening lines of librealsense's examples, ``ctx.query_devices()`` and ``config.resolve(rs.pipeline_wrapper(p))``.
+
+A device here is a node's namespace at a Zenoh endpoint: a camera is present when its ``depth/camera_info`` arrives
+within the context's timeout (the node publishes it with every frame).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from dds_node.client.rs_device import device, pipeline_profile
+from dds_node.client.rs_types import camera_info
+from dds_node.wire import CAMERA_INFO, CAMERA_INFO_TOPIC, DEFAULT_ENDPOINT, deserialize, topic_key
+
+DISCOVERY_TIMEOUT_MS = 1000  # a node publishes camera_info with every frame: a second sees a camera at 1 fps
+
+
+def _listen(endpoint: str, key: str, timeout_ms: int, enough) -> dict[str, bytes]:
+    """camera_info payloads by Zenoh key on ``key`` (may hold wildcards), until ``enough(found)`` or the timeout."""
+    import zenoh
+
+    from dds_node.client.rs_pipeline import client_config
+
+    found: dict[str, bytes] = {}
+    cond = threading.Condition()
+
+    def on_sample(sample) -> None:
+        with cond:
+            found.setdefault(str(sample.key_expr), sample.payload.to_bytes())
+            cond.notify_all()
+
+    session = zenoh.open(client_config(endpoint))
+    try:
+        sub = session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+        deadline = time.monotonic() + timeout_ms / 1000.0
+        with cond:
+            while not enough(found) and (left := deadline - time.monotonic()) > 0:
+                cond.wait(left)
+            out = dict(found)
+        sub.undeclare()
+    finally:
+        session.close()
+    return out
+
+
+def camera_info_of(endpoint: str, namespace: str, timeout_ms: int):
+    """The newest CameraInfo of the camera at ``namespace``, or None when none arrives within ``timeout_ms``."""
+    from dds_node.wire import resolve_topic
+
+    key = topic_key(resolve_topic(namespace, CAMERA_INFO_TOPIC))
+    got = _listen(endpoint, key, timeout_ms, lambda found: bool(found))
+    return deserialize(next(iter(got.values())), CAMERA_INFO) if got else None
+
+
+class device_list:  # noqa: N801 - pyrealsense2's spelling
+    """What ``query_devices`` returns: a sequence of devices (``len``, indexing, iteration, ``size``, ``front``,
+    ``back``, ``contains``)."""
+
+    def __init__(self, devices: list[device]):
+        self._devices = list(devices)
+
+    def __len__(self) -> int:
+        return len(self._devices)
+
+    def __getitem__(self, index: int) -> device:
+        if not -len(self._devices) <= index < len(self._devices):
+            raise IndexError("device_list index out of range")
+        return self._devices[index]
+
+    def __iter__(self):
+        return iter(list(self._devices))
+
+    def size(self) -> int:
+        return len(self._devices)
+
+    def front(self) -> device:
+        return self[0]
+
+    def back(self) -> device:
+        return self[-1]
+
+    def contains(self, dev: device) -> bool:
+        serial = dev.get_info(camera_info.serial_number)
+        return any(d.get_info(camera_info.serial_number) == serial for d in self._devices)
+
+
+class context:  # noqa: N801
+    """The cameras reachable at a node's Zenoh endpoint (pyrealsense2's ``rs.context``).
+
+    Args:
+        endpoint: the node's Zenoh endpoint (``outputs.zenoh.endpoint`` of its launch file).
+        timeout_ms: how long ``query_devices`` listens for cameras.
+    """
+
+    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, timeout_ms: int = DISCOVERY_TIMEOUT_MS):
+        if timeout_ms <= 0:
+            raise ValueError(f"context: timeout_ms must be > 0, got {timeout_ms}")
+        self.endpoint, self.timeout_ms = endpoint, int(timeout_ms)
+
+    def query_devices(self, product_line: int | None = None) -> device_list:
+        """Every camera whose camera_info arrives within the timeout, one per namespace, sorted by serial number
+        (the namespace); ``product_line`` is accepted for pyrealsense2's signature and filters nothing (every
+        device here is the DDS line). An empty list when no node answers, as with no camera plugged in."""
+        suffix = topic_key(CAMERA_INFO_TOPIC)
+        got = _listen(self.endpoint, f"**/{suffix}", self.timeout_ms, lambda found: False)
+        namespaces = sorted("/" + key[: -len(suffix)].strip("/") for key in got if key.endswith(suffix))
+        return device_list([device(ns, self.endpoint) for ns in namespaces])
+
+    @property
+    def devices(self) -> device_list:
+        return self.query_devices()
+
+    def __repr__(self) -> str:
+        return f"<dds_node.client.context endpoint={self.endpoint!r}>"
+
+
+class pipeline_wrapper:  # noqa: N801
+    """A pipeline as ``config.resolve`` and ``config.can_resolve`` take it (pyrealsense2's ``rs.pipeline_wrapper``)."""
+
+    def __init__(self, pipe):
+        from dds_node.client.rs_pipeline import Pipeline
+
+        if not isinstance(pipe, Pipeline):
+            raise TypeError(f"pipeline_wrapper(): expected an rs.pipeline, got {type(pipe).__name__}")
+        self.pipeline = pipe
+
+
+def resolve(config, wrapper: pipeline_wrapper, timeout_ms: int) -> pipeline_profile:
+    """The profile ``config`` would get from the wrapped pipeline's camera, without starting it (``config.resolve``).
+
+    Raises:
+        RuntimeError: "No device connected" when the camera does not answer, or the request cannot be met.
+    """
+    if not isinstance(wrapper, pipeline_wrapper):
+        raise TypeError(f"resolve(): expected an rs.pipeline_wrapper, got {type(wrapper).__name__}")
+    pipe = wrapper.pipeline
+    info = camera_info_of(pipe.endpoint, pipe.namespace, timeout_ms)
+    if info is None:
+        raise RuntimeError(f"No device connected: no camera_info of {pipe.namespace} from {pipe.endpoint} within "
+                           f"{timeout_ms} ms")  # fmt: skip
+    streams = pipe.resolve_streams(config, info)
+    return pipeline_profile(list(streams.values()), device(pipe.namespace, pipe.endpoint, list(streams.values())))
