@@ -184,7 +184,8 @@ def main() -> dict:
     active = pipeline.get_active_profile()
     assert len(active.get_streams()) == 2
     pipeline.stop()
-    return {"device": name, "devices": listed, "product_line": product_line, "sensor": sensor_name, "streams": kinds, "size": [w, h], "distance_m": distance,
+    return {"device": name, "devices": listed, "product_line": product_line, "sensor": sensor_name,
+            "streams": kinds, "size": [w, h], "distance_m": distance,
             "centre_m": centre_m, "filtered_m": filtered_distance, "depth_valid": float(valid.mean()),
             "filtered_valid": float((filtered_image > 0).mean()),
             "colored_max": int(colored.max())}  # fmt: skip
