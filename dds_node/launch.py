@@ -172,7 +172,12 @@ class Outputs:
     foxglove: FoxgloveOutput = section("live viewing", FoxgloveOutput)
     ir: bool = boolean("publish ir/image_raw (and ir/camera_info)", True)
     pointcloud: bool = boolean("publish depth/points", False)
-    tf: bool = boolean("publish /tf (scene -> camera_link) every frame", True)
+    tf: bool = boolean("publish /tf (scene -> camera_link) every frame; false when the robot's own tree (its URDF) "
+                       "gives camera_link its parent", True)  # fmt: skip
+    camera_qos: str = string("QoS of the camera's topics (images, camera_info, points) on the ROS 2 DDS output and in "
+                             "the MCAP's offers: reliable (keep last 5, realsense2_camera's: reliable and best-effort "
+                             "subscribers both get frames, a stalled one does not hold the node) or sensor_data (best "
+                             "effort)", "reliable", choices=("reliable", "sensor_data"))  # fmt: skip
     world_z_up: bool = boolean("/tf_static world (z up, REP 103) -> scene (y down); false: world is the scene's "
                                "frame", True)  # fmt: skip
 

@@ -44,6 +44,9 @@ _T = TYPESTORE.types
 DISTORTION_MODEL = "plumb_bob"
 PLUMB_BOB_COEFFS = 5  # k1, k2, t1, t2, k3
 CAMERA_LINK_FRAME_ID = "camera_link"  # the device body: x forward, y left, z up (REP 103)
+# The depth (IR) camera's body frame, at camera_link's origin (realsense2_camera's and openni_launch's layout:
+# camera_link -> camera_depth_frame -> camera_depth_optical_frame; depthimage_to_laserscan's default output frame).
+DEPTH_BODY_FRAME_ID = "camera_depth_frame"
 WORLD_FRAME_ID = "world"  # REP 103: x forward, y left, z up (with world_z_up: false, the scene file's frame)
 SCENE_FRAME_ID = "scene"  # the scene file's frame: y down (docs/formats.md), x right, z forward: a camera at the origin
 # camera_link -> optical frame (x right, y down, z forward): the fixed REP 103 rotation, quaternion (x, y, z, w).
@@ -175,10 +178,12 @@ def _transform(parent: str, child: str, stamp_ns: int, translation, quaternion_x
 
 
 def tf_static(stamp_ns: int, world_z_up: bool = True):
-    """tf2_msgs/TFMessage for ``/tf_static``: camera_link -> camera_depth_optical_frame (the REP 103 rotation), and
-    with ``world_z_up`` world (z up) -> scene (y down), so that ``world`` is REP 103's and the scene hangs below it."""
-    zero = (0.0, 0.0, 0.0)
-    transforms = [_transform(CAMERA_LINK_FRAME_ID, DEPTH_FRAME_ID, stamp_ns, zero, LINK_TO_OPTICAL_XYZW)]
+    """tf2_msgs/TFMessage for ``/tf_static``: camera_link -> camera_depth_frame (the same place and axes) ->
+    camera_depth_optical_frame (the REP 103 rotation), and with ``world_z_up`` world (z up) -> scene (y down), so
+    that ``world`` is REP 103's and the scene hangs below it."""
+    zero, same = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)
+    transforms = [_transform(CAMERA_LINK_FRAME_ID, DEPTH_BODY_FRAME_ID, stamp_ns, zero, same),
+                  _transform(DEPTH_BODY_FRAME_ID, DEPTH_FRAME_ID, stamp_ns, zero, LINK_TO_OPTICAL_XYZW)]  # fmt: skip
     if world_z_up:
         transforms.append(_transform(WORLD_FRAME_ID, SCENE_FRAME_ID, stamp_ns, zero, WORLD_TO_SCENE_XYZW))
     return _T[TF_MESSAGE](transforms=transforms)

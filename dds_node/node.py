@@ -22,7 +22,7 @@ from dds_node.overlap import CAPTURE_THREADS, CaptureAhead, can_overlap
 from dds_node.pacing import Pacer, RateMeter
 from dds_node.sinks import FoxgloveSink, McapSink, Ros2DdsSink, Sink, ZenohSink
 from dds_node.trajectory import Schedule
-from dds_node.transport import LATCHED, RELIABLE, SENSOR_DATA, TopicQos, new_run_id
+from dds_node.transport import CAMERA_QOS, LATCHED, RELIABLE, TopicQos, new_run_id
 from dds_node.wire import (
     CAMERA_INFO,
     CAMERA_INFO_TOPIC,
@@ -50,21 +50,23 @@ def log(message: str) -> None:
 
 
 def topics(cfg: LaunchConfig) -> list[tuple[str, str, TopicQos]]:
-    """(topic, type, QoS profile) of everything this launch file publishes: sensor data for the camera's topics (what
-    realsense-ros offers), ROS 2's reliable default for /tf and /diagnostics, reliable + transient local for
-    /tf_static (what tf2's broadcasters offer and its listener asks for)."""
+    """(topic, type, QoS profile) of everything this launch file publishes: ``outputs.camera_qos`` for the camera's
+    topics (by default reliable keep-last, what realsense2_camera offers), ROS 2's reliable default for /tf and
+    /diagnostics, reliable + transient local for /tf_static (what tf2's broadcasters offer and its listener asks
+    for)."""
     ns, out = cfg.namespace, cfg.outputs
+    camera = CAMERA_QOS[out.camera_qos]
     items = [
-        (resolve_topic(ns, CAMERA_INFO_TOPIC), CAMERA_INFO, SENSOR_DATA),
-        (resolve_topic(ns, DEPTH_TOPIC), IMAGE, SENSOR_DATA),
+        (resolve_topic(ns, CAMERA_INFO_TOPIC), CAMERA_INFO, camera),
+        (resolve_topic(ns, DEPTH_TOPIC), IMAGE, camera),
         (TF_STATIC_TOPIC, TF_MESSAGE, LATCHED),
         (DIAGNOSTICS_TOPIC, DIAGNOSTIC_ARRAY, RELIABLE),
     ]
     if out.ir:
-        items.append((resolve_topic(ns, IR_CAMERA_INFO_TOPIC), CAMERA_INFO, SENSOR_DATA))
-        items.append((resolve_topic(ns, IR_TOPIC), IMAGE, SENSOR_DATA))
+        items.append((resolve_topic(ns, IR_CAMERA_INFO_TOPIC), CAMERA_INFO, camera))
+        items.append((resolve_topic(ns, IR_TOPIC), IMAGE, camera))
     if out.pointcloud:
-        items.append((resolve_topic(ns, POINTS_TOPIC), POINT_CLOUD2, SENSOR_DATA))
+        items.append((resolve_topic(ns, POINTS_TOPIC), POINT_CLOUD2, camera))
     if out.tf:
         items.append((TF_TOPIC, TF_MESSAGE, RELIABLE))
     return items

@@ -109,8 +109,12 @@ def test_point_cloud_back_projects_through_the_intrinsics(sensor):
 
 def test_tf_static_is_the_rep103_optical_rotation():
     msg = round_trip(m.tf_static(STAMP, world_z_up=False), w.TF_MESSAGE)
-    (t,) = msg.transforms
-    assert t.header.frame_id == "camera_link" and t.child_frame_id == DEPTH_FRAME_ID
+    body, t = msg.transforms
+    # realsense2_camera's layout: camera_link -> camera_depth_frame (same place, same axes) -> the optical frame.
+    assert (body.header.frame_id, body.child_frame_id) == ("camera_link", "camera_depth_frame")
+    b, bt = body.transform.rotation, body.transform.translation
+    assert (b.x, b.y, b.z, b.w, bt.x, bt.y, bt.z) == (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+    assert t.header.frame_id == "camera_depth_frame" and t.child_frame_id == DEPTH_FRAME_ID
     q = t.transform.rotation
     r = quaternion_xyzw_to_matrix([q.x, q.y, q.z, q.w])
     # Optical z (forward) is the link's x, optical x (right) the link's -y, optical y (down) the link's -z.
@@ -119,7 +123,7 @@ def test_tf_static_is_the_rep103_optical_rotation():
 
 
 def test_world_is_z_up_above_the_y_down_scene():
-    link, world = round_trip(m.tf_static(STAMP), w.TF_MESSAGE).transforms
+    _, link, world = round_trip(m.tf_static(STAMP), w.TF_MESSAGE).transforms
     assert link.child_frame_id == DEPTH_FRAME_ID
     assert (world.header.frame_id, world.child_frame_id) == ("world", "scene")
     q = world.transform.rotation

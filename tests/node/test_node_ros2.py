@@ -14,6 +14,7 @@ import json
 import os
 import random
 import re
+import select
 import signal
 import socket
 import struct
@@ -55,6 +56,9 @@ LOOPBACK_XML = f"""<CycloneDDS><Domain id="{DOMAIN_ID}"><General>
 SENSOR_QOS = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(5))
 RELIABLE = Policy.Reliability.Reliable(duration(milliseconds=100))
 RELIABLE_QOS = Qos(RELIABLE, Policy.History.KeepLast(100))  # what a tf2 TransformListener asks for
+# rclcpp's default subscription (create_subscription(topic, 10, cb)), image_transport's and RViz2's: reliable,
+# volatile, keep last 10. It matches only a reliable writer.
+DEFAULT_QOS = Qos(RELIABLE, Policy.Durability.Volatile, Policy.History.KeepLast(10))
 LATCHED_QOS = Qos(RELIABLE, Policy.Durability.TransientLocal, Policy.History.KeepLast(1))  # tf2's static listener
 
 
@@ -143,12 +147,19 @@ def run(tmp_path_factory, participant):
     }  # fmt: skip
     (d / "launch.yaml").write_text(yaml.safe_dump(launch))
 
+    topics: dict[str, Topic] = {}
+
     def reader(topic, idl, qos):
-        return DataReader(participant, Topic(participant, topic, idl, qos=qos), qos=qos)
+        # One Topic per name in a participant (Cyclone refuses a second with other QoS); each reader has its own.
+        if topic not in topics:
+            topics[topic] = Topic(participant, topic, idl, qos=qos)
+        return DataReader(participant, topics[topic], qos=qos)
 
     readers = {
         "depth": reader("rt/camera/depth/image_rect_raw", Image, SENSOR_QOS),
         "info": reader("rt/camera/depth/camera_info", CameraInfo, SENSOR_QOS),
+        "depth_reliable": reader("rt/camera/depth/image_rect_raw", Image, DEFAULT_QOS),
+        "info_reliable": reader("rt/camera/depth/camera_info", CameraInfo, DEFAULT_QOS),
         "points": reader("rt/camera/depth/points", PointCloud2, SENSOR_QOS),
         "tf": reader("rt/tf", TFMessage, RELIABLE_QOS),
         "diagnostics": reader("rt/diagnostics", DiagnosticArray, RELIABLE_QOS),
@@ -160,7 +171,7 @@ def run(tmp_path_factory, participant):
     out = {"dir": d, "node": node}
     try:
         deadline = time.monotonic() + STARTUP_S
-        while min(len(got[k]) for k in ("depth", "info", "tf", "diagnostics")) < 4:
+        while min(len(got[k]) for k in ("depth", "info", "depth_reliable", "info_reliable", "tf", "diagnostics")) < 4:
             assert node.poll() is None, (d / "node.log").read_text()
             assert time.monotonic() < deadline, ({k: len(v) for k, v in got.items()}, (d / "node.log").read_text())
             for k, r in readers.items():
@@ -311,10 +322,24 @@ def test_a_ros2_subscriber_gets_depth_camera_info_and_tf_with_equal_stamps(run):
         assert np.array_equal(np.frombuffer(bytes(depth[st].data), np.uint8), recorded[st].data)
 
 
+def test_a_reliable_default_subscriber_gets_the_same_frames_as_a_best_effort_one(run):
+    """rclcpp's default subscription (reliable) matches the camera's writers as a best-effort one does, and both
+    get the same bytes for a stamp."""
+    got = run["got"]
+    best = {stamp_ns(s.header): bytes(s.data) for s in got["depth"]}
+    reliable = {stamp_ns(s.header): bytes(s.data) for s in got["depth_reliable"]}
+    infos = {stamp_ns(s.header) for s in got["info_reliable"]}
+    common = set(best) & set(reliable) & infos
+    assert len(common) >= 2, (sorted(best), sorted(reliable), sorted(infos))
+    assert all(best[st] == reliable[st] for st in common)
+
+
 def test_a_late_reliable_transient_local_reader_gets_tf_static(run):
     (msg,) = run["tf_static"][-1:]
     frames = {(x.header.frame_id, x.child_frame_id): x.transform.rotation for x in msg.transforms}
-    assert set(frames) == {("camera_link", "camera_depth_optical_frame"), ("world", "scene")}
+    # realsense2_camera's tree for the frames it names (camera_link -> camera_depth_frame -> optical), world above.
+    assert set(frames) == {("camera_link", "camera_depth_frame"), ("camera_depth_frame", "camera_depth_optical_frame"),
+                           ("world", "scene")}  # fmt: skip
     # Delivered from the writer's history (transient local) at once, not at the next periodic re-send.
     assert run["tf_static_after_s"] < 5.0
     q = frames[("world", "scene")]
@@ -332,7 +357,9 @@ def test_mcap_offers_tf_reliable_has_a_z_up_world_and_decodes_with_mcap_ros2(run
     assert qos["/diagnostics"]["reliability"] == 1
     assert qos["/tf_static"]["reliability"] == 1 and qos["/tf_static"]["durability"] == 1
     assert qos["/tf_static"]["depth"] == 1
-    assert qos["/camera/depth/image_rect_raw"]["reliability"] == 2 and qos["/camera/depth/image_rect_raw"]["depth"] == 5
+    # The camera's topics are offered reliable keep-last 5 (outputs.camera_qos's default, realsense2_camera's).
+    for topic in ("/camera/depth/image_rect_raw", "/camera/depth/camera_info", "/camera/depth/points"):
+        assert qos[topic]["reliability"] == 1 and qos[topic]["durability"] == 2 and qos[topic]["depth"] == 5, topic
 
     counts: dict[str, int] = {}
     static = None
@@ -371,3 +398,63 @@ def test_the_node_listens_on_loopback_and_sends_from_loopback_only(run):
     assert local.count("127.0.0.1") >= 3 and set(local) == {"127.0.0.1"}, run["ss"]
     assert all(row[4] in ("0.0.0.0:*", "*:*") or row[4].startswith("127.") for row in udp), run["ss"]
     assert {re.sub(r":\d+$", "", row[3]) for row in tcp} == {"127.0.0.1"}, run["ss_tcp"]  # Foxglove and its relay
+
+
+STALLED_READER = """
+import sys, time
+from cyclonedds.domain import Domain, DomainParticipant
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
+sys.path.insert(0, sys.argv[3])
+from tests.node.ros2_idl import Image
+from tests.node.test_node_ros2 import DEFAULT_QOS
+domain = Domain(int(sys.argv[1]), sys.argv[2])
+dp = DomainParticipant(int(sys.argv[1]))
+r = DataReader(dp, Topic(dp, "rt/camera/depth/image_rect_raw", Image, qos=DEFAULT_QOS), qos=DEFAULT_QOS)
+n = 0
+while True:
+    got = [s for s in r.take(8) if isinstance(s, Image)]
+    if got:
+        n += len(got)
+        print(n, flush=True)
+    time.sleep(0.005)
+"""
+
+
+def test_a_stalled_reliable_reader_never_blocks_the_cameras_writer():
+    """The node's writer for the camera's topics (outputs.camera_qos's default) with a reliable reader whose process
+    is stopped (SIGSTOP: it acknowledges nothing): 640 x 480 depth images are written without ever waiting out
+    ros2dds.MAX_BLOCKING_MS (nothing dropped), and the reader gets frames again once it runs."""
+    from dds_node.ros2dds import Ros2DdsWriter
+    from dds_node.transport import CAMERA_RELIABLE
+
+    domain_id = DOMAIN_ID - 60  # a domain of its own (DOMAIN_ID is 100 .. 199)
+    xml = LOOPBACK_XML.replace(f'id="{DOMAIN_ID}"', f'id="{domain_id}"')
+    writer = Ros2DdsWriter(domain_id, ("127.0.0.1",))
+    reader = subprocess.Popen([sys.executable, "-c", STALLED_READER, str(domain_id), xml, str(ROOT)], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        writer.add_topic("/camera/depth/image_rect_raw", w.IMAGE, CAMERA_RELIABLE)
+        cdr = w.serialize(m.depth_image(np.full((480, 640), 1500, np.uint16), 0), w.IMAGE)
+        deadline = time.monotonic() + STARTUP_S
+        first = None
+        while first is None:  # until the reader has matched and received one
+            assert time.monotonic() < deadline and reader.poll() is None
+            writer.write("/camera/depth/image_rect_raw", cdr, time.time_ns())
+            if select.select([reader.stdout], [], [], 0.05)[0]:
+                first = int(reader.stdout.readline())
+        os.kill(reader.pid, signal.SIGSTOP)
+        for _ in range(100):
+            writer.write("/camera/depth/image_rect_raw", cdr, time.time_ns())
+        assert writer.dropped == 0  # no write waited out its max_blocking_time
+        os.kill(reader.pid, signal.SIGCONT)
+        later = first
+        while later <= first + 1:
+            assert time.monotonic() < deadline
+            writer.write("/camera/depth/image_rect_raw", cdr, time.time_ns())
+            while select.select([reader.stdout], [], [], 0.05)[0]:
+                later = int(reader.stdout.readline())
+    finally:
+        reader.kill()
+        reader.wait(30)
+        writer.close()
