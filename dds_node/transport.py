@@ -1,7 +1,7 @@
 """The node's side of Zenoh and of the ROS 2 QoS: its session config, the topics' QoS profiles, run ids.
 
 The node is a Zenoh peer that *listens* on one endpoint (loopback by default); clients are peers that *connect* to it
-and keep retrying (``dds_node.client.rs_pipeline.client_config``), so a client that starts first, or outlives a node
+and keep retrying (``dds_node.client.rs_context.client_config``), so a client that starts first, or outlives a node
 restart, gets frames again. Payloads are ROS 2 CDR, with the encoding ``application/cdr;<type>``. The keys, the
 attachment and the default endpoint both ends share are in ``dds_node.wire``.
 """

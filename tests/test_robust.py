@@ -893,7 +893,7 @@ def test_a_stalled_subscriber_leaves_the_other_clients_gaps_within_two_periods(t
 
     import zenoh
 
-    from dds_node.client.rs_pipeline import client_config
+    from dds_node.client.rs_context import client_config
     from tests.node.test_node_e2e import free_port, running
 
     fps, watch_s = 2.0, 12.0

@@ -25,8 +25,8 @@ What is librealsense's and what is written here:
   (``rs_bridge``): their options, ranges and outputs are the real ones;
 - ``align`` goes through the projection path here (``rs_align``): librealsense's drops rows and columns on this
   camera's identical depth and IR intrinsics;
-- the pipeline (``rs_pipeline``), frames and profiles (``frames``), device (``rs_device``), enums (``rs_types``) and
-  the projection helpers (``rs_geometry``: ``rs2_deproject_pixel_to_point`` etc., the formulas of librealsense's
+- the pipeline (``rs_pipeline``), frames and profiles (``frames``), device (``rs_device``), discovery and
+  ``config.resolve`` (``rs_context``), ``frame_queue`` (``rs_queue``), enums (``rs_types``) and the projection helpers (``rs_geometry``: ``rs2_deproject_pixel_to_point`` etc., the formulas of librealsense's
   rsutil.h, tested against pyrealsense2's) are written here.
 
 Differences from pyrealsense2: the camera is found by its Zenoh endpoint and namespace (its serial number is the
@@ -73,6 +73,7 @@ from dds_node.client.rs_filters import (
     hole_filling_filter,
     pointcloud,
     processing_block,
+    save_to_ply,
     spatial_filter,
     temporal_filter,
     threshold_filter,
@@ -84,6 +85,7 @@ from dds_node.client.rs_geometry import (
     rs2_transform_point_to_point,
 )
 from dds_node.client.rs_pipeline import Config, Pipeline
+from dds_node.client.rs_queue import frame_queue
 from dds_node.client.rs_types import (
     camera_info,
     distortion,
@@ -132,6 +134,7 @@ __all__ = [
     "format",
     "frame",
     "frame_metadata_value",
+    "frame_queue",
     "frameset",
     "hole_filling_filter",
     "intrinsics",
@@ -147,6 +150,7 @@ __all__ = [
     "rs2_fov",
     "rs2_project_point_to_pixel",
     "rs2_transform_point_to_point",
+    "save_to_ply",
     "sensor",
     "spatial_filter",
     "stream",

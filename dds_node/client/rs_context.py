@@ -7,21 +7,33 @@ within the context's timeout (the node publishes it with every frame).
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
 from dds_node.client.rs_device import device, pipeline_profile
 from dds_node.client.rs_types import camera_info
-from dds_node.wire import CAMERA_INFO, CAMERA_INFO_TOPIC, DEFAULT_ENDPOINT, deserialize, topic_key
+from dds_node.wire import CAMERA_INFO, CAMERA_INFO_TOPIC, DEFAULT_ENDPOINT, deserialize, peer_config, topic_key
 
 DISCOVERY_TIMEOUT_MS = 1000  # a node publishes camera_info with every frame: a second sees a camera at 1 fps
+# A lost or refused connection is retried with this backoff (ms): quick enough for a node restart in a test.
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
+def client_config(endpoint: str):
+    """Zenoh peer config that connects to the node at ``endpoint`` and keeps retrying (so a client that starts first,
+    or outlives a node restart, gets frames again); it listens nowhere."""
+    c = peer_config()
+    c.insert_json5("listen/endpoints", "[]")
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    c.insert_json5("connect/exit_on_failure", "false")
+    c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    return c
 
 
 def _listen(endpoint: str, key: str, timeout_ms: int, enough) -> dict[str, bytes]:
     """camera_info payloads by Zenoh key on ``key`` (may hold wildcards), until ``enough(found)`` or the timeout."""
     import zenoh
-
-    from dds_node.client.rs_pipeline import client_config
 
     found: dict[str, bytes] = {}
     cond = threading.Condition()
@@ -120,9 +132,7 @@ class pipeline_wrapper:  # noqa: N801
     """A pipeline as ``config.resolve`` and ``config.can_resolve`` take it (pyrealsense2's ``rs.pipeline_wrapper``)."""
 
     def __init__(self, pipe):
-        from dds_node.client.rs_pipeline import Pipeline
-
-        if not isinstance(pipe, Pipeline):
+        if not hasattr(pipe, "resolve_streams"):  # an rs.pipeline (rs_pipeline imports this module, not the reverse)
             raise TypeError(f"pipeline_wrapper(): expected an rs.pipeline, got {type(pipe).__name__}")
         self.pipeline = pipe
 

@@ -133,3 +133,41 @@ class pointcloud(processing_block):  # noqa: N801
 
         out._export = export
         return out
+
+
+class _BlockOption:
+    """A block's own option (librealsense's save_to_ply.option_*), read from pyrealsense2 when first used (the
+    client imports pyrealsense2 only for its blocks)."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __get__(self, obj, owner):
+        return getattr(getattr(pyrealsense2(), owner._rs_name), self.name)
+
+
+class save_to_ply(processing_block):  # noqa: N801
+    """librealsense's PLY writer as a block: ``process(frameset)`` writes the depth's points (colours from the other
+    frame of the set unless ``option_ignore_color``) to ``filename`` and gives the frameset back. Its own options
+    (class attributes, librealsense's values): option_ignore_color, option_ply_binary (default on), option_ply_mesh
+    (default on), option_ply_normals, option_ply_threshold (m). Like librealsense it writes x, -y, -z."""
+
+    _rs_name = "save_to_ply"
+
+    def __init__(self, filename: str = "RealSense Pointcloud ", pc: pointcloud | None = None):
+        if not isinstance(filename, str):
+            raise TypeError(f"save_to_ply(): filename must be a str, got {type(filename).__name__}")
+        if pc is not None and not isinstance(pc, pointcloud):
+            raise TypeError(f"save_to_ply(): pc must be an rs.pointcloud, got {type(pc).__name__}")
+        self._block = pyrealsense2().save_to_ply(filename, *(() if pc is None else (pc._block,)))
+
+    def _rs_option(self, opt):
+        if isinstance(opt, type(pyrealsense2().option.depth_units)):  # one of this block's own options
+            return opt
+        return super()._rs_option(opt)
+
+    option_ignore_color = _BlockOption("option_ignore_color")
+    option_ply_binary = _BlockOption("option_ply_binary")
+    option_ply_mesh = _BlockOption("option_ply_mesh")
+    option_ply_normals = _BlockOption("option_ply_normals")
+    option_ply_threshold = _BlockOption("option_ply_threshold")

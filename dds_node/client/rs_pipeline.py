@@ -5,7 +5,7 @@ the node, assembles depth and IR of one stamp into a frameset and hands the newe
 from __future__ import annotations
 
 import atexit
-import json
+import sys
 import threading
 import time
 from collections import OrderedDict, deque
@@ -21,6 +21,7 @@ from dds_node.client.frames import (
     video_frame,
     video_stream_profile,
 )
+from dds_node.client.rs_context import client_config, resolve
 from dds_node.client.rs_device import (
     device,
     pipeline_profile,
@@ -44,7 +45,6 @@ from dds_node.wire import (
     SampleInfo,
     deserialize,
     image_to_array,
-    peer_config,
     resolve_topic,
     topic_key,
     unpack_attachment,
@@ -59,24 +59,24 @@ Y8_MAX = 255
 # scaled to 0..255 for I in 0..1 and clamped.
 STREAM_FORMATS = {stream.depth: (format.z16,), stream.infrared: (format.y16, format.y8)}
 STREAM_TOPICS = {stream.depth: DEPTH_TOPIC, stream.infrared: IR_TOPIC}
-# A lost or refused connection is retried with this backoff (ms): quick enough for a node restart in a test.
-CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
-
-
-def client_config(endpoint: str):
-    """Zenoh peer config that connects to the node at ``endpoint`` and keeps retrying (so a client that starts first,
-    or outlives a node restart, gets frames again); it listens nowhere."""
-    c = peer_config()
-    c.insert_json5("listen/endpoints", "[]")
-    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    c.insert_json5("connect/exit_on_failure", "false")
-    c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
-    return c
 
 
 def ir_to_y8(ir_u16: np.ndarray) -> np.ndarray:
     """IR mono16 (round(I x 1000)) to y8: round(I x 255), clamped to 0..255."""
     return np.clip(np.rint(ir_u16.astype(np.float32) * (Y8_MAX / IR_PNG_SCALE)), 0, Y8_MAX).astype(np.uint8)
+
+
+def _start_args(args: tuple, timeout_ms: int) -> tuple[Config | None, object, int]:
+    """(config, callback or frame_queue, timeout) of ``Pipeline.start``'s arguments."""
+    rest = list(args)
+    config = rest.pop(0) if rest and (rest[0] is None or isinstance(rest[0], Config)) else None
+    sink = rest.pop(0) if rest and callable(rest[0]) else None
+    if rest and isinstance(rest[0], int | np.integer) and not isinstance(rest[0], bool):
+        timeout_ms = int(rest.pop(0))
+    if rest:
+        raise TypeError(f"start(): incompatible arguments {[type(a).__name__ for a in args]}; takes (config), "
+                        "(callback or queue), (config, callback or queue), then a timeout in ms")  # fmt: skip
+    return config, sink, timeout_ms
 
 
 def _requests(config: Config | None) -> dict:
@@ -153,8 +153,6 @@ class Config:
             RuntimeError: "No device connected" when the camera does not answer within ``timeout_ms``, or
                 "Couldn't resolve requests" when it cannot stream what is enabled.
         """
-        from dds_node.client.rs_context import resolve
-
         return resolve(self, p, timeout_ms)
 
     def can_resolve(self, p, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> bool:
@@ -191,6 +189,8 @@ class Pipeline:
         self._achieved_fps: float | None = None
         self._streams: dict[stream, video_stream_profile] = {}
         self._device: device | None = None
+        self._sink = None  # the callback (or frame_queue) of start(..., callback)
+        self._deliverer: threading.Thread | None = None
 
     # ------------------------------------------------------------------------------------------------ callbacks
     def _on_info(self, sample) -> None:
@@ -226,13 +226,20 @@ class Pipeline:
                     self._achieved_fps = float(kv.value)
 
     # ------------------------------------------------------------------------------------------------ public API
-    def start(self, config: Config | None = None, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> pipeline_profile:
+    def start(self, *args, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> pipeline_profile:
         """Connect and wait (up to ``timeout_ms``) for the camera's calibration; returns the active profile.
+
+        pyrealsense2's overloads: ``start()``, ``start(config)``, ``start(callback)``, ``start(config, callback)``,
+        ``start(queue)``, ``start(config, queue)`` (an ``rs.frame_queue``), and this package's timeout after them
+        (``start(config, 60000)``). With a callback or a queue every frameset goes there, from a thread of the
+        pipeline's own, and ``wait_for_frames`` / ``poll_for_frames`` refuse.
 
         Raises:
             RuntimeError: if no camera answers in time, if it is already started, or if an enabled stream's index,
                 size or format is not what the camera streams ("Couldn't resolve requests").
+            TypeError: for arguments no overload takes.
         """
+        config, sink, timeout_ms = _start_args(args, timeout_ms)
         import zenoh
 
         if self._session is not None:
@@ -260,6 +267,10 @@ class Pipeline:
         for s in self._streams:
             topic = resolve_topic(ns, STREAM_TOPICS[s])
             self._subs.append(self._subscribe(topic, lambda smp, s=s: self._on_image(s, smp)))
+        if sink is not None:
+            self._sink = sink
+            self._deliverer = threading.Thread(target=self._deliver, name="dds-client-callback", daemon=True)
+            self._deliverer.start()
         return self.get_active_profile()
 
     def resolve_streams(self, config: Config | None, info) -> dict[stream, video_stream_profile]:
@@ -337,6 +348,32 @@ class Pipeline:
                 frames.append(video_frame(data, info, profile, cam or profile.camera_info, None, md))
         return composite_frame(frames, dropped)
 
+    def _deliver(self) -> None:
+        """The callback thread: every frameset to the sink, in order, until ``stop``. An exception in the callback
+        is reported on stderr once and the stream goes on (librealsense logs it and goes on too)."""
+        reported = False
+        while True:
+            with self._cond:
+                while not self._ready and self._sink is not None:
+                    self._cond.wait(0.1)
+                sink = self._sink
+                if sink is None:
+                    return
+                taken = self._take()
+            try:
+                sink(self._decode(*taken))
+            except Exception as exc:  # noqa: BLE001 - the user's callback: report, do not end the stream
+                if not reported:
+                    print(f"dds_node.client: the frame callback raised {type(exc).__name__}: {exc}", file=sys.stderr)
+                    reported = True
+
+    def _check_polling(self, what: str) -> None:
+        if self._session is None:
+            raise RuntimeError(f"{what} cannot be called before start()")
+        if self._sink is not None:
+            raise RuntimeError(f"{what} cannot be called: the pipeline was started with a callback or a frame_queue, "
+                               "which receives the frames")  # fmt: skip
+
     def wait_for_frames(self, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> FrameSet:
         """The next frameset (the newest when the consumer is slow).
 
@@ -350,8 +387,7 @@ class Pipeline:
 
     def try_wait_for_frames(self, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> tuple[bool, FrameSet]:
         """(True, frameset), or (False, an empty frameset) after ``timeout_ms``."""
-        if self._session is None:
-            raise RuntimeError("wait_for_frames cannot be called before start()")
+        self._check_polling("wait_for_frames")
         deadline = time.monotonic() + timeout_ms / 1000.0
         with self._cond:
             while not self._ready:
@@ -364,8 +400,7 @@ class Pipeline:
 
     def poll_for_frames(self) -> FrameSet:
         """The next frameset if one is waiting, else an empty (falsy) one; never blocks."""
-        if self._session is None:
-            raise RuntimeError("poll_for_frames cannot be called before start()")
+        self._check_polling("poll_for_frames")
         with self._cond:
             if not self._ready:
                 return composite_frame()
@@ -394,6 +429,12 @@ class Pipeline:
         if self._session is None:
             return
         atexit.unregister(self.stop)
+        with self._cond:
+            self._sink = None
+            self._cond.notify_all()
+        if self._deliverer is not None and self._deliverer is not threading.current_thread():
+            self._deliverer.join(5.0)
+        self._deliverer = None
         for sub in self._subs:
             sub.undeclare()
         self._subs = []

@@ -311,3 +311,54 @@ def test_bad_arguments():
     sensor = rs.depth_sensor([])
     with pytest.raises(RuntimeError, match="read-only"):
         sensor.set_option(rs.option.depth_units, 0.0001)
+
+
+# ---- save_to_ply, frame_queue
+
+
+def read_ascii_ply(path):
+    """(vertex rows, face count) of an ASCII PLY, parsed here (not by librealsense)."""
+    lines = path.read_text().splitlines()
+    end = lines.index("end_header")
+    n_vertex = next(int(ln.split()[2]) for ln in lines[:end] if ln.startswith("element vertex"))
+    n_face = next(int(ln.split()[2]) for ln in lines[:end] if ln.startswith("element face"))
+    rows = np.array([[float(v) for v in ln.split()[:3]] for ln in lines[end + 1 : end + 1 + n_vertex]])
+    return rows, n_face
+
+
+def test_save_to_ply_writes_the_points_of_a_plane(tmp_path):
+    img = np.full((H, W), 2000, np.uint16)
+    ply = rs.save_to_ply(str(tmp_path / "plane.ply"))
+    ply.set_option(rs.save_to_ply.option_ignore_color, True)
+    ply.set_option(rs.save_to_ply.option_ply_binary, False)
+    assert ply.get_option(rs.save_to_ply.option_ply_binary) == 0.0
+    out = ply.process(rs.composite_frame([depth(img), infrared(np.zeros((H, W)))]))
+    assert out.get_depth_frame()  # the frameset comes back
+    rows, faces = read_ascii_ply(tmp_path / "plane.ply")
+    # librealsense's writer flips y and z (its viewer's convention): a plane 2 m ahead is at z = -2.
+    assert rows.shape == (W * H, 3) and np.allclose(rows[:, 2], -2.0)
+    u, r = np.meshgrid(np.arange(W), np.arange(H))
+    assert np.allclose(rows[:, 0], ((u.ravel() - INTR.ppx) / F * 2.0), atol=1e-4)
+    assert np.allclose(rows[:, 1], -((r.ravel() - INTR.ppy) / F * 2.0), atol=1e-4)
+    assert faces == 2 * (W - 1) * (H - 1)  # the organised cloud's mesh: two triangles per pixel quad
+    with pytest.raises(TypeError, match="filename"):
+        rs.save_to_ply(3)
+
+
+def test_frame_queue_keeps_the_newest_and_times_out():
+    q = rs.frame_queue(2)
+    assert (q.capacity(), q.size(), q.keep_frames()) == (2, 0, False) and not q.poll_for_frame()
+    for n in range(3):
+        q.enqueue(depth(np.full((H, W), 1000 + n, np.uint16), n))
+    assert q.size() == 2  # the oldest was dropped
+    assert q.wait_for_frame(10).get_frame_number() == 1 and q.poll_for_frame().get_frame_number() == 2
+    ok, empty = q.try_wait_for_frame(10)
+    assert not ok and not empty
+    with pytest.raises(RuntimeError, match="Frame didn't arrive within 10"):
+        q.wait_for_frame(10)
+    q(depth(np.zeros((H, W)), 7))  # a queue is a frame callback
+    assert q.wait_for_frame().get_frame_number() == 7
+    with pytest.raises(ValueError, match="capacity"):
+        rs.frame_queue(0)
+    with pytest.raises(TypeError, match="expected a frame"):
+        q.enqueue("not a frame")

@@ -9,6 +9,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 import yaml
@@ -130,3 +131,31 @@ def test_enable_device_checks_the_serial(node):
     pipe = rs.pipeline(endpoint=node)
     assert pipe.start(cfg, timeout_ms=STARTUP_MS).get_device().get_info(rs.camera_info.serial_number) == "camera"
     pipe.stop()
+
+
+def test_a_pipeline_started_with_a_queue_or_a_callback_delivers_framesets_there(node):
+    cfg = rs.config()
+    cfg.enable_stream(rs.stream.depth)
+    queue = rs.frame_queue(2)
+    pipe = rs.pipeline(endpoint=node)
+    pipe.start(cfg, queue, STARTUP_MS)
+    try:
+        first = queue.wait_for_frame(STARTUP_MS).as_frameset()
+        second = queue.wait_for_frame(STARTUP_MS).as_frameset()
+        assert first.get_depth_frame() and second.get_frame_number() > first.get_frame_number()
+        with pytest.raises(RuntimeError, match="started with a callback or a frame_queue"):
+            pipe.wait_for_frames(100)
+    finally:
+        pipe.stop()
+    got = []
+    pipe = rs.pipeline(endpoint=node)
+    pipe.start(lambda f: got.append(f.as_frameset().get_depth_frame().get_frame_number()), timeout_ms=STARTUP_MS)
+    try:
+        deadline = time.monotonic() + STARTUP_MS / 1000
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(got) >= 2 and got == sorted(got), got
+    finally:
+        pipe.stop()
+    with pytest.raises(TypeError, match="incompatible arguments"):
+        rs.pipeline(endpoint=node).start(cfg, "not a callback")
