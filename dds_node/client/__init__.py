@@ -26,8 +26,9 @@ What is librealsense's and what is written here:
 - ``align`` goes through the projection path here (``rs_align``): librealsense's drops rows and columns on this
   camera's identical depth and IR intrinsics;
 - the pipeline (``rs_pipeline``), frames and profiles (``frames``), device (``rs_device``), discovery and
-  ``config.resolve`` (``rs_context``), ``frame_queue`` (``rs_queue``), enums (``rs_types``) and the projection helpers (``rs_geometry``: ``rs2_deproject_pixel_to_point`` etc., the formulas of librealsense's
-  rsutil.h, tested against pyrealsense2's) are written here.
+  ``config.resolve`` (``rs_context``), ``frame_queue`` (``rs_queue``), enums (``rs_types``) and the projection
+  helpers (``rs_geometry``: ``rs2_deproject_pixel_to_point`` etc., the formulas of librealsense's rsutil.h, tested
+  against pyrealsense2's) are written here.
 
 Differences from pyrealsense2: the camera is found by its Zenoh endpoint and namespace (its serial number is the
 namespace, "camera"); ``enable_stream`` checks index, size and format against the camera's and takes the frame rate as
