@@ -81,7 +81,7 @@ def open_sinks(cfg: LaunchConfig) -> list[Sink]:
         if out.zenoh.enabled:
             sinks.append(ZenohSink(out.zenoh, cfg.source))
         if out.ros2.enabled:
-            sinks.append(Ros2DdsSink(out.ros2, cfg.source))
+            sinks.append(Ros2DdsSink(out.ros2, cfg.source, cfg.namespace))
         if out.foxglove.enabled:
             sinks.append(FoxgloveSink(out.foxglove, cfg.source))
         if out.mcap.enabled:

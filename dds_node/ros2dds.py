@@ -37,6 +37,11 @@ MAX_PARTICIPANT_INDEX = 31  # unicast discovery reaches participants 0 .. 31 per
 # A reliable writer whose readers do not acknowledge (a stalled subscriber) blocks write() at most this long, then
 # the sample is dropped: a stalled /tf reader never holds up the camera.
 MAX_BLOCKING_MS = 5
+# What `ros2 node list` reads (rmw_dds_common's graph): one ParticipantEntitiesInfo per participant on this DDS topic
+# (no rt/ prefix), reliable, transient local, keep last 1, naming the participant's nodes and their writers' gids.
+DISCOVERY_TOPIC = "ros_discovery_info"
+NODE_NAME = "dds_node"
+GID_SIZE = 24  # Humble's RMW_GID_STORAGE_SIZE: the 16-byte DDS GUID, then zeros (rmw_cyclonedds's convention)
 
 
 # --- ROS 2 message types as ROS 2 DDS sees them (rosidl's IDL: same member names, order and types) -------------------
@@ -179,6 +184,33 @@ class DiagnosticArray(IdlStruct, typename="diagnostic_msgs::msg::dds_::Diagnosti
     status: t.sequence[DiagnosticStatus]
 
 
+@final
+@dataclass
+class Gid(IdlStruct, typename="rmw_dds_common::msg::dds_::Gid_"):
+    data: t.array[t.uint8, GID_SIZE]  # ROS 2 char[24]
+
+
+@final
+@dataclass
+class NodeEntitiesInfo(IdlStruct, typename="rmw_dds_common::msg::dds_::NodeEntitiesInfo_"):
+    node_namespace: t.bounded_str[256]
+    node_name: t.bounded_str[256]
+    reader_gid_seq: t.sequence[Gid]
+    writer_gid_seq: t.sequence[Gid]
+
+
+@final
+@dataclass
+class ParticipantEntitiesInfo(IdlStruct, typename="rmw_dds_common::msg::dds_::ParticipantEntitiesInfo_"):
+    gid: Gid
+    node_entities_info_seq: t.sequence[NodeEntitiesInfo]
+
+
+def gid(entity) -> Gid:
+    """The ROS 2 gid of a Cyclone DDS entity: its GUID's 16 bytes, zero-padded (rmw_cyclonedds)."""
+    return Gid(list(entity.guid.bytes.ljust(GID_SIZE, b"\0")))
+
+
 IDL_TYPES: dict[str, type[IdlStruct]] = {
     IMAGE: Image,
     CAMERA_INFO: CameraInfo,
@@ -243,16 +275,31 @@ class Ros2DdsWriter:
         DDSException: when Cyclone refuses the configuration or cannot create its sockets.
     """
 
-    def __init__(self, domain_id: int, peers: tuple[str, ...], *, loopback: bool = True):
+    def __init__(self, domain_id: int, peers: tuple[str, ...], *, loopback: bool = True, node_namespace: str = "/",
+                 node_name: str = NODE_NAME):  # fmt: skip
         self.domain = Domain(domain_id, domain_config(domain_id, peers, loopback=loopback))
         self.participant = DomainParticipant(domain_id)
         self.writers: dict[str, DataWriter] = {}
         self.dropped = 0  # reliable samples given up after MAX_BLOCKING_MS (a stalled reader)
+        self.node_namespace, self.node_name = node_namespace, node_name
+        latched = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=MAX_BLOCKING_MS)),
+                      Policy.Durability.TransientLocal, Policy.History.KeepLast(1),
+                      Policy.DataRepresentation(use_cdrv0_representation=True))  # fmt: skip
+        topic = Topic(self.participant, DISCOVERY_TOPIC, ParticipantEntitiesInfo, qos=latched)
+        self.discovery = DataWriter(self.participant, topic, qos=latched)
+        self.announce()
+
+    def announce(self) -> None:
+        """Publish this participant's node and its writers on ``ros_discovery_info`` (so `ros2 node list` shows the
+        node and `ros2 node info` its publishers); the newest replaces the last for late readers."""
+        node = NodeEntitiesInfo(self.node_namespace, self.node_name, [], [gid(w) for w in self.writers.values()])
+        self.discovery.write(ParticipantEntitiesInfo(gid(self.participant), [node]))
 
     def add_topic(self, topic: str, typename: str, qos: TopicQos) -> None:
         cqos = writer_qos(qos)
         dds = Topic(self.participant, dds_topic(topic), IDL_TYPES[typename], qos=cqos)
         self.writers[topic] = DataWriter(self.participant, dds, qos=cqos)
+        self.announce()
 
     def write(self, topic: str, cdr: bytes, stamp_ns: int) -> None:
         """Send one ROS 2 CDR message, source-stamped with the message's stamp."""
@@ -271,6 +318,7 @@ class Ros2DdsWriter:
         if self.domain is None:
             return
         self.writers.clear()
+        self.discovery = None
         # cyclonedds-python deletes an entity in __del__ (dds_delete, recursive): call it now, not at collection.
         self.participant.__del__()
         self.domain.__del__()

@@ -2,10 +2,11 @@
 ``Ros2DdsProcess`` with the loopback bind shim preloaded (``bind_shim``) unless ``allow_remote``.
 
 Protocol, over the child's stdin / stdout, in ``multiprocessing.connection`` frames: the parent sends a JSON header
-(``{"op": "init", "domain_id", "peers", "loopback"}``, ``{"op": "topic", "topic", "typename", "qos": [reliable,
-transient_local, depth]}``, ``{"op": "write", "topic", "stamp_ns"}`` followed by one frame of CDR bytes,
-``{"op": "close"}``); the child answers ``init`` and ``close`` with ``{"ok": true, ...}`` or ``{"error": "..."}``.
-The child ends when its stdin closes (the parent died) or at ``close``; it also dies with its parent (PDEATHSIG).
+(``{"op": "init", "domain_id", "peers", "loopback", "node_namespace"}``, ``{"op": "topic", "topic", "typename",
+"qos": [reliable, transient_local, depth]}``, ``{"op": "write", "topic", "stamp_ns"}`` followed by one frame of CDR
+bytes, ``{"op": "close"}``); the child answers ``init`` and ``close`` with ``{"ok": true, ...}`` or
+``{"error": "..."}``. The child ends when its stdin closes (the parent died) or at ``close``; it also dies with its
+parent (PDEATHSIG).
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ def serve(conn_in: Connection, conn_out: Connection) -> int:
         op = msg.get("op")
         try:
             if op == "init":
-                writer = Ros2DdsWriter(msg["domain_id"], tuple(msg["peers"]), loopback=msg["loopback"])
+                writer = Ros2DdsWriter(msg["domain_id"], tuple(msg["peers"]), loopback=msg["loopback"],
+                                       node_namespace=msg.get("node_namespace", "/"))  # fmt: skip
                 _send(conn_out, {"ok": True, "pid": os.getpid()})
             elif op == "topic":
                 writer.add_topic(msg["topic"], msg["typename"], TopicQos(*msg["qos"]))
@@ -82,7 +84,7 @@ class Ros2DdsProcess:
         DDSError: the shim cannot be built, or the child cannot create the participant (its one-line reason).
     """
 
-    def __init__(self, domain_id: int, peers: tuple[str, ...], *, loopback: bool = True):
+    def __init__(self, domain_id: int, peers: tuple[str, ...], *, loopback: bool = True, node_namespace: str = "/"):
         from dds_model.base.errors import DDSError
         from dds_node.bind_shim import shim_library
 
@@ -94,7 +96,8 @@ class Ros2DdsProcess:
         self.conn_out = Connection(os.dup(self.proc.stdin.fileno()), readable=False)
         self.conn_in = Connection(os.dup(self.proc.stdout.fileno()), writable=False)
         self.dropped = 0
-        _send(self.conn_out, {"op": "init", "domain_id": domain_id, "peers": list(peers), "loopback": loopback})
+        _send(self.conn_out, {"op": "init", "domain_id": domain_id, "peers": list(peers), "loopback": loopback,
+                              "node_namespace": node_namespace})  # fmt: skip
         reply = self._reply(CHILD_START_TIMEOUT_S)
         if "error" in reply:
             self.close()

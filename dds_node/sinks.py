@@ -259,12 +259,13 @@ class Ros2DdsSink(Sink):
         ConfigError: naming ``outputs.ros2`` when Cyclone DDS refuses the domain or cannot open its sockets.
     """
 
-    def __init__(self, cfg: Ros2Output, source: str):
+    def __init__(self, cfg: Ros2Output, source: str, namespace: str = "/"):
         from dds_model.base.errors import DDSError
         from dds_node.ros2dds_child import Ros2DdsProcess
 
         try:  # in a child process whose sockets are all bound to loopback unless allow_remote (bind_shim)
-            self.writer = Ros2DdsProcess(cfg.domain_id, cfg.peers, loopback=not cfg.allow_remote)
+            self.writer = Ros2DdsProcess(cfg.domain_id, cfg.peers, loopback=not cfg.allow_remote,
+                                         node_namespace=namespace)  # fmt: skip
         except DDSError as exc:
             raise ConfigError(source, "outputs.ros2", _short(exc)) from None
 

@@ -1,13 +1,13 @@
 """ROS 2's message types as a stock ROS 2 puts them on DDS, built here from the message definitions: the test's own
 IDL, written from ROS 2's interface packages (Humble), nothing taken from the node.
 
-``DEFINITIONS`` holds each message's fields in ROS 2's ``.msg`` syntax: ``type name [default]`` a line; a line with
-``=`` is a constant (no member). rosidl turns a message ``pkg/Name`` into the IDL struct ``pkg::msg::dds_::Name_``
-(rmw_cyclonedds's DDS type name) with the members in the order written and these types (rosidl's IDL mapping):
-``bool`` boolean, ``byte`` octet, ``char`` uint8, ``float32``/``float64`` float/double, ``intN``/``uintN`` as named,
-``string`` string, ``string<=N`` a bounded string; ``T[]`` sequence<T>, ``T[<=N]`` sequence<T, N>, ``T[N]`` T[N]; any
-other type is a message, of the same package when its name has no ``pkg/``. ROS 2 messages are final structs (plain
-CDR, no member headers).
+``DEFINITIONS`` holds each message's fields in ROS 2's ``.msg`` syntax: ``type name [default]`` a line; a line whose
+name holds ``=`` is a constant (no member). rosidl turns a message ``pkg/Name`` into the IDL struct
+``pkg::msg::dds_::Name_`` (rmw_cyclonedds's DDS type name) with the members in the order written and these types
+(rosidl's IDL mapping): ``bool`` boolean, ``byte`` octet, ``char`` uint8, ``float32``/``float64`` float/double,
+``intN``/``uintN`` as named, ``string`` string, ``string<=N`` a bounded string; ``T[]`` sequence<T>, ``T[<=N]``
+sequence<T, N>, ``T[N]`` T[N]; any other type is a message, of the same package when its name has no ``pkg/``. ROS 2
+messages are final structs (plain CDR, no member headers).
 
 (No ``from __future__ import annotations``: cyclonedds reads the structs' annotations as objects.)
 """
@@ -106,6 +106,20 @@ DEFINITIONS = {
     "tf2_msgs/TFMessage": """
         geometry_msgs/TransformStamped[] transforms
     """,
+    # rmw_dds_common (Humble): the graph `ros2 node list` reads from the DDS topic ros_discovery_info.
+    "rmw_dds_common/Gid": """
+        char[24] data
+    """,
+    "rmw_dds_common/NodeEntitiesInfo": """
+        string<=256 node_namespace
+        string<=256 node_name
+        Gid[] reader_gid_seq
+        Gid[] writer_gid_seq
+    """,
+    "rmw_dds_common/ParticipantEntitiesInfo": """
+        Gid gid
+        NodeEntitiesInfo[] node_entities_info_seq
+    """,
     "diagnostic_msgs/KeyValue": """
         string key
         string value
@@ -157,9 +171,11 @@ def members(message: str) -> list[tuple[str, str]]:
     out = []
     for line in DEFINITIONS[message].splitlines():
         line = line.split("#", 1)[0].strip()
-        if line and "=" not in line:
-            kind, name = line.split()[:2]
-            out.append((kind, name))
+        if not line:
+            continue
+        kind, rest = line.split(None, 1)
+        if "=" not in rest:  # a constant is "type NAME=value" (the type itself may hold "<=": string<=256)
+            out.append((kind, rest.split()[0]))
     return out
 
 
@@ -207,3 +223,4 @@ CameraInfo = struct("sensor_msgs/CameraInfo")
 PointCloud2 = struct("sensor_msgs/PointCloud2")
 TFMessage = struct("tf2_msgs/TFMessage")
 DiagnosticArray = struct("diagnostic_msgs/DiagnosticArray")
+ParticipantEntitiesInfo = struct("rmw_dds_common/ParticipantEntitiesInfo")

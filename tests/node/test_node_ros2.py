@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsPublication
 from cyclonedds.core import Policy, Qos
 from cyclonedds.domain import Domain, DomainParticipant
 from cyclonedds.sub import DataReader
@@ -40,7 +41,15 @@ from dds_node import messages as m
 from dds_node import wire as w
 from tests.conftest import KINECT, ROOT, free_port, small_kinect
 from tests.node import ros2_idl
-from tests.node.ros2_idl import CameraInfo, DiagnosticArray, Header, Image, PointCloud2, TFMessage
+from tests.node.ros2_idl import (
+    CameraInfo,
+    DiagnosticArray,
+    Header,
+    Image,
+    ParticipantEntitiesInfo,
+    PointCloud2,
+    TFMessage,
+)
 
 DDS = Path(sys.executable).with_name("dds")
 STARTUP_S = 90.0  # the node imports torch and Mitsuba and builds its renderer first; the machine is shared
@@ -162,6 +171,7 @@ def run(tmp_path_factory, participant):
         "info_reliable": reader("rt/camera/depth/camera_info", CameraInfo, DEFAULT_QOS),
         "points": reader("rt/camera/depth/points", PointCloud2, SENSOR_QOS),
         "tf": reader("rt/tf", TFMessage, RELIABLE_QOS),
+        "discovery": reader("ros_discovery_info", ParticipantEntitiesInfo, LATCHED_QOS),  # rmw_dds_common's graph
         "diagnostics": reader("rt/diagnostics", DiagnosticArray, RELIABLE_QOS),
     }
     got: dict[str, list] = {k: [] for k in readers}
@@ -183,6 +193,8 @@ def run(tmp_path_factory, participant):
         while not (static := [s for s in late.take(4) if isinstance(s, TFMessage)]) and time.monotonic() - t0 < 20:
             time.sleep(0.02)
         out["tf_static"], out["tf_static_after_s"] = static, time.monotonic() - t0
+        out["publications"] = [s for s in BuiltinDataReader(participant, BuiltinTopicDcpsPublication).take(N=500)
+                               if type(s).__name__ == "DcpsEndpoint"]  # fmt: skip
         out["tree"] = process_tree(node.pid)
         out["ss"] = subprocess.run(["ss", "-uanp"], capture_output=True, text=True).stdout
         out["ss_tcp"] = subprocess.run(["ss", "-tlnp"], capture_output=True, text=True).stdout
@@ -332,6 +344,20 @@ def test_a_reliable_default_subscriber_gets_the_same_frames_as_a_best_effort_one
     common = set(best) & set(reliable) & infos
     assert len(common) >= 2, (sorted(best), sorted(reliable), sorted(infos))
     assert all(best[st] == reliable[st] for st in common)
+
+
+def test_the_node_is_in_ros2s_graph_with_its_participant_and_writers(run):
+    """ros_discovery_info (what `ros2 node list` and `ros2 node info` read): the node /camera/dds_node, its gid the
+    participant's DDS GUID and its writer gids the GUIDs of the participant's rt/ writers (rmw_cyclonedds's
+    convention: 16 GUID bytes, zero-padded to Humble's 24)."""
+    (info,) = [s for s in run["got"]["discovery"] if isinstance(s, ParticipantEntitiesInfo)][-1:]
+    (node,) = info.node_entities_info_seq
+    assert (node.node_namespace, node.node_name) == ("/camera", "dds_node") and node.reader_gid_seq == []
+    gid = bytes(info.gid.data)
+    assert len(gid) == 24 and gid[16:] == bytes(8)
+    ours = [p for p in run["publications"] if p.participant_key.bytes == gid[:16] and p.topic_name.startswith("rt/")]
+    assert {p.topic_name for p in ours} >= {"rt/camera/depth/image_rect_raw", "rt/camera/depth/camera_info", "rt/tf"}
+    assert {bytes(g.data)[:16] for g in node.writer_gid_seq} == {p.key.bytes for p in ours}
 
 
 def test_a_late_reliable_transient_local_reader_gets_tf_static(run):
