@@ -59,6 +59,12 @@ class SceneObject:
     pose: Pose = section("object to world", Pose)
     reflectance: float = number("IR albedo", 0.8, key="material.reflectance", lo=0.0, hi=1.0)
 
+    @property
+    def is_plane(self) -> bool:
+        """A plane primitive: the static background of a scene (a wall, a floor; the format has no flag for it). Its
+        shift in its own plane and turn about its normal change nothing, so fits treat it apart."""
+        return self.primitive == "plane"
+
 
 @dataclass(frozen=True)
 class SceneConfig:

@@ -97,7 +97,7 @@ def movable_indices(scene: SceneConfig) -> tuple[int, ...]:
     """The objects ``--object all`` fits: every object that is not a plane primitive (a plane is the static
     background: a wall, a floor; the scene format has no flag for it). A table modelled as a box counts as movable;
     name the objects to fit instead when it should stay."""
-    return tuple(i for i, o in enumerate(scene.objects) if o.primitive != "plane")
+    return tuple(i for i, o in enumerate(scene.objects) if not o.is_plane)
 
 
 def object_index(scene: SceneConfig, name: str | None) -> int:
@@ -495,7 +495,7 @@ def _pose_errors(start: SceneConfig, after: SceneConfig, i: int, truth) -> dict:
         r, t = object_pose(sc, i)
         out[f"rotation_error_{label}_deg"] = rotation_error_deg(r, r_true)
         out[f"translation_error_{label}_m"] = float(np.linalg.norm(t - t_true))
-        if start.objects[i].primitive == "plane":
+        if start.objects[i].is_plane:
             # A plane's in-plane shift and turn about its normal change nothing: its normal and offset do.
             normal, normal_true = r[:, 2], r_true[:, 2]
             out[f"normal_error_{label}_deg"] = line_angle_deg(normal, normal_true)

@@ -43,7 +43,7 @@ def fit_pose_from_scan(problem, indices, steps: int, seed: int, global_search: b
     extras: dict = {"initial": initial, "global_stage": [], "start_won": {}}
     poses = start
     # A plane's turns about its axes are the same plane or a far one: no turns for planes.
-    turns = global_search and any(ms.config.objects[i].primitive != "plane" for i in indices)
+    turns = global_search and any(not ms.config.objects[i].is_plane for i in indices)
     if turns or initial == "icp":
         poses, extras["global_stage"], extras["start_won"] = fit.global_stage(start, turns, initial == "icp")
     local = fit.descend(poses, steps, label="geometry")
