@@ -198,6 +198,11 @@ class LaunchConfig:
                           choices=BACKENDS)  # fmt: skip
     seed: int = integer("noise seed: same seed and poses, same frames", 0, lo=0, hi=MAX_SEED)
     namespace: str = string("topics live under it: an absolute ROS name (/camera, /robot/front)", "/camera")
+    topic_profile: str = string("the camera's topic names: openni (depth/image_rect_raw, ir/image_raw mono16, the "
+                                "Kinect's own ROS driver's layout) or realsense (realsense2_camera's: "
+                                "camera/depth/image_rect_raw, camera/infra1/image_rect_raw mono8 in "
+                                "camera_infra1_optical_frame, camera/depth/color/points); clients pass the same to "
+                                "rs.pipeline(topics=...)", "openni", choices=("openni", "realsense"))  # fmt: skip
     max_frames: int | None = integer("stop after this many frames; null: until SIGINT or SIGTERM", None, lo=1,
                                      hi=MAX_COUNT)  # fmt: skip
     overlap_capture: bool = boolean("capture the next frame on a worker thread while this one is matched and "
@@ -344,7 +349,7 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
         fps = read_field(f, LaunchConfig, "fps")
     values = {name: read_field(f, LaunchConfig, name) for name in ("backend", "seed")}
     values["namespace"] = _parse_namespace(f)
-    keys = ("max_frames", "status_period_s", "overlap_capture", "torch_threads")
+    keys = ("max_frames", "status_period_s", "overlap_capture", "torch_threads", "topic_profile")
     values.update({name: read_field(f, LaunchConfig, name) for name in keys})
     outputs = _parse_outputs(f.sub("outputs"), base_dir)
     f.done()

@@ -22,19 +22,18 @@ from dds_model.data.io import ir_to_u16
 from dds_node.wire import (
     BYTES_PER_U16,
     CAMERA_INFO,
-    CAMERA_INFO_TOPIC,
     DEPTH_ENCODING,
-    DEPTH_TOPIC,
     DIAGNOSTIC_ARRAY,
     IMAGE,
-    IR_CAMERA_INFO_TOPIC,
     IR_ENCODING,
-    IR_TOPIC,
+    MONO8_ENCODING,
     POINT_CLOUD2,
-    POINTS_TOPIC,
     TF_MESSAGE,
     TF_TOPIC,
+    TOPIC_LAYOUTS,
     TYPESTORE,
+    TopicLayout,
+    ir_to_y8,
     resolve_topic,
     serialize,
 )
@@ -104,6 +103,15 @@ def ir_image(ir: np.ndarray, stamp_ns: int, frame_id: str = DEPTH_FRAME_ID):
     The structured-light depth is computed in the IR camera, so the IR image shares the depth's frame and intrinsics.
     """
     return _u16_image(ir_to_u16(np.asarray(ir, dtype=np.float32)), IR_ENCODING, stamp_ns, frame_id)
+
+
+def ir_image_mono8(ir: np.ndarray, stamp_ns: int, frame_id: str):
+    """sensor_msgs/Image ``mono8`` from the IR image (H, W) float intensity: round(I x 255), clamped (the client's
+    y8 of the mono16 image, byte for byte)."""
+    image = ir_to_y8(ir_to_u16(np.asarray(ir, dtype=np.float32)))
+    h, w = image.shape
+    return _T[IMAGE](header=header(stamp_ns, frame_id), height=h, width=w, encoding=MONO8_ENCODING, is_bigendian=0,
+                     step=w, data=np.ascontiguousarray(image).reshape(-1))  # fmt: skip
 
 
 def camera_info(sensor: SensorConfig, stamp_ns: int, frame_id: str = DEPTH_FRAME_ID):
@@ -177,13 +185,19 @@ def _transform(parent: str, child: str, stamp_ns: int, translation, quaternion_x
     )
 
 
-def tf_static(stamp_ns: int, world_z_up: bool = True):
+def tf_static(stamp_ns: int, world_z_up: bool = True, layout: TopicLayout = TOPIC_LAYOUTS["openni"]):
     """tf2_msgs/TFMessage for ``/tf_static``: camera_link -> camera_depth_frame (the same place and axes) ->
-    camera_depth_optical_frame (the REP 103 rotation), and with ``world_z_up`` world (z up) -> scene (y down), so
-    that ``world`` is REP 103's and the scene hangs below it."""
+    camera_depth_optical_frame (the REP 103 rotation); when the layout puts the IR image in a frame of its own
+    (realsense's infra1), camera_link -> camera_infra1_frame -> camera_infra1_optical_frame the same way (the IR
+    camera is the depth camera); and with ``world_z_up`` world (z up) -> scene (y down), so that ``world`` is REP
+    103's and the scene hangs below it."""
     zero, same = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)
     transforms = [_transform(CAMERA_LINK_FRAME_ID, DEPTH_BODY_FRAME_ID, stamp_ns, zero, same),
                   _transform(DEPTH_BODY_FRAME_ID, DEPTH_FRAME_ID, stamp_ns, zero, LINK_TO_OPTICAL_XYZW)]  # fmt: skip
+    if layout.ir_frame != DEPTH_FRAME_ID:
+        body = layout.ir_frame.replace("_optical_frame", "_frame")
+        transforms += [_transform(CAMERA_LINK_FRAME_ID, body, stamp_ns, zero, same),
+                       _transform(body, layout.ir_frame, stamp_ns, zero, LINK_TO_OPTICAL_XYZW)]  # fmt: skip
     if world_z_up:
         transforms.append(_transform(WORLD_FRAME_ID, SCENE_FRAME_ID, stamp_ns, zero, WORLD_TO_SCENE_XYZW))
     return _T[TF_MESSAGE](transforms=transforms)
@@ -265,6 +279,7 @@ def frame_messages(
     pointcloud: bool = False,
     pose: tuple[np.ndarray, np.ndarray] | None = None,
     pose_parent: str = SCENE_FRAME_ID,
+    layout: TopicLayout = TOPIC_LAYOUTS["openni"],
 ) -> list[Outgoing]:
     """Every message of one frame, serialised, in publishing order (camera info first, so that a subscriber that gets
     an image already holds its calibration).
@@ -278,24 +293,31 @@ def frame_messages(
         pointcloud: also build ``depth/points``.
         pose: optional camera pose ((3, 3) optical frame to scene, (3,) metres) for ``/tf``.
         pose_parent: the frame ``/tf`` gives the pose in (``pose_parent_frame``).
+        layout: the topic names, IR encoding and IR frame (the launch file's ``topic_profile``).
     Returns:
         Outgoing messages.
     """
     out = [
         Outgoing(
-            resolve_topic(namespace, CAMERA_INFO_TOPIC),
+            resolve_topic(namespace, layout.depth_info),
             CAMERA_INFO,
             serialize(camera_info(sensor, stamp_ns), CAMERA_INFO),
         ),
-        Outgoing(resolve_topic(namespace, DEPTH_TOPIC), IMAGE, serialize(depth_image(depth_mm, stamp_ns), IMAGE)),
+        Outgoing(resolve_topic(namespace, layout.depth), IMAGE, serialize(depth_image(depth_mm, stamp_ns), IMAGE)),
     ]
     if ir is not None:
         # The depth image is the IR camera's (a structured-light sensor matches in its IR image): one calibration.
-        out.append(Outgoing(resolve_topic(namespace, IR_CAMERA_INFO_TOPIC), CAMERA_INFO, out[0].data))
-        out.append(Outgoing(resolve_topic(namespace, IR_TOPIC), IMAGE, serialize(ir_image(ir, stamp_ns), IMAGE)))
+        same_frame = layout.ir_frame == DEPTH_FRAME_ID
+        info = out[0].data if same_frame else serialize(camera_info(sensor, stamp_ns, layout.ir_frame), CAMERA_INFO)
+        if layout.ir_encoding == MONO8_ENCODING:
+            image = ir_image_mono8(ir, stamp_ns, layout.ir_frame)
+        else:
+            image = ir_image(ir, stamp_ns, layout.ir_frame)
+        out.append(Outgoing(resolve_topic(namespace, layout.ir_info), CAMERA_INFO, info))
+        out.append(Outgoing(resolve_topic(namespace, layout.ir), IMAGE, serialize(image, IMAGE)))
     if pointcloud:
         msg = point_cloud(depth_mm, sensor, stamp_ns)
-        out.append(Outgoing(resolve_topic(namespace, POINTS_TOPIC), POINT_CLOUD2, serialize(msg, POINT_CLOUD2)))
+        out.append(Outgoing(resolve_topic(namespace, layout.points), POINT_CLOUD2, serialize(msg, POINT_CLOUD2)))
     if pose is not None:
         out.append(Outgoing(TF_TOPIC, TF_MESSAGE, serialize(tf_pose(*pose, stamp_ns, pose_parent), TF_MESSAGE)))
     return out

@@ -25,18 +25,14 @@ from dds_node.trajectory import Schedule
 from dds_node.transport import CAMERA_QOS, LATCHED, RELIABLE, TopicQos, new_run_id
 from dds_node.wire import (
     CAMERA_INFO,
-    CAMERA_INFO_TOPIC,
-    DEPTH_TOPIC,
     DIAGNOSTIC_ARRAY,
     DIAGNOSTICS_TOPIC,
     IMAGE,
-    IR_CAMERA_INFO_TOPIC,
-    IR_TOPIC,
     POINT_CLOUD2,
-    POINTS_TOPIC,
     TF_MESSAGE,
     TF_STATIC_TOPIC,
     TF_TOPIC,
+    TOPIC_LAYOUTS,
     SampleInfo,
     resolve_topic,
     serialize,
@@ -56,17 +52,18 @@ def topics(cfg: LaunchConfig) -> list[tuple[str, str, TopicQos]]:
     for)."""
     ns, out = cfg.namespace, cfg.outputs
     camera = CAMERA_QOS[out.camera_qos]
+    layout = TOPIC_LAYOUTS[cfg.topic_profile]
     items = [
-        (resolve_topic(ns, CAMERA_INFO_TOPIC), CAMERA_INFO, camera),
-        (resolve_topic(ns, DEPTH_TOPIC), IMAGE, camera),
+        (resolve_topic(ns, layout.depth_info), CAMERA_INFO, camera),
+        (resolve_topic(ns, layout.depth), IMAGE, camera),
         (TF_STATIC_TOPIC, TF_MESSAGE, LATCHED),
         (DIAGNOSTICS_TOPIC, DIAGNOSTIC_ARRAY, RELIABLE),
     ]
     if out.ir:
-        items.append((resolve_topic(ns, IR_CAMERA_INFO_TOPIC), CAMERA_INFO, camera))
-        items.append((resolve_topic(ns, IR_TOPIC), IMAGE, camera))
+        items.append((resolve_topic(ns, layout.ir_info), CAMERA_INFO, camera))
+        items.append((resolve_topic(ns, layout.ir), IMAGE, camera))
     if out.pointcloud:
-        items.append((resolve_topic(ns, POINTS_TOPIC), POINT_CLOUD2, camera))
+        items.append((resolve_topic(ns, layout.points), POINT_CLOUD2, camera))
     if out.tf:
         items.append((TF_TOPIC, TF_MESSAGE, RELIABLE))
     return items
@@ -163,7 +160,8 @@ def run_frames(
     (frames published, seconds, late frames)."""
     pacer = Pacer(schedule, stop)
     meter = RateMeter()
-    tf_static_cdr = serialize(tf_static(pacer.wall0_ns, cfg.outputs.world_z_up), TF_MESSAGE)
+    layout = TOPIC_LAYOUTS[cfg.topic_profile]
+    tf_static_cdr = serialize(tf_static(pacer.wall0_ns, cfg.outputs.world_z_up, layout), TF_MESSAGE)
     pose_parent = pose_parent_frame(cfg.outputs.world_z_up)
     publisher.send(TF_STATIC_TOPIC, tf_static_cdr, pacer.wall0_ns, 0)
     with rendered_frames(cfg, pacer, renderer, capture_threads) as rendered:
@@ -208,6 +206,7 @@ def publish_frames(cfg: LaunchConfig, pacer: Pacer, rendered, publisher: Publish
             pointcloud=cfg.outputs.pointcloud,
             pose=(rot, trans) if cfg.outputs.tf else None,
             pose_parent=pose_parent,
+            layout=TOPIC_LAYOUTS[cfg.topic_profile],
         )
         for m in msgs:
             publisher.send(m.topic, m.data, tick.stamp_ns, tick.index)

@@ -33,6 +33,7 @@ DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
 DEPTH_ENCODING = "16UC1"  # REP 118: uint16 millimetres, 0 = invalid
 IR_ENCODING = "mono16"  # IR as uint16 round(I * IR_PNG_SCALE), the capture folder's IR format
+MONO8_ENCODING = "mono8"  # IR as uint8 round(I * 255) (the realsense layout's infra1)
 BYTES_PER_U16 = 2
 
 DEPTH_TOPIC = "depth/image_rect_raw"
@@ -40,6 +41,41 @@ CAMERA_INFO_TOPIC = "depth/camera_info"
 IR_TOPIC = "ir/image_raw"
 IR_CAMERA_INFO_TOPIC = "ir/camera_info"  # image_pipeline expects one camera_info beside each image topic
 POINTS_TOPIC = "depth/points"
+
+Y8_MAX = 255
+
+
+def ir_to_y8(ir_u16: np.ndarray) -> np.ndarray:
+    """IR mono16 (round(I x IR_PNG_SCALE)) to 8 bits: round(I x 255), clamped to 0..255 (the client's y8 and the
+    ``realsense`` layout's mono8 infra1 image are the same bytes)."""
+    from dds_model.base.conventions import IR_PNG_SCALE
+
+    return np.clip(np.rint(ir_u16.astype(np.float32) * (Y8_MAX / IR_PNG_SCALE)), 0, Y8_MAX).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class TopicLayout:
+    """The camera's topic names (relative to the namespace), the IR image's encoding and its frame: a launch file's
+    ``topic_profile``."""
+
+    depth: str
+    depth_info: str
+    ir: str
+    ir_info: str
+    points: str
+    ir_encoding: str  # mono16 (round(I x 1000), the capture folder's IR) or mono8 (round(I x 255))
+    ir_frame: str  # the IR image's frame_id
+
+
+# openni: the layout the node always had (the Kinect's own ROS driver's names). realsense: realsense2_camera 4.x with
+# camera_name "camera" below the namespace (/camera/camera/depth/image_rect_raw, infra1 mono8 in its own frame).
+TOPIC_LAYOUTS = {
+    "openni": TopicLayout(DEPTH_TOPIC, CAMERA_INFO_TOPIC, IR_TOPIC, IR_CAMERA_INFO_TOPIC, POINTS_TOPIC, IR_ENCODING,
+                          "camera_depth_optical_frame"),
+    "realsense": TopicLayout("camera/depth/image_rect_raw", "camera/depth/camera_info", "camera/infra1/image_rect_raw",
+                             "camera/infra1/camera_info", "camera/depth/color/points", MONO8_ENCODING,
+                             "camera_infra1_optical_frame"),
+}  # fmt: skip
 TF_STATIC_TOPIC = "/tf_static"
 TF_TOPIC = "/tf"
 DIAGNOSTICS_TOPIC = "/diagnostics"
@@ -62,11 +98,16 @@ def deserialize(data: bytes | memoryview, typename: str):
 
 
 def image_to_array(msg) -> np.ndarray:
-    """(H, W) uint16 array from a 16-bit single-channel sensor_msgs/Image (either byte order).
+    """(H, W) uint16 array from a 16-bit single-channel sensor_msgs/Image (either byte order), or (H, W) uint8 from a
+    ``mono8`` one.
 
     Raises:
         ValueError: for other encodings or a step that does not match.
     """
+    if msg.encoding == MONO8_ENCODING:
+        if msg.step != msg.width:
+            raise ValueError(f"step {msg.step} does not match width {msg.width} x 1 byte")
+        return np.asarray(msg.data, dtype=np.uint8).reshape(msg.height, msg.width).copy()
     if msg.encoding not in (DEPTH_ENCODING, IR_ENCODING):
         raise ValueError(f"expected encoding {DEPTH_ENCODING} or {IR_ENCODING}, got {msg.encoding!r}")
     if msg.step != msg.width * BYTES_PER_U16:

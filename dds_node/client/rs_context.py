@@ -57,11 +57,12 @@ def _listen(endpoint: str, key: str, timeout_ms: int, enough) -> dict[str, bytes
     return out
 
 
-def camera_info_of(endpoint: str, namespace: str, timeout_ms: int):
-    """The newest CameraInfo of the camera at ``namespace``, or None when none arrives within ``timeout_ms``."""
+def camera_info_of(endpoint: str, namespace: str, timeout_ms: int, info_topic: str = CAMERA_INFO_TOPIC):
+    """The newest CameraInfo of the camera at ``namespace`` (its ``info_topic``), or None when none arrives within
+    ``timeout_ms``."""
     from dds_node.wire import resolve_topic
 
-    key = topic_key(resolve_topic(namespace, CAMERA_INFO_TOPIC))
+    key = topic_key(resolve_topic(namespace, info_topic))
     got = _listen(endpoint, key, timeout_ms, lambda found: bool(found))
     return deserialize(next(iter(got.values())), CAMERA_INFO) if got else None
 
@@ -146,7 +147,7 @@ def resolve(config, wrapper: pipeline_wrapper, timeout_ms: int) -> pipeline_prof
     if not isinstance(wrapper, pipeline_wrapper):
         raise TypeError(f"resolve(): expected an rs.pipeline_wrapper, got {type(wrapper).__name__}")
     pipe = wrapper.pipeline
-    info = camera_info_of(pipe.endpoint, pipe.namespace, timeout_ms)
+    info = camera_info_of(pipe.endpoint, pipe.namespace, timeout_ms, pipe.layout.depth_info)
     if info is None:
         raise RuntimeError(f"No device connected: no camera_info of {pipe.namespace} from {pipe.endpoint} within "
                            f"{timeout_ms} ms")  # fmt: skip

@@ -12,7 +12,6 @@ from collections import OrderedDict, deque
 
 import numpy as np
 
-from dds_model.base.conventions import IR_PNG_SCALE
 from dds_node.client.frames import (
     FrameSet,
     composite_frame,
@@ -35,16 +34,16 @@ from dds_node.client.rs_types import (
 )
 from dds_node.wire import (
     CAMERA_INFO,
-    CAMERA_INFO_TOPIC,
     DEFAULT_ENDPOINT,
-    DEPTH_TOPIC,
     DIAGNOSTIC_ARRAY,
     DIAGNOSTICS_TOPIC,
     IMAGE,
-    IR_TOPIC,
+    MONO8_ENCODING,
+    TOPIC_LAYOUTS,
     SampleInfo,
     deserialize,
     image_to_array,
+    ir_to_y8,
     resolve_topic,
     topic_key,
     unpack_attachment,
@@ -54,16 +53,11 @@ DEFAULT_TIMEOUT_MS = 5000
 PENDING_STAMPS = 8  # framesets being assembled (depth waiting for its IR) kept at most
 CAMERA_INFOS_KEPT = 8  # recent camera_info messages kept to pair with images by stamp
 IR_INDEX = 1  # the IR stream's index, as a D400's left imager (index 0 in a request means "any")
-Y8_MAX = 255
 # The formats each stream is offered in; the first is the default. IR y8 is the intensity I (mono16 = I x 1000)
 # scaled to 0..255 for I in 0..1 and clamped.
 STREAM_FORMATS = {stream.depth: (format.z16,), stream.infrared: (format.y16, format.y8)}
-STREAM_TOPICS = {stream.depth: DEPTH_TOPIC, stream.infrared: IR_TOPIC}
-
-
-def ir_to_y8(ir_u16: np.ndarray) -> np.ndarray:
-    """IR mono16 (round(I x 1000)) to y8: round(I x 255), clamped to 0..255."""
-    return np.clip(np.rint(ir_u16.astype(np.float32) * (Y8_MAX / IR_PNG_SCALE)), 0, Y8_MAX).astype(np.uint8)
+# The realsense layout sends infra1 as mono8: y8 only (its 8 bits cannot give the y16 of I x 1000 back).
+MONO8_FORMATS = {stream.depth: (format.z16,), stream.infrared: (format.y8,)}
 
 
 def _start_args(args: tuple, timeout_ms: int) -> tuple[Config | None, object, int]:
@@ -171,12 +165,20 @@ class Pipeline:
         endpoint: the node's Zenoh endpoint (``outputs.zenoh.endpoint`` of its launch file).
         namespace: the node's namespace.
         queue_size: framesets kept for the consumer; the oldest is overwritten (and counted as dropped).
+        topics: the node's ``topic_profile`` (``openni``, its default, or ``realsense``).
     """
 
-    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, namespace: str = "/camera", queue_size: int = 1):
+    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, namespace: str = "/camera", queue_size: int = 1,
+                 topics: str = "openni"):  # fmt: skip
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        if topics not in TOPIC_LAYOUTS:
+            raise ValueError(f"topics must be one of {', '.join(TOPIC_LAYOUTS)}, got {topics!r}")
         self.endpoint, self.namespace, self.queue_size = endpoint, namespace, queue_size
+        self.layout = TOPIC_LAYOUTS[topics]
+        layout = self.layout
+        self._topics = {stream.depth: layout.depth, stream.infrared: layout.ir}
+        self._formats = MONO8_FORMATS if layout.ir_encoding == MONO8_ENCODING else STREAM_FORMATS
         self._cond = threading.Condition()
         self._session = None
         self._subs: list = []
@@ -250,14 +252,14 @@ class Pipeline:
         atexit.register(self.stop)
         ns = self.namespace
         self._subs = [
-            self._subscribe(resolve_topic(ns, CAMERA_INFO_TOPIC), self._on_info),
+            self._subscribe(resolve_topic(ns, self.layout.depth_info), self._on_info),
             self._subscribe(DIAGNOSTICS_TOPIC, self._on_diagnostics),
         ]
         info = self._wait_camera_info(timeout_ms)
         if info is None:
             self.stop()
-            raise RuntimeError(f"No device connected: no {resolve_topic(ns, CAMERA_INFO_TOPIC)} from {self.endpoint} "
-                               f"within {timeout_ms} ms")  # fmt: skip
+            topic = resolve_topic(ns, self.layout.depth_info)
+            raise RuntimeError(f"No device connected: no {topic} from {self.endpoint} within {timeout_ms} ms")
         try:
             self._streams = self._resolve(requests, info, config.serial if config is not None else None)
             self._device = device(ns, self.endpoint, list(self._streams.values()))
@@ -265,7 +267,7 @@ class Pipeline:
             self.stop()
             raise
         for s in self._streams:
-            topic = resolve_topic(ns, STREAM_TOPICS[s])
+            topic = resolve_topic(ns, self._topics[s])
             self._subs.append(self._subscribe(topic, lambda smp, s=s: self._on_image(s, smp)))
         if sink is not None:
             self._sink = sink
@@ -294,10 +296,10 @@ class Pipeline:
             if (w and w != intr.width) or (h and h != intr.height):
                 raise RuntimeError(f"Couldn't resolve requests: {what}: the camera streams "
                                    f"{intr.width}x{intr.height}")  # fmt: skip
-            if fmt not in (None, format.any) and fmt not in STREAM_FORMATS[s]:
+            if fmt not in (None, format.any) and fmt not in self._formats[s]:
                 raise RuntimeError(f"Couldn't resolve requests: {what}: {s.name} comes as "
-                                   f"{' or '.join(f.name for f in STREAM_FORMATS[s])}")  # fmt: skip
-            fmt = STREAM_FORMATS[s][0] if fmt in (None, format.any) else fmt
+                                   f"{' or '.join(f.name for f in self._formats[s])}")  # fmt: skip
+            fmt = self._formats[s][0] if fmt in (None, format.any) else fmt
             out[s] = video_stream_profile(s, fmt, fps, intr, own_index, uid, info)
         return out
 
@@ -344,7 +346,7 @@ class Pipeline:
             if s is stream.depth:
                 frames.append(depth_frame(data, info, profile, cam or profile.camera_info, None, md))
             else:
-                data = ir_to_y8(data) if profile.format() is format.y8 else data
+                data = ir_to_y8(data) if profile.format() is format.y8 and data.dtype == np.uint16 else data
                 frames.append(video_frame(data, info, profile, cam or profile.camera_info, None, md))
         return composite_frame(frames, dropped)
 

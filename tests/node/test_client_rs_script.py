@@ -5,12 +5,14 @@ time. The same node also answers the client's request checks (stream index, size
 from __future__ import annotations
 
 import ast
+import contextlib
 import json
 import signal
 import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import yaml
 
@@ -26,23 +28,23 @@ MIN_CALLS = 80
 NOT_RS = {"np", "json", "sys"}  # calls on these are the script's own, not the camera API
 
 
-@pytest.fixture(scope="module")
-def node(tmp_path_factory):
-    """A running node; yields its endpoint."""
-    d = tmp_path_factory.mktemp("rs_node")
+@contextlib.contextmanager
+def running_node(d, **launch):
+    """A node (64 x 48 Kinect, a wall, 2 fps, Zenoh on a free loopback port) with ``launch``'s extra keys, up once
+    a client got a frameset; yields its endpoint, and stops it with SIGTERM (exit 0) on the way out."""
     save_sensor(small_kinect(load_sensor(KINECT), 10, z_min_m=1.0, z_max_m=3.0), d / "tiny.yaml")
     wall = {"name": "wall", "primitive": "plane", "size": [20.0, 20.0], "pose": {"translation": [0.0, 0.0, WALL_M]}}
     (d / "wall.yaml").write_text(yaml.safe_dump({"objects": [wall]}))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    launch = d / "node.yaml"
-    launch.write_text(yaml.safe_dump({"sensor": str(d / "tiny.yaml"), "scene": str(d / "wall.yaml"), "fps": 2.0,
-                                      "trajectory": {"kind": "static"},
-                                      "outputs": {"ir": True, "zenoh": {"endpoint": endpoint}}}))  # fmt: skip
+    (d / "node.yaml").write_text(yaml.safe_dump({"sensor": str(d / "tiny.yaml"), "scene": str(d / "wall.yaml"),
+                                                 "fps": 2.0, "trajectory": {"kind": "static"},
+                                                 "outputs": {"ir": True, "zenoh": {"endpoint": endpoint}},
+                                                 **launch}))  # fmt: skip
     log = open(d / "node.log", "w")  # noqa: SIM115 - closed below
-    proc = subprocess.Popen([sys.executable, "-m", "dds_model.cli", "node", "--launch", str(launch)], cwd=ROOT,
-                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-m", "dds_model.cli", "node", "--launch", str(d / "node.yaml")],
+                            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)  # fmt: skip
     try:
-        pipe = rs.pipeline(endpoint=endpoint)
+        pipe = rs.pipeline(endpoint=endpoint, topics=launch.get("topic_profile", "openni"))
         pipe.start(timeout_ms=STARTUP_MS)  # the camera is up once its calibration arrives
         pipe.wait_for_frames(STARTUP_MS)
         pipe.stop()
@@ -56,6 +58,13 @@ def node(tmp_path_factory):
                 proc.kill()
                 proc.wait(60)
             log.close()
+
+
+@pytest.fixture(scope="module")
+def node(tmp_path_factory):
+    """A running node; yields its endpoint."""
+    with running_node(tmp_path_factory.mktemp("rs_node")) as endpoint:
+        yield endpoint
 
 
 def count_api_calls(path) -> int:
@@ -159,3 +168,32 @@ def test_a_pipeline_started_with_a_queue_or_a_callback_delivers_framesets_there(
         pipe.stop()
     with pytest.raises(TypeError, match="incompatible arguments"):
         rs.pipeline(endpoint=node).start(cfg, "not a callback")
+
+
+def test_the_realsense_topic_profile_serves_depth_and_mono8_infra1(tmp_path):
+    """A node with ``topic_profile: realsense`` (realsense2_camera's names): a client asking for the same layout
+    gets depth and the y8 infrared (the mono8 image as sent, the same bytes as the openni layout's y8); y16 is
+    refused (8 bits cannot give I x 1000 back); a client on the openni names finds no camera there."""
+    with running_node(tmp_path, topic_profile="realsense") as endpoint:
+        cfg = rs.config()
+        cfg.enable_stream(rs.stream.depth)
+        cfg.enable_stream(rs.stream.infrared, 1, 0, 0, rs.format.y8, 2)
+        pipe = rs.pipeline(endpoint=endpoint, topics="realsense")
+        pipe.start(cfg, timeout_ms=STARTUP_MS)
+        try:
+            frames = pipe.wait_for_frames(STARTUP_MS)
+            depth, ir = frames.get_depth_frame(), frames.get_infrared_frame(1)
+            ir_image = np.asanyarray(ir.get_data())
+            assert ir_image.dtype == np.uint8 and ir_image.shape == (48, 64) and ir_image.max() > 0
+            assert abs(depth.get_distance(32, 24) - WALL_M) < 0.1 * WALL_M
+        finally:
+            pipe.stop()
+        y16 = rs.config()
+        y16.enable_stream(rs.stream.depth)
+        y16.enable_stream(rs.stream.infrared, 1, 0, 0, rs.format.y16, 2)
+        with pytest.raises(RuntimeError, match="infrared comes as y8"):
+            rs.pipeline(endpoint=endpoint, topics="realsense").start(y16, timeout_ms=STARTUP_MS)
+        with pytest.raises(RuntimeError, match="No device connected: no /camera/depth/camera_info"):
+            rs.pipeline(endpoint=endpoint).start(timeout_ms=1500)
+    with pytest.raises(ValueError, match="topics must be one of openni, realsense"):
+        rs.pipeline(topics="kinect")

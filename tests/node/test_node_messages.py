@@ -169,6 +169,28 @@ def test_frame_messages_order_topics_and_shared_stamp(sensor):
     assert [o.topic for o in bare] == ["/depth/camera_info", "/depth/image_rect_raw"]
 
 
+def test_the_realsense_layout_has_realsense2_cameras_names_mono8_infra1_and_its_frames(sensor):
+    d = depth_ramp()
+    ir = np.linspace(0.0, 1.2, d.size, dtype=np.float32).reshape(d.shape)  # past 1: clamped at 255
+    layout = w.TOPIC_LAYOUTS["realsense"]
+    out = m.frame_messages(d, ir, sensor, STAMP, "/camera", pointcloud=True, layout=layout)
+    assert [o.topic for o in out] == ["/camera/camera/depth/camera_info", "/camera/camera/depth/image_rect_raw",
+                                      "/camera/camera/infra1/camera_info", "/camera/camera/infra1/image_rect_raw",
+                                      "/camera/camera/depth/color/points"]  # fmt: skip
+    img = w.deserialize(out[3].data, w.IMAGE)
+    assert (img.encoding, img.step, img.header.frame_id) == ("mono8", d.shape[1], "camera_infra1_optical_frame")
+    # round(I x 255) of the mono16 image's round(I x 1000): what the openni layout's client y8 gives.
+    want = np.clip(np.rint(np.rint(ir.astype(np.float64) * IR_PNG_SCALE) * 255.0 / IR_PNG_SCALE), 0, 255)
+    assert np.array_equal(w.image_to_array(img), want.astype(np.uint8))
+    info = w.deserialize(out[2].data, w.CAMERA_INFO)
+    assert info.header.frame_id == "camera_infra1_optical_frame" and list(info.k) == list(
+        w.deserialize(out[0].data, w.CAMERA_INFO).k)  # fmt: skip
+    frames = {(t.header.frame_id, t.child_frame_id) for t in m.tf_static(STAMP, False, layout).transforms}
+    assert frames == {("camera_link", "camera_depth_frame"), ("camera_depth_frame", "camera_depth_optical_frame"),
+                      ("camera_link", "camera_infra1_frame"),
+                      ("camera_infra1_frame", "camera_infra1_optical_frame")}  # fmt: skip
+
+
 def test_schema_text_is_the_ros2msg_definition_with_dependencies():
     text = m.schema_text(w.IMAGE)
     assert text.startswith("std_msgs/Header header\n") and "string encoding" in text and "uint8[] data" in text
