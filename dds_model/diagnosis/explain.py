@@ -17,6 +17,13 @@ Structures (all on the held-out pixels of the comparison mask, every ``PIXEL_STR
   wall at one distance;
 - ``ties``: |measured - simulated| share of horizontally adjacent pixels with equal whole-mm depth (a lattice of
   depth values, ``disparity_quantization``);
+- ``lattice``: |measured - simulated| concentration of the depth values on the disparity lattice the measured ones
+  sit on (``structure.distinct_values``' steps; ``DisparityQuantization.concentration_of_depths``): 1 for values
+  all on it, a few % for continuous ones. The tie share counts equal neighbours, so it also depends on the
+  depth's noise: on the independent simulator's 1/8 px lattice (320 x 240, paper preset) the measured tie share was
+  0.375, the nominal model's 0.102 and the model with the lattice fitted exactly 0.578 (its sub-pixel noise is
+  lower than the other device's), 26 % of the tie gap, while the values' concentration at 1/16 px went from a gap
+  of about 0.9 to under 0.1;
 - ``holes``: the measured - simulated share of failed pixels, RMS over three equal-count bins of the noise-free IR's
   block contrast (``contrast_map``), among the pixels whose contrast is at least HOLES_MIN_SNR times the nominal
   sensor's read noise (``read_noise``): an effect that lowers the IR's signal to noise makes blocks fail that the
@@ -61,12 +68,15 @@ from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve
 from dds_model.sim.matching import block_stats
 
 PIXEL_STRIDE = 2  # the structure is measured on every 2nd row and column (a smooth structure loses nothing)
-STRUCTURES = (*FACTORS, "mean", "ties", "holes", "spread")
+STRUCTURES = (*FACTORS, "mean", "ties", "lattice", "holes", "spread")
 # Below these a structure is not there to be removed (its share is None): a factor's curve explaining less than
 # MIN_FACTOR_SHARE of the residual's variance, a tie-share gap under MIN_TIES (the tie share of a continuous
 # simulation is a few %), a hole gap under MIN_HOLES, a spread ratio within MIN_SPREAD_LOG (5 %).
 MIN_FACTOR_SHARE = 0.02
 MIN_TIES = 0.01
+# A lattice-concentration gap under MIN_LATTICE is no lattice structure: continuous values concentrate a few % at any
+# steps (the independent simulator's 1/8 px lattice at 320 x 240: 0.02 .. 0.07 at the steps not on it, 0.919 at 16).
+MIN_LATTICE = 0.2
 MIN_HOLES = 0.01
 HOLES_MIN_SNR = 5.0  # the holes structure counts blocks of at least this contrast / read noise (see above)
 MIN_SPREAD_LOG = 0.05
@@ -81,6 +91,7 @@ class Structure:
     total_mm2: float  # the trimmed residual's variance, mm^2
     mean: float  # the residual's median squared, mm^2
     ties: float  # |measured - simulated tie share|
+    lattice: float  # |measured - simulated concentration on the measured values' disparity lattice|
     holes: float  # RMS failed-share gap over depth bins
     spread: float  # |log(measured spread / simulated spread)|
 
@@ -95,7 +106,8 @@ class Structure:
             return self.total_mm2 > 0 and self.along_mm2[name] >= MIN_FACTOR_SHARE * self.total_mm2
         if name == "mean":
             return self.mean > 0 and self.mean >= MIN_FACTOR_SHARE * (self.total_mm2 + self.mean)
-        return self.size(name) >= {"ties": MIN_TIES, "holes": MIN_HOLES, "spread": MIN_SPREAD_LOG}[name]
+        minimum = {"ties": MIN_TIES, "lattice": MIN_LATTICE, "holes": MIN_HOLES, "spread": MIN_SPREAD_LOG}[name]
+        return self.size(name) >= minimum
 
     def deterministic_share(self) -> float:
         """The share of the residual's variance its strongest deterministic structure holds: the dominant factor's
@@ -112,7 +124,7 @@ class Structure:
     def as_dict(self) -> dict:
         r = lambda x: None if not math.isfinite(x) else round(float(x), 4)  # noqa: E731
         return {**{f: r(v) for f, v in self.along_mm2.items()}, "total_mm2": r(self.total_mm2), "mean": r(self.mean),
-                "ties": r(self.ties), "holes": r(self.holes), "spread": r(self.spread),
+                "ties": r(self.ties), "lattice": r(self.lattice), "holes": r(self.holes), "spread": r(self.spread),
                 "deterministic_share": r(self.deterministic_share())}  # fmt: skip
 
 
@@ -150,11 +162,29 @@ def spread(depth: torch.Tensor, valid: torch.Tensor, clean: torch.Tensor, mask: 
 
 
 CONTRAST = "ir_contrast"  # the factor maps' key of ``contrast_map``'s array, in read noises (``contrast_maps``)
+LATTICE = "lattice_reference"  # the maps' key of ``lattice_reference`` (``contrast_maps``)
 
 
-def contrast_maps(obs, sensor) -> dict[str, np.ndarray]:
-    """{CONTRAST: ``contrast_map`` divided by the sensor's ``read_noise``} (the contrast itself without read noise)."""
-    return {CONTRAST: contrast_map(obs, sensor.block_size_px) / (read_noise(sensor) or 1.0)}
+def contrast_maps(obs, sensor) -> dict:
+    """{CONTRAST: ``contrast_map`` divided by the sensor's ``read_noise`` (the contrast itself without read noise),
+    LATTICE: ``lattice_reference``}: what the structures are measured against, computed once per capture."""
+    return {CONTRAST: contrast_map(obs, sensor.block_size_px) / (read_noise(sensor) or 1.0),
+            LATTICE: lattice_reference(obs, sensor)}  # fmt: skip
+
+
+def lattice_reference(obs, sensor) -> dict:
+    """The disparity lattice the measured values sit on (``structure.distinct_values``' steps, from the measured
+    depth alone): {"steps", "focal_baseline"}."""
+    from dds_model.diagnosis.structure import distinct_values
+
+    lattice = distinct_values(obs, sensor).get("lattice")
+    return {"steps": int(lattice["steps_per_px"]) if lattice else 1, "focal_baseline": float(sensor.focal_baseline)}
+
+
+def _quantization():
+    from dds_model.sim.extensions import registry
+
+    return registry()["disparity_quantization"]
 
 
 def contrast_map(obs, block_px: int) -> np.ndarray:
@@ -212,11 +242,15 @@ def measure(obs, maps: dict[str, np.ndarray], frames: list[int], part_mask, sim,
     s_s = spread(depth[:, :1], valid[:, :1], clean, mask)
     gap = abs(math.log(s_m / s_s)) if s_m > 0 and s_s > 0 else float("nan")
     ties = abs(score.ties_measured - score.ties_simulated)
+    q, ref = _quantization(), maps[LATTICE]
+    on_lattice = [q.concentration_of_depths(values, ref["focal_baseline"], ref["steps"])
+                  for values in (measured[mask & obs.valid[frames]], depth[:, :1][mask & valid[:, :1]])]  # fmt: skip
+    lattice = abs(on_lattice[0] - on_lattice[1])
     finite = r[np.isfinite(r)]
     mean = float(np.median(finite)) ** 2 * 1e6 if finite.size else 0.0
     holes = hole_gap(maps[CONTRAST][frames], (obs.valid[frames])[:, 0].numpy(), valid.double().numpy(),
                      mask[:, 0].numpy(), HOLES_MIN_SNR)  # fmt: skip
-    return Structure(along, total, mean, ties if math.isfinite(ties) else 0.0, holes, gap)
+    return Structure(along, total, mean, ties if math.isfinite(ties) else 0.0, lattice, holes, gap)
 
 
 def explained_share(shares: dict[str, float | None]) -> float | None:

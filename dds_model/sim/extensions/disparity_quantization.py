@@ -29,7 +29,7 @@ MIN_PERIODS = 4.0  # the values must span this many lattice periods for the latt
 class DisparityQuantization(Extension):
     name = "disparity_quantization"
     stage = "disparity"
-    explains = ("ties",)
+    explains = ("ties", "lattice")
 
     def forward(self, disparity: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) disparity, px -> the nearest lattice value (straight-through gradient)."""
@@ -51,6 +51,21 @@ class DisparityQuantization(Extension):
         z_mm = torch.unique(torch.round(depth_m.double() * 1000.0))
         fb_mm = focal_baseline * 1000.0
         return cls.prefit(fb_mm / z_mm, (z_mm**2 / fb_mm).clamp_max(1e6))
+
+    @classmethod
+    def concentration_of_depths(cls, depth_m: torch.Tensor, focal_baseline: float, steps: int) -> float:
+        """How closely depths (1-D, m) sit on a 1 / ``steps`` px disparity lattice: the weighted mean resultant
+        length of 2 pi steps d over their distinct whole-mm values, weighted as ``prefit_depths`` (1: all on it; a
+        continuous spread of values: a few %)."""
+        z_mm = torch.unique(torch.round(depth_m.double() * 1000.0))
+        z_mm = z_mm[z_mm > 0]
+        if z_mm.numel() == 0:
+            return 0.0
+        fb_mm = focal_baseline * 1000.0
+        d, w = fb_mm / z_mm, (z_mm**2 / fb_mm).clamp_max(1e6)
+        w = w / w.sum()
+        phase = 2 * math.pi * steps * d
+        return float(torch.hypot((w * phase.cos()).sum(), (w * phase.sin()).sum()))
 
     @classmethod
     def prefit(cls, disparity: torch.Tensor, weight: torch.Tensor) -> dict:
