@@ -399,7 +399,7 @@ def diagnose(
     start = time.monotonic()
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
-    maps = {**factor_maps(obs, nominal), **explain.contrast_maps(obs, nominal)}
+    maps = {**factor_maps(obs, nominal), **explain.reference_maps(obs, nominal)}
     note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - start:.0f} s); scoring the nominal "
          f"model on frames {held_part.frames}")  # fmt: skip
     nominal_score = evaluate(DDSPipeline(nominal).eval(), obs, held_part, seed, STAT_TILE_PX)[0]

@@ -161,13 +161,13 @@ def spread(depth: torch.Tensor, valid: torch.Tensor, clean: torch.Tensor, mask: 
     return float((d - d.median()).abs().median()) * 1.4826
 
 
-CONTRAST = "ir_contrast"  # the factor maps' key of ``contrast_map``'s array, in read noises (``contrast_maps``)
-LATTICE = "lattice_reference"  # the maps' key of ``lattice_reference`` (``contrast_maps``)
+CONTRAST = "ir_contrast"  # the factor maps' key of ``contrast_map``'s array, in read noises (``reference_maps``)
+LATTICE = "lattice_reference"  # the maps' key of ``lattice_reference`` (``reference_maps``)
 
 
-def contrast_maps(obs, sensor) -> dict:
-    """{CONTRAST: ``contrast_map`` divided by the sensor's ``read_noise`` (the contrast itself without read noise),
-    LATTICE: ``lattice_reference``}: what the structures are measured against, computed once per capture."""
+def reference_maps(obs, sensor) -> dict:
+    """What the structures are measured against, computed once per capture: {CONTRAST: ``contrast_map`` divided by
+    the sensor's ``read_noise`` (the contrast itself without read noise), LATTICE: ``lattice_reference``}."""
     return {CONTRAST: contrast_map(obs, sensor.block_size_px) / (read_noise(sensor) or 1.0),
             LATTICE: lattice_reference(obs, sensor)}  # fmt: skip
 
@@ -221,7 +221,7 @@ def hole_gap(contrast: np.ndarray, measured_valid: np.ndarray, simulated_valid: 
 def measure(obs, maps: dict[str, np.ndarray], frames: list[int], part_mask, sim, score: Score) -> Structure:
     """The structures of a simulation ``sim`` = (depth, valid), each (F, S, H, W), of the frames ``frames`` of
     ``obs`` (``fit.Observed``) against its measured depth, over ``obs.mask & part_mask`` ((F, 1, H, W) bool);
-    ``maps``: ``structure.factor_maps`` of every frame and ``contrast_maps``; ``score``: the
+    ``maps``: ``structure.factor_maps`` of every frame and ``reference_maps``; ``score``: the
     simulation's ``discrepancy.Score``."""
     depth, valid = sim
     v = valid.to(depth.dtype)

@@ -175,8 +175,7 @@ class Pipeline:
         if topics not in TOPIC_LAYOUTS:
             raise ValueError(f"topics must be one of {', '.join(TOPIC_LAYOUTS)}, got {topics!r}")
         self.endpoint, self.namespace, self.queue_size = endpoint, namespace, queue_size
-        self.layout = TOPIC_LAYOUTS[topics]
-        layout = self.layout
+        self.layout = layout = TOPIC_LAYOUTS[topics]
         self._topics = {stream.depth: layout.depth, stream.infrared: layout.ir}
         self._formats = MONO8_FORMATS if layout.ir_encoding == MONO8_ENCODING else STREAM_FORMATS
         self._cond = threading.Condition()
@@ -246,7 +245,7 @@ class Pipeline:
 
         if self._session is not None:
             raise RuntimeError("start() cannot be called before stop()")
-        requests = _requests(config)
+        _requests(config)  # a request this camera can never serve fails before anything is opened
         self._session = zenoh.open(client_config(self.endpoint))
         # A Zenoh session still open at interpreter exit keeps the process alive: close it on the way out.
         atexit.register(self.stop)
@@ -261,7 +260,7 @@ class Pipeline:
             topic = resolve_topic(ns, self.layout.depth_info)
             raise RuntimeError(f"No device connected: no {topic} from {self.endpoint} within {timeout_ms} ms")
         try:
-            self._streams = self._resolve(requests, info, config.serial if config is not None else None)
+            self._streams = self.resolve_streams(config, info)
             self._device = device(ns, self.endpoint, list(self._streams.values()))
         except RuntimeError:
             self.stop()
@@ -278,10 +277,7 @@ class Pipeline:
     def resolve_streams(self, config: Config | None, info) -> dict[stream, video_stream_profile]:
         """The profiles ``config`` asks for, checked against this camera's CameraInfo ``info`` (what ``start`` and
         ``config.resolve`` share). RuntimeError "Couldn't resolve requests" when the camera cannot meet them."""
-        return self._resolve(_requests(config), info, config.serial if config is not None else None)
-
-    def _resolve(self, requests: dict, info, serial: str | None) -> dict[stream, video_stream_profile]:
-        """The profiles of the requested streams, checked against the camera's camera_info and serial number."""
+        requests, serial = _requests(config), config.serial if config is not None else None
         own_serial = device(self.namespace).get_info(camera_info.serial_number)
         if serial is not None and serial != own_serial:
             raise RuntimeError(f"Couldn't resolve requests: no device with serial number {serial!r} (this one is "

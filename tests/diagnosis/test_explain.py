@@ -48,7 +48,7 @@ def structure_of(obs: Observed, sim) -> explain.Structure:
     frames = list(range(obs.measured.shape[0]))
     mask = torch.ones_like(obs.measured, dtype=torch.bool)
     score = discrepancy.score(obs.measured, obs.valid, sim[0], sim[1], obs.depth_clean, mask)
-    maps = {**factor_maps(obs, sensor()), **explain.contrast_maps(obs, sensor())}
+    maps = {**factor_maps(obs, sensor()), **explain.reference_maps(obs, sensor())}
     return explain.measure(obs, maps, frames, mask, sim, score)
 
 
@@ -146,7 +146,7 @@ def dotted(seed: int = 0) -> tuple[Observed, np.ndarray]:
     t = torch.arange(N, dtype=torch.float32) * PERIOD_S
     ir = torch.from_numpy(dots * albedo)
     obs = Observed(clean.clone(), ir, clean, torch.zeros_like(clean), t, torch.ones_like(clean, dtype=torch.bool))
-    return obs, explain.contrast_maps(obs, sensor())[explain.CONTRAST]
+    return obs, explain.reference_maps(obs, sensor())[explain.CONTRAST]
 
 
 def failing(obs: Observed, where: np.ndarray) -> Observed:
