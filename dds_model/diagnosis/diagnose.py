@@ -16,8 +16,10 @@
    ``MAX_NAMED`` effects (``cause``, ``next``, ...). With none significant: ``"none"`` if the nominal score is within
    ``EXPLAINED_RATIO`` of the floor or not significantly above it, else ``"unexplained"``. A proper score rewards
    extra noise when the mean is wrong, so a noise-like extension can "explain" a deterministic error it does not
-   model; with two or more frames, a cause that leaves most of a residual that repeats from frame to frame (and
-   dominated the nominal residual) is rejected: "unexplained".
+   model, and a mean-changing extension can lower the score as a proxy for a structure it does not model: a
+   candidate is named only where it removes a structure it predicts (``confirmed``) and, if it changes the mean
+   along factors, does not leave the dominant structure along a factor it does not predict
+   (``explain.leaves_dominant``); otherwise it is listed in ``rejected`` and the residual is "unexplained".
 6. ``diagnose_structure`` measures the residual's structure and ``diagnose_report`` writes report.md with figures;
    diagnosis.json and sensor_extended.yaml go beside it. The output folder appears complete or not at all.
 """
@@ -87,6 +89,7 @@ class Candidate:
     significance: Significance | None = None  # against the model it extends (set by ``judge``)
     explains: dict | None = None  # share of each structure it predicts that it removes (set by ``judge``)
     confirming: dict | None = None  # those of ``explains`` that may confirm it (``explain.confirming``; ``judge``)
+    leaves: str | None = None  # the dominant factor it leaves, unpredicted (``explain.leaves_dominant``; ``judge``)
 
     @property
     def explained(self) -> float | None:
@@ -250,14 +253,16 @@ def judge(cands: list[Candidate], reference: Candidate, weights) -> list[Candida
         predicted = extensions.registry()[c.fitted.name].explains
         shares = explain.removed(reference.structure, c.structure, predicted)
         out.append(replace(c, significance=paired(reference.stats, c.stats, weights), explains=shares,
-                           confirming=explain.confirming(reference.structure, shares)))  # fmt: skip
+                           confirming=explain.confirming(reference.structure, shares),
+                           leaves=explain.leaves_dominant(reference.structure, c.structure, predicted)))  # fmt: skip
     return out
 
 
 def confirmed(c: Candidate) -> bool:
     """Significant by the rule's terms is not enough: the candidate removes at least EXPLAIN_MIN of a structure it
-    predicts."""
-    return c.explained is not None and c.explained >= EXPLAIN_MIN
+    predicts, and does not leave the dominant structure along a factor it does not predict
+    (``explain.leaves_dominant``)."""
+    return c.explained is not None and c.explained >= EXPLAIN_MIN and c.leaves is None
 
 
 def choose(cands: list[Candidate], floor_mm: float, weights, dominant: str | None = None) -> Candidate | None:
@@ -309,6 +314,8 @@ def unconfirmed(cands: list[Candidate], floor_mm: float) -> list[dict]:
 
 
 def _why(c: Candidate) -> str:
+    if c.leaves is not None and c.explained is not None and c.explained >= EXPLAIN_MIN:
+        return f"leaves the dominant structure, along {c.leaves}, which it does not predict"
     closed = explain.explained_share(c.explains or {})
     if closed is not None and closed >= EXPLAIN_MIN:
         return "closes only the spread, beside a deterministic structure the spread does not confirm against"
@@ -386,7 +393,7 @@ def diagnose(
         DDSError: a tile too large to split a one-frame capture.
     """
     from dds_model.diagnosis.report import write_report
-    from dds_model.diagnosis.structure import factor_maps, structure
+    from dds_model.diagnosis.structure import distinct_values, factor_maps, structure
 
     out = Path(out)
     if tile < 4:
@@ -399,7 +406,8 @@ def diagnose(
     start = time.monotonic()
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
-    maps = {**factor_maps(obs, nominal), **explain.reference_maps(obs, nominal)}
+    distinct = distinct_values(obs, nominal)
+    maps = {**factor_maps(obs, nominal), **explain.reference_maps(obs, nominal, distinct)}
     note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - start:.0f} s); scoring the nominal "
          f"model on frames {held_part.frames}")  # fmt: skip
     nominal_score = evaluate(DDSPipeline(nominal).eval(), obs, held_part, seed, STAT_TILE_PX)[0]
@@ -443,7 +451,7 @@ def diagnose(
         every = list(range(len(capture.frames)))
         sim_before = simulate(pipe, obs, every, seed + EVAL_SEED_STREAM)[:2]
         sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
-    residual, arrays = structure(obs, nominal, sim_before, sim_after, held_part)
+    residual, arrays = structure(obs, sim_before, sim_after, maps, distinct)
     residual["explained"] = {"nominal": before_c.structure.as_dict(),
                              **{c.fitted.name: c.structure.as_dict() for c in named}}  # fmt: skip
     correlates = None

@@ -81,6 +81,9 @@ MIN_HOLES = 0.01
 HOLES_MIN_SNR = 5.0  # the holes structure counts blocks of at least this contrast / read noise (see above)
 MIN_SPREAD_LOG = 0.05
 SPREAD_MAX_STRUCTURE = 0.05  # a closed spread confirms only below this deterministic share (see above)
+# A candidate that models the mean along factors and leaves at least this share of its residual's variance along the
+# reference's dominant factor, which it does not predict, is a proxy for that structure (``leaves_dominant``).
+DOMINANT_LEFT = 0.05
 
 
 @dataclass(frozen=True)
@@ -150,6 +153,23 @@ def confirming(before: Structure, shares: dict[str, float | None]) -> dict[str, 
     return {name: share for name, share in shares.items() if name != "spread"}
 
 
+def leaves_dominant(before: Structure, after: Structure, predicted) -> str | None:
+    """The factor of ``before``'s dominant structure where a candidate that models the mean along factors (one of
+    its ``predicted`` structures is a factor) does not predict it and leaves, in ``after``, at least DOMINANT_LEFT of
+    the residual's variance along it; else None. Such a candidate lowers the score as a proxy: on the independent
+    simulator's slant bias (a depth bias growing with the surface's incidence; the incidence curve held 113 of 458
+    mm^2) a 12-knot depth field took row structure (87 %) and most of the incidence curve, but left 7 % of its
+    residual's variance along the incidence, against 3 % where the field was the hidden effect (the camera pans +-5
+    deg, so a bias fixed to the slanted floor is nearly fixed in the image too). A candidate that predicts no factor
+    (a lattice, an IR effect) does not change the mean, so the mean's structure says nothing about it."""
+    if not any(name in FACTORS for name in predicted):
+        return None
+    factor = before.dominant()
+    if factor is None or factor in predicted or after.total_mm2 <= 0:
+        return None
+    return factor if after.along_mm2[factor] >= DOMINANT_LEFT * after.total_mm2 else None
+
+
 def spread(depth: torch.Tensor, valid: torch.Tensor, clean: torch.Tensor, mask: torch.Tensor) -> float:
     """The MAD (m) of the pixel-to-pixel depth difference less the noise-free one, over horizontally adjacent pairs
     valid and in the mask; shapes (N, 1, H, W)."""
@@ -165,19 +185,18 @@ CONTRAST = "ir_contrast"  # the factor maps' key of ``contrast_map``'s array, in
 LATTICE = "lattice_reference"  # the maps' key of ``lattice_reference`` (``reference_maps``)
 
 
-def reference_maps(obs, sensor) -> dict:
+def reference_maps(obs, sensor, distinct: dict) -> dict:
     """What the structures are measured against, computed once per capture: {CONTRAST: ``contrast_map`` divided by
-    the sensor's ``read_noise`` (the contrast itself without read noise), LATTICE: ``lattice_reference``}."""
+    the sensor's ``read_noise`` (the contrast itself without read noise), LATTICE: ``lattice_reference``};
+    ``distinct``: ``structure.distinct_values`` of the capture."""
     return {CONTRAST: contrast_map(obs, sensor.block_size_px) / (read_noise(sensor) or 1.0),
-            LATTICE: lattice_reference(obs, sensor)}  # fmt: skip
+            LATTICE: lattice_reference(distinct, sensor)}  # fmt: skip
 
 
-def lattice_reference(obs, sensor) -> dict:
+def lattice_reference(distinct: dict, sensor) -> dict:
     """The disparity lattice the measured values sit on (``structure.distinct_values``' steps, from the measured
     depth alone): {"steps", "focal_baseline"}."""
-    from dds_model.diagnosis.structure import distinct_values
-
-    lattice = distinct_values(obs, sensor).get("lattice")
+    lattice = distinct.get("lattice")
     return {"steps": int(lattice["steps_per_px"]) if lattice else 1, "focal_baseline": float(sensor.focal_baseline)}
 
 

@@ -156,8 +156,8 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
     for rej in result.get("rejected") or []:
         shares = ", ".join(f"{k} {'-' if v is None else f'{v:.0%}'}" for k, v in rej["explains"].items())
         lines.append(f"\n`{rej['effect']}` improves the held-out score significantly (p {rej['significance']['p']}) "
-                     f"but is not named: it removes too little of the structure it predicts ({shares}; a named "
-                     f"effect removes at least {result['criterion']['explain_min']:.0%} of one).")  # fmt: skip
+                     f"but is not named: it {rej['why']} (shares removed: {shares}; a named effect removes at least "
+                     f"{result['criterion']['explain_min']:.0%} of one).")  # fmt: skip
     left = result["remainder"]
     if result["named"] and left["unexplained"]:
         lines.append(f"\n**Unexplained remainder**: with the named effects the model is still above its floor "

@@ -145,11 +145,11 @@ def distinct_values(obs, sensor: SensorConfig) -> dict:
     return out
 
 
-def structure(obs, sensor: SensorConfig, sim_before, sim_after, held_part) -> tuple[dict, dict]:
-    """(summary for diagnosis.json, arrays for the figures)."""
+def structure(obs, sim_before, sim_after, maps: dict, distinct: dict) -> tuple[dict, dict]:
+    """(summary for diagnosis.json, arrays for the figures); ``maps``: ``factor_maps`` of the capture, ``distinct``:
+    its ``distinct_values`` (each computed once per diagnosis)."""
     r_before, _ = residual(obs, sim_before)
     r_after, _ = residual(obs, sim_after)
-    maps = factor_maps(obs, sensor)
     curves = {"before": {}, "after": {}}
     h, w = r_before.shape[-2:]
     for f in FACTORS:
@@ -174,7 +174,7 @@ def structure(obs, sensor: SensorConfig, sim_before, sim_after, held_part) -> tu
             "total_after": _num(tot_a * mm2),
         },  # fmt: skip
         "holes": {"before": hole_rates(obs, sim_before), "after": hole_rates(obs, sim_after)},
-        "distinct_values": distinct_values(obs, sensor),
+        "distinct_values": distinct,
         "residual_median_mm": {
             "before": _nanmedian(r_before) * MM_PER_M,
             "after": _nanmedian(r_after) * MM_PER_M,

@@ -43,3 +43,15 @@ def test_nothing_hidden_names_nothing_and_leaves_the_mismatch_unexplained(tmp_pa
     assert result["named"] == [], (result["named"], result["candidates"][:3])
     assert result["cause"] == "unexplained", result["cause"]
     assert result["remainder"]["unexplained"], result["remainder"]
+
+
+def test_a_slant_bias_outside_the_registry_is_unexplained_along_the_incidence(tmp_path):
+    """A depth bias that grows with the surface's incidence (no registered extension models it): a 12-knot depth
+    field took most of it on the slanted floor and was named, a confident wrong cause. The field leaves the
+    dominant structure, along the incidence, which it does not predict: "unexplained", along the incidence."""
+    effect = "incidence_bias"
+    params, factor = indep_sim.OUTSIDE[effect]
+    data = indep_sim.make_capture(tmp_path / "data", effect, params, preset="kinect_v1_paper", scale=SCALE, seed=0)
+    result = diagnose(data, tmp_path / "report")
+    assert result["named"] == [], (result["named"], result.get("rejected"))
+    assert result["cause"] == "unexplained" and result["correlates_with"] == factor, result["correlates_with"]

@@ -13,7 +13,7 @@ import torch
 from dds_model.config import SensorConfig, load_sensor
 from dds_model.diagnosis import discrepancy, explain
 from dds_model.diagnosis.fit import Observed
-from dds_model.diagnosis.structure import FACTORS, curve, factor_maps
+from dds_model.diagnosis.structure import FACTORS, curve, distinct_values, factor_maps
 from dds_model.sim.extensions import registry
 from tests.conftest import KINECT_PAPER
 
@@ -48,7 +48,7 @@ def structure_of(obs: Observed, sim) -> explain.Structure:
     frames = list(range(obs.measured.shape[0]))
     mask = torch.ones_like(obs.measured, dtype=torch.bool)
     score = discrepancy.score(obs.measured, obs.valid, sim[0], sim[1], obs.depth_clean, mask)
-    maps = {**factor_maps(obs, sensor()), **explain.reference_maps(obs, sensor())}
+    maps = {**factor_maps(obs, sensor()), **explain.reference_maps(obs, sensor(), distinct_values(obs, sensor()))}
     return explain.measure(obs, maps, frames, mask, sim, score)
 
 
@@ -68,6 +68,21 @@ def test_a_time_ramp_is_the_dominant_structure_and_only_a_drift_removes_it():
     drifted = structure_of(obs, noisy(plane() * drift, 3))
     assert explain.removed(nominal, scaled, ["time_s"])["time_s"] < 0.1
     assert explain.removed(nominal, drifted, ["time_s"])["time_s"] > 0.9
+
+
+def test_a_mean_model_that_leaves_the_dominant_structure_it_does_not_predict_is_a_proxy():
+    """A time ramp: a constant scale (which predicts depth and the mean) lowers the mean error and leaves the ramp,
+    the dominant structure, which it does not predict; a drift leaves no ramp; an effect that predicts no factor
+    (holes, spread) is not judged by the mean's structure."""
+    obs = observed(drifting(0.01))
+    nominal = structure_of(obs, noisy(plane(), 1))
+    scaled = structure_of(obs, noisy(plane() * 1.015, 2))
+    drift = 1.0 + 0.01 * torch.arange(N, dtype=torch.float32).view(N, 1, 1, 1)
+    drifted = structure_of(obs, noisy(plane() * drift, 3))
+    assert explain.leaves_dominant(nominal, scaled, ("depth_m", "mean")) == "time_s", scaled.as_dict()
+    assert explain.leaves_dominant(nominal, drifted, ("row", "column")) is None, drifted.as_dict()
+    assert explain.leaves_dominant(nominal, scaled, ("time_s",)) is None
+    assert explain.leaves_dominant(nominal, scaled, ("holes", "spread")) is None
 
 
 def test_a_structure_the_residual_lacks_has_no_share():
@@ -146,7 +161,7 @@ def dotted(seed: int = 0) -> tuple[Observed, np.ndarray]:
     t = torch.arange(N, dtype=torch.float32) * PERIOD_S
     ir = torch.from_numpy(dots * albedo)
     obs = Observed(clean.clone(), ir, clean, torch.zeros_like(clean), t, torch.ones_like(clean, dtype=torch.bool))
-    return obs, explain.reference_maps(obs, sensor())[explain.CONTRAST]
+    return obs, explain.contrast_map(obs, sensor().block_size_px) / explain.read_noise(sensor())
 
 
 def failing(obs: Observed, where: np.ndarray) -> Observed:

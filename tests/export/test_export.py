@@ -134,9 +134,10 @@ def test_exported_model_checks_carries_metadata_and_takes_any_batch(kinect):
     assert parameter_hash(pipe) != meta["dds.parameter_hash"]
 
 
-def test_export_from_sensor_file(tmp_path):
+def test_export_from_sensor_file(tmp_path, small_sensor):
+    # The shipped preset at 160 x 120 (the full-size graph is checked by the parity tests above).
     out = tmp_path / "k.onnx"
-    r = dds("export", "--sensor", "configs/sensors/kinect_v1.yaml", "--out", str(out))
+    r = dds("export", "--sensor", str(small_sensor), "--out", str(out))
     assert r.returncode == 0, r.stderr
     onnx.checker.check_model(onnx.load(out))
 
