@@ -1,5 +1,5 @@
 # Two entry points (README): `make demo` sets up .venv and simulates the built-in tabletop scene;
-# `make test` sets up .venv and runs lint, format check and the test suite.
+# `make test` sets up .venv and runs lint, format check and the test suite (in two parts, see `test`).
 VENV := .venv
 PY := $(VENV)/bin/python
 DEMO_OUT ?= out/demo
@@ -34,7 +34,9 @@ lint: setup
 	$(VENV)/bin/ruff format --check .
 
 test: lint
-	$(VENV)/bin/python -m pytest -q
+	@# Two one-thread workers for the CPU-bound tests, then the timing and transport tests alone (tests/conftest.py).
+	OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -q -n 2 -m "not serial"
+	$(VENV)/bin/python -m pytest -q -m serial
 
 clean:
 	rm -rf $(VENV) out

@@ -23,6 +23,21 @@ KINECT_PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"  # the pape
 PRO2 = ROOT / "configs" / "sensors" / "matterport_pro2.yaml"
 
 
+# Tests that time what they check (frame rates, gaps, timeouts of a node, a subscriber, a Ray cluster) or that own a
+# network transport or a fixed port: `make test` runs them alone, with torch's default threads, after the others ran
+# on two workers of one thread each (pytest-xdist, OMP_NUM_THREADS=1: two workers of two threads each on 2 cores
+# spent the serial suite's whole CPU time on a fifth of the tests). The marker follows the path.
+SERIAL_PATHS = ("tests/node/", "tests/dataset/", "tests/test_robust.py", "tests/test_robust_dds.py",
+                "tests/test_robust_errors.py", "tests/test_robust_ray.py", "tests/export/test_chain.py",
+                "tests/test_readme.py")  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if Path(item.path).resolve().relative_to(ROOT).as_posix().startswith(SERIAL_PATHS):
+            item.add_marker(pytest.mark.serial)
+
+
 @pytest.fixture(scope="session")
 def kinect():
     return load_sensor(KINECT)
