@@ -86,8 +86,8 @@ def test_ir_noise_has_landaus_moments_and_a_gradient_in_its_shape(cfg):
     img = torch.ones(1, 1, 200, 200)
     out = ext(img, None, StageContext(generator=torch.Generator().manual_seed(2)))
     k, theta = 4.54, 0.196
-    assert float(out.mean()) == pytest.approx(k * theta, rel=0.01)
-    assert float(out.std()) == pytest.approx(math.sqrt(k) * theta, rel=0.03)
+    assert float(out.detach().mean()) == pytest.approx(k * theta, rel=0.01)
+    assert float(out.detach().std()) == pytest.approx(math.sqrt(k) * theta, rel=0.03)
     out.std().backward()
     assert ext.coords["speckle_shape"].grad is not None and float(ext.coords["speckle_shape"].grad) != 0.0
 
@@ -179,7 +179,7 @@ def test_depth_distortion_field_is_a_bilinear_knot_field_and_is_fitted_back(cfg)
     ext = make(cfg, "depth_distortion_field", **{k: float(v) for k, v in zip(KNOTS, knots.ravel(), strict=True)})
     got = ext.double()(z, valid, StageContext())
     assert torch.allclose(got, torch.from_numpy(want), rtol=1e-6, atol=0.0)  # knots held in float32 coordinates
-    assert float(got[~valid].sub(z[~valid]).abs().max()) == 0.0
+    assert float(got.detach()[~valid].sub(z[~valid]).abs().max()) == 0.0
     fit = make(cfg, "depth_distortion_field").double()
     opt = torch.optim.Adam(fit.coords.values(), lr=0.1)
     target = torch.from_numpy(want)
