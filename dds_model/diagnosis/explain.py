@@ -83,7 +83,7 @@ MIN_SPREAD_LOG = 0.05
 SPREAD_MAX_STRUCTURE = 0.05  # a closed spread confirms only below this deterministic share (see above)
 # A candidate that models the mean along factors and leaves at least this share of its residual's variance along the
 # reference's dominant factor, which it does not predict, is a proxy for that structure (``leaves_dominant``).
-DOMINANT_LEFT = 0.05
+DOMINANT_LEFT = SPREAD_MAX_STRUCTURE  # the same least share of a strong deterministic structure
 
 
 @dataclass(frozen=True)
@@ -186,11 +186,14 @@ LATTICE = "lattice_reference"  # the maps' key of ``lattice_reference`` (``refer
 
 
 def reference_maps(obs, sensor, distinct: dict) -> dict:
-    """What the structures are measured against, computed once per capture: {CONTRAST: ``contrast_map`` divided by
-    the sensor's ``read_noise`` (the contrast itself without read noise), LATTICE: ``lattice_reference``};
-    ``distinct``: ``structure.distinct_values`` of the capture."""
-    return {CONTRAST: contrast_map(obs, sensor.block_size_px) / (read_noise(sensor) or 1.0),
-            LATTICE: lattice_reference(distinct, sensor)}  # fmt: skip
+    """What the structures are measured against, computed once per capture: {CONTRAST: ``contrast_in_read_noises``,
+    LATTICE: ``lattice_reference``}; ``distinct``: ``structure.distinct_values`` of the capture."""
+    return {CONTRAST: contrast_in_read_noises(obs, sensor), LATTICE: lattice_reference(distinct, sensor)}
+
+
+def contrast_in_read_noises(obs, sensor) -> np.ndarray:
+    """``contrast_map`` divided by the sensor's ``read_noise`` (the contrast itself without read noise)."""
+    return contrast_map(obs, sensor.block_size_px) / (read_noise(sensor) or 1.0)
 
 
 def lattice_reference(distinct: dict, sensor) -> dict:

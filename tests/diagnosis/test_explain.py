@@ -161,7 +161,7 @@ def dotted(seed: int = 0) -> tuple[Observed, np.ndarray]:
     t = torch.arange(N, dtype=torch.float32) * PERIOD_S
     ir = torch.from_numpy(dots * albedo)
     obs = Observed(clean.clone(), ir, clean, torch.zeros_like(clean), t, torch.ones_like(clean, dtype=torch.bool))
-    return obs, explain.contrast_map(obs, sensor().block_size_px) / explain.read_noise(sensor())
+    return obs, explain.contrast_in_read_noises(obs, sensor())
 
 
 def failing(obs: Observed, where: np.ndarray) -> Observed:
