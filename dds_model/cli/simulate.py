@@ -22,6 +22,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="capture folder to create")
     s.add_argument("--frames", type=int, default=1, help="number of frames (default 1)")
     s.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    s.add_argument("--color", action="store_true",
+                   help="also render the sensor's colour camera (rgb/, depth_registered/; on when the sensor file "
+                        "sets color.enabled)")  # fmt: skip
     s.add_argument("--overwrite", action="store_true", help="replace an existing capture folder")
     return s
 
@@ -44,6 +47,10 @@ def run(args: argparse.Namespace) -> int:
         sensor = model.sensor if args.sensor is None else check_sensor_agrees(model, args.sensor)
     else:
         sensor = load_sensor(args.sensor)
+    if args.color:
+        import dataclasses
+
+        sensor = sensor.replace(color=dataclasses.replace(sensor.color, enabled=True))
     inputs = read_files(args.sensor, args.model, sensor, scene)
     check_outputs([args.out], inputs, overwrite=args.overwrite, folder=True, owned=CAPTURE_ENTRIES)
     # Build the Mitsuba scene (validates meshes) and the model's renderer before creating anything on disk.

@@ -32,6 +32,7 @@ def read_files(*items) -> list[Path]:
             add(item.source)
             for o in item.objects:
                 add(o.mesh)
+                add(o.texture)
         elif isinstance(item, str | Path):
             if Path(item) not in out:
                 out.append(Path(item))

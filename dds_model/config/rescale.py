@@ -20,7 +20,8 @@ def scaled_sensor(
     """``sensor`` at 1/``scale`` resolution, or at ``width_px`` wide, with the same fields of view.
 
     The focal lengths and the pattern's focal length scale with the image; the principal point is put at the image
-    centre, ((W - 1) / 2, (H - 1) / 2); disparities in pixels scale likewise.
+    centre, ((W - 1) / 2, (H - 1) / 2); disparities in pixels scale likewise. The colour camera's image and focal
+    lengths scale by the same factor, its principal point with its image (it is not at the centre).
 
     Args:
         sensor: the sensor to rescale.
@@ -55,6 +56,11 @@ def scaled_sensor(
             extensions["disparity_quantization"] = {**q, "steps_per_px": q["steps_per_px"] * k,
                                                     "offset_px": q["offset_px"] / k}  # fmt: skip
         changes = {"extensions": extensions, **changes}
+    c = sensor.color  # the colour camera scales with the IR camera (its own principal point kept in place)
+    cw, ch = max(round(c.width_px / k), 1), max(round(c.height_px / k), 1)
+    color = dataclasses.replace(c, width_px=cw, height_px=ch, fx_px=f(c.fx_px), fy_px=f(c.fy_px),
+                                cx_px=(c.cx_px + 0.5) * cw / c.width_px - 0.5,
+                                cy_px=(c.cy_px + 0.5) * ch / c.height_px - 0.5)  # fmt: skip
     return sensor.replace(
         width_px=w,
         height_px=h,
@@ -63,5 +69,6 @@ def scaled_sensor(
         cx_px=(w - 1) / 2,
         cy_px=(h - 1) / 2,
         pattern=dataclasses.replace(sensor.pattern, focal_px=f(sensor.pattern.focal_px)),
+        color=color,
         **changes,
     )

@@ -58,6 +58,12 @@ class SceneObject:
                           hi=MAX_EXTENT_M, save_if=_is_mesh)  # fmt: skip
     pose: Pose = section("object to world", Pose)
     reflectance: float = number("IR albedo", 0.8, key="material.reflectance", lo=0.0, hi=1.0)
+    color: tuple[float, float, float] | None = vector(
+        "RGB albedo in 0..1 (display values); default: the mesh's own texture or vertex colours, else grey 0.8", 3,
+        None, key="material.color", save_if=lambda o: o.color is not None)  # fmt: skip
+    texture: str | None = string("an image file mapped by the object's texture coordinates (relative to the scene "
+                                 "file); wins over color", None, key="material.texture",
+                                 save_if=lambda o: o.texture is not None)  # fmt: skip
 
     @property
     def is_plane(self) -> bool:
@@ -67,11 +73,23 @@ class SceneObject:
 
 
 @dataclass(frozen=True)
+class Lighting:
+    """How the RGB camera's view is lit (docs/formats.md, "Colour"): an ambient share plus one point light."""
+
+    ambient: float = number("share of the light that is ambient (the rest: the point light, Lambertian)", 0.3,
+                            lo=0.0, hi=1.0)  # fmt: skip
+    light_position_m: tuple[float, float, float] | None = vector(
+        "the point light, world frame; default: at the colour camera (a headlight, no visible shadows)", 3, None,
+        unit="m", bound=MAX_EXTENT_M, save_if=lambda li: li.light_position_m is not None)  # fmt: skip
+
+
+@dataclass(frozen=True)
 class SceneConfig:
     """A scene file: objects in the world frame."""
 
     objects: tuple[SceneObject, ...]
     source: str = ""
+    lighting: Lighting = Lighting()
 
 
 def object_name_problem(name: str) -> str | None:
@@ -108,12 +126,22 @@ def _parse_object(f: Fields, i: int, seen: dict[str, int], base_dir: Path) -> Sc
         scale = read_field(f, SceneObject, "scale")
     pf = f.sub("pose", required=False)
     pose = Pose() if pf is None else read_section(Pose, pf)
-    reflectance = 0.8
+    reflectance, color, texture = 0.8, None, None
     if (mf := f.sub("material", required=False)) is not None:
         reflectance = read_field(mf, SceneObject, "reflectance")
+        if mf.has("color"):
+            color = mf.vector("color", 3)
+            if any(c < 0.0 or c > 1.0 for c in color):
+                raise mf.error("color", f"each of r, g, b must be in 0..1, got {list(color)}")
+        if mf.has("texture"):
+            t = Path(mf.string("texture"))
+            t = t if t.is_absolute() else base_dir / t
+            if not t.is_file():
+                raise mf.error("texture", f"cannot read texture {t.resolve()} (no such file, or not a file)")
+            texture = str(t.resolve())
         mf.done()
     f.done()
-    return SceneObject(name, prim, size, mesh, scale, pose, reflectance)
+    return SceneObject(name, prim, size, mesh, scale, pose, reflectance, color, texture)
 
 
 def parse_scene(data: Any, source: Path | str, base_dir: Path | None = None) -> SceneConfig:
@@ -127,11 +155,13 @@ def parse_scene(data: Any, source: Path | str, base_dir: Path | None = None) -> 
     items = top.raw("objects")
     if not isinstance(items, list) or not items:
         raise top.error("objects", "expected a non-empty list of objects")
+    lf = top.sub("lighting", required=False)
+    lighting = Lighting() if lf is None else read_section(Lighting, lf)
     top.done()
     seen: dict[str, int] = {}
     objects = tuple(_parse_object(Fields(item, source, f"objects[{i}]"), i, seen, base_dir) for i, item in
                     enumerate(items))  # fmt: skip
-    return SceneConfig(objects=objects, source=str(source))
+    return SceneConfig(objects=objects, source=str(source), lighting=lighting)
 
 
 def load_scene(path: str | Path) -> SceneConfig:
@@ -140,12 +170,19 @@ def load_scene(path: str | Path) -> SceneConfig:
     return parse_scene(read_yaml(path), path, path.parent)
 
 
-def scene_to_dict(scene: SceneConfig, mesh_paths: dict[str, str] | None = None) -> dict[str, Any]:
-    """A plain mapping for a scene file; ``mesh_paths`` maps an object's name to the mesh path to write."""
+def scene_to_dict(scene: SceneConfig, mesh_paths: dict[str, str] | None = None,
+                  texture_paths: dict[str, str] | None = None) -> dict[str, Any]:  # fmt: skip
+    """A plain mapping for a scene file; ``mesh_paths`` (``texture_paths``) maps an object's name to the mesh (texture)
+    path to write."""
     objs = []
     for o in scene.objects:
         d = settings_to_dict(o)
         if o.primitive is None:
             d["mesh"] = (mesh_paths or {}).get(o.name, o.mesh)
+        if o.texture is not None:
+            d["material"]["texture"] = (texture_paths or {}).get(o.name, o.texture)
         objs.append(d)
-    return {"objects": objs}
+    out: dict[str, Any] = {"objects": objs}
+    if scene.lighting != Lighting():
+        out["lighting"] = settings_to_dict(scene.lighting)
+    return out

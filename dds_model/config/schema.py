@@ -242,7 +242,8 @@ def read_settings(cls, f: Fields, parsers: dict[str, SectionParser] | None = Non
     for fl, s in pairs:
         name, _, key = file_key(fl, s).rpartition(".")
         if group is not None and group[0] != name:
-            group[1].done()
+            if group[1] is not None:
+                group[1].done()
             group = None
         if name and group is None:
             group = (name, f.sub(name, required=name in required_groups))
@@ -256,7 +257,7 @@ def read_settings(cls, f: Fields, parsers: dict[str, SectionParser] | None = Non
             values[fl.name] = default if sub is None else parse(sub)
         else:
             values[fl.name] = target.setting(key, s, default)
-    if group is not None:
+    if group is not None and group[1] is not None:
         group[1].done()
     f.done()
     return values

@@ -108,6 +108,30 @@ class MatchingConfig:
 
 
 @dataclass(frozen=True)
+class ColorConfig:
+    """The RGB camera beside the IR camera (docs/formats.md, "Colour"). The defaults are a Kinect V1's: NYU Depth
+    V2's published calibration of its RGB camera (RGBDemo; 640 x 480), 25.03 mm from the IR camera towards the
+    projector."""
+
+    enabled: bool = boolean("render the RGB camera (rgb/ in a capture folder, the node's colour stream)", False)
+    width_px: int = integer("colour image width", 640, key="image.width_px", unit="px", lo=16, hi=MAX_IMAGE_SIDE_PX)
+    height_px: int = integer("colour image height", 480, key="image.height_px", unit="px", lo=16,
+                             hi=MAX_IMAGE_SIDE_PX)  # fmt: skip
+    fx_px: float = number("colour focal length along x", 518.8579, key="intrinsics.fx_px", unit="px", lo=0.0,
+                          lo_open=True, hi=1e6)  # fmt: skip
+    fy_px: float = number("colour focal length along y", 519.4696, key="intrinsics.fy_px", unit="px", lo=0.0,
+                          lo_open=True, hi=1e6)  # fmt: skip
+    cx_px: float = number("colour principal point x", 325.5824, key="intrinsics.cx_px", unit="px")
+    cy_px: float = number("colour principal point y", 253.7362, key="intrinsics.cy_px", unit="px")
+    translation_m: tuple[float, float, float] = vector(
+        "the colour camera's centre in the IR camera's optical frame (x right, y down, z forward)", 3,
+        (0.02503, 0.0, 0.0), unit="m", bound=1.0)  # fmt: skip
+    rotation_rpy_deg: tuple[float, float, float] = vector(
+        "the colour optical frame's rotation in the IR camera's (p_ir = R p_color + t; rpy as scene poses)", 3,
+        (0.0, 0.0, 0.0), unit="deg", bound=180.0)  # fmt: skip
+
+
+@dataclass(frozen=True)
 class SensorConfig:
     """A structured-light depth sensor (docs/formats.md). Lengths in metres, pixels in px."""
 
@@ -138,6 +162,7 @@ class SensorConfig:
     pattern: PatternConfig = section("the emitter's pattern", PatternConfig)
     matching: MatchingConfig = section("soft block matching", MatchingConfig)
     postprocess: PostprocessConfig = section("depth post-processing", PostprocessConfig)
+    color: ColorConfig = section("the RGB camera", ColorConfig, save_if=lambda c: c.color != ColorConfig())
     extensions: dict[str, dict[str, Any]] = section("enabled model extensions, NAME: {param: value}", dict,
                                                     save_if=lambda c: bool(c.extensions))  # fmt: skip
     source: str = ""  # the file this came from (for messages); not a file key
@@ -225,6 +250,10 @@ def parse_sensor(data: Any, source: Path | str, base_dir: Path | None = None) ->
     if cfg.matching.slanted_rematch and not sw:
         raise ConfigError(source, "matching.slanted_rematch", "needs matching.slope_window_px (the window its planes "
                           "are fitted over), which is 0")  # fmt: skip
+    c = cfg.color
+    if c.width_px * c.height_px > MAX_IMAGE_PIXELS:
+        raise ConfigError(source, "color.image.width_px", f"width_px x height_px must be at most {MAX_IMAGE_PIXELS}, "
+                          f"got {c.width_px} x {c.height_px}")  # fmt: skip
     if w >= min(width, height):
         raise ConfigError(source, "block_size_px", f"must be smaller than the image ({width} x {height}), got {w}")
     return cfg

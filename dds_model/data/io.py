@@ -44,7 +44,8 @@ from dds_model.config.inputs import read_files
 
 FRAMES_HEADER = ["frame", "stamp_ns", "depth", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
 # What a capture folder holds: the only names --overwrite replaces (a folder with anything else is left alone).
-CAPTURE_ENTRIES = ("sensor.yaml", "scene.yaml", "frames.csv", "depth", "ir", "gt_depth", "meshes", "preview.png")
+CAPTURE_ENTRIES = ("sensor.yaml", "scene.yaml", "frames.csv", "depth", "ir", "gt_depth", "meshes", "preview.png", "rgb",
+                   "depth_registered", "textures")  # fmt: skip
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 MAX_STAMP_NS = 2**63 - 1  # stamps are int64 ns (ROS 2 builtin_interfaces/Time)
 
@@ -146,23 +147,37 @@ class CaptureWriter:
             for sub in ("depth", "ir", "gt_depth"):
                 (self.tmp / sub).mkdir()
             (self.tmp / "sensor.yaml").write_text(yaml.safe_dump(sensor_to_dict(self.sensor), sort_keys=False))
-            mesh_paths = {}
+            mesh_paths, texture_paths = {}, {}
             for obj in self.scene.objects:
                 if obj.mesh is not None:
                     (self.tmp / "meshes").mkdir(exist_ok=True)
                     shutil.copyfile(obj.mesh, self.tmp / "meshes" / self.mesh_files[obj.name])
                     mesh_paths[obj.name] = f"meshes/{self.mesh_files[obj.name]}"
-            text = yaml.safe_dump(scene_to_dict(self.scene, mesh_paths), sort_keys=False)
+                if obj.texture is not None:  # the folder holds what its scene.yaml needs
+                    (self.tmp / "textures").mkdir(exist_ok=True)
+                    name = f"{obj.name}{Path(obj.texture).suffix}"
+                    shutil.copyfile(obj.texture, self.tmp / "textures" / name)
+                    texture_paths[obj.name] = f"textures/{name}"
+            text = yaml.safe_dump(scene_to_dict(self.scene, mesh_paths, texture_paths), sort_keys=False)
             (self.tmp / "scene.yaml").write_text(text)
         except BaseException:
             self._stack.__exit__(*sys.exc_info())  # __exit__ is not called when __enter__ fails
             raise
         return self
 
-    def add(self, frame: int, stamp_ns: int, depth_mm, rotation, translation, quaternion, ir=None, gt_mm=None) -> None:
-        """Add one frame: depth (H, W) uint16 mm, pose (camera optical frame to world), optional IR and GT depth."""
+    def add(self, frame: int, stamp_ns: int, depth_mm, rotation, translation, quaternion, ir=None, gt_mm=None,
+            rgb=None, registered_mm=None) -> None:  # fmt: skip
+        """Add one frame: depth (H, W) uint16 mm, pose (camera optical frame to world), optional IR and GT depth, and
+        the colour camera's (H_c, W_c, 3) uint8 RGB image and the depth registered to it."""
         name = f"{frame:06d}.png"
         write_png_u16(self.tmp / "depth" / name, depth_mm)
+        if rgb is not None:
+            (self.tmp / "rgb").mkdir(exist_ok=True)
+            if not cv2.imwrite(str(self.tmp / "rgb" / name), np.ascontiguousarray(rgb[:, :, ::-1])):
+                raise OSError(f"{self.tmp / 'rgb' / name}: could not write PNG")
+        if registered_mm is not None:
+            (self.tmp / "depth_registered").mkdir(exist_ok=True)
+            write_png_u16(self.tmp / "depth_registered" / name, registered_mm)
         if ir is not None:
             write_png_u16(self.tmp / "ir" / name, ir_to_u16(ir))
         if gt_mm is not None:

@@ -6,6 +6,7 @@ renders a whole capture folder.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from dds_model.base.conventions import depth_m_to_mm_u16, matrix_to_quaternion_x
 from dds_model.base.progress import progress
 from dds_model.config import SceneConfig, SensorConfig
 from dds_model.data.io import CaptureWriter, preview_image
+from dds_model.sim.color import ColorCamera, register_depth
 from dds_model.sim.pipeline import Captured, DDSPipeline, SimResult
 from dds_model.sim.scene import MitsubaScene
 
@@ -25,12 +27,22 @@ STAMP_PERIOD_NS = 33_333_333  # frames of a static capture are stamped at 30 Hz
 
 @dataclass(frozen=True)
 class Frame:
-    """One simulated frame as numpy arrays (H, W)."""
+    """One simulated frame as numpy arrays (H, W); the colour ones (H_c, W_c) when the sensor's colour camera is on."""
 
     depth_mm: np.ndarray  # uint16 mm, 0 invalid
     ir: np.ndarray  # float32 intensity
     gt_depth_mm: np.ndarray  # uint16 mm, noise-free, 0 where no surface
     depth_m: np.ndarray  # float32 metres, NaN invalid
+    rgb: np.ndarray | None = None  # (H_c, W_c, 3) uint8 RGB of the colour camera
+    registered_mm: np.ndarray | None = None  # (H_c, W_c) uint16 mm: depth_mm registered to the colour camera
+
+
+@dataclass(frozen=True)
+class FrameCapture:
+    """``Simulator.capture``'s result: the IR camera's geometry and, with a colour camera, its image."""
+
+    geometry: Captured
+    rgb: np.ndarray | None = None
 
 
 class Simulator:
@@ -48,6 +60,7 @@ class Simulator:
         self.scene = MitsubaScene(scene)
         self.pipeline = (DDSPipeline(sensor) if pipeline is None else pipeline).eval()
         self.generator = torch.Generator().manual_seed(int(seed))
+        self.color = ColorCamera(self.scene, sensor.color) if sensor.color.enabled else None
 
     def run_stages(self, cap, time_s: torch.Tensor) -> SimResult:
         """The stages after the geometry (``DDSPipeline.run``; a backend swaps what runs after the IR stage)."""
@@ -60,22 +73,29 @@ class Simulator:
         return self.finish(self.capture(rotation, translation), time_s)
 
     @torch.no_grad()
-    def capture(self, rotation: np.ndarray, translation: np.ndarray) -> Captured:
-        """The frame's geometry alone (``capture_stage``: no noise, no generator): what the node computes for the
-        next frame while this one is matched (``finish``)."""
-        return self.pipeline.capture_stage(
+    def capture(self, rotation: np.ndarray, translation: np.ndarray) -> FrameCapture:
+        """The frame's geometry alone (``capture_stage``: no noise, no generator) and the colour camera's image: what
+        the node computes for the next frame while this one is matched (``finish``)."""
+        geometry = self.pipeline.capture_stage(
             self.scene,
             torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
             torch.as_tensor(np.asarray(translation), dtype=torch.float32),
         )
+        rgb = None if self.color is None else self.color.render(rotation, translation)
+        return FrameCapture(geometry, rgb)
 
     @torch.no_grad()
-    def finish(self, cap: Captured, time_s: float = 0.0) -> Frame:
+    def finish(self, cap: FrameCapture, time_s: float = 0.0) -> Frame:
         """Everything after the geometry (``run_stages``: noise drawn from this simulator's generator, so frames
         finished in order get the same noise however their captures were scheduled)."""
-        res = self.run_stages(cap, torch.tensor([float(time_s)]))
-        return self.frame_from(res.depth[0, 0].numpy(), res.valid[0, 0].numpy(), res.ir[0, 0].numpy(),
-                               res.depth_clean[0, 0].numpy())  # fmt: skip
+        res = self.run_stages(cap.geometry, torch.tensor([float(time_s)]))
+        frame = self.frame_from(res.depth[0, 0].numpy(), res.valid[0, 0].numpy(), res.ir[0, 0].numpy(),
+                                res.depth_clean[0, 0].numpy())  # fmt: skip
+        if cap.rgb is None:
+            return frame
+        s = self.sensor
+        registered = register_depth(frame.depth_mm, s.fx_px, s.fy_px, s.cx_px, s.cy_px, s.color)
+        return dataclasses.replace(frame, rgb=cap.rgb, registered_mm=registered)
 
     @staticmethod
     def frame_from(depth: np.ndarray, valid: np.ndarray, ir: np.ndarray, clean: np.ndarray) -> Frame:
@@ -125,7 +145,8 @@ def simulate_capture(
         for i, (rot, trans) in enumerate(progress(poses, "simulate")):
             f = sim.render(rot, trans, (stamps_ns[i] - stamps_ns[0]) * 1e-9)
             q = matrix_to_quaternion_xyzw(rot)
-            writer.add(i, int(stamps_ns[i]), f.depth_mm, rot, trans, q, ir=f.ir, gt_mm=f.gt_depth_mm)
+            writer.add(i, int(stamps_ns[i]), f.depth_mm, rot, trans, q, ir=f.ir, gt_mm=f.gt_depth_mm, rgb=f.rgb,
+                       registered_mm=f.registered_mm)  # fmt: skip
             if i == 0:
                 ok, png = cv2.imencode(".png", preview_image(f.ir, f.depth_mm, (sensor.z_min_m, sensor.z_max_m)))
                 writer.write_file("preview.png", png.tobytes())

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -42,7 +43,7 @@ def ensure_variant() -> None:
 
 def _box_mesh(sx: float, sy: float, sz: float) -> o3d.geometry.TriangleMesh:
     # open3d's create_box puts a corner at the origin; ours is centred, as the scene contract says.
-    m = o3d.geometry.TriangleMesh.create_box(sx, sy, sz)
+    m = o3d.geometry.TriangleMesh.create_box(sx, sy, sz, create_uv_map=True)
     m.translate((-sx / 2, -sy / 2, -sz / 2))
     return m
 
@@ -50,7 +51,12 @@ def _box_mesh(sx: float, sy: float, sz: float) -> o3d.geometry.TriangleMesh:
 def _plane_mesh(w: float, h: float) -> o3d.geometry.TriangleMesh:
     v = np.array([[-w / 2, -h / 2, 0], [w / 2, -h / 2, 0], [w / 2, h / 2, 0], [-w / 2, h / 2, 0]], dtype=np.float64)
     f = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
-    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
+    # Texture coordinates: u along the plane's x, v along its y (y down in the scene frame: an image on a wall that
+    # faces the camera stands upright), (0, 0) at the image's top-left corner.
+    uv = (v[:, :2] + [w / 2, h / 2]) / [w, h]
+    m.triangle_uvs = o3d.utility.Vector2dVector(uv[f.reshape(-1)])
+    return m
 
 
 def _under(path: str, folder: Path) -> bool:
@@ -81,10 +87,12 @@ def object_mesh(obj: SceneObject, source: str, index: int) -> o3d.geometry.Trian
     elif obj.primitive == "box":
         mesh = _box_mesh(*obj.size)
     elif obj.primitive == "sphere":
-        mesh = o3d.geometry.TriangleMesh.create_sphere(obj.size[0], resolution=SPHERE_RESOLUTION)
+        mesh = o3d.geometry.TriangleMesh.create_sphere(obj.size[0], resolution=SPHERE_RESOLUTION, create_uv_map=True)
     elif obj.primitive == "cylinder":
         # open3d's cylinder runs along z from -h/2 to h/2, as the scene contract wants.
-        mesh = o3d.geometry.TriangleMesh.create_cylinder(obj.size[0], obj.size[1], resolution=CYLINDER_RESOLUTION)
+        mesh = o3d.geometry.TriangleMesh.create_cylinder(
+            obj.size[0], obj.size[1], resolution=CYLINDER_RESOLUTION, create_uv_map=True
+        )
     else:
         if Path(obj.mesh).suffix.lower() not in MESH_SUFFIXES:
             raise fail(f"not a mesh file ({', '.join(MESH_SUFFIXES)})")
@@ -114,6 +122,75 @@ class SceneGeometry:
     vertex_object: np.ndarray  # (V,) int64 object index of each vertex
     reflectance: np.ndarray  # (N_obj,) float32 IR albedo
     names: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class FaceColors:
+    """The RGB albedo of every face of a SceneGeometry (docs/formats.md, "Colour"): per corner, or from a texture."""
+
+    corner_color: np.ndarray  # (F, 3, 3) float32 RGB in 0..1 at each corner (used where face_texture is -1)
+    corner_uv: np.ndarray  # (F, 3, 2) float32 texture coordinates, (0, 0) the image's top-left, v down
+    face_texture: np.ndarray  # (F,) int64 index into textures, -1: none
+    textures: tuple[np.ndarray, ...]  # (H, W, 3) float32 RGB in 0..1
+
+
+DEFAULT_COLOR = (0.8, 0.8, 0.8)  # an object with no colour of its own: light grey
+
+
+def _read_texture(path: str, source: str, field: str) -> np.ndarray:
+    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    if image is None:
+        raise ConfigError(source, field, f"cannot read texture {path} (not an image file)")
+    return np.ascontiguousarray(image[:, :, ::-1], dtype=np.float32) / 255.0
+
+
+def _object_colors(obj: SceneObject, mesh: o3d.geometry.TriangleMesh, source: str, index: int, textures: list):
+    """(corner colours (F, 3, 3), corner uvs (F, 3, 2), face texture (F,)) of one object, appending to ``textures``:
+    the scene file's texture, else its colour, else the mesh's own textures, else its vertex colours, else grey."""
+    faces = np.asarray(mesh.triangles, dtype=np.int64)
+    n = len(faces)
+    has_uv = mesh.has_triangle_uvs() and len(mesh.triangle_uvs) == 3 * n
+    uv = np.zeros((n, 3, 2), dtype=np.float32)
+    if has_uv:
+        uv = np.asarray(mesh.triangle_uvs, dtype=np.float32).reshape(n, 3, 2)
+    color = np.broadcast_to(np.float32(obj.color or DEFAULT_COLOR), (n, 3, 3)).copy()
+    tex = np.full(n, -1, dtype=np.int64)
+    if obj.texture is not None:
+        field = f"objects[{index}].material.texture"
+        if not has_uv:
+            raise ConfigError(source, field, "the mesh has no texture coordinates to map the texture with")
+        textures.append(_read_texture(obj.texture, source, field))
+        tex[:] = len(textures) - 1
+    elif obj.color is not None:
+        pass
+    elif mesh.has_textures() and has_uv:
+        own = [np.asarray(t) for t in mesh.textures]
+        ids = np.asarray(mesh.triangle_material_ids, dtype=np.int64) if mesh.has_triangle_material_ids() else \
+            np.zeros(n, dtype=np.int64)  # fmt: skip
+        for k, t in enumerate(own):
+            if t.size:
+                rgb = t[:, :, :3] if t.ndim == 3 else np.repeat(t[:, :, None], 3, axis=2)
+                textures.append(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0)
+                tex[ids == k] = len(textures) - 1
+    elif mesh.has_vertex_colors():
+        color = np.asarray(mesh.vertex_colors, dtype=np.float32)[faces]
+    return color, uv, tex
+
+
+def face_colors(scene: SceneConfig) -> FaceColors:
+    """The RGB albedo of the merged geometry's faces, in ``scene_geometry``'s face order.
+
+    Raises:
+        ConfigError: ``objects[i].material.texture`` when the texture cannot be read or the mesh has no texture
+            coordinates.
+    """
+    colors, uvs, texs, textures = [], [], [], []
+    for i, obj in enumerate(scene.objects):
+        c, uv, t = _object_colors(obj, object_mesh(obj, scene.source, i), scene.source, i, textures)
+        colors.append(c)
+        uvs.append(uv)
+        texs.append(t)
+    return FaceColors(np.concatenate(colors), np.concatenate(uvs), np.concatenate(texs), tuple(textures))
 
 
 def scene_geometry(scene: SceneConfig) -> SceneGeometry:

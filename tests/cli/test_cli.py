@@ -122,3 +122,43 @@ def test_existing_output_folder_is_refused_and_kept(tmp_path, small_sensor):
     r = dds("simulate", "--sensor", str(small_sensor), "--scene", "configs/scenes/wall.yaml", "--out", str(out))
     assert r.returncode == 2 and "already exists" in r.stderr
     assert (out / "precious.txt").read_text() == "mine"
+
+
+def test_simulate_with_colour_writes_the_rgb_image_and_the_registered_depth(tmp_path, small_sensor):
+    poster = np.zeros((8, 400, 3), dtype=np.uint8)  # a texel 1 cm wide on the wall: bilinear blending < 1 px
+    poster[:, :200] = (0, 0, 255)  # BGR: the left half red
+    poster[:, 200:] = (255, 0, 0)  # the right half blue
+    cv2.imwrite(str(tmp_path / "poster.png"), poster)
+    scene = {"objects": [{"name": "wall", "primitive": "plane", "size": [4.0, 3.0], "pose": {"translation": [0, 0, 1.5]},
+                          "material": {"texture": "poster.png"}}], "lighting": {"ambient": 1.0}}  # fmt: skip
+    (tmp_path / "scene.yaml").write_text(yaml.safe_dump(scene))
+    sensor = yaml.safe_load(small_sensor.read_text())  # with a colour camera of its size: the Kinect's at 1/4
+    sensor["color"] = {"image": {"width_px": 160, "height_px": 120},
+                       "intrinsics": {"fx_px": 129.71, "fy_px": 129.87, "cx_px": 81.27, "cy_px": 63.31}}  # fmt: skip
+    (tmp_path / "sensor.yaml").write_text(yaml.safe_dump(sensor))
+    out = tmp_path / "cap"
+    r = dds("simulate", "--sensor", str(tmp_path / "sensor.yaml"), "--scene", str(tmp_path / "scene.yaml"), "--out",
+            str(out), "--color")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    rgb = cv2.imread(str(out / "rgb/000000.png"))[:, :, ::-1]
+    registered = cv2.imread(str(out / "depth_registered/000000.png"), cv2.IMREAD_UNCHANGED)
+    assert rgb.shape == (120, 160, 3) and registered.shape == (120, 160) and registered.dtype == np.uint16
+    # The poster's halves: the wall's centre (x = 0) is seen by the colour camera 25.03 mm right of the IR
+    # camera at column cx - f 0.02503 / 1.5.
+    seam = 81.27 - 129.71 * 0.02503 / 1.5
+    assert (rgb[:, : int(seam) - 2] == (255, 0, 0)).all() and (rgb[:, int(seam) + 3 :] == (0, 0, 255)).all()
+    valid = registered > 0
+    # The colour camera sees wider than the depth (f 129.7 against 143.1 px): its border has no depth, and in its
+    # middle a colour pixel has none only where the depth pixel that sees its point of the wall has none.
+    assert not valid[:, :3].any() and not valid[:, -3:].any()
+    depth = cv2.imread(str(out / "depth/000000.png"), cv2.IMREAD_UNCHANGED)
+    rows, cols = np.nonzero(~valid[25:95, 30:130])
+    u = np.rint(((cols + 30 - 81.27) / 129.71 * 1.5 + 0.02503) / 1.5 * 143.1 + 79.5).astype(int)
+    v = np.rint((rows + 25 - 63.31) / 129.87 * 143.1 + 59.5).astype(int)
+    assert valid[25:95, 30:130].mean() > 0.9 and (depth[v, u] == 0).all()
+    # The depth's own values are kept (its lattice: at 160 x 120 steps of 26 mm at 1.5 m), none made up.
+    assert set(np.unique(registered[valid])) <= set(np.unique(depth[depth > 0]))
+    assert abs(np.median(registered[valid]) - 1500) < 30
+    assert (out / "textures/wall.png").is_file()
+    assert yaml.safe_load((out / "scene.yaml").read_text())["objects"][0]["material"]["texture"] == "textures/wall.png"
+    assert read_capture(out).scene.objects[0].texture == str((out / "textures/wall.png").resolve())
