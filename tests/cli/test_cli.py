@@ -129,8 +129,9 @@ def test_simulate_with_colour_writes_the_rgb_image_and_the_registered_depth(tmp_
     poster[:, :200] = (0, 0, 255)  # BGR: the left half red
     poster[:, 200:] = (255, 0, 0)  # the right half blue
     cv2.imwrite(str(tmp_path / "poster.png"), poster)
-    scene = {"objects": [{"name": "wall", "primitive": "plane", "size": [4.0, 3.0], "pose": {"translation": [0, 0, 1.5]},
-                          "material": {"texture": "poster.png"}}], "lighting": {"ambient": 1.0}}  # fmt: skip
+    wall = {"name": "wall", "primitive": "plane", "size": [4.0, 3.0], "pose": {"translation": [0, 0, 1.5]},
+            "material": {"texture": "poster.png"}}  # fmt: skip
+    scene = {"objects": [wall], "lighting": {"ambient": 1.0}}
     (tmp_path / "scene.yaml").write_text(yaml.safe_dump(scene))
     sensor = yaml.safe_load(small_sensor.read_text())  # with a colour camera of its size: the Kinect's at 1/4
     sensor["color"] = {"image": {"width_px": 160, "height_px": 120},
