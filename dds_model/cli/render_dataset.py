@@ -22,6 +22,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--address", help="a Ray cluster's HOST:PORT on this machine (127.0.0.0/8; default: a local one)")
     p.add_argument("--seed", type=int, default=0, help="seed of the viewpoints and the noise (default 0)")
     p.add_argument("--shard-views", type=int, default=8, help="views per shard (default 8)")
+    p.add_argument("--color", action="store_true",
+                   help="also render the sensor's colour camera: KEY.rgb.png and KEY.depth_registered.png (on when "
+                        "the sensor file sets color.enabled)")  # fmt: skip
     return p
 
 

@@ -10,6 +10,10 @@ Each item is a dict of tensors::
     pose      (4, 4) float32 camera optical frame to world
     K         (3, 3) float32 intrinsics
     view_id   str
+    rendered with the colour camera on (``--color``):
+    rgb               (3, H_c, W_c) uint8 RGB
+    depth_registered  (1, H_c, W_c) float32 metres, NaN where no depth lands
+    K_color           (3, 3) float32 the colour camera's intrinsics
 
 Members are read by offset from each shard (indexed once), so no open file is shared between DataLoader workers.
 """
@@ -25,7 +29,7 @@ from torch.utils.data import Dataset
 
 from dds_model.base.conventions import IR_PNG_SCALE, depth_mm_u16_to_m
 from dds_model.base.errors import ConfigError
-from dds_model.dataset.shards import decode_png_u16, read_manifest, sha256_file, tar_index
+from dds_model.dataset.shards import decode_png_rgb, decode_png_u16, read_manifest, sha256_file, tar_index
 
 
 class ShardDataset(Dataset):
@@ -74,6 +78,14 @@ class ShardDataset(Dataset):
         img = {n: decode_png_u16(self._member(path, index, f"{key}.{n}.png"), f"{path}:{key}.{n}.png")
                for n in ("depth", "gt_depth", "ir", "instance", "class")}  # fmt: skip
         meta = json.loads(self._member(path, index, f"{key}.json"))
+        color = {}
+        if f"{key}.rgb.png" in index:  # rendered with the colour camera on
+            rgb = decode_png_rgb(self._member(path, index, f"{key}.rgb.png"), f"{path}:{key}.rgb.png")
+            reg = decode_png_u16(self._member(path, index, f"{key}.depth_registered.png"),
+                                 f"{path}:{key}.depth_registered.png")  # fmt: skip
+            color = {"rgb": torch.from_numpy(rgb).permute(2, 0, 1).contiguous(),
+                     "depth_registered": torch.from_numpy(depth_mm_u16_to_m(reg))[None],
+                     "K_color": torch.tensor(meta["color"]["k"], dtype=torch.float32).reshape(3, 3)}  # fmt: skip
         pose = np.eye(4, dtype=np.float32)
         pose[:3, :3] = np.asarray(meta["pose"]["rotation"], dtype=np.float32)
         pose[:3, 3] = np.asarray(meta["pose"]["translation_m"], dtype=np.float32)
@@ -90,4 +102,5 @@ class ShardDataset(Dataset):
             "pose": torch.from_numpy(pose),
             "K": torch.tensor(meta["intrinsics"]["k"], dtype=torch.float32).reshape(3, 3),
             "view_id": key,
+            **color,
         }

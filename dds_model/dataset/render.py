@@ -19,7 +19,7 @@ from dds_model.base.conventions import MM_PER_M, matrix_to_quaternion_xyzw
 from dds_model.config import SceneConfig, SceneObject, SensorConfig
 from dds_model.data.io import ir_to_u16
 from dds_model.data.simulate import Frame, Simulator
-from dds_model.dataset.shards import encode_png_u16, sha256_bytes, tar_bytes
+from dds_model.dataset.shards import encode_png_rgb, encode_png_u16, sha256_bytes, tar_bytes
 from dds_model.dataset.viewpoints import Viewpoint
 from dds_model.sim.scene import trace_object_index
 
@@ -68,6 +68,15 @@ def intrinsics(sensor: SensorConfig) -> dict:
             "cx": sensor.cx_px, "cy": sensor.cy_px, "k": k, "baseline_m": sensor.baseline_m}  # fmt: skip
 
 
+def color_calibration(sensor: SensorConfig) -> dict:
+    """The colour camera's intrinsics (as ``intrinsics``) and its place in the IR camera's optical frame."""
+    c = sensor.color
+    k = [c.fx_px, 0.0, c.cx_px, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 1.0]
+    return {"width": c.width_px, "height": c.height_px, "fx": c.fx_px, "fy": c.fy_px, "cx": c.cx_px, "cy": c.cy_px,
+            "k": k, "translation_m": list(c.translation_m), "rotation_rpy_deg": list(c.rotation_rpy_deg),
+            "frame": "colour optical frame in the IR camera's: p_ir = R p_color + t"}  # fmt: skip
+
+
 def render_view(sim: Simulator, job: ViewJob, class_ids: dict[str, int]) -> RenderedView:
     """Render one view: the simulator's generator reseeded with the view's own noise seed first, so the result does
     not depend on what the simulator rendered before.
@@ -98,6 +107,7 @@ def render_view(sim: Simulator, job: ViewJob, class_ids: dict[str, int]) -> Rend
             "frame": "camera optical frame to world",
         },  # fmt: skip
         "intrinsics": intrinsics(s),
+        **({"color": color_calibration(s)} if frame.rgb is not None else {}),
         "depth_scale_m": 1.0 / MM_PER_M,
         "instances": {str(i + 1): o.name for i, o in enumerate(objects)},
         "instance_classes": {str(i + 1): object_class(o) for i, o in enumerate(objects)},
@@ -111,7 +121,11 @@ def view_members(view: RenderedView) -> list[tuple[str, bytes]]:
     f = view.frame
     images = {"depth": f.depth_mm, "gt_depth": f.gt_depth_mm, "ir": ir_to_u16(f.ir), "instance": view.instance,
               "class": view.label}  # fmt: skip
+    if f.registered_mm is not None:
+        images["depth_registered"] = f.registered_mm
     members = [(f"{key}.{name}.png", encode_png_u16(img)) for name, img in images.items()]
+    if f.rgb is not None:
+        members.append((f"{key}.rgb.png", encode_png_rgb(f.rgb)))
     members.append((f"{key}.json", (json.dumps(view.meta, sort_keys=True) + "\n").encode()))
     return members
 

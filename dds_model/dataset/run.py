@@ -9,6 +9,7 @@ so a crash, Ctrl-C or SIGTERM loses at most the shards in flight.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import tarfile
@@ -59,6 +60,7 @@ class DatasetOptions:
     address: str | None = None  # an existing Ray cluster's address; None: a local instance on 127.0.0.1
     seed: int = 0  # seed of the viewpoints and the noise
     shard_views: int = 8  # views per shard, 1..MAX_SHARD_VIEWS
+    color: bool = False  # also render the sensor's colour camera (on when the sensor file sets color.enabled)
 
 
 @dataclass(frozen=True)
@@ -100,13 +102,14 @@ def list_scenes(scenes: str | Path) -> list[Path]:
 
 
 def _scene_digest(path: Path, scene: SceneConfig) -> str:
-    """sha256 over the scene file and its meshes: a rerun must render the same scenes."""
+    """sha256 over the scene file, its meshes and textures: a rerun must render the same scenes."""
     import hashlib
 
     h = hashlib.sha256(path.read_bytes())
     for o in scene.objects:
-        if o.mesh is not None:
-            h.update(sha256_file(Path(o.mesh)).encode())
+        for f in (o.mesh, o.texture):
+            if f is not None:
+                h.update(sha256_file(Path(f)).encode())
     return h.hexdigest()
 
 
@@ -223,6 +226,8 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
         pipeline, model_hash = model.pipeline, parameter_hash(model.pipeline)
     else:
         sensor = load_sensor(opts.sensor)
+    if opts.color:
+        sensor = sensor.replace(color=dataclasses.replace(sensor.color, enabled=True))
     paths = list_scenes(opts.scenes)
     scenes, digests = {}, {}
     for p in paths:

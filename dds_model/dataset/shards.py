@@ -9,6 +9,9 @@ DIR/shards/<scene>-<NNNNN>.tar    WebDataset-style tar: per view KEY = <scene>/<
     KEY.instance.png  uint16: 1 + index of the scene object the pixel's ray hits first, 0 where it hits nothing
     KEY.class.png     uint16: index into the manifest's ``classes`` (0 = background: no hit)
     KEY.json          view_id, pose (optical frame to world), intrinsics (ROS CameraInfo k), names of the ids
+    with the colour camera on (--color):
+    KEY.rgb.png       8-bit RGB, the colour camera's image (its calibration in KEY.json's "color")
+    KEY.depth_registered.png  uint16 mm, the depth registered to the colour camera, 0 = no depth
 ```
 
 Tar members are written in a fixed order with fixed metadata (mtime 0, uid 0, mode 0644), so a shard's bytes depend on
@@ -58,6 +61,24 @@ def encode_png_u16(image: np.ndarray) -> bytes:
     if not ok:
         raise OSError("could not encode a PNG")
     return png.tobytes()
+
+
+def encode_png_rgb(image: np.ndarray) -> bytes:
+    """PNG bytes of an (H, W, 3) uint8 RGB image (stored as PNG's RGB; cv2 takes BGR)."""
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) uint8 image, got {image.dtype} {image.shape}")
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
+    if not ok:
+        raise OSError("could not encode PNG")
+    return png.tobytes()
+
+
+def decode_png_rgb(data: bytes, where: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from PNG bytes; ConfigError naming ``where`` when they are not an 8-bit colour PNG."""
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ConfigError(where, "", "not an 8-bit RGB PNG")
+    return np.ascontiguousarray(image[:, :, ::-1])
 
 
 def decode_png_u16(data: bytes, where: str) -> np.ndarray:

@@ -3,6 +3,7 @@ bad inputs. One Ray start per CLI run (about 5 s each on 2 cores): the module re
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -33,6 +34,10 @@ VIEWS, SHARD_VIEWS = 6, 3
 def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("dataset")
     sensor = write_small_kinect(root)
+    data = yaml.safe_load(sensor.read_text())  # with the Kinect's colour camera at the same 1/8 (--color below)
+    data["color"] = {"image": {"width_px": 80, "height_px": 60},
+                     "intrinsics": {"fx_px": 64.857, "fy_px": 64.934, "cx_px": 40.26, "cy_px": 31.28}}  # fmt: skip
+    sensor.write_text(yaml.safe_dump(data))
     scenes = root / "scenes"
     scenes.mkdir()
     (scenes / "box.yaml").write_text(yaml.safe_dump({"objects": [
@@ -62,6 +67,7 @@ def setup(tmp_path_factory):
         str(SHARD_VIEWS),
         "--views-config",
         str(views),
+        "--color",
     ]
     assert main(argv) == 0
     return {"root": root, "sensor": sensor, "scenes": scenes, "views": views, "out": out, "argv": argv}
@@ -79,6 +85,7 @@ def test_every_view_once_and_equal_to_the_single_process_render(setup):
     ids = [v["view_id"] for s in manifest["shards"] for v in s["views"]]
     assert sorted(ids) == sorted(f"{k}/{i:06d}" for k in ("box", "tabletop") for i in range(VIEWS))
     sensor = load_sensor(setup["sensor"])
+    sensor = sensor.replace(color=dataclasses.replace(sensor.color, enabled=True))  # what --color asked for
     views_cfg = ViewsConfig(look_at_m=(0.0, 0.0, 1.5), distance_m=(1.0, 1.6), azimuth_deg=(-25.0, 25.0),
                             elevation_deg=(0.0, 20.0))  # fmt: skip
     class_ids = {c: i for i, c in enumerate(manifest["classes"])}
@@ -145,6 +152,11 @@ def test_loader_batches(setup):
     valid = ~torch.isnan(batch["depth"])
     assert valid.any() and (batch["depth"][valid] > 0.4).all()
     assert len(batch["view_id"]) == 4
+    assert batch["rgb"].shape == (4, 3, 60, 80) and batch["rgb"].dtype == torch.uint8
+    assert batch["depth_registered"].shape == (4, 1, 60, 80) and batch["K_color"].shape == (4, 3, 3)
+    registered = batch["depth_registered"][~torch.isnan(batch["depth_registered"])]
+    # The registered depth keeps the scan's values: every one of them is one of the scans' own depths.
+    assert registered.numel() > 0 and torch.isin(registered, batch["depth"][valid]).all()
 
 
 def test_resume_renders_only_the_missing_and_the_corrupt_shard(setup, capsys):
