@@ -26,8 +26,8 @@ setup: $(VENV)/.installed
 demo: setup
 	rm -rf $(DEMO_OUT)
 	$(VENV)/bin/dds simulate --sensor configs/sensors/kinect_v1.yaml --scene configs/scenes/tabletop.yaml \
-		--out $(DEMO_OUT) --frames 1 --seed 0
-	@echo "demo capture folder: $(DEMO_OUT) (preview: $(DEMO_OUT)/preview.png)"
+		--out $(DEMO_OUT) --frames 1 --seed 0 --color
+	@echo "demo capture folder: $(DEMO_OUT) (previews: $(DEMO_OUT)/preview.png, $(DEMO_OUT)/preview_color.png)"
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -65,5 +65,6 @@ def run(args: argparse.Namespace) -> int:
         simulator = OrtSimulator(sensor, scene, args.seed)
     out = simulate_capture(sensor, scene, args.out, frames=args.frames, seed=args.seed, overwrite=args.overwrite,
                            simulator=simulator)  # fmt: skip
-    print(f"wrote {args.frames} frame(s) to {out} (preview: {out / 'preview.png'})")
+    colour = f", {out / 'preview_color.png'}" if sensor.color.enabled else ""
+    print(f"wrote {args.frames} frame(s) to {out} (preview: {out / 'preview.png'}{colour})")
     return 0

@@ -45,7 +45,7 @@ from dds_model.config.inputs import read_files
 FRAMES_HEADER = ["frame", "stamp_ns", "depth", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
 # What a capture folder holds: the only names --overwrite replaces (a folder with anything else is left alone).
 CAPTURE_ENTRIES = ("sensor.yaml", "scene.yaml", "frames.csv", "depth", "ir", "gt_depth", "meshes", "preview.png", "rgb",
-                   "depth_registered", "textures")  # fmt: skip
+                   "depth_registered", "textures", "preview_color.png")  # fmt: skip
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 MAX_STAMP_NS = 2**63 - 1  # stamps are int64 ns (ROS 2 builtin_interfaces/Time)
 
@@ -115,11 +115,21 @@ def preview_image(ir: np.ndarray, depth_mm: np.ndarray, z_range_m: tuple[float, 
     side, as a (H, 2W, 3) uint8 BGR image."""
     hi = float(np.percentile(ir, 99)) or 1.0
     grey = (np.clip(ir / hi, 0, 1) * 255).astype(np.uint8)
+    return np.concatenate([cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), depth_colours(depth_mm, z_range_m)], axis=1)
+
+
+def depth_colours(depth_mm: np.ndarray, z_range_m: tuple[float, float]) -> np.ndarray:
+    """(H, W, 3) uint8 BGR: the turbo colour map over the sensor's range, invalid (0) black."""
     lo_mm, hi_mm = z_range_m[0] * 1000, z_range_m[1] * 1000
     norm = np.clip((depth_mm.astype(np.float32) - lo_mm) / (hi_mm - lo_mm), 0, 1)
     colour = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
     colour[depth_mm == 0] = 0
-    return np.concatenate([cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), colour], axis=1)
+    return colour
+
+
+def color_preview_image(rgb: np.ndarray, registered_mm: np.ndarray, z_range_m: tuple[float, float]) -> np.ndarray:
+    """The colour camera's image and the depth registered to it (``depth_colours``) side by side, (H, 2W, 3) BGR."""
+    return np.concatenate([np.ascontiguousarray(rgb[:, :, ::-1]), depth_colours(registered_mm, z_range_m)], axis=1)
 
 
 class CaptureWriter:
