@@ -71,7 +71,8 @@ def _trace(ms: MitsubaScene, origin: np.ndarray, dirs: np.ndarray, light: np.nda
 
 
 def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(N, 3) samples of an (H, W, 3) image at texture coordinates (N, 2), (0, 0) its top-left corner, repeating."""
+    """(N, 3) samples of an (H, W, 3) image at texture coordinates (N, 2): (u W, v H) in the array's rows and columns
+    (``FaceColors.textures`` are stored upside down, so this is OBJ's v up), repeating."""
     h, w = image.shape[:2]
     x = np.mod(uv[:, 0], 1.0) * w - 0.5
     y = np.mod(uv[:, 1], 1.0) * h - 0.5

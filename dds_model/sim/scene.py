@@ -52,9 +52,10 @@ def _plane_mesh(w: float, h: float) -> o3d.geometry.TriangleMesh:
     v = np.array([[-w / 2, -h / 2, 0], [w / 2, -h / 2, 0], [w / 2, h / 2, 0], [-w / 2, h / 2, 0]], dtype=np.float64)
     f = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
     m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
-    # Texture coordinates: u along the plane's x, v along its y (y down in the scene frame: an image on a wall that
-    # faces the camera stands upright), (0, 0) at the image's top-left corner.
-    uv = (v[:, :2] + [w / 2, h / 2]) / [w, h]
+    # Texture coordinates as OBJ files and open3d hold them ((0, 0) the image's bottom-left corner, v up): u along
+    # the plane's x, v against its y (y is down in the scene frame), so an image on a wall facing the camera stands
+    # upright.
+    uv = np.stack([(v[:, 0] + w / 2) / w, 1.0 - (v[:, 1] + h / 2) / h], axis=1)
     m.triangle_uvs = o3d.utility.Vector2dVector(uv[f.reshape(-1)])
     return m
 
@@ -129,9 +130,11 @@ class FaceColors:
     """The RGB albedo of every face of a SceneGeometry (docs/formats.md, "Colour"): per corner, or from a texture."""
 
     corner_color: np.ndarray  # (F, 3, 3) float32 RGB in 0..1 at each corner (used where face_texture is -1)
-    corner_uv: np.ndarray  # (F, 3, 2) float32 texture coordinates, (0, 0) the image's top-left, v down
+    corner_uv: np.ndarray  # (F, 3, 2) float32 texture coordinates as OBJ files hold them: (0, 0) bottom-left, v up
     face_texture: np.ndarray  # (F,) int64 index into textures, -1: none
-    textures: tuple[np.ndarray, ...]  # (H, W, 3) float32 RGB in 0..1
+    # (H, W, 3) float32 RGB in 0..1, stored upside down as open3d's TriangleMesh.textures are (its OBJ reader flips
+    # each image), so that row v H of the array is texture coordinate v.
+    textures: tuple[np.ndarray, ...]
 
 
 DEFAULT_COLOR = (0.8, 0.8, 0.8)  # an object with no colour of its own: light grey
@@ -141,7 +144,7 @@ def _read_texture(path: str, source: str, field: str) -> np.ndarray:
     image = cv2.imread(path, cv2.IMREAD_COLOR)
     if image is None:
         raise ConfigError(source, field, f"cannot read texture {path} (not an image file)")
-    return np.ascontiguousarray(image[:, :, ::-1], dtype=np.float32) / 255.0
+    return np.ascontiguousarray(image[::-1, :, ::-1], dtype=np.float32) / 255.0  # RGB, flipped as open3d's
 
 
 def _object_colors(obj: SceneObject, mesh: o3d.geometry.TriangleMesh, source: str, index: int, textures: list):
@@ -163,12 +166,12 @@ def _object_colors(obj: SceneObject, mesh: o3d.geometry.TriangleMesh, source: st
         tex[:] = len(textures) - 1
     elif obj.color is not None:
         pass
-    elif mesh.has_textures() and has_uv:
+    elif has_uv and any(np.asarray(t).ndim >= 2 for t in mesh.textures):  # (has_textures(): False if one is empty)
         own = [np.asarray(t) for t in mesh.textures]
         ids = np.asarray(mesh.triangle_material_ids, dtype=np.int64) if mesh.has_triangle_material_ids() else \
             np.zeros(n, dtype=np.int64)  # fmt: skip
         for k, t in enumerate(own):
-            if t.size:
+            if t.ndim >= 2:  # open3d's OBJ reader puts an empty image first for the material without a texture
                 rgb = t[:, :, :3] if t.ndim == 3 else np.repeat(t[:, :, None], 3, axis=2)
                 textures.append(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0)
                 tex[ids == k] = len(textures) - 1

@@ -190,3 +190,31 @@ def test_a_scaled_sensor_keeps_the_colour_cameras_field_of_view():
             assert (part + 0.5) / size2 == pytest.approx((full + 0.5) / size)
         else:
             assert part == pytest.approx(full / 2)
+
+
+def test_an_obj_files_texture_is_read_the_way_up_open3d_writes_it(tmp_path):
+    # A square written by open3d as OBJ + MTL + PNG, its texture coordinates OBJ's (v up): the image's top-left
+    # quadrant must show at the square's top-left (the scene's y is down).
+    v = np.array([[-0.4, -0.4, 0], [0.4, -0.4, 0], [0.4, 0.4, 0], [-0.4, 0.4, 0]], dtype=np.float64)
+    f = np.array([[0, 2, 1], [0, 3, 2]])
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
+    uv = np.stack([(v[:, 0] + 0.4) / 0.8, 1.0 - (v[:, 1] + 0.4) / 0.8], axis=1)
+    m.triangle_uvs = o3d.utility.Vector2dVector(uv[f.reshape(-1)])
+    image = np.zeros((40, 40, 3), dtype=np.uint8)  # as seen upright: top-left red, the rest blue
+    image[:, :] = (0, 0, 255)
+    image[:20, :20] = (255, 0, 0)
+    m.textures = [o3d.geometry.Image(np.ascontiguousarray(image[::-1]))]  # open3d holds textures upside down
+    m.triangle_material_ids = o3d.utility.IntVector([0, 0])
+    o3d.io.write_triangle_mesh(str(tmp_path / "sq.obj"), m)
+    written = cv2.imread(str(tmp_path / "sq_0.png"))[:, :, ::-1]  # the PNG open3d wrote: upright again
+    assert (written[5, 5] == (255, 0, 0)).all() and (written[35, 35] == (0, 0, 255)).all()
+    sc = parse_scene({"objects": [{"name": "sq", "mesh": "sq.obj", "pose": {"translation": [0.025, 0.0, 1.0]}}],
+                      "lighting": {"ambient": 1.0}}, tmp_path / "scene.yaml")  # fmt: skip
+    out = ColorCamera(MitsubaScene(sc), CAM).render(np.eye(3), np.zeros(3))
+    d, c = pixel_rays(CAM)
+    p = c + d * ((1.0 - c[2]) / d[..., 2])[..., None]
+    x, y = p[..., 0] - 0.025, p[..., 1]
+    top_left = (x > -0.35) & (x < -0.05) & (y > -0.35) & (y < -0.05)
+    bottom_right = (x > 0.05) & (x < 0.35) & (y > 0.05) & (y < 0.35)
+    assert top_left.sum() > 20 and (out[top_left] == (255, 0, 0)).all()
+    assert bottom_right.sum() > 20 and (out[bottom_right] == (0, 0, 255)).all()
