@@ -33,14 +33,15 @@ def make_renderer(
         seed: noise seed.
         source: the launch file, for messages.
         model: an ``export.model_file.Model`` (a launch file's ``model:``), rendered instead of the nominal sensor:
-            onnxruntime runs an ONNX file as it is, a checkpoint exported in memory.
+            onnxruntime runs an ONNX file as it is, a checkpoint exported in memory; ``sensor`` is then the model's
+            (with the launch file's colour camera switched on when it asks for the colour stream).
     Raises:
         ConfigError: naming ``backend`` when it is unknown or its module is not available.
     """
     if model is not None and backend in ("torch", "onnxruntime"):
         from export.model_file import model_renderer
 
-        return model_renderer(model, backend, scene, seed)
+        return model_renderer(model, backend, scene, seed, sensor)
     if backend == "torch":
         from dds_model.data.simulate import Simulator
 

@@ -17,6 +17,7 @@ outputs:
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import re
 from dataclasses import dataclass
@@ -172,6 +173,10 @@ class Outputs:
     foxglove: FoxgloveOutput = section("live viewing", FoxgloveOutput)
     ir: bool = boolean("publish ir/image_raw (and ir/camera_info)", True)
     pointcloud: bool = boolean("publish depth/points", False)
+    color: bool = boolean("publish the colour camera (the sensor's color: section, rendered when this is true) and "
+                          "the depth registered to it: rgb/image_raw and depth_registered/image_raw (openni), "
+                          "camera/color/image_raw and camera/aligned_depth_to_color/image_raw (realsense), each with "
+                          "its camera_info", False)  # fmt: skip
     tf: bool = boolean("publish /tf (scene -> camera_link) every frame; false when the robot's own tree (its URDF) "
                        "gives camera_link its parent", True)  # fmt: skip
     camera_qos: str = string("QoS of the camera's topics (images, camera_info, points) on the ROS 2 DDS output and in "
@@ -360,6 +365,8 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
         sensor = load_sensor(sensor_path)
     else:
         sensor = model.sensor if sensor_path is None else check_sensor_agrees(model, sensor_path)
+    if outputs.color:  # the renderer draws the colour camera only when the sensor says so
+        sensor = sensor.replace(color=dataclasses.replace(sensor.color, enabled=True))
     scene = load_scene(scene_path)
     if outputs.mcap.enabled:  # the recording never replaces a file the node reads
         poses = trajectory.path if isinstance(trajectory, PosesFileTrajectory) else None

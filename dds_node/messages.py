@@ -7,7 +7,9 @@ client shares are in ``dds_node.wire``.
 
 Conventions (docs/formats.md): depth images are ``16UC1`` millimetres with 0 = invalid (REP 118); camera info shares
 the image's stamp and frame_id (``camera_depth_optical_frame``), ``plumb_bob`` with the sensor's K and P. Point clouds
-are organised (H x W), x, y, z float32 metres in the optical frame, NaN where the depth is invalid.
+are organised (H x W), x, y, z float32 metres in the optical frame, NaN where the depth is invalid. The colour camera's
+image is ``rgb8`` with its own camera_info (``ColorConfig``'s intrinsics) in its own optical frame, and the depth
+registered to it is ``16UC1`` in that frame with that camera_info.
 """
 
 from __future__ import annotations
@@ -16,12 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dds_model.base.conventions import DEPTH_FRAME_ID, MM_PER_M, matrix_to_quaternion_xyzw
-from dds_model.config import SensorConfig
+from dds_model.base.conventions import DEPTH_FRAME_ID, MM_PER_M, matrix_to_quaternion_xyzw, rpy_deg_to_matrix
+from dds_model.config import ColorConfig, SensorConfig
 from dds_model.data.io import ir_to_u16
 from dds_node.wire import (
+    BYTES_PER_RGB,
     BYTES_PER_U16,
     CAMERA_INFO,
+    COLOR_ENCODING,
     DEPTH_ENCODING,
     DIAGNOSTIC_ARRAY,
     IMAGE,
@@ -33,6 +37,7 @@ from dds_node.wire import (
     TOPIC_LAYOUTS,
     TYPESTORE,
     TopicLayout,
+    body_frame,
     ir_to_y8,
     resolve_topic,
     serialize,
@@ -114,16 +119,40 @@ def ir_image_mono8(ir: np.ndarray, stamp_ns: int, frame_id: str):
                      step=w, data=np.ascontiguousarray(image).reshape(-1))  # fmt: skip
 
 
+def rgb_image(rgb: np.ndarray, stamp_ns: int, frame_id: str):
+    """sensor_msgs/Image ``rgb8`` from the colour image (H, W, 3) uint8 R G B; step = 3 W.
+
+    Raises:
+        ValueError: if ``rgb`` is not a (H, W, 3) uint8 array.
+    """
+    if rgb.ndim != 3 or rgb.shape[2] != BYTES_PER_RGB or rgb.dtype != np.uint8:
+        raise ValueError(f"expected a (H, W, 3) uint8 image, got {rgb.dtype} {rgb.shape}")
+    h, w = rgb.shape[:2]
+    return _T[IMAGE](header=header(stamp_ns, frame_id), height=h, width=w, encoding=COLOR_ENCODING, is_bigendian=0,
+                     step=w * BYTES_PER_RGB, data=np.ascontiguousarray(rgb).reshape(-1))  # fmt: skip
+
+
 def camera_info(sensor: SensorConfig, stamp_ns: int, frame_id: str = DEPTH_FRAME_ID):
     """sensor_msgs/CameraInfo of the depth (IR) camera: plumb_bob with zero distortion, K and P from the sensor.
 
     The sensor's images are what a calibrated device reports as rectified, so D = 0, R = I and P = [K | 0].
     """
-    fx, fy, cx, cy = sensor.fx_px, sensor.fy_px, sensor.cx_px, sensor.cy_px
+    s = sensor
+    return _pinhole_info(s.width_px, s.height_px, s.fx_px, s.fy_px, s.cx_px, s.cy_px, stamp_ns, frame_id)
+
+
+def color_camera_info(color: ColorConfig, stamp_ns: int, frame_id: str):
+    """sensor_msgs/CameraInfo of the colour camera (in its own optical frame): plumb_bob, D = 0, K and P = [K | 0]
+    from ``ColorConfig`` (the simulated colour image has no lens distortion)."""
+    c = color
+    return _pinhole_info(c.width_px, c.height_px, c.fx_px, c.fy_px, c.cx_px, c.cy_px, stamp_ns, frame_id)
+
+
+def _pinhole_info(width: int, height: int, fx: float, fy: float, cx: float, cy: float, stamp_ns: int, frame_id: str):
     return _T[CAMERA_INFO](
         header=header(stamp_ns, frame_id),
-        height=sensor.height_px,
-        width=sensor.width_px,
+        height=height,
+        width=width,
         distortion_model=DISTORTION_MODEL,
         d=np.zeros(PLUMB_BOB_COEFFS, dtype=np.float64),
         k=np.array([fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0], dtype=np.float64),
@@ -185,19 +214,41 @@ def _transform(parent: str, child: str, stamp_ns: int, translation, quaternion_x
     )
 
 
-def tf_static(stamp_ns: int, world_z_up: bool = True, layout: TopicLayout = TOPIC_LAYOUTS["openni"]):
+def color_body_transform(color: ColorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """camera_link -> the colour camera's body frame: (translation (3,) metres, quaternion (x, y, z, w)).
+
+    realsense2_camera's construction (base_realsense_node's calcAndAppendTransformMsgs, the depth camera at
+    camera_link): the colour-to-depth extrinsics (p_ir = R p_color + t, ``ColorConfig``) moved from optical axes (x
+    right, y down, z forward) to camera_link's (x forward, y left, z up) with the fixed rotation O whose columns are
+    the optical axes in camera_link: translation O t = (t_z, -t_x, -t_y), rotation O R O^T. The body frame ->
+    optical frame is then O, so camera_link -> the colour optical frame is (O t, O R), the colour camera's pose.
+    """
+    o = link_to_optical_matrix()
+    t = o @ np.asarray(color.translation_m, dtype=np.float64)
+    if not any(color.rotation_rpy_deg):
+        return t, np.array([0.0, 0.0, 0.0, 1.0])
+    return t, matrix_to_quaternion_xyzw(o @ rpy_deg_to_matrix(color.rotation_rpy_deg) @ o.T)
+
+
+def tf_static(stamp_ns: int, world_z_up: bool = True, layout: TopicLayout = TOPIC_LAYOUTS["openni"],
+              color: ColorConfig | None = None):  # fmt: skip
     """tf2_msgs/TFMessage for ``/tf_static``: camera_link -> camera_depth_frame (the same place and axes) ->
     camera_depth_optical_frame (the REP 103 rotation); when the layout puts the IR image in a frame of its own
     (realsense's infra1), camera_link -> camera_infra1_frame -> camera_infra1_optical_frame the same way (the IR
-    camera is the depth camera); and with ``world_z_up`` world (z up) -> scene (y down), so that ``world`` is REP
-    103's and the scene hangs below it."""
+    camera is the depth camera); with ``color`` (the colour stream on), camera_link -> the colour body frame
+    (``color_body_transform``) -> the layout's colour optical frame (the REP 103 rotation); and with ``world_z_up``
+    world (z up) -> scene (y down), so that ``world`` is REP 103's and the scene hangs below it."""
     zero, same = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)
     transforms = [_transform(CAMERA_LINK_FRAME_ID, DEPTH_BODY_FRAME_ID, stamp_ns, zero, same),
                   _transform(DEPTH_BODY_FRAME_ID, DEPTH_FRAME_ID, stamp_ns, zero, LINK_TO_OPTICAL_XYZW)]  # fmt: skip
     if layout.ir_frame != DEPTH_FRAME_ID:
-        body = layout.ir_frame.replace("_optical_frame", "_frame")
+        body = body_frame(layout.ir_frame)
         transforms += [_transform(CAMERA_LINK_FRAME_ID, body, stamp_ns, zero, same),
                        _transform(body, layout.ir_frame, stamp_ns, zero, LINK_TO_OPTICAL_XYZW)]  # fmt: skip
+    if color is not None:
+        body = body_frame(layout.color_frame)
+        transforms += [_transform(CAMERA_LINK_FRAME_ID, body, stamp_ns, *color_body_transform(color)),
+                       _transform(body, layout.color_frame, stamp_ns, zero, LINK_TO_OPTICAL_XYZW)]  # fmt: skip
     if world_z_up:
         transforms.append(_transform(WORLD_FRAME_ID, SCENE_FRAME_ID, stamp_ns, zero, WORLD_TO_SCENE_XYZW))
     return _T[TF_MESSAGE](transforms=transforms)
@@ -280,6 +331,8 @@ def frame_messages(
     pose: tuple[np.ndarray, np.ndarray] | None = None,
     pose_parent: str = SCENE_FRAME_ID,
     layout: TopicLayout = TOPIC_LAYOUTS["openni"],
+    rgb: np.ndarray | None = None,
+    registered_mm: np.ndarray | None = None,
 ) -> list[Outgoing]:
     """Every message of one frame, serialised, in publishing order (camera info first, so that a subscriber that gets
     an image already holds its calibration).
@@ -294,6 +347,8 @@ def frame_messages(
         pose: optional camera pose ((3, 3) optical frame to scene, (3,) metres) for ``/tf``.
         pose_parent: the frame ``/tf`` gives the pose in (``pose_parent_frame``).
         layout: the topic names, IR encoding and IR frame (the launch file's ``topic_profile``).
+        rgb: (H_c, W_c, 3) uint8 colour image, or None for no colour stream (its calibration: ``sensor.color``).
+        registered_mm: (H_c, W_c) uint16 mm, the depth registered to the colour camera (with ``rgb``).
     Returns:
         Outgoing messages.
     """
@@ -315,6 +370,16 @@ def frame_messages(
             image = ir_image(ir, stamp_ns, layout.ir_frame)
         out.append(Outgoing(resolve_topic(namespace, layout.ir_info), CAMERA_INFO, info))
         out.append(Outgoing(resolve_topic(namespace, layout.ir), IMAGE, serialize(image, IMAGE)))
+    if rgb is not None:
+        # The colour image and the depth registered to it share the colour camera's calibration and frame.
+        info = serialize(color_camera_info(sensor.color, stamp_ns, layout.color_frame), CAMERA_INFO)
+        out.append(Outgoing(resolve_topic(namespace, layout.color_info), CAMERA_INFO, info))
+        out.append(Outgoing(resolve_topic(namespace, layout.color), IMAGE,
+                            serialize(rgb_image(rgb, stamp_ns, layout.color_frame), IMAGE)))  # fmt: skip
+        if registered_mm is not None:
+            image = depth_image(registered_mm, stamp_ns, layout.color_frame)
+            out.append(Outgoing(resolve_topic(namespace, layout.registered_info), CAMERA_INFO, info))
+            out.append(Outgoing(resolve_topic(namespace, layout.registered), IMAGE, serialize(image, IMAGE)))
     if pointcloud:
         msg = point_cloud(depth_mm, sensor, stamp_ns)
         out.append(Outgoing(resolve_topic(namespace, layout.points), POINT_CLOUD2, serialize(msg, POINT_CLOUD2)))

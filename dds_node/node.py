@@ -62,6 +62,10 @@ def topics(cfg: LaunchConfig) -> list[tuple[str, str, TopicQos]]:
     if out.ir:
         items.append((resolve_topic(ns, layout.ir_info), CAMERA_INFO, camera))
         items.append((resolve_topic(ns, layout.ir), IMAGE, camera))
+    if out.color:
+        for info, image in ((layout.color_info, layout.color), (layout.registered_info, layout.registered)):
+            items.append((resolve_topic(ns, info), CAMERA_INFO, camera))
+            items.append((resolve_topic(ns, image), IMAGE, camera))
     if out.pointcloud:
         items.append((resolve_topic(ns, layout.points), POINT_CLOUD2, camera))
     if out.tf:
@@ -145,7 +149,9 @@ def _describe(cfg: LaunchConfig) -> str:
     rate = "at the poses file's stamps" if cfg.fps is None else f"at {cfg.fps:g} fps"
     s = cfg.sensor
     model = "" if cfg.model is None else f", model {cfg.model.path}"
-    return f"{s.name} {s.width_px}x{s.height_px} ({cfg.backend}{model}) on {cfg.namespace} {rate}; " + ", ".join(parts)
+    color = f" + colour {s.color.width_px}x{s.color.height_px}" if cfg.outputs.color else ""
+    return (f"{s.name} {s.width_px}x{s.height_px}{color} ({cfg.backend}{model}) on {cfg.namespace} {rate}; "
+            + ", ".join(parts))  # fmt: skip
 
 
 def run_frames(
@@ -161,7 +167,8 @@ def run_frames(
     pacer = Pacer(schedule, stop)
     meter = RateMeter()
     layout = TOPIC_LAYOUTS[cfg.topic_profile]
-    tf_static_cdr = serialize(tf_static(pacer.wall0_ns, cfg.outputs.world_z_up, layout), TF_MESSAGE)
+    color = cfg.sensor.color if cfg.outputs.color else None
+    tf_static_cdr = serialize(tf_static(pacer.wall0_ns, cfg.outputs.world_z_up, layout, color), TF_MESSAGE)
     pose_parent = pose_parent_frame(cfg.outputs.world_z_up)
     publisher.send(TF_STATIC_TOPIC, tf_static_cdr, pacer.wall0_ns, 0)
     with rendered_frames(cfg, pacer, renderer, capture_threads) as rendered:
@@ -207,6 +214,8 @@ def publish_frames(cfg: LaunchConfig, pacer: Pacer, rendered, publisher: Publish
             pose=(rot, trans) if cfg.outputs.tf else None,
             pose_parent=pose_parent,
             layout=TOPIC_LAYOUTS[cfg.topic_profile],
+            rgb=frame.rgb if cfg.outputs.color else None,
+            registered_mm=frame.registered_mm if cfg.outputs.color else None,
         )
         for m in msgs:
             publisher.send(m.topic, m.data, tick.stamp_ns, tick.index)

@@ -2,7 +2,7 @@
 
 - Messages: ROS 2 types (``sensor_msgs/msg/Image`` ...) in ROS 2 CDR (little endian, with the 4-byte encapsulation
   header), encoded and decoded with one rosbags type store; 16-bit images are ``16UC1`` depth (millimetres, 0 =
-  invalid, REP 118) or ``mono16`` IR (round(I x 1000)).
+  invalid, REP 118) or ``mono16`` IR (round(I x 1000)); the colour image is ``rgb8`` (step 3 W).
 - Topics (docs/node.md, "Topics"): relative names resolve under the namespace, absolute ones stay as they are.
 - Zenoh: a ROS topic maps to the key without its leading slash (``/camera/depth/image_rect_raw`` ->
   ``camera/depth/image_rect_raw``); both ends are peers with multicast and gossip scouting off, so nothing is
@@ -34,7 +34,9 @@ DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 DEPTH_ENCODING = "16UC1"  # REP 118: uint16 millimetres, 0 = invalid
 IR_ENCODING = "mono16"  # IR as uint16 round(I * IR_PNG_SCALE), the capture folder's IR format
 MONO8_ENCODING = "mono8"  # IR as uint8 round(I * 255) (the realsense layout's infra1)
+COLOR_ENCODING = "rgb8"  # the colour camera: 3 bytes a pixel, R G B
 BYTES_PER_U16 = 2
+BYTES_PER_RGB = 3
 
 DEPTH_TOPIC = "depth/image_rect_raw"
 CAMERA_INFO_TOPIC = "depth/camera_info"
@@ -55,8 +57,8 @@ def ir_to_y8(ir_u16: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TopicLayout:
-    """The camera's topic names (relative to the namespace), the IR image's encoding and its frame: a launch file's
-    ``topic_profile``."""
+    """The camera's topic names (relative to the namespace), the IR image's encoding and its frame, the colour
+    camera's frame: a launch file's ``topic_profile``."""
 
     depth: str
     depth_info: str
@@ -65,16 +67,32 @@ class TopicLayout:
     points: str
     ir_encoding: str  # mono16 (round(I x 1000), the capture folder's IR) or mono8 (round(I x 255))
     ir_frame: str  # the IR image's frame_id
+    color: str  # the colour image (rgb8)
+    color_info: str
+    registered: str  # the depth registered to the colour camera (16UC1, the colour camera's pixels)
+    registered_info: str  # its camera_info: the colour camera's calibration
+    color_frame: str  # the colour camera's optical frame (the colour image's and the registered depth's frame_id)
 
 
-# openni: the layout the node always had (the Kinect's own ROS driver's names). realsense: realsense2_camera 4.x with
-# camera_name "camera" below the namespace (/camera/camera/depth/image_rect_raw, infra1 mono8 in its own frame).
+def body_frame(optical_frame: str) -> str:
+    """The body frame (x forward, z up) above a camera's optical frame: ``camera_X_optical_frame`` ->
+    ``camera_X_frame`` (realsense2_camera's and openni_launch's naming)."""
+    return optical_frame.replace("_optical_frame", "_frame")
+
+
+# openni: the layout the node always had (the Kinect's own ROS driver's names; openni_launch's rgb/ and
+# depth_registered/ in camera_rgb_optical_frame). realsense: realsense2_camera 4.x with camera_name "camera" below the
+# namespace (/camera/camera/depth/image_rect_raw, infra1 mono8 in its own frame, color/ and aligned_depth_to_color/ in
+# camera_color_optical_frame).
 TOPIC_LAYOUTS = {
     "openni": TopicLayout(DEPTH_TOPIC, CAMERA_INFO_TOPIC, IR_TOPIC, IR_CAMERA_INFO_TOPIC, POINTS_TOPIC, IR_ENCODING,
-                          "camera_depth_optical_frame"),
+                          "camera_depth_optical_frame", "rgb/image_raw", "rgb/camera_info",
+                          "depth_registered/image_raw", "depth_registered/camera_info", "camera_rgb_optical_frame"),
     "realsense": TopicLayout("camera/depth/image_rect_raw", "camera/depth/camera_info", "camera/infra1/image_rect_raw",
                              "camera/infra1/camera_info", "camera/depth/color/points", MONO8_ENCODING,
-                             "camera_infra1_optical_frame"),
+                             "camera_infra1_optical_frame", "camera/color/image_raw", "camera/color/camera_info",
+                             "camera/aligned_depth_to_color/image_raw", "camera/aligned_depth_to_color/camera_info",
+                             "camera_color_optical_frame"),
 }  # fmt: skip
 TF_STATIC_TOPIC = "/tf_static"
 TF_TOPIC = "/tf"
@@ -98,18 +116,23 @@ def deserialize(data: bytes | memoryview, typename: str):
 
 
 def image_to_array(msg) -> np.ndarray:
-    """(H, W) uint16 array from a 16-bit single-channel sensor_msgs/Image (either byte order), or (H, W) uint8 from a
-    ``mono8`` one.
+    """(H, W) uint16 array from a 16-bit single-channel sensor_msgs/Image (either byte order), (H, W) uint8 from a
+    ``mono8`` one, or (H, W, 3) uint8 R G B from an ``rgb8`` one.
 
     Raises:
         ValueError: for other encodings or a step that does not match.
     """
+    if msg.encoding == COLOR_ENCODING:
+        if msg.step != msg.width * BYTES_PER_RGB:
+            raise ValueError(f"step {msg.step} does not match width {msg.width} x {BYTES_PER_RGB} bytes")
+        return np.asarray(msg.data, dtype=np.uint8).reshape(msg.height, msg.width, BYTES_PER_RGB).copy()
     if msg.encoding == MONO8_ENCODING:
         if msg.step != msg.width:
             raise ValueError(f"step {msg.step} does not match width {msg.width} x 1 byte")
         return np.asarray(msg.data, dtype=np.uint8).reshape(msg.height, msg.width).copy()
     if msg.encoding not in (DEPTH_ENCODING, IR_ENCODING):
-        raise ValueError(f"expected encoding {DEPTH_ENCODING} or {IR_ENCODING}, got {msg.encoding!r}")
+        raise ValueError(f"expected encoding {DEPTH_ENCODING}, {IR_ENCODING}, {MONO8_ENCODING} or {COLOR_ENCODING}, "
+                         f"got {msg.encoding!r}")  # fmt: skip
     if msg.step != msg.width * BYTES_PER_U16:
         raise ValueError(f"step {msg.step} does not match width {msg.width} x {BYTES_PER_U16} bytes")
     dtype = ">u2" if msg.is_bigendian else "<u2"

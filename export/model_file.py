@@ -105,15 +105,17 @@ def check_sensor_agrees(model: Model, sensor_path: str | Path) -> SensorConfig:
     return model.sensor
 
 
-def model_renderer(model: Model, backend: str, scene: SceneConfig, seed: int):
+def model_renderer(model: Model, backend: str, scene: SceneConfig, seed: int, sensor: SensorConfig | None = None):
     """The renderer of a model: torch runs its pipeline; onnxruntime runs the ONNX file as it is, or the checkpoint's
-    pipeline exported in memory."""
+    pipeline exported in memory. ``sensor``: the model's sensor as the caller renders it (a launch file's
+    ``outputs.color`` switches its colour camera on; the pipeline stays the model's); default the model's own."""
+    sensor = model.sensor if sensor is None else sensor
     if backend == "torch":
         from dds_model.data.simulate import Simulator
 
-        return Simulator(model.sensor, scene, seed, model.pipeline)
+        return Simulator(sensor, scene, seed, model.pipeline)
     if backend == "onnxruntime":
         from export.ort_backend import OrtSimulator
 
-        return OrtSimulator(model.sensor, scene, seed, pipeline=model.pipeline, model=model.onnx)
+        return OrtSimulator(sensor, scene, seed, pipeline=model.pipeline, model=model.onnx)
     raise ConfigError(model.path, "backend", f"must be one of {', '.join(BACKENDS)}; got {backend!r}")

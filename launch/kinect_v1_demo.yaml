@@ -18,6 +18,7 @@ trajectory:
 outputs:
   ir: true
   pointcloud: true
+  color: true                   # rgb/image_raw (the Kinect's RGB camera) and depth_registered/image_raw
   tf: true
   world_z_up: true              # /tf_static: world (z up, REP 103) -> scene (this file's y-down frame)
   zenoh: {enabled: true, endpoint: tcp/127.0.0.1:7448}   # 7448: 7447 is the ROS 2 Zenoh router's

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         from export.model_file import model_renderer
 
         backend = args.backend or ("onnxruntime" if model.onnx is not None else "torch")
-        simulator = model_renderer(model, backend, scene, args.seed)
+        simulator = model_renderer(model, backend, scene, args.seed, sensor)  # sensor: with --color's camera on
     elif args.backend == "onnxruntime":
         from export.ort_backend import OrtSimulator
 

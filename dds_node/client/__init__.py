@@ -26,15 +26,18 @@ What is librealsense's and what is written here:
 - ``align`` goes through the projection path here (``rs_align``): librealsense's drops rows and columns on this
   camera's identical depth and IR intrinsics;
 - the pipeline (``rs_pipeline``), frames and profiles (``frames``), device (``rs_device``), discovery and
-  ``config.resolve`` (``rs_context``), ``frame_queue`` (``rs_queue``), enums (``rs_types``) and the projection
+  ``config.resolve`` (``rs_context``), what the node tells besides images (``rs_node``: camera_info, the
+  /tf_static tree behind ``get_extrinsics_to``, the rate behind ``fps()``), ``frame_queue`` and ``syncer``
+  (``rs_queue``), enums (``rs_types``) and the projection
   helpers (``rs_geometry``: ``rs2_deproject_pixel_to_point`` etc., the formulas of librealsense's rsutil.h, tested
   against pyrealsense2's) are written here.
 
 Differences from pyrealsense2: the camera is found by its Zenoh endpoint and namespace (its serial number is the
 namespace, "camera"); ``enable_stream`` checks index, size and format against the camera's and takes the frame rate as
-a hint only; the streams are depth (z16, index 0) and infrared (y16 = round(I x 1000), or y8, index 1); ``get_data``
-gives numpy arrays. Buffers are bounded: ``queue_size`` framesets (default 1, the newest wins), and
-``get_dropped_frames`` counts every frame the consumer never saw (lost in transport or overwritten).
+a hint only (``fps()`` is the node's); the streams are depth (z16, index 0), infrared (y16 = round(I x 1000), or y8,
+index 1) and, when the node publishes it, colour (rgb8 or bgr8, index 0); ``get_data`` gives numpy arrays. Buffers
+are bounded: ``queue_size`` framesets (default 1, the newest wins), and ``get_dropped_frames`` counts every frame the
+consumer never saw (lost in transport or overwritten).
 
 The client is a program apart from the node (the server): nothing here imports the server's modules (``node``,
 ``sinks``, ``messages``, ``transport``, ...; tests/test_layers.py checks it). What both ends agree on (types, topics,
@@ -86,7 +89,7 @@ from dds_node.client.rs_geometry import (
     rs2_transform_point_to_point,
 )
 from dds_node.client.rs_pipeline import Config, Pipeline
-from dds_node.client.rs_queue import frame_queue
+from dds_node.client.rs_queue import frame_queue, syncer
 from dds_node.client.rs_types import (
     camera_info,
     distortion,
@@ -155,6 +158,7 @@ __all__ = [
     "sensor",
     "spatial_filter",
     "stream",
+    "syncer",
     "temporal_filter",
     "threshold_filter",
     "timestamp_domain",

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from dds_model.base.conventions import MM_PER_M
+from dds_node.client.rs_node import extrinsics_between
 from dds_node.client.rs_types import (
     BYTES_PER_PIXEL,
     check_enum,
@@ -36,6 +37,11 @@ TEXTURE_COORDINATE = np.dtype([("f0", "<f4"), ("f1", "<f4")])
 CAMERA_INFO_MODELS = {"plumb_bob": distortion.brown_conrady, "": distortion.none, "none": distortion.none}
 
 
+def _rate(fps: float) -> int | float:
+    """A rate as pyrealsense2's ``fps()`` gives it: an int when whole, else the float (a node may run at 0.5 fps)."""
+    return int(fps) if float(fps).is_integer() else float(fps)
+
+
 def intrinsics_from_camera_info(info) -> intrinsics:
     """pyrealsense2 intrinsics of a sensor_msgs/CameraInfo (K, D; D padded to the five Brown-Conrady terms)."""
     model = info.distortion_model
@@ -49,22 +55,32 @@ def intrinsics_from_camera_info(info) -> intrinsics:
 
 
 class video_stream_profile:  # noqa: N801 - pyrealsense2's spelling
-    """One stream's profile: type, index, format, rate and intrinsics.
+    """One stream's profile: type, index, format, rate and intrinsics, and where its optical frame is.
 
     Args:
+        fps: the rate the node runs at (its launch file's fps; 0 when a poses file's stamps set the pace): an int
+            when whole, as pyrealsense2's, else the float.
         camera_info: the sensor_msgs/CameraInfo the intrinsics came from (None for a processing block's output).
+        frame_id: the stream's optical frame (default: ``camera_info``'s); streams in one frame have identity
+            extrinsics.
+        tree: the node's /tf_static frames (``rs_node.frame_tree``), for the extrinsics between frames.
     """
 
-    def __init__(self, stream_type: stream | video_stream_profile, fmt: format | None = None, fps: int = 0,
-                 intrin: intrinsics | None = None, index: int = 0, unique_id: int = 0, camera_info=None):  # fmt: skip
+    def __init__(self, stream_type: stream | video_stream_profile, fmt: format | None = None, fps: float = 0,
+                 intrin: intrinsics | None = None, index: int = 0, unique_id: int = 0, camera_info=None, *,
+                 frame_id: str | None = None, tree: dict | None = None):  # fmt: skip
         if isinstance(stream_type, video_stream_profile):  # pyrealsense2's cast: rs.video_stream_profile(profile)
             other = stream_type
             stream_type, fmt, fps, intrin = other._stream, other._format, other._fps, other._intrinsics
             index, unique_id, camera_info = other._index, other._uid, other.camera_info
+            frame_id, tree = other.frame_id, other._tree
         if fmt is None or intrin is None:
             raise TypeError("video_stream_profile(): give a profile to cast, or stream, format, fps and intrinsics")
-        self._stream, self._format, self._fps, self._intrinsics = stream_type, fmt, int(fps), intrin
+        self._stream, self._format, self._fps, self._intrinsics = stream_type, fmt, _rate(fps), intrin
         self._index, self._uid, self.camera_info = int(index), int(unique_id), camera_info
+        if frame_id is None and camera_info is not None:
+            frame_id = camera_info.header.frame_id
+        self.frame_id, self._tree = frame_id, tree
 
     def stream_type(self) -> stream:
         return self._stream
@@ -82,7 +98,9 @@ class video_stream_profile:  # noqa: N801 - pyrealsense2's spelling
     def format(self) -> format:
         return self._format
 
-    def fps(self) -> int:
+    def fps(self) -> int | float:
+        """The rate the node runs at (its launch file's fps, read from /diagnostics at start), as a device's profile
+        reports its mode's rate; what it achieves is ``pipeline.get_achieved_fps()``."""
         return self._fps
 
     def width(self) -> int:
@@ -115,10 +133,16 @@ class video_stream_profile:  # noqa: N801 - pyrealsense2's spelling
         return self.get_intrinsics()
 
     def get_extrinsics_to(self, other: video_stream_profile) -> extrinsics:
-        """Identity: every stream of this camera is in one optical frame (the depth is computed in the IR camera)."""
+        """The transform from this stream's optical frame to ``other``'s (librealsense's: p_other = R p + t, rotation
+        column-major, translation in metres), from the node's /tf_static: the identity between depth and IR (the
+        depth is computed in the IR camera), the colour camera's offset between either and colour.
+
+        Raises:
+            RuntimeError: "Requested extrinsics are not available!" when a frame is not in the node's tree.
+        """
         if not isinstance(other, video_stream_profile):
             raise TypeError(f"get_extrinsics_to: expected a stream profile, got {type(other).__name__}")
-        return extrinsics()
+        return extrinsics_between(self._tree or other._tree, self.frame_id, other.frame_id)
 
     def __eq__(self, other) -> bool:
         return isinstance(other, video_stream_profile) and (self._stream, self._index, self._format) == (
@@ -451,7 +475,7 @@ class composite_frame(frame):  # noqa: N801
         return video_frame()
 
     def get_color_frame(self) -> video_frame:
-        """An empty frame: this camera has no colour stream."""
+        """The colour frame (rgb8 or bgr8, (H, W, 3) uint8), or an empty (falsy) one."""
         return self.first_or_default(stream.color).as_video_frame()
 
     def __repr__(self) -> str:

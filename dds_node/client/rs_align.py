@@ -5,7 +5,9 @@ coordinates: with this camera's identical depth and IR intrinsics (principal poi
 drops whole rows and columns (measured with pyrealsense2 2.59.1 on a 16 x 12 constant depth: row 2 and column 4
 come out 0). Here each depth pixel's centre is deprojected with its depth, moved by the streams' extrinsics, projected
 and rounded to the nearest pixel (nearest depth wins), so the identity mapping of this camera is exact and any other
-calibration still goes through the same maths.
+calibration still goes through the same maths: ``align(rs.stream.color)`` moves the depth by the colour camera's
+extrinsics (from the node's /tf_static) into the colour camera's pixels, the node's ``depth_registered`` image to
+within a pixel's rounding (the node splats each depth pixel over its footprint, this projects its centre).
 """
 
 from __future__ import annotations
@@ -54,12 +56,13 @@ def other_to_depth(other: np.ndarray, depth_mm: np.ndarray, depth_intr, other_in
 
 class align(Options):  # noqa: N801 - pyrealsense2's spelling
     """``align(rs.stream.depth)`` maps the other frames of a frameset into the depth's pixels;
-    ``align(rs.stream.infrared)`` maps the depth into the IR's. ``process(frameset)`` gives a frameset."""
+    ``align(rs.stream.infrared)`` or ``align(rs.stream.color)`` maps the depth into the IR's or the colour's.
+    ``process(frameset)`` gives a frameset."""
 
     def __init__(self, align_to: stream):
         self.align_to = check_enum(align_to, stream, "align_to")
-        if self.align_to not in (stream.depth, stream.infrared):
-            raise RuntimeError(f"align_to must be depth or infrared for this camera, got {self.align_to.name}")
+        if self.align_to not in (stream.depth, stream.infrared, stream.color):
+            raise RuntimeError(f"align_to must be depth, infrared or color, got {self.align_to.name}")
         self._options = {}
 
     def process(self, frames: frame) -> composite_frame:
@@ -80,7 +83,8 @@ class align(Options):  # noqa: N801 - pyrealsense2's spelling
                 data = other_to_depth(f.get_data(), depth.get_data(), dp.get_intrinsics(), p.get_intrinsics(),
                                       dp.get_extrinsics_to(p))  # fmt: skip
                 prof = video_stream_profile(p.stream_type(), p.format(), p.fps(), dp.get_intrinsics(),
-                                            p.stream_index(), p.unique_id(), f.camera_info)  # fmt: skip
+                                            p.stream_index(), p.unique_id(), f.camera_info, frame_id=dp.frame_id,
+                                            tree=dp._tree)  # fmt: skip
                 out.append(video_frame(data, f._info, prof, f.camera_info, None, f._metadata))
         else:
             target = fs.first_or_default(self.align_to)
@@ -88,8 +92,10 @@ class align(Options):  # noqa: N801 - pyrealsense2's spelling
                 raise RuntimeError(f"align needs a {self.align_to.name} frame in the frameset")
             tp = target.get_profile()
             data = depth_to_other(depth.get_data(), dp.get_intrinsics(), tp.get_intrinsics(), dp.get_extrinsics_to(tp))
+            # The aligned depth is in the target's pixels and optical frame, with its calibration.
             prof = video_stream_profile(stream.depth, dp.format(), dp.fps(), tp.get_intrinsics(), dp.stream_index(),
-                                        dp.unique_id(), depth.camera_info)  # fmt: skip
-            out = [depth_frame(data, depth._info, prof, depth.camera_info, None, depth._metadata)]
+                                        dp.unique_id(), target.camera_info, frame_id=tp.frame_id,
+                                        tree=tp._tree)  # fmt: skip
+            out = [depth_frame(data, depth._info, prof, target.camera_info, None, depth._metadata)]
             out += [f for f in fs if f is not depth]
         return composite_frame(out, fs.dropped_before)

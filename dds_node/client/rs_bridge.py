@@ -138,11 +138,15 @@ def to_rs_frameset(frames: list[frame]):
     return out.wait_for_frame(INJECT_TIMEOUT_MS).as_frameset()
 
 
-def _profile(rs_profile) -> video_stream_profile:
+def _profile(rs_profile, like: frame) -> video_stream_profile:
+    """A block's output profile, in the optical frame of the frame it came from (as librealsense's derived profiles
+    keep their parent's extrinsics)."""
     vp = rs_profile.as_video_stream_profile()
+    parent = like.get_profile() if like else None
+    frame_id, tree = (None, None) if parent is None else (parent.frame_id, parent._tree)
     return video_stream_profile(stream[rs_profile.stream_type().name], format[rs_profile.format().name],
                                 rs_profile.fps(), from_rs_intrinsics(vp.get_intrinsics()), rs_profile.stream_index(),
-                                rs_profile.unique_id())  # fmt: skip
+                                rs_profile.unique_id(), frame_id=frame_id, tree=tree)  # fmt: skip
 
 
 def from_rs(rs_frame, like: frame) -> frame:
@@ -157,8 +161,8 @@ def from_rs(rs_frame, like: frame) -> frame:
         tex = np.array(np.asanyarray(pts.get_texture_coordinates()).view(np.float32).reshape(-1, 2))
         depth = like if isinstance(like, depth_frame) else None
         shape = (depth.get_height(), depth.get_width()) if depth is not None else (1, vertices.shape[0])
-        return points(vertices, tex, shape, info, _profile(rs_frame.get_profile()))
-    profile = _profile(rs_frame.get_profile())
+        return points(vertices, tex, shape, info, _profile(rs_frame.get_profile(), like))
+    profile = _profile(rs_frame.get_profile(), like)
     fmt = profile.format()
     raw = np.asanyarray(rs_frame.get_data())
     if fmt is format.disparity32:

@@ -12,8 +12,9 @@ import threading
 import time
 
 from dds_node.client.rs_device import device, pipeline_profile
-from dds_node.client.rs_types import camera_info
-from dds_node.wire import CAMERA_INFO, CAMERA_INFO_TOPIC, DEFAULT_ENDPOINT, deserialize, peer_config, topic_key
+from dds_node.client.rs_node import NodeState
+from dds_node.client.rs_types import camera_info, stream
+from dds_node.wire import CAMERA_INFO_TOPIC, DEFAULT_ENDPOINT, peer_config, topic_key
 
 DISCOVERY_TIMEOUT_MS = 1000  # a node publishes camera_info with every frame: a second sees a camera at 1 fps
 # A lost or refused connection is retried with this backoff (ms): quick enough for a node restart in a test.
@@ -55,16 +56,6 @@ def _listen(endpoint: str, key: str, timeout_ms: int, enough) -> dict[str, bytes
     finally:
         session.close()
     return out
-
-
-def camera_info_of(endpoint: str, namespace: str, timeout_ms: int, info_topic: str = CAMERA_INFO_TOPIC):
-    """The newest CameraInfo of the camera at ``namespace`` (its ``info_topic``), or None when none arrives within
-    ``timeout_ms``."""
-    from dds_node.wire import resolve_topic
-
-    key = topic_key(resolve_topic(namespace, info_topic))
-    got = _listen(endpoint, key, timeout_ms, lambda found: bool(found))
-    return deserialize(next(iter(got.values())), CAMERA_INFO) if got else None
 
 
 class device_list:  # noqa: N801 - pyrealsense2's spelling
@@ -139,17 +130,28 @@ class pipeline_wrapper:  # noqa: N801
 
 
 def resolve(config, wrapper: pipeline_wrapper, timeout_ms: int) -> pipeline_profile:
-    """The profile ``config`` would get from the wrapped pipeline's camera, without starting it (``config.resolve``).
+    """The profile ``config`` would get from the wrapped pipeline's camera, without starting it (``config.resolve``):
+    its calibration, tf tree and rate, listened for on a session of its own.
 
     Raises:
         RuntimeError: "No device connected" when the camera does not answer, or the request cannot be met.
     """
+    import zenoh
+
     if not isinstance(wrapper, pipeline_wrapper):
         raise TypeError(f"resolve(): expected an rs.pipeline_wrapper, got {type(wrapper).__name__}")
     pipe = wrapper.pipeline
-    info = camera_info_of(pipe.endpoint, pipe.namespace, timeout_ms, pipe.layout.depth_info)
-    if info is None:
-        raise RuntimeError(f"No device connected: no camera_info of {pipe.namespace} from {pipe.endpoint} within "
-                           f"{timeout_ms} ms")  # fmt: skip
-    streams = pipe.resolve_streams(config, info)
-    return pipeline_profile(list(streams.values()), device(pipe.namespace, pipe.endpoint, list(streams.values())))
+    node = NodeState(pipe.namespace, pipe.layout)
+    session = zenoh.open(client_config(pipe.endpoint))
+    try:
+        subs = [session.declare_subscriber(topic_key(topic), zenoh.handlers.Callback(callback, indirect=False))
+                for topic, callback in node.topics()]  # fmt: skip
+        try:
+            node.wait(pipe.endpoint, timeout_ms, stream.color in config.requests)
+        finally:
+            for sub in subs:
+                sub.undeclare()
+    finally:
+        session.close()
+    streams = list(pipe.resolve_streams(config, node).values())
+    return pipeline_profile(streams, device(pipe.namespace, pipe.endpoint, streams, node.has_color))

@@ -1,5 +1,5 @@
-"""The virtual camera as pyrealsense2 shows a device: camera info, one depth sensor with read-only options, the
-active pipeline profile."""
+"""The virtual camera as pyrealsense2 shows a device: camera info, a depth sensor with read-only options (and an "RGB
+Camera" sensor when the node publishes colour), the active pipeline profile."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ DEVICE_NAME = "DDS Virtual Depth Camera"
 PRODUCT_ID = "DD50"  # not a USB product id: the virtual camera's own four hex digits
 PRODUCT_LINE = "DDS"
 SENSOR_NAME = "Stereo Module"  # what a D400's depth sensor reports, so code that looks it up by name finds it
+COLOR_SENSOR_NAME = "RGB Camera"  # a D400's colour sensor (librealsense's examples look for it by this name)
 # The node's CameraInfo has P = [K | 0] (no right camera), so the baseline is not on the wire: librealsense's
 # disparity_transform needs one; this is the Kinect V1's projector-camera baseline, the default sensor's.
 
@@ -24,11 +25,13 @@ def _package_version() -> str:
 
 
 class sensor(Options):  # noqa: N801 - pyrealsense2's spelling
-    """The depth sensor: its stream profiles and read-only options (depth units, baseline)."""
+    """A sensor of the device: the depth sensor (its stream profiles and read-only options: depth units, baseline) or,
+    with ``depth=False``, the colour sensor (no options)."""
 
-    def __init__(self, profiles: list[video_stream_profile]):
-        self._profiles = list(profiles)
-        self._options = {
+    def __init__(self, profiles: list[video_stream_profile], depth: bool = True):
+        self._profiles, self._depth = list(profiles), depth
+        self._name = SENSOR_NAME if depth else COLOR_SENSOR_NAME
+        self._options = {} if not depth else {
             option.depth_units: [DEPTH_SCALE_M, option_range(DEPTH_SCALE_M, DEPTH_SCALE_M, 0.0, DEPTH_SCALE_M), True,
                                  "Number of meters represented by a single depth unit"],
             option.stereo_baseline: [STEREO_BASELINE_MM, option_range(STEREO_BASELINE_MM, STEREO_BASELINE_MM, 0.0,
@@ -39,14 +42,14 @@ class sensor(Options):  # noqa: N801 - pyrealsense2's spelling
         info = check_enum(info, camera_info, "camera_info")
         if info is not camera_info.name:
             raise RuntimeError(f"sensor does not support camera info {info.name}")
-        return SENSOR_NAME
+        return self._name
 
     def supports_camera_info(self, info: camera_info) -> bool:
         return check_enum(info, camera_info, "camera_info") is camera_info.name
 
     @property
     def name(self) -> str:
-        return SENSOR_NAME
+        return self._name
 
     def get_stream_profiles(self) -> list[video_stream_profile]:
         return list(self._profiles)
@@ -56,11 +59,16 @@ class sensor(Options):  # noqa: N801 - pyrealsense2's spelling
         return self.get_stream_profiles()
 
     def get_depth_scale(self) -> float:
-        """Metres per depth unit: 0.001 (16UC1 millimetres)."""
+        """Metres per depth unit: 0.001 (16UC1 millimetres); RuntimeError on the colour sensor."""
+        if not self._depth:
+            raise RuntimeError("the RGB Camera is not a depth sensor")
         return DEPTH_SCALE_M
 
     def is_depth_sensor(self) -> bool:
-        return True
+        return self._depth
+
+    def is_color_sensor(self) -> bool:
+        return not self._depth
 
     def as_depth_sensor(self) -> sensor:
         return self
@@ -70,11 +78,17 @@ depth_sensor = sensor
 
 
 class device:  # noqa: N801
-    """The virtual camera: one node (endpoint and namespace), one depth sensor."""
+    """The virtual camera: one node (endpoint and namespace), a depth sensor and, when the node publishes colour
+    (``color``), an RGB Camera sensor; ``profiles`` go to the sensor of their stream."""
 
-    def __init__(self, namespace: str, endpoint: str = "", profiles: list[video_stream_profile] | None = None):
+    def __init__(self, namespace: str, endpoint: str = "", profiles: list[video_stream_profile] | None = None,
+                 color: bool = False):  # fmt: skip
         self.namespace, self.endpoint = namespace, endpoint
-        self._sensor = sensor(profiles or [])
+        profiles = profiles or []
+        self._sensor = sensor([p for p in profiles if p.stream_type() is not stream.color])
+        self._sensors = [self._sensor]
+        if color or any(p.stream_type() is stream.color for p in profiles):
+            self._sensors.append(sensor([p for p in profiles if p.stream_type() is stream.color], depth=False))
         self._info = {
             camera_info.name: DEVICE_NAME,
             camera_info.serial_number: namespace.strip("/") or "camera",
@@ -96,7 +110,7 @@ class device:  # noqa: N801
         return self._info[info]
 
     def query_sensors(self) -> list[sensor]:
-        return [self._sensor]
+        return list(self._sensors)
 
     @property
     def sensors(self) -> list[sensor]:

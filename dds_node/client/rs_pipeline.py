@@ -1,5 +1,6 @@
 """The client's pipeline and config (pyrealsense2's ``rs.pipeline``, ``rs.config``): a Zenoh peer that connects to
-the node, assembles depth and IR of one stamp into a frameset and hands the newest ones out (``dds_node.client``).
+the node, assembles depth, IR and colour of one stamp into a frameset and hands the newest ones out
+(``dds_node.client``).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from dds_node.client.rs_device import (
     device,
     pipeline_profile,
 )
+from dds_node.client.rs_node import NodeState
 from dds_node.client.rs_types import (
     camera_info,
     check_enum,
@@ -35,8 +37,6 @@ from dds_node.client.rs_types import (
 from dds_node.wire import (
     CAMERA_INFO,
     DEFAULT_ENDPOINT,
-    DIAGNOSTIC_ARRAY,
-    DIAGNOSTICS_TOPIC,
     IMAGE,
     MONO8_ENCODING,
     TOPIC_LAYOUTS,
@@ -50,14 +50,17 @@ from dds_node.wire import (
 )
 
 DEFAULT_TIMEOUT_MS = 5000
-PENDING_STAMPS = 8  # framesets being assembled (depth waiting for its IR) kept at most
-CAMERA_INFOS_KEPT = 8  # recent camera_info messages kept to pair with images by stamp
+PENDING_STAMPS = 8  # framesets being assembled (depth waiting for its IR and colour) kept at most
 IR_INDEX = 1  # the IR stream's index, as a D400's left imager (index 0 in a request means "any")
+COLOR_INDEX = 0  # a D400's colour stream's
 # The formats each stream is offered in; the first is the default. IR y8 is the intensity I (mono16 = I x 1000)
-# scaled to 0..255 for I in 0..1 and clamped.
-STREAM_FORMATS = {stream.depth: (format.z16,), stream.infrared: (format.y16, format.y8)}
+# scaled to 0..255 for I in 0..1 and clamped; colour bgr8 is the rgb8 image with its channels swapped.
+STREAM_FORMATS = {stream.depth: (format.z16,), stream.infrared: (format.y16, format.y8),
+                  stream.color: (format.rgb8, format.bgr8)}  # fmt: skip
 # The realsense layout sends infra1 as mono8: y8 only (its 8 bits cannot give the y16 of I x 1000 back).
-MONO8_FORMATS = {stream.depth: (format.z16,), stream.infrared: (format.y8,)}
+MONO8_FORMATS = {**STREAM_FORMATS, stream.infrared: (format.y8,)}
+OWN_INDEX = {stream.depth: 0, stream.infrared: IR_INDEX, stream.color: COLOR_INDEX}
+ALL_STREAMS = (0, 0, 0, None, 0, "all")  # enable_all_streams' request: a colour stream only if the camera has one
 
 
 def _start_args(args: tuple, timeout_ms: int) -> tuple[Config | None, object, int]:
@@ -130,8 +133,9 @@ class Config:
         self.requests.pop(check_enum(stream_type, stream, "disable_stream"), None)
 
     def enable_all_streams(self) -> None:
+        """Every stream the camera has (colour only when its node publishes it)."""
         for s in STREAM_FORMATS:
-            self.requests.setdefault(s, (0, 0, 0, None, 0))
+            self.requests.setdefault(s, ALL_STREAMS)
 
     def disable_all_streams(self) -> None:
         self.requests.clear()
@@ -176,34 +180,23 @@ class Pipeline:
             raise ValueError(f"topics must be one of {', '.join(TOPIC_LAYOUTS)}, got {topics!r}")
         self.endpoint, self.namespace, self.queue_size = endpoint, namespace, queue_size
         self.layout = layout = TOPIC_LAYOUTS[topics]
-        self._topics = {stream.depth: layout.depth, stream.infrared: layout.ir}
+        self._topics = {stream.depth: layout.depth, stream.infrared: layout.ir, stream.color: layout.color}
         self._formats = MONO8_FORMATS if layout.ir_encoding == MONO8_ENCODING else STREAM_FORMATS
         self._cond = threading.Condition()
         self._session = None
         self._subs: list = []
         self._ready: deque = deque(maxlen=queue_size)
         self._pending: OrderedDict[int, dict] = OrderedDict()
-        self._infos: OrderedDict[int, bytes] = OrderedDict()
+        self._node: NodeState | None = None  # camera_info, /tf_static and rates (rs_node), from start() on
         self._last: SampleInfo | None = None
         self._dropped = 0
         self._restarts = 0
-        self._achieved_fps: float | None = None
         self._streams: dict[stream, video_stream_profile] = {}
         self._device: device | None = None
         self._sink = None  # the callback (or frame_queue) of start(..., callback)
         self._deliverer: threading.Thread | None = None
 
     # ------------------------------------------------------------------------------------------------ callbacks
-    def _on_info(self, sample) -> None:
-        msg_bytes = sample.payload.to_bytes()
-        info = unpack_attachment(_attachment(sample))
-        with self._cond:
-            key = info.stamp_ns if info is not None else 0
-            self._infos[key] = msg_bytes
-            while len(self._infos) > CAMERA_INFOS_KEPT:
-                self._infos.popitem(last=False)
-            self._cond.notify_all()
-
     def _on_image(self, kind: stream, sample) -> None:
         info = unpack_attachment(_attachment(sample))
         if info is None:
@@ -219,21 +212,16 @@ class Pipeline:
                 self._ready.append(entry)  # a full deque drops its oldest: the newest frame wins
                 self._cond.notify_all()
 
-    def _on_diagnostics(self, sample) -> None:
-        msg = deserialize(sample.payload.to_bytes(), DIAGNOSTIC_ARRAY)
-        for status in msg.status:
-            for kv in status.values:
-                if kv.key == "achieved_fps":
-                    self._achieved_fps = float(kv.value)
-
     # ------------------------------------------------------------------------------------------------ public API
     def start(self, *args, timeout_ms: int = DEFAULT_TIMEOUT_MS) -> pipeline_profile:
         """Connect and wait (up to ``timeout_ms``) for the camera's calibration; returns the active profile.
 
         pyrealsense2's overloads: ``start()``, ``start(config)``, ``start(callback)``, ``start(config, callback)``,
-        ``start(queue)``, ``start(config, queue)`` (an ``rs.frame_queue``), and this package's timeout after them
-        (``start(config, 60000)``). With a callback or a queue every frameset goes there, from a thread of the
-        pipeline's own, and ``wait_for_frames`` / ``poll_for_frames`` refuse.
+        ``start(queue)``, ``start(config, queue)`` (an ``rs.frame_queue``, or an ``rs.syncer``), and this package's
+        timeout after them (``start(config, 60000)``). With a callback or a queue every frameset goes there, from a
+        thread of the pipeline's own, and ``wait_for_frames`` / ``poll_for_frames`` refuse. The camera is up once
+        its calibration (depth and, when asked for, colour camera_info), /tf_static and /diagnostics (its rate)
+        have arrived: within a status period of the node's, or a frame.
 
         Raises:
             RuntimeError: if no camera answers in time, if it is already started, or if an enabled stream's index,
@@ -250,18 +238,12 @@ class Pipeline:
         # A Zenoh session still open at interpreter exit keeps the process alive: close it on the way out.
         atexit.register(self.stop)
         ns = self.namespace
-        self._subs = [
-            self._subscribe(resolve_topic(ns, self.layout.depth_info), self._on_info),
-            self._subscribe(DIAGNOSTICS_TOPIC, self._on_diagnostics),
-        ]
-        info = self._wait_camera_info(timeout_ms)
-        if info is None:
-            self.stop()
-            topic = resolve_topic(ns, self.layout.depth_info)
-            raise RuntimeError(f"No device connected: no {topic} from {self.endpoint} within {timeout_ms} ms")
+        self._node = node = NodeState(ns, self.layout)
+        self._subs = [self._subscribe(topic, callback) for topic, callback in node.topics()]
         try:
-            self._streams = self.resolve_streams(config, info)
-            self._device = device(ns, self.endpoint, list(self._streams.values()))
+            node.wait(self.endpoint, timeout_ms, stream.color in _requests(config))
+            self._streams = self.resolve_streams(config, node)
+            self._device = device(ns, self.endpoint, list(self._streams.values()), node.has_color)
         except RuntimeError:
             self.stop()
             raise
@@ -274,18 +256,27 @@ class Pipeline:
             self._deliverer.start()
         return self.get_active_profile()
 
-    def resolve_streams(self, config: Config | None, info) -> dict[stream, video_stream_profile]:
-        """The profiles ``config`` asks for, checked against this camera's CameraInfo ``info`` (what ``start`` and
-        ``config.resolve`` share). RuntimeError "Couldn't resolve requests" when the camera cannot meet them."""
+    def resolve_streams(self, config: Config | None, node: NodeState) -> dict[stream, video_stream_profile]:
+        """The profiles ``config`` asks for, checked against this camera's calibration, tf tree and rate ``node``
+        (what ``start`` and ``config.resolve`` share). RuntimeError "Couldn't resolve requests" when the camera
+        cannot meet them."""
         requests, serial = _requests(config), config.serial if config is not None else None
         own_serial = device(self.namespace).get_info(camera_info.serial_number)
         if serial is not None and serial != own_serial:
             raise RuntimeError(f"Couldn't resolve requests: no device with serial number {serial!r} (this one is "
                                f"{own_serial!r})")  # fmt: skip
-        intr = intrinsics_from_camera_info(info)
+        if stream.color in requests and not node.has_color:
+            if requests[stream.color] != ALL_STREAMS:
+                raise RuntimeError("Couldn't resolve requests: this camera has no color stream (its node publishes "
+                                   "none: the launch file's outputs.color is off)")  # fmt: skip
+            del requests[stream.color]
+        infos = {s: node.newest_info(stream.color if s is stream.color else stream.depth) for s in requests}
+        frames = {stream.depth: infos[stream.depth].header.frame_id, stream.infrared: self.layout.ir_frame,
+                  stream.color: self.layout.color_frame}  # fmt: skip
         out = {}
-        for uid, (s, (index, w, h, fmt, fps)) in enumerate(requests.items()):
-            own_index = IR_INDEX if s is stream.infrared else 0
+        for uid, (s, (index, w, h, fmt, _hint, *_)) in enumerate(requests.items()):
+            intr = intrinsics_from_camera_info(infos[s])
+            own_index = OWN_INDEX[s]
             what = f"{s.name} {index} {w}x{h} {fmt.name if fmt else 'any'}"
             if index not in (0, -1, own_index):
                 raise RuntimeError(f"Couldn't resolve requests: {what}: the {s.name} stream's index is {own_index}")
@@ -296,7 +287,9 @@ class Pipeline:
                 raise RuntimeError(f"Couldn't resolve requests: {what}: {s.name} comes as "
                                    f"{' or '.join(f.name for f in self._formats[s])}")  # fmt: skip
             fmt = self._formats[s][0] if fmt in (None, format.any) else fmt
-            out[s] = video_stream_profile(s, fmt, fps, intr, own_index, uid, info)
+            # The rate is the node's (its launch file's fps), not the request's: a device streams its mode's rate.
+            out[s] = video_stream_profile(s, fmt, node.target_fps, intr, own_index, uid, infos[s], frame_id=frames[s],
+                                          tree=node.tree)  # fmt: skip
         return out
 
     def _subscribe(self, topic: str, callback):
@@ -307,17 +300,7 @@ class Pipeline:
         handler = zenoh.handlers.Callback(callback, indirect=False)
         return self._session.declare_subscriber(topic_key(topic), handler)
 
-    def _wait_camera_info(self, timeout_ms: int):
-        deadline = time.monotonic() + timeout_ms / 1000.0
-        with self._cond:
-            while not self._infos:
-                left = deadline - time.monotonic()
-                if left <= 0 or not self._cond.wait(left):
-                    if not self._infos:
-                        return None
-            return deserialize(next(reversed(self._infos.values())), CAMERA_INFO)
-
-    def _take(self) -> tuple[dict, int, bytes | None]:
+    def _take(self) -> tuple[dict, int, dict]:
         """Pop the oldest ready frameset and account for what was dropped before it (call with the lock held)."""
         entry = self._ready.popleft()
         info: SampleInfo = entry["info"]
@@ -329,21 +312,27 @@ class Pipeline:
             self._restarts += 1  # a new node run: its numbers start again, nothing was dropped
         self._dropped += dropped
         self._last = info
-        return entry, dropped, self._infos.get(info.stamp_ns)
+        with self._node.cond:  # the camera_info sent with this frame (its stamp's)
+            cams = {s: self._node.info_at(s, info.stamp_ns) for s in (stream.depth, stream.color)}
+        return entry, dropped, cams
 
-    def _decode(self, entry: dict, dropped: int, cam_bytes: bytes | None) -> composite_frame:
+    def _decode(self, entry: dict, dropped: int, cam_bytes: dict) -> composite_frame:
         """Deserialise a frameset (outside the lock, so the Zenoh callbacks never wait on it)."""
         info: SampleInfo = entry["info"]
-        cam = deserialize(cam_bytes, CAMERA_INFO) if cam_bytes is not None else None
+        cams = {s: None if b is None else deserialize(b, CAMERA_INFO) for s, b in cam_bytes.items()}
         md = {frame_metadata_value.time_of_arrival: int(entry["arrival_ms"])}
         frames = []
         for s, profile in self._streams.items():
             data = image_to_array(deserialize(entry[s], IMAGE))
+            cam = cams[stream.color if s is stream.color else stream.depth] or profile.camera_info
             if s is stream.depth:
-                frames.append(depth_frame(data, info, profile, cam or profile.camera_info, None, md))
-            else:
-                data = ir_to_y8(data) if profile.format() is format.y8 and data.dtype == np.uint16 else data
-                frames.append(video_frame(data, info, profile, cam or profile.camera_info, None, md))
+                frames.append(depth_frame(data, info, profile, cam, None, md))
+                continue
+            if profile.format() is format.y8 and data.dtype == np.uint16:
+                data = ir_to_y8(data)
+            elif profile.format() is format.bgr8:
+                data = np.ascontiguousarray(data[..., ::-1])  # the node sends rgb8
+            frames.append(video_frame(data, info, profile, cam, None, md))
         return composite_frame(frames, dropped)
 
     def _deliver(self) -> None:
@@ -414,8 +403,9 @@ class Pipeline:
         return self._restarts
 
     def get_achieved_fps(self) -> float | None:
-        """The node's own measurement of its frame rate (from /diagnostics), None until the first report."""
-        return self._achieved_fps
+        """The node's own measurement of its frame rate (from /diagnostics), None until the first report; the rate
+        it is configured for is the profiles' ``fps()``."""
+        return None if self._node is None else self._node.achieved_fps
 
     def get_active_profile(self) -> pipeline_profile:
         if self._session is None or self._device is None:

@@ -5,13 +5,16 @@ With a RealSense it runs as it stands after three changes: ``import pyrealsense2
 ``rs.context()`` and ``rs.pipeline()`` instead of ``rs.context(ENDPOINT)`` and ``rs.pipeline(endpoint=ENDPOINT)``.
 Everything else is pyrealsense2's API.
 
-Usage: python tests/node/rs_script.py ENDPOINT WALL_M. Prints one JSON line with what it measured; exits non-zero on any
-failed check.
+Usage: python tests/node/rs_script.py ENDPOINT WALL_M [color OUT.npz]. Prints one JSON line with what it measured;
+exits non-zero on any failed check. With ``color`` it runs librealsense's colour examples instead, shape for shape
+(wrappers/python/examples/opencv_viewer_example.py, then align-depth2color.py, without the windows), and saves the
+aligned depth with its stamp and the depth-to-colour extrinsics to OUT.npz.
 """
 
 import json
 import sys
 
+import cv2
 import numpy as np
 
 import dds_node.client as rs  # with a RealSense: import pyrealsense2 as rs
@@ -191,5 +194,111 @@ def main() -> dict:
             "colored_max": int(colored.max())}  # fmt: skip
 
 
+def opencv_viewer() -> dict:
+    # ---- opencv_viewer_example.py: configure depth and color streams
+    pipeline = rs.pipeline(endpoint=ENDPOINT)  # with a RealSense: rs.pipeline()
+    config = rs.config()
+
+    # Get device product line for setting a supporting resolution
+    pipeline_wrapper = rs.pipeline_wrapper(pipeline)
+    pipeline_profile = config.resolve(pipeline_wrapper)
+    device = pipeline_profile.get_device()
+    device_product_line = str(device.get_info(rs.camera_info.product_line))
+
+    found_rgb = False
+    for s in device.sensors:
+        if s.get_info(rs.camera_info.name) == "RGB Camera":
+            found_rgb = True
+            break
+    if not found_rgb:
+        raise SystemExit("The connected device does not support RGB stream")
+
+    config.enable_stream(rs.stream.depth, 0, 0, rs.format.z16, 30)  # the example's 640 x 480: 0 x 0 is any size
+    if device_product_line == "L500":
+        config.enable_stream(rs.stream.color, 960, 540, rs.format.bgr8, 30)
+    else:
+        config.enable_stream(rs.stream.color, 0, 0, rs.format.bgr8, 30)
+    pipeline.start(config)
+    try:
+        for _ in range(3):
+            # Wait for a coherent pair of frames: depth and color
+            frames = pipeline.wait_for_frames()
+            depth_frame = frames.get_depth_frame()
+            color_frame = frames.get_color_frame()
+            if not depth_frame or not color_frame:
+                continue
+            # Convert images to numpy arrays
+            depth_image = np.asanyarray(depth_frame.get_data())
+            color_image = np.asanyarray(color_frame.get_data())
+            # Apply colormap on depth image (image must be converted to 8-bit per pixel first)
+            depth_colormap = cv2.applyColorMap(cv2.convertScaleAbs(depth_image, alpha=0.03), cv2.COLORMAP_JET)
+            depth_colormap_dim = depth_colormap.shape
+            color_colormap_dim = color_image.shape
+            # If depth and color resolutions are different, resize color image to match depth image for display
+            if depth_colormap_dim != color_colormap_dim:
+                resized_color_image = cv2.resize(color_image, dsize=(depth_colormap_dim[1], depth_colormap_dim[0]),
+                                                 interpolation=cv2.INTER_AREA)  # fmt: skip
+                images = np.hstack((resized_color_image, depth_colormap))
+            else:
+                images = np.hstack((color_image, depth_colormap))
+    finally:
+        pipeline.stop()
+    return {"viewer": list(images.shape), "viewer_color": list(color_image.shape), "product_line": device_product_line}
+
+
+def align_depth2color(out_path: str) -> dict:
+    # ---- align-depth2color.py
+    pipeline = rs.pipeline(endpoint=ENDPOINT)  # with a RealSense: rs.pipeline()
+    config = rs.config()
+    config.enable_stream(rs.stream.depth, 0, 0, rs.format.z16, 30)
+    config.enable_stream(rs.stream.color, 0, 0, rs.format.bgr8, 30)
+    profile = pipeline.start(config)
+
+    # Getting the depth sensor's depth scale
+    depth_sensor = profile.get_device().first_depth_sensor()
+    depth_scale = depth_sensor.get_depth_scale()
+
+    # We will be removing the background of objects more than clipping_distance_in_meters meters away
+    clipping_distance_in_meters = 1  # 1 meter
+    clipping_distance = clipping_distance_in_meters / depth_scale
+
+    # Create an align object: the "align_to" is the stream type to which we plan to align depth frames.
+    align_to = rs.stream.color
+    align = rs.align(align_to)
+    depth_profile = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+    color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
+    extrinsics = depth_profile.get_extrinsics_to(color_profile)
+    try:
+        for _ in range(3):
+            # Get frameset of color and depth
+            frames = pipeline.wait_for_frames()
+            # Align the depth frame to color frame
+            aligned_frames = align.process(frames)
+            # Get aligned frames
+            aligned_depth_frame = aligned_frames.get_depth_frame()
+            color_frame = aligned_frames.get_color_frame()
+            # Validate that both frames are valid
+            if not aligned_depth_frame or not color_frame:
+                continue
+            depth_image = np.asanyarray(aligned_depth_frame.get_data())
+            color_image = np.asanyarray(color_frame.get_data())
+            # Remove background - Set pixels further than clipping_distance to grey
+            grey_color = 153
+            depth_image_3d = np.dstack((depth_image, depth_image, depth_image))
+            bg_removed = np.where((depth_image_3d > clipping_distance) | (depth_image_3d <= 0), grey_color, color_image)
+            # Render images
+            depth_colormap = cv2.applyColorMap(cv2.convertScaleAbs(depth_image, None, 0.5, 0), cv2.COLORMAP_JET)
+            images = np.hstack((bg_removed, depth_colormap))
+    finally:
+        pipeline.stop()
+    np.savez(out_path, aligned=depth_image, stamp_ns=aligned_depth_frame.get_stamp_ns(), color=color_image,
+             rotation=np.array(extrinsics.rotation), translation=np.array(extrinsics.translation),
+             fps=depth_profile.fps())  # fmt: skip
+    return {"aligned": list(depth_image.shape), "images": list(images.shape), "color_fps": color_profile.fps()}
+
+
 if __name__ == "__main__":
-    print(json.dumps(main()))
+    if len(sys.argv) > 3 and sys.argv[3] == "color":
+        print(json.dumps({**opencv_viewer(), **align_depth2color(sys.argv[4])}))
+    else:
+        print(json.dumps(main()))

@@ -138,12 +138,36 @@ def test_the_launch_key_table_lists_every_key_of_the_shipped_launch_files():
         ({"outputs": {"ros2": {"domain_id": 233}}}, "outputs.ros2.domain_id: must be <= 232"),
         ({"outputs": {"ros2": {"multicast": True}}}, "outputs.ros2.multicast: unknown key"),
         ({"outputs": {"world_z_up": "yes"}}, "outputs.world_z_up: expected"),
+        ({"outputs": {"color": "yes"}}, "outputs.color: expected"),
     ],
 )
 def test_bad_launch_files_name_the_file_and_field(tmp_path, changes, needle):
     with pytest.raises(ConfigError, match=re.escape(needle)) as info:
         load_launch(write_launch(tmp_path, **changes))
-    assert str(info.value).startswith(f"{tmp_path / 'launch.yaml'}: ")
+    assert str(info.value).startswith(f"{tmp_path / 'launch.yaml'}: ") and "\n" not in str(info.value)
+
+
+def test_outputs_color_renders_the_sensors_colour_camera_also_for_a_model(tmp_path):
+    """The colour camera is drawn only when the launch file asks: ``outputs.color`` switches the sensor's (the
+    model's, with ``model:``) colour camera on, its calibration unchanged; the demo launch file has it on."""
+    import torch
+
+    from dds_model.config import load_sensor
+    from dds_model.data.checkpoint import save_checkpoint
+    from dds_model.sim.pipeline import DDSPipeline
+    from dds_node.backend import make_renderer
+
+    assert not load_launch(write_launch(tmp_path)).sensor.color.enabled
+    on = load_launch(write_launch(tmp_path, outputs={"color": True}))
+    assert on.outputs.color and on.sensor.color.enabled
+    assert on.sensor.color.fx_px == load_sensor(KINECT).color.fx_px
+    assert load_launch(ROOT / "launch" / "kinect_v1_demo.yaml").sensor.color.enabled
+    with torch.no_grad():
+        ckpt = save_checkpoint(tmp_path / "model.pt", DDSPipeline(load_sensor(KINECT)), {"kind": "dds-train-1"})
+    cfg = load_launch(write_launch(tmp_path, sensor=None, model=str(ckpt), outputs={"color": True}))
+    assert cfg.model is not None and cfg.sensor.color.enabled and not cfg.model.sensor.color.enabled
+    renderer = make_renderer(cfg.backend, cfg.sensor, cfg.scene, cfg.seed, cfg.source, cfg.model)
+    assert renderer.color is not None and renderer.pipeline is cfg.model.pipeline
 
 
 def test_remote_endpoint_needs_allow_remote(tmp_path):

@@ -54,10 +54,14 @@ def test_image_to_array_reads_big_endian_and_rejects_other_encodings():
     big = m._T[w.IMAGE](header=msg.header, height=4, width=6, encoding="16UC1", is_bigendian=1, step=12,
                         data=np.ascontiguousarray(d, dtype=">u2").view(np.uint8).reshape(-1))  # fmt: skip
     assert np.array_equal(w.image_to_array(big), d)
-    rgb = m._T[w.IMAGE](header=msg.header, height=4, width=6, encoding="rgb8", is_bigendian=0, step=18,
+    bgr = m._T[w.IMAGE](header=msg.header, height=4, width=6, encoding="bgr8", is_bigendian=0, step=18,
                         data=np.zeros(72, np.uint8))  # fmt: skip
     with pytest.raises(ValueError, match="encoding"):
-        w.image_to_array(rgb)
+        w.image_to_array(bgr)
+    short_rgb = m._T[w.IMAGE](header=msg.header, height=4, width=6, encoding="rgb8", is_bigendian=0, step=12,
+                              data=np.zeros(48, np.uint8))  # fmt: skip
+    with pytest.raises(ValueError, match="step 12"):
+        w.image_to_array(short_rgb)
     bad_step = m._T[w.IMAGE](header=msg.header, height=4, width=6, encoding="16UC1", is_bigendian=0, step=10,
                              data=msg.data)  # fmt: skip
     with pytest.raises(ValueError, match="step"):
@@ -189,6 +193,91 @@ def test_the_realsense_layout_has_realsense2_cameras_names_mono8_infra1_and_its_
     assert frames == {("camera_link", "camera_depth_frame"), ("camera_depth_frame", "camera_depth_optical_frame"),
                       ("camera_link", "camera_infra1_frame"),
                       ("camera_infra1_frame", "camera_infra1_optical_frame")}  # fmt: skip
+
+
+def color_sensor(sensor, rpy=(0.0, 0.0, 0.0)):
+    import dataclasses
+
+    return sensor.replace(color=dataclasses.replace(sensor.color, enabled=True, rotation_rpy_deg=rpy))
+
+
+def test_rgb_image_is_rgb8_with_three_bytes_a_pixel():
+    rgb = np.zeros((3, 5, 3), np.uint8)
+    rgb[0, 0] = (255, 0, 0)
+    rgb[2, 4] = (1, 2, 3)
+    back = round_trip(m.rgb_image(rgb, STAMP, "camera_rgb_optical_frame"), w.IMAGE)
+    assert (back.encoding, back.step, back.height, back.width) == ("rgb8", 15, 3, 5)
+    assert bytes(back.data[:3]) == b"\xff\x00\x00" and bytes(back.data[-3:]) == b"\x01\x02\x03"  # R G B, row-major
+    assert np.array_equal(w.image_to_array(back), rgb)
+    with pytest.raises(ValueError, match="uint8"):
+        m.rgb_image(np.zeros((3, 5), np.uint8), 0, "f")
+
+
+@pytest.mark.parametrize(("profile", "names"), [
+    ("openni", ["rgb/camera_info", "rgb/image_raw", "depth_registered/camera_info", "depth_registered/image_raw",
+                "camera_rgb_optical_frame"]),
+    ("realsense", ["camera/color/camera_info", "camera/color/image_raw", "camera/aligned_depth_to_color/camera_info",
+                   "camera/aligned_depth_to_color/image_raw", "camera_color_optical_frame"]),
+])  # fmt: skip
+def test_colour_and_registered_depth_follow_the_cameras_calibration_in_its_frame(sensor, profile, names):
+    """openni_launch's and realsense2_camera's names; camera_info before each image; the colour camera's own K."""
+    s = color_sensor(sensor)
+    c = s.color
+    d = depth_ramp()
+    rgb = np.full((c.height_px, c.width_px, 3), 7, np.uint8)
+    registered = np.full((c.height_px, c.width_px), 1234, np.uint16)
+    layout = w.TOPIC_LAYOUTS[profile]
+    out = m.frame_messages(d, None, s, STAMP, "/cam", layout=layout, rgb=rgb, registered_mm=registered)
+    assert [o.topic for o in out[2:]] == [f"/cam/{n}" for n in names[:4]]
+    info = w.deserialize(out[2].data, w.CAMERA_INFO)
+    assert info.header.frame_id == names[4] and (info.width, info.height) == (c.width_px, c.height_px)
+    assert list(info.k) == [c.fx_px, 0.0, c.cx_px, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 1.0]
+    assert list(info.p) == [c.fx_px, 0.0, c.cx_px, 0.0, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 0.0, 1.0, 0.0]
+    assert info.distortion_model == "plumb_bob" and not any(info.d)
+    assert out[4].data == out[2].data  # the registered depth's calibration is the colour camera's
+    color_img, reg_img = w.deserialize(out[3].data, w.IMAGE), w.deserialize(out[5].data, w.IMAGE)
+    assert (color_img.encoding, reg_img.encoding) == ("rgb8", "16UC1")
+    assert color_img.header.frame_id == reg_img.header.frame_id == names[4]
+    assert np.array_equal(w.image_to_array(reg_img), registered) and np.array_equal(w.image_to_array(color_img), rgb)
+    assert all(m.stamp_to_ns(w.deserialize(o.data, o.typename).header.stamp) == STAMP for o in out)
+
+
+def chain_pose(tf_msg, frame: str, root: str = "camera_link"):
+    """(R, t) of ``frame`` in ``root``, composed from the message's links by hand."""
+    links = {x.child_frame_id: x for x in tf_msg.transforms}
+    r, t = np.eye(3), np.zeros(3)
+    while frame != root:
+        x = links[frame]
+        q, v = x.transform.rotation, x.transform.translation
+        rq = quaternion_xyzw_to_matrix([q.x, q.y, q.z, q.w])
+        r, t = rq @ r, rq @ t + np.array([v.x, v.y, v.z])
+        frame = x.header.frame_id
+    return r, t
+
+
+@pytest.mark.parametrize("rpy", [(0.0, 0.0, 0.0), (1.5, -2.0, 3.0)])
+def test_tf_static_places_the_colour_camera_at_its_extrinsics(sensor, rpy):
+    """camera_link -> camera_color_frame -> camera_color_optical_frame (realsense2_camera's): a point p in the colour
+    optical frame is, in camera_link, O (R p + t), O the optical axes in camera_link's (x forward, y left, z up)."""
+    s = color_sensor(sensor, rpy)
+    layout = w.TOPIC_LAYOUTS["realsense"]
+    msg = m.tf_static(STAMP, True, layout, s.color)
+    frames = {(x.header.frame_id, x.child_frame_id) for x in msg.transforms}
+    assert {("camera_link", "camera_color_frame"), ("camera_color_frame", "camera_color_optical_frame")} <= frames
+    optical_in_link = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # optical x = -y_link ...
+    r_c, t_c = rpy_deg_to_matrix(rpy), np.array(s.color.translation_m)
+    r, t = chain_pose(msg, "camera_color_optical_frame")
+    for p in (np.zeros(3), np.array([0.1, -0.2, 1.5])):
+        assert np.allclose(r @ p + t, optical_in_link @ (r_c @ p + t_c), atol=1e-12)
+    # realsense2_camera's body frame: its translation is the extrinsics' in link axes, its axes the link's turned by
+    # the colour camera's rotation (no rotation: camera_link's own); the body -> optical link is the fixed one.
+    body = next(x for x in msg.transforms if x.child_frame_id == "camera_color_frame").transform
+    assert np.allclose([body.translation.x, body.translation.y, body.translation.z], [0.0, -0.02503, 0.0])
+    if not any(rpy):
+        assert (body.rotation.x, body.rotation.y, body.rotation.z, body.rotation.w) == (0.0, 0.0, 0.0, 1.0)
+    optical = next(x for x in msg.transforms if x.child_frame_id == "camera_color_optical_frame").transform.rotation
+    assert (optical.x, optical.y, optical.z, optical.w) == m.LINK_TO_OPTICAL_XYZW
+    assert not any("color" in x.child_frame_id for x in m.tf_static(STAMP, True, layout).transforms)  # colour off
 
 
 def test_schema_text_is_the_ros2msg_definition_with_dependencies():
