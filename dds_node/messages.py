@@ -111,8 +111,8 @@ def ir_image(ir: np.ndarray, stamp_ns: int, frame_id: str = DEPTH_FRAME_ID):
 
 
 def ir_image_mono8(ir: np.ndarray, stamp_ns: int, frame_id: str):
-    """sensor_msgs/Image ``mono8`` from the IR image (H, W) float intensity: round(I x 255), clamped (the client's
-    y8 of the mono16 image, byte for byte)."""
+    """sensor_msgs/Image ``mono8`` from the IR image (H, W) float intensity: ``wire.ir_to_y8`` of its mono16 (the
+    device's 10-bit counts / 4, clamped; the client's y8 of the mono16 image, byte for byte)."""
     image = ir_to_y8(ir_to_u16(np.asarray(ir, dtype=np.float32)))
     h, w = image.shape
     return _T[IMAGE](header=header(stamp_ns, frame_id), height=h, width=w, encoding=MONO8_ENCODING, is_bigendian=0,

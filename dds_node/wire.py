@@ -33,7 +33,7 @@ DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
 DEPTH_ENCODING = "16UC1"  # REP 118: uint16 millimetres, 0 = invalid
 IR_ENCODING = "mono16"  # IR as uint16 round(I * IR_PNG_SCALE), the capture folder's IR format
-MONO8_ENCODING = "mono8"  # IR as uint8 round(I * 255) (the realsense layout's infra1)
+MONO8_ENCODING = "mono8"  # IR as uint8 round(I * Y8_PER_INTENSITY), clamped (the realsense layout's infra1)
 COLOR_ENCODING = "rgb8"  # the colour camera: 3 bytes a pixel, R G B
 BYTES_PER_U16 = 2
 BYTES_PER_RGB = 3
@@ -45,14 +45,20 @@ IR_CAMERA_INFO_TOPIC = "ir/camera_info"  # image_pipeline expects one camera_inf
 POINTS_TOPIC = "depth/points"
 
 Y8_MAX = 255
+# The 8-bit IR image is what the Kinect's own 8-bit view of its IR camera shows: its 10-bit counts / 4, at the shipped
+# preset's exposure (ir_noise.counts_per_unit 8000: I x 8000 counts, / 4 = I x 2000), clamped. The brightest spots
+# saturate as on the device (5 % of the tabletop frame's pixels; its mean is 48 of 255, its median, between the
+# spots, 8). round(I x 255) left that frame at a mean of 7: nearly black.
+Y8_PER_INTENSITY = 2000.0
 
 
 def ir_to_y8(ir_u16: np.ndarray) -> np.ndarray:
-    """IR mono16 (round(I x IR_PNG_SCALE)) to 8 bits: round(I x 255), clamped to 0..255 (the client's y8 and the
-    ``realsense`` layout's mono8 infra1 image are the same bytes)."""
+    """IR mono16 (round(I x IR_PNG_SCALE)) to 8 bits: round(I x Y8_PER_INTENSITY), clamped to 0..255 (the client's
+    y8 and the ``realsense`` layout's mono8 infra1 image are the same bytes)."""
     from dds_model.base.conventions import IR_PNG_SCALE
 
-    return np.clip(np.rint(ir_u16.astype(np.float32) * (Y8_MAX / IR_PNG_SCALE)), 0, Y8_MAX).astype(np.uint8)
+    scale = Y8_PER_INTENSITY / IR_PNG_SCALE
+    return np.clip(np.rint(ir_u16.astype(np.float32) * scale), 0, Y8_MAX).astype(np.uint8)
 
 
 @dataclass(frozen=True)
@@ -65,7 +71,7 @@ class TopicLayout:
     ir: str
     ir_info: str
     points: str
-    ir_encoding: str  # mono16 (round(I x 1000), the capture folder's IR) or mono8 (round(I x 255))
+    ir_encoding: str  # mono16 (round(I x 1000), the capture folder's IR) or mono8 (``ir_to_y8``)
     ir_frame: str  # the IR image's frame_id
     color: str  # the colour image (rgb8)
     color_info: str

@@ -175,7 +175,7 @@ def test_frame_messages_order_topics_and_shared_stamp(sensor):
 
 def test_the_realsense_layout_has_realsense2_cameras_names_mono8_infra1_and_its_frames(sensor):
     d = depth_ramp()
-    ir = np.linspace(0.0, 1.2, d.size, dtype=np.float32).reshape(d.shape)  # past 1: clamped at 255
+    ir = np.linspace(0.0, 0.2, d.size, dtype=np.float32).reshape(d.shape)  # past 0.1275: clamped at 255
     layout = w.TOPIC_LAYOUTS["realsense"]
     out = m.frame_messages(d, ir, sensor, STAMP, "/camera", pointcloud=True, layout=layout)
     assert [o.topic for o in out] == ["/camera/camera/depth/camera_info", "/camera/camera/depth/image_rect_raw",
@@ -183,9 +183,11 @@ def test_the_realsense_layout_has_realsense2_cameras_names_mono8_infra1_and_its_
                                       "/camera/camera/depth/color/points"]  # fmt: skip
     img = w.deserialize(out[3].data, w.IMAGE)
     assert (img.encoding, img.step, img.header.frame_id) == ("mono8", d.shape[1], "camera_infra1_optical_frame")
-    # round(I x 255) of the mono16 image's round(I x 1000): what the openni layout's client y8 gives.
-    want = np.clip(np.rint(np.rint(ir.astype(np.float64) * IR_PNG_SCALE) * 255.0 / IR_PNG_SCALE), 0, 255)
+    # The Kinect's 10-bit counts / 4 at the shipped preset's 8000 counts per unit, round(I x 2000), of the mono16
+    # image's round(I x 1000): what the openni layout's client y8 gives.
+    want = np.clip(np.rint(np.rint(ir.astype(np.float64) * IR_PNG_SCALE) * 8000 / 4 / IR_PNG_SCALE), 0, 255)
     assert np.array_equal(w.image_to_array(img), want.astype(np.uint8))
+    assert 0 < (want == 255).mean() < 0.5  # the bright end saturates, as the device's spots do
     info = w.deserialize(out[2].data, w.CAMERA_INFO)
     assert info.header.frame_id == "camera_infra1_optical_frame" and list(info.k) == list(
         w.deserialize(out[0].data, w.CAMERA_INFO).k)  # fmt: skip
