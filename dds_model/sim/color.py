@@ -27,9 +27,10 @@ from dds_model.sim.scene import FaceColors, MitsubaScene, face_colors
 SHADOW_OFFSET_M = 1e-4  # a shadow ray starts this far towards the light, off the surface it leaves
 U8_MAX = 255
 # Neighbouring depth pixels at slightly different depths shift by different parallaxes, leaving slivers between their
-# footprints (f_c t (1/z1 - 1/z2): 0.04 px for one 1/8 px lattice step at 1.5 m); each footprint grows by this much so
-# that only a depth step of about 4 cm at 1.5 m (f_c t / z^2 x 0.25 px) or more leaves an occlusion hole.
-FOOTPRINT_MARGIN_PX = 0.25
+# footprints (f_c t (1/z1 - 1/z2): 0.0375 px for one 1/8 px step of the Kinect's lattice, at any depth); each footprint
+# grows by this much, so that a jump of up to two or three lattice steps (noise) leaves no crack and a depth step of
+# about 1.7 cm at 1.5 m (0.1 px z^2 / (f_c t)) or more leaves an occlusion hole.
+FOOTPRINT_MARGIN_PX = 0.1
 
 
 def color_pose(color: ColorConfig, rotation: np.ndarray, translation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -119,13 +120,13 @@ class ColorCamera:
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         self.normals = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)).astype(np.float32)
         rays = color_rays(color)
-        self.rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        self.rays = (rays / np.linalg.norm(rays, axis=1, keepdims=True)).astype(np.float32)
         self.lighting = ms.config.lighting
 
     def render(self, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB seen from the colour camera of an IR camera at this pose (optical frame to world)."""
         r, t = color_pose(self.color, rotation, translation)
-        d = (self.rays @ r.T).astype(np.float32)  # unit directions, world frame
+        d = self.rays @ r.T.astype(np.float32)  # unit directions, world frame
         light = None if self.lighting.light_position_m is None else np.asarray(self.lighting.light_position_m)
         dist, face, bary, valid, lit = _trace(self.ms, t, d, light)
         face = np.where(valid, face, 0)
@@ -138,11 +139,12 @@ class ColorCamera:
             to_l /= np.maximum(np.linalg.norm(to_l, axis=1, keepdims=True), np.float32(1e-12))
             # n turned towards the camera (against d), then Lambert's cosine where the light is seen.
             diffuse = np.maximum(-np.sign(cos_view) * np.einsum("ij,ij->i", n, to_l), 0.0) * lit
-        a = self.lighting.ambient
-        rgb = albedo_at(self.colors, face, bary) * (a + (1.0 - a) * diffuse * valid)[:, None]
-        rgb[~valid] = 0.0
-        image = np.rint(np.clip(rgb, 0.0, 1.0) * U8_MAX).astype(np.uint8)
-        return image.reshape(self.color.height_px, self.color.width_px, 3)
+        a = np.float32(self.lighting.ambient)
+        shade = np.where(valid, (a + (1 - a) * diffuse) * np.float32(U8_MAX), np.float32(0.0))  # black: no hit
+        rgb = albedo_at(self.colors, face, bary) * shade[:, None]
+        np.clip(rgb, 0.0, U8_MAX, out=rgb)
+        rgb += 0.5  # then truncation rounds (the values are >= 0)
+        return rgb.astype(np.uint8).reshape(self.color.height_px, self.color.width_px, 3)
 
 
 def _to_color(u, v, z, fx, fy, cx, cy, color: ColorConfig, r_c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -178,23 +180,24 @@ def register_depth(depth_mm: np.ndarray, fx: float, fy: float, cx: float, cy: fl
     xs, ys, zs = zip(*(_to_color(u + a, v + b, z, fx, fy, cx, cy, color, r_c) for a, b in corners), strict=True)
     front = np.logical_and.reduce([zc > 0 for zc in zs])
     m = FOOTPRINT_MARGIN_PX
-    x0 = np.ceil(np.minimum.reduce(xs)[front] - m).astype(np.int64)
-    x1 = np.floor(np.maximum.reduce(xs)[front] + m).astype(np.int64)
-    y0 = np.ceil(np.minimum.reduce(ys)[front] - m).astype(np.int64)
-    y1 = np.floor(np.maximum.reduce(ys)[front] + m).astype(np.int64)
+    w_c, h_c = color.width_px, color.height_px
+    # The colour pixels each footprint covers, clipped to the image: columns x0 .. x0 + nx - 1, rows y0 .. y0 + ny - 1.
+    x0 = np.maximum(np.ceil(np.minimum.reduce(xs)[front] - m), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(np.maximum.reduce(xs)[front] + m), w_c - 1).astype(np.int64)
+    y0 = np.maximum(np.ceil(np.minimum.reduce(ys)[front] - m), 0).astype(np.int64)
+    y1 = np.minimum(np.floor(np.maximum.reduce(ys)[front] + m), h_c - 1).astype(np.int64)
     values = values[front]
-    span_x = int(np.clip(x1 - x0 + 1, 0, color.width_px).max(initial=0))
-    span_y = int(np.clip(y1 - y0 + 1, 0, color.height_px).max(initial=0))
+    nx, ny = np.maximum(x1 - x0 + 1, 0), np.maximum(y1 - y0 + 1, 0)
+    start = y0 * w_c + x0
     targets, depths = [], []
-    for dy in range(span_y):
-        for dx in range(span_x):
-            col, row = x0 + dx, y0 + dy
-            at = (col <= x1) & (row <= y1) & (col >= 0) & (col < color.width_px) & (row >= 0) & (row < color.height_px)
-            targets.append(row[at] * color.width_px + col[at])
+    for dy in range(int(ny.max(initial=0))):
+        for dx in range(int(nx.max(initial=0))):
+            at = np.flatnonzero((nx > dx) & (ny > dy))  # most footprints cover one pixel: later passes are small
+            targets.append(start[at] + (dy * w_c + dx))
             depths.append(values[at])
     idx, val = np.concatenate(targets or [np.zeros(0, np.int64)]), np.concatenate(depths or [np.zeros(0, np.int64)])
     empty = np.iinfo(np.uint16).max + 1
-    out = np.full(color.height_px * color.width_px, empty, dtype=np.int64)
+    out = np.full(h_c * w_c, empty, dtype=np.int64)
     # The nearest depth per colour pixel: assign, then again wherever a nearer one lost (a repeated index keeps one
     # of its writes), until none did: a few passes, where np.minimum.at takes several times as long.
     todo = np.ones(len(idx), dtype=bool)
@@ -202,4 +205,4 @@ def register_depth(depth_mm: np.ndarray, fx: float, fy: float, cx: float, cy: fl
         out[idx[todo]] = val[todo]
         todo = val < out[idx]
     out[out == empty] = 0
-    return out.reshape(color.height_px, color.width_px).astype(np.uint16)
+    return out.reshape(h_c, w_c).astype(np.uint16)
