@@ -17,7 +17,6 @@ outputs:
 
 from __future__ import annotations
 
-import dataclasses
 import ipaddress
 import re
 from dataclasses import dataclass
@@ -366,7 +365,7 @@ def parse_launch(data, source: Path | str, base_dir: Path | None = None) -> Laun
     else:
         sensor = model.sensor if sensor_path is None else check_sensor_agrees(model, sensor_path)
     if outputs.color:  # the renderer draws the colour camera only when the sensor says so
-        sensor = sensor.replace(color=dataclasses.replace(sensor.color, enabled=True))
+        sensor = sensor.with_color()
     scene = load_scene(scene_path)
     if outputs.mcap.enabled:  # the recording never replaces a file the node reads
         poses = trajectory.path if isinstance(trajectory, PosesFileTrajectory) else None

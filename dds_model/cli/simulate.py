@@ -48,9 +48,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         sensor = load_sensor(args.sensor)
     if args.color:
-        import dataclasses
-
-        sensor = sensor.replace(color=dataclasses.replace(sensor.color, enabled=True))
+        sensor = sensor.with_color()
     inputs = read_files(args.sensor, args.model, sensor, scene)
     check_outputs([args.out], inputs, overwrite=args.overwrite, folder=True, owned=CAPTURE_ENTRIES)
     # Build the Mitsuba scene (validates meshes) and the model's renderer before creating anything on disk.

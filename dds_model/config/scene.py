@@ -102,6 +102,16 @@ def object_name_problem(name: str) -> str | None:
     )
 
 
+def _existing_file(f: Fields, key: str, value: str, base_dir: Path, what: str) -> str:
+    """``value`` (relative to ``base_dir`` unless absolute) resolved, when it is a file; else the error of ``key``.
+    The same words whatever the reason: a scene file must not tell whether some path exists."""
+    p = Path(value)
+    p = p if p.is_absolute() else base_dir / p
+    if not p.is_file():
+        raise f.error(key, f"cannot read {what} {p.resolve()} (no such file, or not a file)")
+    return str(p.resolve())
+
+
 def _parse_object(f: Fields, i: int, seen: dict[str, int], base_dir: Path) -> SceneObject:
     name = read_field(f, SceneObject, "name", f"object_{i}")
     if (problem := object_name_problem(name)) is not None:
@@ -117,12 +127,7 @@ def _parse_object(f: Fields, i: int, seen: dict[str, int], base_dir: Path) -> Sc
         prim = read_field(f, SceneObject, "primitive")
         size = f.vector("size", PRIMITIVE_SIZE_LEN[prim], positive=True, bound=MAX_EXTENT_M)
     else:
-        p = Path(read_field(f, SceneObject, "mesh"))
-        p = p if p.is_absolute() else base_dir / p
-        if not p.is_file():
-            # The same words whatever the reason: a scene file must not tell whether some path exists.
-            raise f.error("mesh", f"cannot read mesh {p.resolve()} (no such file, or not a file)")
-        mesh = str(p.resolve())
+        mesh = _existing_file(f, "mesh", read_field(f, SceneObject, "mesh"), base_dir, "mesh")
         scale = read_field(f, SceneObject, "scale")
     pf = f.sub("pose", required=False)
     pose = Pose() if pf is None else read_section(Pose, pf)
@@ -134,11 +139,7 @@ def _parse_object(f: Fields, i: int, seen: dict[str, int], base_dir: Path) -> Sc
             if any(c < 0.0 or c > 1.0 for c in color):
                 raise mf.error("color", f"each of r, g, b must be in 0..1, got {list(color)}")
         if mf.has("texture"):
-            t = Path(mf.string("texture"))
-            t = t if t.is_absolute() else base_dir / t
-            if not t.is_file():
-                raise mf.error("texture", f"cannot read texture {t.resolve()} (no such file, or not a file)")
-            texture = str(t.resolve())
+            texture = _existing_file(mf, "texture", mf.string("texture"), base_dir, "texture")
         mf.done()
     f.done()
     return SceneObject(name, prim, size, mesh, scale, pose, reflectance, color, texture)

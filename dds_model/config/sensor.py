@@ -181,6 +181,10 @@ class SensorConfig:
     def replace(self, **changes) -> SensorConfig:
         return dataclasses.replace(self, **changes)
 
+    def with_color(self) -> SensorConfig:
+        """This sensor with its colour camera switched on (``--color``, a launch file's ``outputs.color``)."""
+        return self.replace(color=dataclasses.replace(self.color, enabled=True))
+
 
 def _parse_pattern(f: Fields, base_dir: Path) -> PatternConfig:
     v = read_settings(PatternConfig, f)

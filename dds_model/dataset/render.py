@@ -61,19 +61,23 @@ class RenderedView:
     meta: dict
 
 
+def _pinhole(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> dict:
+    """A pinhole camera as ROS CameraInfo's ``k`` (row-major 3 x 3) plus the fields it comes from."""
+    k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+    return {"width": width, "height": height, "fx": fx, "fy": fy, "cx": cx, "cy": cy, "k": k}
+
+
 def intrinsics(sensor: SensorConfig) -> dict:
     """The camera's intrinsics as ROS CameraInfo's ``k`` (row-major 3 x 3) plus the fields they come from."""
-    k = [sensor.fx_px, 0.0, sensor.cx_px, 0.0, sensor.fy_px, sensor.cy_px, 0.0, 0.0, 1.0]
-    return {"width": sensor.width_px, "height": sensor.height_px, "fx": sensor.fx_px, "fy": sensor.fy_px,
-            "cx": sensor.cx_px, "cy": sensor.cy_px, "k": k, "baseline_m": sensor.baseline_m}  # fmt: skip
+    s = sensor
+    return {**_pinhole(s.width_px, s.height_px, s.fx_px, s.fy_px, s.cx_px, s.cy_px), "baseline_m": s.baseline_m}
 
 
 def color_calibration(sensor: SensorConfig) -> dict:
     """The colour camera's intrinsics (as ``intrinsics``) and its place in the IR camera's optical frame."""
     c = sensor.color
-    k = [c.fx_px, 0.0, c.cx_px, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 1.0]
-    return {"width": c.width_px, "height": c.height_px, "fx": c.fx_px, "fy": c.fy_px, "cx": c.cx_px, "cy": c.cy_px,
-            "k": k, "translation_m": list(c.translation_m), "rotation_rpy_deg": list(c.rotation_rpy_deg),
+    return {**_pinhole(c.width_px, c.height_px, c.fx_px, c.fy_px, c.cx_px, c.cy_px),
+            "translation_m": list(c.translation_m), "rotation_rpy_deg": list(c.rotation_rpy_deg),
             "frame": "colour optical frame in the IR camera's: p_ir = R p_color + t"}  # fmt: skip
 
 

@@ -9,7 +9,6 @@ so a crash, Ctrl-C or SIGTERM loses at most the shards in flight.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import tarfile
@@ -227,7 +226,7 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
     else:
         sensor = load_sensor(opts.sensor)
     if opts.color:
-        sensor = sensor.replace(color=dataclasses.replace(sensor.color, enabled=True))
+        sensor = sensor.with_color()
     paths = list_scenes(opts.scenes)
     scenes, digests = {}, {}
     for p in paths:

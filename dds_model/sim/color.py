@@ -20,7 +20,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from dds_model.base.conventions import MM_PER_M, rpy_deg_to_matrix
+from dds_model.base.conventions import MM_PER_M, pixel_rays_optical, rpy_deg_to_matrix
 from dds_model.config import ColorConfig
 from dds_model.sim.scene import FaceColors, MitsubaScene, face_colors
 
@@ -42,9 +42,8 @@ def color_pose(color: ColorConfig, rotation: np.ndarray, translation: np.ndarray
 
 def color_rays(color: ColorConfig) -> np.ndarray:
     """(H x W, 3) float64 ray directions through the colour pixels' centres, its optical frame (z = 1)."""
-    v, u = np.indices((color.height_px, color.width_px), dtype=np.float64)
-    return np.stack([(u - color.cx_px) / color.fx_px, (v - color.cy_px) / color.fy_px, np.ones_like(u)],
-                    axis=-1).reshape(-1, 3)  # fmt: skip
+    c = color
+    return pixel_rays_optical(c.width_px, c.height_px, c.fx_px, c.fy_px, c.cx_px, c.cy_px).reshape(-1, 3).numpy()
 
 
 def _trace(ms: MitsubaScene, origin: np.ndarray, dirs: np.ndarray, light: np.ndarray | None):

@@ -32,6 +32,15 @@ def client_config(endpoint: str):
     return c
 
 
+def subscribe(session, key: str, callback):
+    """A subscriber of ``session`` on the Zenoh key ``key``, ``callback`` run on Zenoh's own thread: the callbacks
+    only store bytes under a lock ("indirect" would start a non-daemon Python thread per subscriber, which keeps the
+    interpreter from exiting while one is declared)."""
+    import zenoh
+
+    return session.declare_subscriber(key, zenoh.handlers.Callback(callback, indirect=False))
+
+
 def _listen(endpoint: str, key: str, timeout_ms: int, enough) -> dict[str, bytes]:
     """camera_info payloads by Zenoh key on ``key`` (may hold wildcards), until ``enough(found)`` or the timeout."""
     import zenoh
@@ -46,7 +55,7 @@ def _listen(endpoint: str, key: str, timeout_ms: int, enough) -> dict[str, bytes
 
     session = zenoh.open(client_config(endpoint))
     try:
-        sub = session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+        sub = subscribe(session, key, on_sample)
         deadline = time.monotonic() + timeout_ms / 1000.0
         with cond:
             while not enough(found) and (left := deadline - time.monotonic()) > 0:
@@ -144,8 +153,7 @@ def resolve(config, wrapper: pipeline_wrapper, timeout_ms: int) -> pipeline_prof
     node = NodeState(pipe.namespace, pipe.layout)
     session = zenoh.open(client_config(pipe.endpoint))
     try:
-        subs = [session.declare_subscriber(topic_key(topic), zenoh.handlers.Callback(callback, indirect=False))
-                for topic, callback in node.topics()]  # fmt: skip
+        subs = [subscribe(session, topic_key(topic), callback) for topic, callback in node.topics()]
         try:
             node.wait(pipe.endpoint, timeout_ms, stream.color in config.requests)
         finally:

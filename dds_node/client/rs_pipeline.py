@@ -21,7 +21,7 @@ from dds_node.client.frames import (
     video_frame,
     video_stream_profile,
 )
-from dds_node.client.rs_context import client_config, resolve
+from dds_node.client.rs_context import client_config, resolve, subscribe
 from dds_node.client.rs_device import (
     device,
     pipeline_profile,
@@ -233,7 +233,7 @@ class Pipeline:
 
         if self._session is not None:
             raise RuntimeError("start() cannot be called before stop()")
-        _requests(config)  # a request this camera can never serve fails before anything is opened
+        requests = _requests(config)  # a request this camera can never serve fails before anything is opened
         self._session = zenoh.open(client_config(self.endpoint))
         # A Zenoh session still open at interpreter exit keeps the process alive: close it on the way out.
         atexit.register(self.stop)
@@ -241,7 +241,7 @@ class Pipeline:
         self._node = node = NodeState(ns, self.layout)
         self._subs = [self._subscribe(topic, callback) for topic, callback in node.topics()]
         try:
-            node.wait(self.endpoint, timeout_ms, stream.color in _requests(config))
+            node.wait(self.endpoint, timeout_ms, stream.color in requests)
             self._streams = self.resolve_streams(config, node)
             self._device = device(ns, self.endpoint, list(self._streams.values()), node.has_color)
         except RuntimeError:
@@ -293,12 +293,7 @@ class Pipeline:
         return out
 
     def _subscribe(self, topic: str, callback):
-        import zenoh
-
-        # The callbacks only store bytes under a lock, so they run on Zenoh's own thread ("indirect" would start a
-        # non-daemon Python thread per subscriber, which keeps the interpreter from exiting while one is declared).
-        handler = zenoh.handlers.Callback(callback, indirect=False)
-        return self._session.declare_subscriber(topic_key(topic), handler)
+        return subscribe(self._session, topic_key(topic), callback)
 
     def _take(self) -> tuple[dict, int, dict]:
         """Pop the oldest ready frameset and account for what was dropped before it (call with the lock held)."""

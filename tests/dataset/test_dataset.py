@@ -3,7 +3,6 @@ bad inputs. One Ray start per CLI run (about 5 s each on 2 cores): the module re
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
@@ -85,7 +84,7 @@ def test_every_view_once_and_equal_to_the_single_process_render(setup):
     ids = [v["view_id"] for s in manifest["shards"] for v in s["views"]]
     assert sorted(ids) == sorted(f"{k}/{i:06d}" for k in ("box", "tabletop") for i in range(VIEWS))
     sensor = load_sensor(setup["sensor"])
-    sensor = sensor.replace(color=dataclasses.replace(sensor.color, enabled=True))  # what --color asked for
+    sensor = sensor.with_color()  # what --color asked for
     views_cfg = ViewsConfig(look_at_m=(0.0, 0.0, 1.5), distance_m=(1.0, 1.6), azimuth_deg=(-25.0, 25.0),
                             elevation_deg=(0.0, 20.0))  # fmt: skip
     class_ids = {c: i for i, c in enumerate(manifest["classes"])}
