@@ -8,7 +8,9 @@ poses are never worse than the start by the final loss):
 2. geometry: ``steps`` Gauss-Newton steps against the measured depth, the ray-traced depth as the model;
 3. sensor: ``SENSOR_ROUNDS`` rounds against the measurement less the simulated sensor's predicted error at the
    current poses (the block matcher's edge fattening, the depth lattice, the slope bias: the simulator's knowledge
-   of the device), judged by ``sensor_loss``, the loss of the simulated sensor's depth against the measured one.
+   of the device), judged by ``sensor_loss``, the loss of the simulated sensor's depth against the measured one;
+4. polish: a compass search on the ray-traced loss against that corrected measurement (``ScanFit.polish``), kept
+   unless ``sensor_loss`` finds it worse.
 
 The reported loss (``loss_before`` / ``loss_after``) is ``sensor_loss``. ``converged``: the loss fell (or the start
 was already the best) and, for every object, CONVERGED_SHARE of its lit pixels and of the unexplained scan points
@@ -49,8 +51,9 @@ def fit_pose_from_scan(problem, indices, steps: int, seed: int, global_search: b
     local = fit.descend(poses, steps, label="geometry")
     history = local.history
     best, rows = fit.sensor_stage(local.poses, SENSOR_ROUNDS, SENSOR_STEPS)
-
     history += rows
+    best = fit.polish(best)
+    history += best.history
     if before_loss <= best.loss:  # never hand back a worse pose than the start
         best = type(best)(start.copy(), before_loss)
     final_geometry, last_render = fit.loss(best.poses)

@@ -51,6 +51,10 @@ GOF_SEED_OFFSET = 100  # goodness: the simulated scan's noise seed, past the mod
 GOF_RATIO = 3.0  # converged: an object's loss at most this times the loss a correct fit would have (goodness)
 SENSOR_DRAWS = 2  # noise draws averaged for the simulated sensor's depth
 MIN_STEP_DEG, MIN_STEP_M = 0.005, 2e-5  # a step below both ends the descent
+# polish: compass search on the ray-traced loss against the corrected measurement, from these steps (halved
+# POLISH_LEVELS - 1 times: 8 .. 1 mm, 0.8 .. 0.1 deg); the Gauss-Newton fixed point can sit 1.5 to 2 cm from the
+# loss's minimum when a slide along a face is held only by the silhouettes (bracket-wall-2, docs/inverse.md)
+POLISH_STEP_M, POLISH_STEP_DEG, POLISH_LEVELS = 0.008, 0.8, 4
 ICP_POINTS, ICP_DISTANCE_M, ICP_ITERATIONS = 5000, 0.1, 60  # icp_start: model points, correspondence distance, steps
 ICP_MIN_FITNESS = 0.5  # icp_start: the share of scan points within ICP_DISTANCE_M of the model at ICP's end, at least
 ICP_MIN_POINTS = 10  # icp_start: unexplained scan points near the object, at least
@@ -206,6 +210,35 @@ class ScanFit:
             best = Fit(poses.copy(), loss)
         return best, rows
 
+    def polish(self, best: Fit) -> Fit:
+        """A compass search from ``best`` on what the descent's correspondences only stand in for: the ray-traced
+        loss (``loss``) against the measurement less the simulated sensor's error at ``best`` (as ``sensor_stage``
+        corrects it). Each object's six coordinates (a turn about its origin, a shift) are tried by +- the step in
+        turn, any lower loss taken at once; the steps halve when none is lower (POLISH_STEP_M / POLISH_STEP_DEG,
+        POLISH_LEVELS). The end is kept unless ``sensor_loss`` finds it worse than ``best`` by more than LOSS_TIE."""
+        poses = best.poses
+        z, ray = self.sensor_depth(poses)
+        self.retarget(self.measured - np.where(ray > 0, z - ray, 0.0))
+        try:
+            loss = self.loss(poses)[0]
+            for level in range(POLISH_LEVELS):
+                steps = [math.radians(POLISH_STEP_DEG)] * 3 + [POLISH_STEP_M] * 3
+                steps = [h / 2**level for h in steps]
+                lowered = True
+                while lowered:
+                    lowered = False
+                    for i, k, sign in ((i, k, sign) for i in self.indices for k in range(6) for sign in (1.0, -1.0)):
+                        trial = _nudged(poses, i, k, sign * steps[k])
+                        trial_loss = self.loss(trial)[0]
+                        if trial_loss < loss:
+                            poses, loss, lowered = trial, trial_loss, True
+        finally:
+            self.retarget(self.measured)
+        end = self.sensor_loss(poses)
+        if end <= best.loss * (1 + LOSS_TIE):
+            return Fit(poses.copy(), end, [self.history_row(0, loss, poses, "polish")])
+        return Fit(best.poses.copy(), best.loss, [self.history_row(0, loss, poses, "polish (not kept)")])
+
     def to_world(self, x: np.ndarray) -> np.ndarray:
         return x @ self._r.T + self._t
 
@@ -318,7 +351,11 @@ class ScanFit:
         p_world = self.to_world(render.points.detach().numpy().astype(np.float64))
         n_world = render.normals @ self._r.T
         fg = np.nonzero(self.foreground)[0]
-        own = {i: np.nonzero((render.object_id == i) & render.hit)[0] for i in self.indices}
+        # Model points only where the device measured something: the block matcher leaves holes along an
+        # object's edges (at 160 x 120, 29 % of a box's pixels on a table), and a model point there, paired with
+        # the nearest scan point inside the face, pulls the object into its own holes (box-table-1 from its true
+        # pose: 1.34 cm down into the table with them, 0.15 cm without).
+        own = {i: np.nonzero((render.object_id == i) & render.hit & self.valid)[0] for i in self.indices}
         model = np.concatenate([own[i] for i in self.indices])
         out = {}
         if model.size == 0 or fg.size == 0:
@@ -536,6 +573,17 @@ class ScanFitView(ScanFit):
             return ScanFit.motion(self, poses, removed, grad)
         finally:
             self.indices = saved
+
+
+def _nudged(poses: Poses, i: int, k: int, h: float) -> Poses:
+    """``poses`` with object ``i`` turned by ``h`` radians about world axis ``k`` (0 .. 2, about its current origin)
+    or shifted by ``h`` metres along axis ``k`` - 3 (3 .. 5)."""
+    new = poses.copy()
+    if k < 3:
+        new.rotation[i] = rotation_exp(h * np.eye(3)[k]) @ poses.rotation[i]
+    else:
+        new.translation[i] = poses.translation[i] + h * np.eye(3)[k - 3]
+    return new
 
 
 def _axis(axis: int, degrees: float) -> np.ndarray:

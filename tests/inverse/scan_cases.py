@@ -1,5 +1,6 @@
-"""pose-from-scan cases: scans made by ``dds simulate`` (the shipped Kinect preset at 160 x 120, its own noise seed),
-starts 8 .. 10 cm and 15 .. 20 deg off, and open3d's point-to-plane ICP from the same start for comparison.
+"""pose-from-scan cases: scans made by ``dds simulate`` (the shipped Kinect preset at 1 / scale of 640 x 480, its own
+noise seed; the test uses 320 x 240), starts 8 .. 10 cm and 15 .. 20 deg off, and open3d's point-to-plane ICP from the
+same start for comparison.
 
 ``python -m tests.inverse.scan_cases [--scale 2 --max-pixels 76800] [--scan-seed 8]`` prints the table (DDS against
 ICP, cm / deg per case, and the fit's CPU seconds).

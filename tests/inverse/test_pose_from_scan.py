@@ -1,5 +1,5 @@
-"""pose-from-scan on scans made by ``dds simulate`` (the shipped Kinect preset at 160 x 120, its own noise seed):
-the issue's six cases against open3d's ICP, a start built to fail, several objects at once, and the gradients
+"""pose-from-scan on scans made by ``dds simulate`` (the shipped Kinect preset, its own noise seed): the issue's six
+cases against open3d's ICP at 320 x 240; at 160 x 120 a start built to fail, several objects at once, and the gradients
 (the surrogate's against finite differences; the ray-traced loss's AD against its finite differences, which shows
 why the old descent went astray)."""
 
@@ -24,42 +24,30 @@ def sensor_file(tmp_path_factory):
     return sc.small_sensor_file(tmp_path_factory.mktemp("sensor") / "small.yaml")
 
 
-@pytest.fixture(scope="module")
-def table(sensor_file, tmp_path_factory):
-    """Every case fitted once: {name: run_case's dict}; the table printed (pytest -s shows it)."""
-    root = tmp_path_factory.mktemp("cases")
-    rows = {c.name: sc.run_case(c, root / c.name, sensor_file) for c in sc.CASES}
-    print("\n| case | start cm / deg | DDS cm / deg | ICP cm / deg |")
-    for r in rows.values():
-        print(f"| {r['case']} | {r['start'][0]:.2f} / {r['start'][1]:.2f} | {r['dds'][0]:.2f} / {r['dds'][1]:.2f} "
-              f"| {r['icp'][0]:.2f} / {r['icp'][1]:.2f} |")  # fmt: skip
-    return rows
-
-
 def _score(errors) -> float:
     """One number per pose: the larger of cm / 1 cm and deg / 2 deg (the issue's tolerance is 1)."""
     return max(errors[0] / 1.0, errors[1] / 2.0)
 
 
-@pytest.mark.parametrize("name", [c.name for c in sc.CASES])
-def test_pose_from_scan_recovers_each_case(table, name):
-    """8 .. 10 cm and 15 .. 20 deg off at the start (a box and an asymmetric bracket mesh, on a wall and on a
-    table seen from above). Measured (docs/inverse.md): 0.39 .. 2.06 cm and 1.25 .. 2.85 deg; the issue's 1 cm and
-    2 deg hold together in 2 of the 6 only: at 160 x 120 the shipped preset's 9 px blocks leave a face of the box
-    about a dozen independent depth samples, and on other scan seeds the fit from the true pose itself ends 0.5 ..
-    1.3 cm and 0.8 .. 1.8 deg off. At 320 x 240 with every pixel compared (--max-pixels 76800) the bound holds in
-    17 of 18 case-seed pairs, at x6 the cost (docs/inverse.md), so the test stays at 160 x 120. What is asserted is
-    what every case reached, with a margin."""
-    r = table[name]
-    assert r["start"][0] > 7.99 and r["start"][1] > 14.99, r
-    assert r["dds"][0] < 2.5 and r["dds"][1] < 3.5, r
-    assert r["result"]["converged"] is True, r["result"]
-    assert r["result"]["loss_after"] < r["result"]["loss_before"], r["result"]
-
-
-def test_pose_from_scan_beats_icp_in_at_least_as_many_cases(table):
-    dds_better = sum(_score(r["dds"]) < _score(r["icp"]) for r in table.values())
-    assert dds_better >= len(table) - dds_better, table
+def test_pose_from_scan_recovers_the_six_cases_within_1_cm_and_2_deg_and_beats_icp(tmp_path):
+    """The issue's six cases (a box and an asymmetric bracket mesh, on a wall and on a table seen from above), 8 ..
+    10 cm and 15 .. 20 deg off at the start, scans by ``dds simulate`` with the shipped preset at 320 x 240, every
+    pixel compared (--max-pixels 76800). Measured (docs/inverse.md, scan seeds 7, 8 and 9): 0.08 .. 0.39 cm and
+    0.11 .. 1.40 deg, 18 of 18 within the bound; open3d's point-to-plane ICP from the same start meets it in 2 of
+    those 18. One test, so that one xdist worker fits the six (about 80 s of CPU)."""
+    sensor = sc.small_sensor_file(tmp_path / "half.yaml", scale=2)
+    rows = {c.name: sc.run_case(c, tmp_path / c.name, sensor, ["--max-pixels", "76800"]) for c in sc.CASES}
+    print("\n| case | start cm / deg | DDS cm / deg | ICP cm / deg |")
+    for r in rows.values():
+        print(f"| {r['case']} | {r['start'][0]:.2f} / {r['start'][1]:.2f} | {r['dds'][0]:.2f} / {r['dds'][1]:.2f} "
+              f"| {r['icp'][0]:.2f} / {r['icp'][1]:.2f} |")  # fmt: skip
+    for name, r in rows.items():
+        assert r["start"][0] > 7.99 and r["start"][1] > 14.99, (name, r)
+        assert r["dds"][0] < 1.0 and r["dds"][1] < 2.0, (name, r)
+        assert r["result"]["converged"] is True, (name, r["result"])
+        assert r["result"]["loss_after"] < r["result"]["loss_before"], (name, r["result"])
+    dds_better = sum(_score(r["dds"]) < _score(r["icp"]) for r in rows.values())
+    assert dds_better >= len(rows) - dds_better, rows
 
 
 def test_a_start_60_deg_off_without_the_global_stage_is_reported_and_not_made_worse(sensor_file, tmp_path, capsys):
