@@ -8,7 +8,11 @@ image: {width_px: 640, height_px: 480}     # the device's depth / IR stream (pap
 # (dds_model/resources/kinect_depth_levels, PrimeSense's table), so f*b = 43,186 px mm and f = 575.8 px at b = 75 mm.
 intrinsics: {fx_px: 575.8157, fy_px: 575.8157, cx_px: 319.5, cy_px: 239.5}
 baseline_m: 0.075              # emitter at +x of the IR camera (paper A.3; the device's 7.5 cm)
-depth_range_m: {min: 0.4, max: 4.0}   # paper A.3
+# Nearest as the paper's A.3. Farthest as the device's drivers report it: libfreenect drops metric depth from
+# 10,000 mm (DEPTH_MAX_METRIC_VALUE, FREENECT_DEPTH_MM_MAX_VALUE); the real NYU frame in the data has 19.5 % of its
+# pixels beyond 4 m (to 6.7 m), where the paper's 4.0 m made holes. What a far surface gives is the model's own:
+# the lattice's steps grow as z^2 (10 cm at 6 m), and dim spots fall below the validity threshold.
+depth_range_m: {min: 0.4, max: 10.0}
 block_size_px: 9               # correlation window 9 x 9 (paper A.3; the window Smisek et al. 2011 infer from the IR-depth shift)
 eta_c: 1.5e6                   # emitter intensity factor (paper A.3; DDS's intensity units, see ir_noise.counts_per_unit)
 xi_m: 0.005                    # shadow bias xi (paper A.3)
@@ -68,11 +72,13 @@ extensions:
     speckle_scale: 0.111       # mean k x scale = 0.89 as Landau et al.'s (ZNCC does not see the mean)
     read_mean_counts: -0.126   # Landau et al. 2016
     read_sigma_counts: 10.4    # Landau et al. 2016
-    # Exposure: counts per DDS intensity unit (free: eta_c's units are the paper's). At 8000 the brightest spots of a
-    # white wall read ~3500 counts at 1.5 m and ~650 at 3.5 m, so the read noise matters only near the end of the
-    # range. Chosen on the real NYU frame, whose floor has depth out to 4 m: at 6000 its farthest band's noise is
-    # x1.2 of the real, at 8000 x1.18, at 500 the simulation loses the floor beyond 3 m.
-    counts_per_unit: 8000.0
+    # Exposure: counts per DDS intensity unit (free: eta_c's units are the paper's). It sets the read noise against
+    # the spots, which matters only far away: chosen on the real NYU frame's bare floor, which keeps depth in every
+    # 0.25 m band out to 5.6 m (no hole). The share of the simulated bare floor without depth at 4.6 / 5.1 / 5.4 m:
+    # 0.26 / 0.68 / 0.95 at 8000 (the value while the range ended at 4 m), 0.06 / 0.23 / 0.32 at 16000,
+    # 0.04 / 0.08 / 0.17 at 32000, 0.03 / 0.06 / 0.13 at 64000; the local noise per band stays within x0.82 .. 1.17 of
+    # the real from 2.4 to 5.6 m at 32000, and the bands nearer than 4 m move by 2 % at most from 8000.
+    counts_per_unit: 32000.0
     full_scale_counts: 0.0     # no ADC clipping: at this exposure a 10-bit clip would cut the spots beyond 1.5 m
   # The device's 1/8 px disparity lattice with its phase and PrimeSense's mm flooring: the emitted depths are the
   # real device's values (dds_model/resources/kinect_depth_levels: z_mm = floor(1 / (1/1200 - n 0.1042/36000))).

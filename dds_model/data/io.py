@@ -110,8 +110,23 @@ def ir_to_u16(ir: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(ir * IR_PNG_SCALE), 0, UINT16_MAX).astype(np.uint16)
 
 
+PREVIEW_PERCENTILES = (1.0, 99.0)  # preview_range: the colour map's ends, percentiles of the frame's valid depth
+
+
+def preview_range(depth_mm: np.ndarray, z_range_m: tuple[float, float]) -> tuple[float, float]:
+    """The depth span (m) a preview's colour map covers: the frame's valid depths from their 1st to their 99th
+    percentile, within the sensor's range ``z_range_m`` (the whole range when nothing is valid). The sensor's own
+    range (the Kinect's 0.4 .. 10 m) would put a tabletop at 1 m in one colour."""
+    valid = depth_mm[depth_mm > 0].astype(np.float64) / 1000.0
+    if valid.size == 0:
+        return z_range_m
+    lo, hi = (float(v) for v in np.percentile(valid, PREVIEW_PERCENTILES))
+    lo, hi = max(z_range_m[0], lo), min(z_range_m[1], hi)
+    return (lo, hi) if hi - lo >= 0.01 else (max(z_range_m[0], lo - 0.005), min(z_range_m[1], lo + 0.005))
+
+
 def preview_image(ir: np.ndarray, depth_mm: np.ndarray, z_range_m: tuple[float, float]) -> np.ndarray:
-    """IR (grey, 99th-percentile stretch) and depth (turbo colour map over the sensor's range, invalid black) side by
+    """IR (grey, 99th-percentile stretch) and depth (turbo colour map over ``z_range_m``, invalid black) side by
     side, as a (H, 2W, 3) uint8 BGR image."""
     hi = float(np.percentile(ir, 99)) or 1.0
     grey = (np.clip(ir / hi, 0, 1) * 255).astype(np.uint8)
@@ -119,7 +134,7 @@ def preview_image(ir: np.ndarray, depth_mm: np.ndarray, z_range_m: tuple[float, 
 
 
 def depth_colours(depth_mm: np.ndarray, z_range_m: tuple[float, float]) -> np.ndarray:
-    """(H, W, 3) uint8 BGR: the turbo colour map over the sensor's range, invalid (0) black."""
+    """(H, W, 3) uint8 BGR: the turbo colour map over ``z_range_m`` (m), invalid (0) black."""
     lo_mm, hi_mm = z_range_m[0] * 1000, z_range_m[1] * 1000
     norm = np.clip((depth_mm.astype(np.float32) - lo_mm) / (hi_mm - lo_mm), 0, 1)
     colour = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)

@@ -17,7 +17,7 @@ import torch
 from dds_model.base.conventions import depth_m_to_mm_u16, matrix_to_quaternion_xyzw
 from dds_model.base.progress import progress
 from dds_model.config import SceneConfig, SensorConfig
-from dds_model.data.io import CaptureWriter, color_preview_image, preview_image
+from dds_model.data.io import CaptureWriter, color_preview_image, preview_image, preview_range
 from dds_model.sim.color import ColorCamera, register_depth
 from dds_model.sim.pipeline import Captured, DDSPipeline, SimResult
 from dds_model.sim.scene import MitsubaScene
@@ -148,7 +148,7 @@ def simulate_capture(
             writer.add(i, int(stamps_ns[i]), f.depth_mm, rot, trans, q, ir=f.ir, gt_mm=f.gt_depth_mm, rgb=f.rgb,
                        registered_mm=f.registered_mm)  # fmt: skip
             if i == 0:
-                z_range = (sensor.z_min_m, sensor.z_max_m)
+                z_range = preview_range(f.depth_mm, (sensor.z_min_m, sensor.z_max_m))
                 ok, png = cv2.imencode(".png", preview_image(f.ir, f.depth_mm, z_range))
                 writer.write_file("preview.png", png.tobytes())
                 if f.rgb is not None:

@@ -149,6 +149,9 @@ class DDSPipeline(nn.Module):
         fb = self.cfg.focal_baseline
         lo = max(self.d_min, math.floor(fb / z_max) - 1)
         hi = min(self.d_max, math.ceil(fb / z_min) + 1)
+        # Every surface nearer than the range (or every one beyond it): the window's end of the range, not shifts
+        # past the references.
+        lo = min(lo, self.d_max)
         return lo - self.d_min, max(1, hi - lo + 1)
 
     # ---- the stages, in order: capture -> sense -> match -> depth -> post. ``run`` is the one place that orders

@@ -37,6 +37,10 @@ def test_simulate_writes_a_capture_folder(tmp_path, small_sensor):
     assert abs(np.median(depth[depth > 1700]) - 1800) < 15
     preview = cv2.imread(str(out / "preview.png"))
     assert preview.shape == (120, 320, 3)
+    # Its colour map spans the frame's depths (the ring and the wall behind it, 1.8 m), not the sensor's 0.4 .. 10 m:
+    # the wall's pixels take the map's far end (turbo's dark red), the nearest ones its near end (dark blue).
+    wall = preview[:, 160:][depth > 1700].astype(int)
+    assert np.median(wall[:, 2]) > 100 and np.median(wall[:, 0]) < 60, np.median(wall, axis=0)
     # What simulate writes, the reader accepts (the capture folder is the contract between commands).
     cap = read_capture(out)
     assert len(cap.frames) == 2 and cap.depth_mm(1).shape == (120, 160)
@@ -68,7 +72,7 @@ def bad_sensor(tmp_path, edit):
         (lambda d: d.pop("xi_m"), "xi_m: missing required field"),
         (lambda d: d.update(n_sub="two"), "n_sub: expected an integer"),
         (lambda d: d.update(block_size_px=10), "block_size_px: must be odd"),
-        (lambda d: d["depth_range_m"].update(min=4.0), "depth_range_m.min: must be <"),
+        (lambda d: d["depth_range_m"].update(min=10.0), "depth_range_m.min: must be <"),
         (lambda d: d.update(baseline_m=-1), "baseline_m: must be >"),
     ],
 )
@@ -163,3 +167,17 @@ def test_simulate_with_colour_writes_the_rgb_image_and_the_registered_depth(tmp_
     assert (out / "textures/wall.png").is_file()
     assert yaml.safe_load((out / "scene.yaml").read_text())["objects"][0]["material"]["texture"] == "textures/wall.png"
     assert read_capture(out).scene.objects[0].texture == str((out / "textures/wall.png").resolve())
+
+
+def test_the_preview_colour_map_spans_the_frames_depths():
+    from dds_model.data.io import preview_range
+
+    depth = np.zeros((10, 101), dtype=np.uint16)
+    assert preview_range(depth, (0.4, 10.0)) == (0.4, 10.0)  # nothing valid: the sensor's range
+    depth[:, :] = np.arange(1000, 2010, 10)[None, :]  # 1.00 .. 2.00 m
+    lo, hi = preview_range(depth, (0.4, 10.0))
+    assert abs(lo - 1.01) < 1e-6 and abs(hi - 1.99) < 1e-6
+    assert preview_range(depth, (1.2, 1.5)) == (1.2, 1.5)  # within the sensor's range
+    flat = np.full((4, 4), 1500, dtype=np.uint16)
+    lo, hi = preview_range(flat, (0.4, 10.0))
+    assert abs(lo - 1.495) < 1e-9 and abs(hi - 1.505) < 1e-9  # a flat frame: 1 cm about its depth

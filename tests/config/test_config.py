@@ -54,7 +54,7 @@ BAD_SENSORS = [
     ("even block", lambda d: d.update(block_size_px=8), "block_size_px", "must be odd"),
     ("even slope window", lambda d: d["matching"].update(slope_window_px=16), "matching.slope_window_px", "odd"),
     ("slope window <= block", lambda d: d["matching"].update(slope_window_px=9), "matching.slope_window_px", "larger"),
-    ("z_min >= z_max", lambda d: d["depth_range_m"].update(min=5.0), "depth_range_m.min", "must be <"),
+    ("z_min >= z_max", lambda d: d["depth_range_m"].update(min=12.0), "depth_range_m.min", "must be <"),
     ("negative baseline", lambda d: d.update(baseline_m=-0.075), "baseline_m", "must be >"),
     ("nested unknown", lambda d: d["noise"].update(sigma=1), "noise.sigma", "unknown key"),
     ("bad choice", lambda d: d["postprocess"].update(kind="magic"), "postprocess.kind", "must be one of"),

@@ -72,19 +72,23 @@ def test_a_start_60_deg_off_without_the_global_stage_is_reported_and_not_made_wo
     assert sc.pose_errors(case, *sc.fitted_pose(out))[1] > 10.0  # not found (so the flag is the truth)
 
 
-def test_an_icp_start_is_a_candidate_not_the_answer(sensor_file, tmp_path):
+def test_an_icp_start_is_a_candidate_not_the_answer(tmp_path):
     """A box 5 cm and 35 deg off, local descent only (``--no-global``), where open3d's ICP from the start lands
-    close (measured: 1.11 cm / 1.61 deg; the descent from the file's start alone 0.50 / 1.76). With ``--initial
-    icp`` the ICP start wins the candidates by the loss (result.json's ``start_won``), the fit from it is at least
-    as good as without it (measured 0.33 / 1.65), and the answer is the descent's, not ICP's pose."""
+    near (measured at 320 x 240: 0.13 cm / 5.3 deg; the descent from the file's start alone 0.62 / 1.44). With
+    ``--initial icp`` the ICP start wins the candidates by the loss (result.json's ``start_won``), the fit from it
+    is at least as good as without it (measured 0.10 / 0.56), and the answer is the descent's, not ICP's pose. At
+    160 x 120 the ICP start also wins by the loss, but the rotation there is noise (1.8 .. 2.3 deg against the
+    plain fit's 0.7 .. 1.0 on scan seeds 7, 8, 9), so the comparison runs at 320 x 240."""
+    sensor = sc.small_sensor_file(tmp_path / "half.yaml", scale=2)
     case = sc.Case("box-35", "box", "wall", (10.0, 30.0, 5.0), (0.05, 0.85), 14, 0.05, 35.0)
-    plain = sc.run_case(case, tmp_path / "plain", sensor_file, ["--no-global"])
-    icp = sc.run_case(case, tmp_path / "icp", sensor_file, ["--no-global", "--initial", "icp"])
+    whole = ["--no-global", "--max-pixels", "76800"]
+    plain = sc.run_case(case, tmp_path / "plain", sensor, whole)
+    icp = sc.run_case(case, tmp_path / "icp", sensor, [*whole, "--initial", "icp"])
     r = icp["result"]
     assert r["initial"] == "icp" and r["start_won"] == {"object": "icp"}, r
     assert [g["start"] for g in r["global_stage"]] == ["file", "icp"], r["global_stage"]
     assert plain["result"]["start_won"] == {} and plain["result"]["initial"] == "file"
-    assert icp["icp"][0] < 2.0 and icp["icp"][1] < 3.0, icp  # ICP's own start is good here
+    assert icp["icp"][0] < 1.0 and icp["icp"][1] < 8.0, icp  # ICP's own start is near here
     assert r["loss_after"] <= plain["result"]["loss_after"] * 1.001, (r, plain["result"])
     assert icp["dds"][0] <= plain["dds"][0] + 0.1 and icp["dds"][1] <= plain["dds"][1] + 0.2, (icp, plain)
     assert icp["dds"][0] < 1.0 and icp["dds"][1] < 2.0, icp

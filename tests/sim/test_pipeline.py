@@ -98,6 +98,24 @@ def test_simulation_is_deterministic_for_a_seed(kinect):
     assert not torch.equal(a.ir, c.ir)
 
 
+@pytest.mark.parametrize(("z_range", "z_wall"), [((5.0, 10.0), 1.5), ((0.4, 1.0), 3.0)])
+def test_a_scene_wholly_outside_the_range_gives_holes_not_an_error(kinect, z_range, z_wall):
+    """The z-buffer window of a frame whose every surface is nearer than the range (or beyond it) stays within the
+    references: it once asked for shifts past them (a 5 .. 10 m sensor before a wall at 1.5 m stopped with "refs:
+    expected ...")."""
+    from dds_model.config import MatchingConfig
+    from tests.conftest import small_kinect
+
+    window = MatchingConfig(zbuffer_range=True)
+    cfg = small_kinect(kinect).replace(z_min_m=z_range[0], z_max_m=z_range[1], matching=window)
+    pipe = DDSPipeline(cfg)
+    res = simulate(cfg, wall_scene(z_wall))
+    first, count = pipe.search_window(res.depth_clean)
+    assert first >= 0 and count >= 1 and first + count <= pipe.n_d
+    assert res.depth_clean.gt(0).float().mean() > 0.9  # the wall fills the view
+    assert res.valid.float().mean() < 0.05  # and the sensor cannot measure it
+
+
 def test_zbuffer_range_restricts_the_search_and_keeps_the_answer(kinect):
     from dds_model.config import MatchingConfig
     from tests.conftest import small_kinect
