@@ -92,12 +92,12 @@ def test_lateral_noise_at_an_edge(kinect):
 def test_the_real_nyu_floor_spread_and_holes(kinect):
     """The real frame's floor per 0.25 m band, two noise seeds. The device's noise is compared: each residual minus
     its local 31 px mean, real and simulated alike (noise_study.nyu_floor_rows: the real whole residual also holds the
-    floor's unflatness and the unit's smooth distortion). Within 20 % of the real one in every band (full frame
-    0.99 .. 1.18). The whole residual of a perfect simulated plane must stay below the real floor's. Holes: every hole
-    of the real floor is the shadow or occlusion of an object standing on it (nyu_frame.holes_at_objects: 8.3 % of
-    the floor's pixels, none on the bare floor); on the bare floor the simulation's share must be within 3 points of
-    the real 0 (full frame 2.2 %). Fitted to this frame: the speckle's shape (the local spread) and the exposure (the
-    farthest band); nothing else."""
+    floor's unflatness and the unit's smooth distortion). Within 20 % of the real one in every band; the bands reach
+    5.75 m (the 10 m range; full frame x0.82 .. 1.17). The whole residual of a perfect simulated plane must stay
+    below the real floor's. Holes: every hole of the real floor is the shadow or occlusion of an object standing on
+    it (nyu_frame.holes_at_objects: 8.3 % of the floor's pixels, none on the bare floor); on the bare floor the
+    simulation's share must be within 3 points of the real 0 (full frame 2.1 %). Fitted to this frame: the speckle's
+    shape (the local spread) and the exposure (the bare floor beyond 4 m); nothing else."""
     assert NYU_FRAME.is_file()
     runs = [nyu_floor_rows(kinect, "preset", seed=s, frame=NYU_FRAME) for s in (0, 1)]
     rows = runs[0]
@@ -114,6 +114,12 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
     real = np.average([r["real_floor_holes"] for r in rows], weights=wb)
     sim = np.average([run[i]["floor_holes"] for run in runs for i in range(len(rows))], weights=np.tile(wb, 2))
     assert real == 0.0 and sim <= 0.03, (sim, real)
+    # Beyond 4 m (the paper's range end, which left no depth there): the floor's bands to 5.75 m, each with depth
+    # on most of its bare floor (full frame 4 .. 17 % without; the real has none).
+    far = [i for i, r in enumerate(rows) if r["z_m"] > 4.0]
+    assert len(far) >= 6 and rows[far[-1]]["z_m"] > 5.5, [r["z_m"] for r in rows]
+    for i in far:
+        assert np.mean([run[i]["floor_holes"] for run in runs]) < 0.25, rows[i]
 
 
 def test_holes_at_objects_on_a_made_frame():
