@@ -24,6 +24,7 @@ box), so a partial view that a local descent would fit with the wrong faces is s
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -227,7 +228,7 @@ class ScanFit:
                 lowered = True
                 while lowered:
                     lowered = False
-                    for i, k, sign in ((i, k, sign) for i in self.indices for k in range(6) for sign in (1.0, -1.0)):
+                    for i, k, sign in itertools.product(self.indices, range(6), (1.0, -1.0)):
                         trial = _nudged(poses, i, k, sign * steps[k])
                         trial_loss = self.loss(trial)[0]
                         if trial_loss < loss:

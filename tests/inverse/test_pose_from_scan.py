@@ -32,8 +32,8 @@ def _score(errors) -> float:
 def test_pose_from_scan_recovers_the_six_cases_within_1_cm_and_2_deg_and_beats_icp(tmp_path):
     """The issue's six cases (a box and an asymmetric bracket mesh, on a wall and on a table seen from above), 8 ..
     10 cm and 15 .. 20 deg off at the start, scans by ``dds simulate`` with the shipped preset at 320 x 240, every
-    pixel compared (--max-pixels 76800). Measured (docs/inverse.md, scan seeds 7, 8 and 9): 0.08 .. 0.39 cm and
-    0.11 .. 1.40 deg, 18 of 18 within the bound; open3d's point-to-plane ICP from the same start meets it in 2 of
+    pixel compared (--max-pixels 76800). Measured (docs/inverse.md, scan seeds 7, 8 and 9): 0.07 .. 0.55 cm and
+    0.12 .. 1.01 deg, 18 of 18 within the bound; open3d's point-to-plane ICP from the same start meets it in 2 of
     those 18. One test, so that one xdist worker fits the six (about 80 s of CPU)."""
     sensor = sc.small_sensor_file(tmp_path / "half.yaml", scale=2)
     rows = {c.name: sc.run_case(c, tmp_path / c.name, sensor, ["--max-pixels", "76800"]) for c in sc.CASES}
