@@ -156,6 +156,11 @@ class ScanFit:
         self.z_m = np.where(self.valid, z, 0.0)
         self.q_world = self.to_world(self.rays.numpy().astype(np.float64) * self.z_m[:, None])
 
+    def retarget_to_sensor(self, poses: Poses) -> None:
+        """Fit to the measurement less the simulated sensor's error at ``poses`` (its depth less the ray trace's)."""
+        z, ray = self.sensor_depth(poses)
+        self.retarget(self.measured - np.where(ray > 0, z - ray, 0.0))
+
     def sensor_depth(self, poses: Poses) -> tuple[np.ndarray, np.ndarray]:
         """What the simulated sensor measures at ``poses``: the mean over SENSOR_DRAWS noise draws (seed, seed + 1,
         the same at every pose) of its valid depth, the ray-traced depth where no draw is valid; and the ray-traced
@@ -198,8 +203,7 @@ class ScanFit:
         best = Fit(poses.copy(), self.sensor_loss(poses))
         rows = []
         for k in range(rounds):
-            z, ray = self.sensor_depth(poses)
-            self.retarget(self.measured - np.where(ray > 0, z - ray, 0.0))
+            self.retarget_to_sensor(poses)
             fit = self.descend(poses, steps, label=f"sensor {k}")
             rows += fit.history
             poses = fit.poses
@@ -218,8 +222,7 @@ class ScanFit:
         turn, any lower loss taken at once; the steps halve when none is lower (POLISH_STEP_M / POLISH_STEP_DEG,
         POLISH_LEVELS). The end is kept unless ``sensor_loss`` finds it worse than ``best`` by more than LOSS_TIE."""
         poses = best.poses
-        z, ray = self.sensor_depth(poses)
-        self.retarget(self.measured - np.where(ray > 0, z - ray, 0.0))
+        self.retarget_to_sensor(poses)
         try:
             loss = self.loss(poses)[0]
             for level in range(POLISH_LEVELS):
