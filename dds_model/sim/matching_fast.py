@@ -56,9 +56,11 @@ HEADERS = (CSRC / "soft_match.h",)
 # than the SSE2 one, interleaved in one process). GROUP is now 16 on AVX-512 builds and 8 elsewhere (soft_match.h):
 # the AVX2 matcher x2.1 faster again, the answers the same.
 # -fno-math-errno, -fno-trapping-math: let sqrt vectorise (no value changes: errno and FP flags only).
+# -fopenmp: the kernels run on the OpenMP pool (soft_match.h, on_threads); the library's libgomp.so.1 resolves to
+# the copy torch has loaded (load_kernel runs after torch's import), so they share torch's threads.
 CXX_FLAGS = (
     "-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
-    "-std=c++17", "-shared", "-fPIC", "-pthread",
+    "-std=c++17", "-shared", "-fPIC", "-pthread", "-fopenmp",
 )  # fmt: skip
 KERNELS = {torch.float32: "dds_soft_match_f32", torch.float64: "dds_soft_match_f64"}
 BACKWARD_KERNELS = {torch.float32: "dds_soft_match_backward_f32", torch.float64: "dds_soft_match_backward_f64"}

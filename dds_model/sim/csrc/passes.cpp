@@ -19,7 +19,6 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
-#include <thread>
 #include <utility>
 #include <vector>
 
@@ -32,7 +31,7 @@ constexpr int64_t MAX_CAND = 33;
 // Rows whose running sums window_means advances together.
 constexpr int64_t ROWS = 8;
 
-// body(i) for i = 0 .. n - 1 on `threads` threads, in chunks of `chunk`.
+// body(i) for i = 0 .. n - 1 on up to `threads` threads of the pool (dds::on_threads), in chunks of `chunk`.
 template <typename Body>
 void parallel_for(int64_t n, int64_t chunk, int threads, Body body) {
   std::atomic<int64_t> next{0};
@@ -40,11 +39,8 @@ void parallel_for(int64_t n, int64_t chunk, int threads, Body body) {
     for (int64_t c; (c = next.fetch_add(chunk)) < n;)
       for (int64_t i = c; i < std::min(n, c + chunk); ++i) body(i);
   };
-  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, (n + chunk - 1) / chunk)));
-  std::vector<std::thread> pool;
-  for (int i = 1; i < threads; ++i) pool.emplace_back(worker);
-  worker();
-  for (auto &t : pool) t.join();
+  dds::on_threads(static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, (n + chunk - 1) / chunk))),
+                  [&](int) { worker(); });
 }
 
 // Up to dds::GROUP candidates (16 on AVX-512 builds: n_sub <= 7; 8 elsewhere: n_sub <= 3) run as one vector of the
@@ -192,11 +188,7 @@ int window_means(const void *x_v, void *out_v, int64_t n, int64_t h, int64_t w, 
       }
     }
   };
-  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, n)));
-  std::vector<std::thread> pool;
-  for (int i = 1; i < threads; ++i) pool.emplace_back(worker);
-  worker();
-  for (auto &t : pool) t.join();
+  dds::on_threads(static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, n))), [&](int) { worker(); });
   return 0;
 }
 

@@ -10,7 +10,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <new>
-#include <thread>
+#include <omp.h>
 #include <tuple>
 #include <type_traits>
 #include <utility>
@@ -391,8 +391,32 @@ void with_block(int64_t block, Fn fn) {
   }
 }
 
-// The problem's tiles shared by up to `threads` std::threads: thread t makes its state once, state = make(t), then
-// calls tile(state, b, y0, x0, th, tw) for each tile it takes. Returns the number of threads used.
+// Runs worker(id) for id = 0 .. used - 1 on up to `threads` threads of the OpenMP pool, and returns `used` (the pool
+// may give fewer). The library is built with -fopenmp and needs libgomp.so.1, which resolves to the copy torch has
+// already loaded, so these are torch's own intra-op threads. Threads of our own (std::thread, as before) raced torch's:
+// after a parallel torch op its OpenMP workers spin-wait for the next one (libgomp's default spin count, about 10 ms
+// on this 2-core AMD EPYC), so a kernel started right after one shared a core with a spinning thread. Measured
+// (slope.local_plane at 640 x 480, 2 threads): 13.6 ms with std::threads, 12.4 ms on one thread, 8.8 ms with the
+// spinning turned off (OMP_WAIT_POLICY=PASSIVE); on the pool it is no longer raced.
+template <typename Worker>
+int on_threads(int threads, Worker worker) {
+  if (threads <= 1) {
+    worker(0);
+    return 1;
+  }
+  int used = 1;
+#pragma omp parallel num_threads(threads)
+  {
+#pragma omp master
+    used = omp_get_num_threads();
+    worker(omp_get_thread_num());
+  }
+  return used;
+}
+
+// The problem's tiles shared by up to `threads` threads (on_threads): thread t makes its state once, state =
+// make(t), then calls tile(state, b, y0, x0, th, tw) for each tile it takes. Returns the number of threads used (ids
+// 0 .. used - 1 made a state).
 template <typename T, typename Make, typename Tile>
 int for_each_tile(const Problem<T> &p, int threads, Make make, Tile tile) {
   const int64_t tiles_y = (p.h + TILE_H - 1) / TILE_H, tiles_x = (p.w + TILE_W - 1) / TILE_W;
@@ -407,12 +431,7 @@ int for_each_tile(const Problem<T> &p, int threads, Make make, Tile tile) {
       tile(*state, b, y0, x0, th, tw);
     }
   };
-  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, n_tiles)));
-  std::vector<std::thread> pool;
-  for (int i = 1; i < threads; ++i) pool.emplace_back(worker, i);
-  worker(0);
-  for (auto &t : pool) t.join();
-  return threads;
+  return on_threads(static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, n_tiles))), worker);
 }
 
 // 0, or why the problem cannot be run: 1 bad block, shift count or window; 2 a window would read past the references.
