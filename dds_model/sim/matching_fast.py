@@ -67,8 +67,13 @@ BACKWARD_KERNELS = {torch.float32: "dds_soft_match_backward_f32", torch.float64:
 WINDOW_KERNELS = {torch.float32: "dds_window_means_f32", torch.float64: "dds_window_means_f64"}
 PLANE_KERNELS = {torch.float32: "dds_local_plane_f32", torch.float64: "dds_local_plane_f64"}
 PASS_KERNELS = {torch.float32: "dds_slant_pass_f32", torch.float64: "dds_slant_pass_f64"}
+SLANTED_COSTS_KERNELS = {torch.float32: "dds_slanted_costs_f32", torch.float64: "dds_slanted_costs_f64"}
+SLANTED_BACKWARD_KERNELS = {
+    torch.float32: "dds_slanted_costs_backward_f32",
+    torch.float64: "dds_slanted_costs_backward_f64",
+}
 KERNEL_ERRORS = {1: "bad block, shift count or window", 2: "a window would read past the references"}
-SLANT_ERRORS = {1: "bad block, n_sub or candidate count"}
+SLANT_ERRORS = {1: "bad block, n_sub or candidate count", 2: "a pixel within block / 2 of the image's edge"}
 
 
 class FastMatcherUnavailable(DDSError):
@@ -179,6 +184,14 @@ def load_kernel() -> ctypes.CDLL:
         fn = getattr(so, name)
         fn.restype = ctypes.c_int
         fn.argtypes = [ptr] * 11 + [i64] * 8 + [ptr, ctypes.c_int]
+    for name in SLANTED_COSTS_KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 8 + [i64] * 9 + [dbl] * 2 + [ptr] * 2 + [ctypes.c_int]
+    for name in SLANTED_BACKWARD_KERNELS.values():
+        fn = getattr(so, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ptr] * 9 + [i64] * 9 + [dbl] * 2 + [ptr] * 5 + [ctypes.c_int]
     return so
 
 
@@ -402,3 +415,62 @@ def fast_slant_pass(ir_s, fine, plane, filled_before, disparity, valid, peak, bl
     if rc != 0:
         raise FastMatcherUnavailable(f"slanted pass: kernel refused its input ({SLANT_ERRORS.get(rc, rc)})")
     return disp, pk
+
+
+class _FusedSlantedCosts(torch.autograd.Function):
+    """slant.slanted_costs by the C++ kernels (csrc/passes.cpp): forward the no-gradient pass's costs, backward
+    recomputing each pixel's block sums (nothing of the (N, w, w, K) samples is stored). Inputs of one dtype."""
+
+    @staticmethod
+    def forward(ctx, ir_s, fine, d_c, gx, gy, bs, ys, xs, geometry):
+        block, n_sub, pad, d_min, eps, n_cand, threads = geometry
+        n, (batch, h, w), length = int(bs.numel()), ir_s.shape, int(fine.shape[-1])
+        cost = torch.empty((n, n_cand), dtype=ir_s.dtype)
+        inside = torch.empty(n, dtype=torch.uint8)
+        kernel = getattr(load_kernel(), SLANTED_COSTS_KERNELS[ir_s.dtype])
+        pointers = [t.data_ptr() for t in (ir_s, fine, bs, ys, xs, d_c, gx, gy)]
+        rc = kernel(*pointers, n, batch, h, w, length, block, n_sub, pad, n_cand, d_min, eps, cost.data_ptr(),
+                    inside.data_ptr(), threads)  # fmt: skip
+        _check_slant_rc(rc)
+        ctx.save_for_backward(ir_s, fine, d_c, gx, gy, bs, ys, xs)
+        ctx.geometry = geometry
+        inside = inside.bool()
+        ctx.mark_non_differentiable(inside)
+        return cost, inside
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_cost, _g_inside):
+        ir_s, fine, d_c, gx, gy, bs, ys, xs = ctx.saved_tensors
+        block, n_sub, pad, d_min, eps, n_cand, threads = ctx.geometry
+        n, (batch, h, w), length = int(bs.numel()), ir_s.shape, int(fine.shape[-1])
+        g_cost = torch.zeros((n, n_cand), dtype=ir_s.dtype) if g_cost is None else g_cost.to(ir_s.dtype).contiguous()
+        g_ir, g_fine = torch.zeros_like(ir_s), torch.zeros_like(fine)
+        g_plane = [torch.empty_like(d_c) for _ in range(3)]
+        kernel = getattr(load_kernel(), SLANTED_BACKWARD_KERNELS[ir_s.dtype])
+        pointers = [t.data_ptr() for t in (ir_s, fine, bs, ys, xs, d_c, gx, gy, g_cost)]
+        rc = kernel(*pointers, n, batch, h, w, length, block, n_sub, pad, n_cand, d_min, eps, g_ir.data_ptr(),
+                    g_fine.data_ptr(), *(t.data_ptr() for t in g_plane), threads)  # fmt: skip
+        _check_slant_rc(rc)
+        return g_ir, g_fine, *g_plane, None, None, None, None
+
+
+def _check_slant_rc(rc: int) -> None:
+    if rc != 0:
+        raise FastMatcherUnavailable(f"slanted costs: kernel refused its input ({SLANT_ERRORS.get(rc, rc)})")
+
+
+def fused_slanted_costs(ir_s, fine, bs, ys, xs, d_c, gx, gy, block: int, n_sub: int, pad: int, d_min: float,
+                        eps: float, n_cand: int, threads: int | None = None):  # fmt: skip
+    """slant.slanted_costs (same arguments, plus the candidate count) by the C++ kernels, differentiable in the
+    image, the fine reference and the planes (d_c, g_x, g_y): (costs (N, K), inside (N,) bool), the costs equal to
+    the torch version's to float rounding. Inputs are cast to ``ir_s``'s dtype (float32 or float64, CPU).
+
+    Raises:
+        FastMatcherUnavailable: if the kernel cannot be built, or refuses its input (a pixel too near the edge).
+    """
+    dtype = ir_s.dtype
+    tensors = [t.to(dtype).contiguous() for t in (ir_s, fine, d_c, gx, gy)]
+    index = [t.to(torch.int64).contiguous() for t in (bs, ys, xs)]
+    geometry = (block, n_sub, pad, float(d_min), float(eps), n_cand, threads or torch.get_num_threads())
+    return _FusedSlantedCosts.apply(*tensors, *index, geometry)

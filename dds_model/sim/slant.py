@@ -32,7 +32,9 @@ validity threshold.
 Two implementations of a pass: in torch (differentiable in the image, the references, beta and, through the plane,
 the earlier disparities; what an ONNX export records, as one graph for any batch and any selection) and the C++
 kernels of matching_fast (fast_local_plane, fast_slant_pass: no gradients, the same result to float rounding), which
-run when nothing needs gradients.
+run when nothing needs gradients. With gradients on CPU, the torch pass takes its slanted costs from
+matching_fast.fused_slanted_costs (C++ forward and backward, equal to slanted_costs and its autograd to float
+rounding), so autograd does not go through the costs' gathers.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from __future__ import annotations
 import torch
 
 from dds_model.sim.matching import LOCATE_BETA, border_mask, soft_argmax, standardise_image
-from dds_model.sim.matching_fast import fast_slant_pass
+from dds_model.sim.matching_fast import fast_slant_pass, fused_slanted_costs, kernels_apply
 from dds_model.sim.slope import EDGE_SPREAD, GATE_SOFTNESS, MAX_SLOPE, local_plane, uses_kernels
 
 # Candidates delta = -R .. R around the plane's disparity, every 1 / n_sub px.
@@ -216,8 +218,12 @@ def _one_pass(ir_s, fine, refs_shape, disparity, valid, peak, d_min, block, wind
     if filled_before is not None:
         gained = pick(filled) - pick(filled_before)
         weight = weight * torch.clamp((gained - REFILLED[0]) / (REFILLED[1] - REFILLED[0]), 0.0, 1.0)
-    cost, inside = slanted_costs(ir_s[:, 0], fine, bs, ys, xs, pick(d_c), pick(gx), pick(gy), block, n_sub, pad,
-                                 d_min, eps)  # fmt: skip
+    plane_at = (pick(d_c), pick(gx), pick(gy))
+    if kernels_apply(ir_s, fine):  # the costs' forward and backward in C++ (no (N, w, w, K) gathers in autograd)
+        cost, inside = fused_slanted_costs(ir_s[:, 0], fine, bs, ys, xs, *plane_at, block, n_sub, pad, d_min, eps,
+                                           n_cand)  # fmt: skip
+    else:
+        cost, inside = slanted_costs(ir_s[:, 0], fine, bs, ys, xs, *plane_at, block, n_sub, pad, d_min, eps)
     cost = torch.where(inside[:, None], cost, torch.full_like(cost, -1.0))
     top = cost.amax(dim=1)
     offsets = candidate_offsets(n_sub, ir_s.dtype)

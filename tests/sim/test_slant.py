@@ -12,7 +12,7 @@ from dds_model.base.errors import ConfigError
 from dds_model.config import parse_sensor, sensor_to_dict
 from dds_model.sim import slant
 from dds_model.sim.matching import standardise_image
-from dds_model.sim.matching_fast import fast_local_plane
+from dds_model.sim.matching_fast import FastMatcherUnavailable, fast_local_plane, fused_slanted_costs
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from dds_model.sim.slope import local_plane
@@ -127,6 +127,39 @@ def test_gradients_of_the_slanted_costs():
         return slant.slanted_costs(i, f, bs, ys, xs, d, a, b, 3, n_sub, pad, 1.0, 1e-10)[0]
 
     assert torch.autograd.gradcheck(costs, (ir, fine, d_c, gx, gy), atol=1e-6)
+
+
+def test_the_fused_slanted_costs_are_the_torch_costs():
+    """The C++ costs and their backward (what the torch pass runs with gradients) against slanted_costs and its
+    autograd, float64: random images, planes and upstream gradients, a third of the pixels reading past the reference
+    (clamped, as the torch version does); then gradcheck of the fused one, and a pixel at the edge refused."""
+    torch.manual_seed(1)
+    n_sub, pad, b, h, w, block, n = 4, 12, 2, 20, 40, 5, 40
+    ir = torch.randn(b, h, w, dtype=torch.float64, requires_grad=True)
+    fine = torch.randn(h, n_sub * (w + pad), dtype=torch.float64, requires_grad=True)
+    bs, ys, xs = torch.randint(0, b, (n,)), torch.randint(2, h - 2, (n,)), torch.randint(2, w - 2, (n,))
+    plane = [(torch.rand(n, dtype=torch.float64) * 60 - 5), torch.randn(n, dtype=torch.float64) * 0.1,
+             torch.randn(n, dtype=torch.float64) * 0.1]  # fmt: skip
+    plane = [t.requires_grad_(True) for t in plane]
+    k = len(slant.candidate_offsets(n_sub))
+    ref, ref_in = slant.slanted_costs(ir, fine, bs, ys, xs, *plane, block, n_sub, pad, 1.0, 1e-10)
+    got, got_in = fused_slanted_costs(ir, fine, bs, ys, xs, *plane, block, n_sub, pad, 1.0, 1e-10, k)
+    assert torch.equal(ref_in, got_in) and 0.2 < float(got_in.float().mean()) < 0.9
+    assert float((ref - got).detach().abs().max()) < 1e-12
+    g = torch.randn_like(ref)
+    inputs = [ir, fine, *plane]
+    grads = [torch.autograd.grad((c * g).sum(), inputs) for c in (ref, got)]
+    for a, c in zip(*grads, strict=True):
+        assert float((a - c).abs().max()) < 1e-10 * max(1.0, float(a.abs().max()))
+    sel = slice(0, 6)
+
+    def fused(i, f, d, a, c):
+        return fused_slanted_costs(i, f, bs[sel], ys[sel], xs[sel], d, a, c, block, n_sub, pad, 1.0, 1e-10, k)[0]
+
+    assert torch.autograd.gradcheck(fused, (ir, fine, *(t[sel].detach().requires_grad_(True) for t in plane)))
+    with pytest.raises(FastMatcherUnavailable, match="edge"):
+        fused_slanted_costs(ir, fine, bs[:1], torch.tensor([1]), xs[:1], *(t[:1] for t in plane), block, n_sub, pad,
+                            1.0, 1e-10, k)  # fmt: skip
 
 
 def test_gradients_reach_the_image_through_the_pipeline(kinect):

@@ -415,6 +415,130 @@ int slant_pass(const void *ir_v, const void *fine_v, const void *gx_v, const voi
   return 0;
 }
 
+// slant.slanted_costs for the selected pixels (bs, ys, xs, each at least block / 2 from the image's edges) with
+// gradients (matching_fast.FusedSlantedCosts, used where the torch pass needs them): the forward by pixel_costs
+// (the same costs as the no-gradient pass), the backward recomputing each pixel's block sums, so nothing of the
+// (N, w, w, K) samples the torch version gathers is stored.
+template <typename T>
+int slanted_costs_forward(const T *ir, const T *fine, const int64_t *bs, const int64_t *ys, const int64_t *xs,
+                          const T *dc, const T *gx, const T *gy, int64_t n, int64_t batch, int64_t h, int64_t width,
+                          int64_t length, int64_t block, int64_t n_sub, int64_t pad, int64_t n_cand, T d_min, T eps,
+                          T *cost, uint8_t *inside, int threads) {
+  if (block % 2 == 0 || block < 1 || n_sub < 1 || n_cand < 1 || n_cand > MAX_CAND || length <= n_cand) return 1;
+  const int64_t r = block / 2;
+  for (int64_t i = 0; i < n; ++i)
+    if (bs[i] < 0 || bs[i] >= batch || ys[i] < r || ys[i] >= h - r || xs[i] < r || xs[i] >= width - r) return 2;
+  parallel_for(n, 64, threads, [&](int64_t i) {
+    pixel_costs<T>(ir + bs[i] * h * width, fine, width, length, ys[i], xs[i], dc[i], gx[i], gy[i], block, n_sub, pad,
+                   d_min, eps, n_cand, cost + i * n_cand, inside + i);
+  });
+  return 0;
+}
+
+// The backward of slanted_costs_forward: from g_cost (N, K), the gradients of the image (B, H, W), the fine
+// reference (H, L) and the planes (N,) each. Per pixel, the block's sums again (s, ss, cross per candidate; si, sii),
+// then the chain rule back through cost = cov / sqrt(var_i+ var_r+ + eps) (no gradient through a variance clamped at
+// 0, as torch's clamp_min), the means and the linear interpolation of each sample: d sample / d pos = f[lo + 1] -
+// f[lo], d pos / (d_c, g_x, g_y) = -n_sub (1, u, v). Image and reference gradients of overlapping blocks are summed
+// in one buffer per thread (the first thread's are the outputs), added up at the end. The outputs start at zero.
+template <typename T>
+int slanted_costs_backward(const T *ir, const T *fine, const int64_t *bs, const int64_t *ys, const int64_t *xs,
+                           const T *dc, const T *gx, const T *gy, const T *g_cost, int64_t n, int64_t batch, int64_t h,
+                           int64_t width, int64_t length, int64_t block, int64_t n_sub, int64_t pad, int64_t n_cand,
+                           T d_min, T eps, T *g_ir, T *g_fine, T *g_dc, T *g_gx, T *g_gy, int threads) {
+  if (block % 2 == 0 || block < 1 || n_sub < 1 || n_cand < 1 || n_cand > MAX_CAND || length <= n_cand) return 1;
+  const int64_t r = block / 2, kc = n_cand, k_half = (kc - 1) / 2, n_ir = batch * h * width, n_fine = h * length;
+  for (int64_t i = 0; i < n; ++i)
+    if (bs[i] < 0 || bs[i] >= batch || ys[i] < r || ys[i] >= h - r || xs[i] < r || xs[i] >= width - r) return 2;
+  const T norm = T(1) / static_cast<T>(block * block), nn = static_cast<T>(n_sub);
+  const T tail = static_cast<T>(n_sub - 1 - k_half), p = static_cast<T>(pad);
+  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, (n + 63) / 64)));
+  std::vector<std::vector<T>> own(static_cast<size_t>(threads));
+  std::atomic<int64_t> next{0};
+  const int used = dds::on_threads(threads, [&](int id) {
+    T *gi = g_ir, *gf = g_fine;
+    if (id > 0) {
+      own[id].assign(n_ir + n_fine, T(0));
+      gi = own[id].data(), gf = gi + n_ir;
+    }
+    for (int64_t c; (c = next.fetch_add(64)) < n;) {
+      for (int64_t i = c; i < std::min(n, c + 64); ++i) {
+        const int64_t b = bs[i], y = ys[i], x = xs[i];
+        const T *img = ir + b * h * width;
+        T *gimg = gi + b * h * width;
+        const T d0 = dc[i], sx = gx[i], sy = gy[i];
+        auto position = [&](int64_t u, int64_t v) {
+          return nn * (p + static_cast<T>(x + u) - d0 - sx * static_cast<T>(u) - sy * static_cast<T>(v) + d_min) +
+                 tail;
+        };
+        auto start = [&](T pos, T &frac) {  // the row's first sample index (clamped as the forward) and its weight
+          const T lo_f = std::floor(pos);
+          frac = pos - lo_f;
+          return std::clamp<int64_t>(static_cast<int64_t>(lo_f), 0, length - kc - 1);
+        };
+        T s[MAX_CAND] = {}, ss[MAX_CAND] = {}, cross[MAX_CAND] = {}, si = 0, sii = 0;
+        for (int64_t v = -r; v <= r; ++v)
+          for (int64_t u = -r; u <= r; ++u) {
+            T frac;
+            const int64_t lo = start(position(u, v), frac);
+            const T *f = fine + (y + v) * length + lo;
+            const T a = img[(y + v) * width + x + u];
+            for (int64_t k = 0; k < kc; ++k) {
+              const T smp = f[k] * (T(1) - frac) + f[k + 1] * frac;
+              s[k] += smp, ss[k] += smp * smp, cross[k] += a * smp;
+            }
+            si += a, sii += a * a;
+          }
+        const T mean_i = si * norm, var_i = sii * norm - mean_i * mean_i, vi = std::max(var_i, T(0));
+        T g_s[MAX_CAND], g_ss[MAX_CAND], g_x[MAX_CAND], g_mean_i = 0, g_vi = 0;
+        for (int64_t k = 0; k < kc; ++k) {
+          const T g = g_cost[i * kc + k];
+          const T mean_r = s[k] * norm, var_r = ss[k] * norm - mean_r * mean_r, vr = std::max(var_r, T(0));
+          const T cov = cross[k] * norm - mean_i * mean_r;
+          const T q = vi * vr + eps, rs = T(1) / std::sqrt(q);
+          const T g_cov = g * rs, g_q = T(-0.5) * g * cov * rs / q;
+          const T g_vr = var_r > 0 ? g_q * vi : T(0);
+          if (var_i > 0) g_vi += g_q * vr;
+          g_mean_i -= g_cov * mean_r;
+          g_x[k] = g_cov * norm;
+          g_s[k] = (-g_cov * mean_i - T(2) * mean_r * g_vr) * norm;
+          g_ss[k] = g_vr * norm;
+        }
+        g_mean_i -= T(2) * mean_i * g_vi;
+        const T g_si = g_mean_i * norm, g_sii = g_vi * norm;
+        T g_pos_c = 0, g_pos_x = 0, g_pos_y = 0;
+        for (int64_t v = -r; v <= r; ++v)
+          for (int64_t u = -r; u <= r; ++u) {
+            T frac;
+            const int64_t lo = start(position(u, v), frac);
+            const int64_t row = (y + v) * length + lo;
+            const T *f = fine + row;
+            T *gfr = gf + row;
+            const T a = img[(y + v) * width + x + u];
+            T g_a = g_si + T(2) * a * g_sii, g_frac = 0;
+            for (int64_t k = 0; k < kc; ++k) {
+              const T smp = f[k] * (T(1) - frac) + f[k + 1] * frac;
+              const T g_smp = g_s[k] + T(2) * smp * g_ss[k] + a * g_x[k];
+              g_a += smp * g_x[k];
+              gfr[k] += g_smp * (T(1) - frac);
+              gfr[k + 1] += g_smp * frac;
+              g_frac += g_smp * (f[k + 1] - f[k]);
+            }
+            gimg[(y + v) * width + x + u] += g_a;
+            g_pos_c += g_frac, g_pos_x += g_frac * static_cast<T>(u), g_pos_y += g_frac * static_cast<T>(v);
+          }
+        g_dc[i] = -nn * g_pos_c, g_gx[i] = -nn * g_pos_x, g_gy[i] = -nn * g_pos_y;
+      }
+    }
+  });
+  for (int t = 1; t < used; ++t) {
+    const T *src = own[t].data();
+    for (int64_t q = 0; q < n_ir; ++q) g_ir[q] += src[q];
+    for (int64_t q = 0; q < n_fine; ++q) g_fine[q] += src[n_ir + q];
+  }
+  return 0;
+}
+
 }  // namespace
 
 #define DDS_PASS_ENTRY(NAME, T)                                                                                   \
@@ -445,3 +569,30 @@ extern "C" int dds_window_means_f64(const void *x, void *out, int64_t n, int64_t
                                     int threads) {
   return window_means<double>(x, out, n, h, w, size, threads);
 }
+
+#define DDS_SLANTED_COSTS_ENTRIES(SUFFIX, T)                                                                       \
+  extern "C" int dds_slanted_costs_##SUFFIX(const void *ir, const void *fine, const int64_t *bs, const int64_t *ys,   \
+                                            const int64_t *xs, const void *dc, const void *gx, const void *gy,         \
+                                            int64_t n, int64_t batch, int64_t h, int64_t width, int64_t length,        \
+                                            int64_t block, int64_t n_sub, int64_t pad, int64_t n_cand, double d_min,   \
+                                            double eps, void *cost, void *inside, int threads) {                       \
+    auto in = [](const void *x) { return static_cast<const T *>(x); };                                              \
+    return slanted_costs_forward<T>(in(ir), in(fine), bs, ys, xs, in(dc), in(gx), in(gy), n, batch, h, width, length, \
+                                    block, n_sub, pad, n_cand, static_cast<T>(d_min), static_cast<T>(eps),             \
+                                    static_cast<T *>(cost), static_cast<uint8_t *>(inside), threads);                  \
+  }                                                                                                                    \
+  extern "C" int dds_slanted_costs_backward_##SUFFIX(                                                                 \
+      const void *ir, const void *fine, const int64_t *bs, const int64_t *ys, const int64_t *xs, const void *dc,       \
+      const void *gx, const void *gy, const void *g_cost, int64_t n, int64_t batch, int64_t h, int64_t width,          \
+      int64_t length, int64_t block, int64_t n_sub, int64_t pad, int64_t n_cand, double d_min, double eps,             \
+      void *g_ir, void *g_fine, void *g_dc, void *g_gx, void *g_gy, int threads) {                                     \
+    auto in = [](const void *x) { return static_cast<const T *>(x); };                                              \
+    auto out = [](void *x) { return static_cast<T *>(x); };                                                          \
+    return slanted_costs_backward<T>(in(ir), in(fine), bs, ys, xs, in(dc), in(gx), in(gy), in(g_cost), n, batch, h,   \
+                                     width, length, block, n_sub, pad, n_cand, static_cast<T>(d_min),                  \
+                                     static_cast<T>(eps), out(g_ir), out(g_fine), out(g_dc), out(g_gx), out(g_gy),     \
+                                     threads);                                                                         \
+  }
+
+DDS_SLANTED_COSTS_ENTRIES(f32, float)
+DDS_SLANTED_COSTS_ENTRIES(f64, double)
