@@ -481,10 +481,10 @@ int slanted_costs_backward(const T *ir, const T *fine, const int64_t *bs, const 
           for (int64_t u = -r; u <= r; ++u) {
             T frac;
             const int64_t lo = start(position(u, v), frac);
-            const T *f = fine + (y + v) * length + lo;
-            const T a = img[(y + v) * width + x + u];
+            const T *__restrict f = fine + (y + v) * length + lo;
+            const T a = img[(y + v) * width + x + u], keep = T(1) - frac;
             for (int64_t k = 0; k < kc; ++k) {
-              const T smp = f[k] * (T(1) - frac) + f[k + 1] * frac;
+              const T smp = f[k] * keep + f[k + 1] * frac;
               s[k] += smp, ss[k] += smp * smp, cross[k] += a * smp;
             }
             si += a, sii += a * a;
@@ -512,18 +512,20 @@ int slanted_costs_backward(const T *ir, const T *fine, const int64_t *bs, const 
             T frac;
             const int64_t lo = start(position(u, v), frac);
             const int64_t row = (y + v) * length + lo;
-            const T *f = fine + row;
-            T *gfr = gf + row;
-            const T a = img[(y + v) * width + x + u];
+            const T *__restrict f = fine + row;
+            T *__restrict gfr = gf + row;
+            const T a = img[(y + v) * width + x + u], keep = T(1) - frac;
             T g_a = g_si + T(2) * a * g_sii, g_frac = 0;
+            T g_smp[MAX_CAND + 1];  // per candidate; then the two taps of each into the reference's gradient
             for (int64_t k = 0; k < kc; ++k) {
-              const T smp = f[k] * (T(1) - frac) + f[k + 1] * frac;
-              const T g_smp = g_s[k] + T(2) * smp * g_ss[k] + a * g_x[k];
+              const T smp = f[k] * keep + f[k + 1] * frac;
+              g_smp[k] = g_s[k] + T(2) * smp * g_ss[k] + a * g_x[k];
               g_a += smp * g_x[k];
-              gfr[k] += g_smp * (T(1) - frac);
-              gfr[k + 1] += g_smp * frac;
-              g_frac += g_smp * (f[k + 1] - f[k]);
+              g_frac += g_smp[k] * (f[k + 1] - f[k]);
             }
+            gfr[0] += g_smp[0] * keep;
+            for (int64_t k = 1; k < kc; ++k) gfr[k] += g_smp[k] * keep + g_smp[k - 1] * frac;
+            gfr[kc] += g_smp[kc - 1] * frac;
             gimg[(y + v) * width + x + u] += g_a;
             g_pos_c += g_frac, g_pos_x += g_frac * static_cast<T>(u), g_pos_y += g_frac * static_cast<T>(v);
           }
