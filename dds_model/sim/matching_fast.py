@@ -135,6 +135,9 @@ def _build(cxx: str, lib: Path) -> None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
     os.close(fd)
     r = subprocess.run([cxx, *CXX_FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
+    if r.returncode != 0:  # a compiler without OpenMP: the kernels spawn their own threads (soft_match.h, on_threads)
+        flags = [f for f in CXX_FLAGS if f != "-fopenmp"]
+        r = subprocess.run([cxx, *flags, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
     if r.returncode != 0:
         Path(tmp).unlink(missing_ok=True)
         tail = (r.stderr.strip().splitlines() or ["no output"])[-1]

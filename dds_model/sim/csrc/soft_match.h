@@ -10,7 +10,10 @@
 #include <cstdlib>
 #include <cstring>
 #include <new>
+#include <thread>
+#ifdef _OPENMP
 #include <omp.h>
+#endif
 #include <tuple>
 #include <type_traits>
 #include <utility>
@@ -398,12 +401,15 @@ void with_block(int64_t block, Fn fn) {
 // on this 2-core AMD EPYC), so a kernel started right after one shared a core with a spinning thread. Measured
 // (slope.local_plane at 640 x 480, 2 threads): 13.6 ms with std::threads, 12.4 ms on one thread, 8.8 ms with the
 // spinning turned off (OMP_WAIT_POLICY=PASSIVE); on the pool it is no longer raced.
+// A build without OpenMP (a compiler that has none: matching_fast._build retries without -fopenmp) spawns and joins
+// std::threads instead.
 template <typename Worker>
 int on_threads(int threads, Worker worker) {
   if (threads <= 1) {
     worker(0);
     return 1;
   }
+#ifdef _OPENMP
   int used = 1;
 #pragma omp parallel num_threads(threads)
   {
@@ -412,6 +418,13 @@ int on_threads(int threads, Worker worker) {
     worker(omp_get_thread_num());
   }
   return used;
+#else
+  std::vector<std::thread> pool;
+  for (int i = 1; i < threads; ++i) pool.emplace_back(worker, i);
+  worker(0);
+  for (auto &t : pool) t.join();
+  return threads;
+#endif
 }
 
 // The problem's tiles shared by up to `threads` threads (on_threads): thread t makes its state once, state =
