@@ -369,6 +369,27 @@ def fast_window_means(x: torch.Tensor, size: int, threads: int | None = None) ->
     return out
 
 
+class _WindowMeans(torch.autograd.Function):
+    """fast_window_means with a gradient: the zero-padded s x s window mean is its own adjoint (each output is 1 / s^2
+    of the inputs in its window, so each input's gradient is 1 / s^2 of the upstream gradients whose windows hold it:
+    the window mean of the upstream gradient, zero outside)."""
+
+    @staticmethod
+    def forward(ctx, x, size, threads):
+        ctx.size, ctx.threads = size, threads
+        return fast_window_means(x, size, threads)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        return fast_window_means(g.contiguous(), ctx.size, ctx.threads), None, None
+
+
+def window_means_with_grad(x: torch.Tensor, size: int, threads: int | None = None) -> torch.Tensor:
+    """fast_window_means, differentiable in ``x`` (the backward is the same kernel on the upstream gradient)."""
+    return _WindowMeans.apply(x, size, threads)
+
+
 def fast_local_plane(disparity: torch.Tensor, valid: torch.Tensor, window: int, centre: bool = True, lag: int = 1,
                      threads: int | None = None):  # fmt: skip
     """slope.local_plane by the C++ kernel (no gradients): (g_x, g_y, d_c or None, filled, spread), (B, 1, H, W)

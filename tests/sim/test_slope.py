@@ -7,7 +7,10 @@ import dataclasses
 
 import pytest
 import torch
+import torch.nn.functional as F
 
+from dds_model.sim.matching import box_mean
+from dds_model.sim.matching_fast import window_means_with_grad
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.slope import block_centroid, local_slope, recentre_on_slope
 from dds_model.studies.noise_study import tilt_row
@@ -66,6 +69,20 @@ def test_recentre_gradients():
     d = (plane(14, 16) + 0.01 * torch.randn(1, 1, 14, 16, dtype=torch.float64)).requires_grad_(True)
     valid = torch.ones(1, 1, 14, 16, dtype=torch.bool)
     assert torch.autograd.gradcheck(lambda i, x: recentre_on_slope(i, x, valid, 3, 7), (ir, d), atol=1e-6)
+
+
+def test_the_window_means_kernel_with_gradients_is_the_torch_box_mean():
+    """window_means_with_grad (the C++ window means forward and, as their own adjoint, backward: what local_plane
+    runs with gradients) against box_mean of the zero-padded image and its autograd, float64; then gradcheck."""
+    torch.manual_seed(0)
+    x = torch.randn(2, 3, 20, 30, dtype=torch.float64, requires_grad=True)
+    ref, got = box_mean(F.pad(x, (7, 7, 7, 7)), 15), window_means_with_grad(x, 15)
+    assert float((ref - got).detach().abs().max()) < 1e-13
+    g = torch.randn_like(ref)
+    (a,), (b,) = (torch.autograd.grad((y * g).sum(), x) for y in (ref, got))
+    assert float((a - b).abs().max()) < 1e-13
+    small = x[:1, :1, :8, :9].detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: window_means_with_grad(t, 5), (small,))
 
 
 @pytest.mark.parametrize(("tilt", "gain"), [(0.0, (0.97, 1.03)), (60.0, (0.0, 0.9))])
