@@ -10,6 +10,8 @@ LOCATE_BETA x cost, rounded alike in both, decides), and 4.6e-5 px from the refe
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -154,6 +156,15 @@ def test_library_goes_to_the_torch_extensions_dir(tmp_path, monkeypatch):
     path = mf._library_path(mf._compiler())
     assert path.parent == tmp_path / "dds_soft_match" and path.suffix == ".so"
     assert mf.load_kernel().dds_soft_match_f32 is not None  # the cached build of this session still loads
+
+
+def test_the_kernels_share_torchs_openmp_runtime():
+    """The library is built with OpenMP and its libgomp is the copy torch loaded: one OpenMP runtime in the process,
+    so the kernels run on torch's threads (two runtimes would each keep a pool spinning on the same cores)."""
+    mf.load_kernel()
+    mapped = {line.split()[-1] for line in Path("/proc/self/maps").read_text().splitlines() if "libgomp" in line}
+    assert len(mapped) == 1 and "torch" in next(iter(mapped)), mapped
+    assert "-fopenmp" in mf.CXX_FLAGS
 
 
 def test_bad_input_raises_shape_error():
