@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from dds_model.sim.matching import box_mean
-from dds_model.sim.matching_fast import fast_local_plane, fast_window_means, kernels_apply, window_means_with_grad
+from dds_model.sim.matching_fast import fast_local_plane, kernels_apply, window_means_with_grad
 
 # A neighbourhood whose central differences spread by more than this (RMS, px / px) about their mean holds a depth
 # edge: a step of more than about 1.2 px (on a wall the disparity noise makes them spread by 0.02 .. 0.05).
@@ -42,9 +42,7 @@ def _window_means(x: torch.Tensor, size: int) -> torch.Tensor:
     of the zero-padded image. The pass only takes ratios of sums over one window, so means serve as well. On CPU the
     C++ kernel computes them (matching_fast.fast_window_means: the same to float rounding), with gradients through
     matching_fast.window_means_with_grad."""
-    if uses_kernels(x):
-        return fast_window_means(x, size)
-    if kernels_apply(x):  # with gradients: the same kernel forward and backward (the mean is its own adjoint)
+    if kernels_apply(x):  # the kernel, forward and (the mean is its own adjoint) backward
         return window_means_with_grad(x, size)
     r = size // 2
     return box_mean(F.pad(x, (r, r, r, r)), size)

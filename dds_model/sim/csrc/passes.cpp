@@ -31,16 +31,21 @@ constexpr int64_t MAX_CAND = 33;
 // Rows whose running sums window_means advances together.
 constexpr int64_t ROWS = 8;
 
-// body(i) for i = 0 .. n - 1 on up to `threads` threads of the pool (dds::on_threads), in chunks of `chunk`.
+// body(id, i) for i = 0 .. n - 1 on up to `threads` threads of the pool (dds::on_threads), in chunks of `chunk`; id:
+// the thread's, 0 .. used - 1. Returns `used`.
+template <typename Body>
+int parallel_for_ids(int64_t n, int64_t chunk, int threads, Body body) {
+  std::atomic<int64_t> next{0};
+  return dds::on_threads(threads, (n + chunk - 1) / chunk, [&](int id) {
+    for (int64_t c; (c = next.fetch_add(chunk)) < n;)
+      for (int64_t i = c; i < std::min(n, c + chunk); ++i) body(id, i);
+  });
+}
+
+// body(i) for i = 0 .. n - 1, as parallel_for_ids.
 template <typename Body>
 void parallel_for(int64_t n, int64_t chunk, int threads, Body body) {
-  std::atomic<int64_t> next{0};
-  auto worker = [&]() {
-    for (int64_t c; (c = next.fetch_add(chunk)) < n;)
-      for (int64_t i = c; i < std::min(n, c + chunk); ++i) body(i);
-  };
-  dds::on_threads(static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, (n + chunk - 1) / chunk))),
-                  [&](int) { worker(); });
+  parallel_for_ids(n, chunk, threads, [&](int, int64_t i) { body(i); });
 }
 
 // Up to dds::GROUP candidates (16 on AVX-512 builds: n_sub <= 7; 8 elsewhere: n_sub <= 3) run as one vector of the
@@ -75,21 +80,46 @@ void finish_costs(const T *s, const T *ss, const T *cross, T si, T sii, int64_t 
 // percent faster on this pass (interleaved A/B, 2-core AVX2 EPYC: paired median x1.07 without, quartiles 1.01 ..
 // 1.09; the fastest runs alike); an explicit FMA through _mm256_fmadd_ps on the 2 x 8 halves made GCC 12 shuffle
 // the 16-lane vectors through the stack (x2.2 slower).
+// Where sample (u, v) of the block of pixel column x lies along its plane (d_c, g_x, g_y): the fine reference's index
+// of the highest candidate's first tap, n (P + x + u - d(u, v) + d_min) + n - 1 - k_half (slant.slanted_costs).
 template <typename T>
-void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width, int64_t length, int64_t y, int64_t x,
-                 T d_c, T gx, T gy, int64_t block, int64_t n_sub, int64_t pad, T d_min, T eps, int64_t kc,
-                 T *__restrict cost, uint8_t *__restrict inside) {
-  const int64_t r = block / 2, k_half = (kc - 1) / 2;
-  alignas(64) T s[MAX_CAND + LANES] = {}, ss[MAX_CAND + LANES] = {}, cross[MAX_CAND + LANES] = {};
+struct PlanePosition {
+  T n, p, tail, d_c, gx, gy, d_min;
+  int64_t x;
+  T operator()(int64_t u, int64_t v) const {
+    return n * (p + static_cast<T>(x + u) - d_c - gx * static_cast<T>(u) - gy * static_cast<T>(v) + d_min) + tail;
+  }
+};
+
+template <typename T>
+PlanePosition<T> plane_position(int64_t x, T d_c, T gx, T gy, int64_t n_sub, int64_t pad, T d_min, int64_t kc) {
+  const int64_t k_half = (kc - 1) / 2;
+  return {static_cast<T>(n_sub), static_cast<T>(pad), static_cast<T>(n_sub - 1 - k_half), d_c, gx, gy, d_min, x};
+}
+
+// One slanted block's sums: per candidate of its samples (s), their squares (ss) and their products with the image
+// (cross); of the image (si) and its squares (sii); and whether every sample lay within the reference (inside).
+template <typename T>
+struct BlockSums {
+  alignas(64) T s[MAX_CAND + LANES], ss[MAX_CAND + LANES], cross[MAX_CAND + LANES];
+  T si, sii;
+  bool inside;
+};
+
+// The sums of one block's samples (and of the image's) for every candidate: s, ss, cross in LANES-wide vectors where
+// the candidates fit (kc <= LANES), one by one otherwise. The arithmetic per candidate is the same either way. `out`
+// starts at zero (value-initialised).
+template <typename T>
+void block_sums(const T *__restrict ir, const T *__restrict fine, int64_t width, int64_t length, int64_t y, int64_t x,
+                T d_c, T gx, T gy, int64_t block, int64_t n_sub, int64_t pad, T d_min, int64_t kc, BlockSums<T> &out) {
+  const int64_t r = block / 2;
+  T *__restrict s = out.s, *__restrict ss = out.ss, *__restrict cross = out.cross;
   Lane<T> vs = Lane<T>{} + T(0), vss = vs, vcross = vs, vs2 = vs, vss2 = vs, vcross2 = vs;
   const bool lanes = kc <= LANES, lanes2 = !lanes && kc <= 2 * LANES;  // the candidates fill one or two vectors
   const int64_t reach = lanes2 ? 2 * LANES : LANES;  // samples a vector path reads past lo, less 1
   T si = 0, sii = 0;
   bool in = true;
-  const T n = static_cast<T>(n_sub), tail = static_cast<T>(n_sub - 1 - k_half), p = static_cast<T>(pad);
-  auto position = [&](int64_t u, int64_t v) {
-    return n * (p + static_cast<T>(x + u) - d_c - gx * static_cast<T>(u) - gy * static_cast<T>(v) + d_min) + tail;
-  };
+  const PlanePosition<T> position = plane_position(x, d_c, gx, gy, n_sub, pad, d_min, kc);
   // The position is affine in (u, v), so its extremes are at the block's corners: where they leave a sample of
   // margin, every sample of every lane is inside the row (`clear`) and the loop skips its checks.
   T lo_pos = position(-r, -r), hi_pos = lo_pos;
@@ -140,7 +170,17 @@ void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width
   if (lanes2)
     for (int64_t k = LANES; k < kc; ++k)
       s[k] += vs2[k - LANES], ss[k] += vss2[k - LANES], cross[k] += vcross2[k - LANES];
-  finish_costs(s, ss, cross, si, sii, block, eps, kc, cost, inside, in);
+  out.si = si, out.sii = sii, out.inside = in;
+}
+
+// The slanted block's ZNCC for every candidate (block_sums, then finish_costs).
+template <typename T>
+void pixel_costs(const T *__restrict ir, const T *__restrict fine, int64_t width, int64_t length, int64_t y, int64_t x,
+                 T d_c, T gx, T gy, int64_t block, int64_t n_sub, int64_t pad, T d_min, T eps, int64_t kc,
+                 T *__restrict cost, uint8_t *__restrict inside) {
+  BlockSums<T> b{};
+  block_sums(ir, fine, width, length, y, x, d_c, gx, gy, block, n_sub, pad, d_min, kc, b);
+  finish_costs(b.s, b.ss, b.cross, b.si, b.sii, block, eps, kc, cost, inside, b.inside);
 }
 
 // Zero-padded s x s window means of n planes of h x w: row sums, then column sums of those, each a running sum in
@@ -188,7 +228,7 @@ int window_means(const void *x_v, void *out_v, int64_t n, int64_t h, int64_t w, 
       }
     }
   };
-  dds::on_threads(static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, n))), [&](int) { worker(); });
+  dds::on_threads(threads, n, [&](int) { worker(); });
   return 0;
 }
 
@@ -415,8 +455,19 @@ int slant_pass(const void *ir_v, const void *fine_v, const void *gx_v, const voi
   return 0;
 }
 
+// 0, or why slanted_costs_forward / _backward cannot run: 1 bad block, n_sub or candidate count; 2 a pixel (bs, ys,
+// xs) outside the batch or within block / 2 of the image's edge.
+inline int check_slanted(const int64_t *bs, const int64_t *ys, const int64_t *xs, int64_t n, int64_t batch, int64_t h,
+                         int64_t width, int64_t length, int64_t block, int64_t n_sub, int64_t n_cand) {
+  if (block % 2 == 0 || block < 1 || n_sub < 1 || n_cand < 1 || n_cand > MAX_CAND || length <= n_cand) return 1;
+  const int64_t r = block / 2;
+  for (int64_t i = 0; i < n; ++i)
+    if (bs[i] < 0 || bs[i] >= batch || ys[i] < r || ys[i] >= h - r || xs[i] < r || xs[i] >= width - r) return 2;
+  return 0;
+}
+
 // slant.slanted_costs for the selected pixels (bs, ys, xs, each at least block / 2 from the image's edges) with
-// gradients (matching_fast.FusedSlantedCosts, used where the torch pass needs them): the forward by pixel_costs
+// gradients (matching_fast._FusedSlantedCosts, used where the torch pass needs them): the forward by pixel_costs
 // (the same costs as the no-gradient pass), the backward recomputing each pixel's block sums, so nothing of the
 // (N, w, w, K) samples the torch version gathers is stored.
 template <typename T>
@@ -424,10 +475,7 @@ int slanted_costs_forward(const T *ir, const T *fine, const int64_t *bs, const i
                           const T *dc, const T *gx, const T *gy, int64_t n, int64_t batch, int64_t h, int64_t width,
                           int64_t length, int64_t block, int64_t n_sub, int64_t pad, int64_t n_cand, T d_min, T eps,
                           T *cost, uint8_t *inside, int threads) {
-  if (block % 2 == 0 || block < 1 || n_sub < 1 || n_cand < 1 || n_cand > MAX_CAND || length <= n_cand) return 1;
-  const int64_t r = block / 2;
-  for (int64_t i = 0; i < n; ++i)
-    if (bs[i] < 0 || bs[i] >= batch || ys[i] < r || ys[i] >= h - r || xs[i] < r || xs[i] >= width - r) return 2;
+  if (const int bad = check_slanted(bs, ys, xs, n, batch, h, width, length, block, n_sub, n_cand)) return bad;
   parallel_for(n, 64, threads, [&](int64_t i) {
     pixel_costs<T>(ir + bs[i] * h * width, fine, width, length, ys[i], xs[i], dc[i], gx[i], gy[i], block, n_sub, pad,
                    d_min, eps, n_cand, cost + i * n_cand, inside + i);
@@ -446,94 +494,66 @@ int slanted_costs_backward(const T *ir, const T *fine, const int64_t *bs, const 
                            const T *dc, const T *gx, const T *gy, const T *g_cost, int64_t n, int64_t batch, int64_t h,
                            int64_t width, int64_t length, int64_t block, int64_t n_sub, int64_t pad, int64_t n_cand,
                            T d_min, T eps, T *g_ir, T *g_fine, T *g_dc, T *g_gx, T *g_gy, int threads) {
-  if (block % 2 == 0 || block < 1 || n_sub < 1 || n_cand < 1 || n_cand > MAX_CAND || length <= n_cand) return 1;
-  const int64_t r = block / 2, kc = n_cand, k_half = (kc - 1) / 2, n_ir = batch * h * width, n_fine = h * length;
-  for (int64_t i = 0; i < n; ++i)
-    if (bs[i] < 0 || bs[i] >= batch || ys[i] < r || ys[i] >= h - r || xs[i] < r || xs[i] >= width - r) return 2;
+  if (const int bad = check_slanted(bs, ys, xs, n, batch, h, width, length, block, n_sub, n_cand)) return bad;
+  const int64_t r = block / 2, kc = n_cand, n_ir = batch * h * width, n_fine = h * length;
   const T norm = T(1) / static_cast<T>(block * block), nn = static_cast<T>(n_sub);
-  const T tail = static_cast<T>(n_sub - 1 - k_half), p = static_cast<T>(pad);
-  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, (n + 63) / 64)));
-  std::vector<std::vector<T>> own(static_cast<size_t>(threads));
-  std::atomic<int64_t> next{0};
-  const int used = dds::on_threads(threads, [&](int id) {
+  std::vector<std::vector<T>> own(static_cast<size_t>(std::max(1, threads)));  // threads 1 ..: made on first use
+  const int used = parallel_for_ids(n, 64, threads, [&](int id, int64_t i) {
     T *gi = g_ir, *gf = g_fine;
     if (id > 0) {
-      own[id].assign(n_ir + n_fine, T(0));
+      if (own[id].empty()) own[id].assign(n_ir + n_fine, T(0));
       gi = own[id].data(), gf = gi + n_ir;
     }
-    for (int64_t c; (c = next.fetch_add(64)) < n;) {
-      for (int64_t i = c; i < std::min(n, c + 64); ++i) {
-        const int64_t b = bs[i], y = ys[i], x = xs[i];
-        const T *img = ir + b * h * width;
-        T *gimg = gi + b * h * width;
-        const T d0 = dc[i], sx = gx[i], sy = gy[i];
-        auto position = [&](int64_t u, int64_t v) {
-          return nn * (p + static_cast<T>(x + u) - d0 - sx * static_cast<T>(u) - sy * static_cast<T>(v) + d_min) +
-                 tail;
-        };
-        auto start = [&](T pos, T &frac) {  // the row's first sample index (clamped as the forward) and its weight
-          const T lo_f = std::floor(pos);
-          frac = pos - lo_f;
-          return std::clamp<int64_t>(static_cast<int64_t>(lo_f), 0, length - kc - 1);
-        };
-        T s[MAX_CAND] = {}, ss[MAX_CAND] = {}, cross[MAX_CAND] = {}, si = 0, sii = 0;
-        for (int64_t v = -r; v <= r; ++v)
-          for (int64_t u = -r; u <= r; ++u) {
-            T frac;
-            const int64_t lo = start(position(u, v), frac);
-            const T *__restrict f = fine + (y + v) * length + lo;
-            const T a = img[(y + v) * width + x + u], keep = T(1) - frac;
-            for (int64_t k = 0; k < kc; ++k) {
-              const T smp = f[k] * keep + f[k + 1] * frac;
-              s[k] += smp, ss[k] += smp * smp, cross[k] += a * smp;
-            }
-            si += a, sii += a * a;
-          }
-        const T mean_i = si * norm, var_i = sii * norm - mean_i * mean_i, vi = std::max(var_i, T(0));
-        T g_s[MAX_CAND], g_ss[MAX_CAND], g_x[MAX_CAND], g_mean_i = 0, g_vi = 0;
-        for (int64_t k = 0; k < kc; ++k) {
-          const T g = g_cost[i * kc + k];
-          const T mean_r = s[k] * norm, var_r = ss[k] * norm - mean_r * mean_r, vr = std::max(var_r, T(0));
-          const T cov = cross[k] * norm - mean_i * mean_r;
-          const T q = vi * vr + eps, rs = T(1) / std::sqrt(q);
-          const T g_cov = g * rs, g_q = T(-0.5) * g * cov * rs / q;
-          const T g_vr = var_r > 0 ? g_q * vi : T(0);
-          if (var_i > 0) g_vi += g_q * vr;
-          g_mean_i -= g_cov * mean_r;
-          g_x[k] = g_cov * norm;
-          g_s[k] = (-g_cov * mean_i - T(2) * mean_r * g_vr) * norm;
-          g_ss[k] = g_vr * norm;
-        }
-        g_mean_i -= T(2) * mean_i * g_vi;
-        const T g_si = g_mean_i * norm, g_sii = g_vi * norm;
-        T g_pos_c = 0, g_pos_x = 0, g_pos_y = 0;
-        for (int64_t v = -r; v <= r; ++v)
-          for (int64_t u = -r; u <= r; ++u) {
-            T frac;
-            const int64_t lo = start(position(u, v), frac);
-            const int64_t row = (y + v) * length + lo;
-            const T *__restrict f = fine + row;
-            T *__restrict gfr = gf + row;
-            const T a = img[(y + v) * width + x + u], keep = T(1) - frac;
-            T g_a = g_si + T(2) * a * g_sii, g_frac = 0;
-            T g_smp[MAX_CAND + 1];  // per candidate; then the two taps of each into the reference's gradient
-            for (int64_t k = 0; k < kc; ++k) {
-              const T smp = f[k] * keep + f[k + 1] * frac;
-              g_smp[k] = g_s[k] + T(2) * smp * g_ss[k] + a * g_x[k];
-              g_a += smp * g_x[k];
-              g_frac += g_smp[k] * (f[k + 1] - f[k]);
-            }
-            gfr[0] += g_smp[0] * keep;
-            for (int64_t k = 1; k < kc; ++k) gfr[k] += g_smp[k] * keep + g_smp[k - 1] * frac;
-            gfr[kc] += g_smp[kc - 1] * frac;
-            gimg[(y + v) * width + x + u] += g_a;
-            g_pos_c += g_frac, g_pos_x += g_frac * static_cast<T>(u), g_pos_y += g_frac * static_cast<T>(v);
-          }
-        g_dc[i] = -nn * g_pos_c, g_gx[i] = -nn * g_pos_x, g_gy[i] = -nn * g_pos_y;
-      }
+    const int64_t b = bs[i], y = ys[i], x = xs[i];
+    const T *img = ir + b * h * width;
+    T *gimg = gi + b * h * width;
+    BlockSums<T> sums{};
+    block_sums(img, fine, width, length, y, x, dc[i], gx[i], gy[i], block, n_sub, pad, d_min, kc, sums);
+    const T mean_i = sums.si * norm, var_i = sums.sii * norm - mean_i * mean_i, vi = std::max(var_i, T(0));
+    T g_s[MAX_CAND], g_ss[MAX_CAND], g_x[MAX_CAND], g_mean_i = 0, g_vi = 0;
+    for (int64_t k = 0; k < kc; ++k) {
+      const T g = g_cost[i * kc + k];
+      const T mean_r = sums.s[k] * norm, var_r = sums.ss[k] * norm - mean_r * mean_r, vr = std::max(var_r, T(0));
+      const T cov = sums.cross[k] * norm - mean_i * mean_r;
+      const T q = vi * vr + eps, rs = T(1) / std::sqrt(q);
+      const T g_cov = g * rs, g_q = T(-0.5) * g * cov * rs / q;
+      const T g_vr = var_r > 0 ? g_q * vi : T(0);
+      if (var_i > 0) g_vi += g_q * vr;
+      g_mean_i -= g_cov * mean_r;
+      g_x[k] = g_cov * norm;
+      g_s[k] = (-g_cov * mean_i - T(2) * mean_r * g_vr) * norm;
+      g_ss[k] = g_vr * norm;
     }
+    g_mean_i -= T(2) * mean_i * g_vi;
+    const T g_si = g_mean_i * norm, g_sii = g_vi * norm;
+    const PlanePosition<T> position = plane_position(x, dc[i], gx[i], gy[i], n_sub, pad, d_min, kc);
+    T g_pos_c = 0, g_pos_x = 0, g_pos_y = 0;
+    for (int64_t v = -r; v <= r; ++v)
+      for (int64_t u = -r; u <= r; ++u) {
+        const T pos = position(u, v), lo_f = std::floor(pos), frac = pos - lo_f, keep = T(1) - frac;
+        const int64_t lo = std::clamp<int64_t>(static_cast<int64_t>(lo_f), 0, length - kc - 1);  // as the forward
+        const int64_t row = (y + v) * length + lo;
+        const T *__restrict f = fine + row;
+        T *__restrict gfr = gf + row;
+        const T a = img[(y + v) * width + x + u];
+        T g_a = g_si + T(2) * a * g_sii, g_frac = 0;
+        T g_smp[MAX_CAND];  // per candidate; then the two taps of each into the reference's gradient
+        for (int64_t k = 0; k < kc; ++k) {
+          const T smp = f[k] * keep + f[k + 1] * frac;
+          g_smp[k] = g_s[k] + T(2) * smp * g_ss[k] + a * g_x[k];
+          g_a += smp * g_x[k];
+          g_frac += g_smp[k] * (f[k + 1] - f[k]);
+        }
+        gfr[0] += g_smp[0] * keep;
+        for (int64_t k = 1; k < kc; ++k) gfr[k] += g_smp[k] * keep + g_smp[k - 1] * frac;
+        gfr[kc] += g_smp[kc - 1] * frac;
+        gimg[(y + v) * width + x + u] += g_a;
+        g_pos_c += g_frac, g_pos_x += g_frac * static_cast<T>(u), g_pos_y += g_frac * static_cast<T>(v);
+      }
+    g_dc[i] = -nn * g_pos_c, g_gx[i] = -nn * g_pos_x, g_gy[i] = -nn * g_pos_y;
   });
   for (int t = 1; t < used; ++t) {
+    if (own[t].empty()) continue;  // a thread that took no pixel
     const T *src = own[t].data();
     for (int64_t q = 0; q < n_ir; ++q) g_ir[q] += src[q];
     for (int64_t q = 0; q < n_fine; ++q) g_fine[q] += src[n_ir + q];

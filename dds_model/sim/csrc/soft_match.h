@@ -394,8 +394,8 @@ void with_block(int64_t block, Fn fn) {
   }
 }
 
-// Runs worker(id) for id = 0 .. used - 1 on up to `threads` threads of the OpenMP pool, and returns `used` (the pool
-// may give fewer). The library is built with -fopenmp and needs libgomp.so.1, which resolves to the copy torch has
+// Runs worker(id) for id = 0 .. used - 1 on up to `threads` threads of the OpenMP pool, never more than `tasks`, and
+// returns `used` (the pool may give fewer). The library is built with -fopenmp and needs libgomp.so.1, which resolves to the copy torch has
 // already loaded, so these are torch's own intra-op threads. Threads of our own (std::thread, as before) raced torch's:
 // after a parallel torch op its OpenMP workers spin-wait for the next one (libgomp's default spin count, about 10 ms
 // on this 2-core AMD EPYC), so a kernel started right after one shared a core with a spinning thread. Measured
@@ -404,8 +404,9 @@ void with_block(int64_t block, Fn fn) {
 // A build without OpenMP (a compiler that has none: matching_fast._build retries without -fopenmp) spawns and joins
 // std::threads instead.
 template <typename Worker>
-int on_threads(int threads, Worker worker) {
-  if (threads <= 1) {
+int on_threads(int threads, int64_t tasks, Worker worker) {
+  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, tasks)));
+  if (threads == 1) {
     worker(0);
     return 1;
   }
@@ -444,7 +445,7 @@ int for_each_tile(const Problem<T> &p, int threads, Make make, Tile tile) {
       tile(*state, b, y0, x0, th, tw);
     }
   };
-  return on_threads(static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, n_tiles))), worker);
+  return on_threads(threads, n_tiles, worker);
 }
 
 // 0, or why the problem cannot be run: 1 bad block, shift count or window; 2 a window would read past the references.
