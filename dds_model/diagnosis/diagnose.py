@@ -75,7 +75,7 @@ PARAM_PENALTY = 0.03  # candidates are ranked by score x (1 + PARAM_PENALTY x fi
 # A significant candidate is named only where it removes at least this share of one of the structures it predicts
 # (``explain``; ``Extension.explains``) from the residual of the model it extends: the cause is what explains the
 # structure, not what lowers the score most.
-EXPLAIN_MIN = 0.5
+EXPLAIN_MIN = explain.EXPLAIN_MIN
 DEFAULT_TILE_PX = 12
 MIN_COMPARABLE = 200  # measured valid pixels in the comparison mask needed to diagnose at all
 
@@ -102,7 +102,9 @@ class Candidate:
         sig = None if self.significance is None else self.significance.as_dict()
         return {"effect": self.fitted.name, "parameters": _round(self.fitted.parameters),
                 "heldout_score_mm": _r(self.score.score_mm), "heldout_rmse_mm": _r(self.score.rmse_mm),
-                "significance": sig, "explains": self.explains, "heldout": self.score.as_dict()}  # fmt: skip
+                "significance": sig, "explains": self.explains, "heldout": self.score.as_dict(),
+                "structure": None if self.structure is None else self.structure.as_dict(),
+                "leaves": self.leaves}  # fmt: skip
 
 
 def _r(x: float, nd: int = 2):
@@ -492,6 +494,8 @@ def diagnose(
             **criterion(),
             "explained_ratio": EXPLAINED_RATIO,
             "explain_min": EXPLAIN_MIN,
+            "dominant_left": explain.DOMINANT_LEFT,
+            "proxy_leaves": explain.PROXY_LEAVES,
             "param_penalty": PARAM_PENALTY,
             "max_named": MAX_NAMED,
             "tile_px": tile,

@@ -84,6 +84,13 @@ SPREAD_MAX_STRUCTURE = 0.05  # a closed spread confirms only below this determin
 # A candidate that models the mean along factors and leaves at least this share of its residual's variance along the
 # reference's dominant factor, which it does not predict, is a proxy for that structure (``leaves_dominant``).
 DOMINANT_LEFT = SPREAD_MAX_STRUCTURE  # the same least share of a strong deterministic structure
+# ... or that takes at least PROXY_TAKES of that structure and leaves at least PROXY_LEAVES of it (see
+# ``leaves_dominant``): the share of the structure itself, which a general mismatch's random part does not dilute.
+# The share of a structure a candidate must remove to explain it (``diagnose.confirmed`` asks it of a structure the
+# candidate predicts).
+EXPLAIN_MIN = 0.5
+PROXY_TAKES = EXPLAIN_MIN
+PROXY_LEAVES = 0.15
 
 
 @dataclass(frozen=True)
@@ -161,13 +168,28 @@ def leaves_dominant(before: Structure, after: Structure, predicted) -> str | Non
     mm^2) a 12-knot depth field took row structure (87 %) and most of the incidence curve, but left 7 % of its
     residual's variance along the incidence, against 3 % where the field was the hidden effect (the camera pans +-5
     deg, so a bias fixed to the slanted floor is nearly fixed in the image too). A candidate that predicts no factor
-    (a lattice, an IR effect) does not change the mean, so the mean's structure says nothing about it."""
+    (a lattice, an IR effect) does not change the mean, so the mean's structure says nothing about it.
+
+    The share of the residual's variance does not see a proxy where the model's general mismatch is large: with the
+    shipped preset at 640 x 480 the slant bias's incidence curve held 18 of 192 mm^2 (most of the variance is the
+    other device's noise), and the field took it to 6.1 of 180 mm^2, 3 % of the variance, and was named. So a
+    candidate is a proxy too where it takes at least PROXY_TAKES of the dominant structure (it acts on it) but leaves
+    at least PROXY_LEAVES of it (it does not explain it): the field left 34 % of the incidence structure there and
+    21 % with the paper preset (141.6 -> 29.4 mm^2), while a true cause whose structure shows along a factor it does
+    not name removes it all (the field took 97.5 % of the incidence structure and 92 % of the depth's where it was
+    the hidden effect, a lens distortion 97.5 % and 99.5 %, a depth scale all of the row's). A candidate that leaves
+    the dominant structure nearly untouched (takes under PROXY_TAKES: a general mismatch along another factor) is
+    not a proxy for it: the remainder reports it as unexplained beside the named effect."""
     if not any(name in FACTORS for name in predicted):
         return None
     factor = before.dominant()
     if factor is None or factor in predicted or after.total_mm2 <= 0:
         return None
-    return factor if after.along_mm2[factor] >= DOMINANT_LEFT * after.total_mm2 else None
+    left = after.along_mm2[factor]
+    if left >= DOMINANT_LEFT * after.total_mm2:
+        return factor
+    taken = 1.0 - left / before.along_mm2[factor]
+    return factor if PROXY_TAKES <= taken <= 1.0 - PROXY_LEAVES else None
 
 
 def spread(depth: torch.Tensor, valid: torch.Tensor, clean: torch.Tensor, mask: torch.Tensor) -> float:

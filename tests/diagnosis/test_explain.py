@@ -85,6 +85,31 @@ def test_a_mean_model_that_leaves_the_dominant_structure_it_does_not_predict_is_
     assert explain.leaves_dominant(nominal, scaled, ("holes", "spread")) is None
 
 
+def test_a_model_that_takes_part_of_a_dominant_structure_under_a_large_general_mismatch_is_a_proxy():
+    """A time ramp under pixel noise ten times the ramp's spread (another device's general mismatch: the ramp's curve
+    holds about 1 % of the residual's variance). A row/column model that takes 75 % of the ramp's variance (half its
+    amplitude) leaves under DOMINANT_LEFT of the variance along time, yet it is a proxy for the ramp, which it does
+    not predict; one that takes all of it is not; one that leaves the ramp untouched is not a proxy for it either
+    (the ramp is a remainder beside whatever that model explains)."""
+    g = torch.Generator().manual_seed(7)
+    clean = plane()
+    ramp = 1.0 + 0.004 * torch.arange(N, dtype=torch.float32).view(N, 1, 1, 1)
+    obs = observed(clean * ramp + 0.04 * torch.randn(clean.shape, generator=g))
+
+    def model(share_of_amplitude: float, seed: int) -> explain.Structure:
+        return structure_of(obs, noisy(clean * (1.0 + share_of_amplitude * (ramp - 1.0)), seed, sigma=0.04))
+
+    nominal, half, whole, untouched = model(0.0, 1), model(0.5, 2), model(1.0, 3), model(0.0, 4)
+    assert nominal.dominant() == "time_s", nominal.as_dict()
+    assert nominal.along_mm2["time_s"] < 0.05 * nominal.total_mm2, nominal.as_dict()
+    assert half.along_mm2["time_s"] < explain.DOMINANT_LEFT * half.total_mm2, half.as_dict()
+    taken = explain.removed(nominal, half, ["time_s"])["time_s"]
+    assert 0.6 < taken < 0.85, taken
+    assert explain.leaves_dominant(nominal, half, ("row", "column")) == "time_s"
+    assert explain.leaves_dominant(nominal, whole, ("row", "column")) is None, whole.as_dict()
+    assert explain.leaves_dominant(nominal, untouched, ("row", "column")) is None, untouched.as_dict()
+
+
 def test_a_structure_the_residual_lacks_has_no_share():
     obs = observed(noisy(plane(), 0, draws=1)[0])
     nominal = structure_of(obs, noisy(plane(), 1))
