@@ -11,9 +11,10 @@ references, their block statistics and beta: the reference's gradients to roundi
 The kernels are compiled with g++ at first use (about 15 s on 2 cores) into torch's extension cache
 (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``), keyed by the sources, the flags, the compiler and
 the CPU (the build is ``-march=native``), and loaded with ctypes: no torch headers and no ninja (``load_inline``
-needs both). Their threads are std::threads, not OpenMP: no second OpenMP runtime beside torch's. A cached library is
-loaded only if its size and sha256 match the marker its build wrote beside it (``.so.sha256``); otherwise it is
-rebuilt (a damaged library would crash the process in dlopen rather than raise).
+needs both). They run on torch's OpenMP pool (built with ``-fopenmp``, their ``libgomp`` resolving to the copy torch
+has loaded: one OpenMP runtime in the process; a compiler without OpenMP builds them on std::threads). A cached
+library is loaded only if its size and sha256 match the marker its build wrote beside it (``.so.sha256``); otherwise
+it is rebuilt (a damaged library would crash the process in dlopen rather than raise).
 """
 
 from __future__ import annotations
