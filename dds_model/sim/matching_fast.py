@@ -34,6 +34,7 @@ from torch.utils.cpp_extension import get_default_build_root
 
 from dds_model.base.errors import DDSError, ShapeError
 from dds_model.config import MatchingConfig
+from dds_model.sim import kernel_abi
 from dds_model.sim.matching import (
     LOCATE_BETA,
     MatchResult,
@@ -63,16 +64,6 @@ CXX_FLAGS = (
     "-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
     "-std=c++17", "-shared", "-fPIC", "-pthread", "-fopenmp",
 )  # fmt: skip
-KERNELS = {torch.float32: "dds_soft_match_f32", torch.float64: "dds_soft_match_f64"}
-BACKWARD_KERNELS = {torch.float32: "dds_soft_match_backward_f32", torch.float64: "dds_soft_match_backward_f64"}
-WINDOW_KERNELS = {torch.float32: "dds_window_means_f32", torch.float64: "dds_window_means_f64"}
-PLANE_KERNELS = {torch.float32: "dds_local_plane_f32", torch.float64: "dds_local_plane_f64"}
-PASS_KERNELS = {torch.float32: "dds_slant_pass_f32", torch.float64: "dds_slant_pass_f64"}
-SLANTED_COSTS_KERNELS = {torch.float32: "dds_slanted_costs_f32", torch.float64: "dds_slanted_costs_f64"}
-SLANTED_BACKWARD_KERNELS = {
-    torch.float32: "dds_slanted_costs_backward_f32",
-    torch.float64: "dds_slanted_costs_backward_f64",
-}
 KERNEL_ERRORS = {1: "bad block, shift count or window", 2: "a window would read past the references"}
 SLANT_ERRORS = {1: "bad block, n_sub or candidate count", 2: "a pixel within block / 2 of the image's edge"}
 
@@ -163,40 +154,13 @@ def load_kernel() -> ctypes.CDLL:
     if not library_intact(lib):
         _build(cxx, lib)
     so = ctypes.CDLL(str(lib))
-    i64, dbl, ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
-    for name in KERNELS.values():
-        fn = getattr(so, name)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ptr] * 7 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
-    for name in KERNELS.values():
-        fn = getattr(so, name + "_prepared")
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ptr] * 9 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
-    for name in BACKWARD_KERNELS.values():
-        fn = getattr(so, name)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ptr] * 16 + [i64] * 8 + [dbl] * 5 + [ctypes.c_int]
-    for name in WINDOW_KERNELS.values():
-        fn = getattr(so, name)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ptr] * 2 + [i64] * 4 + [ctypes.c_int]
-    for name in PLANE_KERNELS.values():
-        fn = getattr(so, name)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ptr] * 3 + [i64] * 5 + [ctypes.c_int] * 2
-    for name in PASS_KERNELS.values():
-        fn = getattr(so, name)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ptr] * 11 + [i64] * 8 + [ptr, ctypes.c_int]
-    for name in SLANTED_COSTS_KERNELS.values():
-        fn = getattr(so, name)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ptr] * 8 + [i64] * 9 + [dbl] * 2 + [ptr] * 2 + [ctypes.c_int]
-    for name in SLANTED_BACKWARD_KERNELS.values():
-        fn = getattr(so, name)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ptr] * 9 + [i64] * 9 + [dbl] * 2 + [ptr] * 5 + [ctypes.c_int]
+    kernel_abi.declare(so)
     return so
+
+
+def _entry(family: str, dtype: torch.dtype) -> kernel_abi.Entry:
+    """The C entry of ``family`` (``kernel_abi.SIGNATURES``) for ``dtype``, called by its parameters' names."""
+    return kernel_abi.entry(load_kernel(), family, dtype)
 
 
 _BUILD_FAILURES: list[str] = []
@@ -253,9 +217,9 @@ class _FusedSoftMatch(torch.autograd.Function):
         disp = torch.empty((b, 1, h, w), dtype=dtype)
         peak = torch.empty((b, 1, h, w), dtype=dtype)
         beta_v = float(beta)
-        kernel = getattr(load_kernel(), KERNELS[dtype] + "_prepared")
-        pointers = (t.data_ptr() for t in (ir_p, mc, vc, refs_p, mo, vo, cand, disp, peak))
-        _check_rc(kernel(*pointers, *_kernel_scalars(mc.shape, refs_p, geometry, beta_v, threads)))
+        kernel = _entry("soft_match_prepared", dtype)
+        _check_rc(kernel(irp=ir_p, mc=mc, vc=vc, refp=refs_p, mo=mo, vo=vo, cand=cand, disp=disp, peak=peak,
+                         **_kernel_scalars(mc.shape, refs_p, geometry, beta_v, threads)))  # fmt: skip
         ctx.save_for_backward(ir_p, refs_p, mc, vc, mo, vo, cand)
         ctx.geometry, ctx.beta, ctx.threads = geometry, beta_v, threads
         return disp, peak
@@ -269,19 +233,22 @@ class _FusedSoftMatch(torch.autograd.Function):
         g_peak = torch.zeros_like(mc) if g_peak is None else g_peak.to(dtype).contiguous()
         grads = [torch.zeros_like(t) for t in (ir_p, refs_p, mc, vc, mo, vo)]
         g_beta = torch.zeros((), dtype=dtype)
-        kernel = getattr(load_kernel(), BACKWARD_KERNELS[dtype])
-        pointers = (t.data_ptr() for t in (ir_p, refs_p, mc, vc, mo, vo, cand, g_disp, g_peak, *grads, g_beta))
-        _check_rc(kernel(*pointers, *_kernel_scalars(mc.shape, refs_p, ctx.geometry, ctx.beta, ctx.threads)))
+        kernel = _entry("soft_match_backward", dtype)
+        g_named = dict(zip(("g_irp", "g_refp", "g_mc", "g_vc", "g_mo", "g_vo"), grads, strict=True))
+        _check_rc(kernel(irp=ir_p, refp=refs_p, mc=mc, vc=vc, mo=mo, vo=vo, cand=cand, g_disp=g_disp, g_peak=g_peak,
+                         **g_named, g_beta=g_beta, **_kernel_scalars(mc.shape, refs_p, ctx.geometry, ctx.beta,
+                                                                    ctx.threads)))  # fmt: skip
         return (*grads, g_beta, None, None, None)
 
 
-def _kernel_scalars(shape, refs_p: torch.Tensor, geometry: tuple, beta: float, threads: int) -> tuple:
-    """The kernels' arguments after their pointers, in the C entries' order: sizes, the candidates' geometry
-    (first_col, n_d, block, eps, gauss), the constants. ``shape`` is the image's (B, 1, H, W)."""
+def _kernel_scalars(shape, refs_p: torch.Tensor, geometry: tuple, beta: float, threads: int) -> dict:
+    """The matcher entries' arguments after their pointers, by name: sizes, the candidates' geometry (first_col,
+    n_d, block, eps, gauss), the constants. ``shape`` is the image's (B, 1, H, W)."""
     first_col, n_d, block, eps, gauss = geometry
     b, _, h, w = shape
-    n_sub, ref_w = int(refs_p.shape[0]), int(refs_p.shape[-1])
-    return b, h, w, n_sub, ref_w, first_col, n_d, block, eps, 1.0 / (block * block), beta, LOCATE_BETA, gauss, threads
+    return {"batch": b, "h": h, "w": w, "n_sub": int(refs_p.shape[0]), "ref_w": int(refs_p.shape[-1]),
+            "first_col": first_col, "n_d": n_d, "block": block, "eps": eps, "inv_area": 1.0 / (block * block),
+            "beta": beta, "locate_beta": LOCATE_BETA, "gauss": gauss, "threads": threads}  # fmt: skip
 
 
 def _check_rc(rc: int) -> None:
@@ -329,7 +296,7 @@ def fast_soft_block_match(
     """
     check_match_inputs(ir, refs, n_d, block, first_shift)
     dtype = ir.dtype
-    if dtype not in KERNELS:
+    if dtype not in kernel_abi.DTYPE_SUFFIX:
         raise ShapeError(f"ir: the fast matcher takes float32 or float64, got {dtype}")
     threads = threads or torch.get_num_threads()
     gauss = 0.5 / window_px**2 if window_px > 0 else 0.0
@@ -337,7 +304,7 @@ def fast_soft_block_match(
     if torch.is_grad_enabled() and any(t.requires_grad for t in (ir, refs, beta_t)):
         disp, peak = _fused_with_grad(ir, refs, d_min, n_d, block, beta_t, eps, first_shift, gauss, threads)
         return finish_match(disp, peak, block, min_zncc)
-    kernel = getattr(load_kernel(), KERNELS[dtype])
+    kernel = _entry("soft_match", dtype)
     with torch.no_grad():
         ir_s = standardise_image(ir.detach()).contiguous()
         refs_p, mo, vo = _prepared_refs(refs, dtype, block)
@@ -346,9 +313,9 @@ def fast_soft_block_match(
         disp = torch.empty((b, 1, h, w), dtype=dtype)
         peak = torch.empty((b, 1, h, w), dtype=dtype)
         # The reference multiplies by these as tensors of ir's dtype; the kernel casts them the same way.
-        pointers = (t.data_ptr() for t in (ir_s, refs_p, mo, vo, cand, disp, peak))
         geometry = (first_col, n_d, block, eps, gauss)
-        _check_rc(kernel(*pointers, *_kernel_scalars(ir.shape, refs_p, geometry, float(beta_t.detach()), threads)))
+        _check_rc(kernel(ir=ir_s, refp=refs_p, mo=mo, vo=vo, cand=cand, disp=disp, peak=peak,
+                         **_kernel_scalars(ir.shape, refs_p, geometry, float(beta_t.detach()), threads)))  # fmt: skip
     return finish_match(disp, peak, block, min_zncc)
 
 
@@ -362,9 +329,9 @@ def fast_window_means(x: torch.Tensor, size: int, threads: int | None = None) ->
     h, w = int(x.shape[-2]), int(x.shape[-1])
     src = x.detach().contiguous()
     out = torch.empty_like(src)
-    kernel = getattr(load_kernel(), WINDOW_KERNELS[src.dtype])
-    rc = kernel(src.data_ptr(), out.data_ptr(), src.numel() // max(h * w, 1), h, w, size,
-                threads or torch.get_num_threads())  # fmt: skip
+    kernel = _entry("window_means", src.dtype)
+    rc = kernel(x=src, out=out, n=src.numel() // max(h * w, 1), h=h, w=w, size=size,
+                threads=threads or torch.get_num_threads())  # fmt: skip
     if rc != 0:
         raise FastMatcherUnavailable(f"window means: kernel refused its input (window {size})")
     return out
@@ -403,9 +370,9 @@ def fast_local_plane(disparity: torch.Tensor, valid: torch.Tensor, window: int, 
     d = disparity.detach().contiguous()
     m = valid.to(torch.uint8).contiguous()
     out = torch.empty((5, b, 1, h, w), dtype=d.dtype)
-    kernel = getattr(load_kernel(), PLANE_KERNELS[d.dtype])
-    rc = kernel(d.data_ptr(), m.data_ptr(), out.data_ptr(), b, h, w, window, lag, int(centre),
-                threads or torch.get_num_threads())  # fmt: skip
+    kernel = _entry("local_plane", d.dtype)
+    rc = kernel(d=d, m=m, out=out, batch=b, h=h, w=w, size=window, lag=lag, centre=int(centre),
+                threads=threads or torch.get_num_threads())  # fmt: skip
     if rc != 0:
         raise FastMatcherUnavailable(f"local plane: kernel refused its input (window {window})")
     gx, gy, d_c, filled, spread = out.unbind(0)
@@ -433,10 +400,11 @@ def fast_slant_pass(ir_s, fine, plane, filled_before, disparity, valid, peak, bl
         disp = disparity.detach().to(dtype).clone().contiguous()
         pk = peak.detach().to(dtype).clone().contiguous()
         c = (ctypes.c_double * len(consts))(*consts)
-        kernel = getattr(load_kernel(), PASS_KERNELS[dtype])
-        pointers = [t.data_ptr() for t in ins] + [None if before is None else before.data_ptr()]
-        rc = kernel(*pointers, m.data_ptr(), disp.data_ptr(), pk.data_ptr(), b, h, w, int(fine.shape[-1]), block,
-                    n_sub, pad, n_cand, c, threads or torch.get_num_threads())  # fmt: skip
+        kernel = _entry("slant_pass", dtype)
+        named = dict(zip(("ir", "fine", "gx", "gy", "dc", "filled", "spread"), ins, strict=True))
+        rc = kernel(**named, before=before, valid=m, disp=disp, peak=pk, batch=b, h=h, width=w,
+                    length=int(fine.shape[-1]), block=block, n_sub=n_sub, pad=pad, n_cand=n_cand, consts=c,
+                    threads=threads or torch.get_num_threads())  # fmt: skip
     if rc != 0:
         raise FastMatcherUnavailable(f"slanted pass: kernel refused its input ({SLANT_ERRORS.get(rc, rc)})")
     return disp, pk
@@ -448,14 +416,12 @@ class _FusedSlantedCosts(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, ir_s, fine, d_c, gx, gy, bs, ys, xs, geometry):
-        block, n_sub, pad, d_min, eps, n_cand, threads = geometry
-        n, (batch, h, w), length = int(bs.numel()), ir_s.shape, int(fine.shape[-1])
+        n, n_cand, threads = int(bs.numel()), geometry[5], geometry[6]
         cost = torch.empty((n, n_cand), dtype=ir_s.dtype)
         inside = torch.empty(n, dtype=torch.uint8)
-        kernel = getattr(load_kernel(), SLANTED_COSTS_KERNELS[ir_s.dtype])
-        pointers = [t.data_ptr() for t in (ir_s, fine, bs, ys, xs, d_c, gx, gy)]
-        rc = kernel(*pointers, n, batch, h, w, length, block, n_sub, pad, n_cand, d_min, eps, cost.data_ptr(),
-                    inside.data_ptr(), threads)  # fmt: skip
+        kernel = _entry("slanted_costs", ir_s.dtype)
+        rc = kernel(ir=ir_s, fine=fine, bs=bs, ys=ys, xs=xs, dc=d_c, gx=gx, gy=gy,
+                    **_slanted_sizes(ir_s, fine, n, geometry), cost=cost, inside=inside, threads=threads)  # fmt: skip
         _check_slant_rc(rc)
         ctx.save_for_backward(ir_s, fine, d_c, gx, gy, bs, ys, xs)
         ctx.geometry = geometry
@@ -467,17 +433,24 @@ class _FusedSlantedCosts(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_cost, _g_inside):
         ir_s, fine, d_c, gx, gy, bs, ys, xs = ctx.saved_tensors
-        block, n_sub, pad, d_min, eps, n_cand, threads = ctx.geometry
-        n, (batch, h, w), length = int(bs.numel()), ir_s.shape, int(fine.shape[-1])
+        n, n_cand, threads = int(bs.numel()), ctx.geometry[5], ctx.geometry[6]
         g_cost = torch.zeros((n, n_cand), dtype=ir_s.dtype) if g_cost is None else g_cost.to(ir_s.dtype).contiguous()
         g_ir, g_fine = torch.zeros_like(ir_s), torch.zeros_like(fine)
-        g_plane = [torch.empty_like(d_c) for _ in range(3)]
-        kernel = getattr(load_kernel(), SLANTED_BACKWARD_KERNELS[ir_s.dtype])
-        pointers = [t.data_ptr() for t in (ir_s, fine, bs, ys, xs, d_c, gx, gy, g_cost)]
-        rc = kernel(*pointers, n, batch, h, w, length, block, n_sub, pad, n_cand, d_min, eps, g_ir.data_ptr(),
-                    g_fine.data_ptr(), *(t.data_ptr() for t in g_plane), threads)  # fmt: skip
+        g_dc, g_gx, g_gy = (torch.empty_like(d_c) for _ in range(3))
+        kernel = _entry("slanted_costs_backward", ir_s.dtype)
+        rc = kernel(ir=ir_s, fine=fine, bs=bs, ys=ys, xs=xs, dc=d_c, gx=gx, gy=gy, g_cost=g_cost,
+                    **_slanted_sizes(ir_s, fine, n, ctx.geometry), g_ir=g_ir, g_fine=g_fine, g_dc=g_dc, g_gx=g_gx,
+                    g_gy=g_gy, threads=threads)  # fmt: skip
         _check_slant_rc(rc)
-        return g_ir, g_fine, *g_plane, None, None, None, None
+        return g_ir, g_fine, g_dc, g_gx, g_gy, None, None, None, None
+
+
+def _slanted_sizes(ir_s: torch.Tensor, fine: torch.Tensor, n: int, geometry: tuple) -> dict:
+    """The slanted-cost entries' sizes and constants by name (``kernel_abi.SIGNATURES``)."""
+    block, n_sub, pad, d_min, eps, n_cand, _ = geometry
+    batch, h, w = ir_s.shape
+    return {"n": n, "batch": batch, "h": h, "width": w, "length": int(fine.shape[-1]), "block": block, "n_sub": n_sub,
+            "pad": pad, "n_cand": n_cand, "d_min": d_min, "eps": eps}  # fmt: skip
 
 
 def _check_slant_rc(rc: int) -> None:
