@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         node,
         noise_study,
         optimize,
+        realism,
         recover,
         render_dataset,
         simulate,
@@ -51,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="dds", description="DDS: differentiable structured-light depth sensor simulation")
     sub = p.add_subparsers(dest="command", required=True)
     for command in (simulate, train, node, export, bench, noise_study, stereo_eval, diagnose, optimize,
-                    render_dataset, recover, bench_node, bench_dataset):  # fmt: skip
+                    render_dataset, realism, recover, bench_node, bench_dataset):  # fmt: skip
         command.add_parser(sub).set_defaults(func=command.run)
     return p
 

@@ -19,7 +19,7 @@ from tests.conftest import ROOT
 # Loading any of these is what made a --help take seconds (torch and what imports it), or needs an extra.
 HEAVY = ("torch", "mitsuba", "drjit", "open3d", "onnx", "onnxruntime", "cv2", "matplotlib", "zenoh", "ray", "mcap")
 COMMANDS = ("simulate", "train", "node", "export", "bench", "noise-study", "stereo-eval", "diagnose", "optimize",
-            "render-dataset", "recover", "bench-node", "bench-dataset")  # fmt: skip
+            "render-dataset", "realism", "recover", "bench-node", "bench-dataset")  # fmt: skip
 
 # Runs ``dds ARGS`` in this process (a fresh interpreter) and prints the heavy modules it loaded, as JSON, on stderr.
 PROBE = f"""
