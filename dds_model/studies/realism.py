@@ -49,6 +49,7 @@ from dds_model.data.io import png_size, read_png_u16
 CLI_SOURCE = "dds realism"
 OUTPUT_FILES = ("realism.json", "report.md", "patches.png")
 PATCH_PX = 32
+MAX_FRAMES = 200  # frames read per set at most (evenly spaced over a larger set): memory stays under ~0.5 GB at VGA
 PATCHES_PER_FRAME = 64  # drawn at random positions (overlapping) among those with enough depth
 MIN_TRIES_PER_HALF = 512  # ... and more per frame in a half of fewer than 8 frames (a single real frame)
 STRIPE_PX = 2 * PATCH_PX  # a single frame's halves: alternate stripes of this many columns
@@ -97,8 +98,11 @@ def depth_files(folder: str | Path, field: str) -> list[Path]:
 
 
 def read_set(folder: str | Path, field: str) -> np.ndarray:
-    """(N, H, W) float64 depth in m (0 = no depth) of a set's frames (``depth_files``)."""
-    frames = [read_png_u16(f, Path(folder), field).astype(np.float64) / MM_PER_M for f in depth_files(folder, field)]
+    """(N, H, W) float64 depth in m (0 = no depth) of a set's frames (``depth_files``; at most MAX_FRAMES of them,
+    evenly spaced)."""
+    files = depth_files(folder, field)
+    files = [files[i] for i in np.unique(np.linspace(0, len(files) - 1, min(len(files), MAX_FRAMES)).astype(int))]
+    frames = [read_png_u16(f, Path(folder), field).astype(np.float64) / MM_PER_M for f in files]
     depth = np.stack(frames)
     if depth.shape[1] < PATCH_PX or depth.shape[2] < 2 * PATCH_PX:
         raise ConfigError(CLI_SOURCE, field, f"frames of {depth.shape[2]} x {depth.shape[1]} px are smaller than "
