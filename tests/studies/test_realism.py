@@ -1,4 +1,4 @@
-"""``dds realism``: the two-sample score on depth frames made here with numpy (not by the simulator).
+"""``dds realism``: the two-sample score on depth frames made here with numpy, and on the simulator's captures.
 
 The generator: planes and a box in front of a pinhole camera (inverse depth affine in the pixel coordinates, as a
 3D plane's is), a structured-light sensor's disparity noise and holes. Two sets of the same sensor over other
@@ -14,7 +14,11 @@ import numpy as np
 import pytest
 
 from dds_model.cli import main
+from dds_model.config import load_scene, load_sensor
+from dds_model.config.rescale import scaled_sensor
+from dds_model.data.simulate import simulate_capture
 from dds_model.studies.realism import RealismOptions, realism
+from tests.conftest import KINECT_PAPER, ROOT
 
 H, W = 120, 160
 FB_PX_M = 43.2  # f b of a Kinect-like sensor, px m
@@ -110,3 +114,22 @@ def test_bad_input_is_one_line_and_exit_2_and_nothing_written(tmp_path, capsys, 
     want = {"empty": "no depth PNGs", "mixed sizes": "size", "8-bit PNG": "uint16"}[bad]
     assert want in err[0], err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_simulators_capture_folders_with_three_times_the_ir_noise_are_told_apart(tmp_path):
+    """Capture folders of the project's simulator (160 x 120, the tabletop, random views): the nominal sensor
+    against itself over other views about 0.5; a sensor with three times sigma_n told apart (0.73 when measured)."""
+    nominal = scaled_sensor(load_sensor(KINECT_PAPER), 4)
+    noisy = nominal.replace(noise=type(nominal.noise)(mu_n=nominal.noise.mu_n, sigma_n=3 * nominal.noise.sigma_n))
+    scene = load_scene(ROOT / "configs" / "scenes" / "tabletop.yaml")
+
+    def capture(name: str, sensor, seed: int) -> Path:
+        rng = np.random.default_rng(seed)
+        poses = [(cv2.Rodrigues(np.radians(rng.uniform(-8, 8, 3)))[0], rng.uniform(-0.15, 0.15, 3)) for _ in range(16)]
+        return simulate_capture(sensor, scene, tmp_path / name, seed=seed, poses=poses)
+
+    a, b, c = capture("a", nominal, 1), capture("b", nominal, 2), capture("c", noisy, 3)
+    same = score(tmp_path, a, b, "same")
+    assert abs(same["accuracy"] - 0.5) <= 0.05, same
+    told = score(tmp_path, c, a, "told")
+    assert told["accuracy"] >= 0.65 and told["interval"][0] > 0.55, told
