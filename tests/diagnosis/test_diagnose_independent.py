@@ -61,11 +61,12 @@ def test_a_slant_bias_is_unexplained_at_full_size_beside_the_shipped_presets_lar
     """The same slant bias at 640 x 480 with the shipped preset as nominal: the other device's noise is most of the
     residual's variance there, so the 12-knot field left only 3 % of it along the incidence (18.0 -> 6.1 mm^2 of
     ~190) and was named, a confident wrong cause. It leaves a third of the incidence structure, which it does not
-    predict (``explain.PROXY_LEAVES``): "unexplained", along the incidence."""
+    predict (``explain.PROXY_LEAVES``): "unexplained", along the incidence. Only the field is fitted (the one that
+    was named; the whole registry gave the same answer, docs/diagnosis.md), so the case takes seconds, not minutes."""
     effect = "incidence_bias"
     params, factor = indep_sim.OUTSIDE[effect]
     data = indep_sim.make_capture(tmp_path / "data", effect, params, preset="kinect_v1", scale=1, seed=0)
-    result = diagnose(data, tmp_path / "report")
+    result = diagnose(data, tmp_path / "report", effects="depth_distortion_field")
     assert result["named"] == [], (result["named"], result.get("rejected"))
     assert result["cause"] == "unexplained" and result["correlates_with"] == factor, result["correlates_with"]
     field = next(c for c in result["candidates"] if c["effect"] == "depth_distortion_field")
