@@ -34,9 +34,12 @@ lint: setup
 	$(VENV)/bin/ruff format --check .
 
 test: lint
-	@# Two one-thread workers for the CPU-bound tests, then the timing and transport tests alone (tests/conftest.py).
+	@# Two one-thread workers for the CPU-bound tests, then the timing and transport tests alone (tests/conftest.py),
+	@# with the loopback bind shim preloaded (dds_node/bind_shim.py): the tests' own Cyclone DDS readers bind the
+	@# wildcard address otherwise, as Cyclone does whatever its configuration.
 	OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -q -n 2 -m "not serial"
-	$(VENV)/bin/python -m pytest -q -m serial
+	shim=$$($(VENV)/bin/python -c "from dds_node.bind_shim import shim_library; print(shim_library())") && \
+		LD_PRELOAD="$$shim" $(VENV)/bin/python -m pytest -q -m serial
 
 clean:
 	rm -rf $(VENV) out

@@ -28,5 +28,6 @@ def test_the_shim_binds_wildcards_to_loopback_only():
     env = {**os.environ, "LD_PRELOAD": str(shim_library())}
     shimmed = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=env, timeout=60)
     assert shimmed.stdout.split() == ["127.0.0.1", "127.0.0.1", "::1", "::1", "127.0.0.2"], shimmed.stderr
-    plain = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=60)
+    unshimmed = {k: v for k, v in os.environ.items() if k != "LD_PRELOAD"}  # make test preloads it for the tests
+    plain = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=unshimmed, timeout=60)
     assert plain.stdout.split()[:4] == ["0.0.0.0", "0.0.0.0", "::", "::"]  # what Cyclone's sockets get unshimmed
