@@ -81,14 +81,14 @@ MIN_HOLES = 0.01
 HOLES_MIN_SNR = 5.0  # the holes structure counts blocks of at least this contrast / read noise (see above)
 MIN_SPREAD_LOG = 0.05
 SPREAD_MAX_STRUCTURE = 0.05  # a closed spread confirms only below this deterministic share (see above)
+# The share of a structure a candidate must remove to explain it (``diagnose.confirmed`` asks it of a structure the
+# candidate predicts).
+EXPLAIN_MIN = 0.5
 # A candidate that models the mean along factors and leaves at least this share of its residual's variance along the
 # reference's dominant factor, which it does not predict, is a proxy for that structure (``leaves_dominant``).
 DOMINANT_LEFT = SPREAD_MAX_STRUCTURE  # the same least share of a strong deterministic structure
 # ... or that takes at least PROXY_TAKES of that structure and leaves at least PROXY_LEAVES of it (see
 # ``leaves_dominant``): the share of the structure itself, which a general mismatch's random part does not dilute.
-# The share of a structure a candidate must remove to explain it (``diagnose.confirmed`` asks it of a structure the
-# candidate predicts).
-EXPLAIN_MIN = 0.5
 PROXY_TAKES = EXPLAIN_MIN
 PROXY_LEAVES = 0.15
 

@@ -120,11 +120,11 @@ def normalise(patch: np.ndarray) -> np.ndarray:
     )
 
 
-def patches(depth: np.ndarray, columns: list[tuple[int, int]], rng: np.random.Generator):
-    """((M, 2, P, P) normalised patches, (M,) their median depths, m): PATCHES_PER_FRAME tries per frame (at least
+def patches(depth: np.ndarray, columns: list[tuple[int, int]], rng: np.random.Generator) -> np.ndarray:
+    """(M, 2, P, P) normalised patches: PATCHES_PER_FRAME tries per frame (at least
     MIN_TRIES_PER_HALF in all) at random positions within one of the ``columns`` stripes ([start, stop) each, at
     least PATCH_PX wide) of each frame, those with at least MIN_VALID_SHARE depth kept."""
-    out, med = [], []
+    out = []
     tries = max(PATCHES_PER_FRAME, -(-MIN_TRIES_PER_HALF // len(depth)))
     starts = np.array([a for a, _ in columns])
     spans = np.array([b - a - PATCH_PX + 1 for a, b in columns])
@@ -136,10 +136,7 @@ def patches(depth: np.ndarray, columns: list[tuple[int, int]], rng: np.random.Ge
             p = frame[y : y + PATCH_PX, x : x + PATCH_PX]
             if (p > 0).mean() >= MIN_VALID_SHARE:
                 out.append(normalise(p))
-                med.append(float(np.median(p[p > 0])))
-    if not out:
-        return np.zeros((0, 2, PATCH_PX, PATCH_PX), np.float32), np.zeros(0)
-    return np.stack(out), np.asarray(med)
+    return np.stack(out) if out else np.zeros((0, 2, PATCH_PX, PATCH_PX), np.float32)
 
 
 def halves(depth: np.ndarray, rng: np.random.Generator) -> list[tuple[np.ndarray, list[tuple[int, int]]]]:
@@ -304,15 +301,15 @@ def realism(opts: RealismOptions) -> dict:
     rng = np.random.default_rng(opts.seed)
     sets = {}
     for name, depth in (("real", real), ("sim", sim)):
-        sets[name] = [patches(frames, cols, rng) for frames, cols in halves(depth, rng)]
-    score = two_sample_accuracy(tuple(p for p, _ in sets["real"]), tuple(p for p, _ in sets["sim"]), opts.seed)
+        sets[name] = tuple(patches(frames, cols, rng) for frames, cols in halves(depth, rng))
+    score = two_sample_accuracy(sets["real"], sets["sim"], opts.seed)
     result = {**score, "statistics": {"real": statistics(real), "sim": statistics(sim)},
               "setup": {"real": str(Path(opts.real).resolve()), "sim": str(Path(opts.sim).resolve()),
                         "patch_px": PATCH_PX, "patches_per_frame": PATCHES_PER_FRAME,
                         "min_valid_share": MIN_VALID_SHARE, "patch_scale": PATCH_SCALE, "patch_clip": PATCH_CLIP,
                         "epochs": EPOCHS, "seed": opts.seed,
                         "split": {name: _split_name(d) for name, d in (("real", real), ("sim", sim))}}}  # fmt: skip
-    figure = patch_figure(sets["real"][1][0], sets["sim"][1][0])
+    figure = patch_figure(sets["real"][1], sets["sim"][1])
     with atomic_folder(out, overwrite=opts.overwrite, owned=OUTPUT_FILES) as tmp:
         (tmp / "realism.json").write_text(json.dumps(result, indent=1) + "\n")
         (tmp / "report.md").write_text(report(result))
