@@ -28,8 +28,8 @@ PRO2 = ROOT / "configs" / "sensors" / "matterport_pro2.yaml"
 # on two workers of one thread each (pytest-xdist, OMP_NUM_THREADS=1: two workers of two threads each on 2 cores
 # spent the serial suite's whole CPU time on a fifth of the tests). The marker follows the path.
 SERIAL_PATHS = ("tests/node/", "tests/dataset/", "tests/test_robust.py", "tests/test_robust_dds.py",
-                "tests/test_robust_errors.py", "tests/test_robust_ray.py", "tests/export/test_chain.py",
-                "tests/test_readme.py")  # fmt: skip
+                "tests/test_robust_errors.py", "tests/test_robust_ray.py", "tests/export/test_chain.py")  # fmt: skip
+# tests/test_readme.py marks its own: the examples that start a node or a Ray cluster.
 
 
 def pytest_collection_modifyitems(config, items):

@@ -49,6 +49,14 @@ def examples() -> list[tuple[int, str, str]]:
 
 
 EXAMPLES = examples()
+# Examples that start a node (a fixed loopback port, a frame rate) or a Ray cluster run in `make test`'s serial part
+# (tests/conftest.py); the others, compute only, on its two workers.
+SERIAL_EXAMPLE = re.compile(r"dds\W+node|render_dataset|render-dataset")
+
+
+def example_params() -> list:
+    marks = lambda code: [pytest.mark.serial] if SERIAL_EXAMPLE.search(code) else []  # noqa: E731
+    return [pytest.param(line, lang, code, marks=marks(code), id=f"line{line}-{lang}") for line, lang, code in EXAMPLES]
 
 
 def test_the_readme_sensor_key_table_is_the_schema_s():
@@ -116,7 +124,7 @@ def example_folder(tmp_path: Path) -> tuple[Path, dict[str, str]]:
     return work, env
 
 
-@pytest.mark.parametrize(("line", "lang", "code"), EXAMPLES, ids=[f"line{line}-{lang}" for line, lang, _ in EXAMPLES])
+@pytest.mark.parametrize(("line", "lang", "code"), example_params())
 def test_the_readme_example_runs(line, lang, code, example_folder):
     work, env = example_folder
     if lang == "python":

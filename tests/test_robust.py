@@ -896,7 +896,7 @@ def test_a_stalled_subscriber_leaves_the_other_clients_gaps_within_two_periods(t
     from dds_node.client.rs_context import client_config
     from tests.node.test_node_e2e import free_port, running
 
-    fps, watch_s = 2.0, 12.0
+    fps, watch_s = 4.0, 6.0
     endpoint = f"tcp/127.0.0.1:{free_port()}"  # loopback only; client_config turns scouting off
     launch = tmp_path / "launch.yaml"
     launch.write_text(yaml.safe_dump({

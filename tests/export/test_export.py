@@ -36,6 +36,13 @@ DEPTH_TOL_M = 1e-4
 # onnxruntime) turned into ZNCCs of up to 13: 28 (Pro2, up to 4.1 m) and 33 (Kinect, up to 1.8 m) pixels apart.
 NEAR_TIE_TOL_M = 5e-4
 NEAR_TIE_SHARE = 1e-4
+# With the slanted re-match (the shipped Kinect preset) one such near-tie also moves the second pass's plane, fitted
+# over the 15 x 15 px around it, so its neighbours' disparities move by a fraction of a lattice step and some cross
+# one: on a 2-core AMD EPYC with AVX-512 (onnxruntime's kernels take its 16-lane paths) the real-pattern tabletop has
+# 26 of 264,751 pixels apart, one cluster of 9 x 6 px, one or two 1/8 px steps (4 isolated pixels, one step, with the
+# slanted passes off; the torch reference and the fused kernels 2 pixels). Each near-tie may move up to a window.
+SLANT_WINDOW_SHARE = 1e-3
+SLANT_STEPS = 2
 AGREE_MIN = 0.999
 
 
@@ -62,15 +69,17 @@ def assert_parity(pipe, model=None):
     assert valid.float().mean() > 0.5, "the scene should be mostly measured"
     assert agree >= AGREE_MIN, f"validity agrees on {agree:.5f}"
     gap = (depth[both] - ort_depth[both]).abs()
-    assert (gap > DEPTH_TOL_M).float().mean().item() <= NEAR_TIE_SHARE, f"{int((gap > DEPTH_TOL_M).sum())} pixels"
-    # With the device's 1/8 px lattice a near-tie can also land on the next lattice value: at most one step (plus the
-    # whole-mm flooring) apart. The Kinect preset's slope pass makes such pixels (4 of 307,200 on the tabletop):
-    # its smooth gates see window sums that round differently in the two runtimes.
+    slanted = pipe.cfg.matching.slanted_rematch
+    share = SLANT_WINDOW_SHARE if slanted else NEAR_TIE_SHARE
+    assert (gap > DEPTH_TOL_M).float().mean().item() <= share, f"{int((gap > DEPTH_TOL_M).sum())} pixels"
+    # With the device's 1/8 px lattice a near-tie can also land on the next lattice value: at most one step (two with
+    # the slanted passes, above), plus the whole-mm flooring, apart. The Kinect preset's slope pass makes such pixels
+    # (4 of 307,200 on the tabletop): its smooth gates see window sums that round differently in the two runtimes.
     allowed = torch.full_like(gap, NEAR_TIE_TOL_M)
     lattice = pipe.cfg.extensions.get("disparity_quantization")
     if lattice:
         step = depth[both] ** 2 / pipe.cfg.focal_baseline / lattice["steps_per_px"] + 1e-3
-        allowed = torch.maximum(allowed, step * 1.01)
+        allowed = torch.maximum(allowed, step * (SLANT_STEPS if slanted else 1) * 1.01)
     assert bool((gap < allowed).all()), gap.max()
 
 
