@@ -83,3 +83,13 @@ extensions:
   # The device's 1/8 px disparity lattice with its phase and PrimeSense's mm flooring: the emitted depths are the
   # real device's values (dds_model/resources/kinect_depth_levels: z_mm = floor(1 / (1/1200 - n 0.1042/36000))).
   disparity_quantization: {steps_per_px: 8, offset_px: 0.11348, depth_rounding: floor}
+  # The unit's own smooth disparity error (dds_model/sim/extensions/unit_distortion.py; examples/unit_distortion.py):
+  # one pattern in disparity whatever the depth (Herrera et al. 2012; Redwood's real PrimeSense unit: its slices
+  # from 3 to 7 m correlate 0.95 .. 0.98), so its depth error grows as z^2. Fitted to the real NYU frame's floor
+  # refitted to a plane: its smooth part (31 x 31 px local mean) is 0.081 px, half-correlated at 44 px; the seeded
+  # field measured the same way on the floor gives 0.88 x sigma_px (0.64 .. 1.22 over 16 units) half-correlated at
+  # 41 / 46 px for lengths 0.06 / 0.07. Floors are flat to a few mm (0.01 .. 0.02 px here): the rest is the unit's.
+  # With it the simulated floor's whole residual is x0.71 .. 1.02 of the real per 0.25 m band (x0.62 .. 0.97
+  # without). unit_seed draws the unit (a dataset can draw many); 0 was taken before any was looked at. The noise
+  # study's walls measure the noise around the unit's response (noise_study.unit_response), as per-pixel errors do.
+  unit_distortion: {unit_seed: 0, sigma_px: 0.09, length: 0.065}

@@ -42,6 +42,9 @@ class ExtensionSchema:
     name: str
     doc: str
     params: tuple[ExtensionParam, ...]
+    # Whether ``dds diagnose`` tries it as a cause by default (a seeded draw of one unit's pattern is not: a
+    # measured unit's own pattern is fitted by ``depth_distortion_field``).
+    candidate: bool = True
 
     def param(self, key: str) -> ExtensionParam:
         return next(p for p in self.params if p.key == key)
@@ -197,6 +200,18 @@ EXTENSIONS: dict[str, ExtensionSchema] = {
             ),
         ),  # fmt: skip
         ExtensionSchema("depth_distortion_field", "smooth per-pixel depth multiplier z' = m(u, v) z", _knots()),
+        ExtensionSchema(
+            "unit_distortion",
+            "one unit's smooth disparity error: d' = d + sigma_px F(u, v), F a seeded smooth field",
+            (
+                ExtensionParam("unit_seed", 0, "which unit: the seed of its field's draw", least_integer=0),
+                ExtensionParam("sigma_px", 0.09, "the field's std over the image", unit="px"),
+                ExtensionParam(
+                    "length", 0.065, "the field's correlation length, a share of the image width", positive=True
+                ),
+            ),
+            candidate=False,
+        ),  # fmt: skip
     )
 }
 

@@ -56,6 +56,11 @@ def scaled_sensor(
             extensions["disparity_quantization"] = {**q, "steps_per_px": q["steps_per_px"] * k,
                                                     "offset_px": q["offset_px"] / k}  # fmt: skip
         changes = {"extensions": extensions, **changes}
+    extensions = dict(changes.get("extensions", sensor.extensions))
+    if "unit_distortion" in extensions:  # the same unit: its disparity error in px of the new size
+        u = extensions["unit_distortion"]
+        extensions["unit_distortion"] = {**u, "sigma_px": u["sigma_px"] / k}
+        changes = {**changes, "extensions": extensions}
     c = sensor.color  # the colour camera scales with the IR camera (its own principal point kept in place)
     cw, ch = max(round(c.width_px / k), 1), max(round(c.height_px / k), 1)
     color = dataclasses.replace(c, width_px=cw, height_px=ch, fx_px=f(c.fx_px), fy_px=f(c.fy_px),

@@ -521,7 +521,7 @@ def _gain(before, after, floor, after_floor) -> float:
 def _effect_names(effects, nominal: SensorConfig) -> list[str]:
     known = extensions.registry()
     if effects is None:
-        names = list(known)
+        names = [n for n, cls in known.items() if cls.candidate]
     else:
         names = [t.strip() for t in str(effects).split(",") if t.strip()]
         for n in names:

@@ -198,7 +198,11 @@ def _figure(err_m: np.ndarray, title: str, path: Path, signed: bool = False) -> 
 
 
 def _frozen_pipeline(sensor: SensorConfig) -> DDSPipeline:
-    """The sensor's pipeline in eval mode with no parameter requiring grad (only what a task optimises does)."""
+    """The sensor's pipeline in eval mode with no parameter requiring grad (only what a task optimises does), its
+    expected response: without a ``unit_distortion``. A unit's pattern is one draw of the static error units have;
+    a measured scan comes from another unit (pose-from-scan fitted to the real NYU floor with the preset's unit 0
+    left 17.9 mm of residual, without it 14.1), and a pose cannot make a unit's static pattern more precise."""
+    sensor = sensor.replace(extensions={k: v for k, v in sensor.extensions.items() if k != "unit_distortion"})
     pipe = DDSPipeline(sensor).eval()
     for p in pipe.parameters():
         p.requires_grad_(False)

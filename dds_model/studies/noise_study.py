@@ -144,9 +144,23 @@ def wall(z_m: float, tilt_deg: float = 0.0):
     )  # fmt: skip
 
 
+def unit_response(pipe: DDSPipeline, truth: np.ndarray) -> np.ndarray:
+    """The depth (m, H x W) a noise-free sensor with the pipeline's ``unit_distortion`` (if any) reports for the true
+    depth ``truth``: f b / (f b / z + the unit's disparity error). The unit's pattern is the same in every frame, a
+    per-pixel bias: what Nguyen's and Landau's per-pixel errors spread around."""
+    unit = pipe.extensions["unit_distortion"] if "unit_distortion" in pipe.extensions else None
+    if unit is None:
+        return truth
+    fb = pipe.cfg.focal_baseline
+    shift = unit.shift_px()[0, 0].numpy()
+    return np.where(truth > 0, fb / (fb / np.where(truth > 0, truth, 1.0) + shift), truth)
+
+
 def simulate_wall(pipe: DDSPipeline, z_m: float, tilt_deg: float, seed: int):
     """Errors (m), radii (px) and true depths (m) of the valid pixels of one wall frame, the emitted mm, and the share
-    of the wall's pixels inside the BORDER_PX border that have depth."""
+    of the wall's pixels inside the BORDER_PX border that have depth. The errors are taken from the unit's response
+    (``unit_response``): the sensor's noise, not its unit's static pattern (which the NYU floor's whole residual
+    holds, ``nyu_floor_rows``)."""
     cfg = pipe.cfg
     with torch.no_grad():
         res = pipe(MitsubaScene(wall(z_m, tilt_deg)), torch.eye(3), torch.zeros(3),
@@ -162,7 +176,7 @@ def simulate_wall(pipe: DDSPipeline, z_m: float, tilt_deg: float, seed: int):
     radius = np.hypot(u - cfg.cx_px, v - cfg.cy_px)
     mm = depth_m_to_mm_u16(depth, valid)
     share = float(valid.sum() / max(int(surface.sum()), 1))
-    return depth[valid] - truth[valid], radius, truth[valid], mm[mm > 0], share
+    return depth[valid] - unit_response(pipe, truth)[valid], radius, truth[valid], mm[mm > 0], share
 
 
 def phase_offsets_m(cfg: SensorConfig, z_m: float, phases: int = PHASES) -> list[float]:
@@ -366,6 +380,55 @@ def local_residual(residual: np.ndarray, mask: np.ndarray, size: int = NYU_LOCAL
 
     mean = pool(r) / np.maximum(pool(m), 1e-12)
     return np.where(mask, residual - mean, np.nan)
+
+
+def smooth_part(residual: np.ndarray, mask: np.ndarray, size: int = NYU_LOCAL_PX) -> np.ndarray:
+    """The part of ``residual`` that ``local_residual`` takes away: its local mean (NaN where ``mask`` is False)."""
+    return np.where(mask, residual - np.nan_to_num(local_residual(residual, mask, size)), np.nan)
+
+
+def plane_residual(value: np.ndarray, mask: np.ndarray, rounds: int = 2) -> np.ndarray:
+    """``value`` (H, W; a disparity, or an inverse depth: a plane's is affine in the pixels) minus the affine
+    function of (u, v) fitted to it over ``mask`` by least squares, refitted without the pixels beyond 3 MADs of the
+    previous fit (``rounds`` fits); NaN outside ``mask``."""
+    v, u = np.nonzero(mask)
+    a = np.stack([np.ones(len(u)), u, v], axis=1).astype(np.float64)
+    y = value[mask].astype(np.float64)
+    keep = np.ones(len(y), bool)
+    for _ in range(rounds):
+        coef, *_ = np.linalg.lstsq(a[keep], y[keep], rcond=None)
+        r = y - a @ coef
+        mad = np.median(np.abs(r[keep] - np.median(r[keep])))
+        keep = np.abs(r) <= 3.0 * 1.4826 * mad + 1e-12
+    out = np.full(value.shape, np.nan)
+    out[mask] = r
+    return out
+
+
+def half_correlation_lag_px(field: np.ndarray, mask: np.ndarray, max_lag: int = 160) -> float:
+    """The lag (px, along rows and columns alike: the mean of the two) at which ``field``'s autocorrelation over
+    ``mask`` falls to 1/2, interpolated linearly between whole-pixel lags; max_lag if it never does."""
+    f = np.where(mask, np.nan_to_num(field), 0.0)
+    w = mask.astype(np.float64)
+
+    def corr(dy: int, dx: int) -> float:
+        h, wd = f.shape
+        a, b = f[: h - dy, : wd - dx], f[dy:, dx:]
+        m = w[: h - dy, : wd - dx] * w[dy:, dx:]
+        return float((a * b * m).sum() / np.sqrt((a * a * m).sum() * (b * b * m).sum()))
+
+    lags = []
+    for axis in (0, 1):
+        prev = 1.0
+        for lag in range(1, max_lag + 1):
+            c = corr(lag, 0) if axis == 0 else corr(0, lag)
+            if c <= 0.5:
+                lags.append(lag - (0.5 - c) / (prev - c))
+                break
+            prev = c
+        else:
+            lags.append(float(max_lag))
+    return float(np.mean(lags))
 
 
 def quantization_steps(cfg: SensorConfig, z_values, seed: int) -> list[dict]:

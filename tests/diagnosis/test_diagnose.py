@@ -92,7 +92,8 @@ def effect_size(effect: str, params: dict) -> float:
 
 @pytest.mark.parametrize("effect", list(HIDDEN))
 def test_a_hidden_effect_is_found_fitted_and_halves_the_heldout_score(tmp_path, effect):
-    assert set(HIDDEN) | set(NUMPY_HIDDEN) == set(registry()), "every registered extension has a hidden-effect test"
+    candidates = {n for n, cls in registry().items() if cls.candidate}
+    assert set(HIDDEN) | set(NUMPY_HIDDEN) == candidates, "every candidate extension has a hidden-effect test"
     hidden = draw(effect)
     result = diagnose(make_measured(tmp_path / "data", {effect: hidden}), tmp_path / "report")
     assert result["cause"] == effect, (hidden, result["candidates"][:3])

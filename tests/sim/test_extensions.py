@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -190,3 +191,33 @@ def test_depth_distortion_field_is_a_bilinear_knot_field_and_is_fitted_back(cfg)
         opt.step()
     back = np.array([fit.block()[k] for k in KNOTS]).reshape(GRID_ROWS, GRID_COLS)
     assert np.abs(back - knots).max() < 1e-3, (back, knots)
+
+
+def test_a_units_field_is_the_same_unit_in_a_band_of_rows_and_at_half_size(kinect):
+    """unit_distortion's field (mean 0, std 1 over its square) seen by the sensor cropped to a band of rows (its
+    principal point moved with it, as the diagnosis's bands are) is the full frame's rows; at half size it is the
+    same pattern (one value per 2 x 2 block, to the sampling's offset) and its std in px halves; another seed is
+    another unit."""
+    from dds_model.config.rescale import scaled_sensor
+    from dds_model.sim.extensions.unit_distortion import NORM_GRID, unit_field
+
+    cfg = kinect.replace(extensions={"unit_distortion": {"unit_seed": 3, "sigma_px": 0.09, "length": 0.065}})
+    full = unit_field(3, 0.065, cfg)
+    assert abs(full.mean()) < 0.3 and 0.6 < full.std() < 1.4 and NORM_GRID == 64
+    band = cfg.replace(height_px=48, cy_px=cfg.cy_px - 200)
+    assert np.allclose(unit_field(3, 0.065, band), full[200:248], atol=1e-12)
+    half = scaled_sensor(cfg, 2)
+    assert half.extensions["unit_distortion"]["sigma_px"] == pytest.approx(0.045)
+    small = unit_field(3, 0.065, half)
+    block = full.reshape(240, 2, 320, 2).mean(axis=(1, 3))
+    assert np.corrcoef(small.ravel(), block.ravel())[0, 1] > 0.99
+    assert abs(np.corrcoef(unit_field(4, 0.065, cfg).ravel(), full.ravel())[0, 1]) < 0.5
+    # In the pipeline: the disparity moves by sigma_px x the field where valid, before the lattice.
+    ext = registry()["unit_distortion"]({**registry()["unit_distortion"].defaults, "unit_seed": 3}, cfg)
+    d = torch.full((1, 1, 480, 640), 20.0, dtype=torch.float64)
+    valid = torch.ones_like(d, dtype=torch.bool)
+    valid[..., :10] = False
+    out = ext(d, valid, StageContext())
+    assert torch.allclose(out[0, 0, :, 10:], 20.0 + 0.09 * torch.from_numpy(full)[:, 10:], atol=1e-12)
+    assert bool((out[..., :10] == 20.0).all())
+    assert registry()["unit_distortion"].candidate is False and registry()["depth_scale"].candidate

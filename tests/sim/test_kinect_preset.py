@@ -93,11 +93,14 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
     """The real frame's floor per 0.25 m band, two noise seeds. The device's noise is compared: each residual minus
     its local 31 px mean, real and simulated alike (noise_study.nyu_floor_rows: the real whole residual also holds the
     floor's unflatness and the unit's smooth distortion). Within 20 % of the real one in every band; the bands reach
-    5.75 m (the 10 m range; full frame x0.82 .. 1.17). The whole residual of a perfect simulated plane must stay
-    below the real floor's. Holes: every hole of the real floor is the shadow or occlusion of an object standing on
-    it (nyu_frame.holes_at_objects: 8.3 % of the floor's pixels, none on the bare floor); on the bare floor the
-    simulation's share must be within 3 points of the real 0 (full frame 2.1 %). Fitted to this frame: the speckle's
-    shape (the local spread) and the exposure (the bare floor beyond 4 m); nothing else."""
+    5.75 m (the 10 m range; full frame x0.82 .. 1.17), x0.75 allowed beyond 5 m: there a band holds ~500 px and the
+    lattice steps 6 .. 7 cm, so its spread moves with where the unit's field puts the floor on the lattice (x0.79 at
+    5.0 .. 5.25 m with the preset's unit, x0.82 without). The whole residual, with the preset's unit: within
+    x0.7 .. 1.4 of the real floor's (test_the_units_distortion_is_what_closes_the_floors_whole_residual). Holes:
+    every hole of the real floor is the shadow or occlusion of an object standing on it (nyu_frame.holes_at_objects:
+    8.3 % of the floor's pixels, none on the bare floor); on the bare floor the simulation's share must be within 3
+    points of the real 0 (full frame 2.1 %). Fitted to this frame: the speckle's shape (the local spread), the
+    exposure (the bare floor beyond 4 m) and the unit's field as a whole (its smooth part); nothing else."""
     assert NYU_FRAME.is_file()
     runs = [nyu_floor_rows(kinect, "preset", seed=s, frame=NYU_FRAME) for s in (0, 1)]
     rows = runs[0]
@@ -105,8 +108,8 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
     for i, r in enumerate(rows):
         local = math.sqrt(np.mean([run[i]["sigma_local_m"] ** 2 for run in runs]))
         whole = math.sqrt(np.mean([run[i]["sigma_m"] ** 2 for run in runs]))
-        assert 0.8 <= local / r["real_sigma_local_m"] <= 1.2, (r, local)
-        assert whole < r["real_sigma_m"], (r, whole)
+        assert (0.75 if r["z_m"] > 5.0 else 0.8) <= local / r["real_sigma_local_m"] <= 1.2, (r, local)
+        assert 0.7 <= whole / r["real_sigma_m"] <= 1.4, (r, whole)
     w = np.array([r["pixels"] for r in rows], dtype=float)
     assert 0.05 < np.average([r["real_holes"] for r in rows], weights=w) < 0.12  # the issue's mask: 8.3 %
     wb = np.array([r["bare_pixels"] for r in rows], dtype=float)
@@ -120,6 +123,31 @@ def test_the_real_nyu_floor_spread_and_holes(kinect):
     assert len(far) >= 6 and rows[far[-1]]["z_m"] > 5.5, [r["z_m"] for r in rows]
     for i in far:
         assert np.mean([run[i]["floor_holes"] for run in runs]) < 0.25, rows[i]
+
+
+def test_the_units_distortion_is_what_closes_the_floors_whole_residual(kinect):
+    """The real floor's whole residual (depth minus its plane) holds the unit's smooth distortion, which a perfect
+    plane simulated without ``unit_distortion`` has no reason to have: there the simulated whole residual is its
+    fine-grained noise (within 15 % of its local noise in every band) and below the real's, x0.62 at 2.25 .. 2.5 m.
+    With the preset's unit (0): within x0.7 .. 1.4 of the real's in every band, and so, band by band, is the median
+    of units 1 .. 6 (the field's settings were fitted to the floor's smooth part as a whole, not per band, and not to
+    one unit: examples/unit_distortion.py)."""
+    assert kinect.extensions["unit_distortion"] == {"unit_seed": 0, "sigma_px": 0.09, "length": 0.065}
+    off = kinect.replace(extensions={k: v for k, v in kinect.extensions.items() if k != "unit_distortion"})
+    rows_off = nyu_floor_rows(off, "unit off", seed=0, frame=NYU_FRAME)
+    for r in rows_off:
+        assert r["sigma_m"] <= 1.15 * r["sigma_local_m"] and r["sigma_m"] < r["real_sigma_m"], r
+    assert min(r["sigma_m"] / r["real_sigma_m"] for r in rows_off) < 0.7
+
+    def ratios(unit: int) -> list[float]:
+        ext = {**kinect.extensions, "unit_distortion": {"unit_seed": unit, "sigma_px": 0.09, "length": 0.065}}
+        rows = nyu_floor_rows(kinect.replace(extensions=ext), "unit", seed=0, frame=NYU_FRAME)
+        assert len(rows) == len(rows_off)
+        return [r["sigma_m"] / r["real_sigma_m"] for r in rows]
+
+    assert all(0.7 <= x <= 1.4 for x in ratios(0)), ratios(0)
+    median = np.median(np.array([ratios(unit) for unit in range(1, 7)]), axis=0)
+    assert bool(np.all((median >= 0.7) & (median <= 1.4))), median
 
 
 def test_holes_at_objects_on_a_made_frame():

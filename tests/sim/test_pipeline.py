@@ -10,6 +10,7 @@ from dds_model.config import load_sensor
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from tests.conftest import KINECT, KINECT_PAPER, box_scene, wall_scene
+from tests.diagnosis.indep.device import unit_disparity
 
 BORDER_PX = 20  # "away from the image border": the block's half-width plus the emitter's field-of-view margin
 
@@ -29,7 +30,12 @@ def test_fronto_parallel_wall_depth(kinect, kinect_real_pattern, pattern, z):
     valid = res.valid[0, 0, b:-b, b:-b]
     depth = res.depth[0, 0, b:-b, b:-b][valid]
     assert valid.float().mean() >= 0.95
-    assert (depth - z).abs().median() < 0.005 * z
+    # The known answer is the preset's unit's response to a plane at z: f b / (f b / z + its disparity error), the
+    # error drawn by the tests' independent simulator from unit_distortion's description.
+    intr = {"width": cfg.width_px, "height": cfg.height_px, "cx": cfg.cx_px, "cy": cfg.cy_px}
+    fb = cfg.focal_baseline
+    expected = torch.from_numpy(fb / (fb / z + unit_disparity(cfg.extensions["unit_distortion"], intr)))
+    assert (depth - expected[b:-b, b:-b][valid.numpy()].float()).abs().median() < 0.005 * z
     # Invalid pixels carry 0 (the uint16 convention's invalid value).
     assert torch.all(res.depth[~res.valid] == 0)
 

@@ -20,6 +20,7 @@ from dds_model.sim.extensions import (  # noqa: F401 - imported to register
     lens_distortion,
     pattern_blur,
     temporal_drift,
+    unit_distortion,
 )
 from dds_model.sim.extensions.base import (
     MODULES,

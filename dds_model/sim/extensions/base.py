@@ -59,6 +59,7 @@ class Extension(nn.Module):
     # ``diagnosis.structure.FACTORS``, or "ties", "holes", "spread"): a diagnosis names it only where it removes them.
     explains: ClassVar[tuple[str, ...]] = ()
     rows: ClassVar[dict[str, Parameter]] = {}  # the parameter table's rows of the fittable parameters
+    candidate: ClassVar[bool] = True  # tried by ``dds diagnose`` by default (the config table's ``candidate``)
 
     def __init__(self, params: dict[str, Any], sensor):
         super().__init__()
@@ -103,6 +104,7 @@ def register(cls: type[Extension]) -> type[Extension]:
     cls.fit_start = {k: row.fit_start for k, row in cls.rows.items()}
     cls.positive = tuple(p.key for p in params if p.positive)
     cls.prefitted = tuple(p.key for p in params if p.prefitted)
+    cls.candidate = table.EXTENSIONS[cls.name].candidate
     REGISTRY[cls.name] = cls
     return cls
 

@@ -95,6 +95,10 @@ class Device:
         nominal_read = math.hypot(float(ext.get("ir_noise", {}).get("read_sigma_counts", 0.0)), fn_sigma)
         self.min_std = max(MIN_STD_READ_SIGMAS * nominal_read, 1.0)
         self.exposure = optics.exposure(cpu)
+        # The nominal unit's own disparity error (the sensor file's unit_distortion block), drawn from its
+        # description in docs/formats.md, before the device's lattice.
+        unit = ext.get("unit_distortion")
+        self.unit_shift = unit_disparity(unit, self.intr) if unit else None
         q = dict(ext.get("disparity_quantization", {}))
         q.update(effects.get("disparity_quantization", {}))
         self.quant = q or None
@@ -193,6 +197,8 @@ class Device:
         """The device's depth (H, W) uint16 mm from the matcher's shifts, and its validity."""
         fx = self.effects
         d = self.d_ref + shift
+        if self.unit_shift is not None:
+            d = d + self.unit_shift
         if self.quant:
             n, off = float(self.quant["steps_per_px"]), float(self.quant.get("offset_px", 0.0))
             d = off + np.rint((d - off) * n) / n
@@ -217,6 +223,26 @@ class Device:
 def _rotate(x: np.ndarray, rot: np.ndarray) -> np.ndarray:
     """(N, 3) vectors x -> rot x each (numpy's matmul with a 3 x 3 matrix is ~5x slower)."""
     return x[:, :1] * rot[:, 0] + x[:, 1:2] * rot[:, 1] + x[:, 2:] * rot[:, 2]
+
+
+def unit_disparity(block: dict, intr: dict, modes: int = 64, norm_cells: int = 64) -> np.ndarray:
+    """(H, W) a unit's disparity error, px: ``sigma_px`` x a sum of ``modes`` cosines, wave vectors N(0, 1 / length^2)
+    and uniform phases drawn in that order from numpy's default_rng(unit_seed), at the pixel's offset from the
+    principal point in image widths; shifted and scaled to mean 0, std 1 over the cell centres of the square
+    |p| <= 1/2 (``norm_cells`` a side)."""
+    rng = np.random.default_rng(int(block.get("unit_seed", 0)))
+    k = rng.standard_normal((modes, 2)) / float(block.get("length", 0.065))
+    phi = rng.uniform(0.0, 2.0 * np.pi, modes)
+    w = intr["width"]
+
+    def waves(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:  # (len(ys), len(xs))
+        px, py = np.meshgrid(xs, ys)
+        return np.cos(px[..., None] * k[:, 0] + py[..., None] * k[:, 1] + phi).sum(axis=-1)
+
+    cells = (np.arange(norm_cells) + 0.5) / norm_cells - 0.5
+    ref = waves(cells, cells)
+    at = waves((np.arange(w) - intr["cx"]) / w, (np.arange(intr["height"]) - intr["cy"]) / w)
+    return float(block.get("sigma_px", 0.09)) * (at - ref.mean()) / ref.std()
 
 
 def knot_field(p: dict, h: int, w: int, rows: int = 3, cols: int = 4) -> np.ndarray:
