@@ -1,14 +1,15 @@
 """Where ``unit_distortion``'s settings come from (dds_model/sim/extensions/unit_distortion.py, its defaults).
 
-Two real units: the NYU frame's floor (dds_model/resources/real_kinect_frames) and Redwood's PrimeSense table
-(``../shared/data/redwood_depth_model``, where it is; not shipped). Each residual is taken in disparity, the floor
-refitted to a plane (``noise_study.plane_residual``), and its smooth part is its 31 x 31 px local mean (what
+Two real units: the NYU frame's floor (dds_model/resources/real_kinect_frames) and, given with ``--redwood``,
+Redwood's PrimeSense table (Choi, Zhou and Koltun 2015; ``redwood-depth-dist-model.npy`` of
+facebookresearch/habitat-sim, MIT; not shipped). Each residual is taken in disparity, the floor refitted to a plane
+(``noise_study.plane_residual``), and its smooth part is its 31 x 31 px local mean (what
 ``noise_study.local_residual`` takes away). The seeded field is measured the same way on the floor's pixels, over
 UNITS seeds, for a few correlation lengths: the length whose smooth part falls to half its correlation where the
 floor's does, and the std that gives the floor's smooth part (the simulation's own noise adds a little to it: the
 whole residuals are compared in ``tests/sim/test_kinect_preset.py``).
 
-    python examples/unit_distortion.py [--redwood PATH]
+    python examples/unit_distortion.py [--redwood redwood-depth-dist-model.npy]
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ from dds_model.sim.extensions.unit_distortion import unit_field
 from dds_model.studies.noise_study import half_correlation_lag_px, plane_residual, smooth_part
 
 ROOT = Path(__file__).resolve().parents[1]
-REDWOOD = ROOT.parent / "shared" / "data" / "redwood_depth_model" / "redwood-depth-dist-model.npy"
 UNITS = 16
 LENGTHS = (0.04, 0.05, 0.06, 0.07, 0.08)
 BANDS = np.arange(2.25, 4.5, 0.25)
@@ -45,7 +45,7 @@ def redwood(path: Path, fb: float) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--redwood", type=Path, default=REDWOOD, help="Redwood's table (skipped where it is not)")
+    parser.add_argument("--redwood", type=Path, help="Redwood's table, (80, 400) float32 (skipped without)")
     args = parser.parse_args(argv)
     sensor = load_sensor(ROOT / "configs" / "sensors" / "kinect_v1.yaml").replace(**nyu_frame.NYU_INTRINSICS)
     fb = sensor.focal_baseline
@@ -66,10 +66,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"field length {length:.2f}: on the floor, smooth part {np.mean(stds):.3f} (per unit of sigma_px; "
               f"{min(stds):.3f} .. {max(stds):.3f} over {UNITS} units), half correlation {np.median(lags):.0f} px "
               f"({min(lags):.0f} .. {max(lags):.0f})")  # fmt: skip
-    if args.redwood.is_file():
+    if args.redwood is not None:
         redwood(args.redwood, fb)
-    else:
-        print(f"Redwood's table not found at {args.redwood}")
 
 
 if __name__ == "__main__":
