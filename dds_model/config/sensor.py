@@ -181,6 +181,11 @@ class SensorConfig:
     def replace(self, **changes) -> SensorConfig:
         return dataclasses.replace(self, **changes)
 
+    def expected_response(self) -> SensorConfig:
+        """This sensor without its unit's seeded static pattern (``unit_distortion``): the response units have on
+        average, which a scan of another unit is fitted against (the inverse tasks)."""
+        return self.replace(extensions={k: v for k, v in self.extensions.items() if k != "unit_distortion"})
+
     def with_color(self) -> SensorConfig:
         """This sensor with its colour camera switched on (``--color``, a launch file's ``outputs.color``)."""
         return self.replace(color=dataclasses.replace(self.color, enabled=True))

@@ -202,8 +202,7 @@ def _frozen_pipeline(sensor: SensorConfig) -> DDSPipeline:
     expected response: without a ``unit_distortion``. A unit's pattern is one draw of the static error units have;
     a measured scan comes from another unit (pose-from-scan fitted to the real NYU floor with the preset's unit 0
     left 17.9 mm of residual, without it 14.1), and a pose cannot make a unit's static pattern more precise."""
-    sensor = sensor.replace(extensions={k: v for k, v in sensor.extensions.items() if k != "unit_distortion"})
-    pipe = DDSPipeline(sensor).eval()
+    pipe = DDSPipeline(sensor.expected_response()).eval()
     for p in pipe.parameters():
         p.requires_grad_(False)
     return pipe

@@ -148,9 +148,9 @@ def unit_response(pipe: DDSPipeline, truth: np.ndarray) -> np.ndarray:
     """The depth (m, H x W) a noise-free sensor with the pipeline's ``unit_distortion`` (if any) reports for the true
     depth ``truth``: f b / (f b / z + the unit's disparity error). The unit's pattern is the same in every frame, a
     per-pixel bias: what Nguyen's and Landau's per-pixel errors spread around."""
-    unit = pipe.extensions["unit_distortion"] if "unit_distortion" in pipe.extensions else None
-    if unit is None:
+    if "unit_distortion" not in pipe.extensions:
         return truth
+    unit = pipe.extensions["unit_distortion"]
     fb = pipe.cfg.focal_baseline
     shift = unit.shift_px()[0, 0].numpy()
     return np.where(truth > 0, fb / (fb / np.where(truth > 0, truth, 1.0) + shift), truth)

@@ -212,14 +212,13 @@ def run_case(case: Case, root: Path, sensor_path: Path, extra=(), scan_seed: int
 
 def small_sensor_file(path: Path, scale: int = 4) -> Path:
     """The shipped kinect_v1 preset at 1 / ``scale`` of its 640 x 480 (4: 160 x 120), its lattice's depths kept,
-    without its unit's distortion (the fit models the sensor's expected response, ``optimize.expected_pipeline``; the
-    cases' scans are of that sensor, so the bounds measure the pose fit, not a unit's pattern)."""
+    without its unit's distortion (the fit models the sensor's expected response, ``SensorConfig.expected_response``;
+    the cases' scans are of that sensor, so the bounds measure the pose fit, not a unit's pattern)."""
     from dds_model.config import load_sensor, save_sensor
     from dds_model.config.rescale import scaled_sensor
 
     preset = load_sensor(Path(__file__).resolve().parents[2] / "configs" / "sensors" / "kinect_v1.yaml")
-    preset = preset.replace(extensions={k: v for k, v in preset.extensions.items() if k != "unit_distortion"})
-    save_sensor(scaled_sensor(preset, scale, scale_lattice=True), path)
+    save_sensor(scaled_sensor(preset.expected_response(), scale, scale_lattice=True), path)
     return path
 
 

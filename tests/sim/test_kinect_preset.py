@@ -133,8 +133,7 @@ def test_the_units_distortion_is_what_closes_the_floors_whole_residual(kinect):
     of units 1 .. 6 (the field's settings were fitted to the floor's smooth part as a whole, not per band, and not to
     one unit: examples/unit_distortion.py)."""
     assert kinect.extensions["unit_distortion"] == {"unit_seed": 0, "sigma_px": 0.09, "length": 0.065}
-    off = kinect.replace(extensions={k: v for k, v in kinect.extensions.items() if k != "unit_distortion"})
-    rows_off = nyu_floor_rows(off, "unit off", seed=0, frame=NYU_FRAME)
+    rows_off = nyu_floor_rows(kinect.expected_response(), "unit off", seed=0, frame=NYU_FRAME)
     for r in rows_off:
         assert r["sigma_m"] <= 1.15 * r["sigma_local_m"] and r["sigma_m"] < r["real_sigma_m"], r
     assert min(r["sigma_m"] / r["real_sigma_m"] for r in rows_off) < 0.7
