@@ -7,7 +7,9 @@ matcher, so the matcher's output for a few fixed noise draws is cached and each 
 
 Every candidate is fitted the same way: Adam on its ``fittable`` coordinates, minimising ``discrepancy.loss`` on the
 fitting part of the data; extensions with a ``prefit`` (the lattice of ``disparity_quantization``) first fit what has
-no gradient from the measured values alone. Nothing here knows which effect the data holds.
+no gradient from the measured values alone; an ``ir`` fit then goes back to the lowest loss its steps saw and ends
+with a search, one coordinate at a time, on the hard score of its fitting frames (``_polish``). Nothing here knows
+which effect the data holds.
 """
 
 from __future__ import annotations
@@ -37,6 +39,18 @@ LR_IR, STEPS_IR = 0.25, 30
 # memory a step is ~ lr x the cosine schedule whatever the gradient's size: both starts then land on the loss's
 # optimum (ambient 1.267 / 1.269 from 0.1 / 2.3; pattern_blur 0.941 / 0.939). After-matcher fits keep the default.
 ADAM_BETAS_IR = (0.5, 0.5)
+# After Adam, an ir fit's coordinates are searched one at a time on the score the diagnosis decides on (``_polish``):
+# the loss counts hard holes but its gradient is a soft validity's (straight-through, ``simulate``), and near the
+# optimum the hole term is a narrow valley that gradient does not see. Measured on the independent simulator's 1 px
+# blur at 640 x 480 (shipped preset): Adam stopped at sigma 0.736 px, where the fit frames' hard score is 29.6 mm
+# and the held-out score 40.8 mm; both are lowest near 0.67 px (20.5 / 28.5 mm). Steps are in the coordinate (log:
+# 0.1 = 10 %).
+POLISH_STEP = 0.1
+POLISH_MAX_MOVES = 4
+# And before that search an ir fit goes back to the lowest loss its steps saw (``_descend``). Blur past the
+# optimum makes every pixel a hole, and there the loss is its hole term alone (no pixel left for the CRPS): on 4
+# frames of the same blur capture the loss was 19.3 mm at 0.67 px, 30.7 at 0.75 and 28.4 from 1.1 px on (every
+# pixel a hole), and Adam's steps of ~25 % from 0.5 px crossed the narrow optimum into that plateau (1.31 px).
 # What a fit looks at in a large capture (``_views``; the tests' captures are fitted whole): two fitting frames, bands
 # of rows, and an after-matcher fit's loss on a fixed random subset of their pixels.
 FIT_FRAMES = 2
@@ -193,7 +207,10 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
     for p in params:
         p.requires_grad_(True)
     if params:
-        _descend([(pipe, o, pt) for pipe, (_, o, pt) in zip(pipes, views, strict=True)], ext, seed)
+        triples = [(pipe, o, pt) for pipe, (_, o, pt) in zip(pipes, views, strict=True)]
+        _descend(triples, ext, seed)
+        if ext.stage == "ir":
+            _polish(triples, ext, seed)
     fitted = pipes[0].to_sensor().extensions[name]
     return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in (*cls.fittable, *cls.prefitted)},
                   len(cls.fittable) + len(cls.prefitted))  # fmt: skip
@@ -248,6 +265,7 @@ def _descend(views, ext, seed: int) -> None:
         cached = (_match_cache(pipe, obs, f, seed), _sensed(obs, f)) if after_matcher else None
         prepared.append((pipe, obs, f, data, mask, discrepancy.measured_terms(*data, mask), cached, pick))
     total = sum(float(p[4].sum()) for p in prepared)
+    best = (math.inf, None)
     for _ in range(steps):
         opt.zero_grad()
         loss = 0.0
@@ -265,9 +283,64 @@ def _descend(views, ext, seed: int) -> None:
             loss = loss + part_loss * (float(mask.sum()) / max(total, 1.0))
         if not isinstance(loss, torch.Tensor) or not loss.requires_grad:
             return
+        if not after_matcher and float(loss.detach()) < best[0]:
+            best = (float(loss.detach()), [p.detach().clone() for p in params])
         loss.backward()
         opt.step()
         sched.step()
+    if best[1] is not None:  # an ir fit ends at the lowest loss it saw (the note above POLISH_STEP)
+        with torch.no_grad():
+            for p, v in zip(params, best[1], strict=True):
+                p.copy_(v)
+
+
+def _polish(views, ext, seed: int) -> None:
+    """Search each of ``ext``'s scalar coordinates in turn for a lower hard score (``discrepancy.score``, pixel-
+    weighted over ``views``, the descent's noise draws): from the multiple of POLISH_STEP nearest the descent's end,
+    step POLISH_STEP each way, walk downhill at most POLISH_MAX_MOVES steps, then try the parabola's vertex through
+    the best point and its neighbours. The coordinate ends at the lowest point evaluated."""
+
+    def cost() -> float:
+        total, pixels = 0.0, 0.0
+        with torch.no_grad():
+            for pipe, obs, part in views:
+                f = part.frames
+                mask = obs.mask[f] & part.mask
+                n = float(mask.sum())
+                if n == 0:
+                    continue
+                depth, valid, _ = simulate(pipe, obs, f, seed, soft=True)  # uncached: the parameters move
+                s = discrepancy.score(obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], mask)
+                if math.isfinite(s.score_mm):
+                    total, pixels = total + s.score_mm * n, pixels + n
+        return total / pixels if pixels else math.inf
+
+    for coord in ext.coords.values():
+        if coord.numel() != 1:
+            continue
+        x0 = round(float(coord.detach()) / POLISH_STEP) * POLISH_STEP  # on a fixed grid: two starts see one grid
+        seen = {}  # steps from x0 -> hard score
+
+        def at(k: float, coord=coord, x0=x0, seen=seen) -> float:
+            if k not in seen:
+                with torch.no_grad():
+                    coord.fill_(x0 + k * POLISH_STEP)
+                seen[k] = cost()
+            return seen[k]
+
+        if not math.isfinite(at(0)):  # no pixel valid in any view: nothing to compare
+            continue
+        side = -1 if at(-1) < min(at(0), at(1)) else 1
+        best = min(seen, key=seen.get)
+        for _ in range(POLISH_MAX_MOVES):
+            if best == 0 or at(best + side) >= seen[best]:
+                break
+            best += side
+        fa, fb, fc = at(best - 1), at(best), at(best + 1)
+        if fa - 2 * fb + fc > 0:
+            at(best + 0.5 * (fa - fc) / (fa - 2 * fb + fc))
+        with torch.no_grad():
+            coord.fill_(x0 + min(seen, key=seen.get) * POLISH_STEP)
 
 
 def _subsample(mask: torch.Tensor, seed: int) -> torch.Tensor | None:

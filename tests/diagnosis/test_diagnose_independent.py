@@ -71,3 +71,18 @@ def test_a_slant_bias_is_unexplained_at_full_size_beside_the_shipped_presets_lar
     assert result["cause"] == "unexplained" and result["correlates_with"] == factor, result["correlates_with"]
     field = next(c for c in result["candidates"] if c["effect"] == "depth_distortion_field")
     assert field["leaves"] == factor, field
+
+
+def test_a_blur_at_full_size_is_named_a_blur_not_ambient_light(tmp_path):
+    """The other device's 1 px blur at 640 x 480 with the shipped preset as nominal, 4 frames: `ambient_ir` was
+    named, a confident wrong cause. The blur's held-out score has a narrow valley near 0.67 px (29 mm; 43 at
+    0.75 px) and from about 1.1 px every pixel is a hole, where the loss is its hole term alone (28 mm): Adam's steps
+    crossed the valley into that plateau (1.31 px, no held-out pixel left to score). With 8 frames the fit stopped at
+    0.736 px (held-out 40.8 mm against 28.5 near 0.67 px) and `ambient_ir` won as well. An ir fit now goes back to its
+    lowest loss and ends with a search on the hard score of its fitting frames (``fit._polish``). Only the two
+    candidates that competed are fitted."""
+    data = indep_sim.make_capture(tmp_path / "data", "pattern_blur", preset="kinect_v1", scale=1, seed=0, frames=4)
+    result = diagnose(data, tmp_path / "report", effects="pattern_blur,ambient_ir")
+    assert result["cause"] == "pattern_blur", (result["candidates"], result.get("rejected"))
+    scores = {c["effect"]: c["heldout_score_mm"] for c in result["candidates"]}
+    assert scores["pattern_blur"] < scores["ambient_ir"], scores
