@@ -272,6 +272,7 @@ def choose(cands: list[Candidate], floor_mm: float, weights, dominant: str | Non
     it significantly by the same paired rule: then that one (the best-ranked of those that do), and so on. The rank's
     penalty per parameter only breaks what the data cannot tell apart; it does not overrule a significant
     difference (a 12-knot depth field 0.62 floors above the nuisance lost on rank to ambient light 0.26 above it).
+    Of the confirmed candidates that no other beats significantly, the one with the fewest parameters is named.
 
     ``dominant``: the factor along which the reference residual has most structure (``Structure.dominant``). A
     candidate that predicts it and removes at least EXPLAIN_MIN of it outranks those that only lower the score (a
@@ -286,8 +287,15 @@ def choose(cands: list[Candidate], floor_mm: float, weights, dominant: str | Non
     while True:
         better = [c for c in ok if c is not win and significant(paired(win.stats, c.stats, weights), floor_mm)]
         if not better:
-            return win
+            break
         win = min(better, key=rank)  # its score is lower than the last winner's: the loop ends
+    # Of the confirmed candidates that none beats significantly (the winner among them), the fewest parameters, then
+    # the rank: the 3 % per parameter is a soft tie-break that a near-equal score overrules. On the independent
+    # simulator's 1 px blur (paper preset, 640 x 480, room_b, seed 1) ir_noise (2 parameters, 16.46 mm) and
+    # pattern_blur (1, 16.94 mm, p 0.12 against it, both confirmed) ranked 17.448 and 17.448, and ir_noise was named.
+    beaten = lambda c: any(significant(paired(c.stats, d.stats, weights), floor_mm) for d in ok if d is not c)  # noqa: E731
+    unbeaten = [c for c in ok if c is win or not beaten(c)]
+    return min(unbeaten, key=lambda c: (c.fitted.n_params, rank(c)))
 
 
 def alternatives(win: Candidate, cands: list[Candidate], weights, floor_mm: float) -> list[dict]:
