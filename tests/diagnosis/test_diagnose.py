@@ -391,3 +391,31 @@ def test_a_candidate_that_beats_the_best_ranked_one_significantly_is_chosen():
     assert all(significant(c.significance, floor_mm) for c in (small, large, tie))
     assert choose([small, large], floor_mm, w) is large
     assert choose([small, tie], floor_mm, w) is small
+
+
+def test_of_two_candidates_the_data_do_not_tell_apart_the_one_with_fewer_parameters_is_named():
+    """``diagnose.choose``: a 2-parameter candidate ranked ahead (a lower score by more than its 3 % penalty) but not
+    significantly better than a 1-parameter one is not named: the fewer parameters are. Where it is significantly
+    better, it is named."""
+    from dds_model.diagnosis.diagnose import Candidate, choose, rank
+    from dds_model.diagnosis.fit import Fitted
+
+    rng = np.random.default_rng(5)
+    frames, units = 2, 60
+    w = bootstrap_weights(frames, units, BOOTSTRAP_REPLICATES, 3)
+    ref = 0.030 + 0.002 * rng.normal(size=frames * units)
+
+    def cand(name, per_unit, n_params):
+        stats = _crps_stats(per_unit)
+        score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
+        sig = paired(_crps_stats(ref), stats, w)
+        return Candidate(Fitted(name, {}, {}, n_params), score, stats, significance=sig, explains={"holes": 0.9})
+
+    one = cand("one", ref - 0.005 + 0.002 * rng.normal(size=ref.size), 1)
+    two = cand("two", one.stats.crps_sum / 100 - 0.0009 + 0.010 * rng.normal(size=ref.size), 2)
+    better = cand("better", one.stats.crps_sum / 100 - 0.008 + 0.0002 * rng.normal(size=ref.size), 2)
+    floor_mm = 1.0
+    assert rank(two) < rank(one), (rank(two), rank(one))
+    assert not significant(paired(one.stats, two.stats, w), floor_mm)
+    assert choose([one, two], floor_mm, w) is one
+    assert choose([one, better], floor_mm, w) is better
