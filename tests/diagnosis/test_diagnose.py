@@ -366,12 +366,22 @@ def test_alternatives_are_the_significant_candidates_the_winner_does_not_beat():
     assert [(a["effect"], a["confirmed"]) for a in got] == [("b", True), ("e", False)], got
 
 
+def _candidate(name, per_unit, n_params, ref, w, explains):
+    """A ``diagnose.Candidate`` whose held-out statistics are ``per_unit`` CRPS (m per tile), judged against ``ref``."""
+    from dds_model.diagnosis.diagnose import Candidate
+    from dds_model.diagnosis.fit import Fitted
+
+    stats = _crps_stats(per_unit)
+    score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
+    sig = paired(_crps_stats(ref), stats, w)
+    return Candidate(Fitted(name, {}, {}, n_params), score, stats, significance=sig, explains=explains)
+
+
 def test_a_candidate_that_beats_the_best_ranked_one_significantly_is_chosen():
     """``diagnose.choose``: the parameter penalty ranks a 12-parameter candidate behind a 1-parameter one whose gain
     is a third of its own; the paired rule between the two says the larger one is significantly better, so it is
     chosen. A 12-parameter candidate as good as the small one is not (the rank breaks that tie)."""
-    from dds_model.diagnosis.diagnose import Candidate, choose
-    from dds_model.diagnosis.fit import Fitted
+    from dds_model.diagnosis.diagnose import choose
 
     rng = np.random.default_rng(4)
     frames, units = 2, 60
@@ -379,10 +389,7 @@ def test_a_candidate_that_beats_the_best_ranked_one_significantly_is_chosen():
     ref = 0.030 + 0.002 * rng.normal(size=frames * units)
 
     def cand(name, per_unit, n_params):
-        stats = _crps_stats(per_unit)
-        score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
-        sig = paired(_crps_stats(ref), stats, w)
-        return Candidate(Fitted(name, {}, {}, n_params), score, stats, significance=sig, explains={"depth_m": 0.9})
+        return _candidate(name, per_unit, n_params, ref, w, {"depth_m": 0.9})
 
     small = cand("small", ref - 0.002 + 0.0002 * rng.normal(size=ref.size), 1)
     large = cand("large", ref - 0.006 + 0.0002 * rng.normal(size=ref.size), 12)
@@ -397,8 +404,7 @@ def test_of_two_candidates_the_data_do_not_tell_apart_the_one_with_fewer_paramet
     """``diagnose.choose``: a 2-parameter candidate ranked ahead (a lower score by more than its 3 % penalty) but not
     significantly better than a 1-parameter one is not named: the fewer parameters are. Where it is significantly
     better, it is named."""
-    from dds_model.diagnosis.diagnose import Candidate, choose, rank
-    from dds_model.diagnosis.fit import Fitted
+    from dds_model.diagnosis.diagnose import choose, rank
 
     rng = np.random.default_rng(5)
     frames, units = 2, 60
@@ -406,10 +412,7 @@ def test_of_two_candidates_the_data_do_not_tell_apart_the_one_with_fewer_paramet
     ref = 0.030 + 0.002 * rng.normal(size=frames * units)
 
     def cand(name, per_unit, n_params):
-        stats = _crps_stats(per_unit)
-        score = discrepancy.Score(float(per_unit.mean() * 1000), 0.0, 0.0, 0.0, 0.0, 0.0)
-        sig = paired(_crps_stats(ref), stats, w)
-        return Candidate(Fitted(name, {}, {}, n_params), score, stats, significance=sig, explains={"holes": 0.9})
+        return _candidate(name, per_unit, n_params, ref, w, {"holes": 0.9})
 
     one = cand("one", ref - 0.005 + 0.002 * rng.normal(size=ref.size), 1)
     two = cand("two", one.stats.crps_sum / 100 - 0.0009 + 0.010 * rng.normal(size=ref.size), 2)
