@@ -25,7 +25,7 @@ LAYERS = (
     ("dds_model.sim", "dds_model"),  # dds_model/__init__ re-exports config and the pipeline (lazily)
     ("dds_model.data",),
     ("dds_model.train", "dds_model.inverse", "dds_model.diagnosis", "export"),
-    ("dds_node", "dds_model.dataset"),
+    ("dds_node", "dds_model.dataset", "dds_model.train.unpaired"),  # unpaired: renders with the dataset's views
     ("dds_model.studies",),
     ("dds_model.cli",),
 )

@@ -1,9 +1,11 @@
-"""``dds train``: fit sensor parameters to a measured capture folder (paper 4.2)."""
+"""``dds train``: fit sensor parameters to a measured capture folder (paper 4.2), or with ``--unpaired`` to real depth
+frames whose scenes are unknown, against a discriminator (PixelDA, the paper's Table 2 b and c)."""
 
 from __future__ import annotations
 
 import argparse
 
+from dds_model.base.errors import DDSError
 from dds_model.cli.common import SENSOR_HELP, options, sensor_file
 from dds_model.config.parameters import TRAIN_PARAMETERS as PARAMS  # what train.fitting.PARAMS is, without torch
 
@@ -16,9 +18,17 @@ class T:
     heldout_every, patience, huber_delta_mm, w_grad, w_valid = 4, 5, 20.0, 1.0, 10.0
 
 
+class U:
+    """The defaults of ``dds_model.train.unpaired.UnpairedOptions`` (held to it by tests/cli/test_help.py)."""
+
+    views_per_scene, views_per_step, steps, patches, lr_d, d_steps, history, average, log_every = (
+        16, 1, 300, 64, 3e-3, 4, 1024, 0.5, 25)  # fmt: skip
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("train", help="fit sensor parameters to a measured capture folder")
-    p.add_argument("capture", help="measured capture folder (docs/formats.md)")
+    p = subparsers.add_parser("train", help="fit sensor parameters to a measured capture folder (or, --unpaired, to "
+                                            "real frames of unknown scenes)")  # fmt: skip
+    p.add_argument("capture", nargs="?", help="measured capture folder (docs/formats.md); not with --unpaired")
     p.add_argument("--sensor", required=True, type=sensor_file, help=f"nominal {SENSOR_HELP}, to start from")
     p.add_argument("--params", required=True, help=f"comma-separated parameters to fit: {', '.join(PARAMS)}")
     p.add_argument("--out", required=True, help="checkpoint to write (the fitted sensor goes to STEM.sensor.yaml)")
@@ -44,10 +54,39 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"pseudo-Huber delta of the depth term, mm (default {T.huber_delta_mm:g})")  # fmt: skip
     p.add_argument("--w-grad", type=float, default=T.w_grad, help="weight of the Sobel-gradient term")
     p.add_argument("--w-valid", type=float, default=T.w_valid, help="weight of the validity term")
+    u = p.add_argument_group("unpaired fitting (PixelDA): real frames, no scene or pose known")
+    u.add_argument("--unpaired", metavar="REAL", help="folder of real depth PNGs (uint16 mm) or a capture folder")
+    u.add_argument("--scenes", help="folder of scene files (*.yaml) to render the synthetic side from")
+    u.add_argument("--views", help="viewpoint sampler file (docs/formats.md, datasets; default: its defaults)")
+    u.add_argument("--views-per-scene", type=int, default=U.views_per_scene,
+                   help=f"views drawn per scene (default {U.views_per_scene})")  # fmt: skip
+    u.add_argument("--views-per-step", type=int, default=U.views_per_step,
+                   help=f"simulated views per step (default {U.views_per_step}; not --batch)")  # fmt: skip
+    u.add_argument("--steps", type=int, default=U.steps, help=f"D / G steps (default {U.steps})")
+    u.add_argument("--patches", type=int, default=U.patches,
+                   help=f"32 px patches per simulated view (default {U.patches})")  # fmt: skip
+    u.add_argument("--lr-d", type=float, default=U.lr_d, help=f"Adam lr of the discriminator (default {U.lr_d:g})")
+    u.add_argument("--d-steps", type=int, default=U.d_steps,
+                   help=f"discriminator steps per generator step (default {U.d_steps})")  # fmt: skip
+    u.add_argument("--history", type=int, default=U.history,
+                   help=f"simulated patches the discriminator learns from (default {U.history})")  # fmt: skip
+    u.add_argument("--average", type=float, default=U.average,
+                   help=f"the last share of the steps averaged into the result (default {U.average:g})")  # fmt: skip
+    u.add_argument("--log-every", type=int, default=U.log_every,
+                   help=f"steps between history rows and checkpoint writes (default {U.log_every})")  # fmt: skip
+    u.add_argument("--task", help="Python file defining task_loss(result, view) -> 0-d tensor, added to G's loss")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
+    if (args.capture is None) == (args.unpaired is None):
+        raise DDSError("dds train: give a capture folder, or --unpaired REAL with --scenes (not both)")
+    if args.unpaired is not None:
+        if args.scenes is None:
+            raise DDSError("--scenes: required with --unpaired (the scene files the synthetic side is rendered from)")
+        from dds_model.train.unpaired import UnpairedOptions, run_unpaired
+
+        return run_unpaired(options(UnpairedOptions, args))
     from dds_model.train.loop import TrainOptions, run_train
 
     return run_train(options(TrainOptions, args))

@@ -39,23 +39,26 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 
 from dds_model.base.atomic import atomic_folder, check_outputs
 from dds_model.base.conventions import MM_PER_M
 from dds_model.base.errors import ConfigError
-from dds_model.data.io import png_size, read_png_u16
+from dds_model.train.patches import (
+    MIN_VALID_SHARE,
+    PATCH_CLIP,
+    PATCH_PX,
+    PATCH_SCALE,
+    PatchClassifier,
+    normalise,
+    plane_residual,
+    read_set,
+)
 
 CLI_SOURCE = "dds realism"
 OUTPUT_FILES = ("realism.json", "report.md", "patches.png")
-PATCH_PX = 32
-MAX_FRAMES = 200  # frames read per set at most (evenly spaced over a larger set): memory stays under ~0.5 GB at VGA
 PATCHES_PER_FRAME = 64  # drawn at random positions (overlapping) among those with enough depth
 MIN_TRIES_PER_HALF = 512  # ... and more per frame in a half of fewer than 8 frames (a single real frame)
 STRIPE_PX = 2 * PATCH_PX  # a single frame's halves: alternate stripes of this many columns
-MIN_VALID_SHARE = 0.25  # a patch with less depth than this is left out (a wall beyond range, the sky)
-PATCH_SCALE = 100.0  # 1/m of inverse depth -> the classifier's units: 0.01 / m (a Kinect's ~0.4 px at f b = 43 px m)
-PATCH_CLIP = 3.0
 BAND_M = 0.5  # depth bands of the statistics
 EPOCHS = 12
 BATCH = 128
@@ -72,52 +75,6 @@ class RealismOptions:
     out: str | Path  # folder to write realism.json, report.md and patches.png to
     seed: int = 0  # patch positions, the halves' order, the classifier's initialisation and batches
     overwrite: bool = False  # replace an existing output folder
-
-
-def depth_files(folder: str | Path, field: str) -> list[Path]:
-    """The depth PNGs of ``folder`` (or of its ``depth/``, a capture folder), sorted; all of one size.
-
-    Raises:
-        ConfigError: naming ``field`` when there are none, or a frame's size differs from the first's.
-    """
-    root = Path(folder)
-    if not root.is_dir():
-        raise ConfigError(CLI_SOURCE, field, f"not a folder: {root}")
-    where = root / "depth" if (root / "depth").is_dir() else root
-    files = sorted(where.glob("*.png"))
-    if not files:
-        raise ConfigError(CLI_SOURCE, field, f"no depth PNGs in {where} (*.png, or depth/*.png of a capture folder)")
-    first = png_size(files[0])
-    for f in files[1:]:
-        size = png_size(f)
-        if size != first:
-            got = "not a PNG" if size is None else f"{size[0]} x {size[1]}"
-            want = "a PNG" if first is None else f"{first[0]} x {first[1]} as {files[0].name}"
-            raise ConfigError(f, "size", f"is {got}, expected {want} (one size per set)")
-    return files
-
-
-def read_set(folder: str | Path, field: str) -> np.ndarray:
-    """(N, H, W) float64 depth in m (0 = no depth) of a set's frames (``depth_files``; at most MAX_FRAMES of them,
-    evenly spaced)."""
-    files = depth_files(folder, field)
-    files = [files[i] for i in np.unique(np.linspace(0, len(files) - 1, min(len(files), MAX_FRAMES)).astype(int))]
-    frames = [read_png_u16(f, Path(folder), field).astype(np.float64) / MM_PER_M for f in files]
-    depth = np.stack(frames)
-    if depth.shape[1] < PATCH_PX or depth.shape[2] < 2 * PATCH_PX:
-        raise ConfigError(CLI_SOURCE, field, f"frames of {depth.shape[2]} x {depth.shape[1]} px are smaller than "
-                                             f"two {PATCH_PX} px patches side by side")  # fmt: skip
-    return depth
-
-
-def normalise(patch: np.ndarray) -> np.ndarray:
-    """(2, P, P) float32 of a (P, P) depth patch (m, 0 = none): the plane-removed, scaled and clipped inverse depth
-    (0 at holes) and the holes (see the module doc)."""
-    valid = patch > 0
-    resid = plane_residual(np.where(valid, 1.0 / np.where(valid, patch, 1.0), 0.0), valid)
-    return np.stack([np.clip(resid * PATCH_SCALE, -PATCH_CLIP, PATCH_CLIP), (~valid).astype(np.float64)]).astype(
-        np.float32
-    )
 
 
 def patches(depth: np.ndarray, columns: list[tuple[int, int]], rng: np.random.Generator) -> np.ndarray:
@@ -151,22 +108,6 @@ def halves(depth: np.ndarray, rng: np.random.Generator) -> list[tuple[np.ndarray
         return [(depth, stripes[0::2]), (depth, stripes[1::2])]
     order = rng.permutation(n)
     return [(depth[np.sort(order[0::2])], [(0, w)]), (depth[np.sort(order[1::2])], [(0, w)])]
-
-
-class PatchClassifier(nn.Module):
-    """Real (1) or simulated (0) from a (2, P, P) normalised patch: three 3 x 3 convolutions, global mean, a logit."""
-
-    def __init__(self):
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Conv2d(2, 8, 3, padding=1), nn.ReLU(),
-            nn.Conv2d(8, 16, 3, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(16, 16, 3, stride=2, padding=1), nn.ReLU(),
-        )  # fmt: skip
-        self.head = nn.Linear(16, 1)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.net(x).mean(dim=(-2, -1)))[:, 0]
 
 
 def balanced(a: np.ndarray, b: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -241,16 +182,6 @@ def statistics(depth: np.ndarray) -> dict:
             "holes": round(float((depth == 0).mean()), 4), "bands": rows}  # fmt: skip
 
 
-def plane_residual(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(P, P) ``x`` minus its least-squares plane in the pixel coordinates over ``valid``; 0 elsewhere."""
-    v, u = np.nonzero(valid)
-    a = np.column_stack([u, v, np.ones_like(u)]).astype(np.float64)
-    coef, *_ = np.linalg.lstsq(a, x[v, u], rcond=None)
-    out = np.zeros(x.shape)
-    out[v, u] = x[v, u] - a @ coef
-    return out
-
-
 def _split_name(depth: np.ndarray) -> str:
     return "alternate frames" if len(depth) > 1 else f"alternate {STRIPE_PX} px column stripes of the frame"
 
@@ -297,7 +228,7 @@ def realism(opts: RealismOptions) -> dict:
     """
     out = Path(opts.out)
     check_outputs([out], [opts.real, opts.sim], overwrite=opts.overwrite, folder=True, owned=OUTPUT_FILES)
-    real, sim = read_set(opts.real, "--real"), read_set(opts.sim, "--sim")
+    real, sim = read_set(opts.real, "--real", CLI_SOURCE), read_set(opts.sim, "--sim", CLI_SOURCE)
     rng = np.random.default_rng(opts.seed)
     sets = {}
     for name, depth in (("real", real), ("sim", sim)):

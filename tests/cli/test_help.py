@@ -71,6 +71,7 @@ def _defaults(command: str) -> dict:
     "command, options",
     [
         ("train", "dds_model.train.loop.TrainOptions"),
+        ("train", "dds_model.train.unpaired.UnpairedOptions"),
         ("diagnose", "dds_model.diagnosis.diagnose.DiagnoseOptions"),
         ("optimize", "dds_model.inverse.optimize.OptimizeOptions"),
         ("stereo-eval", "dds_model.studies.stereo_eval.StereoEvalOptions"),
