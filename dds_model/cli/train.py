@@ -21,7 +21,7 @@ class T:
 class U:
     """The defaults of ``dds_model.train.unpaired.UnpairedOptions`` (held to it by tests/cli/test_help.py)."""
 
-    views_per_scene, views_per_step, steps, patches, lr_d, d_steps, history, average, log_every = (
+    views, views_per_step, steps, patches, lr_d, d_steps, history, average, log_every = (
         16, 1, 300, 64, 3e-3, 4, 1024, 0.5, 25)  # fmt: skip
 
 
@@ -57,9 +57,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     u = p.add_argument_group("unpaired fitting (PixelDA): real frames, no scene or pose known")
     u.add_argument("--unpaired", metavar="REAL", help="folder of real depth PNGs (uint16 mm) or a capture folder")
     u.add_argument("--scenes", help="folder of scene files (*.yaml) to render the synthetic side from")
-    u.add_argument("--views", help="viewpoint sampler file (docs/formats.md, datasets; default: its defaults)")
-    u.add_argument("--views-per-scene", type=int, default=U.views_per_scene,
-                   help=f"views drawn per scene (default {U.views_per_scene})")  # fmt: skip
+    u.add_argument("--views", type=int, default=U.views, help=f"views drawn per scene (default {U.views})")
+    u.add_argument("--views-config", help="viewpoint sampler file, as dds render-dataset's (default: its defaults)")
     u.add_argument("--views-per-step", type=int, default=U.views_per_step,
                    help=f"simulated views per step (default {U.views_per_step}; not --batch)")  # fmt: skip
     u.add_argument("--steps", type=int, default=U.steps, help=f"D / G steps (default {U.steps})")

@@ -85,8 +85,8 @@ class UnpairedOptions:
     sensor: str | Path  # nominal sensor file to start from
     params: str  # comma-separated parameters to fit (``fitting.PARAMS``)
     out: str | Path  # checkpoint to write; the fitted sensor goes to STEM.sensor.yaml beside it
-    views: str | Path | None = None  # viewpoint sampler file (``dataset.viewpoints``); None: its defaults
-    views_per_scene: int = 16  # views drawn per scene
+    views: int = 16  # views drawn per scene (``dds render-dataset --views``)
+    views_config: str | Path | None = None  # viewpoint sampler file (``dataset.viewpoints``); None: its defaults
     steps: int = 300  # alternating D / G steps, >= 1
     views_per_step: int = 1  # simulated views per step, >= 1
     patches: int = 64  # patches per simulated view, >= 1
@@ -107,7 +107,7 @@ class UnpairedOptions:
 def check_unpaired_options(opts: UnpairedOptions) -> None:
     """Bounds of the options, before anything is read (one line naming the option)."""
     counts = (("--steps", opts.steps), ("--views-per-step", opts.views_per_step), ("--patches", opts.patches),
-              ("--views-per-scene", opts.views_per_scene), ("--log-every", opts.log_every),
+              ("--views", opts.views), ("--log-every", opts.log_every),
               ("--d-steps", opts.d_steps), ("--history", opts.history))  # fmt: skip
     for name, value in counts:
         lo = 1
@@ -235,17 +235,19 @@ def run_unpaired(opts: UnpairedOptions) -> int:
         raise ConfigError("--unpaired", "size", f"frames are {real.shape[2]} x {real.shape[1]}, the sensor's "
                                                 f"{sensor.width_px} x {sensor.height_px}")  # fmt: skip
     scenes_cfg = [load_scene(f) for f in files]
-    views_cfg = load_views(opts.views)
+    views_cfg = load_views(opts.views_config)
     out = Path(opts.out)
     outputs = [out, sensor_path_for(out)]
-    inputs = read_files(opts.sensor, sensor) + [opts.unpaired, *files] + ([opts.views] if opts.views else [])
+    inputs = (
+        read_files(opts.sensor, sensor) + [opts.unpaired, *files] + ([opts.views_config] if opts.views_config else [])
+    )
     check_outputs(outputs, inputs, overwrite=opts.overwrite, replaceable=outputs if opts.resume else ())
     margin = sensor.block_size_px // 2 + 1
     pool = real_patch_pool(real, margin, opts.seed)
     scenes = [MitsubaScene(c) for c in scenes_cfg]
     views = []
     for i, f in enumerate(files):
-        drawn = sample_viewpoints(views_cfg, opts.seed, scene_key(f), opts.views_per_scene)
+        drawn = sample_viewpoints(views_cfg, opts.seed, scene_key(f), opts.views)
         views += [View(i, f"{scene_key(f)}/{j}", vp) for j, vp in enumerate(drawn)]
     pipe = DDSPipeline(sensor)
     fp = FitParams(pipe, names)
@@ -255,7 +257,7 @@ def run_unpaired(opts: UnpairedOptions) -> int:
         disc = PatchClassifier()
     d_opt = torch.optim.Adam(disc.parameters(), lr=opts.lr_d, betas=D_BETAS)
     config = {"params": names, "seed": opts.seed, "views_per_step": opts.views_per_step, "patches": opts.patches,
-              "views_per_scene": opts.views_per_scene, "scenes": [scene_key(f) for f in files],
+              "views": opts.views, "scenes": [scene_key(f) for f in files],
               "lr": opts.lr, "lr_physics": opts.lr_physics, "lr_d": opts.lr_d, "steps": opts.steps,
               "average": opts.average, "postprocess": sensor.postprocess.kind}  # fmt: skip
     first_avg = opts.steps - max(1, round(opts.average * opts.steps))  # steps >= this are averaged

@@ -98,7 +98,8 @@ def bed(tmp_path_factory):
 
 
 def fit(bed, out, *extra) -> int:
-    return main(["train", "--unpaired", str(bed["real"]), "--scenes", str(bed["scenes"]), "--views", str(bed["views"]),
+    return main(["train", "--unpaired", str(bed["real"]), "--scenes", str(bed["scenes"]),
+                 "--views-config", str(bed["views"]),
                  "--sensor", str(bed["nominal"]), "--params", "beta,sigma_n", "--out", str(out), *extra])  # fmt: skip
 
 
@@ -164,6 +165,8 @@ def test_the_outputs_load_as_a_model_and_a_sensor_file(bed, tmp_path):
     assert isinstance(pipe, DDSPipeline)
     sensor = load_sensor(out.with_name("short.sensor.yaml"))
     assert sensor.width_px == 160 and sensor.noise.sigma_n > 0
+    assert main(["export", str(out), "--out", str(tmp_path / "short.onnx")]) == 0  # what the node and datasets load
+    assert (tmp_path / "short.onnx").stat().st_size > 0
 
 
 def test_a_resumed_run_ends_where_an_uninterrupted_one_does(bed, tmp_path, monkeypatch):
@@ -238,7 +241,28 @@ def test_on_the_independent_simulators_frames_the_fitted_noise_rises(tmp_path):
     views = tmp_path / "views.yaml"
     views.write_text(yaml.safe_dump(INDEP_VIEWS))
     assert main(["train", "--unpaired", str(tmp_path / "real"), "--scenes", str(tmp_path / "rooms"),
-                 "--views", str(views), "--sensor", str(tmp_path / "nominal.yaml"), "--params", "sigma_n",
+                 "--views-config", str(views), "--sensor", str(tmp_path / "nominal.yaml"), "--params", "sigma_n",
                  "--out", str(tmp_path / "fit.pt"), "--steps", "150", "--seed", "0"]) == 0  # fmt: skip
     fitted = load_sensor(tmp_path / "fit.sensor.yaml")
     assert fitted.noise.sigma_n >= 1.5 * nominal.noise.sigma_n, fitted.noise.sigma_n
+
+
+def test_a_task_file_is_called_on_every_simulated_view_and_a_bad_one_is_one_line(bed, tmp_path, capsys):
+    # PixelDA's task network as the user's own loss: called with each view's SimResult and Viewpoint.
+    log = tmp_path / "calls.txt"
+    task = tmp_path / "task.py"
+    task.write_text(f"""
+def task_loss(result, view):
+    with open({str(log)!r}, "a") as f:
+        f.write(f"{{tuple(result.depth.shape)}} {{view.rotation.shape}}\\n")
+    return result.depth.mean() * 0.0
+""")
+    assert fit(bed, tmp_path / "t.pt", "--steps", "3", "--views-per-step", "2", "--task", str(task)) == 0
+    assert log.read_text().splitlines() == ["(1, 1, 120, 160) (3, 3)"] * 6
+    capsys.readouterr()
+    (tmp_path / "no_loss.py").write_text("x = 1\n")
+    for bad in (tmp_path / "missing.py", tmp_path / "no_loss.py"):
+        assert fit(bed, tmp_path / "u.pt", "--steps", "1", "--task", str(bad)) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and ("--task" in err[0] or "task_loss" in err[0]), err
+        assert not (tmp_path / "u.pt").exists()
