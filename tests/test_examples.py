@@ -28,7 +28,7 @@ for path in sys.argv[1:]:
 
 def test_every_example_is_listed_in_the_examples_readme():
     readme = (ROOT / "examples" / "README.md").read_text()
-    assert len(EXAMPLES) == 8 and all(f"`{p.name}" in readme for p in EXAMPLES)
+    assert len(EXAMPLES) == 9 and all(f"`{p.name}" in readme for p in EXAMPLES)
 
 
 def test_each_example_says_how_to_run_it_and_answers_help():

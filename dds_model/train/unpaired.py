@@ -65,7 +65,8 @@ from dds_model.train.patches import MIN_VALID_SHARE, PATCH_PX, PatchClassifier, 
 CLI_SOURCE = "dds train --unpaired"
 META_KIND = "dds-train-unpaired-1"
 STEP_STREAM, VIEW_STREAM, PATCH_STREAM, REAL_STREAM = 10, 11, 12, 13  # seed streams (loop.py uses 0 .. 2)
-REAL_PATCHES_PER_FRAME = 64  # the pool of real patches D draws from (``dds realism``'s PATCHES_PER_FRAME)
+REAL_PATCHES_PER_FRAME = 64  # the pool of real patches D draws from (``dds realism``'s PATCHES_PER_FRAME) ...
+MIN_REAL_PATCHES = 1024  # ... and more per frame in a set of fewer than 16 frames (a single real frame)
 D_BETAS = (0.5, 0.999)  # PixelDA's (and DCGAN's) Adam, for D
 # G's Adam keeps the usual momentum: with beta1 0.5 its steps followed D's noisy verdicts and a joint fit of beta and
 # sigma_n drifted along the direction where the two trade off (one seed in four ended at 59 % / 150 % of the way).
@@ -175,13 +176,13 @@ def patch_corners(valid: np.ndarray, margin: int, count: int, rng: np.random.Gen
 
 
 def real_patch_pool(real: np.ndarray, margin: int, seed: int) -> torch.Tensor:
-    """(M, 2, P, P): REAL_PATCHES_PER_FRAME normalised patches of every real frame (the pool D's batches come from)."""
+    """(M, 2, P, P): REAL_PATCHES_PER_FRAME normalised patches of every real frame, at least MIN_REAL_PATCHES in all
+    (the pool D's batches come from)."""
     out = []
+    per_frame = max(REAL_PATCHES_PER_FRAME, -(-MIN_REAL_PATCHES // len(real)))
     for i, frame in enumerate(real):
         valid = frame > 0
-        ys, xs = patch_corners(
-            valid, margin, REAL_PATCHES_PER_FRAME, np.random.default_rng(seed_of(seed, REAL_STREAM, i))
-        )
+        ys, xs = patch_corners(valid, margin, per_frame, np.random.default_rng(seed_of(seed, REAL_STREAM, i)))
         if len(ys):
             d = torch.from_numpy(frame)
             v = torch.from_numpy(valid)
