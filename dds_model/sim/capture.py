@@ -22,6 +22,7 @@ from torch import nn
 
 from dds_model.base.conventions import FALLOFF_LENGTH_UNIT_M, pixel_rays_optical
 from dds_model.config import SensorConfig
+from dds_model.sim.matching_fast import fast_shade, kernels_apply
 from dds_model.sim.pattern import Pattern
 from dds_model.sim.scene import MitsubaScene
 
@@ -176,13 +177,22 @@ class Capture(nn.Module):
         hits = scene.trace_camera(self.rays_optical.reshape(-1, 3), rotation, translation, cfg.baseline_m, offsets)
         points, normals = hits.points.to(dtype), hits.normals.to(dtype)
         occluder_z, reflectance = hits.occluder_z.to(dtype), hits.reflectance.to(dtype)
-        ir, shadow = shade(
-            points, normals, hits.hit, reflectance, occluder_z, self.pattern(), self.pattern.focal_px,
-            cfg.baseline_m, self.eta_c, self.xi, cfg.shadow_softness_m, cfg.ambient,
-        )  # fmt: skip
+        pattern = self.pattern()
+        inputs = (points, normals, occluder_z, reflectance, pattern, self.eta_c, self.xi)
+        if not (torch.is_grad_enabled() and any(t.requires_grad for t in inputs)) and kernels_apply(*inputs):
+            # Nothing to differentiate (the node, datasets, evaluation): the same shading in one C++ pass.
+            ir, shadow, depth = fast_shade(
+                points, normals, hits.hit, reflectance, occluder_z, pattern, self.pattern.focal_px, cfg.baseline_m,
+                float(self.eta_c.detach()), float(self.xi.detach()), cfg.shadow_softness_m, cfg.ambient,
+            )  # fmt: skip
+        else:
+            ir, shadow = shade(
+                points, normals, hits.hit, reflectance, occluder_z, pattern, self.pattern.focal_px,
+                cfg.baseline_m, self.eta_c, self.xi, cfg.shadow_softness_m, cfg.ambient,
+            )  # fmt: skip
+            depth = torch.where(hits.hit, points[:, 2], torch.zeros_like(points[:, 2]))
         if noise:
             ir = self.add_noise(ir, generator)
-        depth = torch.where(hits.hit, points[:, 2], torch.zeros_like(points[:, 2]))
         shape = (1, 1, h, w)
         return CaptureResult(ir.reshape(shape), depth.reshape(shape), shadow.reshape(shape), hits.hit.reshape(shape))
 

@@ -45,6 +45,9 @@ SIGNATURES: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
         "n_cand; ptr consts; int threads")),
     "slanted_costs": ("dds_slanted_costs_{t}", _params(
         f"ptr ir fine bs ys xs dc gx gy; {_SLANTED}; ptr cost inside; int threads")),
+    "shade": ("dds_shade_{t}", _params(
+        "ptr points normals hit refl occ_z pattern intensity shadow depth; int64_t n he we; "
+        "double focal_e baseline eta_c xi tau ambient unit; int threads")),
     "slanted_costs_backward": ("dds_slanted_costs_backward_{t}", _params(
         f"ptr ir fine bs ys xs dc gx gy g_cost; {_SLANTED}; ptr g_ir g_fine g_dc g_gx g_gy; int threads")),
 }  # fmt: skip

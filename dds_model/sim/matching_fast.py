@@ -32,6 +32,7 @@ from pathlib import Path
 import torch
 from torch.utils.cpp_extension import get_default_build_root
 
+from dds_model.base.conventions import FALLOFF_LENGTH_UNIT_M
 from dds_model.base.errors import DDSError, ShapeError
 from dds_model.config import MatchingConfig
 from dds_model.sim import kernel_abi
@@ -317,6 +318,48 @@ def fast_soft_block_match(
         _check_rc(kernel(ir=ir_s, refp=refs_p, mo=mo, vo=vo, cand=cand, disp=disp, peak=peak,
                          **_kernel_scalars(ir.shape, refs_p, geometry, float(beta_t.detach()), threads)))  # fmt: skip
     return finish_match(disp, peak, block, min_zncc)
+
+
+def fast_shade(
+    points,
+    normals,
+    hit,
+    reflectance,
+    occluder_z,
+    pattern,
+    focal_e: float,
+    baseline_m: float,
+    eta_c: float,
+    xi: float,
+    tau: float,
+    ambient: float,
+    threads: int | None = None,
+):
+    """``capture.shade`` and the capture's depth in one pass, no gradients (``csrc/passes.cpp``, ``shade``): the
+    torch path's operations in its order, equal to it within the rounding of the sigmoid's exp and of the pattern
+    lookup's coordinates (tests/sim/test_capture.py).
+
+    Args:
+        points, normals: (N, 3) float32 / float64, camera frame; hit: (N,) bool; reflectance, occluder_z: (N,);
+        pattern: (He, We); the scalars as ``capture.shade`` takes them.
+    Returns:
+        (intensity, shadow, depth), each (N,).
+    Raises:
+        FastMatcherUnavailable: if the kernel cannot be built, or refuses the pattern (smaller than 2 x 2).
+    """
+    dtype = points.dtype
+    args = [t.detach().to(dtype).contiguous() for t in (points, normals, reflectance, occluder_z, pattern)]
+    n = int(args[0].shape[0])
+    flags = hit.detach().to(torch.uint8).contiguous()
+    intensity, shadow, depth = (torch.empty(n, dtype=dtype) for _ in range(3))
+    he, we = int(pattern.shape[-2]), int(pattern.shape[-1])
+    rc = _entry("shade", dtype)(points=args[0], normals=args[1], hit=flags, refl=args[2], occ_z=args[3],
+                                pattern=args[4], intensity=intensity, shadow=shadow, depth=depth, n=n, he=he, we=we,
+                                focal_e=focal_e, baseline=baseline_m, eta_c=eta_c, xi=xi, tau=tau, ambient=ambient,
+                                unit=FALLOFF_LENGTH_UNIT_M, threads=threads or torch.get_num_threads())  # fmt: skip
+    if rc != 0:
+        raise FastMatcherUnavailable(f"shade: kernel refused its input (pattern {we} x {he})")
+    return intensity, shadow, depth
 
 
 def fast_window_means(x: torch.Tensor, size: int, threads: int | None = None) -> torch.Tensor:

@@ -142,3 +142,40 @@ def test_simulated_depth_gradient_wrt_plane_distance_matches_finite_differences(
     numeric = ((up.depth - down.depth)[both] / (2 * h)).mean().item()
     assert 0.5 < analytic < 1.5
     assert analytic == pytest.approx(numeric, rel=0.05)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_fused_shading_gives_the_torch_shadings_image(kinect, dtype):
+    # No gradient needed: Capture shades in one C++ pass (matching_fast.fast_shade). Against the torch path of the
+    # same trace on the tabletop at 320 x 240: grazing surfaces, shadows, spots at the pattern's edge, misses.
+    from dds_model.config import load_scene
+    from dds_model.sim.capture import shade
+    from dds_model.sim.matching_fast import fast_shade
+    from tests.conftest import ROOT
+
+    cfg = small_kinect(kinect, 2)
+    cap = Capture(cfg).to(dtype)
+    scene = MitsubaScene(load_scene(ROOT / "configs" / "scenes" / "tabletop.yaml"))
+    c, s = math.cos(math.radians(35.0)), math.sin(math.radians(35.0))  # turned to see past the wall's right edge
+    rot = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    hits = scene.trace_camera(cap.rays_optical.reshape(-1, 3), rot, torch.tensor([0.1, -0.2, 0.0]), cfg.baseline_m)
+    args = [t.to(dtype) for t in (hits.points, hits.normals)] + [hits.hit] + [
+        t.to(dtype) for t in (hits.reflectance, hits.occluder_z)]  # fmt: skip
+    pattern = cap.pattern().detach()
+    scalars = (cap.pattern.focal_px, cfg.baseline_m)
+    with torch.no_grad():
+        want, want_shadow = shade(*args, pattern, *scalars, cap.eta_c, cap.xi, cfg.shadow_softness_m, 0.05)
+        got, got_shadow, depth = fast_shade(*args, pattern, *scalars, float(cap.eta_c.detach()), float(cap.xi.detach()),
+                                            cfg.shadow_softness_m, 0.05)  # fmt: skip
+    assert bool(hits.hit.any()) and not bool(hits.hit.all())  # the test sees misses and hits
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    assert torch.allclose(got, want, rtol=tol, atol=tol * float(want.abs().max()))
+    assert torch.allclose(got_shadow, want_shadow, rtol=tol, atol=tol)
+    assert torch.equal(depth, torch.where(hits.hit, args[0][:, 2], torch.zeros_like(args[0][:, 2])))
+    # Capture picks it without gradients and gives the torch path's frame.
+    with torch.no_grad():
+        fast = cap(scene, rot, torch.tensor([0.1, -0.2, 0.0]), noise=False)
+    slow = cap(scene, rot, torch.tensor([0.1, -0.2, 0.0]), noise=False)  # grad mode: the parameters require grad
+    assert slow.ir.requires_grad and not fast.ir.requires_grad
+    assert torch.allclose(fast.ir, slow.ir.detach(), rtol=tol, atol=tol * float(slow.ir.detach().abs().max()))
+    assert torch.equal(fast.depth_clean, slow.depth_clean)

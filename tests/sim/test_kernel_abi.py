@@ -59,9 +59,9 @@ def test_every_entry_of_the_table_is_declared_so_in_c():
 
 
 def test_the_parser_reads_what_the_sources_hold():
-    """The parser finds every entry (float32 and float64 of eight families) with its full parameter list."""
+    """The parser finds every entry (float32 and float64 of nine families) with its full parameter list."""
     declared = c_declarations()
-    assert len(declared) == 16
+    assert len(declared) == 18
     assert declared["dds_window_means_f64"] == (("x", "ptr"), ("out", "ptr"), ("n", "int64_t"), ("h", "int64_t"),
                                                 ("w", "int64_t"), ("size", "int64_t"), ("threads", "int"))  # fmt: skip
     assert declared["dds_slant_pass_f32"][-2:] == (("consts", "ptr"), ("threads", "int"))

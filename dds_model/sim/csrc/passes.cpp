@@ -618,3 +618,68 @@ extern "C" int dds_window_means_f64(const void *x, void *out, int64_t n, int64_t
 
 DDS_SLANTED_COSTS_ENTRIES(f32, float)
 DDS_SLANTED_COSTS_ENTRIES(f64, double)
+
+// ---- The capture's shading without gradients (sim/capture.py, shade and Capture.forward): eq. 3 and 4 per pixel in
+// one pass, with the operations in the torch path's order (its float32 results within rounding of the exp in the
+// sigmoid and of the pattern lookup's coordinates). points, normals: (n, 3); hit: (n,) bytes; refl, occ_z: (n,);
+// pattern: (he, we). Out: intensity, shadow, depth (n,).
+namespace {
+
+template <typename T>
+T pattern_at(const T *pattern, int64_t he, int64_t we, int64_t y, int64_t x) {
+  return (x < 0 || y < 0 || x >= we || y >= he) ? T(0) : pattern[y * we + x];
+}
+
+template <typename T>
+int shade(const T *points, const T *normals, const uint8_t *hit, const T *refl, const T *occ_z, const T *pattern,
+          int64_t n, int64_t he, int64_t we, T focal_e, T baseline, T eta_c, T xi, T tau, T ambient, T unit,
+          T *intensity, T *shadow_out, T *depth, int threads) {
+  if (he < 2 || we < 2 || n < 0) return 1;
+  const T cx = T(we - 1) / T(2), cy = T(he - 1) / T(2), sx = T(we - 1), sy = T(he - 1);
+  parallel_for(n, 4096, threads, [&](int64_t i) {
+    const T px = points[3 * i], py = points[3 * i + 1], pz = points[3 * i + 2];
+    const bool h = hit[i] != 0;
+    const T ex = px - baseline, ey = py, ez = pz;
+    const T z_e = h ? ez : T(1);
+    const T x_e = focal_e * ex / z_e + cx, y_e = focal_e * ey / z_e + cy;
+    // grid_sample's bilinear lookup, align_corners, zeros outside: its coordinates normalised and back.
+    const T ix = ((x_e / sx * T(2) - T(1)) + T(1)) / T(2) * sx, iy = ((y_e / sy * T(2) - T(1)) + T(1)) / T(2) * sy;
+    T gamma = T(0);
+    if (std::isfinite(ix) && std::isfinite(iy) && std::fabs(ix) < T(1e9) && std::fabs(iy) < T(1e9)) {
+      const T x0 = std::floor(ix), y0 = std::floor(iy);
+      const T w = ix - x0, e = T(1) - w, s_ = iy - y0, nn = T(1) - s_;
+      const int64_t xi0 = static_cast<int64_t>(x0), yi0 = static_cast<int64_t>(y0);
+      gamma = nn * e * pattern_at(pattern, he, we, yi0, xi0) + nn * w * pattern_at(pattern, he, we, yi0, xi0 + 1) +
+              s_ * e * pattern_at(pattern, he, we, yi0 + 1, xi0) + s_ * w * pattern_at(pattern, he, we, yi0 + 1, xi0 + 1);
+    }
+    const T shadow = T(1) / (T(1) + std::exp(-((z_e - occ_z[i] - xi) / tau)));
+    const T q = unit / z_e;
+    const T falloff = eta_c * (q * q);
+    const T dist = std::max(std::sqrt(ex * ex + ey * ey + ez * ez), T(1e-9));
+    const T cos_inc = std::fabs(normals[3 * i] * ex + normals[3 * i + 1] * ey + normals[3 * i + 2] * ez) / dist;
+    const bool front = h && ez > T(0);
+    const T lit = gamma * falloff * (T(1) - shadow) * cos_inc;
+    intensity[i] = front ? refl[i] * (lit + ambient) : T(0);
+    shadow_out[i] = front ? shadow : T(0);
+    depth[i] = h ? pz : T(0);
+  });
+  return 0;
+}
+
+}  // namespace
+
+#define DDS_SHADE_ENTRY(SUFFIX, T)                                                                                   \
+  extern "C" int dds_shade_##SUFFIX(const void *points, const void *normals, const void *hit, const void *refl,       \
+                                    const void *occ_z, const void *pattern, void *intensity, void *shadow,             \
+                                    void *depth, int64_t n, int64_t he, int64_t we, double focal_e, double baseline,   \
+                                    double eta_c, double xi, double tau, double ambient, double unit, int threads) {   \
+    auto in = [](const void *x) { return static_cast<const T *>(x); };                                              \
+    auto out = [](void *x) { return static_cast<T *>(x); };                                                          \
+    return shade<T>(in(points), in(normals), static_cast<const uint8_t *>(hit), in(refl), in(occ_z), in(pattern), n,  \
+                    he, we, static_cast<T>(focal_e), static_cast<T>(baseline), static_cast<T>(eta_c),                  \
+                    static_cast<T>(xi), static_cast<T>(tau), static_cast<T>(ambient), static_cast<T>(unit),            \
+                    out(intensity), out(shadow), out(depth), threads);                                                 \
+  }
+
+DDS_SHADE_ENTRY(f32, float)
+DDS_SHADE_ENTRY(f64, double)
