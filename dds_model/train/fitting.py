@@ -16,26 +16,31 @@ import torch
 from dds_model.base.errors import ConfigError
 from dds_model.config import SensorConfig
 from dds_model.config.coordinates import LOG, slope
-from dds_model.config.parameters import TRAIN_PARAMETERS, Parameter, with_values
+from dds_model.config.parameters import COORDINATE, PARAMETERS, TRAIN_PARAMETERS, Parameter, with_values
 
 PARAMS: dict[str, Parameter] = TRAIN_PARAMETERS
 
 
-def parse_params(text: str) -> list[str]:
+def parse_params(text: str, allowed: dict[str, Parameter] = PARAMS) -> list[str]:
     """``"xi,beta,sigma_n"`` -> ["xi", "beta", "sigma_n"] in registry order.
 
+    Args:
+        text: the comma-separated names; allowed: the rows that may be named (default: ``dds train``'s; the unpaired
+            fit also takes the extensions', NAME.KEY).
     Raises:
         ConfigError: on an unknown or repeated name, or an empty list (field ``--params``).
     """
     names = [t.strip() for t in str(text).split(",") if t.strip()]
+    shown = ", ".join(n for n in allowed if allowed[n].extension is None) + (
+        ", and an extension's NAME.KEY" if any(r.extension for r in allowed.values()) else "")  # fmt: skip
     if not names:
-        raise ConfigError("--params", "", f"no parameter given (allowed: {', '.join(PARAMS)})")
+        raise ConfigError("--params", "", f"no parameter given (allowed: {shown})")
     for name in names:
-        if name not in PARAMS:
-            raise ConfigError("--params", name, f"unknown parameter (allowed: {', '.join(PARAMS)})")
+        if name not in allowed:
+            raise ConfigError("--params", name, f"unknown parameter (allowed: {shown})")
     if len(set(names)) != len(names):
         raise ConfigError("--params", "", f"a parameter is named twice: {text}")
-    return [n for n in PARAMS if n in names]
+    return [n for n in allowed if n in names]
 
 
 class FitParams:
@@ -54,14 +59,17 @@ class FitParams:
         self.names = list(names)
         self.named = dict(pipeline.named_parameters())
         self.entries: list[tuple[str, str, Parameter, torch.Tensor]] = []  # (name, target, row, coordinate)
-        wanted = {t for n in self.names for t in PARAMS[n].targets}
+        wanted = {t for n in self.names for t in PARAMETERS[n].targets}
         for target, p in self.named.items():
             p.requires_grad_(target in wanted)
         for name in self.names:
-            spec = PARAMS[name]
+            spec = PARAMETERS[name]
             for target in spec.targets:
                 p = self.named[target]
                 value = p.detach().clone()
+                if spec.holds == COORDINATE:  # an extension's tensor holds its coordinate already
+                    self.entries.append((name, target, spec, value))
+                    continue
                 if spec.coordinate == LOG:
                     value = value.clamp_min(spec.start_floor)
                     if bool((value <= 0).any()):
@@ -83,7 +91,7 @@ class FitParams:
         """Write the values of ``coords`` (default: the current coordinates) into the pipeline."""
         coords = coords if coords is not None else self.coordinates()
         for (_, target, spec, _), c in zip(self.entries, coords, strict=True):
-            self.named[target].copy_(spec.from_coordinate(c))
+            self.named[target].copy_(c if spec.holds == COORDINATE else spec.from_coordinate(c))
 
     def pull_grads(self) -> None:
         """coordinate.grad = d loss / d value * d value / d coordinate (0 where the pipeline got no gradient)."""
@@ -91,6 +99,9 @@ class FitParams:
             g = self.named[target].grad
             if g is None:
                 coord.grad = torch.zeros_like(coord)
+                continue
+            if spec.holds == COORDINATE:
+                coord.grad = g.detach().clone()
                 continue
             coord.grad = g.detach() * slope(spec.coordinate, spec.unit, self.named[target].detach())
 

@@ -50,6 +50,7 @@ from dds_model.base.errors import ConfigError, DDSError, brief
 from dds_model.base.progress import Progress
 from dds_model.config import load_scene
 from dds_model.config.inputs import read_files
+from dds_model.config.parameters import PARAMETERS
 from dds_model.data.checkpoint import read_checkpoint
 from dds_model.dataset.render import scene_key
 from dds_model.dataset.viewpoints import Viewpoint, load_views, sample_viewpoints
@@ -226,9 +227,14 @@ def simulated_patches(pipe: DDSPipeline, scene: MitsubaScene, view: View, count:
 def run_unpaired(opts: UnpairedOptions) -> int:
     """The ``dds train --unpaired`` command. Returns 0; raises DDSError (the CLI prints it) on bad input."""
     check_unpaired_options(opts)
-    names = parse_params(opts.params)
+    names = parse_params(opts.params, PARAMETERS)  # dds train's, and the extensions' NAME.KEY
+    core = [n for n in names if PARAMETERS[n].extension is None]
     sensor = nominal_sensor(TrainOptions(capture="", sensor=opts.sensor, params=opts.params, out=opts.out,
-                                         postprocess=opts.postprocess), names)  # fmt: skip
+                                         postprocess=opts.postprocess), core)  # fmt: skip
+    for name in names:
+        ext = PARAMETERS[name].extension
+        if ext is not None and ext not in sensor.extensions:
+            raise ConfigError(opts.sensor, f"extensions.{ext}", f"is not on: --params {name} fits it")
     files = scene_files(opts.scenes)
     task = load_task(opts.task)
     real = read_set(opts.unpaired, "--unpaired", CLI_SOURCE)

@@ -30,7 +30,7 @@ from dds_model.sim.scene import MitsubaScene
 from dds_model.studies.realism import RealismOptions, realism
 from dds_model.train import unpaired
 from dds_model.train.patches import normalise, normalised_patches
-from tests.conftest import KINECT_PAPER
+from tests.conftest import KINECT, KINECT_PAPER, small_kinect
 
 HIDDEN = {"beta": 9.0, "noise.sigma_n": 0.02}  # the nominal paper preset: beta 15, sigma_n 0.01
 VIEWS = ViewsConfig(look_at_m=(0.0, 0.1, 1.6), distance_m=(1.0, 1.8), azimuth_deg=(-35.0, 35.0))
@@ -123,6 +123,22 @@ def test_an_unpaired_fit_recovers_hidden_noise_and_softargmax_and_the_realism_sc
     assert scores["nominal"] >= 0.6 and abs(scores["fitted"] - 0.5) <= 0.05, scores
 
 
+def test_an_extensions_parameter_is_fitted_too_the_shipped_presets_speckle_shape(bed, tmp_path):
+    # The shipped preset (its speckle and read noise, lattice and unit) at 160 x 120, its speckle shape hidden at 3
+    # (nominal 8: a relative speckle spread of 0.58 instead of 0.35), the same rooms as above. One run measured
+    # with 300 steps: 2.95, dds realism 0.969 -> 0.513.
+    nominal = small_kinect(load_sensor(KINECT), 4)
+    save_sensor(nominal, tmp_path / "nominal.yaml")
+    hidden = with_values(nominal, {"extensions.ir_noise.speckle_shape": 3.0})
+    render_set(hidden, bed["real_rooms"], tmp_path / "real", 12, seed=7)
+    assert main(["train", "--unpaired", str(tmp_path / "real"), "--scenes", str(bed["scenes"]),
+                 "--views-config", str(bed["views"]), "--sensor", str(tmp_path / "nominal.yaml"),
+                 "--params", "ir_noise.speckle_shape", "--out", str(tmp_path / "fit.pt"),
+                 "--steps", "150"]) == 0  # fmt: skip
+    k = load_sensor(tmp_path / "fit.sensor.yaml").extensions["ir_noise"]["speckle_shape"]
+    assert 0.6 <= (8.0 - k) / (8.0 - 3.0) <= 1.4, k
+
+
 def test_the_discriminator_sees_the_patches_dds_realism_scores():
     # The torch normalisation (the fit's, differentiable) against the numpy one (dds realism's), on patches with
     # holes, slopes, a depth edge and noise, drawn here.
@@ -193,7 +209,9 @@ def _png(path, image) -> None:
     assert cv2.imwrite(str(path), image)
 
 
-@pytest.mark.parametrize("case", ["no_frames", "mixed_sizes", "not_depth", "no_scenes", "both", "no_scenes_option"])
+@pytest.mark.parametrize(
+    "case", ["no_frames", "mixed_sizes", "not_depth", "no_scenes", "both", "no_scenes_option", "extension_off"]
+)
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(bed, tmp_path, capsys, case):
     real, scenes = tmp_path / "real", bed["scenes"]
     real.mkdir()
@@ -208,7 +226,8 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(bed, tmp_path, capsys, 
         scenes = tmp_path / "empty_scenes"
         scenes.mkdir()
     out = tmp_path / "o.pt"
-    argv = ["train", "--unpaired", str(real), "--sensor", str(bed["nominal"]), "--params", "sigma_n", "--out", str(out)]
+    params = "pattern_blur.sigma_px" if case == "extension_off" else "sigma_n"  # the paper preset has no blur on
+    argv = ["train", "--unpaired", str(real), "--sensor", str(bed["nominal"]), "--params", params, "--out", str(out)]
     argv += [] if case == "no_scenes_option" else ["--scenes", str(scenes)]
     argv += [str(bed["real"])] if case == "both" else []
     assert main(argv) == 2
