@@ -336,8 +336,9 @@ def fast_shade(
     threads: int | None = None,
 ):
     """``capture.shade`` and the capture's depth in one pass, no gradients (``csrc/passes.cpp``, ``shade``): the
-    torch path's operations in its order, equal to it within the rounding of the sigmoid's exp and of the pattern
-    lookup's coordinates (tests/sim/test_capture.py).
+    torch path's formulas with one reciprocal of z per pixel instead of its divisions; in float32 within 5e-5 of the
+    image's brightest pixel of it (a dot's edge, where the lookup coordinate's rounding shows), in float64 within
+    1e-12 (tests/sim/test_capture.py).
 
     Args:
         points, normals: (N, 3) float32 / float64, camera frame; hit: (N,) bool; reflectance, occluder_z: (N,);

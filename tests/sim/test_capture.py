@@ -168,7 +168,11 @@ def test_the_fused_shading_gives_the_torch_shadings_image(kinect, dtype):
         got, got_shadow, depth = fast_shade(*args, pattern, *scalars, float(cap.eta_c.detach()), float(cap.xi.detach()),
                                             cfg.shadow_softness_m, 0.05)  # fmt: skip
     assert bool(hits.hit.any()) and not bool(hits.hit.all())  # the test sees misses and hits
-    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    # float32: the pattern is sharp (a dot's edge changes gamma by ~1 per pattern pixel), so the lookup coordinate's
+    # rounding (one reciprocal of z here, torch's division and grid_sample's normalise-unnormalise there) moves a
+    # pixel on a dot's edge by up to 5e-5 of the image's brightest; the frame's depth moved at 7 of 307200 pixels
+    # (one lattice step each), its validity at none (the tabletop, shipped preset).
+    tol = 1e-4 if dtype == torch.float32 else 1e-12
     assert torch.allclose(got, want, rtol=tol, atol=tol * float(want.abs().max()))
     assert torch.allclose(got_shadow, want_shadow, rtol=tol, atol=tol)
     assert torch.equal(depth, torch.where(hits.hit, args[0][:, 2], torch.zeros_like(args[0][:, 2])))

@@ -620,8 +620,8 @@ DDS_SLANTED_COSTS_ENTRIES(f32, float)
 DDS_SLANTED_COSTS_ENTRIES(f64, double)
 
 // ---- The capture's shading without gradients (sim/capture.py, shade and Capture.forward): eq. 3 and 4 per pixel in
-// one pass, with the operations in the torch path's order (its float32 results within rounding of the exp in the
-// sigmoid and of the pattern lookup's coordinates). points, normals: (n, 3); hit: (n,) bytes; refl, occ_z: (n,);
+// one pass. The torch path's formulas with its divisions as products by one reciprocal per pixel (x3 faster here;
+// float32 results within a few 1e-7 relative of torch's). points, normals: (n, 3); hit: (n,) bytes; refl, occ_z: (n,);
 // pattern: (he, we). Out: intensity, shadow, depth (n,).
 namespace {
 
@@ -635,30 +635,30 @@ int shade(const T *points, const T *normals, const uint8_t *hit, const T *refl, 
           int64_t n, int64_t he, int64_t we, T focal_e, T baseline, T eta_c, T xi, T tau, T ambient, T unit,
           T *intensity, T *shadow_out, T *depth, int threads) {
   if (he < 2 || we < 2 || n < 0) return 1;
-  const T cx = T(we - 1) / T(2), cy = T(he - 1) / T(2), sx = T(we - 1), sy = T(he - 1);
+  const T cx = T(we - 1) / T(2), cy = T(he - 1) / T(2), inv_tau = T(1) / tau;
   parallel_for(n, 4096, threads, [&](int64_t i) {
     const T px = points[3 * i], py = points[3 * i + 1], pz = points[3 * i + 2];
     const bool h = hit[i] != 0;
     const T ex = px - baseline, ey = py, ez = pz;
     const T z_e = h ? ez : T(1);
-    const T x_e = focal_e * ex / z_e + cx, y_e = focal_e * ey / z_e + cy;
-    // grid_sample's bilinear lookup, align_corners, zeros outside: its coordinates normalised and back.
-    const T ix = ((x_e / sx * T(2) - T(1)) + T(1)) / T(2) * sx, iy = ((y_e / sy * T(2) - T(1)) + T(1)) / T(2) * sy;
+    const T inv_z = T(1) / z_e;
+    // Bilinear lookup, pattern pixel centres at integers, zeros outside (grid_sample's, align_corners).
+    const T ix = focal_e * ex * inv_z + cx, iy = focal_e * ey * inv_z + cy;
     T gamma = T(0);
-    if (std::isfinite(ix) && std::isfinite(iy) && std::fabs(ix) < T(1e9) && std::fabs(iy) < T(1e9)) {
+    if (ix > T(-1) && iy > T(-1) && ix < T(we) && iy < T(he)) {
       const T x0 = std::floor(ix), y0 = std::floor(iy);
       const T w = ix - x0, e = T(1) - w, s_ = iy - y0, nn = T(1) - s_;
       const int64_t xi0 = static_cast<int64_t>(x0), yi0 = static_cast<int64_t>(y0);
       gamma = nn * e * pattern_at(pattern, he, we, yi0, xi0) + nn * w * pattern_at(pattern, he, we, yi0, xi0 + 1) +
               s_ * e * pattern_at(pattern, he, we, yi0 + 1, xi0) + s_ * w * pattern_at(pattern, he, we, yi0 + 1, xi0 + 1);
     }
-    const T shadow = T(1) / (T(1) + std::exp(-((z_e - occ_z[i] - xi) / tau)));
-    const T q = unit / z_e;
-    const T falloff = eta_c * (q * q);
-    const T dist = std::max(std::sqrt(ex * ex + ey * ey + ez * ez), T(1e-9));
-    const T cos_inc = std::fabs(normals[3 * i] * ex + normals[3 * i + 1] * ey + normals[3 * i + 2] * ez) / dist;
+    const T shadow = T(1) / (T(1) + std::exp(-((z_e - occ_z[i] - xi) * inv_tau)));  // torch's order: z_e ~ occ_z
+    const T q = unit * inv_z;
+    const T d2 = ex * ex + ey * ey + ez * ez;
+    const T inv_dist = d2 > T(1e-18) ? T(1) / std::sqrt(d2) : T(1e9);
+    const T cos_inc = std::fabs(normals[3 * i] * ex + normals[3 * i + 1] * ey + normals[3 * i + 2] * ez) * inv_dist;
     const bool front = h && ez > T(0);
-    const T lit = gamma * falloff * (T(1) - shadow) * cos_inc;
+    const T lit = gamma * (eta_c * (q * q)) * (T(1) - shadow) * cos_inc;
     intensity[i] = front ? refl[i] * (lit + ambient) : T(0);
     shadow_out[i] = front ? shadow : T(0);
     depth[i] = h ? pz : T(0);
