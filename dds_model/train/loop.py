@@ -365,19 +365,40 @@ def _meta(opts, capture, fit, held, config, state, fp, opt, best) -> dict:
     }
 
 
-def _resume(out: Path, config: dict, fp: FitParams, opt, state: dict) -> list[torch.Tensor]:
-    """Restore coordinates, Adam's state and counters from ``out``; returns the best coordinates so far."""
+# What reading a checkpoint's resume state can raise when a value is missing or of the wrong kind.
+RESUME_ERRORS = (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError)
+
+
+def resume_meta(out: Path, kind: str, command: str, config: dict, ignore: tuple[str, ...] = ()) -> dict:
+    """The meta of the checkpoint ``out`` a ``--resume`` continues: written by ``command`` (its ``kind``), with a
+    train state, and the same ``config`` as this run (but the keys in ``ignore``).
+
+    Raises:
+        ConfigError: naming the field that is missing or differs.
+    """
     if not out.is_file():
         raise ConfigError(out, "--resume", "no checkpoint to resume from")
     meta = read_checkpoint(out).get("meta", {})
-    if not isinstance(meta, dict) or meta.get("kind") != META_KIND or not isinstance(meta.get("train_state"), dict):
-        raise ConfigError(out, "meta.kind", "not a checkpoint written by dds train")
+    if not isinstance(meta, dict) or meta.get("kind") != kind or not isinstance(meta.get("train_state"), dict):
+        raise ConfigError(out, "meta.kind", f"not a checkpoint written by {command}")
     if not isinstance(meta.get("config"), dict):
-        raise ConfigError(out, "meta.config", "missing or not a mapping: not a checkpoint written by dds train")
+        raise ConfigError(out, "meta.config", f"missing or not a mapping: not a checkpoint written by {command}")
     for key, value in config.items():
-        if meta["config"].get(key) != value:
+        if key not in ignore and meta["config"].get(key) != value:
             got = brief(meta["config"].get(key))
             raise ConfigError(out, f"meta.config.{key}", f"is {got}, this run asks {brief(value)}")
+    return meta
+
+
+def malformed_state(out: Path, exc: BaseException) -> ConfigError:
+    """The one-line error of a resume state that could not be read (one of RESUME_ERRORS)."""
+    what = f"missing {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {brief(str(exc), 80)}"
+    return ConfigError(out, "meta.train_state", f"malformed resume state ({what})")
+
+
+def _resume(out: Path, config: dict, fp: FitParams, opt, state: dict) -> list[torch.Tensor]:
+    """Restore coordinates, Adam's state and counters from ``out``; returns the best coordinates so far."""
+    meta = resume_meta(out, META_KIND, "dds train", config)
     ts = meta["train_state"]
     try:
         counters = {k: ts[k] for k in ("step", "epoch", "bad_epochs")}
@@ -393,7 +414,6 @@ def _resume(out: Path, config: dict, fp: FitParams, opt, state: dict) -> list[to
             best_epoch=int(meta["best_epoch"]),
             start=dict(meta["heldout_start"]),
         )
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as exc:
-        what = f"missing {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {brief(str(exc), 80)}"
-        raise ConfigError(out, "meta.train_state", f"malformed resume state ({what})") from None
+    except RESUME_ERRORS as exc:
+        raise malformed_state(out, exc) from None
     return best

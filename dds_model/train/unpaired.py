@@ -51,7 +51,6 @@ from dds_model.base.progress import Progress
 from dds_model.config import load_scene
 from dds_model.config.inputs import read_files
 from dds_model.config.parameters import PARAMETERS
-from dds_model.data.checkpoint import read_checkpoint
 from dds_model.dataset.render import scene_key
 from dds_model.dataset.viewpoints import Viewpoint, load_views, sample_viewpoints
 from dds_model.sim.matching import border_mask
@@ -59,13 +58,24 @@ from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from dds_model.sim.scores import soft_validity
 from dds_model.train.fitting import FitParams, parse_params
-from dds_model.train.loop import TrainOptions, _check_options, nominal_sensor, seed_of, sensor_path_for, write_outputs
+from dds_model.train.loop import (
+    RESUME_ERRORS,
+    TrainOptions,
+    _check_options,
+    malformed_state,
+    nominal_sensor,
+    resume_meta,
+    seed_of,
+    sensor_path_for,
+    write_outputs,
+)
 from dds_model.train.losses import LossConfig
 from dds_model.train.patches import MIN_VALID_SHARE, PATCH_PX, PatchClassifier, normalised_patches, read_set
 
 CLI_SOURCE = "dds train --unpaired"
 META_KIND = "dds-train-unpaired-1"
-STEP_STREAM, VIEW_STREAM, PATCH_STREAM, REAL_STREAM = 10, 11, 12, 13  # seed streams (loop.py uses 0 .. 2)
+D_INIT_STREAM, VIEW_STREAM, PATCH_STREAM, REAL_STREAM = 10, 11, 12, 13  # seed streams (loop.py uses 0 .. 2)
+D_INIT_INDEX = 2**31 - 1  # D's initial weights: the index the runs in docs/realism.md were made with
 REAL_PATCHES_PER_FRAME = 64  # the pool of real patches D draws from (``dds realism``'s PATCHES_PER_FRAME) ...
 MIN_REAL_PATCHES = 1024  # ... and more per frame in a set of fewer than 16 frames (a single real frame)
 D_BETAS = (0.5, 0.999)  # PixelDA's (and DCGAN's) Adam, for D
@@ -112,9 +122,8 @@ def check_unpaired_options(opts: UnpairedOptions) -> None:
               ("--views", opts.views), ("--log-every", opts.log_every),
               ("--d-steps", opts.d_steps), ("--history", opts.history))  # fmt: skip
     for name, value in counts:
-        lo = 1
-        if value < lo:
-            raise DDSError(f"{name}: must be >= {lo}, got {value}")
+        if value < 1:
+            raise DDSError(f"{name}: must be >= 1, got {value}")
     if not (math.isfinite(opts.lr_d) and 0 < opts.lr_d <= 10.0):
         raise DDSError(f"--lr-d: must be a positive number of at most 10, got {opts.lr_d}")
     if not (math.isfinite(opts.average) and 0 < opts.average <= 1):
@@ -160,6 +169,11 @@ def load_task(path: str | Path | None) -> Callable | None:
     return fn
 
 
+def patch_margin(sensor) -> int:
+    """Patches start this far from the image's edges: the simulation has no depth within half a block of them."""
+    return sensor.block_size_px // 2 + 1
+
+
 def patch_corners(valid: np.ndarray, margin: int, count: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """``count`` random top-left corners (ys, xs) of PATCH_PX patches with at least MIN_VALID_SHARE depth, lying at
     least ``margin`` px from every edge (the simulation's border never has depth); fewer if the frame has fewer."""
@@ -198,7 +212,6 @@ def real_patch_pool(real: np.ndarray, margin: int, seed: int) -> torch.Tensor:
 @dataclass(frozen=True)
 class View:
     scene: int  # index into the scenes
-    key: str  # the scene's key and the view's index, for the history
     viewpoint: Viewpoint
 
 
@@ -218,7 +231,7 @@ def simulated_patches(pipe: DDSPipeline, scene: MitsubaScene, view: View, count:
     # the real frames' lattice alone, and G made up for it with noise: sigma_n ended 20 .. 37 % past its value.
     depth = res.depth[0, 0]
     depth = depth + (torch.round(depth * MM_PER_M) / MM_PER_M - depth).detach()
-    ys, xs = patch_corners(valid.numpy(), cfg.block_size_px // 2 + 1, count, np.random.default_rng(seed))
+    ys, xs = patch_corners(valid.numpy(), patch_margin(cfg), count, np.random.default_rng(seed))
     if len(ys) == 0:
         return None, res
     return normalised_patches(depth, valid, p[0, 0], ys, xs), res
@@ -249,18 +262,17 @@ def run_unpaired(opts: UnpairedOptions) -> int:
         read_files(opts.sensor, sensor) + [opts.unpaired, *files] + ([opts.views_config] if opts.views_config else [])
     )
     check_outputs(outputs, inputs, overwrite=opts.overwrite, replaceable=outputs if opts.resume else ())
-    margin = sensor.block_size_px // 2 + 1
-    pool = real_patch_pool(real, margin, opts.seed)
+    pool = real_patch_pool(real, patch_margin(sensor), opts.seed)
     scenes = [MitsubaScene(c) for c in scenes_cfg]
     views = []
     for i, f in enumerate(files):
         drawn = sample_viewpoints(views_cfg, opts.seed, scene_key(f), opts.views)
-        views += [View(i, f"{scene_key(f)}/{j}", vp) for j, vp in enumerate(drawn)]
+        views += [View(i, vp) for vp in drawn]
     pipe = DDSPipeline(sensor)
     fp = FitParams(pipe, names)
     g_opt = torch.optim.Adam([{**g, "betas": G_BETAS} for g in fp.groups(opts.lr, opts.lr_physics)])
     with torch.random.fork_rng():
-        torch.manual_seed(seed_of(opts.seed, STEP_STREAM, -1 % 2**31))
+        torch.manual_seed(seed_of(opts.seed, D_INIT_STREAM, D_INIT_INDEX))
         disc = PatchClassifier()
     d_opt = torch.optim.Adam(disc.parameters(), lr=opts.lr_d, betas=D_BETAS)
     config = {"params": names, "seed": opts.seed, "views_per_step": opts.views_per_step, "patches": opts.patches,
@@ -396,15 +408,7 @@ def _meta(opts, config, state, fp, g_opt, disc, d_opt) -> dict:
 
 def _resume(out: Path, config: dict, fp: FitParams, g_opt, disc, d_opt, state: dict) -> None:
     """Restore the coordinates, both players and their optimisers, the average and the step from ``out``."""
-    if not out.is_file():
-        raise ConfigError(out, "--resume", "no checkpoint to resume from")
-    meta = read_checkpoint(out).get("meta", {})
-    if not isinstance(meta, dict) or meta.get("kind") != META_KIND or not isinstance(meta.get("train_state"), dict):
-        raise ConfigError(out, "meta.kind", "not a checkpoint written by dds train --unpaired")
-    for key, value in config.items():
-        if key != "steps" and meta.get("config", {}).get(key) != value:
-            got = brief(meta.get("config", {}).get(key))
-            raise ConfigError(out, f"meta.config.{key}", f"is {got}, this run asks {brief(value)}")
+    meta = resume_meta(out, META_KIND, CLI_SOURCE, config, ignore=("steps",))
     ts = meta["train_state"]
     try:
         step, count = ts["step"], ts["avg_count"]
@@ -419,6 +423,5 @@ def _resume(out: Path, config: dict, fp: FitParams, g_opt, disc, d_opt, state: d
         if buffer is not None and (not isinstance(buffer, torch.Tensor) or buffer.shape[1:] != (2, PATCH_PX, PATCH_PX)):
             raise TypeError("buffer must be a (M, 2, P, P) tensor")
         state.update(step=step, avg_count=count, avg_sum=avg, history=list(meta["history"]), buffer=buffer)
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as exc:
-        what = f"missing {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {brief(str(exc), 80)}"
-        raise ConfigError(out, "meta.train_state", f"malformed resume state ({what})") from None
+    except RESUME_ERRORS as exc:
+        raise malformed_state(out, exc) from None

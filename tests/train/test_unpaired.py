@@ -165,7 +165,7 @@ def test_the_generator_loss_reaches_the_sensor_parameters(bed):
     vp = sample_viewpoints(VIEWS, 0, "g", 1)[0]
     torch.manual_seed(0)
     disc = unpaired.PatchClassifier()
-    sim, _ = unpaired.simulated_patches(pipe, scene, unpaired.View(0, "g/0", vp), 32, 5)
+    sim, _ = unpaired.simulated_patches(pipe, scene, unpaired.View(0, vp), 32, 5)
     torch.nn.functional.softplus(-disc(sim)).mean().backward()
     fp.pull_grads()
     grads = [c.grad for *_, c in fp.entries]
