@@ -112,8 +112,8 @@ def plane_residuals(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 
 def normalised_patches(depth: torch.Tensor, valid: torch.Tensor, p: torch.Tensor, ys, xs) -> torch.Tensor:
-    """(K, 2, P, P) patches as ``normalise`` does, in torch at (ys, xs), their
-    top-left corners: the plane-removed, scaled, clipped inverse depth and the holes 1 - p.
+    """(K, 2, P, P) patches with top-left corners (ys, xs), normalised as ``normalise`` does but in torch (so a
+    gradient passes): the plane-removed, scaled, clipped inverse depth and the holes 1 - p.
 
     Args:
         depth: (H, W) metres, 0 where invalid; valid: (H, W) bool; p: (H, W) the validity whose 1 - p is the hole

@@ -227,8 +227,9 @@ def simulated_patches(pipe: DDSPipeline, scene: MitsubaScene, view: View, count:
     p = res.valid.to(soft.dtype) + soft - soft.detach()  # straight-through, as dds train's validity term
     valid = res.valid[0, 0]
     # A device writes whole millimetres (the real frames are uint16 PNGs): so do the simulated patches, by a
-    # straight-through rounding (the value rounded, the gradient the depth's). Unrounded, D told the sets apart by
-    # the real frames' lattice alone, and G made up for it with noise: sigma_n ended 20 .. 37 % past its value.
+    # straight-through rounding (the value rounded, the gradient the depth's), so that D cannot tell the sets apart
+    # by that lattice. (It did not change the sigma_n overshoot measured on two rooms a side: that came from the
+    # rooms, docs/realism.md.)
     depth = res.depth[0, 0]
     depth = depth + (torch.round(depth * MM_PER_M) / MM_PER_M - depth).detach()
     ys, xs = patch_corners(valid.numpy(), patch_margin(cfg), count, np.random.default_rng(seed))

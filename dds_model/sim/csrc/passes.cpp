@@ -620,8 +620,9 @@ DDS_SLANTED_COSTS_ENTRIES(f32, float)
 DDS_SLANTED_COSTS_ENTRIES(f64, double)
 
 // ---- The capture's shading without gradients (sim/capture.py, shade and Capture.forward): eq. 3 and 4 per pixel in
-// one pass. The torch path's formulas with its divisions as products by one reciprocal per pixel (x3 faster here;
-// float32 results within a few 1e-7 relative of torch's). points, normals: (n, 3); hit: (n,) bytes; refl, occ_z: (n,);
+// one pass. The torch path's formulas with its divisions as products by one reciprocal per pixel (8.6 -> about 5 ms
+// on one thread at 640 x 480 against the exact order of operations; float32 results within 5e-5 of the image's
+// brightest pixel of torch's, on dots' edges). points, normals: (n, 3); hit: (n,) bytes; refl, occ_z: (n,);
 // pattern: (he, we). Out: intensity, shadow, depth (n,).
 namespace {
 
