@@ -377,19 +377,23 @@ def _candidate(name, per_unit, n_params, ref, w, explains):
     return Candidate(Fitted(name, {}, {}, n_params), score, stats, significance=sig, explains=explains)
 
 
+def _choice_bed(seed: int, explains: dict):
+    """(rng, bootstrap weights, the reference's per-unit CRPS, a candidate maker) of two frames of 60 units: what the
+    choose tests draw their candidates from (the rng goes on from the reference's draws)."""
+    rng = np.random.default_rng(seed)
+    frames, units = 2, 60
+    w = bootstrap_weights(frames, units, BOOTSTRAP_REPLICATES, 3)
+    ref = 0.030 + 0.002 * rng.normal(size=frames * units)
+    return rng, w, ref, lambda name, per_unit, n_params: _candidate(name, per_unit, n_params, ref, w, explains)
+
+
 def test_a_candidate_that_beats_the_best_ranked_one_significantly_is_chosen():
     """``diagnose.choose``: the parameter penalty ranks a 12-parameter candidate behind a 1-parameter one whose gain
     is a third of its own; the paired rule between the two says the larger one is significantly better, so it is
     chosen. A 12-parameter candidate as good as the small one is not (the rank breaks that tie)."""
     from dds_model.diagnosis.diagnose import choose
 
-    rng = np.random.default_rng(4)
-    frames, units = 2, 60
-    w = bootstrap_weights(frames, units, BOOTSTRAP_REPLICATES, 3)
-    ref = 0.030 + 0.002 * rng.normal(size=frames * units)
-
-    def cand(name, per_unit, n_params):
-        return _candidate(name, per_unit, n_params, ref, w, {"depth_m": 0.9})
+    rng, w, ref, cand = _choice_bed(4, {"depth_m": 0.9})
 
     small = cand("small", ref - 0.002 + 0.0002 * rng.normal(size=ref.size), 1)
     large = cand("large", ref - 0.006 + 0.0002 * rng.normal(size=ref.size), 12)
@@ -406,13 +410,7 @@ def test_of_two_candidates_the_data_do_not_tell_apart_the_one_with_fewer_paramet
     better, it is named."""
     from dds_model.diagnosis.diagnose import choose, rank
 
-    rng = np.random.default_rng(5)
-    frames, units = 2, 60
-    w = bootstrap_weights(frames, units, BOOTSTRAP_REPLICATES, 3)
-    ref = 0.030 + 0.002 * rng.normal(size=frames * units)
-
-    def cand(name, per_unit, n_params):
-        return _candidate(name, per_unit, n_params, ref, w, {"holes": 0.9})
+    rng, w, ref, cand = _choice_bed(5, {"holes": 0.9})
 
     one = cand("one", ref - 0.005 + 0.002 * rng.normal(size=ref.size), 1)
     two = cand("two", one.stats.crps_sum / 100 - 0.0009 + 0.010 * rng.normal(size=ref.size), 2)
