@@ -101,6 +101,7 @@ class Candidate:
     def row(self) -> dict:
         sig = None if self.significance is None else self.significance.as_dict()
         return {"effect": self.fitted.name, "parameters": _round(self.fitted.parameters),
+                "nominal_parameters": None if self.fitted.nominal is None else _round(self.fitted.nominal),
                 "heldout_score_mm": _r(self.score.score_mm), "heldout_rmse_mm": _r(self.score.rmse_mm),
                 "significance": sig, "explains": self.explains, "heldout": self.score.as_dict(),
                 "structure": None if self.structure is None else self.structure.as_dict(),
@@ -228,7 +229,8 @@ def floor_score(pipe: DDSPipeline, obs: Observed, part: Part, seed: int) -> disc
     mask = obs.mask[part.frames] & part.mask
     pseudo = torch.round(pseudo * MM_PER_M) / MM_PER_M  # whole mm, as a capture folder stores depth
     args = (pseudo, pseudo_valid, depth, valid, obs.depth_clean[part.frames], mask)
-    return discrepancy.score(*args), discrepancy.tile_stats(*args, STAT_TILE_PX)
+    return (discrepancy.score(*args, lattice=obs.lattice),
+            discrepancy.tile_stats(*args, STAT_TILE_PX, lattice=obs.lattice))  # fmt: skip
 
 
 def rank(c: Candidate) -> float:
@@ -417,6 +419,7 @@ def diagnose(
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
     distinct = distinct_values(obs, nominal)
+    obs = replace(obs, lattice=explain.score_lattice(distinct, nominal))
     maps = {**factor_maps(obs, nominal), **explain.reference_maps(obs, nominal, distinct)}
     note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - start:.0f} s); scoring the nominal "
          f"model on frames {held_part.frames}")  # fmt: skip
@@ -535,8 +538,18 @@ def _effect_names(effects, nominal: SensorConfig) -> list[str]:
         for n in names:
             if n not in known:
                 raise ConfigError("--effects", n, f"unknown extension (known: {', '.join(known)})")
-    # An extension the nominal sensor already has is part of the nominal model, not a candidate.
-    return [n for n in names if n not in nominal.extensions]
+    # An extension the nominal sensor already has is part of the nominal model. It is refitted (from its block,
+    # ``fit``; its row gives ``nominal_parameters``) only where the measured values alone fit it (every parameter
+    # prefitted: another unit's lattice at another phase). Refitted by the score, the nominal's own parameters absorb
+    # the general mismatch with another device: with kinect_v1 on the independent simulator's lattice capture
+    # (640 x 480) an ir_noise refit went to no speckle and a third less read noise and gained 9.8 mm, more than the
+    # true lattice (9.7 mm), by closing the nominal model's 19 % hole gap, which was there with nothing hidden too.
+    return [n for n in names if n not in nominal.extensions or refittable(known[n])]
+
+
+def refittable(cls) -> bool:
+    """Whether an extension the nominal sensor has is a candidate again (``_effect_names``)."""
+    return bool(cls.prefitted) and not cls.fittable
 
 
 def _write(out: Path, result: dict, extended: SensorConfig, report) -> None:

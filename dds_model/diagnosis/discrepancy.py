@@ -14,7 +14,12 @@ little noise) and cannot see a lattice of depth values. DDS's decision score ``D
   scene's disparity range (which cannot mismatch as far) is compared fairly;
 - ``TIE_WEIGHT_MM`` x |measured - simulated| share of horizontally adjacent pixel pairs whose depths (whole mm, as
   the device writes them) are equal: a device that emits a lattice of values has many more ties than a continuous
-  simulation (``disparity_quantization``), which no distribution distance sees under noise.
+  simulation (``disparity_quantization``), which no distribution distance sees under noise;
+- ``LATTICE_WEIGHT_MM`` x |R_measured - R_simulated|, R the mean resultant (a complex number) of the phases
+  2 pi n f b / z of the valid pixels on the 1 / n px disparity lattice the measured values sit on (``Lattice``; the
+  term is 0 where they sit on none). The tie share does not see *where* the lattice lies: two lattices of the same
+  steps with phases half a step apart tie alike, and R's phase tells them apart (the shipped preset's Kinect lattice
+  at offset 0.113 px against another unit's at 0.05 px: |dR| ~ 1.9).
 
 When the model is right, D is not 0 but the *floor*: the score of one nominal simulation against another. The
 pixel-wise RMSE of measured - simulated mean is reported beside it (diagnosis.json's ``heldout_rmse_mm``,
@@ -23,6 +28,7 @@ docs/diagnosis.md).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +41,9 @@ from dds_model.sim.scores import two_sample_score
 
 HOLE_WEIGHT_MM = 100.0  # mm of score per unit of hole-share error (a 10 % hole mismatch weighs 10 mm)
 TIE_WEIGHT_MM = 20.0  # mm of score per unit of tie-share error
+# mm of score per unit of lattice-resultant gap: a lattice half a step off (|dR| ~ 1.9, the largest) weighs ~10 mm,
+# about one floor of a 640 x 480 capture; a lattice the simulation lacks (|dR| ~ 0.9) about 4.5 mm on top of its ties.
+LATTICE_WEIGHT_MM = 5.0
 GROSS_REL = 0.04  # |z - z_clean| > this x z_clean: a gross mismatch (a failure, like a hole)
 DEPTH_BINS = 8  # failure shares are compared per bin of noise-free depth
 MIN_BIN_PIXELS = 50
@@ -50,6 +59,7 @@ class Score:
     hole_error: float  # RMS over depth bins of the failed-share difference
     ties_measured: float
     ties_simulated: float
+    lattice_gap: float = 0.0  # |R_measured - R_simulated| on the measured values' lattice (0: no lattice)
 
     def as_dict(self) -> dict:
         return {k: (None if v != v else round(float(v), 4)) for k, v in self.__dict__.items()}
@@ -117,9 +127,36 @@ def tie_share(depth_mm: torch.Tensor, valid: torch.Tensor, mask: torch.Tensor) -
     return float((same & ok).sum()) / n if n else float("nan")
 
 
-def score(measured, valid_m, simulated, valid_s, clean, mask) -> Score:
+@dataclass(frozen=True)
+class Lattice:
+    """The 1 / ``steps`` px disparity lattice a capture's measured values sit on (``structure.distinct_values``),
+    with the nominal sensor's f b (px m) that turns depth into disparity."""
+
+    steps: int
+    focal_baseline: float
+
+
+def phase_terms(depth, valid, mask, lattice: Lattice | None):
+    """Per pixel of ``valid & mask``: (weight, weight x cos, weight x sin) of the phase 2 pi n f b / z of its whole-mm
+    depth, weighted by how sharply a whole mm pins its disparity (z^2 / f b, as ``disparity_quantization``'s prefit),
+    and the selection; None without a lattice."""
+    if lattice is None:
+        return None
+    sel = valid & mask
+    z_mm = torch.round(depth[sel].double() * MM_PER_M).clamp_min(1.0)
+    fb_mm = lattice.focal_baseline * MM_PER_M
+    w = (z_mm**2 / fb_mm).clamp_max(1e6)
+    phase = 2 * math.pi * lattice.steps * fb_mm / z_mm
+    return (w, w * phase.cos(), w * phase.sin()), sel
+
+
+def _resultant(w, c, s) -> complex:
+    return complex(float(c.sum()), float(s.sum())) / max(float(w.sum()), 1e-12)
+
+
+def score(measured, valid_m, simulated, valid_s, clean, mask, lattice: Lattice | None = None) -> Score:
     """The discrepancy of simulated frames (N, S >= 2, H, W) from measured ones (N, 1, H, W) over ``mask``;
-    ``clean`` (N, 1, H, W) is the noise-free depth."""
+    ``clean`` (N, 1, H, W) is the noise-free depth; ``lattice`` the measured values' (its term is 0 without)."""
     with torch.no_grad():
         ok_m, ok_s = good(measured, valid_m, clean), good(simulated, valid_s, clean)
         s, ok = crps_map(measured, ok_m, simulated, ok_s, mask)
@@ -133,8 +170,12 @@ def score(measured, valid_m, simulated, valid_s, clean, mask) -> Score:
         ties_m = tie_share(torch.round(measured * MM_PER_M), valid_m, mask)
         ties_s = tie_share(torch.round(simulated[:, :1] * MM_PER_M), valid_s[:, :1], mask)
         tie_err = abs(ties_m - ties_s) if ties_m == ties_m and ties_s == ties_s else 0.0
-    total = crps + HOLE_WEIGHT_MM * holes + TIE_WEIGHT_MM * tie_err
-    return Score(total, crps, rmse, holes, ties_m, ties_s)
+        gap = 0.0
+        terms = [phase_terms(d, v, mask, lattice) for d, v in ((measured, valid_m), (simulated[:, :1], valid_s[:, :1]))]
+        if terms[0] is not None and bool(terms[0][1].any()) and bool(terms[1][1].any()):
+            gap = abs(_resultant(*terms[0][0]) - _resultant(*terms[1][0]))
+    total = crps + HOLE_WEIGHT_MM * holes + TIE_WEIGHT_MM * tie_err + LATTICE_WEIGHT_MM * gap
+    return Score(total, crps, rmse, holes, ties_m, ties_s, gap)
 
 
 def trimmed_mean(x: torch.Tensor, trim: float) -> torch.Tensor:
@@ -225,6 +266,8 @@ class TileStats:
     ties_measured: np.ndarray  # (U,)
     pairs_simulated: np.ndarray  # (U,)
     ties_simulated: np.ndarray  # (U,)
+    phase_measured: np.ndarray | None = None  # (U, 3) sums of weight, weight cos, weight sin (``phase_terms``)
+    phase_simulated: np.ndarray | None = None  # (U, 3); both None without a lattice
 
 
 def unit_index(shape, tile: int) -> torch.Tensor:
@@ -237,8 +280,8 @@ def unit_index(shape, tile: int) -> torch.Tensor:
     return frame * (ty * tx) + rows * tx + cols
 
 
-def tile_stats(measured, valid_m, simulated, valid_s, clean, mask, tile: int) -> TileStats:
-    """Per-tile sums of D's three terms (shapes as ``score``; ``tile`` px squares of every frame)."""
+def tile_stats(measured, valid_m, simulated, valid_s, clean, mask, tile: int, lattice: Lattice | None = None) -> TileStats:
+    """Per-tile sums of D's terms (shapes and ``lattice`` as ``score``; ``tile`` px squares of every frame)."""
     with torch.no_grad():
         unit = unit_index(measured.shape, tile)
         n_units = int(unit.max()) + 1
@@ -266,6 +309,13 @@ def tile_stats(measured, valid_m, simulated, valid_s, clean, mask, tile: int) ->
             same = both & (d_mm[..., 1:] == d_mm[..., :-1])
             left = unit[..., :-1]
             pair[key] = [torch.bincount(left[m], minlength=n_units).numpy().astype(np.float64) for m in (both, same)]
+        phase = {}
+        for key, depth, valid in (("measured", measured, valid_m), ("simulated", simulated[:, :1], valid_s[:, :1])):
+            terms = phase_terms(depth, valid, mask, lattice)
+            if terms is not None:
+                (w, c, s_), sel = terms
+                at = unit[sel]
+                phase[key] = np.stack([torch.bincount(at, weights=x, minlength=n_units).numpy() for x in (w, c, s_)], 1)
         return TileStats(
             crps_sum=per_unit(ok, s),
             crps_count=per_unit(ok),
@@ -276,6 +326,8 @@ def tile_stats(measured, valid_m, simulated, valid_s, clean, mask, tile: int) ->
             ties_measured=pair["measured"][1],
             pairs_simulated=pair["simulated"][0],
             ties_simulated=pair["simulated"][1],
+            phase_measured=phase.get("measured"),
+            phase_simulated=phase.get("simulated"),
         )
 
 
@@ -290,4 +342,9 @@ def weighted_score(stats: TileStats, weights: np.ndarray) -> np.ndarray:
     holes = np.sqrt((diff**2).mean(1)) if used.any() and used.size > 1 else np.zeros(w.shape[0])
     ties_m = (w @ stats.ties_measured) / np.maximum(w @ stats.pairs_measured, 1.0)
     ties_s = (w @ stats.ties_simulated) / np.maximum(w @ stats.pairs_simulated, 1.0)
-    return crps + HOLE_WEIGHT_MM * holes + TIE_WEIGHT_MM * np.abs(ties_m - ties_s)
+    gap = 0.0
+    if stats.phase_measured is not None and stats.phase_simulated is not None:
+        r = [(w @ x[:, 1] + 1j * (w @ x[:, 2])) / np.maximum(w @ x[:, 0], 1e-12)
+             for x in (stats.phase_measured, stats.phase_simulated)]  # fmt: skip
+        gap = np.abs(r[0] - r[1])
+    return crps + HOLE_WEIGHT_MM * holes + TIE_WEIGHT_MM * np.abs(ties_m - ties_s) + LATTICE_WEIGHT_MM * gap

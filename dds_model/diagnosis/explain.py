@@ -17,9 +17,11 @@ Structures (all on the held-out pixels of the comparison mask, every ``PIXEL_STR
   wall at one distance;
 - ``ties``: |measured - simulated| share of horizontally adjacent pixels with equal whole-mm depth (a lattice of
   depth values, ``disparity_quantization``);
-- ``lattice``: |measured - simulated| concentration of the depth values on the disparity lattice the measured ones
-  sit on (``structure.distinct_values``' steps; ``DisparityQuantization.concentration_of_depths``): 1 for values
-  all on it, a few % for continuous ones. The tie share counts equal neighbours, so it also depends on the
+- ``lattice``: |measured - simulated| mean resultant (a complex number) of the depth values' phases on the
+  disparity lattice the measured ones sit on (``structure.distinct_values``' steps;
+  ``DisparityQuantization.resultant_of_depths``): its length is 1 for values all on it, a few % for continuous
+  ones, and its angle says where the lattice lies, so a lattice of the same steps at another offset is a gap too
+  (up to 2: the shipped preset's 0.113 px against a unit's 0.05 px, half a step). The tie share counts equal neighbours, so it also depends on the
   depth's noise: on the independent simulator's 1/8 px lattice (320 x 240, paper preset) the measured tie share was
   0.375, the nominal model's 0.102 and the model with the lattice fitted exactly 0.578 (its sub-pixel noise is
   lower than the other device's), 26 % of the tie gap, while the values' concentration at 1/16 px went from a gap
@@ -63,7 +65,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dds_model.diagnosis.discrepancy import Score
+from dds_model.diagnosis.discrepancy import Lattice, Score
 from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve
 from dds_model.sim.matching import block_stats
 
@@ -101,7 +103,7 @@ class Structure:
     total_mm2: float  # the trimmed residual's variance, mm^2
     mean: float  # the residual's median squared, mm^2
     ties: float  # |measured - simulated tie share|
-    lattice: float  # |measured - simulated concentration on the measured values' disparity lattice|
+    lattice: float  # |measured - simulated mean resultant (complex) on the measured values' disparity lattice|
     holes: float  # RMS failed-share gap over depth bins
     spread: float  # |log(measured spread / simulated spread)|
 
@@ -225,6 +227,18 @@ def lattice_reference(distinct: dict, sensor) -> dict:
     return {"steps": int(lattice["steps_per_px"]) if lattice else 1, "focal_baseline": float(sensor.focal_baseline)}
 
 
+def score_lattice(distinct: dict, sensor) -> Lattice | None:
+    """The lattice the score's lattice term compares on (``discrepancy.Lattice``): the measured values' steps where
+    their concentration on it reaches the prefit's CONCENTRATION_MIN (they sit on a lattice), else None."""
+    lattice = distinct.get("lattice")
+    if not lattice:
+        return None
+    steps = int(lattice["steps_per_px"])
+    if lattice["concentration"].get(str(steps), 0.0) < _quantization().concentration_min:
+        return None
+    return Lattice(steps, float(sensor.focal_baseline))
+
+
 def _quantization():
     from dds_model.sim.extensions import registry
 
@@ -287,9 +301,9 @@ def measure(obs, maps: dict[str, np.ndarray], frames: list[int], part_mask, sim,
     gap = abs(math.log(s_m / s_s)) if s_m > 0 and s_s > 0 else float("nan")
     ties = abs(score.ties_measured - score.ties_simulated)
     q, ref = _quantization(), maps[LATTICE]
-    on_lattice = [q.concentration_of_depths(values, ref["focal_baseline"], ref["steps"])
+    on_lattice = [q.resultant_of_depths(values, ref["focal_baseline"], ref["steps"])
                   for values in (measured[mask & obs.valid[frames]], depth[:, :1][mask & valid[:, :1]])]  # fmt: skip
-    lattice = abs(on_lattice[0] - on_lattice[1])
+    lattice = abs(on_lattice[0] - on_lattice[1])  # phase-aware: a lattice of the same steps elsewhere is a gap
     finite = r[np.isfinite(r)]
     mean = float(np.median(finite)) ** 2 * 1e6 if finite.size else 0.0
     holes = hole_gap(maps[CONTRAST][frames], (obs.valid[frames])[:, 0].numpy(), valid.double().numpy(),

@@ -76,6 +76,7 @@ class Observed:
     time_s: torch.Tensor  # (N,) seconds since the first frame
     mask: torch.Tensor  # bool: comparable pixels (discrepancy.comparison_mask)
     matched: dict = field(default_factory=dict)  # matcher outputs of fixed draws, by IR model (``simulate``)
+    lattice: discrepancy.Lattice | None = None  # the lattice the measured values sit on (the score's lattice term)
 
     @property
     def valid(self) -> torch.Tensor:
@@ -98,6 +99,7 @@ class Fitted:
     blocks: dict  # every extension block of the candidate sensor (earlier winners included)
     parameters: dict  # this extension's fittable parameters, fitted
     n_params: int
+    nominal: dict | None = None  # a refit: those parameters in the nominal sensor's block (None: not in it)
 
 
 def sensor_with(nominal: SensorConfig, blocks: dict) -> SensorConfig:
@@ -175,7 +177,8 @@ def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int, tile: int)
         depth, valid, _ = simulate(pipe, obs, part.frames, seed + EVAL_SEED_STREAM)
     f = part.frames
     args = (obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], obs.mask[f] & part.mask)
-    return discrepancy.score(*args), discrepancy.tile_stats(*args, tile), (depth, valid)
+    return (discrepancy.score(*args, lattice=obs.lattice), discrepancy.tile_stats(*args, tile, lattice=obs.lattice),
+            (depth, valid))  # fmt: skip
 
 
 def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig) -> dict:
@@ -192,7 +195,8 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
     """Fit extension ``name`` on top of the extension blocks ``base`` (earlier winners, kept fixed), from the
     table's ``fit_start`` or from ``start`` ({parameter: value} of its fittable parameters)."""
     cls = extensions.registry()[name]
-    block = {**cls.defaults, **cls.fit_start, **(start or {})}
+    # An extension the nominal sensor has is refitted from the nominal's block (its fixed parameters kept).
+    block = {**cls.defaults, **cls.fit_start, **nominal.extensions.get(name, {}), **(start or {})}
     block.update(prefit_block(cls, obs, part, nominal))
     sensor = windowed(sensor_with(nominal, {**base, name: block}))
     views = _views(sensor, obs, part, rows=not getattr(cls, "whole_image", False))
@@ -212,8 +216,10 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
         if ext.stage == "ir":
             _polish(triples, ext, seed)
     fitted = pipes[0].to_sensor().extensions[name]
-    return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in (*cls.fittable, *cls.prefitted)},
-                  len(cls.fittable) + len(cls.prefitted))  # fmt: skip
+    keys = (*cls.fittable, *cls.prefitted)
+    was = nominal.extensions.get(name)
+    return Fitted(name, {**base, name: fitted}, {k: fitted[k] for k in keys}, len(keys),
+                  None if was is None else {k: was[k] for k in keys})  # fmt: skip
 
 
 def _views(sensor: SensorConfig, obs: Observed, part: Part, rows: bool) -> list[tuple[SensorConfig, Observed, Part]]:
@@ -241,7 +247,7 @@ def _views(sensor: SensorConfig, obs: Observed, part: Part, rows: bool) -> list[
             mask[..., :edge, :] = False
             mask[..., -edge:, :] = False
         cut = [x[frames][..., r0:r1, :] for x in (obs.measured, obs.ir_clean, obs.depth_clean, obs.shadow)]
-        view = Observed(*cut, obs.time_s[frames], mask)
+        view = Observed(*cut, obs.time_s[frames], mask, lattice=obs.lattice)
         out.append((band, view, Part(list(range(len(frames))), part.mask[keep][..., r0:r1, :])))
     return out
 
@@ -310,7 +316,8 @@ def _polish(views, ext, seed: int) -> None:
                 if n == 0:
                     continue
                 depth, valid, _ = simulate(pipe, obs, f, seed, soft=True)  # uncached: the parameters move
-                s = discrepancy.score(obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], mask)
+                s = discrepancy.score(obs.measured[f], obs.valid[f], depth, valid, obs.depth_clean[f], mask,
+                                      lattice=obs.lattice)  # fmt: skip
                 if math.isfinite(s.score_mm):
                     total, pixels = total + s.score_mm * n, pixels + n
         return total / pixels if pixels else math.inf

@@ -307,6 +307,43 @@ def test_the_tile_sums_give_the_score_back():
     assert got == pytest.approx(want, rel=1e-5)
 
 
+def _on_lattice(z_m: np.ndarray, fb: float, steps: int, offset_px: float) -> np.ndarray:
+    """Depth (m, whole mm) of a device that rounds its disparity f b / z to offset_px + k / steps (numpy)."""
+    d = fb / z_m
+    return np.round(fb / (offset_px + np.round((d - offset_px) * steps) / steps) * 1000.0) / 1000.0
+
+
+def test_a_lattice_half_a_step_off_costs_the_score_what_the_ties_do_not_see():
+    """Depth values on a 1/8 px lattice, simulated on the same steps at the same offset, at half a step off and
+    continuous: the tie share is alike on both lattices and the lattice term tells them apart (|dR| ~ 2 half a step
+    off, ~1 against continuous values, ~0 on the same lattice or without a lattice given); the tile sums give it
+    back."""
+    rng = np.random.default_rng(4)
+    fb, steps = 43.5, 8
+    shape = (2, 1, 60, 80)
+    v, u = np.mgrid[:60, :80]
+    clean = np.broadcast_to(1.2 + 0.02 * v + 0.01 * u, shape)  # 1.2 .. 3.2 m: many lattice steps
+    noisy = lambda k: clean[:, :1] + 0.004 * rng.standard_normal((2, k, 60, 80))  # noqa: E731
+    measured = torch.from_numpy(_on_lattice(noisy(1), fb, steps, 0.11))
+    t = lambda x: torch.from_numpy(np.ascontiguousarray(x))  # noqa: E731
+    args = lambda sim: (measured, measured > 0, t(sim), t(sim) > 0, t(clean), torch.ones(shape, dtype=torch.bool))  # noqa: E731
+    lattice = discrepancy.Lattice(steps, fb)
+    same, off, cont = _on_lattice(noisy(2), fb, steps, 0.11), _on_lattice(noisy(2), fb, steps, 0.11 + 1 / 16), noisy(2)
+    scores = {k: discrepancy.score(*args(x), lattice=lattice) for k, x in (("same", same), ("off", off), ("cont", cont))}
+    assert scores["same"].lattice_gap < 0.1, scores["same"]
+    assert scores["off"].lattice_gap > 1.5, scores["off"]
+    assert 0.7 < scores["cont"].lattice_gap < 1.2, scores["cont"]
+    assert abs(scores["off"].ties_simulated - scores["same"].ties_simulated) < 0.05, scores
+    gain = scores["off"].score_mm - scores["same"].score_mm
+    assert gain > discrepancy.LATTICE_WEIGHT_MM * 1.4, scores
+    assert discrepancy.score(*args(off)).lattice_gap == 0.0  # no lattice given: no term
+    for x in (same, off):
+        a = args(x)
+        want = discrepancy.score(*a, lattice=lattice).score_mm
+        got = discrepancy.weighted_score(discrepancy.tile_stats(*a, 16, lattice=lattice), np.ones((1, 2 * 4 * 5)))[0]
+        assert got == pytest.approx(want, rel=1e-5)
+
+
 def test_progress_writes_plain_lines_without_a_terminal_only_for_slow_work(monkeypatch):
     """A log or a pipe gets a line every PLAIN_EVERY_S once PLAIN_AFTER_S have passed (and a last one); quick work
     stays silent; DDS_PROGRESS=0 silences it."""

@@ -86,3 +86,28 @@ def test_a_blur_at_full_size_is_named_a_blur_not_ambient_light(tmp_path):
     assert result["cause"] == "pattern_blur", (result["candidates"], result.get("rejected"))
     scores = {c["effect"]: c["heldout_score_mm"] for c in result["candidates"]}
     assert scores["pattern_blur"] < scores["ambient_ir"], scores
+
+
+@pytest.mark.parametrize("effect", ["disparity_quantization", None])
+def test_another_units_lattice_phase_is_named_with_the_shipped_preset(tmp_path, effect):
+    """The shipped preset already has the Kinect's 1/8 px lattice (offset 0.113 px); the other device's lattice at
+    offset 0.05 px was missed: the preset's own extension was no candidate, and neither the tie share nor a
+    concentration sees where a lattice lies. The lattice is refitted from the measured values (``refittable``) and
+    the score's lattice term compares phases: named, at the data's offset. With nothing hidden the refit is the
+    nominal's lattice and nothing is named. Only the after-matcher candidates that could take a lattice's place are
+    fitted (a disparity offset acts before the lattice, so it cannot move its phase)."""
+    data = indep_sim.make_capture(tmp_path / "data", effect, preset="kinect_v1", scale=SCALE, seed=0, frames=4)
+    result = diagnose(data, tmp_path / "report", effects="disparity_quantization,disparity_offset")
+    if effect is None:
+        assert result["named"] == [], (result["named"], result["candidates"])
+        return
+    assert result["cause"] == effect, (result["candidates"], result.get("rejected"))
+    want = indep_sim.expected_fit(effect, indep_sim.HIDDEN[effect], SCALE)
+    got = result["parameters"]
+    assert got["steps_per_px"] == want["steps_per_px"], got
+    step = 1.0 / want["steps_per_px"]
+    off = (got["offset_px"] - want["offset_px"] + step / 2) % step - step / 2  # the offset is known modulo a step
+    assert abs(off) <= 0.1 * step, (got, want)
+    row = result["named"][0]
+    assert row["nominal_parameters"]["offset_px"] == pytest.approx(0.11348 / SCALE, abs=1e-6), row
+    assert row["explains"]["lattice"] >= 0.5, row

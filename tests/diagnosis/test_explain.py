@@ -127,6 +127,34 @@ def test_a_lattice_of_depth_values_is_the_ties_structure():
     assert explain.removed(nominal, quantised, ["ties"])["ties"] > 0.8
 
 
+def test_a_lattice_at_another_phase_is_the_lattice_structure():
+    """Measured values on a 1/8 px disparity lattice (numpy); a simulation on the same steps half a step off has as
+    many ties and as high a concentration, and its lattice structure (the complex resultant's gap) is ~2; the same
+    lattice removes it."""
+    fb, steps = sensor().focal_baseline, 8
+
+    def on(z, offset):
+        d = fb / z
+        return torch.round(fb / (offset + torch.round((d - offset) * steps) / steps) * 1000.0) / 1000.0
+
+    obs = observed(on(noisy(plane(), 0, draws=1, sigma=0.003)[0], 0.11))
+    distinct = distinct_values(obs, sensor())
+    assert distinct["lattice"]["steps_per_px"] == steps, distinct
+    maps = {**factor_maps(obs, sensor()), **explain.reference_maps(obs, sensor(), distinct)}
+    frames = list(range(N))
+
+    def structure(offset, seed):
+        depth, valid = noisy(plane(), seed, sigma=0.003)
+        sim = (on(depth, offset), valid)
+        args = (obs.measured, obs.valid, sim[0], sim[1], obs.depth_clean, obs.mask)
+        return explain.measure(obs, maps, frames, torch.ones_like(obs.mask), sim, discrepancy.score(*args))
+
+    off, same = structure(0.11 + 1 / 16, 1), structure(0.11, 2)
+    assert off.present("lattice") and off.lattice > 1.5, off.as_dict()
+    assert abs(off.ties - same.ties) < 0.05, (off.as_dict(), same.as_dict())
+    assert explain.removed(off, same, ["lattice"])["lattice"] > 0.9
+
+
 def test_noise_of_the_wrong_size_is_the_spread_structure():
     obs = observed(noisy(plane(), 0, draws=1, sigma=0.004)[0])
     nominal = structure_of(obs, noisy(plane(), 1, sigma=0.001))

@@ -30,6 +30,10 @@ class DisparityQuantization(Extension):
     name = "disparity_quantization"
     stage = "disparity"
     explains = ("ties", "lattice")
+    # The device's last disparity step: its chip writes the lattice after everything else in disparity (a reference
+    # misplaced by 0.5 px moves the matches before they are rounded; the unit's error, order -1, too).
+    order = 1
+    concentration_min = CONCENTRATION_MIN
 
     def forward(self, disparity: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
         """(B, 1, H, W) disparity, px -> the nearest lattice value (straight-through gradient)."""
@@ -57,15 +61,21 @@ class DisparityQuantization(Extension):
         """How closely depths (1-D, m) sit on a 1 / ``steps`` px disparity lattice: the weighted mean resultant
         length of 2 pi steps d over their distinct whole-mm values, weighted as ``prefit_depths`` (1: all on it; a
         continuous spread of values: a few %)."""
+        return abs(cls.resultant_of_depths(depth_m, focal_baseline, steps))
+
+    @classmethod
+    def resultant_of_depths(cls, depth_m: torch.Tensor, focal_baseline: float, steps: int) -> complex:
+        """The weighted mean resultant of ``concentration_of_depths`` as a complex number: its length says how
+        closely the values sit on a lattice of those steps, its angle 2 pi steps offset_px where (0: no value)."""
         z_mm = torch.unique(torch.round(depth_m.double() * 1000.0))
         z_mm = z_mm[z_mm > 0]
         if z_mm.numel() == 0:
-            return 0.0
+            return 0j
         fb_mm = focal_baseline * 1000.0
         d, w = fb_mm / z_mm, (z_mm**2 / fb_mm).clamp_max(1e6)
         w = w / w.sum()
         phase = 2 * math.pi * steps * d
-        return float(torch.hypot((w * phase.cos()).sum(), (w * phase.sin()).sum()))
+        return complex(float((w * phase.cos()).sum()), float((w * phase.sin()).sum()))
 
     @classmethod
     def prefit(cls, disparity: torch.Tensor, weight: torch.Tensor) -> dict:
