@@ -280,7 +280,9 @@ def unit_index(shape, tile: int) -> torch.Tensor:
     return frame * (ty * tx) + rows * tx + cols
 
 
-def tile_stats(measured, valid_m, simulated, valid_s, clean, mask, tile: int, lattice: Lattice | None = None) -> TileStats:
+def tile_stats(
+    measured, valid_m, simulated, valid_s, clean, mask, tile: int, lattice: Lattice | None = None
+) -> TileStats:
     """Per-tile sums of D's terms (shapes and ``lattice`` as ``score``; ``tile`` px squares of every frame)."""
     with torch.no_grad():
         unit = unit_index(measured.shape, tile)

@@ -17,15 +17,15 @@ Structures (all on the held-out pixels of the comparison mask, every ``PIXEL_STR
   wall at one distance;
 - ``ties``: |measured - simulated| share of horizontally adjacent pixels with equal whole-mm depth (a lattice of
   depth values, ``disparity_quantization``);
-- ``lattice``: |measured - simulated| mean resultant (a complex number) of the depth values' phases on the
-  disparity lattice the measured ones sit on (``structure.distinct_values``' steps;
-  ``DisparityQuantization.resultant_of_depths``): its length is 1 for values all on it, a few % for continuous
-  ones, and its angle says where the lattice lies, so a lattice of the same steps at another offset is a gap too
-  (up to 2: the shipped preset's 0.113 px against a unit's 0.05 px, half a step). The tie share counts equal neighbours, so it also depends on the
-  depth's noise: on the independent simulator's 1/8 px lattice (320 x 240, paper preset) the measured tie share was
-  0.375, the nominal model's 0.102 and the model with the lattice fitted exactly 0.578 (its sub-pixel noise is
-  lower than the other device's), 26 % of the tie gap, while the values' concentration at 1/16 px went from a gap
-  of about 0.9 to under 0.1;
+- ``lattice``: |measured - simulated| mean resultant (a complex number) of the depth values' phases on the disparity
+  lattice the measured ones sit on (``structure.distinct_values``' steps;
+  ``DisparityQuantization.resultant_of_depths``): its length is 1 for values all on it, a few % for continuous ones,
+  and its angle says where the lattice lies, so a lattice of the same steps at another offset is a gap too (up to 2:
+  the shipped preset's 0.113 px against a unit's 0.05 px, half a step). The tie share counts equal neighbours, so it
+  also depends on the depth's noise: on the independent simulator's 1/8 px lattice (320 x 240, paper preset) the
+  measured tie share was 0.375, the nominal model's 0.102 and the model with the lattice fitted exactly 0.578 (its
+  sub-pixel noise is lower than the other device's), 26 % of the tie gap, while the values' concentration at 1/16 px
+  went from a gap of about 0.9 to under 0.1;
 - ``holes``: the measured - simulated share of failed pixels, RMS over three equal-count bins of the noise-free IR's
   block contrast (``contrast_map``), among the pixels whose contrast is at least HOLES_MIN_SNR times the nominal
   sensor's read noise (``read_noise``): an effect that lowers the IR's signal to noise makes blocks fail that the

@@ -329,7 +329,9 @@ def test_a_lattice_half_a_step_off_costs_the_score_what_the_ties_do_not_see():
     args = lambda sim: (measured, measured > 0, t(sim), t(sim) > 0, t(clean), torch.ones(shape, dtype=torch.bool))  # noqa: E731
     lattice = discrepancy.Lattice(steps, fb)
     same, off, cont = _on_lattice(noisy(2), fb, steps, 0.11), _on_lattice(noisy(2), fb, steps, 0.11 + 1 / 16), noisy(2)
-    scores = {k: discrepancy.score(*args(x), lattice=lattice) for k, x in (("same", same), ("off", off), ("cont", cont))}
+    scores = {
+        k: discrepancy.score(*args(x), lattice=lattice) for k, x in (("same", same), ("off", off), ("cont", cont))
+    }
     assert scores["same"].lattice_gap < 0.1, scores["same"]
     assert scores["off"].lattice_gap > 1.5, scores["off"]
     assert 0.7 < scores["cont"].lattice_gap < 1.2, scores["cont"]
