@@ -47,7 +47,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--redwood", type=Path, help="Redwood's table, (80, 400) float32 (skipped without)")
     args = parser.parse_args(argv)
-    sensor = load_sensor(ROOT / "configs" / "sensors" / "kinect_v1.yaml").replace(**nyu_frame.NYU_INTRINSICS)
+    sensor = nyu_frame.with_nyu_lattice(
+        load_sensor(ROOT / "configs" / "sensors" / "kinect_v1.yaml").replace(**nyu_frame.NYU_INTRINSICS)
+    )
     fb = sensor.focal_baseline
     z, zp, floor, _, _ = nyu_frame.nyu_floor(resources.path(resources.NYU_FRAME))
     r = plane_residual(fb / np.where(floor, z, 1.0), floor)  # the measured disparity minus its refitted plane

@@ -82,7 +82,9 @@ extensions:
     full_scale_counts: 0.0     # no ADC clipping: at this exposure a 10-bit clip would cut the spots beyond 1.5 m
   # The device's 1/8 px disparity lattice with its phase and PrimeSense's mm flooring: the emitted depths are the
   # real device's values (dds_model/resources/kinect_depth_levels: z_mm = floor(1 / (1/1200 - n 0.1042/36000))).
-  disparity_quantization: {steps_per_px: 8, offset_px: 0.11348, depth_rounding: floor}
+  # focal_px: the f the lattice is defined at (the table's f b = 43,186 px mm), so a recalibrated fx keeps the
+  # device's values (at 582.6 px the same steps and offset in the sensor's pixels would emit others).
+  disparity_quantization: {steps_per_px: 8, offset_px: 0.11348, depth_rounding: floor, focal_px: 575.8157}
   # The unit's own smooth disparity error (dds_model/sim/extensions/unit_distortion.py; examples/unit_distortion.py):
   # one pattern in disparity whatever the depth (Herrera et al. 2012; Redwood's real PrimeSense unit: its slices
   # from 3 to 7 m correlate 0.95 .. 0.98), so its depth error grows as z^2. Fitted to the real NYU frame's floor

@@ -28,6 +28,7 @@ class ExtensionParam:
     doc: str  # one line: what it means
     unit: str = ""
     positive: bool = False  # must be > 0 in a sensor file
+    nonnegative: bool = False  # must be >= 0 in a sensor file
     least_integer: int | None = None  # an integer of at least this (a number of steps)
     choices: tuple[str, ...] | None = None  # the allowed strings
     fit: tuple[str, float] | None = None  # (coordinate, unit) that ``dds diagnose`` moves it in (coordinates.py)
@@ -124,6 +125,14 @@ EXTENSIONS: dict[str, ExtensionSchema] = {
                     "none",
                     "floor: depth floored to whole mm, as PrimeSense's table",
                     choices=("none", "floor"),
+                ),
+                ExtensionParam(
+                    "focal_px",
+                    0.0,
+                    "the focal length the lattice is defined at (the device's own: its depth values stay the "
+                    "device's when the sensor's fx is recalibrated); 0: the sensor's fx",
+                    unit="px",
+                    nonnegative=True,
                 ),
             ),
         ),  # fmt: skip
@@ -242,6 +251,8 @@ def validate_block(name: str, block: dict[str, Any], source: str) -> dict[str, A
             raise ConfigError(source, at, f"expected a finite number, got {brief(value)}")
         elif schema.param(key).positive and value <= 0:
             raise ConfigError(source, at, f"must be > 0, got {brief(value)}")
+        elif schema.param(key).nonnegative and value < 0:
+            raise ConfigError(source, at, f"must be >= 0, got {brief(value)}")
         out[key] = value
     for p in schema.params:
         value, at = out[p.key], f"{field}.{p.key}"

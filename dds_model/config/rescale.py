@@ -57,6 +57,10 @@ def scaled_sensor(
                                                     "offset_px": q["offset_px"] / k}  # fmt: skip
         changes = {"extensions": extensions, **changes}
     extensions = dict(changes.get("extensions", sensor.extensions))
+    q = extensions.get("disparity_quantization")
+    if q and float(q.get("focal_px", 0.0) or 0.0) > 0:  # the lattice's own focal length scales with the image's
+        extensions["disparity_quantization"] = {**q, "focal_px": f(float(q["focal_px"]))}
+        changes = {**changes, "extensions": extensions}
     if "unit_distortion" in extensions:  # the same unit: its disparity error in px of the new size
         u = extensions["unit_distortion"]
         extensions["unit_distortion"] = {**u, "sigma_px": u["sigma_px"] / k}

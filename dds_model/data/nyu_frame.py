@@ -19,6 +19,25 @@ PGM_HEADER_BYTES = 17
 NYU_NO_DATA = 2047
 NYU_DEPTH_A, NYU_DEPTH_B = 351.3, 1092.5  # z = A / (B - raw), metres (NYU toolbox)
 NYU_INTRINSICS = {"fx_px": 582.6245, "fy_px": 582.6910, "cx_px": 313.0448, "cy_px": 238.4439}
+RAW_STEPS_PER_PX = 8  # the Kinect's raw disparity counts 1/8 px
+
+
+def nyu_lattice(baseline_m: float) -> dict:
+    """The ``disparity_quantization`` block whose values are the frame's: the toolbox's z = A / (B - raw) is the raw
+    1/8 px disparity at f b = A / 8 (f = 585.5 px at 7.5 cm, neither the PrimeSense table's 575.8 nor NYU's calibrated
+    582.6), on the lattice d = (B - raw) / 8, offset (B mod 1) / 8; depth in metres, not floored."""
+    return {"steps_per_px": RAW_STEPS_PER_PX, "offset_px": (NYU_DEPTH_B % 1.0) / RAW_STEPS_PER_PX,
+            "depth_rounding": "none", "focal_px": NYU_DEPTH_A / RAW_STEPS_PER_PX / baseline_m}  # fmt: skip
+
+
+def with_nyu_lattice(sensor):
+    """``sensor`` with the frame's lattice (``nyu_lattice``) where it has one (a sensor without one keeps none)."""
+    ext = sensor.extensions
+    if "disparity_quantization" not in ext:
+        return sensor
+    return sensor.replace(extensions={**ext, "disparity_quantization": nyu_lattice(sensor.baseline_m)})
+
+
 RANSAC_ITERATIONS = 400
 RANSAC_INLIER_M = 0.03  # point-to-plane distance of a RANSAC inlier
 FLOOR_BAND_M = 0.05  # a pixel is floor if its depth is within this of the plane's depth along its ray

@@ -66,7 +66,7 @@ import torch
 import torch.nn.functional as F
 
 from dds_model.diagnosis.discrepancy import Lattice, Score
-from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve
+from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve, lattice_focal_baseline
 from dds_model.sim.matching import block_stats
 
 PIXEL_STRIDE = 2  # the structure is measured on every 2nd row and column (a smooth structure loses nothing)
@@ -224,7 +224,7 @@ def lattice_reference(distinct: dict, sensor) -> dict:
     """The disparity lattice the measured values sit on (``structure.distinct_values``' steps, from the measured
     depth alone): {"steps", "focal_baseline"}."""
     lattice = distinct.get("lattice")
-    return {"steps": int(lattice["steps_per_px"]) if lattice else 1, "focal_baseline": float(sensor.focal_baseline)}
+    return {"steps": int(lattice["steps_per_px"]) if lattice else 1, "focal_baseline": lattice_focal_baseline(sensor)}
 
 
 def score_lattice(distinct: dict, sensor) -> Lattice | None:
@@ -236,7 +236,7 @@ def score_lattice(distinct: dict, sensor) -> Lattice | None:
     steps = int(lattice["steps_per_px"])
     if lattice["concentration"].get(str(steps), 0.0) < _quantization().concentration_min:
         return None
-    return Lattice(steps, float(sensor.focal_baseline))
+    return Lattice(steps, lattice_focal_baseline(sensor))
 
 
 def _quantization():

@@ -181,13 +181,14 @@ def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int, tile: int)
             (depth, valid))  # fmt: skip
 
 
-def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig) -> dict:
-    """Parameters an extension fits from the measured values alone (no gradient), or {}."""
+def prefit_block(cls, obs: Observed, part: Part, sensor: SensorConfig, block: dict) -> dict:
+    """Parameters an extension fits from the measured values alone (no gradient), or {}; ``block`` the extension's
+    block before (its f b for the values: ``Extension.prefit_focal_baseline``)."""
     if not cls.prefitted:
         return {}
     f = part.frames
     sel = obs.valid[f] & obs.mask[f] & part.mask
-    out = cls.prefit_depths(obs.measured[f][sel], sensor.focal_baseline)
+    out = cls.prefit_depths(obs.measured[f][sel], cls.prefit_focal_baseline(block, sensor))
     return {k: out[k] for k in cls.prefitted}
 
 
@@ -197,7 +198,7 @@ def fit(name: str, nominal: SensorConfig, base: dict, obs: Observed, part: Part,
     cls = extensions.registry()[name]
     # An extension the nominal sensor has is refitted from the nominal's block (its fixed parameters kept).
     block = {**cls.defaults, **cls.fit_start, **nominal.extensions.get(name, {}), **(start or {})}
-    block.update(prefit_block(cls, obs, part, nominal))
+    block.update(prefit_block(cls, obs, part, nominal, block))
     sensor = windowed(sensor_with(nominal, {**base, name: block}))
     views = _views(sensor, obs, part, rows=not getattr(cls, "whole_image", False))
     pipes = [DDSPipeline(v[0]).eval() for v in views]

@@ -131,14 +131,22 @@ def hole_rates(obs, sim) -> dict:
     return out
 
 
+def lattice_focal_baseline(sensor: SensorConfig) -> float:
+    """The f b (px m) the measured values' lattice is looked for at: the sensor's lattice's own (its ``focal_px``)
+    where it has one, else the sensor's."""
+    q = registry()["disparity_quantization"]
+    return q.lattice_focal_baseline(sensor.extensions.get("disparity_quantization", {}), sensor)
+
+
 def distinct_values(obs, sensor: SensorConfig) -> dict:
-    """The distinct measured depth values (mm) and the disparity lattice they sit on, if any."""
+    """The distinct measured depth values (mm) and the disparity lattice they sit on, if any (at
+    ``lattice_focal_baseline``)."""
     sel = obs.valid & obs.mask
     z_mm = torch.round(obs.measured[sel].double() * MM_PER_M)
     values = torch.unique(z_mm)
     out = {"count": int(values.numel()), "pixels": int(z_mm.numel())}
     if values.numel() > 0:
-        lattice = registry()["disparity_quantization"].prefit_depths(values / MM_PER_M, sensor.focal_baseline)
+        lattice = registry()["disparity_quantization"].prefit_depths(values / MM_PER_M, lattice_focal_baseline(sensor))
         conc = {str(k): round(v, 3) for k, v in lattice["concentration"].items()}
         out["lattice"] = {"steps_per_px": lattice["steps_per_px"], "offset_px": round(lattice["offset_px"], 5),
                           "concentration": conc}  # fmt: skip

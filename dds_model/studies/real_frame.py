@@ -21,7 +21,15 @@ from dds_model.base.conventions import depth_m_to_mm_u16
 from dds_model.config import SceneConfig, load_sensor, parse_scene
 from dds_model.config.rescale import scaled_sensor
 from dds_model.data.io import CaptureWriter
-from dds_model.data.nyu_frame import FLOOR_BAND_M, NYU_INTRINSICS, fit_floor, plane_depth, plane_pose, read_nyu_depth
+from dds_model.data.nyu_frame import (
+    FLOOR_BAND_M,
+    NYU_INTRINSICS,
+    fit_floor,
+    plane_depth,
+    plane_pose,
+    read_nyu_depth,
+    with_nyu_lattice,
+)
 
 PLANE_SIZE_M = 40.0  # the scene's floor plane, metres (much larger than what the camera sees)
 FLOOR_ROW_SHARE = 0.8  # make_floor_capture keeps a row when this share of its pixels is floor
@@ -48,7 +56,7 @@ def floor_pixels(z: np.ndarray, seed: int = 0) -> tuple[np.ndarray, float, np.nd
 def make_capture(out: Path, z: np.ndarray, n: np.ndarray, d: float, floor: np.ndarray, preset: str | Path) -> Path:
     """Write the real frame as a capture folder whose scene is the fitted floor plane: the real depth, ``preset``
     (the paper's Kinect V1) with NYU Depth V2's intrinsics, and ``floor_mask.png`` marking the floor pixels."""
-    sensor = load_sensor(preset).replace(name="kinect_v1_nyu", **NYU_INTRINSICS)
+    sensor = with_nyu_lattice(load_sensor(preset).replace(name="kinect_v1_nyu", **NYU_INTRINSICS))
     with CaptureWriter(out, sensor, floor_scene(n, d)) as w:
         w.add(0, 0, depth_m_to_mm_u16(np.nan_to_num(z), np.isfinite(z)), np.eye(3), np.zeros(3), [0, 0, 0, 1.0])
         ok, png = cv2.imencode(".png", floor.astype(np.uint8) * 255)
@@ -77,7 +85,8 @@ def make_floor_capture(out: Path, frame: Path, preset: str | Path, scale: int = 
     z = np.where(floor, z, 0.0)[top::scale, ::scale]
     top //= scale
     k = NYU_INTRINSICS
-    sensor = scaled_sensor(load_sensor(preset).replace(**k), scale).replace(
+    # A lattice keeps the frame's values at every scale (every k-th pixel of the full-size frame).
+    sensor = scaled_sensor(with_nyu_lattice(load_sensor(preset).replace(**k)), scale, scale_lattice=True).replace(
         name=f"kinect_v1_nyu_1_{scale}",
         width_px=z.shape[1],
         height_px=z.shape[0],

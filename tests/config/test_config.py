@@ -59,6 +59,12 @@ BAD_SENSORS = [
     ("nested unknown", lambda d: d["noise"].update(sigma=1), "noise.sigma", "unknown key"),
     ("bad choice", lambda d: d["postprocess"].update(kind="magic"), "postprocess.kind", "must be one of"),
     (
+        "negative lattice focal length",
+        lambda d: d.update(extensions={"disparity_quantization": {"focal_px": -575.8}}),
+        "extensions.disparity_quantization.focal_px",
+        "must be >= 0",
+    ),
+    (
         "missing pattern",
         lambda d: d.update(pattern={"source": "image", "path": "nope.png"}),
         "pattern.path",

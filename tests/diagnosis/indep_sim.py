@@ -104,6 +104,8 @@ def nominal_sensor(preset: str | Path, scale: int = 1) -> dict:
     if q:
         q["steps_per_px"] = int(q["steps_per_px"]) * scale
         q["offset_px"] = q.get("offset_px", 0.0) / scale
+        if q.get("focal_px"):  # the focal length the lattice is defined at
+            q["focal_px"] = q["focal_px"] / scale
     unit = (data.get("extensions") or {}).get("unit_distortion")
     if unit:  # the same unit's disparity error, in px of this size (its field is drawn in image widths)
         unit["sigma_px"] = unit.get("sigma_px", 0.09) / scale

@@ -45,6 +45,41 @@ def test_every_valid_pixel_is_on_the_real_kinects_lattice(preset_pipe):
         assert np.isin(values, lattice).all()
 
 
+def test_a_recalibrated_focal_length_keeps_the_devices_depth_values(kinect):
+    """The device's lattice is defined at its own f (``focal_px``): with NYU's calibrated fx = 582.6 px the emitted
+    values are still the real device's; the lattice taken in the sensor's pixels (``focal_px: 0``) emits others."""
+    lattice = kinect_lattice_mm()
+    q = kinect.extensions["disparity_quantization"]
+    share = {}
+    for focal in (q["focal_px"], 0.0):
+        ext = {**kinect.extensions, "disparity_quantization": {**q, "focal_px": focal}}
+        pipe = DDSPipeline(crop(kinect).replace(fx_px=582.6, fy_px=582.6, extensions=ext)).eval()
+        with torch.no_grad():
+            res = pipe(MitsubaScene(wall_scene(2.2, rpy=(0.0, 35.0, 0.0))), torch.eye(3), torch.zeros(3))
+        mm = depth_m_to_mm_u16(res.depth[0, 0].numpy(), res.valid[0, 0].numpy())
+        share[focal] = float(np.isin(mm[mm > 0], lattice).mean())
+    assert share[q["focal_px"]] == 1.0, share
+    assert share[0.0] < 0.5, share
+
+
+def test_the_nyu_frames_values_sit_on_its_toolbox_lattice(kinect):
+    """NYU's z = 351.3 / (1092.5 - raw) is a 1/8 px lattice at f b = 351.3 / 8 (``nyu_frame.nyu_lattice``): the real
+    frame's distinct values concentrate on it (>= 0.99) and not at the PrimeSense table's f b (the preset's)."""
+    from dds_model.data.nyu_frame import nyu_lattice, read_nyu_depth
+    from dds_model.sim.extensions import registry
+
+    q = registry()["disparity_quantization"]
+    z = torch.from_numpy(read_nyu_depth(NYU_FRAME))
+    z = z[torch.isfinite(z)]
+    block = nyu_lattice(kinect.baseline_m)
+    on = q.resultant_of_depths(z, block["focal_px"] * kinect.baseline_m, block["steps_per_px"])
+    assert abs(on) >= 0.99, on
+    phase = math.atan2(on.imag, on.real) / (2 * math.pi * block["steps_per_px"]) % (1 / block["steps_per_px"])
+    assert phase == pytest.approx(block["offset_px"], abs=0.005), phase
+    table = kinect.extensions["disparity_quantization"]["focal_px"] * kinect.baseline_m
+    assert abs(q.resultant_of_depths(z, table, 8)) < 0.5
+
+
 def test_fronto_parallel_sigma_z_follows_nguyen(preset_pipe):
     """sigma_z / Nguyen from 0.75 to 3.5 m, each distance over 4 walls spanning one reference period: within [0.8,
     1.25] from 1 m (full frame: 0.85 .. 1.04). At 0.75 m the full frame gives 0.70: nothing in the model makes Nguyen's

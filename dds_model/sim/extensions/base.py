@@ -87,6 +87,11 @@ class Extension(nn.Module):
         """Parameters fitted from measured depths (1-D, m) alone, for those without a gradient; {} by default."""
         return {}
 
+    @classmethod
+    def prefit_focal_baseline(cls, block: dict, sensor) -> float:
+        """The f b (px m) ``prefit_depths`` is given for the block ``block`` in ``sensor``: the sensor's."""
+        return sensor.focal_baseline
+
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None, ctx: StageContext) -> torch.Tensor:
         raise NotImplementedError  # pragma: no cover - abstract
 

@@ -36,17 +36,32 @@ class DisparityQuantization(Extension):
     concentration_min = CONCENTRATION_MIN
 
     def forward(self, disparity: torch.Tensor, valid: torch.Tensor, ctx: StageContext) -> torch.Tensor:
-        """(B, 1, H, W) disparity, px -> the nearest lattice value (straight-through gradient)."""
+        """(B, 1, H, W) disparity, px -> the nearest lattice value (straight-through gradient). With ``focal_px``
+        the lattice is the device's disparity at that f (d f_lattice / fx), so the depth values do not move with fx."""
         n = float(self.params["steps_per_px"])
         off = float(self.params["offset_px"])
-        lattice = torch.round((disparity - off) * n) / n + off
+        fb = self.sensor.focal_baseline
+        scale = self.lattice_focal_baseline(self.params, self.sensor) / fb  # the device's px per the sensor's
+        lattice = torch.round((disparity * scale - off) * n) / n + off
         if self.params["depth_rounding"] == "floor":
             # Pick the disparity whose z = f b / d is the floored millimetre value, so z = f b / d is on the lattice.
-            fb_mm = self.sensor.focal_baseline * 1000.0
+            fb_mm = fb * scale * 1000.0
             safe = torch.where(lattice > 0, lattice, torch.ones_like(lattice))
             z_mm = torch.floor(fb_mm / safe)
             lattice = torch.where(lattice > 0, fb_mm / z_mm.clamp_min(1.0), lattice)
+        lattice = lattice / scale
         return torch.where(valid, disparity + (lattice - disparity).detach(), disparity)
+
+    @classmethod
+    def lattice_focal_baseline(cls, block: dict, sensor) -> float:
+        """f b (px m) of the lattice of ``block`` in ``sensor``: ``focal_px`` x the baseline, or the sensor's."""
+        focal = float(block.get("focal_px", 0.0) or 0.0)
+        return focal * sensor.baseline_m if focal > 0 else sensor.focal_baseline
+
+    @classmethod
+    def prefit_focal_baseline(cls, block: dict, sensor) -> float:
+        """The lattice's own f b: its steps and offset are fitted in the device's disparity."""
+        return cls.lattice_focal_baseline(block, sensor)
 
     @classmethod
     def prefit_depths(cls, depth_m: torch.Tensor, focal_baseline: float) -> dict:
