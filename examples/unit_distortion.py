@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--redwood", type=Path, help="Redwood's table, (80, 400) float32 (skipped without)")
     args = parser.parse_args(argv)
-    sensor = nyu_frame.with_nyu_lattice(
+    sensor = nyu_frame.with_lattice_at_its_fx(
         load_sensor(ROOT / "configs" / "sensors" / "kinect_v1.yaml").replace(**nyu_frame.NYU_INTRINSICS)
     )
     fb = sensor.focal_baseline

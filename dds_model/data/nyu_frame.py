@@ -30,6 +30,21 @@ def nyu_lattice(baseline_m: float) -> dict:
             "depth_rounding": "none", "focal_px": NYU_DEPTH_A / RAW_STEPS_PER_PX / baseline_m}  # fmt: skip
 
 
+def with_lattice_at_its_fx(sensor):
+    """``sensor`` with its lattice (if any) taken in its own pixels (``focal_px`` 0): how the noise study's NYU floor
+    was simulated before the lattice had a focal length of its own. The frame's own lattice (``with_nyu_lattice``)
+    and the table's (the preset's 575.8 px) both move its unit-off whole residual beyond 4.5 m above the real's
+    (x1.04 at 4.875 m with the frame's, x1.10 at 5.625 m with the table's), which
+    ``test_the_units_distortion_is_what_closes_the_floors_whole_residual`` asserts below; that is not yet studied, so
+    the study keeps its figures' lattice."""
+    ext = sensor.extensions
+    if "disparity_quantization" not in ext:
+        return sensor
+    return sensor.replace(
+        extensions={**ext, "disparity_quantization": {**ext["disparity_quantization"], "focal_px": 0.0}}
+    )
+
+
 def with_nyu_lattice(sensor):
     """``sensor`` with the frame's lattice (``nyu_lattice``) where it has one (a sensor without one keeps none)."""
     ext = sensor.extensions

@@ -316,7 +316,7 @@ def nyu_floor_rows(cfg: SensorConfig, label: str, seed: int, frame: str | Path) 
     region = np.isfinite(zp) & (floor | ~np.isfinite(z))
     region &= np.cumsum(floor.any(1))[:, None] > 0  # rows from the floor's first one down
     r0 = max(0, int(np.nonzero(floor.any(1))[0].min()) - NYU_CROP_MARGIN_ROWS)
-    sensor = nyu_frame.with_nyu_lattice(cfg.replace(**nyu_frame.NYU_INTRINSICS))  # the frame's own value lattice
+    sensor = nyu_frame.with_lattice_at_its_fx(cfg.replace(**nyu_frame.NYU_INTRINSICS))
     sensor = sensor.replace(height_px=sensor.height_px - r0, cy_px=sensor.cy_px - r0)
     scene = parse_scene(
         {"objects": [{"name": "floor", "primitive": "plane", "size": [40.0, 40.0],
