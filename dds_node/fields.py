@@ -45,12 +45,17 @@ class Fields(schema.Fields):
 
     def resolve(self, key: str, rel: str, base_dir: Path, *, must_exist: str | None = None) -> Path:
         """``rel`` (the string read at ``key``) relative to ``base_dir``, resolved; checked as for ``path_value``."""
-        p = Path(rel).expanduser()
-        p = (p if p.is_absolute() else base_dir / p).resolve()
-        if must_exist == "file" and not p.is_file():
-            raise self.error(key, f"file not found: {p}")
-        if must_exist == "dir" and not p.is_dir():
-            raise self.error(key, f"folder not found: {p}")
+        try:
+            p = Path(rel).expanduser()
+            p = (p if p.is_absolute() else base_dir / p).resolve()
+            if must_exist == "file" and not p.is_file():
+                raise self.error(key, f"file not found: {p}")
+            if must_exist == "dir" and not p.is_dir():
+                raise self.error(key, f"folder not found: {p}")
+        except (OSError, RuntimeError) as exc:  # a name too long, a symlink loop, a user ~name that does not exist
+            raise self.error(
+                key, f"not a usable path: {brief(rel)} ({type(exc).__name__}: {getattr(exc, 'strerror', None) or exc})"
+            ) from None
         return p
 
     def sub(self, key: str, *, required: bool = False) -> Fields | None:

@@ -113,6 +113,7 @@ def test_the_launch_key_table_lists_every_key_of_the_shipped_launch_files():
         ({"outputs": {"zenoh": {"endpont": "tcp/127.0.0.1:1"}}}, "outputs.zenoh.endpont: unknown key"),
         ({"trajectory": {"kind": "static", "radius_m": 1.0}}, "trajectory.radius_m: unknown key"),
         ({"scene": "nowhere.yaml"}, "scene: file not found:"),
+        ({"sensor": "x" * 5000}, "sensor: not a usable path: 'xxx"),  # too long a name for the file system (fuzzed)
         ({"sensor": None}, "sensor: missing required field"),
         ({"fps": 0}, "fps: must be >= 0.001, got 0"),
         ({"fps": -5}, "fps: must be >= 0.001, got -5"),
