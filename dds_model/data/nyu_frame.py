@@ -37,20 +37,20 @@ def with_lattice_at_its_fx(sensor):
     (x1.04 at 4.875 m with the frame's, x1.10 at 5.625 m with the table's), which
     ``test_the_units_distortion_is_what_closes_the_floors_whole_residual`` asserts below; that is not yet studied, so
     the study keeps its figures' lattice."""
-    ext = sensor.extensions
-    if "disparity_quantization" not in ext:
-        return sensor
-    return sensor.replace(
-        extensions={**ext, "disparity_quantization": {**ext["disparity_quantization"], "focal_px": 0.0}}
-    )
+    return _with_lattice(sensor, lambda q: {**q, "focal_px": 0.0})
 
 
 def with_nyu_lattice(sensor):
     """``sensor`` with the frame's lattice (``nyu_lattice``) where it has one (a sensor without one keeps none)."""
+    return _with_lattice(sensor, lambda q: nyu_lattice(sensor.baseline_m))
+
+
+def _with_lattice(sensor, block):
+    """``sensor`` with its ``disparity_quantization`` block replaced by ``block(old block)``; unchanged without one."""
     ext = sensor.extensions
     if "disparity_quantization" not in ext:
         return sensor
-    return sensor.replace(extensions={**ext, "disparity_quantization": nyu_lattice(sensor.baseline_m)})
+    return sensor.replace(extensions={**ext, "disparity_quantization": block(ext["disparity_quantization"])})
 
 
 RANSAC_ITERATIONS = 400

@@ -28,7 +28,6 @@ docs/diagnosis.md).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from dds_model.base.conventions import MM_PER_M
+from dds_model.sim.extensions.disparity_quantization import phase_terms as lattice_phase_terms
 from dds_model.sim.matching import border_mask
 from dds_model.sim.scores import two_sample_score
 
@@ -137,17 +137,13 @@ class Lattice:
 
 
 def phase_terms(depth, valid, mask, lattice: Lattice | None):
-    """Per pixel of ``valid & mask``: (weight, weight x cos, weight x sin) of the phase 2 pi n f b / z of its whole-mm
-    depth, weighted by how sharply a whole mm pins its disparity (z^2 / f b, as ``disparity_quantization``'s prefit),
-    and the selection; None without a lattice."""
+    """Per pixel of ``valid & mask``: (weight, weight x cos, weight x sin) of the lattice phase of its whole-mm depth
+    (``disparity_quantization.phase_terms``), and the selection; None without a lattice."""
     if lattice is None:
         return None
     sel = valid & mask
     z_mm = torch.round(depth[sel].double() * MM_PER_M).clamp_min(1.0)
-    fb_mm = lattice.focal_baseline * MM_PER_M
-    w = (z_mm**2 / fb_mm).clamp_max(1e6)
-    phase = 2 * math.pi * lattice.steps * fb_mm / z_mm
-    return (w, w * phase.cos(), w * phase.sin()), sel
+    return lattice_phase_terms(z_mm, lattice.focal_baseline, lattice.steps), sel
 
 
 def _resultant(w, c, s) -> complex:

@@ -25,6 +25,15 @@ SURROGATE_STEPS = 200
 MIN_PERIODS = 4.0  # the values must span this many lattice periods for the lattice to be tested
 
 
+def phase_terms(z_mm: torch.Tensor, focal_baseline: float, steps: int):
+    """(w, w cos, w sin) of the lattice phases 2 pi steps f b / z of whole-mm depths ``z_mm`` (> 0, float64), each
+    weighted by how sharply a whole mm pins its disparity (z^2 / f b, capped): what a lattice's resultant sums."""
+    fb_mm = focal_baseline * 1000.0
+    w = (z_mm**2 / fb_mm).clamp_max(1e6)
+    phase = 2 * math.pi * steps * (fb_mm / z_mm)
+    return w, w * phase.cos(), w * phase.sin()
+
+
 @register
 class DisparityQuantization(Extension):
     name = "disparity_quantization"
@@ -86,11 +95,8 @@ class DisparityQuantization(Extension):
         z_mm = z_mm[z_mm > 0]
         if z_mm.numel() == 0:
             return 0j
-        fb_mm = focal_baseline * 1000.0
-        d, w = fb_mm / z_mm, (z_mm**2 / fb_mm).clamp_max(1e6)
-        w = w / w.sum()
-        phase = 2 * math.pi * steps * d
-        return complex(float((w * phase.cos()).sum()), float((w * phase.sin()).sum()))
+        w, c, s = phase_terms(z_mm, focal_baseline, steps)
+        return complex(float(c.sum()), float(s.sum())) / float(w.sum())
 
     @classmethod
     def prefit(cls, disparity: torch.Tensor, weight: torch.Tensor) -> dict:
