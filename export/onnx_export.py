@@ -74,9 +74,12 @@ def parameter_hash(pipeline: DDSPipeline) -> str:
 
 
 def input_names(pipeline: DDSPipeline) -> list[str]:
-    """The traced function's inputs: ir, shadow, window, time_s, and depth_clean with the conv post-process (the
-    exporter drops time_s where nothing reads it: ``dds.inputs`` holds the graph's own)."""
-    return [*INPUTS_BASE, "depth_clean"] if pipeline.cfg.postprocess.kind == "conv" else list(INPUTS_BASE)
+    """The traced function's inputs: ir, shadow, window, time_s, and depth_clean where the graph reads it (the conv
+    post-process; the per-pixel search spans of ``matching.zbuffer_local_px``). The exporter drops time_s where
+    nothing reads it: ``dds.inputs`` holds the graph's own."""
+    m = pipeline.cfg.matching
+    reads_depth = pipeline.cfg.postprocess.kind == "conv" or (m.zbuffer_range and m.zbuffer_local_px > 0)
+    return [*INPUTS_BASE, "depth_clean"] if reads_depth else list(INPUTS_BASE)
 
 
 def export_onnx(pipeline: DDSPipeline, opset: int = DEFAULT_OPSET) -> onnx.ModelProto:

@@ -147,6 +147,6 @@ def test_the_genuine_export_loads_and_both_backends_agree(genuine):
     model = load_model(genuine)
     sensed = probe(model.pipeline)
     want = model.pipeline.after_sensing(sensed).depth.detach().numpy()
-    got = OrtMatcher(model.onnx, threads=1)(sensed.ir, sensed.shadow)
+    got = OrtMatcher(model.onnx, threads=1)(sensed.ir, sensed.shadow, sensed.depth_clean)
     assert (want > 0).mean() > 0.5, "the probe wall should be mostly measured"
     assert np.abs(got - want).max() < 1e-3

@@ -49,6 +49,11 @@ matching:
   # Search the frame's z-buffer range only (paper 3.1.1): keeps the 1/4 px references within 1.5x the cost of a
   # 1/2 px full search (dds bench); changes 0.25 % of the tabletop's pixels.
   zbuffer_range: true
+  # And each pixel only the z-buffer range of its own 9 x 9 block, 3 px wider on both sides (1.5 x the soft-argmax
+  # window's std): the matcher computes a tile's candidates only where one of its pixels searches them, x2.2 less
+  # time at 640 x 480 (dds bench's stage table); on the tabletop 0.006 % of the pixels change validity and 0.04 %
+  # their depth by more than 1 mm (against the frame's window alone).
+  zbuffer_local_px: 3.0
   # Later passes (paper 4.1's block skewing; dds_model/sim/slant.py): a fronto-parallel 9 x 9 block on a slanted
   # surface compares dots that no longer line up (at 1.5 m and 70 deg its ends are 1.1 px of disparity apart), so its
   # ZNCC falls below the threshold on most of such a wall and where it stays above, the dots' layout pulls its

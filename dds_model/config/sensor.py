@@ -96,6 +96,10 @@ class MatchingConfig:
     band_rows: int = integer("rows per matching band (A.2): memory is band_rows x W x N_d x n_sub floats", 48, lo=1,
                              hi=MAX_IMAGE_SIDE_PX)  # fmt: skip
     zbuffer_range: bool = boolean("search only the scene's z-buffer range of disparities (paper 3.1.1)", False)
+    zbuffer_local_px: float = number("with zbuffer_range: each pixel searches only the z-buffer range of its own "
+                                     "block, widened by this much on both sides (matching.candidate_spans); 0: the "
+                                     "frame's range for every pixel", 0.0, unit="px", lo=0.0, hi=MAX_WINDOW_PX,
+                                     save_if=lambda m: m.zbuffer_local_px != 0)  # fmt: skip
     eps: float = number("added to the ZNCC variance product (both images standardised first)", 1e-10, lo=0.0,
                         lo_open=True)  # fmt: skip
     slope_window_px: int = integer("later passes' odd window: re-centre each block's disparity on the disparity slope "

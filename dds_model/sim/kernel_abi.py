@@ -33,11 +33,11 @@ _SLANTED = "int64_t n batch h width length block n_sub pad n_cand; double d_min 
 # family -> (the C name, {t}: the dtype's suffix; the parameters). Pointer parameters take a tensor (its data), None
 # (NULL) or a ctypes array.
 SIGNATURES: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
-    "soft_match": ("dds_soft_match_{t}", _params(f"ptr ir refp mo vo cand disp peak; {_SIZES}")),
+    "soft_match": ("dds_soft_match_{t}", _params(f"ptr ir refp mo vo cand span disp peak; {_SIZES}")),
     "soft_match_prepared": ("dds_soft_match_{t}_prepared", _params(
-        f"ptr irp mc vc refp mo vo cand disp peak; {_SIZES}")),
+        f"ptr irp mc vc refp mo vo cand span disp peak; {_SIZES}")),
     "soft_match_backward": ("dds_soft_match_backward_{t}", _params(
-        f"ptr irp refp mc vc mo vo cand g_disp g_peak g_irp g_refp g_mc g_vc g_mo g_vo g_beta; {_SIZES}")),
+        f"ptr irp refp mc vc mo vo cand span g_disp g_peak g_irp g_refp g_mc g_vc g_mo g_vo g_beta; {_SIZES}")),
     "window_means": ("dds_window_means_{t}", _params("ptr x out; int64_t n h w size; int threads")),
     "local_plane": ("dds_local_plane_{t}", _params("ptr d m out; int64_t batch h w size lag; int centre threads")),
     "slant_pass": ("dds_slant_pass_{t}", _params(

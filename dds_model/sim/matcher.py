@@ -46,19 +46,30 @@ class SoftBlockMatcher(nn.Module):
         """Whether forward would run the fused kernels for these inputs (CPU, float32 / float64, not exporting)."""
         return self.fast and kernels_apply(ir)
 
-    def forward(self, ir: torch.Tensor, refs: torch.Tensor, window=None) -> MatchResult:
-        """Match ``ir`` (B, 1, H, W) against ``refs``; ``window`` = (first shift, shifts) restricts the search.
+    def forward(self, ir: torch.Tensor, refs: torch.Tensor, window=None, span=None) -> MatchResult:
+        """Match ``ir`` (B, 1, H, W) against ``refs``; ``window`` = (first shift, shifts) restricts the search, and
+        ``span`` (B, 1, H, W, 2) px (matching.candidate_spans) each pixel's within it.
 
         ``window`` as a (2,) int64 tensor (an exported graph's input) runs the torch reference with the window's size
         read at run time (see soft_block_match's ``search``).
         """
         if isinstance(window, torch.Tensor):
             return soft_block_match(ir, refs, self.d_min, self.n_d, self.block, self.beta, self.min_zncc, self.eps,
-                                    self.band_rows, 0, self.window_px, search=window)  # fmt: skip
+                                    self.band_rows, 0, self.window_px, search=window, span=span)  # fmt: skip
         first, n = window if window is not None else (0, self.n_d)
         if isinstance(ir, torch.Tensor) and isinstance(refs, torch.Tensor) and self.uses_fast_path(ir, refs):
             return fast_soft_block_match(
-                ir, refs, self.d_min, n, self.block, self.beta, self.min_zncc, self.eps, first, self.window_px
+                ir,
+                refs,
+                self.d_min,
+                n,
+                self.block,
+                self.beta,
+                self.min_zncc,
+                self.eps,
+                first,
+                self.window_px,
+                span=span,
             )
         return soft_block_match(
             ir,
@@ -72,4 +83,5 @@ class SoftBlockMatcher(nn.Module):
             self.band_rows,
             first,
             self.window_px,
+            span=span,
         )

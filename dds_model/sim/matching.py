@@ -184,8 +184,50 @@ def _softmax_mean(logits: torch.Tensor, c: torch.Tensor, top=None) -> torch.Tens
     return (torch.softmax(logits, dim=1) * c).sum(dim=1, keepdim=True)
 
 
-def _band_reduce(ir_band, refs_band, mc, vc, mo_band, vo_band, cand, beta, first_col, n_d, block, eps, window_px):
-    cost = _band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, block, eps)
+# The cost of a candidate outside a pixel's search span (candidate_spans): below any ZNCC (-1 .. 1), so never the
+# peak, and it weighs < e^-30 of the peak in the softmaxes at beta >= 15 (the kernels skip it; here it is e^-60 or
+# less). Shared with the kernels (csrc/soft_match.h, MASKED).
+MASKED_COST = -3.0
+
+
+def candidate_spans(depth_clean: torch.Tensor, focal_baseline: float, block: int, margin_px: float) -> torch.Tensor:
+    """Each pixel's search span from the noise-free depth: (B, 1, H, W, 2) [lo, hi] px, the z-buffer range of
+    disparities f b / z over the pixel's block (block x block, misses left out) widened by ``margin_px`` on both
+    sides; where the block sees no surface, every disparity. The matchers search candidate d_k at a pixel only where
+    lo <= d_k <= hi (``matching.zbuffer_local_px``; a finer cut of the frame's z-buffer window, paper 3.1.1).
+    """
+    z = depth_clean.detach()
+    surface = z > 0
+    d = focal_baseline / torch.where(surface, z, torch.ones_like(z))
+    far = torch.full_like(d, 1e30)
+    h, w = int(z.shape[-2]), int(z.shape[-1])
+    # The largest d and the largest -d over each block, along rows then down columns, by shifted maxima (exact; on
+    # CPU x10 faster than max_pool2d, which took 17 ms at 640 x 480).
+    m = torch.cat((torch.where(surface, d, -far), torch.where(surface, -d, -far)), dim=1)
+    for dim, size in ((-1, w), (-2, h)):
+        padded = F.pad(m, (block // 2,) * 2 if dim == -1 else (0, 0, block // 2, block // 2), value=-1e30)
+        m = padded.narrow(dim, 0, size)
+        for i in range(1, block):
+            m = torch.maximum(m, padded.narrow(dim, i, size))
+    hi, lo = m[:, :1], -m[:, 1:]
+    seen = hi > -1e29
+    hi = torch.where(seen, hi + margin_px, far)
+    lo = torch.where(seen, lo - margin_px, -far)
+    return torch.stack((lo, hi), dim=-1)
+
+
+def _masked(cost: torch.Tensor, cand: torch.Tensor, span: torch.Tensor | None) -> torch.Tensor:
+    """(B, K, rows, W) costs with MASKED_COST where candidate k lies outside the pixel's span (B, 1, rows, W, 2)."""
+    if span is None:
+        return cost
+    d = cand.view(1, -1, 1, 1)
+    outside = (d < span[..., 0]) | (d > span[..., 1])
+    return torch.where(outside, torch.full_like(cost, MASKED_COST), cost)
+
+
+def _band_reduce(ir_band, refs_band, mc, vc, mo_band, vo_band, cand, beta, first_col, n_d, block, eps, window_px,
+                 span=None):  # fmt: skip
+    cost = _masked(_band_cost(ir_band, refs_band, mc, vc, mo_band, vo_band, first_col, n_d, block, eps), cand, span)
     peak = cost.amax(dim=1, keepdim=True)
     return soft_argmax(cost, cand, beta, window_px, peak), peak
 
@@ -304,6 +346,7 @@ def soft_block_match(
     first_shift: int = 0,
     window_px: float = MatchingConfig.window_px,
     search: torch.Tensor | None = None,
+    span: torch.Tensor | None = None,
 ) -> MatchResult:
     """Soft block matching of I_c against n_sub interlaced references.
 
@@ -323,6 +366,8 @@ def soft_block_match(
         first_shift: search shifts first_shift .. first_shift + n_d - 1 (a z-buffer-restricted window, paper 3.1.1).
         search: optional (2,) int64 tensor (first shift, shifts) within 0 .. n_d - 1, in place of first_shift and
             n_d: an exported graph's window input (the volume's size then follows it at run time).
+        span: optional (B, 1, H, W, 2) search span per pixel (candidate_spans): candidates outside it cost
+            MASKED_COST there.
     Returns:
         MatchResult with (B, 1, H, W) disparity (px), peak ZNCC and validity.
     Raises:
@@ -352,11 +397,13 @@ def soft_block_match(
             cand,
             beta_t,
         )
+        band_span = None if span is None else span[:, :, y0:y1]
         if torch.is_grad_enabled() and any(a.requires_grad for a in args):
             # Recompute the band's volume in backward instead of keeping it (memory stays at one band).
-            d, p = checkpoint(_band_reduce, *args, first_col, n_d, block, eps, window_px, use_reentrant=False)
+            d, p = checkpoint(_band_reduce, *args, first_col, n_d, block, eps, window_px, band_span,
+                              use_reentrant=False)  # fmt: skip
         else:
-            d, p = _band_reduce(*args, first_col, n_d, block, eps, window_px)
+            d, p = _band_reduce(*args, first_col, n_d, block, eps, window_px, band_span)
         disps.append(d)
         peaks.append(p)
     return finish_match(torch.cat(disps, dim=2), torch.cat(peaks, dim=2), block, min_zncc)

@@ -212,16 +212,17 @@ class _FusedSoftMatch(torch.autograd.Function):
     tile's costs (nothing of the volume is stored)."""
 
     @staticmethod
-    def forward(ctx, ir_p, refs_p, mc, vc, mo, vo, beta, cand, geometry, threads):
+    def forward(ctx, ir_p, refs_p, mc, vc, mo, vo, beta, cand, span, geometry, threads):
         dtype = ir_p.dtype
         b, _, h, w = mc.shape
         disp = torch.empty((b, 1, h, w), dtype=dtype)
         peak = torch.empty((b, 1, h, w), dtype=dtype)
         beta_v = float(beta)
         kernel = _entry("soft_match_prepared", dtype)
-        _check_rc(kernel(irp=ir_p, mc=mc, vc=vc, refp=refs_p, mo=mo, vo=vo, cand=cand, disp=disp, peak=peak,
+        _check_rc(kernel(irp=ir_p, mc=mc, vc=vc, refp=refs_p, mo=mo, vo=vo, cand=cand, span=span, disp=disp, peak=peak,
                          **_kernel_scalars(mc.shape, refs_p, geometry, beta_v, threads)))  # fmt: skip
         ctx.save_for_backward(ir_p, refs_p, mc, vc, mo, vo, cand)
+        ctx.span = span
         ctx.geometry, ctx.beta, ctx.threads = geometry, beta_v, threads
         return disp, peak
 
@@ -236,10 +237,10 @@ class _FusedSoftMatch(torch.autograd.Function):
         g_beta = torch.zeros((), dtype=dtype)
         kernel = _entry("soft_match_backward", dtype)
         g_named = dict(zip(("g_irp", "g_refp", "g_mc", "g_vc", "g_mo", "g_vo"), grads, strict=True))
-        _check_rc(kernel(irp=ir_p, refp=refs_p, mc=mc, vc=vc, mo=mo, vo=vo, cand=cand, g_disp=g_disp, g_peak=g_peak,
-                         **g_named, g_beta=g_beta, **_kernel_scalars(mc.shape, refs_p, ctx.geometry, ctx.beta,
-                                                                    ctx.threads)))  # fmt: skip
-        return (*grads, g_beta, None, None, None)
+        scalars = _kernel_scalars(mc.shape, refs_p, ctx.geometry, ctx.beta, ctx.threads)
+        _check_rc(kernel(irp=ir_p, refp=refs_p, mc=mc, vc=vc, mo=mo, vo=vo, cand=cand, span=ctx.span, g_disp=g_disp,
+                         g_peak=g_peak, **g_named, g_beta=g_beta, **scalars))  # fmt: skip
+        return (*grads, g_beta, None, None, None, None)
 
 
 def _kernel_scalars(shape, refs_p: torch.Tensor, geometry: tuple, beta: float, threads: int) -> dict:
@@ -257,14 +258,20 @@ def _check_rc(rc: int) -> None:
         raise FastMatcherUnavailable(f"fast matcher: kernel refused its input ({KERNEL_ERRORS.get(rc, rc)})")
 
 
-def _fused_with_grad(ir, refs, d_min, n_d, block, beta, eps, first_shift, gauss, threads):
+def _kernel_span(span: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor | None:
+    """A (B, 1, H, W, 2) search span (matching.candidate_spans) as the kernels read it: contiguous, in dtype."""
+    return None if span is None else span.detach().to(dtype).contiguous()
+
+
+def _fused_with_grad(ir, refs, d_min, n_d, block, beta, eps, first_shift, gauss, threads, span=None):
     """(disparity, peak) with gradients for ir, refs and beta: the shift-independent parts (standardisation,
     padding, block statistics) in torch autograd, the volume and soft-argmax in _FusedSoftMatch."""
     prep = prepare_match(ir, refs, d_min, n_d, block, first_shift)
     beta_t = torch.as_tensor(beta, dtype=ir.dtype)
     geometry = (prep.first_col, n_d, block, float(eps), gauss)
     tensors = (prep.ir_p, prep.refs_p, prep.mc, prep.vc, prep.mo, prep.vo)
-    return _FusedSoftMatch.apply(*(t.contiguous() for t in tensors), beta_t, prep.cand, geometry, threads)
+    return _FusedSoftMatch.apply(*(t.contiguous() for t in tensors), beta_t, prep.cand, _kernel_span(span, ir.dtype),
+                                 geometry, threads)  # fmt: skip
 
 
 def fast_soft_block_match(
@@ -279,9 +286,10 @@ def fast_soft_block_match(
     first_shift: int = 0,
     window_px: float = MatchingConfig.window_px,
     threads: int | None = None,
+    span: torch.Tensor | None = None,
 ) -> MatchResult:
     """soft_block_match, fused (same arguments; no band_rows: the kernels tile by themselves); differentiable in ir,
-    refs and beta.
+    refs and beta. With ``span`` (soft_block_match's) a tile computes only the candidates within its pixels' spans.
 
     Args:
         ir: (B, 1, H, W) captured image I_c, float32 or float64.
@@ -303,7 +311,7 @@ def fast_soft_block_match(
     gauss = 0.5 / window_px**2 if window_px > 0 else 0.0
     beta_t = torch.as_tensor(beta, dtype=dtype)
     if torch.is_grad_enabled() and any(t.requires_grad for t in (ir, refs, beta_t)):
-        disp, peak = _fused_with_grad(ir, refs, d_min, n_d, block, beta_t, eps, first_shift, gauss, threads)
+        disp, peak = _fused_with_grad(ir, refs, d_min, n_d, block, beta_t, eps, first_shift, gauss, threads, span)
         return finish_match(disp, peak, block, min_zncc)
     kernel = _entry("soft_match", dtype)
     with torch.no_grad():
@@ -315,8 +323,9 @@ def fast_soft_block_match(
         peak = torch.empty((b, 1, h, w), dtype=dtype)
         # The reference multiplies by these as tensors of ir's dtype; the kernel casts them the same way.
         geometry = (first_col, n_d, block, eps, gauss)
-        _check_rc(kernel(ir=ir_s, refp=refs_p, mo=mo, vo=vo, cand=cand, disp=disp, peak=peak,
-                         **_kernel_scalars(ir.shape, refs_p, geometry, float(beta_t.detach()), threads)))  # fmt: skip
+        scalars = _kernel_scalars(ir.shape, refs_p, geometry, float(beta_t.detach()), threads)
+        _check_rc(kernel(ir=ir_s, refp=refs_p, mo=mo, vo=vo, cand=cand, span=_kernel_span(span, dtype), disp=disp,
+                         peak=peak, **scalars))  # fmt: skip
     return finish_match(disp, peak, block, min_zncc)
 
 

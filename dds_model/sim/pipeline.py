@@ -24,7 +24,7 @@ from dds_model.config import SensorConfig, parameters
 from dds_model.sim import extensions
 from dds_model.sim.capture import Capture
 from dds_model.sim.matcher import SoftBlockMatcher
-from dds_model.sim.matching import finish_match
+from dds_model.sim.matching import candidate_spans, finish_match
 from dds_model.sim.postprocess import PostProcess
 from dds_model.sim.refine import References
 from dds_model.sim.scene import MitsubaScene
@@ -154,6 +154,14 @@ class DDSPipeline(nn.Module):
         lo = min(lo, self.d_max)
         return lo - self.d_min, max(1, hi - lo + 1)
 
+    def search_spans(self, depth_clean: torch.Tensor | None) -> torch.Tensor | None:
+        """Each pixel's search span within the window (matching.candidate_spans) with ``zbuffer_local_px``, else
+        None (or without a z-buffer)."""
+        margin = self.cfg.matching.zbuffer_local_px
+        if not (margin and self.cfg.matching.zbuffer_range) or depth_clean is None:
+            return None
+        return candidate_spans(depth_clean, self.cfg.focal_baseline, self.cfg.block_size_px, margin)
+
     # ---- the stages, in order: capture -> sense -> match -> depth -> post. ``run`` is the one place that orders
     # them (``after_sensing`` the part an export bakes); every other method here is one stage or a view of them.
 
@@ -215,7 +223,7 @@ class DDSPipeline(nn.Module):
     def match_stage(self, sensed: Sensed, window=None, refs: torch.Tensor | None = None) -> Matched:
         """Stage 3: soft block matching (within ``window``, see ``after_sensing``) and validity."""
         refs = self.references(self.capture) if refs is None else refs
-        m = self.matcher(sensed.ir, refs, window)
+        m = self.matcher(sensed.ir, refs, window, self.search_spans(sensed.depth_clean))
         disparity, slope_window = m.disparity, self.cfg.matching.slope_window_px
         valid, peak, mc = m.valid, m.peak, self.cfg.matching
         if mc.slanted_rematch:  # supersedes the slope pass (alone on gentle slopes, it changes their noise by <= 3 %)
@@ -255,9 +263,11 @@ class DDSPipeline(nn.Module):
         depth = disparity_to_depth(disparity, self.cfg.focal_baseline)
         return extensions.apply_stage(self.extensions, "depth", depth, valid, ctx), disparity
 
-    def match_with(self, refs: torch.Tensor, ir: torch.Tensor, shadow: torch.Tensor, window=None, time_s=None):
-        """Stages 3-4 against given references: (depth, valid, disparity, peak), (B, 1, H, W)."""
-        d = self.depth_stage(self.match_stage(Sensed(ir, shadow, None), window, refs), time_s)
+    def match_with(self, refs: torch.Tensor, ir: torch.Tensor, shadow: torch.Tensor, window=None, time_s=None,
+                   depth_clean=None):  # fmt: skip
+        """Stages 3-4 against given references: (depth, valid, disparity, peak), (B, 1, H, W); ``depth_clean`` (the
+        z-buffer) gives the per-pixel search spans of ``zbuffer_local_px``."""
+        d = self.depth_stage(self.match_stage(Sensed(ir, shadow, depth_clean), window, refs), time_s)
         return d.depth, d.valid, d.disparity, d.peak
 
     def forward(

@@ -115,7 +115,19 @@ def zbuffer_changed_share(pipe: DDSPipeline, refs, cap, window) -> float:
     by more than 1 mm, against the full search (the gross mismatches the window rules out)."""
     full_depth, full_valid, _, _ = pipe.match_with(refs, cap.ir, cap.shadow)
     zb_depth, zb_valid, _, _ = pipe.match_with(refs, cap.ir, cap.shadow, tuple(window))
-    changed = (full_valid != zb_valid) | ((full_depth - zb_depth).abs() > 1e-3)
+    return _changed_share(full_depth, full_valid, zb_depth, zb_valid)
+
+
+def local_spans_changed_share(pipe: DDSPipeline, refs, cap, window) -> float:
+    """What the per-pixel search spans (``matching.zbuffer_local_px``) change against the frame's z-buffer window
+    alone: the share of pixels whose validity changes or whose depth moves by more than 1 mm."""
+    frame_depth, frame_valid, _, _ = pipe.match_with(refs, cap.ir, cap.shadow, tuple(window))
+    local_depth, local_valid, _, _ = pipe.match_with(refs, cap.ir, cap.shadow, tuple(window), None, cap.depth_clean)
+    return _changed_share(frame_depth, frame_valid, local_depth, local_valid)
+
+
+def _changed_share(depth_a, valid_a, depth_b, valid_b) -> float:
+    changed = (valid_a != valid_b) | ((depth_a - depth_b).abs() > 1e-3)
     return float(changed.float().mean())
 
 
@@ -200,13 +212,16 @@ def run(
     train_peak = peak_rss_mb()
     if train_peak is not None:  # Linux only; the table leaves the row out otherwise
         out["train_peak_rss_mb"] = train_peak
+    no_surface = torch.zeros_like(cap.depth_clean)
     ort_matcher = OrtMatcher(pipe)  # after: the export traces the torch reference's whole volume (gigabytes)
     # StereoBM and the torch stages in turn (their ratios are the headline), then onnxruntime's (seconds each).
     stages = {"stereobm_ms": lambda: bm.compute(left, right), "matcher_torch_ms": torch_match, "capture_ms": capture,
               "frame_ms": frame_torch, "frame_zbuffer_ms": frame_zbuffer}  # fmt: skip
     out |= interleaved_medians_ms(stages, max(repeats, 5))
     out |= {
-        "matcher_onnxruntime_ms": median_ms(lambda: ort_matcher(cap.ir, cap.shadow), repeats),
+        # The full search, as matcher_torch_ms's: a z-buffer of misses (a graph with zbuffer_local_px reads one)
+        # leaves every pixel every disparity.
+        "matcher_onnxruntime_ms": median_ms(lambda: ort_matcher(cap.ir, cap.shadow, no_surface), repeats),
     }
     # The same graph (its window is an input) searching only the frame's z-buffer range, beside the full search.
     out |= interleaved_medians_ms(
@@ -215,6 +230,8 @@ def run(
     with torch.no_grad():
         out["zbuffer_window"] = list(zb_pipe.search_window(cap.depth_clean))
         out["zbuffer_changed_share"] = zbuffer_changed_share(pipe, refs, cap, out["zbuffer_window"])
+        if zb_pipe.search_spans(cap.depth_clean) is not None:
+            out["local_spans_changed_share"] = local_spans_changed_share(zb_pipe, refs, cap, out["zbuffer_window"])
     # getrusage's high-water mark is never reset; VmHWM counts a little differently: the larger of the two.
     out["peak_rss_mb"] = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, peak_rss_mb() or 0.0)
     if node_seconds > 0 and missing("node") is None:
@@ -259,6 +276,14 @@ TABLE_ROWS = [
 ]
 
 
+def local_spans_note(result: dict) -> str:
+    """The table's words on what each pixel's own span changes (a sensor with ``zbuffer_local_px``), or nothing."""
+    if "local_spans_changed_share" not in result:
+        return ""
+    share = 100 * result["local_spans_changed_share"]
+    return f"; each pixel's own z-buffer span (zbuffer_local_px) a further {share:.3f} %"
+
+
 def table(result: dict) -> str:
     """The markdown table of the README and docs/bench.md."""
     s = result["setup"]
@@ -269,7 +294,7 @@ def table(result: dict) -> str:
         f"z-buffer window: shifts {result['zbuffer_window'][0]} .. "
         f"{result['zbuffer_window'][0] + result['zbuffer_window'][1] - 1} of {s['disparities']}; it changes "
         f"{100 * result['zbuffer_changed_share']:.2f} % of the pixels (validity, or depth by > 1 mm) against the full "
-        "search",
+        "search" + local_spans_note(result),
         "",
         "| stage | ms | x StereoBM |",
         "|---|---:|---:|",

@@ -30,7 +30,8 @@ ROWS = (
     ("shading_ms", "  shading [capture - trace]"),
     ("sense_ms", "sense (sense_stage: ir extensions, f_n)"),
     ("match_ms", "match (match_stage)"),
-    ("matcher_ms", "  soft block matcher"),
+    ("spans_ms", "  each pixel's search span (zbuffer_local_px)"),
+    ("matcher_ms", "  soft block matcher (with the spans)"),
     ("slanted_ms", "  slanted re-match"),
     ("depth_ms", "depth (depth_stage)"),
     ("post_ms", "post (post_stage)"),
@@ -56,8 +57,9 @@ def measure(sensor: SensorConfig, scene_path: str | Path, repeats: int, tracer: 
         cap = pipe.capture_stage(scene, eye, zero)
         sensed = pipe.sense_stage(cap, torch.Generator().manual_seed(0))
         window = pipe.search_window(cap.depth_clean)
+        spans = pipe.search_spans(cap.depth_clean)
         refs = pipe.references(pipe.capture)
-        first = pipe.matcher(sensed.ir, refs, window)
+        first = pipe.matcher(sensed.ir, refs, window, spans)
         matched = pipe.match_stage(sensed, window)
         depth = pipe.depth_stage(matched)
 
@@ -72,13 +74,16 @@ def measure(sensor: SensorConfig, scene_path: str | Path, repeats: int, tracer: 
         "trace_ms": lambda: scene.trace_camera(rays, eye, zero, sensor.baseline_m),
         "sense_ms": lambda: pipe.sense_stage(cap, torch.Generator().manual_seed(0)),
         "match_ms": lambda: pipe.match_stage(sensed, window),
-        "matcher_ms": lambda: pipe.matcher(sensed.ir, refs, window),
+        "spans_ms": lambda: pipe.search_spans(cap.depth_clean),
+        "matcher_ms": lambda: pipe.matcher(sensed.ir, refs, window, pipe.search_spans(cap.depth_clean)),
         "depth_ms": lambda: pipe.depth_stage(matched),
         "post_ms": lambda: pipe.post_stage(depth, sensed, torch.Generator().manual_seed(0)),
         "frame_ms": lambda: pipe(scene, eye, zero, generator=torch.Generator().manual_seed(0)),
     }
     if m.slanted_rematch:
         fns["slanted_ms"] = slanted
+    if spans is None:
+        del fns["spans_ms"]
     with torch.no_grad():
         _, times = round_robin(list(fns.values()), repeats)
     ms = {k: statistics.median(t) for k, t in zip(fns, times, strict=True)}

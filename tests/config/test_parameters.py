@@ -147,7 +147,9 @@ def test_the_key_table_lists_every_key(small):
     assert len(listed) == len(set(listed))
     sensor = every_extension(small).replace(
         pattern=small.pattern.__class__(min_gap_cells=1),  # written only if > 0
-        matching=dataclasses.replace(small.matching, slope_window_px=15, slanted_rematch=True),  # written if on
+        matching=dataclasses.replace(
+            small.matching, slope_window_px=15, slanted_rematch=True, zbuffer_local_px=3.0
+        ),  # written if on
     )
     written = flat_keys(sensor_to_dict(sensor))  # a generated pattern: no pattern.path
     assert written | {"pattern.path"} == set(listed)

@@ -59,7 +59,8 @@ def capture(pipe, seed=0):
 def assert_parity(pipe, model=None):
     cap = capture(pipe)
     with torch.no_grad():
-        depth, valid, _, _ = pipe.match_with(pipe.references(pipe.capture), cap.ir, cap.shadow)
+        depth, valid, _, _ = pipe.match_with(pipe.references(pipe.capture), cap.ir, cap.shadow,
+                                             depth_clean=cap.depth_clean)  # fmt: skip
         depth = pipe.post(depth, cap.depth_clean, cap.shadow, valid)
     ort_depth = OrtMatcher(model if model is not None else pipe)(cap.ir, cap.shadow, cap.depth_clean)
     ort_depth = torch.from_numpy(ort_depth)
@@ -124,15 +125,16 @@ def test_exported_model_checks_carries_metadata_and_takes_any_batch(kinect):
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["dds.sensor"] == "kinect_v1" and meta["dds.parameter_hash"] == parameter_hash(pipe)
     assert meta["dds.sensor_hash"] == sensor_hash(pipe.cfg)
-    assert [i.name for i in model.graph.input] == ["ir", "shadow", "window"]
+    # depth_clean: the preset's per-pixel search spans (matching.zbuffer_local_px) are the z-buffer's.
+    assert [i.name for i in model.graph.input] == ["ir", "shadow", "window", "depth_clean"]
     # The references are baked in: an initialiser holding the (n_sub, H, W + P) references (maybe with a batch axis).
     refs = pipe.references(pipe.capture).detach()
     baked = [onnx.numpy_helper.to_array(i) for i in model.graph.initializer]
     assert any(b.squeeze().shape == tuple(refs.shape) and np.allclose(b.squeeze(), refs.numpy()) for b in baked)
     cap = capture(pipe)
     m = OrtMatcher(model.SerializeToString())
-    one = m(cap.ir, cap.shadow)
-    two = m(torch.cat([cap.ir, cap.ir]), torch.cat([cap.shadow, cap.shadow]))
+    one = m(cap.ir, cap.shadow, cap.depth_clean)
+    two = m(*(torch.cat([t, t]) for t in (cap.ir, cap.shadow, cap.depth_clean)))
     assert two.shape == (2, 1, pipe.cfg.height_px, pipe.cfg.width_px)
     # Each image of a batch gets its own result (onnxruntime's batched kernels may differ in the last float bit).
     for k in range(2):

@@ -7,7 +7,14 @@ import pytest
 import torch
 
 from dds_model.base.errors import ShapeError
-from dds_model.sim.matching import box_mean, reference_padding, soft_argmax, soft_block_match, standardise_image
+from dds_model.sim.matching import (
+    box_mean,
+    candidate_spans,
+    reference_padding,
+    soft_argmax,
+    soft_block_match,
+    standardise_image,
+)
 
 
 def shifted_pair(h=24, w=40, n_d=6, block=5, shift=3, n_sub=1, seed=0, dtype=torch.float64):
@@ -125,3 +132,26 @@ def test_standardisation_is_the_same_for_any_batch_and_thread_count(threads):
         mean, std = np.float32(x.mean()), np.float32(x.std(ddof=1))
         expect = (frames[i].numpy() - mean) / std  # float32 arithmetic, as the matcher's
         assert np.array_equal(alone[i][0].numpy(), expect)
+
+
+def test_candidate_spans_are_each_blocks_z_buffer_range():
+    # Known answer, computed here pixel by pixel: a wall at 2 m with a box at 1 m on it and a hole (a miss, 0).
+    fb, block, margin = 40.0, 5, 1.5
+    z = torch.full((1, 1, 20, 30), 2.0, dtype=torch.float64)
+    z[..., 5:12, 8:16] = 1.0
+    z[..., 14:17, 20:24] = 0.0
+    z[..., 0:6, 25:30] = 0.0
+    span = candidate_spans(z, fb, block, margin)
+    assert span.shape == (1, 1, 20, 30, 2)
+    r = block // 2
+    for y in range(20):
+        for x in range(30):
+            nb = z[0, 0, max(0, y - r) : y + r + 1, max(0, x - r) : x + r + 1]
+            d = fb / nb[nb > 0]
+            lo, hi = span[0, 0, y, x].tolist()
+            if d.numel() == 0:
+                assert lo <= -1e29 and hi >= 1e29
+            else:
+                assert (lo, hi) == (d.min().item() - margin, d.max().item() + margin), (y, x)
+    assert span[0, 0, 2, 2].tolist() == [20.0 - margin, 20.0 + margin]  # the wall alone
+    assert span[0, 0, 8, 7].tolist() == [20.0 - margin, 40.0 + margin]  # the box's edge: both surfaces

@@ -19,7 +19,7 @@ import dds_model.sim.matching_fast as mf
 from dds_model.base.errors import ShapeError
 from dds_model.config import load_scene
 from dds_model.sim.matcher import SoftBlockMatcher
-from dds_model.sim.matching import prepare_match, soft_block_match
+from dds_model.sim.matching import MASKED_COST, candidates, prepare_match, soft_block_match
 from dds_model.sim.matching_fast import FastMatcherUnavailable, fast_soft_block_match
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
@@ -222,16 +222,18 @@ def test_gradients_float64_equal_the_references(block, n_sub, window_px, first, 
             assert rel_err(g, w) <= F64_GRAD_TOL
 
 
-def test_gradients_match_finite_differences():
+@pytest.mark.parametrize("with_spans", [False, True])
+def test_gradients_match_finite_differences(with_spans):
     # The fused function of its own inputs (the padded image, references and their block statistics, beta): torch's
     # standardisation in front of it uses detached statistics on purpose (so differences through ir itself would not
     # match any analytical gradient, the reference's included).
     ir, refs = noisy_pair(12, 18, 4, 3, 2)
     prep = prepare_match(ir, refs, 3, 4, 3)
     geometry = (prep.first_col, 4, 3, 1e-10, 0.5 / 1.5**2)
+    span = random_spans(ir.shape, prep.cand) if with_spans else None
 
     def f(*x):
-        return mf._FusedSoftMatch.apply(*x, prep.cand, geometry, 1)
+        return mf._FusedSoftMatch.apply(*x, prep.cand, span, geometry, 1)
 
     inputs = [t.detach().clone().contiguous().requires_grad_() for t in (prep.ir_p, prep.refs_p, prep.mc, prep.vc,
               prep.mo, prep.vo)]  # fmt: skip
@@ -271,3 +273,49 @@ def test_training_step_gradients_equal_the_references(kinect_frame):
     assert grads[True].keys() == grads[False].keys() and "capture.pattern.image" in grads[True]
     for name, want in grads[False].items():
         assert rel_err(grads[True][name], want) <= F32_GRAD_TOL, name
+
+
+def random_spans(shape, cand, seed=5):
+    """(B, 1, H, W, 2) search spans (lo, hi px) drawn at random over the candidates: most a few candidates wide, some
+    every candidate (a block without a surface: +-1e30), some holding none (every cost masked)."""
+    g = torch.Generator().manual_seed(seed)
+    lo_c, hi_c = float(cand.min()), float(cand.max())
+    centre = lo_c + (hi_c - lo_c) * torch.rand(shape, generator=g, dtype=cand.dtype)
+    half = 0.3 + 2.0 * torch.rand(shape, generator=g, dtype=cand.dtype)
+    span = torch.stack((centre - half, centre + half), dim=-1)
+    pick = torch.rand(shape, generator=g)
+    span[pick < 0.1] = torch.tensor([-1e30, 1e30], dtype=cand.dtype)
+    span[(pick >= 0.1) & (pick < 0.13)] = torch.tensor([hi_c + 1.0, hi_c + 2.0], dtype=cand.dtype)
+    return span
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize(("block", "n_sub", "window_px", "first", "n"), [(5, 2, 2.0, 0, 9), (9, 4, 2.0, 2, 6),
+                                                                          (7, 3, 0.0, 1, 8)])  # fmt: skip
+def test_search_spans_equal_the_references(dtype, block, n_sub, window_px, first, n):
+    # Each pixel's own span (matching.candidate_spans' output): the kernel computes a tile's candidates within the
+    # union of its pixels' spans only; the reference masks its whole volume. Peaks and validity bit for bit.
+    ir, refs = noisy_pair(37, 75, 9, block, n_sub, dtype=dtype, shift=4)
+    args = (ir, refs, 5, n, block, 15.0, 0.3)
+    _, cand = candidates(ir, refs, 5, n, block, first)
+    span = random_spans(ir.shape, cand)
+    ref = soft_block_match(*args, band_rows=7, first_shift=first, window_px=window_px, span=span)
+    for threads in (1, 2):
+        fast = fast_soft_block_match(*args, first_shift=first, window_px=window_px, threads=threads, span=span)
+        assert_same(ref, fast, F64_TOL_PX if dtype == torch.float64 else F32_MAX_TOL_PX)
+    masked = span[..., 0] > float(cand.max())  # spans that hold no candidate
+    assert (fast.peak[masked] == MASKED_COST).all() and not fast.valid[masked].any()
+    unmasked = soft_block_match(*args, band_rows=7, first_shift=first, window_px=window_px)
+    assert not torch.equal(unmasked.disparity, ref.disparity)  # the spans cut something
+
+
+def test_search_span_gradients_float64_equal_the_references():
+    ir, refs = noisy_pair(37, 75, 9, 9, 2, batch=2, shift=4)
+    _, cand = candidates(ir, refs, 5, 7, 9, 1)
+    span = random_spans(ir.shape, cand)
+    up = upstream_grads(ir.shape, ir.dtype)
+    kw = dict(d_min=5, n_d=7, block=9, min_zncc=-1.0, first_shift=1, window_px=2.0, span=span)
+    want = match_grads(reference(), ir, refs, 12.0, up, **kw)
+    got = match_grads(fast_soft_block_match, ir, refs, 12.0, up, threads=2, **kw)
+    for g, w in zip(got, want, strict=True):
+        assert rel_err(g, w) <= F64_GRAD_TOL

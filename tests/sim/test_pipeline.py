@@ -140,3 +140,26 @@ def test_zbuffer_range_restricts_the_search_and_keeps_the_answer(kinect):
     both = a.valid & b.valid
     assert both.float().mean() > 0.8
     assert (a.depth[both] - b.depth[both]).abs().median() < 1e-4
+
+
+def test_each_pixels_search_span_keeps_the_frame_windows_answer(kinect):
+    """``zbuffer_local_px`` (the shipped preset's 3 px): each pixel searches the z-buffer range of its own block, a
+    cut of the frame's window. On a box before a wall it searches a fraction of the window's candidates and changes
+    next to nothing: the same validity but for a few pixels, the same depth to a lattice step."""
+    import dataclasses
+
+    assert kinect.matching.zbuffer_range and kinect.matching.zbuffer_local_px == 3.0
+    frame_only = kinect.replace(matching=dataclasses.replace(kinect.matching, zbuffer_local_px=0.0))
+    scene = box_scene(1.5, 1.0)
+    a, b = simulate(frame_only, scene), simulate(kinect, scene)
+    pipe = DDSPipeline(kinect)
+    spans = pipe.search_spans(b.depth_clean)
+    assert DDSPipeline(frame_only).search_spans(b.depth_clean) is None
+    first, count = pipe.search_window(b.depth_clean)
+    cand = pipe.d_min + first + torch.arange(count * kinect.n_sub) / kinect.n_sub
+    inside = (cand >= spans[..., :1]) & (cand <= spans[..., 1:])  # (1, 1, H, W, K)
+    assert inside.sum(-1).float().mean() < 0.5 * cand.numel()
+    assert (a.valid != b.valid).float().mean() < 1e-3
+    both = a.valid & b.valid
+    assert both.float().mean() > 0.8
+    assert ((a.depth[both] - b.depth[both]).abs() > 1e-3).float().mean() < 2e-3

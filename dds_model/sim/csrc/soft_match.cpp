@@ -64,13 +64,14 @@ void run(const Problem<T> &p, int threads) {
 // W + 2r), mc and vc (B, H, W) as given.
 template <typename T>
 int entry(const void *ir, const void *irp, const void *mc, const void *vc, const void *refp, const void *mo,
-          const void *vo, const void *cand, void *disp, void *peak, int64_t batch, int64_t h, int64_t w,
+          const void *vo, const void *cand, const void *span, void *disp, void *peak, int64_t batch, int64_t h, int64_t w,
           int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d, int64_t block, double eps, double inv_area,
           double beta, double locate_beta, double gauss, int threads) {
   auto in = [](const void *x) { return static_cast<const T *>(x); };
   Problem<T> p{in(irp), in(refp), in(mc), in(vc), in(mo), in(vo), in(cand), static_cast<T *>(disp),
                static_cast<T *>(peak), batch, h, w, n_sub, ref_w, first_col, n_d, block, static_cast<T>(eps),
                static_cast<T>(inv_area), static_cast<T>(beta), static_cast<T>(locate_beta), static_cast<T>(gauss)};
+  p.span = static_cast<const T *>(span);
   if (const int bad = check_problem(p)) return bad;
   std::vector<T> own_irp, mean, var;
   with_block(block, [&](auto W) {
@@ -86,19 +87,20 @@ int entry(const void *ir, const void *irp, const void *mc, const void *vc, const
 }  // namespace
 
 #define DDS_ENTRY(NAME, T)                                                                                          \
-  extern "C" int NAME(const void *ir, const void *refp, const void *mo, const void *vo, const void *cand, void *disp,  \
+  extern "C" int NAME(const void *ir, const void *refp, const void *mo, const void *vo, const void *cand,             \
+                      const void *span, void *disp,                                                                    \
                       void *peak, int64_t batch, int64_t h, int64_t w, int64_t n_sub, int64_t ref_w,                   \
                       int64_t first_col, int64_t n_d, int64_t block, double eps, double inv_area, double beta,         \
                       double locate_beta, double gauss, int threads) {                                                 \
-    return entry<T>(ir, nullptr, nullptr, nullptr, refp, mo, vo, cand, disp, peak, batch, h, w, n_sub, ref_w,          \
+    return entry<T>(ir, nullptr, nullptr, nullptr, refp, mo, vo, cand, span, disp, peak, batch, h, w, n_sub, ref_w,          \
                     first_col, n_d, block, eps, inv_area, beta, locate_beta, gauss, threads);                          \
   }                                                                                                                    \
   extern "C" int NAME##_prepared(const void *irp, const void *mc, const void *vc, const void *refp, const void *mo,    \
-                                 const void *vo, const void *cand, void *disp, void *peak, int64_t batch, int64_t h,   \
+                                 const void *vo, const void *cand, const void *span, void *disp, void *peak, int64_t batch, int64_t h,   \
                                  int64_t w, int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d,              \
                                  int64_t block, double eps, double inv_area, double beta, double locate_beta,          \
                                  double gauss, int threads) {                                                          \
-    return entry<T>(nullptr, irp, mc, vc, refp, mo, vo, cand, disp, peak, batch, h, w, n_sub, ref_w, first_col, n_d,   \
+    return entry<T>(nullptr, irp, mc, vc, refp, mo, vo, cand, span, disp, peak, batch, h, w, n_sub, ref_w, first_col, n_d,   \
                     block, eps, inv_area, beta, locate_beta, gauss, threads);                                          \
   }
 

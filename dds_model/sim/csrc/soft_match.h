@@ -114,7 +114,15 @@ struct Problem {
   T *disp, *peak;
   int64_t batch, h, w, n_sub, ref_w, first_col, n_d, block;
   T eps, inv_area, beta, locate_beta, gauss;  // gauss = 0.5 / window^2, 0 = no window
+  // Each pixel's search span (B, H, W, 2): [lo, hi] px, the candidates d_k with lo <= d_k <= hi are searched there
+  // (matching.candidate_spans); nullptr = every candidate. A candidate outside a pixel's span costs MASKED there:
+  // below any ZNCC, so never the peak, and it weighs < e^-30 in the softmaxes (beta (MASKED - peak) <= -30 at
+  // beta >= 15), which skip it; a pixel whose span holds no candidate has every cost MASKED (invalid).
+  const T *span = nullptr;
 };
+
+// The cost of a candidate outside a pixel's span (ZNCC lies in [-1, 1]).
+constexpr double MASKED = -3.0;
 
 // out[i] = sum of in[i * stride .. (i + block - 1) * stride] (each "entry" a run of len values), i < count, by the
 // reference's binary doubling: the same partial sums added in the same order (window_sum in matching.py).
@@ -210,6 +218,8 @@ struct Workspace {
   static constexpr int64_t px = TILE_H * TILE_W;  // a multiple of GROUP
   Buffer<T> cost, prod, hsum, part, next, vsum, best;
   Buffer<int32_t> arg;
+  Buffer<T> lo, hi;  // the tile's pixels' spans (Problem::span), px; padding lanes: every candidate
+  int64_t k_first = 0, k_last = 0;  // the candidates within the union of the tile's spans: the only costs computed
   Workspace(int64_t k, int block)
       : cost(k * px),
         prod(TILE_W + block),
@@ -218,7 +228,9 @@ struct Workspace {
         next((TILE_H + block) * (TILE_W + block)),
         vsum(px),
         best(px),
-        arg(px) {}
+        arg(px),
+        lo(px),
+        hi(px) {}
 };
 
 // One row of costs: ZNCC = (cross / w^2 - mc mo) / sqrt(vc vo + eps), in the reference's order; running peak / argmax.
@@ -237,17 +249,61 @@ void zncc_row(const T *__restrict cross, const T *__restrict mc, const T *__rest
   }
 }
 
+// zncc_row for pixels with spans (lo, hi): a candidate k outside a pixel's span costs MASKED there.
+template <typename T>
+void zncc_row_spans(const T *__restrict cross, const T *__restrict mc, const T *__restrict vc, const T *__restrict mo,
+                    const T *__restrict vo, T inv_area, T eps, int64_t n, int32_t k, T d_k, const T *__restrict lo,
+                    const T *__restrict hi, T *__restrict out, T *__restrict best, int32_t *__restrict arg) {
+  for (int64_t x = 0; x < n; ++x) {
+    const T cov = cross[x] * inv_area - mc[x] * mo[x];
+    const T v = vc[x] * vo[x] + eps;
+    const T zncc = (d_k < lo[x] || d_k > hi[x]) ? static_cast<T>(MASKED) : cov * (T(1) / std::sqrt(v));
+    out[x] = zncc;
+    const bool up = zncc > best[x];
+    best[x] = up ? zncc : best[x];
+    arg[x] = up ? k : arg[x];
+  }
+}
+
+// The tile's spans into ws.lo / ws.hi and the candidates within their union into ws.k_first .. ws.k_last (every
+// candidate without spans, or where no candidate lies in the union: then every cost of the tile is MASKED).
+template <typename T>
+void tile_spans(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int64_t th, int64_t tw, Workspace<T> &ws) {
+  const int64_t k_total = p.n_d * p.n_sub, px = th * tw, stride = padded(px);
+  int64_t first = 0, last = k_total - 1;
+  T lo_all = -INFINITY, hi_all = INFINITY;
+  if (p.span) {
+    lo_all = INFINITY, hi_all = -INFINITY;
+    for (int64_t y = 0; y < th; ++y) {
+      const T *s = p.span + 2 * ((b * p.h + y0 + y) * p.w + x0);
+      for (int64_t x = 0; x < tw; ++x) {
+        const T lo = s[2 * x], hi = s[2 * x + 1];
+        ws.lo.data()[y * tw + x] = lo, ws.hi.data()[y * tw + x] = hi;
+        if (lo <= hi) lo_all = std::min(lo_all, lo), hi_all = std::max(hi_all, hi);
+      }
+    }
+    first = 0, last = k_total - 1;  // candidates descend: the first at most hi_all, the last at least lo_all
+    while (first < k_total && p.cand[first] > hi_all) ++first;
+    while (last >= 0 && p.cand[last] < lo_all) --last;
+    if (first > last) first = 0, last = k_total - 1;
+  }
+  std::fill(ws.lo.data() + px, ws.lo.data() + stride, lo_all);  // padding lanes: the union
+  std::fill(ws.hi.data() + px, ws.hi.data() + stride, hi_all);
+  ws.k_first = first, ws.k_last = last;
+}
+
 // Costs of one tile (rows y0 .. y0 + th - 1, columns x0 .. x0 + tw - 1 of image b) into ws.cost[k][y][x], with the
 // peak and its candidate per pixel.
 template <int W, typename T>
 void tile_costs(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int64_t th, int64_t tw, Workspace<T> &ws) {
-  const int64_t r = p.block / 2, halo = 2 * r, ir_w = p.w + halo, k_total = p.n_d * p.n_sub, px = th * tw;
+  const int64_t r = p.block / 2, halo = 2 * r, ir_w = p.w + halo, px = th * tw;
   const int64_t mo_w = p.ref_w - halo;
   const int64_t stride = padded(px);
+  tile_spans(p, b, y0, x0, th, tw, ws);
   std::fill(ws.best.data(), ws.best.data() + px, -INFINITY);
   std::fill(ws.best.data() + px, ws.best.data() + stride, T(0));  // padding lanes: cost 0, peak 0
-  std::fill(ws.arg.data(), ws.arg.data() + stride, 0);
-  for (int64_t k = 0; k < k_total; ++k) {
+  std::fill(ws.arg.data(), ws.arg.data() + stride, static_cast<int32_t>(ws.k_first));
+  for (int64_t k = ws.k_first; k <= ws.k_last; ++k) {
     const int64_t j = k / p.n_sub, i = k % p.n_sub, s = p.first_col + j;
     for (int64_t yy = 0; yy < th + halo; ++yy) {
       const T *__restrict a = p.irp + (b * (p.h + halo) + y0 + yy) * ir_w + x0;
@@ -264,8 +320,14 @@ void tile_costs(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int64_t 
       const int64_t row = b * p.h + y0 + y, orow = i * p.h + y0 + y;
       const T *mc = p.mc + row * p.w + x0, *vc = p.vc + row * p.w + x0;
       const T *mo = p.mo + orow * mo_w + s + x0, *vo = p.vo + orow * mo_w + s + x0;
-      zncc_row(ws.vsum.data() + y * tw, mc, vc, mo, vo, inv_area, eps, tw, static_cast<int32_t>(k), cost + y * tw,
-               ws.best.data() + y * tw, ws.arg.data() + y * tw);
+      if (p.span) {
+        zncc_row_spans(ws.vsum.data() + y * tw, mc, vc, mo, vo, inv_area, eps, tw, static_cast<int32_t>(k),
+                       p.cand[k], ws.lo.data() + y * tw, ws.hi.data() + y * tw, cost + y * tw, ws.best.data() + y * tw,
+                       ws.arg.data() + y * tw);
+      } else {
+        zncc_row(ws.vsum.data() + y * tw, mc, vc, mo, vo, inv_area, eps, tw, static_cast<int32_t>(k),
+                 cost + y * tw, ws.best.data() + y * tw, ws.arg.data() + y * tw);
+      }
     }
   }
 }
@@ -317,21 +379,20 @@ struct SoftStats {
 // The first candidate and the last (descending disparities d_k = cand[0] - k / n_sub) within [lo, hi] px, one more
 // on each side for rounding, clipped to the candidates.
 template <typename T>
-inline std::pair<int64_t, int64_t> candidate_span(const Problem<T> &p, T lo, T hi) {
+inline std::pair<int64_t, int64_t> candidate_span(const Problem<T> &p, const Workspace<T> &ws, T lo, T hi) {
   const double n_sub = static_cast<double>(p.n_sub), c0 = static_cast<double>(p.cand[0]);
-  const int64_t k_total = p.n_d * p.n_sub;
-  return {std::max<int64_t>(0, static_cast<int64_t>(std::floor((c0 - hi) * n_sub)) - 1),
-          std::min<int64_t>(k_total - 1, static_cast<int64_t>(std::ceil((c0 - lo) * n_sub)) + 1)};
+  return {std::max<int64_t>(ws.k_first, static_cast<int64_t>(std::floor((c0 - hi) * n_sub)) - 1),
+          std::min<int64_t>(ws.k_last, static_cast<int64_t>(std::ceil((c0 - lo) * n_sub)) + 1)};
 }
 
 template <typename T>
 SoftStats<T> soft_stats(const Problem<T> &p, Workspace<T> &ws, int64_t q0, int64_t stride) {
   using V = Vec<T>;
-  const int64_t k_total = p.n_d * p.n_sub;
   const T beta = p.beta, locate_beta = p.locate_beta, gauss = p.gauss, skip = static_cast<T>(SKIP);
   const T *__restrict cand = p.cand;
   const T *cost = ws.cost.data() + q0;
-  SoftStats<T> st{load(ws.best.data() + q0), V{}, V{} + T(1), beta * load(ws.best.data() + q0), 0, k_total - 1};
+  SoftStats<T> st{load(ws.best.data() + q0), V{}, V{} + T(1), beta * load(ws.best.data() + q0), ws.k_first,
+                  ws.k_last};
   V at_arg;  // d of each pixel's best candidate
   for (int64_t l = 0; l < GROUP; ++l) at_arg[l] = cand[ws.arg.data()[q0 + l]];
   st.loc = at_arg;
@@ -339,7 +400,7 @@ SoftStats<T> soft_stats(const Problem<T> &p, Workspace<T> &ws, int64_t q0, int64
   // Locate: the softmax at locate_beta (largest logit locate_beta peak), sums relative to the best candidate's d.
   V s0 = V{} + T(0), s1 = s0;
   const V top_u = locate_beta * st.best;
-  for (int64_t k = 0; k < k_total; ++k) {
+  for (int64_t k = ws.k_first; k <= ws.k_last; ++k) {
     const V logit = locate_beta * load(cost + k * stride) - top_u;
     if (!any_above<T>(logit, -skip)) continue;
     const V wgt = exp_nonpos<T>(logit);
@@ -357,7 +418,7 @@ SoftStats<T> soft_stats(const Problem<T> &p, Workspace<T> &ws, int64_t q0, int64
     lo = std::min(lo, st.loc[l] - a);
     hi = std::max(hi, st.loc[l] + a);
   }
-  auto [t_lo, t_hi] = candidate_span(p, lo, hi);
+  auto [t_lo, t_hi] = candidate_span(p, ws, lo, hi);
   V top = V{} - INFINITY;
   for (int64_t k = t_lo; k <= t_hi; ++k) {
     const V off = cand[k] - st.loc;
@@ -374,7 +435,7 @@ SoftStats<T> soft_stats(const Problem<T> &p, Workspace<T> &ws, int64_t q0, int64
     hi = std::max(hi, st.loc[l] + reach);
     lo = std::min(lo, st.loc[l] - reach);
   }
-  std::tie(st.k_lo, st.k_hi) = candidate_span(p, lo, hi);
+  std::tie(st.k_lo, st.k_hi) = candidate_span(p, ws, lo, hi);
   return st;
 }
 

@@ -65,7 +65,7 @@ inline void store(T *x, Vec<T> v) {
 template <typename T>
 void tile_cost_grads(const Problem<T> &p, int64_t px, BackwardState<T> &st) {
   using V = Vec<T>;
-  const int64_t k_total = p.n_d * p.n_sub, stride = padded(px);
+  const int64_t stride = padded(px);
   const T beta = p.beta, locate_beta = p.locate_beta, gauss = p.gauss, skip = static_cast<T>(SKIP);
   const T *__restrict cand = p.cand;
   Workspace<T> &ws = st.ws;
@@ -99,7 +99,8 @@ void tile_cost_grads(const Problem<T> &p, int64_t px, BackwardState<T> &st) {
     for (int64_t l = 0; l < GROUP; ++l) st.acc->beta += static_cast<double>(g_beta[l]);
     const V coef_w = a * beta / s0;
     const V coef_u = gauss > 0 ? a * (T(2) * gauss) * (s2 / s0 - mean * mean) * locate_beta / sm.su : V{} + T(0);
-    for (int64_t k = 0; k < k_total; ++k) {
+    const T *span_lo = ws.lo.data() + q0, *span_hi = ws.hi.data() + q0;
+    for (int64_t k = ws.k_first; k <= ws.k_last; ++k) {
       const V off = cand[k] - loc;
       V g = V{} + T(0);
       if (k >= k_lo && k <= k_hi) g = coef_w * load(grad + k * stride) * (off - mean);
@@ -107,11 +108,15 @@ void tile_cost_grads(const Problem<T> &p, int64_t px, BackwardState<T> &st) {
         const V logit = locate_beta * load(cost + k * stride) - top_u;
         if (any_above<T>(logit, -skip)) g += coef_u * exp_nonpos<T>(logit) * off;
       }
+      if (p.span)  // a masked cost is a constant: no gradient (its weight is below e^-30, not exactly 0)
+        for (int64_t l = 0; l < GROUP; ++l)
+          if (cand[k] < span_lo[l] || cand[k] > span_hi[l]) g[l] = T(0);
       store(grad + k * stride, g);
       if (any_above<T>(g * g, T(0))) st.active[k] = 1;
     }
     for (int64_t l = 0; l < GROUP && q0 + l < px; ++l) {
       const int64_t k = ws.arg.data()[q0 + l];
+      if (p.span && (cand[k] < span_lo[l] || cand[k] > span_hi[l])) continue;  // every cost masked: a constant peak
       grad[k * stride + l] += st.gp.data()[q0 + l];
       if (st.gp.data()[q0 + l] != T(0)) st.active[k] = 1;
     }
@@ -215,7 +220,7 @@ int backward(Problem<T> p, const Grads<T> &g, T *g_beta, int threads) {
 
 template <typename T>
 int backward_entry(const void *irp, const void *refp, const void *mc, const void *vc, const void *mo, const void *vo,
-                   const void *cand, const void *g_disp, const void *g_peak, void *g_irp, void *g_refp, void *g_mc,
+                   const void *cand, const void *span, const void *g_disp, const void *g_peak, void *g_irp, void *g_refp, void *g_mc,
                    void *g_vc, void *g_mo, void *g_vo, void *g_beta, int64_t batch, int64_t h, int64_t w,
                    int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d, int64_t block, double eps,
                    double inv_area, double beta, double locate_beta, double gauss, int threads) {
@@ -224,6 +229,7 @@ int backward_entry(const void *irp, const void *refp, const void *mc, const void
   Problem<T> p{in(irp), in(refp), in(mc), in(vc), in(mo), in(vo), in(cand), nullptr, nullptr, batch, h, w, n_sub,
                ref_w, first_col, n_d, block, static_cast<T>(eps), static_cast<T>(inv_area), static_cast<T>(beta),
                static_cast<T>(locate_beta), static_cast<T>(gauss)};
+  p.span = static_cast<const T *>(span);
   Grads<T> g{in(g_disp), in(g_peak), out(g_irp), out(g_refp), out(g_mc), out(g_vc), out(g_mo), out(g_vo)};
   return backward(p, g, out(g_beta), threads);
 }
@@ -232,12 +238,13 @@ int backward_entry(const void *irp, const void *refp, const void *mc, const void
 
 #define DDS_BACKWARD(NAME, T)                                                                                        \
   extern "C" int NAME(const void *irp, const void *refp, const void *mc, const void *vc, const void *mo,             \
-                      const void *vo, const void *cand, const void *g_disp, const void *g_peak, void *g_irp,        \
+                      const void *vo, const void *cand, const void *span, const void *g_disp, const void *g_peak,   \
+                      void *g_irp,                                                                                   \
                       void *g_refp, void *g_mc, void *g_vc, void *g_mo, void *g_vo, void *g_beta, int64_t batch,     \
                       int64_t h, int64_t w, int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d,           \
                       int64_t block, double eps, double inv_area, double beta, double locate_beta, double gauss,     \
                       int threads) {                                                                                 \
-    return backward_entry<T>(irp, refp, mc, vc, mo, vo, cand, g_disp, g_peak, g_irp, g_refp, g_mc, g_vc, g_mo, g_vo, \
+    return backward_entry<T>(irp, refp, mc, vc, mo, vo, cand, span, g_disp, g_peak, g_irp, g_refp, g_mc, g_vc, g_mo, g_vo, \
                              g_beta, batch, h, w, n_sub, ref_w, first_col, n_d, block, eps, inv_area, beta,          \
                              locate_beta, gauss, threads);                                                           \
   }
