@@ -3,12 +3,13 @@
 The graph is ``DDSPipeline.after_sensing`` traced (matching -> depth -> post-process, the code the torch path runs).
 Inputs: ``ir`` and ``shadow`` (B, 1, H, W) float32 (shadow decides validity, as in the torch pipeline); ``window`` (2,)
 int64, the (first shift, shifts) searched of the sensor's 0 .. N_d - 1 (``search_window``: the frame's z-buffer range
-with ``matching.zbuffer_range: true``, else (0, N_d); the cost volume's size follows it at run time, so a narrow
-window is faster, as in torch); ``time_s`` (B,) float32 seconds since the capture started (time-dependent extensions
-such as ``temporal_drift``; left out of a graph where nothing reads it); ``depth_clean`` (B, 1, H, W) when the
-post-process is the conv net (A.1 feeds it the noise-free depth). Outputs ``depth`` (B, 1, H, W) float32 metres, 0
-where invalid, ``valid`` (bool), ``disparity`` (px) and ``peak`` (best ZNCC). The n_sub references are baked in as an
-initialiser; the batch is dynamic, H and W are fixed per export.
+with ``matching.zbuffer_range: true``, else (0, N_d); the cost volume's size follows it at run time, so a narrow window
+is faster, as in torch); ``time_s`` (B,) float32 seconds since the capture started (time-dependent extensions such as
+``temporal_drift``; left out of a graph where nothing reads it); ``depth_clean`` (B, 1, H, W) when the post-process is
+the conv net (A.1 feeds it the noise-free depth) or the sensor searches each pixel's own z-buffer span
+(``matching.zbuffer_local_px``; ``OrtMatcher`` feeds zeros when none is given: the whole window everywhere). Outputs
+``depth`` (B, 1, H, W) float32 metres, 0 where invalid, ``valid`` (bool), ``disparity`` (px) and ``peak`` (best ZNCC).
+The n_sub references are baked in as an initialiser; the batch is dynamic, H and W are fixed per export.
 
 Metadata: ``dds.sensor`` (name), ``dds.sensor_hash`` (sha256 of the sensor mapping: a sensor file given beside the
 model must hash the same), ``dds.parameter_hash`` (every parameter too), ``dds.checkpoint`` (the whole checkpoint,

@@ -69,14 +69,19 @@ class OrtMatcher:
 
     def run(self, ir, shadow, depth_clean=None, window=None, time_s=None) -> dict[str, np.ndarray]:
         """Every output of the graph by name, from (B, 1, H, W) arrays or tensors, an optional (first shift, shifts)
-        window (default: the full range) and optional (B,) seconds (default 0). A graph without a window or time input
-        (an older export) searches the full range at t = 0 whatever these say."""
+        window (default: the full range) and optional (B,) seconds (default 0). ``depth_clean`` is needed by the conv
+        post-process; for a sensor's per-pixel search spans it is optional (none: the whole window everywhere). A graph
+        without a window or time input (an older export) searches the full range at t = 0 whatever these say."""
         if window is None and "window" in self.inputs:
             if self.shifts is None:
                 raise ValueError("the exported model has a window input but no dds.shifts metadata; give window")
             window = (0, self.shifts)
         if time_s is None:
             time_s = np.zeros(np.shape(ir)[0], np.float32)
+        if depth_clean is None and "depth_clean" in self.inputs and self.metadata.get("dds.postprocess") != "conv":
+            # Read only for the per-pixel search spans (matching.zbuffer_local_px): without a z-buffer (real IR
+            # images) every pixel searches the whole window, as torch's does without one.
+            depth_clean = np.zeros(np.shape(ir), np.float32)
         if window is not None and self.shifts is not None:
             first, count = (int(v) for v in window)
             if not (0 <= first and 1 <= count and first + count <= self.shifts):

@@ -212,16 +212,14 @@ def run(
     train_peak = peak_rss_mb()
     if train_peak is not None:  # Linux only; the table leaves the row out otherwise
         out["train_peak_rss_mb"] = train_peak
-    no_surface = torch.zeros_like(cap.depth_clean)
     ort_matcher = OrtMatcher(pipe)  # after: the export traces the torch reference's whole volume (gigabytes)
     # StereoBM and the torch stages in turn (their ratios are the headline), then onnxruntime's (seconds each).
     stages = {"stereobm_ms": lambda: bm.compute(left, right), "matcher_torch_ms": torch_match, "capture_ms": capture,
               "frame_ms": frame_torch, "frame_zbuffer_ms": frame_zbuffer}  # fmt: skip
     out |= interleaved_medians_ms(stages, max(repeats, 5))
     out |= {
-        # The full search, as matcher_torch_ms's: a z-buffer of misses (a graph with zbuffer_local_px reads one)
-        # leaves every pixel every disparity.
-        "matcher_onnxruntime_ms": median_ms(lambda: ort_matcher(cap.ir, cap.shadow, no_surface), repeats),
+        # The full search, as matcher_torch_ms's (no z-buffer given: no per-pixel spans either).
+        "matcher_onnxruntime_ms": median_ms(lambda: ort_matcher(cap.ir, cap.shadow), repeats),
     }
     # The same graph (its window is an input) searching only the frame's z-buffer range, beside the full search.
     out |= interleaved_medians_ms(

@@ -135,6 +135,12 @@ def test_exported_model_checks_carries_metadata_and_takes_any_batch(kinect):
     m = OrtMatcher(model.SerializeToString())
     one = m(cap.ir, cap.shadow, cap.depth_clean)
     two = m(*(torch.cat([t, t]) for t in (cap.ir, cap.shadow, cap.depth_clean)))
+    # Without a z-buffer (real IR images) every pixel searches the whole window, as torch does without one.
+    with torch.no_grad():
+        torch_full = pipe.match_with(pipe.references(pipe.capture), cap.ir, cap.shadow)[0]
+    full = m(cap.ir, cap.shadow)
+    assert np.array_equal(full, m(cap.ir, cap.shadow, torch.zeros_like(cap.depth_clean)))
+    assert ((full > 0) == (torch_full.numpy() > 0)).mean() > 0.999 and not np.array_equal(full, one)
     assert two.shape == (2, 1, pipe.cfg.height_px, pipe.cfg.width_px)
     # Each image of a batch gets its own result (onnxruntime's batched kernels may differ in the last float bit).
     for k in range(2):
