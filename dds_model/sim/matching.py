@@ -262,6 +262,16 @@ def prepare_refs(refs: torch.Tensor, dtype: torch.dtype, block: int):
     return refs_p, mo, vo
 
 
+def check_span(span, ir) -> None:
+    """Raise ShapeError unless ``span`` is None or a (B, 1, H, W, 2) floating tensor for ``ir`` (B, 1, H, W)."""
+    if span is None:
+        return
+    want = (*ir.shape, 2)
+    if not isinstance(span, torch.Tensor) or tuple(span.shape) != want or not span.is_floating_point():
+        got = tuple(span.shape) if isinstance(span, torch.Tensor) else type(span).__name__
+        raise ShapeError(f"span: expected a floating tensor of shape {want} (lo, hi px per pixel), got {got}")
+
+
 def check_match_inputs(ir, refs, n_d: int, block: int, first_shift: int = 0) -> None:
     """Raise ShapeError unless soft_block_match can take these inputs (see its Args)."""
     check_image("ir", ir)
@@ -374,6 +384,7 @@ def soft_block_match(
         ShapeError: on bad shapes.
     """
     prep = prepare_match(ir, refs, d_min, n_d, block, first_shift)
+    check_span(span, ir)
     ir_p, refs_p, mc, vc, first_col, cand = prep.ir_p, prep.refs_p, prep.mc, prep.vc, prep.first_col, prep.cand
     if search is not None:  # first_shift = 0 above: first_col is the full range's; move it to the window's
         n_full, n_sub = n_d, int(refs.shape[0])

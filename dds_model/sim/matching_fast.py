@@ -41,6 +41,7 @@ from dds_model.sim.matching import (
     MatchResult,
     candidates,
     check_match_inputs,
+    check_span,
     finish_match,
     prepare_match,
     prepare_refs,
@@ -304,6 +305,7 @@ def fast_soft_block_match(
         FastMatcherUnavailable: if the kernel cannot be built.
     """
     check_match_inputs(ir, refs, n_d, block, first_shift)
+    check_span(span, ir)
     dtype = ir.dtype
     if dtype not in kernel_abi.DTYPE_SUFFIX:
         raise ShapeError(f"ir: the fast matcher takes float32 or float64, got {dtype}")

@@ -183,6 +183,12 @@ def test_bad_input_raises_shape_error():
         fast_soft_block_match(ir.half(), refs, 3, 4, 3, 10.0)
     with pytest.raises(ShapeError, match="n_d >= 1"):
         fast_soft_block_match(ir, refs, 3, 0, 3, 10.0)
+    # A span of the wrong shape would read past its end in the kernel: refused, by both matchers alike.
+    span = torch.zeros((*ir.shape, 2), dtype=ir.dtype)
+    for bad in (span[..., :1], span[:, :, :-1], span.long(), span[0]):
+        for matcher in (fast_soft_block_match, soft_block_match):
+            with pytest.raises(ShapeError, match="span: expected a floating tensor of shape"):
+                matcher(ir, refs, 3, 4, 3, 10.0, span=bad)
 
 
 def match_grads(fn, ir, refs, beta, upstream, **kw):
