@@ -57,31 +57,7 @@ class SoftBlockMatcher(nn.Module):
             return soft_block_match(ir, refs, self.d_min, self.n_d, self.block, self.beta, self.min_zncc, self.eps,
                                     self.band_rows, 0, self.window_px, search=window, span=span)  # fmt: skip
         first, n = window if window is not None else (0, self.n_d)
+        head = (ir, refs, self.d_min, n, self.block, self.beta, self.min_zncc, self.eps)
         if isinstance(ir, torch.Tensor) and isinstance(refs, torch.Tensor) and self.uses_fast_path(ir, refs):
-            return fast_soft_block_match(
-                ir,
-                refs,
-                self.d_min,
-                n,
-                self.block,
-                self.beta,
-                self.min_zncc,
-                self.eps,
-                first,
-                self.window_px,
-                span=span,
-            )
-        return soft_block_match(
-            ir,
-            refs,
-            self.d_min,
-            n,
-            self.block,
-            self.beta,
-            self.min_zncc,
-            self.eps,
-            self.band_rows,
-            first,
-            self.window_px,
-            span=span,
-        )
+            return fast_soft_block_match(*head, first, self.window_px, span=span)
+        return soft_block_match(*head, self.band_rows, first, self.window_px, span=span)
