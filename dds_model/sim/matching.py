@@ -201,19 +201,34 @@ def candidate_spans(depth_clean: torch.Tensor, focal_baseline: float, block: int
     d = focal_baseline / torch.where(surface, z, torch.ones_like(z))
     far = torch.full_like(d, 1e30)
     h, w = int(z.shape[-2]), int(z.shape[-1])
-    # The largest d and the largest -d over each block, along rows then down columns, by shifted maxima (exact; on
-    # CPU x10 faster than max_pool2d, which took 17 ms at 640 x 480).
+    # The largest d and the largest -d over each block, along rows then down columns (exact; on CPU x10 faster than
+    # max_pool2d, which took 17 ms at 640 x 480).
     m = torch.cat((torch.where(surface, d, -far), torch.where(surface, -d, -far)), dim=1)
     for dim, size in ((-1, w), (-2, h)):
         padded = F.pad(m, (block // 2,) * 2 if dim == -1 else (0, 0, block // 2, block // 2), value=-1e30)
-        m = padded.narrow(dim, 0, size)
-        for i in range(1, block):
-            m = torch.maximum(m, padded.narrow(dim, i, size))
+        m = _window_max(padded, dim, size, block)
     hi, lo = m[:, :1], -m[:, 1:]
     seen = hi > -1e29
     hi = torch.where(seen, hi + margin_px, far)
     lo = torch.where(seen, lo - margin_px, -far)
     return torch.stack((lo, hi), dim=-1)
+
+
+def _window_max(x: torch.Tensor, dim: int, size: int, width: int) -> torch.Tensor:
+    """out[i] = max(x[i], .., x[i + width - 1]) along ``dim`` for i < size, by doubling: the maxima of runs of 1, 2,
+    4, .. entries, the runs of width's set bits combined (block 9: 4 passes instead of 8)."""
+    out, runs, run, offset, rem = None, x, 1, 0, width
+    while True:
+        if rem & 1:
+            piece = runs.narrow(dim, offset, size)
+            out = piece if out is None else torch.maximum(out, piece)
+            offset += run
+        rem >>= 1
+        if not rem:
+            return out
+        n = runs.shape[dim] - run
+        runs = torch.maximum(runs.narrow(dim, 0, n), runs.narrow(dim, run, n))
+        run *= 2
 
 
 def _masked(cost: torch.Tensor, cand: torch.Tensor, span: torch.Tensor | None) -> torch.Tensor:

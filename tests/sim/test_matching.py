@@ -155,3 +155,14 @@ def test_candidate_spans_are_each_blocks_z_buffer_range():
                 assert (lo, hi) == (d.min().item() - margin, d.max().item() + margin), (y, x)
     assert span[0, 0, 2, 2].tolist() == [20.0 - margin, 20.0 + margin]  # the wall alone
     assert span[0, 0, 8, 7].tolist() == [20.0 - margin, 40.0 + margin]  # the box's edge: both surfaces
+
+
+@pytest.mark.parametrize("width", [1, 2, 3, 5, 8, 9, 11, 15])
+def test_window_max_by_doubling_is_the_running_max(width):
+    from dds_model.sim.matching import _window_max
+
+    x = torch.randn(2, 3, 40, generator=torch.Generator().manual_seed(width))
+    size = 40 - width + 1
+    want = torch.stack([x[..., i : i + width].amax(-1) for i in range(size)], dim=-1)
+    assert torch.equal(_window_max(x, -1, size, width), want)
+    assert torch.equal(_window_max(x.transpose(-1, -2), -2, size, width), want.transpose(-1, -2))
