@@ -188,6 +188,8 @@ def _softmax_mean(logits: torch.Tensor, c: torch.Tensor, top=None) -> torch.Tens
 # peak, and it weighs < e^-30 of the peak in the softmaxes at beta >= 15 (the kernels skip it; here it is e^-60 or
 # less). Shared with the kernels (csrc/soft_match.h, MASKED).
 MASKED_COST = -3.0
+# A span's end where a block sees no surface (every disparity), and the disparity a miss stands for in the maxima.
+UNBOUNDED_PX = 1e30
 
 
 def candidate_spans(depth_clean: torch.Tensor, focal_baseline: float, block: int, margin_px: float) -> torch.Tensor:
@@ -199,16 +201,16 @@ def candidate_spans(depth_clean: torch.Tensor, focal_baseline: float, block: int
     z = depth_clean.detach()
     surface = z > 0
     d = focal_baseline / torch.where(surface, z, torch.ones_like(z))
-    far = torch.full_like(d, 1e30)
+    far = torch.full_like(d, UNBOUNDED_PX)
     h, w = int(z.shape[-2]), int(z.shape[-1])
     # The largest d and the largest -d over each block, along rows then down columns (exact; on CPU x10 faster than
     # max_pool2d, which took 17 ms at 640 x 480).
     m = torch.cat((torch.where(surface, d, -far), torch.where(surface, -d, -far)), dim=1)
     for dim, size in ((-1, w), (-2, h)):
-        padded = F.pad(m, (block // 2,) * 2 if dim == -1 else (0, 0, block // 2, block // 2), value=-1e30)
+        padded = F.pad(m, (block // 2,) * 2 if dim == -1 else (0, 0, block // 2, block // 2), value=-UNBOUNDED_PX)
         m = _window_max(padded, dim, size, block)
     hi, lo = m[:, :1], -m[:, 1:]
-    seen = hi > -1e29
+    seen = hi > 0  # a surface's disparity f b / z is positive; a block of misses keeps -UNBOUNDED_PX
     hi = torch.where(seen, hi + margin_px, far)
     lo = torch.where(seen, lo - margin_px, -far)
     return torch.stack((lo, hi), dim=-1)

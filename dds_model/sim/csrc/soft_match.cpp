@@ -64,9 +64,9 @@ void run(const Problem<T> &p, int threads) {
 // W + 2r), mc and vc (B, H, W) as given.
 template <typename T>
 int entry(const void *ir, const void *irp, const void *mc, const void *vc, const void *refp, const void *mo,
-          const void *vo, const void *cand, const void *span, void *disp, void *peak, int64_t batch, int64_t h, int64_t w,
-          int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d, int64_t block, double eps, double inv_area,
-          double beta, double locate_beta, double gauss, int threads) {
+          const void *vo, const void *cand, const void *span, void *disp, void *peak, int64_t batch, int64_t h,
+          int64_t w, int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d, int64_t block, double eps,
+          double inv_area, double beta, double locate_beta, double gauss, int threads) {
   auto in = [](const void *x) { return static_cast<const T *>(x); };
   Problem<T> p{in(irp), in(refp), in(mc), in(vc), in(mo), in(vo), in(cand), static_cast<T *>(disp),
                static_cast<T *>(peak), batch, h, w, n_sub, ref_w, first_col, n_d, block, static_cast<T>(eps),
@@ -86,22 +86,21 @@ int entry(const void *ir, const void *irp, const void *mc, const void *vc, const
 
 }  // namespace
 
-#define DDS_ENTRY(NAME, T)                                                                                          \
-  extern "C" int NAME(const void *ir, const void *refp, const void *mo, const void *vo, const void *cand,             \
-                      const void *span, void *disp,                                                                    \
-                      void *peak, int64_t batch, int64_t h, int64_t w, int64_t n_sub, int64_t ref_w,                   \
-                      int64_t first_col, int64_t n_d, int64_t block, double eps, double inv_area, double beta,         \
-                      double locate_beta, double gauss, int threads) {                                                 \
-    return entry<T>(ir, nullptr, nullptr, nullptr, refp, mo, vo, cand, span, disp, peak, batch, h, w, n_sub, ref_w,          \
+#define DDS_ENTRY(NAME, T)                                                                                             \
+  extern "C" int NAME(const void *ir, const void *refp, const void *mo, const void *vo, const void *cand,              \
+                      const void *span, void *disp, void *peak, int64_t batch, int64_t h, int64_t w, int64_t n_sub,    \
+                      int64_t ref_w, int64_t first_col, int64_t n_d, int64_t block, double eps, double inv_area,       \
+                      double beta, double locate_beta, double gauss, int threads) {                                    \
+    return entry<T>(ir, nullptr, nullptr, nullptr, refp, mo, vo, cand, span, disp, peak, batch, h, w, n_sub, ref_w,    \
                     first_col, n_d, block, eps, inv_area, beta, locate_beta, gauss, threads);                          \
   }                                                                                                                    \
   extern "C" int NAME##_prepared(const void *irp, const void *mc, const void *vc, const void *refp, const void *mo,    \
-                                 const void *vo, const void *cand, const void *span, void *disp, void *peak, int64_t batch, int64_t h,   \
-                                 int64_t w, int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d,              \
-                                 int64_t block, double eps, double inv_area, double beta, double locate_beta,          \
-                                 double gauss, int threads) {                                                          \
-    return entry<T>(nullptr, irp, mc, vc, refp, mo, vo, cand, span, disp, peak, batch, h, w, n_sub, ref_w, first_col, n_d,   \
-                    block, eps, inv_area, beta, locate_beta, gauss, threads);                                          \
+                                 const void *vo, const void *cand, const void *span, void *disp, void *peak,           \
+                                 int64_t batch, int64_t h, int64_t w, int64_t n_sub, int64_t ref_w,                    \
+                                 int64_t first_col, int64_t n_d, int64_t block, double eps, double inv_area,           \
+                                 double beta, double locate_beta, double gauss, int threads) {                         \
+    return entry<T>(nullptr, irp, mc, vc, refp, mo, vo, cand, span, disp, peak, batch, h, w, n_sub, ref_w, first_col,  \
+                    n_d, block, eps, inv_area, beta, locate_beta, gauss, threads);                                     \
   }
 
 DDS_ENTRY(dds_soft_match_f32, float)

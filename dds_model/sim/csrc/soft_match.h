@@ -124,6 +124,12 @@ struct Problem {
 // The cost of a candidate outside a pixel's span (ZNCC lies in [-1, 1]).
 constexpr double MASKED = -3.0;
 
+// Whether disparity d lies outside the span [lo, hi].
+template <typename T>
+inline bool outside_span(T d, T lo, T hi) {
+  return d < lo || d > hi;
+}
+
 // out[i] = sum of in[i * stride .. (i + block - 1) * stride] (each "entry" a run of len values), i < count, by the
 // reference's binary doubling: the same partial sums added in the same order (window_sum in matching.py).
 template <typename T>
@@ -257,7 +263,7 @@ void zncc_row_spans(const T *__restrict cross, const T *__restrict mc, const T *
   for (int64_t x = 0; x < n; ++x) {
     const T cov = cross[x] * inv_area - mc[x] * mo[x];
     const T v = vc[x] * vo[x] + eps;
-    const T zncc = (d_k < lo[x] || d_k > hi[x]) ? static_cast<T>(MASKED) : cov * (T(1) / std::sqrt(v));
+    const T zncc = outside_span(d_k, lo[x], hi[x]) ? static_cast<T>(MASKED) : cov * (T(1) / std::sqrt(v));
     out[x] = zncc;
     const bool up = zncc > best[x];
     best[x] = up ? zncc : best[x];
@@ -282,7 +288,7 @@ void tile_spans(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int64_t 
         if (lo <= hi) lo_all = std::min(lo_all, lo), hi_all = std::max(hi_all, hi);
       }
     }
-    first = 0, last = k_total - 1;  // candidates descend: the first at most hi_all, the last at least lo_all
+    // Candidates descend: the first at most hi_all, the last at least lo_all.
     while (first < k_total && p.cand[first] > hi_all) ++first;
     while (last >= 0 && p.cand[last] < lo_all) --last;
     if (first > last) first = 0, last = k_total - 1;

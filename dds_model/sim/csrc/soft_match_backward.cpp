@@ -110,13 +110,13 @@ void tile_cost_grads(const Problem<T> &p, int64_t px, BackwardState<T> &st) {
       }
       if (p.span)  // a masked cost is a constant: no gradient (its weight is below e^-30, not exactly 0)
         for (int64_t l = 0; l < GROUP; ++l)
-          if (cand[k] < span_lo[l] || cand[k] > span_hi[l]) g[l] = T(0);
+          if (outside_span(cand[k], span_lo[l], span_hi[l])) g[l] = T(0);
       store(grad + k * stride, g);
       if (any_above<T>(g * g, T(0))) st.active[k] = 1;
     }
     for (int64_t l = 0; l < GROUP && q0 + l < px; ++l) {
       const int64_t k = ws.arg.data()[q0 + l];
-      if (p.span && (cand[k] < span_lo[l] || cand[k] > span_hi[l])) continue;  // every cost masked: a constant peak
+      if (p.span && outside_span(cand[k], span_lo[l], span_hi[l])) continue;  // every cost masked: a constant peak
       grad[k * stride + l] += st.gp.data()[q0 + l];
       if (st.gp.data()[q0 + l] != T(0)) st.active[k] = 1;
     }
@@ -220,10 +220,10 @@ int backward(Problem<T> p, const Grads<T> &g, T *g_beta, int threads) {
 
 template <typename T>
 int backward_entry(const void *irp, const void *refp, const void *mc, const void *vc, const void *mo, const void *vo,
-                   const void *cand, const void *span, const void *g_disp, const void *g_peak, void *g_irp, void *g_refp, void *g_mc,
-                   void *g_vc, void *g_mo, void *g_vo, void *g_beta, int64_t batch, int64_t h, int64_t w,
-                   int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d, int64_t block, double eps,
-                   double inv_area, double beta, double locate_beta, double gauss, int threads) {
+                   const void *cand, const void *span, const void *g_disp, const void *g_peak, void *g_irp,
+                   void *g_refp, void *g_mc, void *g_vc, void *g_mo, void *g_vo, void *g_beta, int64_t batch,
+                   int64_t h, int64_t w, int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d, int64_t block,
+                   double eps, double inv_area, double beta, double locate_beta, double gauss, int threads) {
   auto in = [](const void *x) { return static_cast<const T *>(x); };
   auto out = [](void *x) { return static_cast<T *>(x); };
   Problem<T> p{in(irp), in(refp), in(mc), in(vc), in(mo), in(vo), in(cand), nullptr, nullptr, batch, h, w, n_sub,
@@ -236,17 +236,16 @@ int backward_entry(const void *irp, const void *refp, const void *mc, const void
 
 }  // namespace
 
-#define DDS_BACKWARD(NAME, T)                                                                                        \
-  extern "C" int NAME(const void *irp, const void *refp, const void *mc, const void *vc, const void *mo,             \
-                      const void *vo, const void *cand, const void *span, const void *g_disp, const void *g_peak,   \
-                      void *g_irp,                                                                                   \
-                      void *g_refp, void *g_mc, void *g_vc, void *g_mo, void *g_vo, void *g_beta, int64_t batch,     \
-                      int64_t h, int64_t w, int64_t n_sub, int64_t ref_w, int64_t first_col, int64_t n_d,           \
-                      int64_t block, double eps, double inv_area, double beta, double locate_beta, double gauss,     \
-                      int threads) {                                                                                 \
-    return backward_entry<T>(irp, refp, mc, vc, mo, vo, cand, span, g_disp, g_peak, g_irp, g_refp, g_mc, g_vc, g_mo, g_vo, \
-                             g_beta, batch, h, w, n_sub, ref_w, first_col, n_d, block, eps, inv_area, beta,          \
-                             locate_beta, gauss, threads);                                                           \
+#define DDS_BACKWARD(NAME, T)                                                                                          \
+  extern "C" int NAME(const void *irp, const void *refp, const void *mc, const void *vc, const void *mo,               \
+                      const void *vo, const void *cand, const void *span, const void *g_disp, const void *g_peak,      \
+                      void *g_irp, void *g_refp, void *g_mc, void *g_vc, void *g_mo, void *g_vo, void *g_beta,         \
+                      int64_t batch, int64_t h, int64_t w, int64_t n_sub, int64_t ref_w, int64_t first_col,            \
+                      int64_t n_d, int64_t block, double eps, double inv_area, double beta, double locate_beta,        \
+                      double gauss, int threads) {                                                                     \
+    return backward_entry<T>(irp, refp, mc, vc, mo, vo, cand, span, g_disp, g_peak, g_irp, g_refp, g_mc, g_vc, g_mo,   \
+                             g_vo, g_beta, batch, h, w, n_sub, ref_w, first_col, n_d, block, eps, inv_area, beta,      \
+                             locate_beta, gauss, threads);                                                             \
   }
 
 DDS_BACKWARD(dds_soft_match_backward_f32, float)
