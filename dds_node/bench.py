@@ -111,6 +111,7 @@ def node_loop_fps(
         return out
 
     setattr(renderer, "finish" if overlap else "render", timed)
+    node.freeze_setup_heap()  # as run_node does before its loop
     c0 = time.process_time()
     node.run_frames(cfg, Schedule(cfg.trajectory, cfg.fps), renderer, _Discard(), threading.Event(),
                     capture_threads=capture_threads)  # fmt: skip

@@ -8,6 +8,7 @@ MCAP file gets its summary and index).
 
 from __future__ import annotations
 
+import gc
 import signal
 import sys
 import threading
@@ -154,6 +155,14 @@ def _describe(cfg: LaunchConfig) -> str:
             + ", ".join(parts))  # fmt: skip
 
 
+def freeze_setup_heap() -> None:
+    """Move what the set-up made (torch, Mitsuba, the scene, the sinks: ~260k objects) out of the cyclic garbage
+    collector's reach (``gc.freeze``): a full collection walked them all, a pause of ~150 ms (a late frame) every
+    few hundred frames, and the younger collections 1 .. 2 ms a frame."""
+    gc.collect()
+    gc.freeze()
+
+
 def run_frames(
     cfg: LaunchConfig,
     schedule: Schedule,
@@ -259,6 +268,7 @@ def run_node(launch_path: str) -> int:
                 for topic, typename, qos in topics(cfg):
                     sink.add_topic(topic, typename, qos)
             log(_describe(cfg))
+            freeze_setup_heap()
             frames, seconds, late = run_frames(cfg, schedule, renderer, publisher, stop)
         finally:
             close_all(sinks)

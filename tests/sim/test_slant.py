@@ -83,14 +83,15 @@ def test_the_kernel_is_the_torch_path(steep_wall):
     assert not torch.equal(d_fast, first.disparity)  # the pass did something
 
 
-def test_the_plane_kernel_is_the_torch_plane():
+@pytest.mark.parametrize("h, w, window", [(50, 60, 15), (150, 77, 7)])  # one band of rows; three bands, 7 px
+def test_the_plane_kernel_is_the_torch_plane(h, w, window):
     torch.manual_seed(0)
-    x = torch.arange(60, dtype=torch.float64)
-    d = (30.0 + 0.07 * x + 0.3 * torch.rand(2, 1, 50, 60, dtype=torch.float64)).requires_grad_(True)
-    valid = torch.rand(2, 1, 50, 60) > 0.3
+    x = torch.arange(w, dtype=torch.float64)
+    d = (30.0 + 0.07 * x + 0.3 * torch.rand(2, 1, h, w, dtype=torch.float64)).requires_grad_(True)
+    valid = torch.rand(2, 1, h, w) > 0.3
     for centre, lag in ((True, 1), (True, 5), (False, 1)):
-        ref = local_plane(d, valid, 15, centre, lag)
-        got = fast_local_plane(d.detach(), valid, 15, centre, lag)
+        ref = local_plane(d, valid, window, centre, lag)
+        got = fast_local_plane(d.detach(), valid, window, centre, lag)
         for a, b in zip(ref, got, strict=True):
             if a is not None:
                 assert torch.allclose(a.detach(), b, atol=1e-10), (centre, lag)

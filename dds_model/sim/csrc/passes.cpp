@@ -30,6 +30,9 @@ namespace {
 constexpr int64_t MAX_CAND = 33;
 // Rows whose running sums window_means advances together.
 constexpr int64_t ROWS = 8;
+// Window sums local_plane adds side by side along a row (a vector of doubles on AVX-512, two on AVX2).
+constexpr int64_t SUM_LANES = 8;
+typedef double SumVec __attribute__((vector_size(SUM_LANES * sizeof(double))));
 
 // body(id, i) for i = 0 .. n - 1 on up to `threads` threads of the pool (dds::on_threads), in chunks of `chunk`; id:
 // the thread's, 0 .. used - 1. Returns `used`.
@@ -232,11 +235,32 @@ int window_means(const void *x_v, void *out_v, int64_t n, int64_t h, int64_t w, 
   return 0;
 }
 
+// One output row of local_plane from its window means q (nc rows of w): g_x, g_y, d_c (with `centre`), filled and
+// spread. The restrict parameters let the compiler vectorise it.
+template <typename T>
+void plane_row(const T *__restrict q, T *__restrict gx, T *__restrict gy, T *__restrict dc, T *__restrict filled,
+               T *__restrict spread, int64_t w, T one, T i, T cj, int centre) {
+  for (int64_t x = 0; x < w; ++x) {
+    const T nx = std::max(q[w + x], one), ny = std::max(q[2 * w + x], one);
+    const T sx = q[3 * w + x] / nx, sy = q[4 * w + x] / ny;
+    gx[x] = sx, gy[x] = sy, filled[x] = q[x];
+    spread[x] = std::max(q[5 * w + x] / nx - sx * sx, q[6 * w + x] / ny - sy * sy);
+  }
+  if (centre)
+    for (int64_t x = 0; x < w; ++x) {
+      const T n = std::max(q[x], one);
+      const T j = static_cast<T>(x) - cj;
+      dc[x] = q[7 * w + x] / n + gx[x] * (j - q[8 * w + x] / n) + gy[x] * (i - q[9 * w + x] / n);
+    }
+}
+
 // slope.local_plane's planes of (B, H, W) disparities d and validity m: out = (g_x, g_y, d_c, filled, spread), each
 // (B, H, W) (d_c left as it is without `centre`). The channels (m, the x / y neighbour pairs and differences lag
 // apart, their squares, and with `centre` d, m j, m i, indices from the image's centre) are window-summed as they are
-// made, a band of rows per task: each row's channels summed along x (from prefix sums in double) go into a ring of
-// the window's rows and into running column sums, so nothing of the channels' size is written to memory.
+// made, a band of rows per task: each row's channels go into a ring of the window's rows (as T) and their change into
+// running column sums (double, padded by r zeros on both sides); each output row's window sums are then the sums of
+// `size` neighbouring column sums, added one offset at a time across the row (vector adds, no serial chain). Nothing
+// of the channels' size is written to memory.
 template <typename T>
 int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, int64_t h, int64_t w, int64_t size,
                 int64_t lag, int centre, int threads) {
@@ -245,6 +269,7 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
   const auto *valid = static_cast<const uint8_t *>(m_v);
   auto *out = static_cast<T *>(out_v);
   const int64_t hw = h * w, nc = centre ? 10 : 7, r = size / 2, band = 64, bands = (h + band - 1) / band;
+  const int64_t wp = w + 2 * r;  // a padded column-sum row
   const T ci = static_cast<T>(h - 1) / T(2), cj = static_cast<T>(w - 1) / T(2);
   const T one = T(1) / static_cast<T>(size * size);  // a window's mean of a count of one
   const double norm = 1.0 / static_cast<double>(size * size);
@@ -252,12 +277,10 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
     const int64_t b = task / bands, y0 = (task % bands) * band, y1 = std::min(h, y0 + band);
     const T *d = disp + b * hw;
     const uint8_t *m = valid + b * hw;
-    std::vector<T> ch(nc * w);
-    std::vector<double> ring(size * nc * w), col(nc * w, 0.0);
+    std::vector<T> ch(nc * w), ring(size * nc * w, T(0)), means(nc * w);
+    std::vector<double> col(nc * wp, 0.0);
     std::vector<T> mrow(3 * w), drow(3 * w);  // rows y - lag, y, y + lag: validity as 0 / 1, d where valid
-    std::vector<double> prefix(nc * (w + 1), 0.0);  // per channel: prefix[x] = sum of the row's first x entries
-    std::vector<T> means(nc * w);
-    auto add_row = [&](int64_t y) {  // row y's channels, summed along x, into the ring and the column sums
+    auto make_row = [&](int64_t y) {  // row y's channels into ch
       for (int64_t k = 0; k < 3; ++k) {
         const int64_t yy = y + (k - 1) * lag;
         T *mr = mrow.data() + k * w, *dr = drow.data() + k * w;
@@ -298,45 +321,47 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
         for (int64_t x = 0; x < w; ++x)
           c[7 * w + x] = dc0[x], c[8 * w + x] = mc[x] * (static_cast<T>(x) - cj), c[9 * w + x] = mc[x] * i;
       }
-      // Window sums along x from prefix sums in double (the channels' sums side by side: independent chains).
-      double acc[10] = {};
-      for (int64_t x = 0; x < w; ++x)
-        for (int64_t k = 0; k < nc; ++k) prefix[k * (w + 1) + x + 1] = acc[k] += c[k * w + x];
-      double *slot = ring.data() + (y % size) * nc * w;
+    };
+    // Row yy enters the column sums (zeros outside the image) and row yy - size, in the same ring slot, leaves.
+    auto enter = [&](int64_t yy) {
+      T *slot = ring.data() + (((yy % size) + size) % size) * nc * w;
+      const bool inside = yy >= 0 && yy < h;
+      if (inside) make_row(yy);
       for (int64_t k = 0; k < nc; ++k) {
-        const double *pk = prefix.data() + k * (w + 1);
-        double *dst = slot + k * w;
-        for (int64_t x = 0; x < w; ++x) dst[x] = pk[std::min(x + r + 1, w)] - pk[std::max<int64_t>(x - r, 0)];
+        double *__restrict cs = col.data() + k * wp + r;
+        T *__restrict old = slot + k * w;
+        const T *__restrict now = ch.data() + k * w;
+        if (inside)
+          for (int64_t x = 0; x < w; ++x) cs[x] += static_cast<double>(now[x]) - static_cast<double>(old[x]), old[x] = now[x];
+        else
+          for (int64_t x = 0; x < w; ++x) cs[x] -= static_cast<double>(old[x]), old[x] = T(0);
       }
-      for (int64_t i = 0; i < nc * w; ++i) col[i] += slot[i];
     };
-    auto drop_row = [&](int64_t y) {
-      const double *slot = ring.data() + (y % size) * nc * w;
-      for (int64_t i = 0; i < nc * w; ++i) col[i] -= slot[i];
-    };
-    for (int64_t y = std::max<int64_t>(0, y0 - r); y < std::min(h, y0 + r); ++y) add_row(y);
-    for (int64_t y = y0; y < y1; ++y) {
-      if (y - r - 1 >= 0) drop_row(y - r - 1);
-      if (y + r < h) add_row(y + r);
-      const int64_t r0 = y * w;
-      T *gx = out + b * hw + r0, *gy = out + (batch + b) * hw + r0, *dc = out + (2 * batch + b) * hw + r0;
-      T *filled = out + (3 * batch + b) * hw + r0, *spread = out + (4 * batch + b) * hw + r0;
-      const T i = static_cast<T>(y) - ci;
-      for (int64_t k = 0; k < nc; ++k)  // this row's window means, as T (the arithmetic below then vectorises)
-        for (int64_t x = 0; x < w; ++x) means[k * w + x] = static_cast<T>(col[k * w + x] * norm);
-      const T *q = means.data();
-      for (int64_t x = 0; x < w; ++x) {
-        const T nx = std::max(q[w + x], one), ny = std::max(q[2 * w + x], one);
-        const T sx = q[3 * w + x] / nx, sy = q[4 * w + x] / ny;
-        gx[x] = sx, gy[x] = sy, filled[x] = q[x];
-        spread[x] = std::max(q[5 * w + x] / nx - sx * sx, q[6 * w + x] / ny - sy * sy);
-      }
-      if (centre)
-        for (int64_t x = 0; x < w; ++x) {
-          const T n = std::max(q[x], one);
-          const T j = static_cast<T>(x) - cj;
-          dc[x] = q[7 * w + x] / n + gx[x] * (j - q[8 * w + x] / n) + gy[x] * (i - q[9 * w + x] / n);
+    for (int64_t yy = y0 - r; yy < y1 + r; ++yy) {
+      enter(yy);
+      const int64_t y = yy - r;
+      if (y < y0) continue;
+      for (int64_t k = 0; k < nc; ++k) {  // this row's window means, as T (the arithmetic below then vectorises)
+        const double *__restrict cs = col.data() + k * wp;
+        T *__restrict q = means.data() + k * w;
+        int64_t x = 0;
+        for (; x + 4 * SUM_LANES <= w; x += 4 * SUM_LANES) {  // 4 x SUM_LANES sums side by side, in registers
+          SumVec acc[4] = {}, v;
+          for (int64_t j = 0; j < size; ++j)
+            for (int u = 0; u < 4; ++u) std::memcpy(&v, cs + x + u * SUM_LANES + j, sizeof v), acc[u] += v;
+          for (int u = 0; u < 4; ++u)
+            for (int64_t l = 0; l < SUM_LANES; ++l) q[x + u * SUM_LANES + l] = static_cast<T>(acc[u][l] * norm);
         }
+        for (; x < w; ++x) {
+          double acc = 0.0;
+          for (int64_t j = 0; j < size; ++j) acc += cs[x + j];
+          q[x] = static_cast<T>(acc * norm);
+        }
+      }
+      const int64_t r0 = y * w;
+      plane_row(means.data(), out + b * hw + r0, out + (batch + b) * hw + r0, out + (2 * batch + b) * hw + r0,
+                out + (3 * batch + b) * hw + r0, out + (4 * batch + b) * hw + r0, w, one, static_cast<T>(y) - ci, cj,
+                centre);
     }
   });
   return 0;
