@@ -132,5 +132,5 @@ class OrtSimulator(Simulator):
         super().__init__(sensor, scene, seed, pipeline)
         self.matcher = OrtMatcher(self.pipeline if model is None else model, threads)
 
-    def run_stages(self, cap, time_s):
-        return self.pipeline.run(cap, time_s, self.generator, self.matcher.after_sensing)
+    def run_stages(self, cap, time_s, sensed=None):
+        return self.pipeline.run(cap, time_s, self.generator, self.matcher.after_sensing, sensed)

@@ -19,7 +19,7 @@ from dds_model.base.progress import progress
 from dds_model.config import SceneConfig, SensorConfig
 from dds_model.data.io import CaptureWriter, color_preview_image, preview_image, preview_range
 from dds_model.sim.color import ColorCamera, register_depth
-from dds_model.sim.pipeline import Captured, DDSPipeline, SimResult
+from dds_model.sim.pipeline import Captured, DDSPipeline, Sensed, SimResult
 from dds_model.sim.scene import MitsubaScene
 
 STAMP_PERIOD_NS = 33_333_333  # frames of a static capture are stamped at 30 Hz
@@ -43,6 +43,7 @@ class FrameCapture:
 
     geometry: Captured
     rgb: np.ndarray | None = None
+    sensed: Sensed | None = None  # the IR stage's output, drawn here where the post-process draws nothing
 
 
 class Simulator:
@@ -62,9 +63,9 @@ class Simulator:
         self.generator = torch.Generator().manual_seed(int(seed))
         self.color = ColorCamera(self.scene, sensor.color) if sensor.color.enabled else None
 
-    def run_stages(self, cap, time_s: torch.Tensor) -> SimResult:
+    def run_stages(self, cap, time_s: torch.Tensor, sensed: Sensed | None = None) -> SimResult:
         """The stages after the geometry (``DDSPipeline.run``; a backend swaps what runs after the IR stage)."""
-        return self.pipeline.run(cap, time_s, self.generator)
+        return self.pipeline.run(cap, time_s, self.generator, sensed=sensed)
 
     @torch.no_grad()
     def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0) -> Frame:
@@ -74,21 +75,28 @@ class Simulator:
 
     @torch.no_grad()
     def capture(self, rotation: np.ndarray, translation: np.ndarray) -> FrameCapture:
-        """The frame's geometry alone (``capture_stage``: no noise, no generator) and the colour camera's image: what
-        the node computes for the next frame while this one is matched (``finish``)."""
+        """The frame's geometry (``capture_stage``) and the colour camera's image: what the node computes for the next
+        frame while this one is matched (``finish``). Where the post-process draws no noise, the IR stage too (its
+        noise from this simulator's generator) and the search spans: the generator's draws are then the IR stage's
+        alone, frame after frame in capture order, which is the frames' order (``render``; the node's worker
+        captures one frame ahead, in order), so a seed gives the same frames as before."""
         geometry = self.pipeline.capture_stage(
             self.scene,
             torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
             torch.as_tensor(np.asarray(translation), dtype=torch.float32),
         )
         rgb = None if self.color is None else self.color.render(rotation, translation)
-        return FrameCapture(geometry, rgb)
+        sensed = None
+        if not self.pipeline.post.draws_noise:
+            sensed = self.pipeline.sense_stage(geometry, self.generator)
+            sensed = dataclasses.replace(sensed, spans=self.pipeline.search_spans(sensed.depth_clean))
+        return FrameCapture(geometry, rgb, sensed)
 
     @torch.no_grad()
     def finish(self, cap: FrameCapture, time_s: float = 0.0) -> Frame:
         """Everything after the geometry (``run_stages``: noise drawn from this simulator's generator, so frames
         finished in order get the same noise however their captures were scheduled)."""
-        res = self.run_stages(cap.geometry, torch.tensor([float(time_s)]))
+        res = self.run_stages(cap.geometry, torch.tensor([float(time_s)]), cap.sensed)
         frame = self.frame_from(res.depth[0, 0].numpy(), res.valid[0, 0].numpy(), res.ir[0, 0].numpy(),
                                 res.depth_clean[0, 0].numpy())  # fmt: skip
         if cap.rgb is None:

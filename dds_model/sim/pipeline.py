@@ -52,6 +52,7 @@ class Sensed:
     ir: torch.Tensor  # captured IR image I_c, intensity units
     shadow: torch.Tensor  # soft shadow probability
     depth_clean: torch.Tensor | None  # noise-free depth, metres (the conv post-process reads it, A.1)
+    spans: torch.Tensor | None = None  # each pixel's search span (``DDSPipeline.search_spans``) if computed already
 
 
 @dataclass(frozen=True)
@@ -171,6 +172,7 @@ class DDSPipeline(nn.Module):
         time_s: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         after_sensing: AfterSensing | None = None,
+        sensed: Sensed | None = None,
     ) -> SimResult:
         """Everything after the geometry: the IR stage (extensions, f_n), then matching, depth and post-process.
 
@@ -180,10 +182,12 @@ class DDSPipeline(nn.Module):
             generator: torch generator for all noise (determinism).
             after_sensing: what runs matching + depth + post-process (default: this pipeline's torch stages; the
                 onnxruntime backend passes its exported graph of the same method).
+            sensed: ``sense_stage(cap, generator)`` when it ran already (the node's capture worker draws it ahead,
+                frame after frame from the same generator, where the post-process draws nothing).
         Returns:
             SimResult with (B, 1, H, W) tensors.
         """
-        sensed = self.sense_stage(cap, generator)
+        sensed = self.sense_stage(cap, generator) if sensed is None else sensed
         window = self.search_window(cap.depth_clean)
         return (after_sensing or self.after_sensing)(sensed, window, time_s, generator)
 
@@ -223,7 +227,8 @@ class DDSPipeline(nn.Module):
     def match_stage(self, sensed: Sensed, window=None, refs: torch.Tensor | None = None) -> Matched:
         """Stage 3: soft block matching (within ``window``, see ``after_sensing``) and validity."""
         refs = self.references(self.capture) if refs is None else refs
-        m = self.matcher(sensed.ir, refs, window, self.search_spans(sensed.depth_clean))
+        spans = self.search_spans(sensed.depth_clean) if sensed.spans is None else sensed.spans
+        m = self.matcher(sensed.ir, refs, window, spans)
         disparity, slope_window = m.disparity, self.cfg.matching.slope_window_px
         valid, peak, mc = m.valid, m.peak, self.cfg.matching
         if mc.slanted_rematch:  # supersedes the slope pass (alone on gentle slopes, it changes their noise by <= 3 %)

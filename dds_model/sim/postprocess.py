@@ -47,6 +47,11 @@ class PostProcess(nn.Module):
             nn.init.zeros_(self.conv2.weight)
             nn.init.zeros_(self.conv2.bias)
 
+    @property
+    def draws_noise(self) -> bool:
+        """Whether ``forward`` draws from its generator (the ``normal`` kind)."""
+        return self.kind == "normal"
+
     def forward(self, depth, depth_clean, shadow, valid, generator=None):
         """Args: depth, depth_clean (B, 1, H, W) metres; shadow (B, 1, H, W) in 0..1; valid (B, 1, H, W) bool.
 

@@ -122,3 +122,30 @@ def test_the_worker_stays_one_frame_ahead_and_stops_with_the_node():
                 break
     assert not ahead._thread.is_alive()
     assert renderer.captured <= 5  # frames 0 .. 3 taken, at most frame 4 captured ahead (and dropped)
+
+
+@pytest.mark.parametrize("post", ["none", "normal"])
+def test_the_ir_noise_drawn_in_capture_gives_the_pipelines_frames(post):
+    """Simulator.capture draws the IR stage's noise (the node's worker runs it ahead) where the post-process draws
+    none; either way a seed's frames are DDSPipeline.run's, frame after frame from one generator."""
+    import dataclasses
+
+    import torch
+
+    from dds_model.config import load_scene
+    from dds_model.data.simulate import Simulator
+
+    sensor = small_kinect(load_sensor(KINECT), 10, z_min_m=0.8, z_max_m=3.0)
+    sensor = sensor.replace(postprocess=dataclasses.replace(sensor.postprocess, kind=post, sigma_m=0.01))
+    sim = Simulator(sensor, load_scene(ROOT / "configs/scenes/tabletop.yaml"), seed=3)
+    rot, trans = np.eye(3), np.array([0.02, 0.0, 0.0])
+    caps = [sim.capture(rot, trans * i) for i in range(3)]
+    assert all((c.sensed is None) == (post == "normal") for c in caps)
+    frames = [sim.finish(c, 0.1 * i) for i, c in enumerate(caps)]
+    pipe, generator = sim.pipeline, torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for i, frame in enumerate(frames):
+            geometry = pipe.capture_stage(sim.scene, torch.eye(3), torch.tensor(trans * i, dtype=torch.float32))
+            res = pipe.run(geometry, torch.tensor([0.1 * i]), generator)
+            assert np.array_equal(frame.ir, res.ir[0, 0].numpy()), i
+            assert np.array_equal(frame.depth_m, np.where(res.valid[0, 0], res.depth[0, 0], np.nan), equal_nan=True)
