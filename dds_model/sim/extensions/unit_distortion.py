@@ -39,8 +39,10 @@ def unit_field(seed: int, length: float, sensor) -> np.ndarray:
     phase = rng.uniform(0.0, 2.0 * np.pi, MODES)
 
     def field(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        arg = omega[:, 0, None, None] * x[None, None, :] + omega[:, 1, None, None] * y[None, :, None]
-        return np.cos(arg + phase[:, None, None]).sum(axis=0)
+        total = np.zeros((y.size, x.size))
+        for (wx, wy), p in zip(omega, phase, strict=True):  # mode by mode: (H, W) temporaries, not (MODES, H, W)
+            total += np.cos(wx * x[None, :] + wy * y[:, None] + p)
+        return total
 
     w = sensor.width_px
     grid = (np.arange(NORM_GRID) + 0.5) / NORM_GRID - 0.5
