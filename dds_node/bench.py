@@ -1,7 +1,8 @@
 """The node's achievable frame rate: render + build and serialise every message of a frame, no transport, no pacing.
 
-``measure_fps`` is what ``dds bench`` calls for its ``node_fps`` figures (the table of docs/node.md);
-``dds bench-node`` prints it for the Kinect preset at 320 x 240 and 640 x 480 on the tabletop scene.
+``node_loop_fps`` (the node's own loop, the next frame's capture overlapped as the node does by default) is what
+``dds bench`` calls for its ``node_fps`` figures; ``measure_fps`` (frames one after another) is what ``dds bench-node``
+prints for the Kinect preset at 320 x 240 and 640 x 480 on the tabletop scene.
 """
 
 from __future__ import annotations
@@ -80,19 +81,30 @@ class _Discard:
 
 
 def node_loop_fps(
-    sensor: SensorConfig, scene: SceneConfig, frames: int, overlap: bool, capture_threads: int | None = 1, **options
+    sensor: SensorConfig,
+    scene: SceneConfig,
+    frames: int | None,
+    overlap: bool,
+    capture_threads: int | None = 1,
+    *,
+    seconds: float | None = None,
+    min_frames: int = 2,
+    **options,
 ) -> FpsMeasurement:
     """The node's own frame loop (``dds_node.node.run_frames``: pacing at 1000 fps, i.e. as fast as it renders,
     every message built, none sent), with or without the next frame's capture overlapping this one's matching.
 
     Args:
         sensor, scene: what to render (a static camera at the world origin).
-        frames: frames to run (the first, which warms up, is not timed).
+        frames: frames to run (the first, which warms up, is not timed); None: until ``seconds``.
         overlap: ``overlap_capture``; capture_threads: the capture worker's torch threads (``CaptureAhead``).
+        seconds: stop once this long has been timed and ``min_frames`` frames were (with ``frames`` None).
         options: renderer options as for ``measure`` (``backend``).
     Returns:
-        Frames per second from the second frame's start to the last one's end, CPU seconds per frame.
+        Frames per second from the first frame's end to the last one's, CPU seconds per frame.
     """
+    if frames is None and seconds is None:
+        raise ValueError("node_loop_fps: give frames or seconds")
     import threading
 
     from dds_node import node
@@ -104,16 +116,19 @@ def node_loop_fps(
                        max_frames=frames, overlap_capture=overlap, status_period_s=3600.0)  # fmt: skip
     starts: list[float] = []
     inner = renderer.finish if overlap else renderer.render
+    stop = threading.Event()
 
     def timed(*args):  # the first frame's end starts the clock (warm-up excluded)
         out = inner(*args)
         starts.append(time.perf_counter())
+        if seconds is not None and len(starts) > min_frames and starts[-1] - starts[0] >= seconds:
+            stop.set()  # the loop ends after this frame
         return out
 
     setattr(renderer, "finish" if overlap else "render", timed)
     node.freeze_setup_heap()  # as run_node does before its loop
     c0 = time.process_time()
-    node.run_frames(cfg, Schedule(cfg.trajectory, cfg.fps), renderer, _Discard(), threading.Event(),
+    node.run_frames(cfg, Schedule(cfg.trajectory, cfg.fps), renderer, _Discard(), stop,
                     capture_threads=capture_threads)  # fmt: skip
     cpu = time.process_time() - c0
     n = len(starts) - 1

@@ -143,15 +143,18 @@ def peak_rss_mb() -> float | None:
 
 
 def node_fps(sensor: SensorConfig, scene_path: str | Path, seconds: float) -> dict[str, float]:
-    """Frames per second the virtual camera node sustains (dds_node.bench), at half and full width, both backends."""
-    from dds_node.bench import measure_fps
+    """Frames per second the virtual camera node sustains in its own frame loop (``dds_node.bench.node_loop_fps``:
+    the next frame's capture overlapped, as ``overlap_capture`` does by default; every message built, none sent), at
+    half and full width, both backends."""
+    from dds_node.bench import node_loop_fps
 
     scene = load_scene(scene_path)
     out = {}
     for width in (sensor.width_px // 2, sensor.width_px):
         cfg = scaled_sensor(sensor, width_px=width)
         for backend in ("torch", "onnxruntime"):
-            out[f"{cfg.width_px}x{cfg.height_px}_{backend}"] = measure_fps(cfg, scene, seconds, backend)
+            fps = node_loop_fps(cfg, scene, None, True, seconds=seconds, backend=backend).fps
+            out[f"{cfg.width_px}x{cfg.height_px}_{backend}"] = fps
     return out
 
 

@@ -149,3 +149,16 @@ def test_the_ir_noise_drawn_in_capture_gives_the_pipelines_frames(post):
             res = pipe.run(geometry, torch.tensor([0.1 * i]), generator)
             assert np.array_equal(frame.ir, res.ir[0, 0].numpy()), i
             assert np.array_equal(frame.depth_m, np.where(res.valid[0, 0], res.depth[0, 0], np.nan), equal_nan=True)
+
+
+def test_the_benchmarks_node_loop_stops_after_its_seconds():
+    """dds bench's node_fps runs the node's loop until a time (not a frame count) has been timed."""
+    from dds_model.config import load_scene
+    from dds_node.bench import node_loop_fps
+
+    sensor = small_kinect(load_sensor(KINECT), 10, z_min_m=0.8, z_max_m=3.0)
+    scene = load_scene(ROOT / "configs/scenes/tabletop.yaml")
+    r = node_loop_fps(sensor, scene, None, True, seconds=0.3, min_frames=3)
+    assert r.frames >= 3 and r.fps > 0 and r.frames / r.fps >= 0.3
+    with pytest.raises(ValueError, match="frames or seconds"):
+        node_loop_fps(sensor, scene, None, True)
