@@ -23,6 +23,8 @@ diagnosis candidate: a measured unit's own pattern is fitted by ``depth_distorti
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
@@ -33,7 +35,14 @@ NORM_GRID = 64
 
 
 def unit_field(seed: int, length: float, sensor) -> np.ndarray:
-    """(height, width) float64: the unit's field F at the sensor's pixels, see the module doc."""
+    """(height, width) float64: the unit's field F at the sensor's pixels, see the module doc (a copy of the one
+    kept for these arguments: a 640 x 480 field costs 0.2 s, and the diagnosis builds pipelines by the dozen)."""
+    key = (int(seed), float(length), sensor.width_px, sensor.height_px, float(sensor.cx_px), float(sensor.cy_px))
+    return _field(*key).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _field(seed: int, length: float, width: int, height: int, cx: float, cy: float) -> np.ndarray:
     rng = np.random.default_rng(int(seed))
     omega = rng.standard_normal((MODES, 2)) / float(length)
     phase = rng.uniform(0.0, 2.0 * np.pi, MODES)
@@ -44,11 +53,12 @@ def unit_field(seed: int, length: float, sensor) -> np.ndarray:
             total += np.cos(wx * x[None, :] + wy * y[:, None] + p)
         return total
 
-    w = sensor.width_px
     grid = (np.arange(NORM_GRID) + 0.5) / NORM_GRID - 0.5
     norm = field(grid, grid)
-    at = field((np.arange(w) - sensor.cx_px) / w, (np.arange(sensor.height_px) - sensor.cy_px) / w)
-    return (at - norm.mean()) / norm.std()
+    at = field((np.arange(width) - cx) / width, (np.arange(height) - cy) / width)
+    out = (at - norm.mean()) / norm.std()
+    out.flags.writeable = False
+    return out
 
 
 @register
