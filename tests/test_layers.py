@@ -186,3 +186,42 @@ def test_the_client_check_catches_a_server_import_through_a_chain(tmp_path):
 
     chains = reached("dds_node.client.bad", imports)
     assert "dds_node.node" in chains and chains["dds_node.node"][-2:] == ["dds_model.cli.node", "dds_node.node"]
+
+
+# The frame's stages (DDSPipeline, sim/pipeline.py): their order is written once, in that module.
+STAGES = ("capture_stage", "sense_stage", "match_stage", "depth_stage", "post_stage")
+# Where a function may still call two of them: the stage timer times each stage alone (a measurement, not a second
+# order); the diagnosis's cached simulation keeps its own copy of the order after the capture (issue #31's open part).
+STAGE_CALLERS_ALLOWED = {"dds_model.studies.stage_times", "dds_model.diagnosis.fit"}
+
+
+def stage_sequences(path: Path) -> list[tuple[int, str, list[str]]]:
+    """(line, function, the stages it calls) for every function of the file that calls two or more of them."""
+    out = []
+    for fn in ast.walk(ast.parse(path.read_text(), str(path))):
+        if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+            continue
+        called = {
+            n.func.attr
+            for n in ast.walk(fn)
+            if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr in STAGES
+        }
+        if len(called) >= 2:
+            out.append((fn.lineno, fn.name, sorted(called, key=STAGES.index)))
+    return out
+
+
+def test_no_module_but_the_pipeline_calls_two_stages_in_sequence():
+    found = [
+        f"{m}:{line} {name} calls {', '.join(stages)}"
+        for m, path in MODULES.items()
+        if m != "dds_model.sim.pipeline" and m not in STAGE_CALLERS_ALLOWED
+        for line, name, stages in stage_sequences(path)
+    ]
+    assert not found, "the stage order belongs in sim/pipeline.py:\n" + "\n".join(found)
+
+
+def test_the_stage_check_catches_a_second_order(tmp_path):
+    (tmp_path / "m.py").write_text("def frame(p, c):\n    return p.depth_stage(p.match_stage(c))\n")
+    assert stage_sequences(tmp_path / "m.py") == [(1, "frame", ["match_stage", "depth_stage"])]
+    assert all(stage_sequences(MODULES[m]) for m in STAGE_CALLERS_ALLOWED)  # the allowance is still needed

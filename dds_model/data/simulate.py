@@ -80,16 +80,13 @@ class Simulator:
         noise from this simulator's generator) and the search spans: the generator's draws are then the IR stage's
         alone, frame after frame in capture order, which is the frames' order (``render``; the node's worker
         captures one frame ahead, in order), so a seed gives the same frames as before."""
-        geometry = self.pipeline.capture_stage(
-            self.scene,
-            torch.as_tensor(np.asarray(rotation), dtype=torch.float32),
-            torch.as_tensor(np.asarray(translation), dtype=torch.float32),
-        )
-        rgb = None if self.color is None else self.color.render(rotation, translation)
+        pose = (torch.as_tensor(np.asarray(x), dtype=torch.float32) for x in (rotation, translation))
         sensed = None
-        if not self.pipeline.post.draws_noise:
-            sensed = self.pipeline.sense_stage(geometry, self.generator)
-            sensed = dataclasses.replace(sensed, spans=self.pipeline.search_spans(sensed.depth_clean))
+        if self.pipeline.post.draws_noise:
+            geometry = self.pipeline.capture_stage(self.scene, *pose)
+        else:
+            geometry, sensed = self.pipeline.sensed_capture(self.scene, *pose, self.generator)
+        rgb = None if self.color is None else self.color.render(rotation, translation)
         return FrameCapture(geometry, rgb, sensed)
 
     @torch.no_grad()

@@ -12,6 +12,7 @@ the post-process's (``post.sigma_m`` or the conv weights) and the extensions' (`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -204,6 +205,13 @@ class DDSPipeline(nn.Module):
         """
         matched = self.match_stage(sensed, window, refs)
         return self.post_stage(self.depth_stage(matched, time_s), sensed, generator)
+
+    def sensed_capture(self, scene: MitsubaScene, rotation, translation, generator=None) -> tuple[Captured, Sensed]:
+        """Stages 1 and 2 of a frame (capture, then sense with ``generator``'s noise) and each pixel's search span:
+        what ``run`` takes as its ``sensed`` (the node's capture worker runs this one frame ahead)."""
+        cap = self.capture_stage(scene, rotation, translation)
+        sensed = self.sense_stage(cap, generator)
+        return cap, dataclasses.replace(sensed, spans=self.search_spans(sensed.depth_clean))
 
     def capture_stage(self, scene: MitsubaScene, rotation, translation, offsets=None) -> Captured:
         """Stage 1: noise-free captures of frames ((3, 3) or (B, 3, 3) rotations, (3,) or (B, 3) translations, m)."""
