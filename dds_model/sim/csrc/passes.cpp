@@ -332,7 +332,8 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
         T *__restrict old = slot + k * w;
         const T *__restrict now = ch.data() + k * w;
         if (inside)
-          for (int64_t x = 0; x < w; ++x) cs[x] += static_cast<double>(now[x]) - static_cast<double>(old[x]), old[x] = now[x];
+          for (int64_t x = 0; x < w; ++x)
+            cs[x] += static_cast<double>(now[x]) - static_cast<double>(old[x]), old[x] = now[x];
         else
           for (int64_t x = 0; x < w; ++x) cs[x] -= static_cast<double>(old[x]), old[x] = T(0);
       }
