@@ -14,7 +14,6 @@ which effect the data holds.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field, replace
 
@@ -24,7 +23,7 @@ from dds_model.config import SensorConfig
 from dds_model.diagnosis import discrepancy
 from dds_model.sim import extensions
 from dds_model.sim.matching import border_mask
-from dds_model.sim.pipeline import Captured, DDSPipeline, Sensed
+from dds_model.sim.pipeline import Captured, DDSPipeline, StageCache
 from dds_model.sim.scores import soft_validity
 
 DRAWS = 2  # simulated noise draws per frame (pooled per tile)
@@ -75,7 +74,7 @@ class Observed:
     shadow: torch.Tensor  # shadow probability
     time_s: torch.Tensor  # (N,) seconds since the first frame
     mask: torch.Tensor  # bool: comparable pixels (discrepancy.comparison_mask)
-    matched: dict = field(default_factory=dict)  # matcher outputs of fixed draws, by IR model (``simulate``)
+    cache: StageCache = field(default_factory=StageCache)  # the stages up to the matcher, reused (``simulate``)
     lattice: discrepancy.Lattice | None = None  # the lattice the measured values sit on (the score's lattice term)
 
     @property
@@ -117,17 +116,18 @@ def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, dra
     """``draws`` noise draws of ``frames``, seeds fixed by ``seed``: depth (F, S, H, W) m, validity (F, S, H, W) and,
     with ``soft``, a straight-through soft validity (the hard one forward, sigmoid(peak) gradients backward).
 
-    Without ``soft`` (no gradients) the matcher's outputs are kept in ``obs.matched`` by IR model (the sensor's
-    ``ir`` stage blocks), frames and seed: a candidate that acts after the matcher re-runs only the disparity and
-    depth stages, with the same result as ``DDSPipeline.run``.
+    Without ``soft`` the stages up to the matcher are reused from ``obs.cache`` (``StageCache``) where the sensor up
+    to the matcher, the frames and the draw are those of an earlier run: a candidate that acts after the matcher
+    re-runs only the depth stage and the post-process, with ``DDSPipeline.run``'s result. Gradients then reach the
+    after-matcher parameters alone (the after-matcher fits, ``_descend``).
     """
-    if not soft:
-        return _simulate_cached(pipe, obs, frames, seed, draws)
-    depth, valid, soft_valid = [], [], []
     f = frames
+    cap = Captured(obs.ir_clean[f], obs.depth_clean[f], obs.shadow[f])
+    depth, valid, soft_valid = [], [], []
     for s in range(draws):
         gen = torch.Generator().manual_seed(seed + s)
-        res = pipe.run(Captured(obs.ir_clean[f], obs.depth_clean[f], obs.shadow[f]), obs.time_s[f], gen)
+        cached = {} if soft else {"cache": obs.cache, "key": tuple(f)}
+        res = pipe.run(cap, obs.time_s[f], gen, **cached)
         depth.append(res.depth)
         valid.append(res.valid)
         if soft:
@@ -136,37 +136,6 @@ def simulate(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, dra
             soft_valid.append(res.valid.to(p.dtype) + (p - p.detach()))
     soft_out = torch.cat(soft_valid, 1) if soft else None
     return torch.cat(depth, 1), torch.cat(valid, 1), soft_out
-
-
-def _sensed(obs: Observed, frames) -> Sensed:
-    """The maps the post-process reads (the noise-free IR stands in for the recorded one, which nothing after the
-    matcher reads)."""
-    return Sensed(obs.ir_clean[frames], obs.shadow[frames], obs.depth_clean[frames])
-
-
-def _ir_model(pipe: DDSPipeline) -> str:
-    ir = {n: b for n, b in pipe.cfg.extensions.items() if extensions.registry()[n].stage == "ir"}
-    noise = pipe.cfg.noise  # the sensor's f_n too: the nuisance fit changes it (``diagnose_nuisance``)
-    return json.dumps([ir, pipe.cfg.matching.zbuffer_range, noise.mu_n, noise.sigma_n], sort_keys=True)
-
-
-def _simulate_cached(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int, draws: int):
-    f = frames
-    depth, valid = [], []
-    with torch.no_grad():
-        for s in range(draws):
-            key = (_ir_model(pipe), tuple(f), seed + s)
-            if key not in obs.matched:
-                gen = torch.Generator().manual_seed(seed + s)
-                sensed = pipe.sense_stage(Captured(obs.ir_clean[f], obs.depth_clean[f], obs.shadow[f]), gen)
-                obs.matched[key] = (pipe.match_stage(sensed, pipe.search_window(obs.depth_clean[f])), gen.get_state())
-            matched, state = obs.matched[key]
-            gen = torch.Generator()
-            gen.set_state(state)  # the post-process draws where ``DDSPipeline.run`` would, after the sensor noise
-            res = pipe.post_stage(pipe.depth_stage(matched, obs.time_s[f]), _sensed(obs, f), gen)
-            depth.append(res.depth)
-            valid.append(res.valid)
-    return torch.cat(depth, 1), torch.cat(valid, 1), None
 
 
 def evaluate(pipe: DDSPipeline, obs: Observed, part: Part, seed: int, tile: int):
@@ -269,16 +238,15 @@ def _descend(views, ext, seed: int) -> None:
         data = [obs.measured[f], obs.valid[f], obs.depth_clean[f]]
         data = [_gather(x, pick) for x in data] if pick is not None else data
         mask = torch.ones_like(data[1]) if pick is not None else mask
-        cached = (_match_cache(pipe, obs, f, seed), _sensed(obs, f)) if after_matcher else None
-        prepared.append((pipe, obs, f, data, mask, discrepancy.measured_terms(*data, mask), cached, pick))
+        prepared.append((pipe, obs, f, data, mask, discrepancy.measured_terms(*data, mask), pick))
     total = sum(float(p[4].sum()) for p in prepared)
     best = (math.inf, None)
     for _ in range(steps):
         opt.zero_grad()
         loss = 0.0
-        for pipe, obs, f, (measured, valid_m, clean), mask, fixed, cached, pick in prepared:
-            if after_matcher:
-                depth, valid = _after_matcher(pipe, *cached, obs.time_s[f])
+        for pipe, obs, f, (measured, valid_m, clean), mask, fixed, pick in prepared:
+            if after_matcher:  # the matcher's outputs from the cache (computed at the first step)
+                depth, valid, _ = simulate(pipe, obs, f, seed)
                 if pick is not None:
                     depth, valid = _gather(depth, pick), _gather(valid, pick)
                 soft = valid.to(depth.dtype)
@@ -365,25 +333,3 @@ def _gather(x: torch.Tensor, pick: torch.Tensor) -> torch.Tensor:
     """(F, S, H, W) -> (1, S, P, 1): the picked pixels of every draw (the loss only needs pixels, not images)."""
     f, s, h, w = x.shape
     return x.transpose(0, 1).reshape(s, f * h * w)[:, pick].reshape(1, s, -1, 1)
-
-
-def _match_cache(pipe: DDSPipeline, obs: Observed, frames: list[int], seed: int):
-    """The matcher's raw (disparity, valid) for DRAWS noise draws of ``frames``, each (F, 1, H, W): those of
-    ``simulate`` (kept in ``obs.matched``, so every after-matcher candidate on the same IR model shares them)."""
-    out = []
-    for s in range(DRAWS):
-        _simulate_cached(pipe, obs, frames, seed + s, 1)
-        out.append(obs.matched[(_ir_model(pipe), tuple(frames), seed + s)][0])
-    return out
-
-
-def _after_matcher(pipe: DDSPipeline, cached, sensed: Sensed, time_s: torch.Tensor):
-    """Depth and validity (F, DRAWS, H, W) of the matcher's cached outputs through the disparity, depth and
-    post-process stages (``sensed``: ``_sensed`` of the frames)."""
-    depth, valid = [], []
-    for s, matched in enumerate(cached):
-        gen = torch.Generator().manual_seed(s)  # the post-process's own noise, if any, fixed per draw
-        res = pipe.post_stage(pipe.depth_stage(matched, time_s), sensed, gen)
-        depth.append(res.depth)
-        valid.append(res.valid)
-    return torch.cat(depth, 1), torch.cat(valid, 1)

@@ -2,7 +2,7 @@
 
 Each stage returns a frozen result (``Captured``, ``Sensed``, ``Matched``, ``Depth``, ``SimResult``), and
 ``DDSPipeline.run`` is the one place that orders them: the torch path (``forward``, ``sense``), the onnxruntime path
-(``export.ort_backend``, which swaps ``after_sensing`` for its exported graph of it) and the benchmark all call it.
+(``dds_export.ort_backend``, which swaps ``after_sensing`` for its exported graph of it) and the benchmark all call it.
 Only composes the stages (like PyTorch3D's ``MeshRenderer(rasterizer, shader)``). Every learnable parameter is a torch
 parameter, each a row of the parameter table (``dds_model.config.parameters``: its name, file key and coordinate):
 ``capture.xi``, ``capture.eta_c``, ``capture.mu_n``, ``capture.sigma_n``, ``capture.pattern.image``, ``matcher.beta``,
@@ -13,9 +13,11 @@ the post-process's (``post.sigma_m`` or the conv weights) and the extensions' (`
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
@@ -88,8 +90,28 @@ class SimResult:
     peak: torch.Tensor  # best ZNCC
 
 
+@dataclass
+class StageCache:
+    """The stages up to the matcher (sense, match), memoised for ``DDSPipeline.run(..., cache=, key=)``: a sensor that
+    differs from an earlier one only after the matcher (its ``disparity`` and ``depth`` extensions, its post-process)
+    reuses that one's matched frames, and its run costs the depth and post-process stages alone (``dds diagnose``'s
+    after-matcher candidates, dozens of fits on the same frames).
+
+    An entry is found by what those stages read: the captured frames (the caller's ``key``, which names them: the
+    cache does not compare images), the sensor up to the matcher (``DDSPipeline.matcher_key``: its settings and the
+    current values of its parameters) and the generator's state on entry. It holds the sensed IR image, the matched
+    frames and the generator's state on exit: the sensor noise is a function of the state it starts from, and a run
+    that finds an entry leaves its generator where the sense stage would have, so the post-process draws what an
+    uncached ``run`` draws. Entries are computed without gradients and kept until the cache is dropped."""
+
+    entries: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+
 # What runs after the IR stage: (sensed, window, time_s, generator) -> SimResult. ``DDSPipeline.after_sensing`` in
-# torch; an exported graph of that same method in onnxruntime (export.ort_backend.OrtMatcher.after_sensing).
+# torch; an exported graph of that same method in onnxruntime (dds_export.ort_backend.OrtMatcher.after_sensing).
 AfterSensing = Callable[[Sensed, "tuple[int, int]", "torch.Tensor | None", "torch.Generator | None"], SimResult]
 
 
@@ -174,6 +196,8 @@ class DDSPipeline(nn.Module):
         generator: torch.Generator | None = None,
         after_sensing: AfterSensing | None = None,
         sensed: Sensed | None = None,
+        cache: StageCache | None = None,
+        key: Hashable = None,
     ) -> SimResult:
         """Everything after the geometry: the IR stage (extensions, f_n), then matching, depth and post-process.
 
@@ -185,12 +209,63 @@ class DDSPipeline(nn.Module):
                 onnxruntime backend passes its exported graph of the same method).
             sensed: ``sense_stage(cap, generator)`` when it ran already (the node's capture worker draws it ahead,
                 frame after frame from the same generator, where the post-process draws nothing).
+            cache: reuse the sense and match stages' results from ``cache`` (``StageCache``) where their inputs are
+                unchanged; needs ``key`` (a hashable name of ``cap``'s frames) and ``generator``. The stages up to the
+                matcher then give no gradient (an error if one of their parameters asks for one).
+            key: what names ``cap``'s frames in ``cache``.
         Returns:
             SimResult with (B, 1, H, W) tensors.
         """
+        if cache is not None:
+            if after_sensing is not None or sensed is not None:
+                raise ValueError("run: a cached run computes its own sensed and matched frames (no after_sensing)")
+            sensed, matched = self._cached_matched(cap, generator, cache, key)
+            return self.after_matching(matched, sensed, time_s, generator)
         sensed = self.sense_stage(cap, generator) if sensed is None else sensed
         window = self.search_window(cap.depth_clean)
         return (after_sensing or self.after_sensing)(sensed, window, time_s, generator)
+
+    def _cached_matched(self, cap: Captured, generator, cache: StageCache, key) -> tuple[Sensed, Matched]:
+        """``run``'s sense and match stages through ``cache``."""
+        if key is None or generator is None:
+            raise ValueError("run: a cached run needs the key of its frames and a generator (the entry's inputs)")
+        if torch.is_grad_enabled() and any(p.requires_grad for _, p in self._up_to_matcher()):
+            raise ValueError("run: a cached run gives no gradient to the stages up to the matcher, and one of their "
+                             "parameters requires it (set requires_grad False, or run without a cache)")  # fmt: skip
+        entry_key = (key, self.matcher_key(), bytes(generator.get_state().numpy()))
+        if entry_key not in cache.entries:
+            with torch.no_grad():
+                sensed = self.sense_stage(cap, generator)
+                matched = self.match_stage(sensed, self.search_window(cap.depth_clean))
+            cache.entries[entry_key] = (sensed.ir, matched, generator.get_state())
+        else:
+            generator.set_state(cache.entries[entry_key][2])  # where the sense stage leaves it
+        ir, matched, _ = cache.entries[entry_key]
+        return Sensed(ir, cap.shadow, cap.depth_clean), matched
+
+    def _up_to_matcher(self):
+        """(name, parameter) of the stages up to the matcher: all but the post-process's and the extensions' that act
+        after the matcher."""
+        after = tuple(f"extensions.{n}." for n, e in self.extensions.items() if e.stage != "ir")
+        return [(n, p) for n, p in self.named_parameters() if not n.startswith(("post.", *after))]
+
+    def matcher_key(self) -> str:
+        """What the stages up to the matcher depend on, as text: the sensor without its post-process and its
+        after-matcher extensions, and a digest of those stages' current parameter values (recomputed when one of
+        them changes in place)."""
+        params = self._up_to_matcher()
+        versions = tuple((n, p._version) for n, p in params)
+        memo = getattr(self, "_matcher_key_memo", None)
+        if memo is None or memo[0] != versions:
+            ir = {n: b for n, b in self.cfg.extensions.items() if extensions.registry()[n].stage == "ir"}
+            up_to = self.cfg.replace(postprocess=type(self.cfg.postprocess)(), extensions=ir, source="")
+            digest = hashlib.sha1()
+            for n, p in params:
+                digest.update(n.encode())
+                digest.update(p.detach().cpu().contiguous().numpy().tobytes())
+            text = json.dumps(dataclasses.asdict(up_to), sort_keys=True, default=str) + digest.hexdigest()
+            memo = self._matcher_key_memo = (versions, text)
+        return memo[1]
 
     def after_sensing(self, sensed: Sensed, window=None, time_s=None, generator=None, refs=None) -> SimResult:
         """Matching -> depth -> post-process of sensed images (what ``dds export`` bakes into a graph).
@@ -203,7 +278,10 @@ class DDSPipeline(nn.Module):
             generator: noise of the ``normal`` post-process.
             refs: (n_sub, H, W + P) references (default: rendered from the current parameters).
         """
-        matched = self.match_stage(sensed, window, refs)
+        return self.after_matching(self.match_stage(sensed, window, refs), sensed, time_s, generator)
+
+    def after_matching(self, matched: Matched, sensed: Sensed, time_s=None, generator=None) -> SimResult:
+        """Depth -> post-process of matched frames (``sensed``: the frames they were matched from)."""
         return self.post_stage(self.depth_stage(matched, time_s), sensed, generator)
 
     def sensed_capture(self, scene: MitsubaScene, rotation, translation, generator=None) -> tuple[Captured, Sensed]:

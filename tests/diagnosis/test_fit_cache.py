@@ -1,5 +1,5 @@
-"""The diagnosis's cached simulation (``fit.simulate`` without gradients: the matcher's outputs kept per IR model, the
-post-process's draws replayed from the generator's state) gives ``DDSPipeline.run``'s frames draw for draw."""
+"""The diagnosis's cached simulation (``fit.simulate`` without ``soft``: ``DDSPipeline.run`` through the observed
+frames' ``StageCache``) gives ``DDSPipeline.run``'s frames draw for draw."""
 
 from __future__ import annotations
 
@@ -28,8 +28,9 @@ def test_the_cached_simulation_is_runs_draw_for_draw(kinect, post):
     time_s = torch.tensor([0.0, 0.5])
     obs = fit.Observed(torch.zeros_like(cap.depth_clean), cap.ir_clean, cap.depth_clean, cap.shadow, time_s,
                        cap.depth_clean > 0)  # fmt: skip
-    depth, valid, _ = fit.simulate(pipe, obs, [0, 1], seed=11, draws=2)
-    assert len(obs.matched) == 2  # one matcher output per draw, kept
+    with torch.no_grad():
+        depth, valid, _ = fit.simulate(pipe, obs, [0, 1], seed=11, draws=2)
+    assert len(obs.cache) == 2  # one matcher output per draw, kept
     for s in range(2):
         with torch.no_grad():
             res = pipe.run(Captured(cap.ir_clean, cap.depth_clean, cap.shadow), time_s,
@@ -37,7 +38,9 @@ def test_the_cached_simulation_is_runs_draw_for_draw(kinect, post):
         assert res.valid.float().mean() > 0.5
         assert torch.equal(valid[:, s : s + 1], res.valid)
         assert torch.equal(depth[:, s : s + 1], res.depth)
-    again, _, _ = fit.simulate(pipe, obs, [0, 1], seed=11, draws=2)  # from the cache
+    with torch.no_grad():
+        again, _, _ = fit.simulate(pipe, obs, [0, 1], seed=11, draws=2)  # from the cache
+    assert len(obs.cache) == 2
     assert torch.equal(again, depth)
     if post == "normal":  # the post-process's noise is drawn, not left out
         plain = DDSPipeline(small_kinect(kinect, 4)).eval()

@@ -163,3 +163,72 @@ def test_each_pixels_search_span_keeps_the_frame_windows_answer(kinect):
     both = a.valid & b.valid
     assert both.float().mean() > 0.8
     assert ((a.depth[both] - b.depth[both]).abs() > 1e-3).float().mean() < 2e-3
+
+
+def test_a_cached_run_is_the_run_draw_for_draw_and_reuses_only_what_did_not_change(kinect):
+    """``run(..., cache=, key=)`` (``StageCache``, what ``dds diagnose`` fits through): the frames and the generator's
+    final state of an uncached run, whether the entry is new or found; a sensor that differs only after the matcher
+    finds the entry, one that differs before it (its IR stage, a parameter changed in place) does not."""
+    from dds_model.config import PostprocessConfig
+    from dds_model.sim.pipeline import Captured, StageCache
+    from tests.conftest import small_kinect
+
+    cfg = small_kinect(kinect, 4, postprocess=PostprocessConfig(kind="normal", sigma_m=0.01))  # draws after it too
+    rot = torch.eye(3).expand(2, 3, 3)
+    trans = torch.tensor([[0.0, 0.0, 0.0], [0.04, 0.0, 0.0]])
+    time_s = torch.tensor([0.0, 30.0])
+    pipe = DDSPipeline(cfg).eval()
+    with torch.no_grad():
+        cap = pipe.capture_stage(MitsubaScene(box_scene()), rot, trans)
+    cache = StageCache()
+
+    def both(p, seed=5):
+        """(uncached, cached) results of ``p`` and the generators' final states."""
+        out = []
+        for kw in ({}, {"cache": cache, "key": "box"}):
+            gen = torch.Generator().manual_seed(seed)
+            with torch.no_grad():
+                out.append((p.run(Captured(cap.ir_clean, cap.depth_clean, cap.shadow), time_s, gen, **kw),
+                            gen.get_state()))  # fmt: skip
+        (a, sa), (b, sb) = out
+        assert a.valid.float().mean() > 0.5
+        for k in ("depth", "valid", "ir", "disparity", "peak"):
+            assert torch.equal(getattr(a, k), getattr(b, k)), k
+        assert torch.equal(sa, sb)  # the generator is left where the uncached run leaves it
+        return a
+
+    first = both(pipe)
+    assert len(cache) == 1
+    assert torch.equal(both(pipe).depth, first.depth) and len(cache) == 1  # found
+    assert not torch.equal(both(pipe, seed=6).depth, first.depth) and len(cache) == 2  # another draw
+    after = DDSPipeline(cfg.replace(extensions={**cfg.extensions, "depth_scale": {"scale": 1.02}})).eval()
+    scaled = both(after)
+    assert len(cache) == 2  # an after-matcher change reuses the matched frames
+    on = first.valid & scaled.valid
+    assert torch.allclose(scaled.depth[on], 1.02 * first.depth[on], atol=0.05)  # the normal noise, sigma 1 cm
+    blurred = DDSPipeline(cfg.replace(extensions={**cfg.extensions, "pattern_blur": {"sigma_px": 0.3}})).eval()
+    both(blurred)
+    assert len(cache) == 3  # an IR-stage change does not
+    with torch.no_grad():
+        pipe.matcher.beta.mul_(0.5)  # in place: the same sensor file, another matcher
+    both(pipe)
+    assert len(cache) == 4
+
+    # Gradients reach the after-matcher parameters, as in an uncached run; asking one of the stages before it for one
+    # is an error, not a silent zero.
+    grads = []
+    for kw in ({}, {"cache": cache, "key": "box"}):
+        p = DDSPipeline(cfg.replace(extensions={**cfg.extensions, "depth_scale": {"scale": 1.02}})).eval()
+        for q in p.parameters():
+            q.requires_grad_(False)
+        coord = p.extensions["depth_scale"].coords["scale"]
+        coord.requires_grad_(True)
+        res = p.run(Captured(cap.ir_clean, cap.depth_clean, cap.shadow), time_s, torch.Generator().manual_seed(5), **kw)
+        res.depth.sum().backward()
+        grads.append(coord.grad.clone())
+    assert float(grads[0].abs()) > 0 and torch.equal(grads[0], grads[1])
+    with pytest.raises(ValueError, match="no gradient to the stages up to the matcher"):
+        pipe.run(Captured(cap.ir_clean, cap.depth_clean, cap.shadow), time_s, torch.Generator(), cache=cache, key="b")
+    with pytest.raises(ValueError, match="needs the key"):
+        with torch.no_grad():
+            pipe.run(Captured(cap.ir_clean, cap.depth_clean, cap.shadow), time_s, None, cache=cache, key="b")
