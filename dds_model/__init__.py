@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 # and in every process it starts (Ray workers, the node's children inherit the environment). Forced, not defaulted:
 # the project never runs onnxruntime with telemetry on.
 # True when the caller imported onnxruntime with telemetry on before the project could switch it off (a warning is
-# given when the project then creates a session: ``export.ort_backend``).
+# given when the project then creates a session: ``dds_export.ort_backend``).
 ORT_IMPORTED_FIRST = "onnxruntime" in sys.modules and os.environ.get("ORT_DISABLE_TELEMETRY") != "1"
 os.environ["ORT_DISABLE_TELEMETRY"] = "1"
 

@@ -1,7 +1,7 @@
 """Which renderer the node uses: the torch pipeline of ``dds simulate``, or the onnxruntime one of ``export``.
 
 Both are ``Simulator``-like: ``render(rotation (3, 3), translation (3,)) -> dds_model.data.simulate.Frame``. The
-onnxruntime backend is ``export.ort_backend.OrtSimulator`` (imported when asked for: it loads onnx and onnxruntime).
+onnxruntime backend is ``dds_export.ort_backend.OrtSimulator`` (imported when asked for: it loads onnx and onnxruntime).
 """
 
 from __future__ import annotations
@@ -32,14 +32,14 @@ def make_renderer(
         sensor, scene: what to render.
         seed: noise seed.
         source: the launch file, for messages.
-        model: an ``export.model_file.Model`` (a launch file's ``model:``), rendered instead of the nominal sensor:
+        model: an ``dds_export.model_file.Model`` (a launch file's ``model:``), rendered instead of the nominal sensor:
             onnxruntime runs an ONNX file as it is, a checkpoint exported in memory; ``sensor`` is then the model's
             (with the launch file's colour camera switched on when it asks for the colour stream).
     Raises:
         ConfigError: naming ``backend`` when it is unknown or its module is not available.
     """
     if model is not None and backend in ("torch", "onnxruntime"):
-        from export.model_file import model_renderer
+        from dds_export.model_file import model_renderer
 
         return model_renderer(model, backend, scene, seed, sensor)
     if backend == "torch":
@@ -47,7 +47,7 @@ def make_renderer(
 
         return Simulator(sensor, scene, seed)
     if backend == "onnxruntime":
-        from export.ort_backend import OrtSimulator
+        from dds_export.ort_backend import OrtSimulator
 
         return OrtSimulator(sensor, scene, seed)
     raise ConfigError(source, "backend", f"must be one of torch, onnxruntime; got {backend!r}")

@@ -22,6 +22,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from dds_export.model_file import Model, check_sensor_agrees, load_model
 from dds_model.base.atomic import check_outputs
 from dds_model.base.errors import ConfigError, brief
 from dds_model.base.yaml_reader import read_yaml
@@ -43,7 +44,6 @@ from dds_model.config.schema import (
 )
 from dds_node.fields import Fields
 from dds_node.wire import DEFAULT_ZENOH_PORT
-from export.model_file import Model, check_sensor_agrees, load_model
 
 BACKENDS = ("torch", "onnxruntime")
 MCAP_COMPRESSIONS = ("zstd", "lz4", "none")
@@ -198,7 +198,7 @@ class LaunchConfig:
     scene: SceneConfig = string("a scene file (docs/formats.md)")
     fps: float | None = number("frames per second; not given with a poses_file trajectory (its stamps set the pace)",
                                unit="Hz", lo=MIN_FPS, hi=MAX_FPS)  # fmt: skip
-    backend: str = string("the simulator's backend (onnxruntime: export.ort_backend.OrtSimulator)", "torch",
+    backend: str = string("the simulator's backend (onnxruntime: dds_export.ort_backend.OrtSimulator)", "torch",
                           choices=BACKENDS)  # fmt: skip
     seed: int = integer("noise seed: same seed and poses, same frames", 0, lo=0, hi=MAX_SEED)
     namespace: str = string("topics live under it: an absolute ROS name (/camera, /robot/front)", "/camera")

@@ -17,12 +17,12 @@ import binascii
 from dataclasses import dataclass
 from pathlib import Path
 
+from dds_export.onnx_check import check_graph
+from dds_export.onnx_export import META_CHECKPOINT, parameter_hash, sensor_hash
 from dds_model.base.errors import ConfigError
 from dds_model.config import SceneConfig, SensorConfig, load_sensor
 from dds_model.data.checkpoint import load_pipeline
 from dds_model.sim.pipeline import DDSPipeline
-from export.onnx_check import check_graph
-from export.onnx_export import META_CHECKPOINT, parameter_hash, sensor_hash
 
 ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive
 BACKENDS = ("torch", "onnxruntime")
@@ -115,7 +115,7 @@ def model_renderer(model: Model, backend: str, scene: SceneConfig, seed: int, se
 
         return Simulator(sensor, scene, seed, model.pipeline)
     if backend == "onnxruntime":
-        from export.ort_backend import OrtSimulator
+        from dds_export.ort_backend import OrtSimulator
 
         return OrtSimulator(sensor, scene, seed, pipeline=model.pipeline, model=model.onnx)
     raise ConfigError(model.path, "backend", f"must be one of {', '.join(BACKENDS)}; got {backend!r}")

@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dds_export.onnx_export import OUTPUTS, input_names, sensor_hash
 from dds_model.base.errors import ConfigError
 from dds_model.sim.capture import wall_intensity
 from dds_model.sim.pipeline import DDSPipeline, Sensed
-from export.onnx_export import OUTPUTS, input_names, sensor_hash
 
 NOT_DDS = "not a DDS model"
 MAX_CONSTANT_ELEMENTS = 1 << 26  # one initializer, Constant or constant shape: 64 M elements (256 MB of float32)
@@ -147,7 +147,7 @@ def probe(pipe: DDSPipeline) -> Sensed:
 
 def check_behaviour(path: Path, data: bytes, pipe: DDSPipeline) -> None:
     """The graph's depth on ``probe`` is the embedded pipeline's (validity and depth on PROBE_AGREE_MIN of pixels)."""
-    from export.ort_backend import OrtMatcher
+    from dds_export.ort_backend import OrtMatcher
 
     sensed = probe(pipe)
     time_s = torch.zeros(1)

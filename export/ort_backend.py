@@ -16,10 +16,10 @@ import onnxruntime as ort
 import torch
 
 import dds_model
+from dds_export.onnx_export import export_onnx
 from dds_model.config import SceneConfig, SensorConfig
 from dds_model.data.simulate import Simulator
 from dds_model.sim.pipeline import DDSPipeline, Sensed, SimResult
-from export.onnx_export import export_onnx
 
 
 def session_options(threads: int | None = None) -> ort.SessionOptions:

@@ -10,13 +10,15 @@ imports, and what they share (``dds_node.wire``) reaches neither.
 from __future__ import annotations
 
 import ast
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("dds_model", "dds_node", "export")
+PACKAGES = ("dds_model", "dds_node", "dds_export")
+FOLDERS = {"dds_export": "export"}  # import package -> its folder where they differ (pyproject's package-dir)
 
 # Lowest first. A module's layer is that of the longest prefix listed here.
 LAYERS = (
@@ -24,7 +26,7 @@ LAYERS = (
     ("dds_model.config",),
     ("dds_model.sim", "dds_model"),  # dds_model/__init__ re-exports config and the pipeline (lazily)
     ("dds_model.data",),
-    ("dds_model.train", "dds_model.inverse", "dds_model.diagnosis", "export"),
+    ("dds_model.train", "dds_model.inverse", "dds_model.diagnosis", "dds_export"),
     ("dds_node", "dds_model.dataset", "dds_model.train.unpaired"),  # unpaired: renders with the dataset's views
     ("dds_model.studies",),
     ("dds_model.cli",),
@@ -46,11 +48,12 @@ def module_name(path: Path) -> str:
     parts = list(path.relative_to(ROOT).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
+    parts[0] = {folder: pkg for pkg, folder in FOLDERS.items()}.get(parts[0], parts[0])
     return ".".join(parts)
 
 
 def project_modules() -> dict[str, Path]:
-    return {module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))}
+    return {module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / FOLDERS.get(pkg, pkg)).rglob("*.py"))}
 
 
 def imports_of(path: Path, module: str, known: dict[str, Path]) -> list[tuple[int, str]]:
@@ -191,8 +194,8 @@ def test_the_client_check_catches_a_server_import_through_a_chain(tmp_path):
 # The frame's stages (DDSPipeline, sim/pipeline.py): their order is written once, in that module.
 STAGES = ("capture_stage", "sense_stage", "match_stage", "depth_stage", "post_stage")
 # Where a function may still call two of them: the stage timer times each stage alone (a measurement, not a second
-# order); the diagnosis's cached simulation keeps its own copy of the order after the capture (issue #31's open part).
-STAGE_CALLERS_ALLOWED = {"dds_model.studies.stage_times", "dds_model.diagnosis.fit"}
+# order). The diagnosis's cached simulation is ``DDSPipeline.run(..., cache=)``.
+STAGE_CALLERS_ALLOWED = {"dds_model.studies.stage_times"}
 
 
 def stage_sequences(path: Path) -> list[tuple[int, str, list[str]]]:
@@ -225,3 +228,24 @@ def test_the_stage_check_catches_a_second_order(tmp_path):
     (tmp_path / "m.py").write_text("def frame(p, c):\n    return p.depth_stage(p.match_stage(c))\n")
     assert stage_sequences(tmp_path / "m.py") == [(1, "frame", ["match_stage", "depth_stage"])]
     assert all(stage_sequences(MODULES[m]) for m in STAGE_CALLERS_ALLOWED)  # the allowance is still needed
+
+
+def test_the_install_lists_every_package_under_its_import_name():
+    """pyproject.toml names every package (a folder with ``__init__.py``: a wheel holds only those listed) and maps
+    the ONNX export's folder to ``dds_export``; nothing imports the folder's name, which only the source tree's root
+    on sys.path would resolve (an installed ``export`` would be anyone's)."""
+    setup = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {m for m, p in MODULES.items() if p.name == "__init__.py"}
+    assert set(setup["packages"]) == folders
+    assert setup["package-dir"] == FOLDERS
+    found = []
+    for path in sorted(
+        p for d in (*FOLDERS.values(), *PACKAGES, "tests", "examples") for p in (ROOT / d).rglob("*.py")
+    ):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            names += [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else []
+            found += [
+                f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names if n.split(".")[0] in FOLDERS.values()
+            ]
+    assert not found, "import the installed name (dds_export):\n" + "\n".join(found)

@@ -1,5 +1,5 @@
 """Issue 27, item 4: crafted ONNX files that pass ``onnx.checker`` are refused by every command that reads a model,
-in one line naming the file, exit 2, before any output opens (``export.onnx_check``); the genuine export still loads
+in one line naming the file, exit 2, before any output opens (``dds_export.onnx_check``); the genuine export still loads
 and renders the same through both backends."""
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from tests.test_robust import WALL_SCENE, cli
 @pytest.fixture(scope="module")
 def genuine(tmp_path_factory, small_sensor):
     """The small sensor's nominal pipeline exported (what ``dds export --sensor`` writes)."""
+    from dds_export.onnx_export import export_onnx
     from dds_model.config import load_sensor
     from dds_model.sim.pipeline import DDSPipeline
-    from export.onnx_export import export_onnx
 
     path = tmp_path_factory.mktemp("model") / "genuine.onnx"
     onnx.save(export_onnx(DDSPipeline(load_sensor(small_sensor))), str(path))
@@ -140,9 +140,9 @@ def test_the_huge_allocation_is_refused_in_little_memory(tmp_path, genuine):
 
 
 def test_the_genuine_export_loads_and_both_backends_agree(genuine):
-    from export.model_file import load_model
-    from export.onnx_check import probe
-    from export.ort_backend import OrtMatcher
+    from dds_export.model_file import load_model
+    from dds_export.onnx_check import probe
+    from dds_export.ort_backend import OrtMatcher
 
     model = load_model(genuine)
     sensed = probe(model.pipeline)

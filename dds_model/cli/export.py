@@ -19,6 +19,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from export.onnx_export import ExportOptions, run_export
+    from dds_export.onnx_export import ExportOptions, run_export
 
     return run_export(options(ExportOptions, args))

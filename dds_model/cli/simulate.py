@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     simulator, model = None, None
     if args.model is not None:
-        from export.model_file import check_sensor_agrees, load_model
+        from dds_export.model_file import check_sensor_agrees, load_model
 
         model = load_model(args.model)
         sensor = model.sensor if args.sensor is None else check_sensor_agrees(model, args.sensor)
@@ -53,12 +53,12 @@ def run(args: argparse.Namespace) -> int:
     check_outputs([args.out], inputs, overwrite=args.overwrite, folder=True, owned=CAPTURE_ENTRIES)
     # Build the Mitsuba scene (validates meshes) and the model's renderer before creating anything on disk.
     if model is not None:
-        from export.model_file import model_renderer
+        from dds_export.model_file import model_renderer
 
         backend = args.backend or ("onnxruntime" if model.onnx is not None else "torch")
         simulator = model_renderer(model, backend, scene, args.seed, sensor)  # sensor: with --color's camera on
     elif args.backend == "onnxruntime":
-        from export.ort_backend import OrtSimulator
+        from dds_export.ort_backend import OrtSimulator
 
         simulator = OrtSimulator(sensor, scene, args.seed)
     out = simulate_capture(sensor, scene, args.out, frames=args.frames, seed=args.seed, overwrite=args.overwrite,

@@ -214,11 +214,11 @@ def render_dataset(opts: DatasetOptions, stream=None) -> dict:
     workers = local_workers(opts.workers) if opts.address is None else opts.workers
     if opts.address is not None:
         check_address(opts.address)  # seconds, not Ray's minutes of retries, and before any work
-    from export.onnx_export import parameter_hash, sensor_hash
+    from dds_export.onnx_export import parameter_hash, sensor_hash
 
     pipeline, model_hash = None, None
     if opts.model is not None:
-        from export.model_file import check_sensor_agrees, load_model
+        from dds_export.model_file import check_sensor_agrees, load_model
 
         model = load_model(opts.model)
         sensor = model.sensor if opts.sensor is None else check_sensor_agrees(model, opts.sensor)

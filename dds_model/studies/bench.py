@@ -162,7 +162,7 @@ def run(
     sensor: SensorConfig, scene_path: str | Path, repeats: int, train_repeats: int, node_seconds: float = 0.0
 ) -> dict:
     """Every figure of the benchmark on one capture of the scene file ``scene_path`` (see the module's doc)."""
-    from export.ort_backend import OrtMatcher
+    from dds_export.ort_backend import OrtMatcher
 
     torch.manual_seed(0)
     pipe = DDSPipeline(sensor).eval()

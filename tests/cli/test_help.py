@@ -75,7 +75,7 @@ def _defaults(command: str) -> dict:
         ("diagnose", "dds_model.diagnosis.diagnose.DiagnoseOptions"),
         ("optimize", "dds_model.inverse.optimize.OptimizeOptions"),
         ("stereo-eval", "dds_model.studies.stereo_eval.StereoEvalOptions"),
-        ("export", "export.onnx_export.ExportOptions"),
+        ("export", "dds_export.onnx_export.ExportOptions"),
     ],
 )
 def test_the_parsers_defaults_are_the_librarys(command, options):

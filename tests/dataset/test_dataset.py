@@ -279,9 +279,9 @@ def test_sigkill_then_rerun_finishes_with_what_an_uninterrupted_run_renders(setu
 def test_a_model_renders_the_dataset_and_its_hash_is_in_the_manifest(setup, tmp_path):
     """--model: a checkpoint whose beta differs from the sensor file's renders the views (equal to a one-process render
     with the checkpoint's pipeline, and not to the plain sensor's), and the manifest carries its parameter hash."""
+    from dds_export.onnx_export import parameter_hash
     from dds_model.data.checkpoint import load_pipeline, save_checkpoint
     from dds_model.sim.pipeline import DDSPipeline
-    from export.onnx_export import parameter_hash
 
     sensor = load_sensor(setup["sensor"])
     pipe = DDSPipeline(sensor)

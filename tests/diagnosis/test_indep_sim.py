@@ -245,5 +245,6 @@ def test_the_simulator_imports_no_project_code():
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
     for path in [root / "tests/diagnosis/indep_sim.py", *(root / "tests/diagnosis/indep").glob("*.py")]:
-        assert not re.search(r"^\s*(from|import)\s+(dds_model|export|dds_node)\b", path.read_text(), re.M), path
+        project = r"^\s*(from|import)\s+(dds_model|dds_export|export|dds_node)\b"
+        assert not re.search(project, path.read_text(), re.M), path
     assert math.isclose(sim.at_scale("pattern_blur", {"sigma_px": 1.0}, 2)["sigma_px"], 0.5)

@@ -27,6 +27,7 @@ import pytest
 import torch
 import yaml
 
+from dds_export.ort_backend import OrtMatcher
 from dds_model.base.conventions import MM_PER_M
 from dds_model.cli import main
 from dds_model.config import PostprocessConfig, load_scene, save_sensor
@@ -34,7 +35,6 @@ from dds_model.data.checkpoint import load_pipeline, save_checkpoint
 from dds_model.data.io import read_capture
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
-from export.ort_backend import OrtMatcher
 from tests.conftest import ROOT, free_port, small_kinect
 
 SEED = 3

@@ -12,13 +12,13 @@ import onnx.numpy_helper
 import pytest
 import torch
 
+from dds_export.onnx_export import export_onnx, parameter_hash, sensor_hash
+from dds_export.ort_backend import OrtMatcher
 from dds_model.config import PostprocessConfig, load_scene, load_sensor
 from dds_model.data.checkpoint import save_checkpoint
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from dds_model.studies.bench import scaled
-from export.onnx_export import export_onnx, parameter_hash, sensor_hash
-from export.ort_backend import OrtMatcher
 from tests.conftest import PRO2, ROOT
 
 TABLETOP = ROOT / "configs" / "scenes" / "tabletop.yaml"

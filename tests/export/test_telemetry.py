@@ -2,7 +2,7 @@
 
 onnxruntime, once imported, writes a device id and an event queue under ~/.cache/Microsoft and looks up its telemetry
 host through the machine's resolver unless ORT_DISABLE_TELEMETRY=1 was set before the import; ``dds_model`` sets it
-on import, and ``export`` and ``dds_node`` import ``dds_model`` first. The session runs in a child process with its
+on import, and ``dds_export`` and ``dds_node`` import ``dds_model`` first. The session runs in a child process with its
 own HOME, inside a network namespace (``unshare -n -m``: only loopback, /etc/resolv.conf bind-mounted to point at
 127.0.0.1) where a UDP listener on 127.0.0.1:53 records every DNS query. CI runs as root; without root the namespace
 cannot be made and only the cache check runs (said in the assertion message).
@@ -56,7 +56,7 @@ CHILD = textwrap.dedent(
 )
 
 PROJECT = dict(
-    imports="from export.ort_backend import ort, session_options",
+    imports="from dds_export.ort_backend import ort, session_options",
     session='session = ort.InferenceSession(model, session_options(), providers=["CPUExecutionProvider"])',
 )
 # onnxruntime alone, without the project: what the cache check must see.
@@ -98,7 +98,7 @@ def test_the_cache_check_sees_plain_onnxruntime(tmp_path):
     assert (home / ".cache" / "Microsoft").exists(), "onnxruntime wrote no cache: the telemetry check would be blind"
 
 
-@pytest.mark.parametrize("package", ["export", "dds_node", "dds_model"])
+@pytest.mark.parametrize("package", ["dds_export", "dds_node", "dds_model"])
 def test_every_package_switches_telemetry_off_on_import(package):
     env = {k: v for k, v in os.environ.items() if k != "ORT_DISABLE_TELEMETRY"}
     code = f"import os, {package}; print(os.environ.get('ORT_DISABLE_TELEMETRY'))"
@@ -109,7 +109,7 @@ def test_every_package_switches_telemetry_off_on_import(package):
 def test_a_session_after_an_earlier_onnxruntime_import_warns():
     """Imported before the project, onnxruntime has telemetry on already: the project's session options say so."""
     env = {k: v for k, v in os.environ.items() if k != "ORT_DISABLE_TELEMETRY"}
-    code = "import onnxruntime, warnings; from export.ort_backend import session_options; session_options()"
+    code = "import onnxruntime, warnings; from dds_export.ort_backend import session_options; session_options()"
     out = subprocess.run([sys.executable, "-W", "always", "-c", code], env=env, capture_output=True, text=True,
                          cwd=ROOT, timeout=60)  # fmt: skip
     assert out.returncode == 0, out.stderr[-1000:]
