@@ -38,8 +38,8 @@ def main(argv=None) -> int:
     if out.exists():
         shutil.rmtree(out)
     result = diagnose(cap, out, seed=args.seed)
-    print(json.dumps({k: result[k] for k in ("cause", "parameters", "heldout_rmse_mm", "next")}, indent=1))
-    print(json.dumps(result["structure"]["distinct_values"], indent=1))
+    print(json.dumps({k: getattr(result, k) for k in ("cause", "parameters", "heldout_rmse_mm", "next")}, indent=1))
+    print(json.dumps(result.structure["distinct_values"], indent=1))
     print(f"report: {out / 'report.md'}")
     return 0
 

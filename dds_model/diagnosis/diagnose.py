@@ -41,7 +41,7 @@ from dds_model.base.errors import ConfigError, DDSError
 from dds_model.base.progress import note, progress
 from dds_model.config import SensorConfig, load_sensor, save_sensor
 from dds_model.config.inputs import read_files
-from dds_model.data.io import check_valid_depth, input_files, read_capture
+from dds_model.data.io import CaptureFolder, check_valid_depth, input_files, read_capture
 from dds_model.diagnosis import discrepancy, explain
 from dds_model.diagnosis.fit import (
     EVAL_SEED_STREAM,
@@ -170,11 +170,6 @@ class Diagnosis:
     def to_json(self) -> str:
         """The text of diagnosis.json."""
         return json_text(self.to_dict())
-
-    def __getitem__(self, key: str):
-        """``diagnosis["cause"]``: a key of diagnosis.json, read as a reader of that file reads it (KeyError for
-        ``rejected`` or ``correlates_with`` when they are not in it)."""
-        return self.to_dict()[key]
 
 
 def json_text(result: dict) -> str:
@@ -391,6 +386,52 @@ def remainder(last: Candidate, last_floor, weights, floor_mm: float) -> dict:
     return {"unexplained": bool(left), "correlates_with": factor, "r2": r2, "excess_over_floor": excess.as_dict()}
 
 
+@dataclass(frozen=True)
+class Inputs:
+    """What a diagnosis looks at: the capture's frames ray traced once (``observe``), their split into a fitting and
+    a held-out part, the distinct measured values and the factor maps the residual's structure is measured along."""
+
+    capture: CaptureFolder
+    obs: Observed
+    fit_part: Part
+    held_part: Part
+    split: str  # how the frames were split
+    distinct: object  # ``structure.distinct_values``
+    maps: dict  # factor name -> (N, 1, H, W) map (``structure.factor_maps``, ``explain.reference_maps``)
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """The model effects are named against: the nominal sensor (with ``--nuisance``, its IR noise level fitted
+    first), its held-out score, statistics and residual structure, its floor, and the paired excess over it."""
+
+    sensor: SensorConfig
+    candidate: Candidate  # the baseline as a candidate of no parameters (its score, stats and structure)
+    floor: discrepancy.Score
+    floor_stats: discrepancy.TileStats
+    weights: torch.Tensor  # the bootstrap's replicate weights over held-out frames and tiles
+    excess: Significance  # the baseline's paired excess over its floor
+    nominal_score: discrepancy.Score  # the nominal sensor's score, before a nuisance fit
+    nuisance: dict | None  # the nuisance row of diagnosis.json, or None
+
+    @property
+    def score(self) -> discrepancy.Score:
+        return self.candidate.score
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What the rounds named and what the last model leaves."""
+
+    cause: str  # the first named effect, "none" or "unexplained"
+    named: list[Candidate]
+    chain: list[dict]  # per named effect its row, gain over the model it extends and alternatives
+    extended: SensorConfig  # the nominal sensor with every named effect
+    after: discrepancy.Score  # the extended model's held-out score
+    after_floor: discrepancy.Score  # and its floor
+    remainder: dict  # ``remainder``
+
+
 def diagnose(
     capture_dir, out, sensor_path=None, tile: int = DEFAULT_TILE_PX, seed: int = 0, effects=None, nuisance: bool = False
 ) -> Diagnosis:
@@ -405,7 +446,6 @@ def diagnose(
         DDSError: a tile too large to split a one-frame capture.
     """
     from dds_model.diagnosis.report import write_report
-    from dds_model.diagnosis.structure import distinct_values, factor_maps, structure
 
     out = Path(out)
     if tile < 4:
@@ -415,65 +455,106 @@ def diagnose(
     nominal = load_sensor(sensor_path) if sensor_path else capture.sensor
     check_inputs(capture, nominal, out, sensor_path, tile)
     names = _effect_names(effects, nominal)
-    start = time.monotonic()
+    clock = time.monotonic()
+    inputs = read_inputs(capture, nominal, source, tile, clock)
+    base = baseline(nominal, inputs, seed, nuisance, clock, len(names))
+    found = name_effects(names, base.sensor, base.candidate, inputs.obs, inputs.fit_part, inputs.held_part, seed,
+                         base.weights, base.floor.score_mm, inputs.maps)  # fmt: skip
+    outcome = conclude(found, base, inputs, seed)
+    note(f"diagnose: named {[c.fitted.name for c in outcome.named] or outcome.cause} ({time.monotonic() - clock:.0f} "
+         "s); residual structure and report")  # fmt: skip
+    residual, arrays = residual_structure(inputs, base, outcome, seed)
+    result = to_diagnosis(inputs, base, found, outcome, residual, tile)
+    _write(out, result.to_dict(), outcome.extended, lambda d: write_report(d, result.to_dict(), arrays, inputs.obs))
+    return result
+
+
+def read_inputs(capture: CaptureFolder, nominal: SensorConfig, source: str, tile: int, clock: float) -> Inputs:
+    """Ray trace every frame once with the nominal sensor, split them, and find the measured values' lattice and
+    the factor maps."""
+    from dds_model.diagnosis.structure import distinct_values, factor_maps
+
     obs = observe(capture, nominal, source)
     fit_part, held_part, how = split(obs, tile)
     distinct = distinct_values(obs, nominal)
     obs = replace(obs, lattice=explain.score_lattice(distinct, nominal))
     maps = {**factor_maps(obs, nominal), **explain.reference_maps(obs, nominal, distinct)}
-    note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - start:.0f} s); scoring the nominal "
+    note(f"diagnose: {len(capture.frames)} frames ray traced ({time.monotonic() - clock:.0f} s); scoring the nominal "
          f"model on frames {held_part.frames}")  # fmt: skip
-    nominal_score = evaluate(DDSPipeline(nominal).eval(), obs, held_part, seed, STAT_TILE_PX)[0]
+    return Inputs(capture, obs, fit_part, held_part, how, distinct, maps)
+
+
+def baseline(nominal: SensorConfig, inputs: Inputs, seed: int, nuisance: bool, clock: float, n_names: int) -> Baseline:
+    """Score the nominal model (and, with ``nuisance``, fit its noise level first: the baseline is then that), its
+    floor and its paired excess over the floor."""
+    obs, held = inputs.obs, inputs.held_part
+    nominal_score = evaluate(DDSPipeline(nominal).eval(), obs, held, seed, STAT_TILE_PX)[0]
     nuisance_row = None
     if nuisance:
-        fitted_nuisance = fit_nuisance(nominal, obs, fit_part, seed)
+        fitted_nuisance = fit_nuisance(nominal, obs, inputs.fit_part, seed)
         nominal = fitted_nuisance.sensor  # from here on "nominal" is the nuisance-absorbed baseline
         nuisance_row = {"parameters": fitted_nuisance.parameters}
     pipe = DDSPipeline(nominal).eval()
-    before, before_stats, before_sim = evaluate(pipe, obs, held_part, seed, STAT_TILE_PX)
+    before, before_stats, before_sim = evaluate(pipe, obs, held, seed, STAT_TILE_PX)
     before_c = Candidate(Fitted("nominal", {}, {}, 0), before, before_stats,
-                         explain.measure(obs, maps, held_part.frames, held_part.mask, before_sim, before))  # fmt: skip
-    floor, floor_stats = floor_score(pipe, obs, held_part, seed)
+                         explain.measure(obs, inputs.maps, held.frames, held.mask, before_sim, before))  # fmt: skip
+    floor, floor_stats = floor_score(pipe, obs, held, seed)
     if nuisance_row is not None:
         nuisance_row["heldout_score_mm"] = {"nominal": _r(nominal_score.score_mm), "nuisance": _r(before.score_mm)}
     absorbed = f", nuisance-absorbed {before.score_mm:.2f} mm" if nuisance else ""
     note(f"diagnose: nominal score {nominal_score.score_mm:.2f} mm{absorbed}, floor {floor.score_mm:.2f} mm "
-         f"({time.monotonic() - start:.0f} s); fitting {len(names)} extensions")  # fmt: skip
-    units = before_stats.crps_sum.size // len(held_part.frames)
-    weights = bootstrap_weights(len(held_part.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
+         f"({time.monotonic() - clock:.0f} s); fitting {n_names} extensions")  # fmt: skip
+    units = before_stats.crps_sum.size // len(held.frames)
+    weights = bootstrap_weights(len(held.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
     excess = paired(before_stats, floor_stats, weights)  # how far above its floor the nominal model is
-    found = name_effects(names, nominal, before_c, obs, fit_part, held_part, seed, weights, floor.score_mm, maps)
+    return Baseline(nominal, before_c, floor, floor_stats, weights, excess, nominal_score, nuisance_row)
+
+
+def conclude(found: Rounds, base: Baseline, inputs: Inputs, seed: int) -> Outcome:
+    """The cause, each named effect's gain over the model it extends (against each model's own floor), the extended
+    sensor and what it leaves."""
     named = found.named
-    named_floors = [floor_score(DDSPipeline(sensor_with(nominal, c.fitted.blocks)).eval(), obs, held_part, seed)
-                    for c in named]  # fmt: skip
-    cause = named[0].fitted.name if named else unnamed_cause(before.score_mm, floor.score_mm, excess)
-    winner = named[0] if named else None
-    extended = sensor_with(nominal, named[-1].fitted.blocks if named else {})
-    after = named[-1].score if named else before
-    after_floor = named_floors[-1][0] if named else floor
-    left = remainder(named[-1] if named else before_c, named_floors[-1] if named else (floor, floor_stats), weights,
-                     floor.score_mm)  # fmt: skip
+    named_floors = [floor_score(DDSPipeline(sensor_with(base.sensor, c.fitted.blocks)).eval(), inputs.obs,
+                                inputs.held_part, seed) for c in named]  # fmt: skip
+    cause = named[0].fitted.name if named else unnamed_cause(base.score.score_mm, base.floor.score_mm, base.excess)
+    last, last_floor = (named[-1], named_floors[-1]) if named else (base.candidate, (base.floor, base.floor_stats))
     chain = []
-    prev, prev_floor = before, floor
+    prev, prev_floor = base.score, base.floor
     for c, (c_floor, _), alt in zip(named, named_floors, found.alike, strict=True):
         chain.append({**c.row(), "gain": _r(_gain(prev, c.score, prev_floor, c_floor), 3), "alternatives": alt})
         prev, prev_floor = c.score, c_floor
-    note(f"diagnose: named {[c.fitted.name for c in named] or cause} ({time.monotonic() - start:.0f} s); residual "
-         "structure and report")  # fmt: skip
+    extended = sensor_with(base.sensor, last.fitted.blocks if named else {})
+    left = remainder(last, last_floor, base.weights, base.floor.score_mm)
+    return Outcome(cause, named, chain, extended, last.score, last_floor[0], left)
+
+
+def residual_structure(inputs: Inputs, base: Baseline, outcome: Outcome, seed: int) -> tuple[dict, dict]:
+    """The residual's structure of the baseline and the extended model over every frame (``structure.structure``,
+    with each named effect's ``explain`` measures), and the arrays of the report's figures."""
+    from dds_model.diagnosis.structure import structure
+
+    obs = inputs.obs
     with torch.no_grad():
-        every = list(range(len(capture.frames)))
-        sim_before = simulate(pipe, obs, every, seed + EVAL_SEED_STREAM)[:2]
-        sim_after = simulate(DDSPipeline(extended).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
-    residual, arrays = structure(obs, sim_before, sim_after, maps, distinct)
-    residual["explained"] = {"nominal": before_c.structure.as_dict(),
-                             **{c.fitted.name: c.structure.as_dict() for c in named}}  # fmt: skip
+        every = list(range(len(inputs.capture.frames)))
+        sim_before = simulate(DDSPipeline(base.sensor).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
+        sim_after = simulate(DDSPipeline(outcome.extended).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
+    residual, arrays = structure(obs, sim_before, sim_after, inputs.maps, inputs.distinct)
+    residual["explained"] = {"nominal": base.candidate.structure.as_dict(),
+                             **{c.fitted.name: c.structure.as_dict() for c in outcome.named}}  # fmt: skip
+    return residual, arrays
+
+
+def to_diagnosis(inputs: Inputs, base: Baseline, found: Rounds, outcome: Outcome, residual: dict, tile: int):
+    """The ``Diagnosis`` (diagnosis.json's contents) of what the steps found."""
+    before, after, floor, after_floor = base.score, outcome.after, base.floor, outcome.after_floor
+    winner, chain = (outcome.named[0] if outcome.named else None), outcome.chain
     correlates = None
-    if cause == "unexplained":
-        correlates = before_c.structure.dominant() or residual["correlations"][0]["factor"]
-    elif named and left["unexplained"]:
-        correlates = left["correlates_with"]
-    result = Diagnosis(
-        cause=cause,
+    if outcome.cause == "unexplained":
+        correlates = base.candidate.structure.dominant() or residual["correlations"][0]["factor"]
+    elif outcome.named and outcome.remainder["unexplained"]:
+        correlates = outcome.remainder["correlates_with"]
+    return Diagnosis(
+        cause=outcome.cause,
         parameters=_round(winner.fitted.parameters) if winner else {},
         significance=winner.significance.as_dict() if winner else None,
         alternatives=chain[0]["alternatives"] if chain else [],
@@ -484,9 +565,9 @@ def diagnose(
             "floor": _r(floor.score_mm),
             "floor_after": _r(after_floor.score_mm),
         },
-        nominal_heldout_score_mm=_r(nominal_score.score_mm),
-        nuisance=nuisance_row,
-        excess_over_floor=excess.as_dict(),
+        nominal_heldout_score_mm=_r(base.nominal_score.score_mm),
+        nuisance=base.nuisance,
+        excess_over_floor=base.excess.as_dict(),
         gain=chain[0]["gain"] if chain else 0.0,
         heldout={
             "before": before.as_dict(),
@@ -498,9 +579,9 @@ def diagnose(
         named=chain,
         next=chain[1] if len(chain) > 1 else None,
         next_candidates=[c.row() for c in found.rounds[1]] if len(found.rounds) > 1 else [],
-        fit_frames=fit_part.frames,
-        heldout_frames=held_part.frames,
-        split=how,
+        fit_frames=inputs.fit_part.frames,
+        heldout_frames=inputs.held_part.frames,
+        split=inputs.split,
         criterion={
             **criterion(),
             "explained_ratio": EXPLAINED_RATIO,
@@ -512,12 +593,10 @@ def diagnose(
             "tile_px": tile,
         },
         structure=residual,
-        remainder=left,
+        remainder=outcome.remainder,
         rejected=found.unconfirmed or None,
         correlates_with=correlates,
     )
-    _write(out, result.to_dict(), extended, lambda d: write_report(d, result.to_dict(), arrays, obs))
-    return result
 
 
 def _gain(before, after, floor, after_floor) -> float:

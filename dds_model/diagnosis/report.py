@@ -106,16 +106,12 @@ def _params(p: dict) -> str:
 
 
 def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
-    """Write out/report.md and its figures."""
+    """Write out/report.md and its figures: the finding, the criterion, the candidates, the residual's structure."""
     after_label = "extended model"
     residual_maps(out / "residual_maps.png", arrays, result["heldout_frames"], after_label)
     error_curves(out / "error_curves.png", arrays)
     candidate_bars(out / "candidates.png", result)
-    rm = result["heldout_score_mm"]
-    rmse = result["heldout_rmse_mm"]
     n, _, h, w = obs.measured.shape
-    cause = result["cause"]
-    st = result["structure"]
     lines = [
         "# DDS diagnosis",
         "",
@@ -124,7 +120,24 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
         "",
         "## Finding",
         "",
+        *_finding(result),
+        "",
+        _criterion(result["criterion"]),
+        "",
+        *_candidates(result),
+        *_structure(result),
     ]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+
+
+def _finding(result: dict) -> list[str]:
+    """The cause (or "none", "unexplained"), the alternatives, the next effects, the rejected candidates, the
+    remainder and the nuisance fit, a paragraph each."""
+    rm = result["heldout_score_mm"]
+    rmse = result["heldout_rmse_mm"]
+    cause = result["cause"]
+    st = result["structure"]
+    lines = []
     if cause == "none":
         lines.append(f"**The nominal model explains the data**: its held-out score, {rm['before']} mm, is within "
                      f"{result['criterion']['explained_ratio']}x of the floor ({rm['floor']} mm, the score of one "
@@ -169,9 +182,12 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
         score = nz["heldout_score_mm"]
         lines.append(f"\nNuisance fitted before the effects were compared: {vals} (held-out score {score['nominal']} "
                      f"-> {score['nuisance']} mm; the scores above are against this baseline).")  # fmt: skip
-    c = result["criterion"]
-    lines += [
-        "",
+    return lines
+
+
+def _criterion(c: dict) -> str:
+    """The decision rule and the score, in words, with their constants."""
+    return (
         f"Criterion: an effect is named when its held-out gain over the model it extends is significant, p <= "
         f"{c['p_max']} in a paired bootstrap over held-out units ({c['unit_tile_px']} px tiles; {c['resampling']}), "
         f"and at least {c['min_effect_of_floor']} x the floor; significant candidates are ranked by score x "
@@ -180,8 +196,15 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
         f"of the simulated depth (two draws) at the measured depth, plus {HOLE_WEIGHT_MM:g} mm per unit of "
         f"failed-share error (RMS over {DEPTH_BINS} depth bins; failed: no depth or a gross mismatch) and "
         f"{TIE_WEIGHT_MM:g} mm per unit of error in the share of equal neighbouring depths (a lattice of values); "
-        "the floor is D of one nominal simulation against another.",
-        "",
+        "the floor is D of one nominal simulation against another."
+    )
+
+
+def _candidates(result: dict) -> list[str]:
+    """The first round's candidates as a table, and the nominal model's figures."""
+    rm = result["heldout_score_mm"]
+    rmse = result["heldout_rmse_mm"]
+    return [
         "## Candidates (each fitted on the fitting frames, scored on the held-out frames)",
         "",
         _table(
@@ -217,6 +240,13 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
         "",
         "![candidates](candidates.png)",
         "",
+    ]
+
+
+def _structure(result: dict) -> list[str]:
+    """The residual's figures, its correlations with the factors, the hole rates and the distinct values."""
+    st = result["structure"]
+    lines = [
         "## Residual structure (mean and local spread, held-out frames)",
         "",
         "![residual maps](residual_maps.png)",
@@ -245,4 +275,4 @@ def write_report(out: Path, result: dict, arrays: dict, obs) -> None:
     if lat:
         conc = ", ".join(f"1/{k} px: {v}" for k, v in lat["concentration"].items())
         lines.append(f" Concentration of their disparities on lattices ({conc}); >= 0.5 means on the lattice.")
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return lines

@@ -89,8 +89,8 @@ def measure_diagnose(
     t2 = time.monotonic()
     load1 = os.getloadavg()
     return {"image": [sensor.width_px, sensor.height_px], "frames": frames, "effect": effect,
-            "simulate_s": round(t1 - t0, 1), "diagnose_s": round(t2 - t1, 1), "cause": result["cause"],
-            "right": result["cause"] in EXPECTED.get(effect, (effect,)),
-            "named": [(n["effect"], n["parameters"]) for n in result["named"]],
-            "nuisance": (result["nuisance"] or {}).get("parameters"), "torch_threads": torch.get_num_threads(),
+            "simulate_s": round(t1 - t0, 1), "diagnose_s": round(t2 - t1, 1), "cause": result.cause,
+            "right": result.cause in EXPECTED.get(effect, (effect,)),
+            "named": [(n["effect"], n["parameters"]) for n in result.named],
+            "nuisance": (result.nuisance or {}).get("parameters"), "torch_threads": torch.get_num_threads(),
             "load_before": load0[0], "load_after": load1[0], "load_after_5min": load1[1]}  # fmt: skip

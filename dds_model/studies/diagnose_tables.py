@@ -63,13 +63,13 @@ def hidden_table(
         if label.startswith("column"):
             column_ripple(data)
         r = diagnose(data, out / f"report{i}")
-        s, m = r["heldout_score_mm"], r["heldout_rmse_mm"]
-        cause = r["cause"] + (f" (next: {r['next']['effect']})" if r["next"] else "")
-        if r["cause"] == "unexplained":
-            cause += f", correlates with {r['correlates_with']}"
+        s, m = r.heldout_score_mm, r.heldout_rmse_mm
+        cause = r.cause + (f" (next: {r.next['effect']})" if r.next else "")
+        if r.cause == "unexplained":
+            cause += f", correlates with {r.correlates_with}"
         hidden = "; ".join(fmt(p) for p in effects.values()) or "-"
-        row = (f"| {label} | {hidden} | {cause} | {fmt(r['parameters']) or '-'} | {s['before']} -> {s['after']} "
-               f"({s['floor']}) | {r['gain']} | {m['before']} -> {m['after']} |")  # fmt: skip
+        row = (f"| {label} | {hidden} | {cause} | {fmt(r.parameters) or '-'} | {s['before']} -> {s['after']} "
+               f"({s['floor']}) | {r.gain} | {m['before']} -> {m['after']} |")  # fmt: skip
         rows.append(row)
         (on_row or _print_row)(row)
     return rows
@@ -90,11 +90,11 @@ def mismatch_table(
         if effect != "-":
             apply_in_numpy(data, effect, params, nominal(preset))
         r = diagnose(data, out / f"report{i}")
-        s = r["heldout_score_mm"]
-        named = " then ".join(n["effect"] for n in r["named"]) or r["cause"]
-        sig = r["significance"] or {}
+        s = r.heldout_score_mm
+        named = " then ".join(n["effect"] for n in r.named) or r.cause
+        sig = r.significance or {}
         shown = {k: (np.round(v, 3).tolist() if isinstance(v, list) else v) for k, v in params.items()}
-        fitted = fmt(r["parameters"]) if effect != "depth_distortion_field" else "12 knots (see the report)"
+        fitted = fmt(r.parameters) if effect != "depth_distortion_field" else "12 knots (see the report)"
         row = (f"| {effect} | {fmt(shown) or '-'} | {room.__name__}, {seed} | {named} | {fitted or '-'} | "
                f"{sig.get('gain_mm', '-')} ({sig.get('sd_mm', '-')}) | {sig.get('p', '-')} | {s['before']} -> "
                f"{s['after']} ({s['floor']}) |")  # fmt: skip
@@ -162,15 +162,15 @@ def nuisance_rows(
                 name = "disparity_quantization" if effect == "lattice_1_12" else effect
                 apply_in_numpy(data, name, params, nominal(preset))
         r = diagnose(data, out / f"report{i}", nuisance=nuisance)
-        floor = r["heldout_score_mm"]["floor"]
-        gains = {c["effect"]: round(c["significance"]["gain_mm"] / floor, 3) for c in r["candidates"]}
+        floor = r.heldout_score_mm["floor"]
+        gains = {c["effect"]: round(c["significance"]["gain_mm"] / floor, 3) for c in r.candidates}
         best = max(gains, key=gains.get)
-        row = {"case": effect, "room": room.__name__, "seed": seed, "named": [n["effect"] for n in r["named"]],
-               "cause": r["cause"], "nuisance": (r["nuisance"] or {}).get("parameters"),
-               "score_nominal_mm": r["nominal_heldout_score_mm"], "baseline_mm": r["heldout_score_mm"]["before"],
+        row = {"case": effect, "room": room.__name__, "seed": seed, "named": [n["effect"] for n in r.named],
+               "cause": r.cause, "nuisance": (r.nuisance or {}).get("parameters"),
+               "score_nominal_mm": r.nominal_heldout_score_mm, "baseline_mm": r.heldout_score_mm["before"],
                "floor_mm": floor, "best": [best, gains[best]], "own_gain_floors": gains.get(effect),
-               "p": {c["effect"]: c["significance"]["p"] for c in r["candidates"]},
-               "fitted": r["parameters"], "gains_floors": gains, "s": round(time.monotonic() - t0)}  # fmt: skip
+               "p": {c["effect"]: c["significance"]["p"] for c in r.candidates},
+               "fitted": r.parameters, "gains_floors": gains, "s": round(time.monotonic() - t0)}  # fmt: skip
         rows.append(row)
         on_row(row)
     return rows

@@ -96,17 +96,17 @@ def test_a_hidden_effect_is_found_fitted_and_halves_the_heldout_score(tmp_path, 
     assert set(HIDDEN) | set(NUMPY_HIDDEN) == candidates, "every candidate extension has a hidden-effect test"
     hidden = draw(effect)
     result = diagnose(make_measured(tmp_path / "data", {effect: hidden}), tmp_path / "report")
-    assert result["cause"] == effect, (hidden, result["candidates"][:3])
+    assert result.cause == effect, (hidden, result.candidates[:3])
     if effect == "ir_noise":
         for counts in IR_NOISE_AT_COUNTS:
-            got, want = relative_ir_noise(result["parameters"], counts), relative_ir_noise(hidden, counts)
-            assert abs(got - want) <= RELATIVE_TOLERANCE * want, (counts, got, want, result["parameters"])
+            got, want = relative_ir_noise(result.parameters, counts), relative_ir_noise(hidden, counts)
+            assert abs(got - want) <= RELATIVE_TOLERANCE * want, (counts, got, want, result.parameters)
     else:
-        got, want = effect_size(effect, result["parameters"]), effect_size(effect, hidden)
-        assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want, result["parameters"])
+        got, want = effect_size(effect, result.parameters), effect_size(effect, hidden)
+        assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want, result.parameters)
     # The score above its floor at least halves (the floor: D of the model against itself, see discrepancy).
-    assert result["gain"] >= 0.5, (result["gain"], result["heldout_score_mm"])
-    rm = result["heldout_rmse_mm"]
+    assert result.gain >= 0.5, (result.gain, result.heldout_score_mm)
+    rm = result.heldout_rmse_mm
     if registry()[effect].stage != "ir" and effect != "disparity_quantization":
         assert rm["after"] < rm["before"], rm  # a deterministic error: the pixel-wise RMSE falls too
     for name in ("diagnosis.json", "sensor_extended.yaml", "report.md", "residual_maps.png", "error_curves.png"):
@@ -118,7 +118,7 @@ def test_a_hidden_effect_is_found_fitted_and_halves_the_heldout_score(tmp_path, 
 
 def test_nothing_hidden_gives_none(tmp_path):
     result = diagnose(make_measured(tmp_path / "data", {}), tmp_path / "report")
-    assert result["cause"] == "none", result["heldout_rmse_mm"]
+    assert result.cause == "none", result.heldout_rmse_mm
     assert not load_sensor(tmp_path / "report" / "sensor_extended.yaml").extensions
 
 
@@ -126,16 +126,16 @@ def test_an_effect_outside_the_registry_is_unexplained_and_its_factor_named(tmp_
     """A periodic ripple of depth across the image columns (no extension models it)."""
     data = column_ripple(make_measured(tmp_path / "data", {}))
     result = diagnose(data, tmp_path / "report")
-    assert result["cause"] == "unexplained", result["candidates"][:3]
-    assert result["correlates_with"] == "column", result["structure"]["correlations"]
+    assert result.cause == "unexplained", result.candidates[:3]
+    assert result.correlates_with == "column", result.structure["correlations"]
     assert "column" in (tmp_path / "report" / "report.md").read_text()
 
 
 def test_two_effects_the_larger_first_the_other_as_next_gain(tmp_path):
     effects = {"depth_scale": {"scale": 1.03}, "temporal_drift": {"rate_per_min": 0.01}}
     result = diagnose(make_measured(tmp_path / "data", effects), tmp_path / "report")
-    assert result["cause"] == "depth_scale", result["candidates"][:3]
-    assert result["next"] is not None and result["next"]["effect"] == "temporal_drift", result["next_candidates"][:3]
+    assert result.cause == "depth_scale", result.candidates[:3]
+    assert result.next is not None and result.next["effect"] == "temporal_drift", result.next_candidates[:3]
     assert set(load_sensor(tmp_path / "report" / "sensor_extended.yaml").extensions) == set(effects)
 
 
@@ -145,10 +145,10 @@ def test_the_real_kinect_frame_is_diagnosed_as_its_disparity_lattice(tmp_path):
     assert frame.is_file()
     cap = make_floor_capture(tmp_path / "real", frame, KINECT_PAPER, scale=2)
     result = diagnose(cap, tmp_path / "report")
-    assert result["structure"]["distinct_values"]["lattice"]["steps_per_px"] == 16
-    assert result["cause"] == "disparity_quantization", result["candidates"][:3]
-    assert result["parameters"]["steps_per_px"] == 16
-    assert result["split"].startswith("checkerboard")
+    assert result.structure["distinct_values"]["lattice"]["steps_per_px"] == 16
+    assert result.cause == "disparity_quantization", result.candidates[:3]
+    assert result.parameters["steps_per_px"] == 16
+    assert result.split.startswith("checkerboard")
 
 
 def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys):
@@ -194,22 +194,22 @@ def test_an_effect_applied_outside_the_registry_on_mismatched_data_is_found(
     hidden = NUMPY_HIDDEN[effect]
     data = apply_in_numpy(mismatched_effect_capture(tmp_path / "data"), effect, hidden)
     result = diagnose(data, tmp_path / "report")
-    assert result["cause"] == effect, [(c["effect"], c["significance"]) for c in result["candidates"][:4]]
+    assert result.cause == effect, [(c["effect"], c["significance"]) for c in result.candidates[:4]]
     if effect == "depth_distortion_field":
         # The fields where the data has depth: their RMS difference within the tolerance of the field's own RMS (a
         # knot whose neighbourhood is all border or shadow is not comparable).
         h, w = NOMINAL.height_px, NOMINAL.width_px
         seen = np.any([read_png_u16(f, f, "depth") > 0 for f in sorted((data / "depth").glob("*.png"))], axis=0)
         want = bilinear(np.asarray(hidden["knots"]), h, w)[seen]
-        knots = np.array([result["parameters"][k] for k in KNOTS]).reshape(np.shape(hidden["knots"]))
+        knots = np.array([result.parameters[k] for k in KNOTS]).reshape(np.shape(hidden["knots"]))
         got = bilinear(knots, h, w)[seen]
         err, size = np.sqrt(np.mean((got - want) ** 2)), np.sqrt(np.mean((want - 1) ** 2))
         assert err <= RELATIVE_TOLERANCE * size, (knots.round(4), hidden["knots"], err, size)
     else:
-        got, want = effect_size(effect, result["parameters"]), effect_size(effect, hidden)
-        assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want, result["parameters"])
-    assert result["significance"]["p"] <= P_MAX and result["significance"]["gain_mm"] > 0
-    assert result["named"][0]["effect"] == effect
+        got, want = effect_size(effect, result.parameters), effect_size(effect, hidden)
+        assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want, result.parameters)
+    assert result.significance["p"] <= P_MAX and result.significance["gain_mm"] > 0
+    assert result.named[0]["effect"] == effect
 
 
 @pytest.mark.parametrize("room, seed", NOTHING_HIDDEN, ids=[f"{room.__name__}-{seed}" for room, seed in NOTHING_HIDDEN])
@@ -220,12 +220,12 @@ def test_nothing_hidden_on_mismatched_data_names_no_deterministic_effect(tmp_pat
     least MIN_EFFECT_OF_FLOOR of the floor)."""
     result = diagnose(make_mismatched(tmp_path / "data", seed, room), tmp_path / "report")
     snr_like = {n for n, cls in registry().items() if cls.stage == "ir"}
-    floor = result["heldout_score_mm"]["floor"]
-    for named in result["named"]:
+    floor = result.heldout_score_mm["floor"]
+    for named in result.named:
         sig = named["significance"]
-        assert named["effect"] in snr_like, result["named"]
+        assert named["effect"] in snr_like, result.named
         assert sig["p"] <= P_MAX and sig["gain_mm"] >= MIN_EFFECT_OF_FLOOR * floor - ROUNDING_MM, (named, floor)
-    assert result["cause"] in {"none", "unexplained"} | snr_like
+    assert result.cause in {"none", "unexplained"} | snr_like
 
 
 def test_a_lattice_that_is_not_a_step_choice_is_not_reported_as_one(tmp_path, mismatched_effect_capture):
@@ -233,7 +233,7 @@ def test_a_lattice_that_is_not_a_step_choice_is_not_reported_as_one(tmp_path, mi
                           {"steps_per_px": 12, "offset_px": 0.02})  # fmt: skip
     result = diagnose(data, tmp_path / "report")
     assert 12 not in STEP_CHOICES
-    assert "disparity_quantization" not in [n["effect"] for n in result["named"]], result["named"]
+    assert "disparity_quantization" not in [n["effect"] for n in result.named], result.named
 
 
 # --- The score and the rule in isolation ---------------------------------------------------------------------------

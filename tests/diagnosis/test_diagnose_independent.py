@@ -26,12 +26,12 @@ def test_a_drift_is_named_with_its_rate_and_the_general_mismatch_left_as_remaind
     mean error); the drift is what removes the time ramp of the residual."""
     data = indep_sim.make_capture(tmp_path / "data", effect, preset="kinect_v1_paper", scale=SCALE, seed=0)
     result = diagnose(data, tmp_path / "report")
-    assert result["cause"] == effect, (result["candidates"][:3], result.get("rejected"))
+    assert result.cause == effect, (result.candidates[:3], result.rejected)
     want = indep_sim.expected_fit(effect, indep_sim.HIDDEN[effect], SCALE)["rate_per_min"]
-    got = result["parameters"]["rate_per_min"]
+    got = result.parameters["rate_per_min"]
     assert abs(got - want) <= RELATIVE_TOLERANCE * abs(want), (got, want)
-    assert result["named"][0]["explains"]["time_s"] >= 0.5, result["named"][0]
-    assert result["remainder"]["excess_over_floor"]["gain_mm"] > 0, result["remainder"]
+    assert result.named[0]["explains"]["time_s"] >= 0.5, result.named[0]
+    assert result.remainder["excess_over_floor"]["gain_mm"] > 0, result.remainder
 
 
 def test_nothing_hidden_names_nothing_and_leaves_the_mismatch_unexplained(tmp_path):
@@ -40,9 +40,9 @@ def test_nothing_hidden_names_nothing_and_leaves_the_mismatch_unexplained(tmp_pa
     mismatch is reported as unexplained."""
     data = indep_sim.make_capture(tmp_path / "data", None, preset="kinect_v1_paper", scale=SCALE, seed=0)
     result = diagnose(data, tmp_path / "report")
-    assert result["named"] == [], (result["named"], result["candidates"][:3])
-    assert result["cause"] == "unexplained", result["cause"]
-    assert result["remainder"]["unexplained"], result["remainder"]
+    assert result.named == [], (result.named, result.candidates[:3])
+    assert result.cause == "unexplained", result.cause
+    assert result.remainder["unexplained"], result.remainder
 
 
 def test_a_slant_bias_outside_the_registry_is_unexplained_along_the_incidence(tmp_path):
@@ -53,8 +53,8 @@ def test_a_slant_bias_outside_the_registry_is_unexplained_along_the_incidence(tm
     params, factor = indep_sim.OUTSIDE[effect]
     data = indep_sim.make_capture(tmp_path / "data", effect, params, preset="kinect_v1_paper", scale=SCALE, seed=0)
     result = diagnose(data, tmp_path / "report")
-    assert result["named"] == [], (result["named"], result.get("rejected"))
-    assert result["cause"] == "unexplained" and result["correlates_with"] == factor, result["correlates_with"]
+    assert result.named == [], (result.named, result.rejected)
+    assert result.cause == "unexplained" and result.correlates_with == factor, result.correlates_with
 
 
 def test_a_slant_bias_is_unexplained_at_full_size_beside_the_shipped_presets_larger_mismatch(tmp_path):
@@ -67,9 +67,9 @@ def test_a_slant_bias_is_unexplained_at_full_size_beside_the_shipped_presets_lar
     params, factor = indep_sim.OUTSIDE[effect]
     data = indep_sim.make_capture(tmp_path / "data", effect, params, preset="kinect_v1", scale=1, seed=0)
     result = diagnose(data, tmp_path / "report", effects="depth_distortion_field")
-    assert result["named"] == [], (result["named"], result.get("rejected"))
-    assert result["cause"] == "unexplained" and result["correlates_with"] == factor, result["correlates_with"]
-    field = next(c for c in result["candidates"] if c["effect"] == "depth_distortion_field")
+    assert result.named == [], (result.named, result.rejected)
+    assert result.cause == "unexplained" and result.correlates_with == factor, result.correlates_with
+    field = next(c for c in result.candidates if c["effect"] == "depth_distortion_field")
     assert field["leaves"] == factor, field
 
 
@@ -83,8 +83,8 @@ def test_a_blur_at_full_size_is_named_a_blur_not_ambient_light(tmp_path):
     candidates that competed are fitted."""
     data = indep_sim.make_capture(tmp_path / "data", "pattern_blur", preset="kinect_v1", scale=1, seed=0, frames=4)
     result = diagnose(data, tmp_path / "report", effects="pattern_blur,ambient_ir")
-    assert result["cause"] == "pattern_blur", (result["candidates"], result.get("rejected"))
-    scores = {c["effect"]: c["heldout_score_mm"] for c in result["candidates"]}
+    assert result.cause == "pattern_blur", (result.candidates, result.rejected)
+    scores = {c["effect"]: c["heldout_score_mm"] for c in result.candidates}
     assert scores["pattern_blur"] < scores["ambient_ir"], scores
 
 
@@ -99,15 +99,15 @@ def test_another_units_lattice_phase_is_named_with_the_shipped_preset(tmp_path, 
     data = indep_sim.make_capture(tmp_path / "data", effect, preset="kinect_v1", scale=SCALE, seed=0, frames=4)
     result = diagnose(data, tmp_path / "report", effects="disparity_quantization,disparity_offset")
     if effect is None:
-        assert result["named"] == [], (result["named"], result["candidates"])
+        assert result.named == [], (result.named, result.candidates)
         return
-    assert result["cause"] == effect, (result["candidates"], result.get("rejected"))
+    assert result.cause == effect, (result.candidates, result.rejected)
     want = indep_sim.expected_fit(effect, indep_sim.HIDDEN[effect], SCALE)
-    got = result["parameters"]
+    got = result.parameters
     assert got["steps_per_px"] == want["steps_per_px"], got
     step = 1.0 / want["steps_per_px"]
     off = (got["offset_px"] - want["offset_px"] + step / 2) % step - step / 2  # the offset is known modulo a step
     assert abs(off) <= 0.1 * step, (got, want)
-    row = result["named"][0]
+    row = result.named[0]
     assert row["nominal_parameters"]["offset_px"] == pytest.approx(0.11348 / SCALE, abs=1e-6), row
     assert row["explains"]["lattice"] >= 0.5, row

@@ -143,12 +143,12 @@ def test_a_blur_of_the_ir_before_an_independent_matcher_is_named_as_a_loss_of_ir
     depth alone does not say which (measured: gains of 0.96, 0.92, 0.92 floors). Nothing of the depth's geometry
     is named, and a named blur has the hidden size within the tolerance."""
     result = diagnose(make_independent(tmp_path / "data", BLUR_SIGMA_PX), tmp_path / "report")
-    rows = [(c["effect"], c["significance"]) for c in result["candidates"][:4]]
-    assert result["cause"] in ALIKE, rows
-    assert {n["effect"] for n in result["named"]} <= ALIKE, result["named"]
-    assert result["significance"]["p"] <= P_MAX
-    said = {result["cause"]: result["parameters"], **{a["effect"]: a["parameters"] for a in result["alternatives"]}}
-    assert "pattern_blur" in said, (result["cause"], result["alternatives"], rows)
+    rows = [(c["effect"], c["significance"]) for c in result.candidates[:4]]
+    assert result.cause in ALIKE, rows
+    assert {n["effect"] for n in result.named} <= ALIKE, result.named
+    assert result.significance["p"] <= P_MAX
+    said = {result.cause: result.parameters, **{a["effect"]: a["parameters"] for a in result.alternatives}}
+    assert "pattern_blur" in said, (result.cause, result.alternatives, rows)
     got = said["pattern_blur"]["sigma_px"]
     assert abs(got - BLUR_SIGMA_PX) <= RELATIVE_TOLERANCE * BLUR_SIGMA_PX, got
 
@@ -158,6 +158,6 @@ def test_the_independent_matcher_without_a_blur_names_nothing_of_the_depth_geome
     signal to noise may be named (the data's IR is noisier and darker and its pattern the real one), and only with
     the rule's significance; nothing of the depth's geometry (a scale, an offset, a lattice, a field)."""
     result = diagnose(make_independent(tmp_path / "data", 0.0), tmp_path / "report")
-    for named in result["named"]:
-        assert named["effect"] in ALIKE, result["named"]
+    for named in result.named:
+        assert named["effect"] in ALIKE, result.named
         assert named["significance"]["p"] <= P_MAX, named
