@@ -1,6 +1,6 @@
 """Which renderer the node uses: the torch pipeline of ``dds simulate``, or the onnxruntime one of ``export``.
 
-Both are ``Simulator``-like: ``render(rotation (3, 3), translation (3,)) -> dds_model.data.simulate.Frame``. The
+Both are ``Simulator``-like: ``render(rotation (3, 3), translation (3,)) -> dds_model.data.simulator.Frame``. The
 onnxruntime backend is ``dds_export.ort_backend.OrtSimulator`` (imported when asked for: it loads onnx and onnxruntime).
 """
 
@@ -18,7 +18,7 @@ class Renderer(Protocol):
     """What the node needs from a backend."""
 
     def render(self, rotation: np.ndarray, translation: np.ndarray, time_s: float = 0.0):
-        """One frame (dds_model.data.simulate.Frame) from a camera pose (optical frame to world) at ``time_s`` seconds
+        """One frame (dds_model.data.simulator.Frame) from a camera pose (optical frame to world) at ``time_s`` seconds
         since the start (what time-dependent sensor extensions such as ``temporal_drift`` see)."""
 
 
@@ -43,7 +43,7 @@ def make_renderer(
 
         return model_renderer(model, backend, scene, seed, sensor)
     if backend == "torch":
-        from dds_model.data.simulate import Simulator
+        from dds_model.data.simulator import Simulator
 
         return Simulator(sensor, scene, seed)
     if backend == "onnxruntime":

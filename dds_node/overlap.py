@@ -26,7 +26,7 @@ CAPTURE_THREADS = 1  # the worker's torch threads (measured against torch's defa
 
 
 def can_overlap(renderer) -> bool:
-    """Whether a renderer splits into a capture and the rest (``dds_model.data.simulate.Simulator`` does)."""
+    """Whether a renderer splits into a capture and the rest (``dds_model.data.simulator.Simulator`` does)."""
     return callable(getattr(renderer, "capture", None)) and callable(getattr(renderer, "finish", None))
 
 

@@ -3,8 +3,8 @@
 Two real units: the NYU frame's floor (dds_model/resources/real_kinect_frames) and, given with ``--redwood``,
 Redwood's PrimeSense table (Choi, Zhou and Koltun 2015; ``redwood-depth-dist-model.npy`` of
 facebookresearch/habitat-sim, MIT; not shipped). Each residual is taken in disparity, the floor refitted to a plane
-(``noise_study.plane_residual``), and its smooth part is its 31 x 31 px local mean (what
-``noise_study.local_residual`` takes away). The seeded field is measured the same way on the floor's pixels, over
+(``noise_measures.plane_residual``), and its smooth part is its 31 x 31 px local mean (what
+``noise_measures.local_residual`` takes away). The seeded field is measured the same way on the floor's pixels, over
 UNITS seeds, for a few correlation lengths: the length whose smooth part falls to half its correlation where the
 floor's does, and the std that gives the floor's smooth part (the simulation's own noise adds a little to it: the
 whole residuals are compared in ``tests/sim/test_kinect_preset.py``).
@@ -23,7 +23,7 @@ from dds_model import resources
 from dds_model.config import load_sensor
 from dds_model.data import nyu_frame
 from dds_model.sim.extensions.unit_distortion import unit_field
-from dds_model.studies.noise_study import half_correlation_lag_px, plane_residual, smooth_part
+from dds_model.studies.noise_measures import half_correlation_lag_px, plane_residual, smooth_part
 
 ROOT = Path(__file__).resolve().parents[1]
 UNITS = 16

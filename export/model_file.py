@@ -111,7 +111,7 @@ def model_renderer(model: Model, backend: str, scene: SceneConfig, seed: int, se
     ``outputs.color`` switches its colour camera on; the pipeline stays the model's); default the model's own."""
     sensor = model.sensor if sensor is None else sensor
     if backend == "torch":
-        from dds_model.data.simulate import Simulator
+        from dds_model.data.simulator import Simulator
 
         return Simulator(sensor, scene, seed, model.pipeline)
     if backend == "onnxruntime":

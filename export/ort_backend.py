@@ -2,7 +2,7 @@
 
 ``OrtMatcher`` exports a pipeline's ``after_sensing`` in memory (or loads a ``dds export`` file) and runs it with
 onnxruntime's CPU provider; its ``after_sensing`` has the torch method's signature, so ``DDSPipeline.run`` orders the
-stages for both backends. ``OrtSimulator`` is ``dds_model.data.simulate.Simulator`` with those stages in onnxruntime:
+stages for both backends. ``OrtSimulator`` is ``dds_model.data.simulator.Simulator`` with those stages in onnxruntime:
 the capture and the IR stage (extensions, noise) stay in torch + Mitsuba.
 """
 
@@ -18,7 +18,7 @@ import torch
 import dds_model
 from dds_export.onnx_export import export_onnx
 from dds_model.config import SceneConfig, SensorConfig
-from dds_model.data.simulate import Simulator
+from dds_model.data.simulator import Simulator
 from dds_model.sim.pipeline import DDSPipeline, Sensed, SimResult
 
 

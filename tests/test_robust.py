@@ -324,7 +324,7 @@ def test_a_renderer_that_fails_to_build_leaves_no_recording(tmp_path, capsys):
 def capture(tmp_path_factory, small_sensor):
     """A one-frame 160 x 120 capture of a wall (simulated once for the module)."""
     from dds_model.config import load_scene, load_sensor
-    from dds_model.data.simulate import simulate_capture
+    from dds_model.data.simulator import simulate_capture
 
     out = tmp_path_factory.mktemp("capture") / "cap"
     return simulate_capture(load_sensor(small_sensor), load_scene(WALL_SCENE), out, frames=1)
@@ -498,7 +498,7 @@ def test_a_corrupt_cached_kernel_library_is_rebuilt(tmp_path):
     script = """
 import os, shutil, sys
 from pathlib import Path
-import dds_model.sim.matching_fast as mf
+import dds_model.sim.matching_kernels as mf
 good = mf._library_path(mf._compiler())
 mf.load_kernel()  # builds (once per machine) or loads the real cache
 os.environ["TORCH_EXTENSIONS_DIR"] = sys.argv[1]

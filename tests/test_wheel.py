@@ -70,7 +70,7 @@ def test_the_wheel_holds_the_data_its_notices_and_licences(installed):
         assert f"dds_model/resources/configs/sensors/{preset}.yaml" in names
     assert "dds_model/resources/real_kinect_frames/NYU_depth.pgm" in names
     assert "dds_model/sim/csrc/soft_match.h" in names
-    assert {n.split("/")[0] for n in names} == {"dds_model", "dds_node", "export", "dds-0.2.0.dist-info"}
+    assert {n.split("/")[0] for n in names} == {"dds_model", "dds_node", "dds_export", "dds-0.2.0.dist-info"}
     meta = Parser().parsestr(zipfile.ZipFile(wheel).read("dds-0.2.0.dist-info/METADATA").decode())
     assert meta["Version"] == "0.2.0" and meta["License-Expression"] == "MIT"
     assert {"node", "ros", "dataset", "dev"} <= set(meta.get_all("Provides-Extra"))

@@ -54,12 +54,12 @@ matching:
   # time at 640 x 480 (dds bench's stage table); on the tabletop 0.006 % of the pixels change validity and 0.04 %
   # their depth by more than 1 mm (against the frame's window alone).
   zbuffer_local_px: 3.0
-  # Later passes (paper 4.1's block skewing; dds_model/sim/slant.py): a fronto-parallel 9 x 9 block on a slanted
+  # Later passes (paper 4.1's block skewing; dds_model/sim/slanted_rematch.py): a fronto-parallel 9 x 9 block on a slanted
   # surface compares dots that no longer line up (at 1.5 m and 70 deg its ends are 1.1 px of disparity apart), so its
   # ZNCC falls below the threshold on most of such a wall and where it stays above, the dots' layout pulls its
   # disparity about. Each pixel of a steep neighbourhood is matched again with blocks slanted along the plane fitted
   # over 15 x 15 px, twice (the second refits the planes on the first's results). With the slope pass alone (the
-  # re-centring of sim/slope.py, the previous preset) a wall at 1.5 m is x1.1 / x1.2 / x1.7 of Nguyen at 50 / 60 / 70
+  # re-centring of sim/recentre.py, the previous preset) a wall at 1.5 m is x1.1 / x1.2 / x1.7 of Nguyen at 50 / 60 / 70
   # deg with two thirds of the 70 deg wall without depth, and a turned plate's edge x3.3 at 60 deg; the device stays
   # near its fronto-parallel noise.
   slope_window_px: 15

@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from dds_model.config import load_scene, load_sensor
     from dds_model.config.inputs import read_files
     from dds_model.data.io import CAPTURE_ENTRIES
-    from dds_model.data.simulate import simulate_capture
+    from dds_model.data.simulator import simulate_capture
 
     if args.sensor is None and args.model is None:
         raise DDSError("dds simulate: give --sensor, --model, or both (they must agree)")

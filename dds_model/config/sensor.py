@@ -97,17 +97,17 @@ class MatchingConfig:
                              hi=MAX_IMAGE_SIDE_PX)  # fmt: skip
     zbuffer_range: bool = boolean("search only the scene's z-buffer range of disparities (paper 3.1.1)", False)
     zbuffer_local_px: float = number("with zbuffer_range: each pixel searches only the z-buffer range of its own "
-                                     "block, widened by this much on both sides (matching.candidate_spans); 0: the "
-                                     "frame's range for every pixel", 0.0, unit="px", lo=0.0, hi=MAX_WINDOW_PX,
+                                     "block, widened by this much on both sides (matching_torch.candidate_spans); 0: "
+                                     "the frame's range for every pixel", 0.0, unit="px", lo=0.0, hi=MAX_WINDOW_PX,
                                      save_if=lambda m: m.zbuffer_local_px != 0)  # fmt: skip
     eps: float = number("added to the ZNCC variance product (both images standardised first)", 1e-10, lo=0.0,
                         lo_open=True)  # fmt: skip
     slope_window_px: int = integer("later passes' odd window: re-centre each block's disparity on the disparity slope "
-                                   "fitted over it (sim/slope.py), or with slanted_rematch re-match along the plane; "
-                                   "0: off", 0, unit="px", lo=0, hi=255,
+                                   "fitted over it (sim/recentre.py), or with slanted_rematch re-match along the "
+                                   "plane; 0: off", 0, unit="px", lo=0, hi=255,
                                    save_if=lambda m: m.slope_window_px != 0)  # fmt: skip
     slanted_rematch: bool = boolean("re-match steep surfaces with blocks slanted along the disparity plane fitted over "
-                                    "slope_window_px, in place of the re-centring (sim/slant.py)", False,
+                                    "slope_window_px, in place of the re-centring (sim/slanted_rematch.py)", False,
                                     save_if=lambda m: m.slanted_rematch)  # fmt: skip
 
 

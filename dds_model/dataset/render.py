@@ -18,7 +18,7 @@ import torch
 from dds_model.base.conventions import MM_PER_M, matrix_to_quaternion_xyzw
 from dds_model.config import SceneConfig, SceneObject, SensorConfig
 from dds_model.data.io import ir_to_u16
-from dds_model.data.simulate import Frame, Simulator
+from dds_model.data.simulator import Frame, Simulator
 from dds_model.dataset.shards import encode_png_rgb, encode_png_u16, sha256_bytes, tar_bytes
 from dds_model.dataset.viewpoints import Viewpoint
 from dds_model.sim.scene import trace_object_index

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 
 from dds_model.base.conventions import MM_PER_M
 from dds_model.sim.extensions.disparity_quantization import phase_terms as lattice_phase_terms
-from dds_model.sim.matching import border_mask
+from dds_model.sim.matching_torch import border_mask
 from dds_model.sim.scores import two_sample_score
 
 HOLE_WEIGHT_MM = 100.0  # mm of score per unit of hole-share error (a 10 % hole mismatch weighs 10 mm)

@@ -67,7 +67,7 @@ import torch.nn.functional as F
 
 from dds_model.diagnosis.discrepancy import Lattice, Score
 from dds_model.diagnosis.structure import BINS, FACTORS, PIXEL_BIN_PX, curve, lattice_focal_baseline
-from dds_model.sim.matching import block_stats
+from dds_model.sim.matching_torch import block_stats
 
 PIXEL_STRIDE = 2  # the structure is measured on every 2nd row and column (a smooth structure loses nothing)
 STRUCTURES = (*FACTORS, "mean", "ties", "lattice", "holes", "spread")
@@ -247,8 +247,8 @@ def _quantization():
 
 def contrast_map(obs, block_px: int) -> np.ndarray:
     """(N, H, W) the noise-free IR's standard deviation over each pixel's block (``block_px``, odd; an even block:
-    the next odd one), the matcher's own block statistics (``matching.block_stats``): what a block matcher's signal to
-    noise rests on. 0 within block // 2 of the edge, where no block fits (the comparison mask's border)."""
+    the next odd one), the matcher's own block statistics (``matching_torch.block_stats``): what a block matcher's
+    signal to noise rests on. 0 within block // 2 of the edge, where no block fits (the comparison mask's border)."""
     k = block_px | 1
     _, var = block_stats(obs.ir_clean.double(), k)
     return F.pad(var.sqrt(), (k // 2,) * 4)[:, 0].numpy()

@@ -22,7 +22,7 @@ import torch
 from dds_model.config import SensorConfig
 from dds_model.diagnosis import discrepancy
 from dds_model.sim import extensions
-from dds_model.sim.matching import border_mask
+from dds_model.sim.matching_torch import border_mask
 from dds_model.sim.pipeline import Captured, DDSPipeline, StageCache
 from dds_model.sim.scores import soft_validity
 

@@ -25,7 +25,7 @@ from dds_model.base.conventions import matrix_to_quaternion_xyzw
 from dds_model.config import SceneConfig, SensorConfig, load_sensor, parse_scene, save_sensor
 from dds_model.config.rescale import scaled_sensor
 from dds_model.data.io import CaptureWriter, read_png_u16, write_png_u16
-from dds_model.data.simulate import Simulator, simulate_capture
+from dds_model.data.simulator import Simulator, simulate_capture
 from dds_model.sim.extensions import registry
 
 NOMINAL_SCALE = 4  # the nominal sensor is the paper's Kinect at 1/4 resolution, 160 x 120

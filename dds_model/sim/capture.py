@@ -22,7 +22,7 @@ from torch import nn
 
 from dds_model.base.conventions import FALLOFF_LENGTH_UNIT_M, pixel_rays_optical
 from dds_model.config import SensorConfig
-from dds_model.sim.matching_fast import fast_shade, kernels_apply
+from dds_model.sim.matching_kernels import fast_shade, kernels_apply
 from dds_model.sim.pattern import Pattern
 from dds_model.sim.scene import MitsubaScene
 

@@ -1,6 +1,6 @@
 """The C boundary of the kernels (``csrc/``): every entry's parameters by name and type, in its C declaration's order.
 
-``matching_fast`` calls an entry with keyword arguments named as in C (``entry(so, "window_means", dtype)(x=...,
+``matching_kernels`` calls an entry with keyword arguments named as in C (``entry(so, "window_means", dtype)(x=...,
 out=..., n=..., h=..., w=..., size=..., threads=...)``): a missing, extra or misspelt name raises ``TypeError``
 before the call, and each value is converted to the C type the table gives (a tensor to its data pointer). The table
 is checked against the sources' ``extern "C"`` declarations (tests/sim/test_kernel_abi.py): the same names, in the

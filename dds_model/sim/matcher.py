@@ -1,4 +1,4 @@
-"""The soft block matcher as a module: holds beta and runs the fused kernels (matching_fast) where they apply, the
+"""The soft block matcher as a module: holds beta and runs the fused kernels (matching_kernels) where they apply, the
 torch reference (matching) otherwise. Its own file so that the two implementations do not import each other.
 """
 
@@ -8,14 +8,14 @@ import torch
 from torch import nn
 
 from dds_model.config import MatchingConfig
-from dds_model.sim.matching import MatchResult, soft_block_match
-from dds_model.sim.matching_fast import fast_soft_block_match, kernels_apply
+from dds_model.sim.matching_kernels import fast_soft_block_match, kernels_apply
+from dds_model.sim.matching_torch import MatchResult, soft_block_match
 
 
 class SoftBlockMatcher(nn.Module):
     """Holds beta (the softargmax inverse temperature) as a parameter and calls soft_block_match.
 
-    On CPU and outside an ONNX export it runs the fused kernels of matching_fast instead: the same result (peak and
+    On CPU and outside an ONNX export it runs the fused kernels of matching_kernels instead: the same result (peak and
     validity exactly, the disparity to float rounding) and, with gradients, the same gradients (to rounding), many
     times faster and without storing the cost volume; where the kernels cannot be built (no C++ compiler) it warns
     once and falls back. ``fast = False`` (attribute) always runs the torch reference.
@@ -48,7 +48,7 @@ class SoftBlockMatcher(nn.Module):
 
     def forward(self, ir: torch.Tensor, refs: torch.Tensor, window=None, span=None) -> MatchResult:
         """Match ``ir`` (B, 1, H, W) against ``refs``; ``window`` = (first shift, shifts) restricts the search, and
-        ``span`` (B, 1, H, W, 2) px (matching.candidate_spans) each pixel's within it.
+        ``span`` (B, 1, H, W, 2) px (matching_torch.candidate_spans) each pixel's within it.
 
         ``window`` as a (2,) int64 tensor (an exported graph's input) runs the torch reference with the window's size
         read at run time (see soft_block_match's ``search``).

@@ -27,12 +27,12 @@ from dds_model.config import SensorConfig, parameters
 from dds_model.sim import extensions
 from dds_model.sim.capture import Capture
 from dds_model.sim.matcher import SoftBlockMatcher
-from dds_model.sim.matching import candidate_spans, finish_match
+from dds_model.sim.matching_torch import candidate_spans, finish_match
 from dds_model.sim.postprocess import PostProcess
-from dds_model.sim.refine import References
+from dds_model.sim.recentre import recentre_on_slope
+from dds_model.sim.references import References
 from dds_model.sim.scene import MitsubaScene
-from dds_model.sim.slant import rematch_slanted
-from dds_model.sim.slope import recentre_on_slope
+from dds_model.sim.slanted_rematch import rematch_slanted
 
 # A pixel whose centre is more likely shadowed than lit gets no depth (the device sees no pattern there).
 SHADOW_INVALID_ABOVE = 0.5
@@ -179,7 +179,7 @@ class DDSPipeline(nn.Module):
         return lo - self.d_min, max(1, hi - lo + 1)
 
     def search_spans(self, depth_clean: torch.Tensor | None) -> torch.Tensor | None:
-        """Each pixel's search span within the window (matching.candidate_spans) with ``zbuffer_local_px``, else
+        """Each pixel's search span within the window (matching_torch.candidate_spans) with ``zbuffer_local_px``, else
         None (or without a z-buffer)."""
         margin = self.cfg.matching.zbuffer_local_px
         if not (margin and self.cfg.matching.zbuffer_range) or depth_clean is None:

@@ -322,7 +322,7 @@ def scaling_inputs(width: int, height: int, n_d: int, block: int, n_sub: int, se
 
     Returns ir (1, 1, H, W) and refs (n_sub, H, W + P), float32; reference i is the texture shifted by i / n_sub px.
     """
-    from dds_model.sim.matching import reference_padding
+    from dds_model.sim.matching_torch import reference_padding
 
     g = torch.Generator().manual_seed(seed)
     pad = reference_padding(n_d, block)
@@ -337,7 +337,7 @@ def scaling_inputs(width: int, height: int, n_d: int, block: int, n_sub: int, se
 
 def scaling(sensor: SensorConfig, repeats: int) -> dict:
     """The fused torch matcher and StereoBM (same images, same range) over image sizes and disparity counts."""
-    from dds_model.sim.matching_fast import fast_soft_block_match
+    from dds_model.sim.matching_kernels import fast_soft_block_match
 
     m = sensor.matching
     cases = [(w, h, SCALING_BASE_DISPARITIES) for w, h in SCALING_SIZES]

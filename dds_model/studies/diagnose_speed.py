@@ -21,7 +21,7 @@ import torch
 
 from dds_model.config import load_sensor, save_sensor
 from dds_model.config.rescale import scaled_sensor
-from dds_model.data.simulate import simulate_capture
+from dds_model.data.simulator import simulate_capture
 from dds_model.diagnosis.diagnose import diagnose
 from dds_model.diagnosis.scenarios import FRAME_PERIOD_NS, apply_in_numpy, scene
 

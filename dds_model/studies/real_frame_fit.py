@@ -36,7 +36,7 @@ from dds_model.config import PostprocessConfig, save_sensor
 from dds_model.config.extensions import validate_block
 from dds_model.data.io import read_capture
 from dds_model.data.nyu_frame import FLOOR_BAND_M, read_nyu_depth
-from dds_model.sim.matching import border_mask
+from dds_model.sim.matching_torch import border_mask
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from dds_model.studies.real_frame import floor_pixels, make_capture

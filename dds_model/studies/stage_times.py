@@ -20,7 +20,7 @@ from dds_model.base.timing import round_robin
 from dds_model.config import SensorConfig, load_scene
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene, trace_object_index
-from dds_model.sim.slant import rematch_slanted
+from dds_model.sim.slanted_rematch import rematch_slanted
 
 # (key, label) of the table's rows, in the frame's order; "derived" rows are differences of measured ones.
 ROWS = (

@@ -29,7 +29,7 @@ import torch
 from dds_model.base.atomic import atomic_folder, check_outputs
 from dds_model.base.errors import ConfigError, DDSError, ShapeError
 from dds_model.base.timing import round_robin
-from dds_model.sim.matching import reference_padding, soft_block_match
+from dds_model.sim.matching_torch import reference_padding, soft_block_match
 
 CLI_SOURCE = "dds stereo-eval"  # what errors on command-line values name as their source
 

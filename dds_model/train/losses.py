@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn.functional as F
 
-from dds_model.sim.matching import border_mask
+from dds_model.sim.matching_torch import border_mask
 from dds_model.sim.scores import soft_validity, two_sample_score
 
 # Sobel kernels scaled by 1/8, so they give the depth difference per pixel (m / px) on a plane.

@@ -53,7 +53,7 @@ from dds_model.config.inputs import read_files
 from dds_model.config.parameters import PARAMETERS
 from dds_model.dataset.render import scene_key
 from dds_model.dataset.viewpoints import Viewpoint, load_views, sample_viewpoints
-from dds_model.sim.matching import border_mask
+from dds_model.sim.matching_torch import border_mask
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from dds_model.sim.scores import soft_validity

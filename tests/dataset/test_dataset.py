@@ -19,7 +19,7 @@ import yaml
 
 from dds_model.cli import main
 from dds_model.config import load_scene, load_sensor
-from dds_model.data.simulate import Simulator
+from dds_model.data.simulator import Simulator
 from dds_model.dataset.loader import ShardDataset
 from dds_model.dataset.render import ShardRenderer, ViewJob, render_view, view_members
 from dds_model.dataset.shards import sha256_file

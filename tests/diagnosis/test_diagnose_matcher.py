@@ -59,7 +59,7 @@ def _noise_free(sensor, room, rot=None, trans=None):
 
 
 class ZnccMatcher:
-    """A block matcher independent of ``dds_model.sim.matching``: ZNCC of ``block`` px boxes (OpenCV box filter)
+    """A block matcher independent of ``dds_model.sim.matching_torch``: ZNCC of ``block`` px boxes (OpenCV box filter)
     against references of a wall at disparities d_min + j / SUB_STEPS (rendered ``pad`` px wider on the left),
     hard arg-max over shifts and sub-steps, a parabola through the peak and its two neighbours, valid where the
     peak is at least ``min_zncc``."""

@@ -27,7 +27,7 @@ DEPTH_TOL_M = 1e-4
 # tip a pixel's soft-argmax by a hair more: 1.03e-4 m on one pixel of the conv test at OMP_NUM_THREADS=1. Such pixels
 # may reach NEAR_TIE_TOL_M, and at most NEAR_TIE_SHARE of the pixels may be beyond DEPTH_TOL_M.
 # Measured on the 2-core AMD EPYC (AVX2, no AVX-512; onnxruntime at 1 and 2 threads alike), tabletop scene, since the
-# images' standardisation takes its mean and std in float64 (matching._standardise): the Pro2 at 1/4 has no pixel
+# images' standardisation takes its mean and std in float64 (matching_torch._standardise): the Pro2 at 1/4 has no pixel
 # beyond DEPTH_TOL_M (largest gap 1.8e-6 m, 1.9e-5 px); the Kinect with the real pattern at full resolution 1 of
 # 264,751 (one 3 mm lattice step; every other pixel equal), and the same with torch's scalar kernels
 # (ATEN_CPU_CAPABILITY=default) and the C++ kernels built for the x86-64 baseline (bit-identical to the AVX2 build).

@@ -201,7 +201,7 @@ def test_pattern_for_scene_cuts_the_error_on_held_out_tilts(tmp_path, kinect_pap
     """The paper's experiment (4.3, Fig. 6C) with the paper's sensor: a wall tilted by 30 deg; the pattern is
     optimised on it and judged on the wall turned by -15 and +15 deg under other noise draws (measured: x0.72 in the
     default 60 steps, holes unchanged; the training loss's ZNCC hinge holds them). With the shipped Kinect preset the
-    gain is x0.87: its slope pass (sim/slope.py) already removes much of the tilt error a pattern can, and it starts
+    gain is x0.87: its slope pass (sim/recentre.py) already removes much of the tilt error a pattern can, and it starts
     lower (held-out loss 0.0122 against the paper preset's 0.0135). The optimised sensor file names the pattern."""
     from dds_model.config import load_sensor
 

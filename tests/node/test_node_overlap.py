@@ -133,7 +133,7 @@ def test_the_ir_noise_drawn_in_capture_gives_the_pipelines_frames(post):
     import torch
 
     from dds_model.config import load_scene
-    from dds_model.data.simulate import Simulator
+    from dds_model.data.simulator import Simulator
 
     sensor = small_kinect(load_sensor(KINECT), 10, z_min_m=0.8, z_max_m=3.0)
     sensor = sensor.replace(postprocess=dataclasses.replace(sensor.postprocess, kind=post, sigma_m=0.01))

@@ -146,11 +146,11 @@ def test_simulated_depth_gradient_wrt_plane_distance_matches_finite_differences(
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_the_fused_shading_gives_the_torch_shadings_image(kinect, dtype):
-    # No gradient needed: Capture shades in one C++ pass (matching_fast.fast_shade). Against the torch path of the
+    # No gradient needed: Capture shades in one C++ pass (matching_kernels.fast_shade). Against the torch path of the
     # same trace on the tabletop at 320 x 240: grazing surfaces, shadows, spots at the pattern's edge, misses.
     from dds_model.config import load_scene
     from dds_model.sim.capture import shade
-    from dds_model.sim.matching_fast import fast_shade
+    from dds_model.sim.matching_kernels import fast_shade
     from tests.conftest import ROOT
 
     cfg = small_kinect(kinect, 2)

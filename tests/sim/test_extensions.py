@@ -140,7 +140,7 @@ def test_the_simulator_passes_time_to_a_drifting_sensor(cfg):
     """Simulator.render(time_s) (what `dds simulate` and the node call) reaches temporal_drift."""
     import numpy as np
 
-    from dds_model.data.simulate import Simulator
+    from dds_model.data.simulator import Simulator
     from tests.conftest import wall_scene
 
     drifting = cfg.replace(extensions={"temporal_drift": {"rate_per_min": 0.01}})

@@ -12,7 +12,7 @@ import re
 import pytest
 import torch
 
-from dds_model.sim import kernel_abi, matching_fast
+from dds_model.sim import kernel_abi, matching_kernels
 
 DECL = re.compile(r'extern\s+"C"\s+int\s+([\w#]+)\s*\(([^)]*)\)\s*\{')
 
@@ -27,7 +27,7 @@ def _kind(param: str) -> tuple[str, str]:
 def c_declarations() -> dict[str, tuple[tuple[str, str], ...]]:
     """Every ``extern "C"`` entry of the sources: name -> ((parameter, kind), ...)."""
     out: dict[str, tuple[tuple[str, str], ...]] = {}
-    for src in matching_fast.SOURCES:
+    for src in matching_kernels.SOURCES:
         text = src.read_text().replace("\\\n", " ")
         macros: dict[str, tuple[str, str]] = {}  # macro -> (its first parameter, body)
         plain = []
@@ -70,7 +70,7 @@ def test_the_parser_reads_what_the_sources_hold():
 def test_a_named_call_runs_the_kernel_and_refuses_a_wrong_name():
     x = torch.arange(2 * 5 * 7, dtype=torch.float64).reshape(2, 5, 7)
     out = torch.empty_like(x)
-    window_means = kernel_abi.entry(matching_fast.load_kernel(), "window_means", torch.float64)
+    window_means = kernel_abi.entry(matching_kernels.load_kernel(), "window_means", torch.float64)
     assert window_means(x=x, out=out, n=2, h=5, w=7, size=1, threads=1) == 0
     assert torch.equal(out, x)  # a 1 x 1 window: the image itself
     with pytest.raises(TypeError, match=r"missing \['threads'\], unexpected \['thread'\]"):

@@ -13,7 +13,7 @@ import torch
 from dds_model.base.conventions import depth_m_to_mm_u16
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
-from dds_model.studies.noise_study import distance_row, kinect_lattice_mm, lateral_row, nyu_floor_rows, tilt_row
+from dds_model.studies.noise_measures import distance_row, kinect_lattice_mm, lateral_row, nyu_floor_rows, tilt_row
 from tests.conftest import KINECT, NYU_FRAME, ROOT, crop, wall_scene
 
 PAPER = ROOT / "configs" / "sensors" / "kinect_v1_paper.yaml"
@@ -103,8 +103,9 @@ def test_the_paper_preset_is_far_too_clean_so_the_test_can_fail():
 
 def test_tilted_wall_sigma_z(preset_pipe):
     """Within [0.7, 1.4] of Nguyen from 0 to 70 deg at 1.5 m (full frame: 0.82 .. 1.04), on the wall's pixels within
-    5 % of z (Nguyen's model is per distance; see noise_study.tilt_row). The slanted re-match (sim/slant.py) is what
-    keeps 50 .. 70 deg there (x1.4 / x1.6 / x1.9 without it, and most of the 70 deg wall without depth)."""
+    5 % of z (Nguyen's model is per distance; see noise_measures.tilt_row). The slanted re-match
+    (sim/slanted_rematch.py) is what keeps 50 .. 70 deg there (x1.4 / x1.6 / x1.9 without it, and most of the 70 deg
+    wall without depth)."""
     for alpha in (0.0, 20.0, 40.0, 60.0, 70.0):
         row = tilt_row(preset_pipe, "preset", 1.5, alpha, seed=2)
         assert row["band_pixels"] > 1000 and 0.7 <= row["sigma_m"] / row["nguyen_m"] <= 1.4, (alpha, row)
@@ -126,8 +127,8 @@ def test_lateral_noise_at_an_edge(kinect):
 
 def test_the_real_nyu_floor_spread_and_holes(kinect):
     """The real frame's floor per 0.25 m band, two noise seeds. The device's noise is compared: each residual minus
-    its local 31 px mean, real and simulated alike (noise_study.nyu_floor_rows: the real whole residual also holds the
-    floor's unflatness and the unit's smooth distortion). Within 20 % of the real one in every band; the bands reach
+    its local 31 px mean, real and simulated alike (noise_measures.nyu_floor_rows: the real whole residual also holds
+    the floor's unflatness and the unit's smooth distortion). Within 20 % of the real one in every band; the bands reach
     5.75 m (the 10 m range; full frame x0.82 .. 1.17), x0.75 allowed beyond 5 m: there a band holds ~500 px and the
     lattice steps 6 .. 7 cm, so its spread moves with where the unit's field puts the floor on the lattice (x0.79 at
     5.0 .. 5.25 m with the preset's unit, x0.82 without). The whole residual, with the preset's unit: within
@@ -205,8 +206,8 @@ def test_holes_at_objects_on_a_made_frame():
 
 
 def test_local_residual_removes_a_smooth_field_and_keeps_fine_noise():
-    """noise_study.local_residual on numpy-made data: a smooth bowl plus white noise of 5 mm."""
-    from dds_model.studies.noise_study import local_residual
+    """noise_measures.local_residual on numpy-made data: a smooth bowl plus white noise of 5 mm."""
+    from dds_model.studies.noise_measures import local_residual
 
     rng = np.random.default_rng(0)
     v, u = np.mgrid[0:200, 0:300].astype(float)

@@ -18,7 +18,7 @@ from dds_model.base.errors import ConfigError
 from dds_model.config import load_sensor, parse_sensor, sensor_to_dict
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
-from dds_model.studies.noise_study import (
+from dds_model.studies.noise_measures import (
     khoshelham_sigma_m,
     kinect_lattice_mm,
     kinect_lattice_sensor,

@@ -16,7 +16,7 @@ import pytest
 from dds_model.cli import main
 from dds_model.config import load_scene, load_sensor
 from dds_model.config.rescale import scaled_sensor
-from dds_model.data.simulate import simulate_capture
+from dds_model.data.simulator import simulate_capture
 from dds_model.studies.realism import RealismOptions, realism
 from tests.conftest import KINECT_PAPER, ROOT
 

@@ -131,7 +131,7 @@ def test_synthetic_shift_is_matched_exactly():
     res = results["synthetic"]["methods"]
     inside = pair.gt > 0
     # Max |error|, px: the full-range softargmax is pulled towards the middle of the range by the many poor
-    # candidates' small weights (see matching.soft_argmax); the local one is not.
+    # candidates' small weights (see matching_torch.soft_argmax); the local one is not.
     tolerance = {"soft_full": 0.25, "soft_full_dense": 0.25, "soft_local": 0.1, "soft_local_dense": 0.1}
     for key, tol in tolerance.items():
         assert res[key]["bad_1"] == 0.0, key

@@ -26,7 +26,7 @@ from dds_model.cli import main
 from dds_model.config import MatchingConfig, NoiseConfig, parse_scene, save_sensor
 from dds_model.data.checkpoint import read_checkpoint
 from dds_model.data.io import CaptureWriter
-from dds_model.data.simulate import Simulator, simulate_capture
+from dds_model.data.simulator import Simulator, simulate_capture
 from tests.conftest import small_kinect
 
 FLOOR_TILT_DEG = 50.0

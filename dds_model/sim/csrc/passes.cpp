@@ -1,17 +1,17 @@
-// Kernels of the later matching passes (dds_model/sim/slope.py, slant.py), forward only: the passes run
+// Kernels of the later matching passes (dds_model/sim/recentre.py, slanted_rematch.py), forward only: the passes run
 // them when nothing needs gradients, their torch versions otherwise.
 //
-// dds_window_means: means over the s x s window centred on each pixel of a stack of planes, zero outside (slope.py's
+// dds_window_means: means over the s x s window centred on each pixel of a stack of planes, zero outside (recentre.py's
 // _window_means: box_mean of the zero-padded image), by running sums in double along rows then down columns.
 //
 // dds_local_plane: slope.local_plane (the channels, their window means and the planes in one call).
 //
 // dds_slant_pass: one whole slanted pass after its plane (slant._one_pass): per pixel the weight, the slanted-block
 // ZNCC costs (the w x w block of the standardised image against the fine reference signal sampled along the pixel's
-// disparity plane, for the K candidates one fine sample apart: slant.slanted_costs's arithmetic in its order, so the
+// disparity plane, for the K candidates one fine sample apart: slanted_rematch.slanted_costs's arithmetic in its order, so the
 // costs agree to float rounding), the soft-argmax over the candidates and the blend.
 //
-// Built into the fused matcher's library (matching_fast.py: same flags; no fused multiply-add). Plain C ABI.
+// Built into the fused matcher's library (matching_kernels.py: same flags; no fused multiply-add). Plain C ABI.
 
 #include <algorithm>
 #include <atomic>
@@ -84,7 +84,7 @@ void finish_costs(const T *s, const T *ss, const T *cross, T si, T sii, int64_t 
 // 1.09; the fastest runs alike); an explicit FMA through _mm256_fmadd_ps on the 2 x 8 halves made GCC 12 shuffle
 // the 16-lane vectors through the stack (x2.2 slower).
 // Where sample (u, v) of the block of pixel column x lies along its plane (d_c, g_x, g_y): the fine reference's index
-// of the highest candidate's first tap, n (P + x + u - d(u, v) + d_min) + n - 1 - k_half (slant.slanted_costs).
+// of the highest candidate's first tap, n (P + x + u - d(u, v) + d_min) + n - 1 - k_half (slanted_rematch.slanted_costs).
 template <typename T>
 struct PlanePosition {
   T n, p, tail, d_c, gx, gy, d_min;
@@ -368,7 +368,7 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
   return 0;
 }
 
-// matching.soft_argmax over one pixel's candidates (offsets off, descending): with gauss > 0 the peak is located by
+// matching_torch.soft_argmax over one pixel's candidates (offsets off, descending): with gauss > 0 the peak is located by
 // a sharp softmax (locate per unit of ZNCC), then weighted by a Gaussian window around it. The exps by the fused
 // matcher's exp_nonpos, all candidates in one vector where they fit (the padding lanes weigh 0).
 template <typename T>
@@ -427,7 +427,7 @@ T soft_argmax_offset(const T *cost, const T *off, int64_t kc, T top, T beta, T g
 
 // One slanted pass (slant._one_pass after its plane): per pixel inside the border, the weight (slant_weight, times
 // the refill ramp when filled_before is given); where it is > 0 the slanted costs, the local soft-argmax over the
-// candidates (matching.soft_argmax) and the blend into disparity / peak (in place). consts: the module constants
+// candidates (matching_torch.soft_argmax) and the blend into disparity / peak (in place). consts: the module constants
 // and the matcher's, in the order of slant.PASS_CONSTANTS.
 template <typename T>
 int slant_pass(const void *ir_v, const void *fine_v, const void *gx_v, const void *gy_v, const void *dc_v,
@@ -492,8 +492,8 @@ inline int check_slanted(const int64_t *bs, const int64_t *ys, const int64_t *xs
   return 0;
 }
 
-// slant.slanted_costs for the selected pixels (bs, ys, xs, each at least block / 2 from the image's edges) with
-// gradients (matching_fast._FusedSlantedCosts, used where the torch pass needs them): the forward by pixel_costs
+// slanted_rematch.slanted_costs for the selected pixels (bs, ys, xs, each at least block / 2 from the image's edges) with
+// gradients (matching_kernels._FusedSlantedCosts, used where the torch pass needs them): the forward by pixel_costs
 // (the same costs as the no-gradient pass), the backward recomputing each pixel's block sums, so nothing of the
 // (N, w, w, K) samples the torch version gathers is stored.
 template <typename T>

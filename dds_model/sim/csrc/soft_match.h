@@ -115,7 +115,7 @@ struct Problem {
   int64_t batch, h, w, n_sub, ref_w, first_col, n_d, block;
   T eps, inv_area, beta, locate_beta, gauss;  // gauss = 0.5 / window^2, 0 = no window
   // Each pixel's search span (B, H, W, 2): [lo, hi] px, the candidates d_k with lo <= d_k <= hi are searched there
-  // (matching.candidate_spans); nullptr = every candidate. A candidate outside a pixel's span costs MASKED there:
+  // (matching_torch.candidate_spans); nullptr = every candidate. A candidate outside a pixel's span costs MASKED there:
   // below any ZNCC, so never the peak, and it weighs < e^-30 in the softmaxes (beta (MASKED - peak) <= -30 at
   // beta >= 15), which skip it; a pixel whose span holds no candidate has every cost MASKED (invalid).
   const T *span = nullptr;
@@ -131,7 +131,7 @@ inline bool outside_span(T d, T lo, T hi) {
 }
 
 // out[i] = sum of in[i * stride .. (i + block - 1) * stride] (each "entry" a run of len values), i < count, by the
-// reference's binary doubling: the same partial sums added in the same order (window_sum in matching.py).
+// reference's binary doubling: the same partial sums added in the same order (window_sum in matching_torch.py).
 template <typename T>
 void doubling_sum(const T *in, int64_t n, int64_t len, int block, T *out, T *part, T *next) {
   const int64_t count = n - block + 1;
@@ -338,7 +338,7 @@ void tile_costs(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int64_t 
   }
 }
 
-// The captured image zero-padded by r on every side, and its block mean and variance (matching.block_stats: mean =
+// The captured image zero-padded by r on every side, and its block mean and variance (matching_torch.block_stats: mean =
 // window sums / w^2, var = max(mean of squares - mean^2, 0)), in the reference's order of operations.
 template <int W, typename T>
 void image_stats(const T *ir, int64_t batch, int64_t h, int64_t w, int block, T inv_area, std::vector<T> &irp,
@@ -372,7 +372,7 @@ void image_stats(const T *ir, int64_t batch, int64_t h, int64_t w, int block, T 
 // candidate only if every one of them may.
 constexpr double SKIP = 30.0;
 
-// What both softmaxes of the local soft-argmax (matching.soft_argmax) share, for GROUP pixels of a tile (q0 .. q0 +
+// What both softmaxes of the local soft-argmax (matching_torch.soft_argmax) share, for GROUP pixels of a tile (q0 .. q0 +
 // GROUP - 1; costs in ws.cost[k * stride + q]): the peak, the located peak loc (and the locate softmax's normaliser su,
 // 1 without a window), the window softmax's largest logit top = max_k beta C_k - (d_k - loc)^2 gauss, and the candidate
 // range [k_lo, k_hi] outside which every pixel's window weight is below e^-SKIP of its largest.
@@ -468,7 +468,7 @@ void with_block(int64_t block, Fn fn) {
 // on this 2-core AMD EPYC), so a kernel started right after one shared a core with a spinning thread. Measured
 // (slope.local_plane at 640 x 480, 2 threads): 13.6 ms with std::threads, 12.4 ms on one thread, 8.8 ms with the
 // spinning turned off (OMP_WAIT_POLICY=PASSIVE); on the pool it is no longer raced.
-// A build without OpenMP (a compiler that has none: matching_fast._build retries without -fopenmp) spawns and joins
+// A build without OpenMP (a compiler that has none: matching_kernels._build retries without -fopenmp) spawns and joins
 // std::threads instead.
 template <typename Worker>
 int on_threads(int threads, int64_t tasks, Worker worker) {
@@ -513,6 +513,31 @@ int for_each_tile(const Problem<T> &p, int threads, Make make, Tile tile) {
     }
   };
   return on_threads(threads, n_tiles, worker);
+}
+
+// As for_each_tile, but the tiles are cut into `runs` runs of consecutive tiles, each done by one thread in tile order
+// after start(state, k) for its run k: what a run accumulates is then the same whichever thread ran it and whenever,
+// so sums reduced in run order are the same from one call to the next (for_each_tile's tiles go to whichever thread
+// asks first, and per-thread sums of overlapping halos or of a scalar differed in their last bits between calls).
+// Returns the number of threads used.
+template <typename T, typename Make, typename Start, typename Tile>
+int for_each_tile_run(const Problem<T> &p, int threads, int64_t runs, Make make, Start start, Tile tile) {
+  const int64_t tiles_y = (p.h + TILE_H - 1) / TILE_H, tiles_x = (p.w + TILE_W - 1) / TILE_W;
+  const int64_t n_tiles = p.batch * tiles_y * tiles_x;
+  std::atomic<int64_t> next{0};
+  auto worker = [&](int id) {
+    auto state = make(id);
+    for (int64_t k; (k = next.fetch_add(1)) < runs;) {
+      start(*state, k);
+      for (int64_t t = k * n_tiles / runs; t < (k + 1) * n_tiles / runs; ++t) {
+        const int64_t b = t / (tiles_y * tiles_x), ty = (t / tiles_x) % tiles_y, tx = t % tiles_x;
+        const int64_t y0 = ty * TILE_H, x0 = tx * TILE_W;
+        const int64_t th = std::min<int64_t>(TILE_H, p.h - y0), tw = std::min<int64_t>(TILE_W, p.w - x0);
+        tile(*state, b, y0, x0, th, tw);
+      }
+    }
+  };
+  return on_threads(threads, runs, worker);
 }
 
 // 0, or why the problem cannot be run: 1 bad block, shift count or window; 2 a window would read past the references.

@@ -1,7 +1,7 @@
 // Backward of the fused soft block matcher (soft_match.cpp): the gradients of the local soft-argmax disparity and of
 // the peak ZNCC with respect to every input of the cost volume, recomputing each tile's costs instead of storing them.
 //
-// Forward, per pixel (matching.soft_argmax): costs C_k = (cross_k - mc mo_k) / sqrt(vc vo_k + eps), cross_k the block
+// Forward, per pixel (matching_torch.soft_argmax): costs C_k = (cross_k - mc mo_k) / sqrt(vc vo_k + eps), cross_k the block
 // mean of I_c x (reference shifted by candidate k); located peak l = sum_k u_k d_k, u = softmax(B C) (B = LOCATE_BETA);
 // disparity d = sum_k w_k d_k, w = softmax(beta C_k - g (d_k - l)^2) (g = 1 / (2 window^2)); peak P = max_k C_k.
 // Backward, with the upstream gradients a = dL/dd, p = dL/dP:
@@ -10,7 +10,8 @@
 // over the zero-padded gradient) to the padded I_c and references. Per tile, as the forward: the costs into a buffer
 // that stays in cache, then the softmaxes' statistics per group of pixels, then candidate by candidate the gradients,
 // skipping the candidates whose weights are all below e^-SKIP of their pixels' largest (exactly what the forward skips).
-// Each thread accumulates into its own arrays (tiles' halos overlap); they are summed at the end.
+// The tiles are cut into one run of consecutive tiles per thread (for_each_tile_run); each run accumulates into its own
+// arrays (tiles' halos overlap), summed at the end in run order: the gradients are the same from call to call.
 
 #include <memory>
 #include <tuple>
@@ -27,7 +28,7 @@ struct Grads {
   T *irp, *refp, *mc, *vc, *mo, *vo;  // outputs, shaped as the inputs, accumulated
 };
 
-// One thread's gradient arrays: the outputs themselves for thread 0, zeroed copies for the others.
+// One run's gradient arrays: the outputs themselves for run 0, zeroed copies for the others.
 template <typename T>
 struct Accumulator {
   std::vector<T> own;
@@ -188,25 +189,28 @@ int backward(Problem<T> p, const Grads<T> &g, T *g_beta, int threads) {
   const int64_t n_irp = p.batch * (p.h + halo) * (p.w + halo), n_refp = p.n_sub * (p.h + halo) * p.ref_w;
   const int64_t n_c = p.batch * p.h * p.w, n_o = p.n_sub * p.h * (p.ref_w - halo);
   const int64_t n_own = n_irp + n_refp + 2 * n_c + 2 * n_o;
-  std::vector<Accumulator<T>> accs(static_cast<size_t>(std::max(1, threads)));
-  auto make = [&](int id) {
-    Accumulator<T> &a = accs[id];
-    if (id == 0) {
+  const int64_t runs = std::max(1, threads);
+  std::vector<Accumulator<T>> accs(static_cast<size_t>(runs));
+  auto make = [&](int) { return std::make_unique<BackwardState<T>>(p.n_d * p.n_sub, static_cast<int>(p.block), nullptr); };
+  auto start = [&](BackwardState<T> &st, int64_t k) {
+    Accumulator<T> &a = accs[k];
+    if (k == 0) {
       a.irp = g.irp, a.refp = g.refp, a.mc = g.mc, a.vc = g.vc, a.mo = g.mo, a.vo = g.vo;
     } else {
       a.own.assign(n_own, T(0));
       T *x = a.own.data();
       a.irp = x, a.refp = x + n_irp, a.mc = a.refp + n_refp, a.vc = a.mc + n_c, a.mo = a.vc + n_c, a.vo = a.mo + n_o;
     }
-    return std::make_unique<BackwardState<T>>(p.n_d * p.n_sub, static_cast<int>(p.block), &a);
+    st.acc = &a;
   };
   with_block(p.block, [&](auto W) {
-    threads = for_each_tile(p, threads, make, [&](BackwardState<T> &st, int64_t b, int64_t y0, int64_t x0, int64_t th, int64_t tw) {
-      tile_backward<decltype(W)::value>(p, g, b, y0, x0, th, tw, st);
-    });
+    for_each_tile_run(p, threads, runs, make, start,
+                      [&](BackwardState<T> &st, int64_t b, int64_t y0, int64_t x0, int64_t th, int64_t tw) {
+                        tile_backward<decltype(W)::value>(p, g, b, y0, x0, th, tw, st);
+                      });
   });
   double beta = accs[0].beta;
-  for (int t = 1; t < threads; ++t) {
+  for (int64_t t = 1; t < runs; ++t) {
     const Accumulator<T> &a = accs[t];
     for (auto [src, dst, n] : {std::tuple<const T *, T *, int64_t>{a.irp, g.irp, n_irp}, {a.refp, g.refp, n_refp},
                                {a.mc, g.mc, n_c}, {a.vc, g.vc, n_c}, {a.mo, g.mo, n_o}, {a.vo, g.vo, n_o}}) {

@@ -1,4 +1,4 @@
-"""Stage checks for the references of sub-pixel refinement (dds_model/sim/refine.py): smoke and shapes, bad input,
+"""Stage checks for the references of sub-pixel refinement (dds_model/sim/references.py): smoke and shapes, bad input,
 known answers (the depths, the sub-pixel shift measured by an independent correlation), the cache, gradients."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from dds_model.sim.capture import Capture
-from dds_model.sim.refine import References, reference_depths, render_references
+from dds_model.sim.references import References, reference_depths, render_references
 from tests.conftest import small_kinect
 
 

@@ -1,6 +1,6 @@
 """The fused soft block matcher: the reference's ZNCC and local soft-argmax in one C++ pass per tile, and its backward.
 
-``soft_block_match`` (matching.py) builds each row band's whole (B, K, rows, W) cost volume in torch: tens of
+``soft_block_match`` (matching_torch.py) builds each row band's whole (B, K, rows, W) cost volume in torch: tens of
 millions of entries written and re-read by a dozen ops (with gradients, rebuilt in backward).
 ``fast_soft_block_match`` gives the same result (the costs bit for bit; the soft-argmax to rounding) from
 ``csrc/soft_match.cpp``, which per tile of TILE_H x TILE_W pixels computes every candidate's costs into a buffer that
@@ -36,7 +36,7 @@ from dds_model.base.conventions import FALLOFF_LENGTH_UNIT_M
 from dds_model.base.errors import DDSError, ShapeError
 from dds_model.config import MatchingConfig
 from dds_model.sim import kernel_abi
-from dds_model.sim.matching import (
+from dds_model.sim.matching_torch import (
     LOCATE_BETA,
     MatchResult,
     candidates,
@@ -50,7 +50,7 @@ from dds_model.sim.matching import (
 
 CSRC = Path(__file__).with_name("csrc")
 # Compiled into one library: the matcher's forward and backward, and the later passes' window means and slanted
-# costs (sim/slope.py, sim/slant.py).
+# costs (sim/recentre.py, sim/slanted_rematch.py).
 SOURCES = (CSRC / "soft_match.cpp", CSRC / "soft_match_backward.cpp", CSRC / "passes.cpp")
 HEADERS = (CSRC / "soft_match.h",)
 # -ffp-contract=off: a fused multiply-add would round the costs differently from torch's separate ops, and which
@@ -209,7 +209,7 @@ def kernels_apply(*tensors: torch.Tensor) -> bool:
 
 class _FusedSoftMatch(torch.autograd.Function):
     """(disparity, peak) of the fused kernel from the padded image, references and block statistics (the arguments
-    of matching._band_reduce, for the whole image); backward by the fused backward kernel, which recomputes each
+    of matching_torch._band_reduce, for the whole image); backward by the fused backward kernel, which recomputes each
     tile's costs (nothing of the volume is stored)."""
 
     @staticmethod
@@ -260,7 +260,7 @@ def _check_rc(rc: int) -> None:
 
 
 def _kernel_span(span: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor | None:
-    """A (B, 1, H, W, 2) search span (matching.candidate_spans) as the kernels read it: contiguous, in dtype."""
+    """A (B, 1, H, W, 2) search span (matching_torch.candidate_spans) as the kernels read it: contiguous, in dtype."""
     return None if span is None else span.detach().to(dtype).contiguous()
 
 
@@ -436,13 +436,13 @@ def fast_local_plane(disparity: torch.Tensor, valid: torch.Tensor, window: int, 
 
 def fast_slant_pass(ir_s, fine, plane, filled_before, disparity, valid, peak, block: int, n_sub: int, pad: int,
                     n_cand: int, consts, threads: int | None = None):  # fmt: skip
-    """One pass of slant.rematch_slanted after its plane, by the C++ kernel (no gradients): (disparity, peak),
+    """One pass of slanted_rematch.rematch_slanted after its plane, by the C++ kernel (no gradients): (disparity, peak),
     (B, 1, H, W), equal to slant._one_pass's torch path to float rounding.
 
     Args:
         ir_s: (B, 1, H, W) standardised image; fine: (H, L) fine reference; plane: local_plane's (g_x, g_y, d_c,
             filled, spread); filled_before: the previous pass's filled share or None; disparity, valid, peak: the
-            pass's inputs; block, n_sub, pad, n_cand: see slant.slanted_costs; consts: slant.pass_constants.
+            pass's inputs; block, n_sub, pad, n_cand: see slanted_rematch.slanted_costs; consts: slant.pass_constants.
     Raises:
         FastMatcherUnavailable: if the kernel cannot be built, or refuses its input.
     """
@@ -466,8 +466,9 @@ def fast_slant_pass(ir_s, fine, plane, filled_before, disparity, valid, peak, bl
 
 
 class _FusedSlantedCosts(torch.autograd.Function):
-    """slant.slanted_costs by the C++ kernels (csrc/passes.cpp): forward the no-gradient pass's costs, backward
-    recomputing each pixel's block sums (nothing of the (N, w, w, K) samples is stored). Inputs of one dtype."""
+    """slanted_rematch.slanted_costs by the C++ kernels (csrc/passes.cpp): forward the no-gradient pass's costs,
+    backward recomputing each pixel's block sums (nothing of the (N, w, w, K) samples is stored). Inputs of one
+    dtype."""
 
     @staticmethod
     def forward(ctx, ir_s, fine, d_c, gx, gy, bs, ys, xs, geometry):
@@ -515,8 +516,8 @@ def _check_slant_rc(rc: int) -> None:
 
 def fused_slanted_costs(ir_s, fine, bs, ys, xs, d_c, gx, gy, block: int, n_sub: int, pad: int, d_min: float,
                         eps: float, n_cand: int, threads: int | None = None):  # fmt: skip
-    """slant.slanted_costs (same arguments, plus the candidate count) by the C++ kernels, differentiable in the
-    image, the fine reference and the planes (d_c, g_x, g_y): (costs (N, K), inside (N,) bool), the costs equal to
+    """slanted_rematch.slanted_costs (same arguments, plus the candidate count) by the C++ kernels, differentiable in
+    the image, the fine reference and the planes (d_c, g_x, g_y): (costs (N, K), inside (N,) bool), the costs equal to
     the torch version's to float rounding. Inputs are cast to ``ir_s``'s dtype (float32 or float64, CPU).
 
     Raises:

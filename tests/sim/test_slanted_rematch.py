@@ -1,5 +1,6 @@
-"""The slanted re-match passes (sim/slant.py): their effect on rendered walls and a plate's edge measured against the
-renderer's exact depth, the C++ kernels against the torch path, gradients, batches and bad configurations."""
+"""The slanted re-match passes (sim/slanted_rematch.py): their effect on rendered walls and a plate's edge measured
+against the renderer's exact depth, the C++ kernels against the torch path, gradients, batches and bad
+configurations."""
 
 from __future__ import annotations
 
@@ -10,13 +11,13 @@ import torch
 
 from dds_model.base.errors import ConfigError
 from dds_model.config import parse_sensor, sensor_to_dict
-from dds_model.sim import slant
-from dds_model.sim.matching import standardise_image
-from dds_model.sim.matching_fast import FastMatcherUnavailable, fast_local_plane, fused_slanted_costs
+from dds_model.sim import slanted_rematch as slant
+from dds_model.sim.matching_kernels import FastMatcherUnavailable, fast_local_plane, fused_slanted_costs
+from dds_model.sim.matching_torch import standardise_image
 from dds_model.sim.pipeline import DDSPipeline
+from dds_model.sim.recentre import local_plane
 from dds_model.sim.scene import MitsubaScene
-from dds_model.sim.slope import local_plane
-from dds_model.studies.noise_study import lateral_row, tilt_row, wall
+from dds_model.studies.noise_measures import lateral_row, tilt_row, wall
 from tests.conftest import crop
 
 
@@ -48,7 +49,7 @@ def run_pass(pipe, sensed, refs, first, ir=None):
 def test_the_passes_on_rendered_walls(kinect, tilt, bound):
     """At 70 deg the fronto-parallel blocks leave most of the wall without depth and the rest noisy (measured on this
     crop: 1,229 of 3,024 band pixels, x1.45 of Nguyen); with the passes nearly all of it has depth and the spread
-    (against the renderer's exact depth: noise_study.tilt_row) drops by more than a quarter (x0.82). On a
+    (against the renderer's exact depth: noise_measures.tilt_row) drops by more than a quarter (x0.82). On a
     fronto-parallel wall nothing is steep: the same frame to 2 %."""
     rows = [tilt_row(DDSPipeline(crop(c)).eval(), "p", 1.5, tilt, seed=2) for c in (without_pass(kinect), kinect)]
     before, after = rows

@@ -4,7 +4,7 @@ A fronto-parallel w x w block compares the captured image with a reference block
 disparity changes by g px per px, the block's two ends are g (w - 1) px of disparity apart (1.1 px for a wall at
 1.5 m turned by 70 deg): the dots at its ends no longer line up, the ZNCC peak falls below the validity threshold on
 most of such a wall, and where it stays above, the dots' layout pulls its position about (the paper's 4.1: the noise
-"over-induced w.r.t. tilt", block skewing). The slope pass (slope.py) removes the first-order pull; this pass removes
+"over-induced w.r.t. tilt", block skewing). The slope pass (recentre.py) removes the first-order pull; this pass removes
 the cause, as the multi-pass matchers the paper points to do: each pixel of a steep neighbourhood is matched again
 with the reference sampled along the neighbourhood's plane, d(u, v) = d_c + delta + g_x u + g_y v over the block's
 offsets (u, v), for K candidates delta every 1 / n_sub px within CANDIDATE_RADIUS_PX of the plane's value d_c at the
@@ -31,9 +31,9 @@ validity threshold.
 
 Two implementations of a pass: in torch (differentiable in the image, the references, beta and, through the plane,
 the earlier disparities; what an ONNX export records, as one graph for any batch and any selection) and the C++
-kernels of matching_fast (fast_local_plane, fast_slant_pass: no gradients, the same result to float rounding), which
+kernels of matching_kernels (fast_local_plane, fast_slant_pass: no gradients, the same result to float rounding), which
 run when nothing needs gradients. With gradients on CPU, the torch pass takes its slanted costs from
-matching_fast.fused_slanted_costs (C++ forward and backward, equal to slanted_costs and its autograd to float
+matching_kernels.fused_slanted_costs (C++ forward and backward, equal to slanted_costs and its autograd to float
 rounding), so autograd does not go through the costs' gathers.
 """
 
@@ -41,9 +41,9 @@ from __future__ import annotations
 
 import torch
 
-from dds_model.sim.matching import LOCATE_BETA, border_mask, soft_argmax, standardise_image
-from dds_model.sim.matching_fast import fast_slant_pass, fused_slanted_costs, kernels_apply
-from dds_model.sim.slope import EDGE_SPREAD, GATE_SOFTNESS, MAX_SLOPE, local_plane, uses_kernels
+from dds_model.sim.matching_kernels import fast_slant_pass, fused_slanted_costs, kernels_apply
+from dds_model.sim.matching_torch import LOCATE_BETA, border_mask, soft_argmax, standardise_image
+from dds_model.sim.recentre import EDGE_SPREAD, GATE_SOFTNESS, MAX_SLOPE, local_plane, uses_kernels
 
 # Candidates delta = -R .. R around the plane's disparity, every 1 / n_sub px.
 CANDIDATE_RADIUS_PX = 1.0
@@ -194,7 +194,7 @@ def _one_pass(ir_s, fine, refs_shape, disparity, valid, peak, d_min, block, wind
               filled_before=None):  # fmt: skip
     """One pass: (disparity, peak, the planes' filled share). With ``filled_before`` (the previous pass's), only the
     pixels whose window has gained valid pixels since are re-matched (REFILLED): elsewhere the plane is what it was.
-    The C++ kernel (matching_fast.fast_slant_pass) where nothing needs gradients; torch otherwise, over the whole
+    The C++ kernel (matching_kernels.fast_slant_pass) where nothing needs gradients; torch otherwise, over the whole
     batch at once (no Python branch on the data: what an ONNX export records runs any batch and any selection)."""
     n_sub = int(refs_shape[0])
     h, w = int(ir_s.shape[-2]), int(ir_s.shape[-1])

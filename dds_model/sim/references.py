@@ -12,7 +12,7 @@ from torch import nn
 
 from dds_model.config import SensorConfig
 from dds_model.sim.capture import Capture, wall_intensity
-from dds_model.sim.matching import reference_padding
+from dds_model.sim.matching_torch import reference_padding
 
 
 def check_search(d_min: int, n_d: int) -> None:

@@ -21,8 +21,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from dds_model.sim.matching import box_mean
-from dds_model.sim.matching_fast import fast_local_plane, kernels_apply, window_means_with_grad
+from dds_model.sim.matching_kernels import fast_local_plane, kernels_apply, window_means_with_grad
+from dds_model.sim.matching_torch import box_mean
 
 # A neighbourhood whose central differences spread by more than this (RMS, px / px) about their mean holds a depth
 # edge: a step of more than about 1.2 px (on a wall the disparity noise makes them spread by 0.02 .. 0.05).
@@ -40,8 +40,8 @@ _TINY = 1e-6
 def _window_means(x: torch.Tensor, size: int) -> torch.Tensor:
     """Means over the size x size window centred on each pixel (zero outside), (B, C, H, W): the matcher's box_mean
     of the zero-padded image. The pass only takes ratios of sums over one window, so means serve as well. On CPU the
-    C++ kernel computes them (matching_fast.fast_window_means: the same to float rounding), with gradients through
-    matching_fast.window_means_with_grad."""
+    C++ kernel computes them (matching_kernels.fast_window_means: the same to float rounding), with gradients through
+    matching_kernels.window_means_with_grad."""
     if kernels_apply(x):  # the kernel, forward and (the mean is its own adjoint) backward
         return window_means_with_grad(x, size)
     r = size // 2
@@ -50,7 +50,7 @@ def _window_means(x: torch.Tensor, size: int) -> torch.Tensor:
 
 def uses_kernels(*tensors: torch.Tensor) -> bool:
     """Whether the passes run their C++ kernels on these inputs (forward only): nothing needs gradients, and
-    matching_fast.kernels_apply (not exporting, CPU float32 / float64, the kernels build here)."""
+    matching_kernels.kernels_apply (not exporting, CPU float32 / float64, the kernels build here)."""
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return False
     return kernels_apply(*tensors)
@@ -79,7 +79,7 @@ def local_plane(disparity: torch.Tensor, valid: torch.Tensor, window: int, centr
     (the valid pixels' mean moved along the slopes from their centroid); filled: the share of valid pixels; spread:
     the larger of the two differences' variances about their means (a depth edge makes a few large ones). d_c is None
     with ``centre`` False (three window sums fewer). Without gradients on CPU the C++ kernel computes it
-    (matching_fast.fast_local_plane: the same to float rounding).
+    (matching_kernels.fast_local_plane: the same to float rounding).
     """
     if uses_kernels(disparity):
         return fast_local_plane(disparity, valid, window, centre, lag)

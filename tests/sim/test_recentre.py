@@ -1,4 +1,4 @@
-"""The second matching pass (sim/slope.py): known answers on hand-made images, its gradients, and its effect on a
+"""The second matching pass (sim/recentre.py): known answers on hand-made images, its gradients, and its effect on a
 rendered tilted wall measured against the renderer's exact depth."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from dds_model.sim.matching import box_mean
-from dds_model.sim.matching_fast import window_means_with_grad
+from dds_model.sim.matching_kernels import window_means_with_grad
+from dds_model.sim.matching_torch import box_mean
 from dds_model.sim.pipeline import DDSPipeline
-from dds_model.sim.slope import block_centroid, local_slope, recentre_on_slope
-from dds_model.studies.noise_study import tilt_row
+from dds_model.sim.recentre import block_centroid, local_slope, recentre_on_slope
+from dds_model.studies.noise_measures import tilt_row
 from tests.conftest import crop
 
 
@@ -88,7 +88,7 @@ def test_the_window_means_kernel_with_gradients_is_the_torch_box_mean():
 @pytest.mark.parametrize(("tilt", "gain"), [(0.0, (0.97, 1.03)), (60.0, (0.0, 0.9))])
 def test_the_pass_on_a_rendered_wall(kinect, tilt, gain):
     """At 60 deg the pass cuts the depth error's spread (against the renderer's exact depth, on the wall's pixels
-    within 5 % of 1.5 m: noise_study.tilt_row) by more than 10 % (measured: 1.53 -> 1.40 of Nguyen); on a
+    within 5 % of 1.5 m: noise_measures.tilt_row) by more than 10 % (measured: 1.53 -> 1.40 of Nguyen); on a
     fronto-parallel wall, where no slope is to be undone, it changes the spread by under 3 %."""
     spreads = []
     for window in (0, 15):

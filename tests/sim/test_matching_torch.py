@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dds_model.base.errors import ShapeError
-from dds_model.sim.matching import (
+from dds_model.sim.matching_torch import (
     box_mean,
     candidate_spans,
     reference_padding,
@@ -159,7 +159,7 @@ def test_candidate_spans_are_each_blocks_z_buffer_range():
 
 @pytest.mark.parametrize("width", [1, 2, 3, 5, 8, 9, 11, 15])
 def test_window_max_by_doubling_is_the_running_max(width):
-    from dds_model.sim.matching import _window_max
+    from dds_model.sim.matching_torch import _window_max
 
     x = torch.randn(2, 3, 40, generator=torch.Generator().manual_seed(width))
     size = 40 - width + 1

@@ -1,4 +1,4 @@
-"""The fused matcher (matching_fast) against the torch reference (matching.soft_block_match).
+"""The fused matcher (matching_kernels) against the torch reference (matching_torch.soft_block_match).
 
 Tolerances: in float64 the two agree to rounding (1e-9 px asked, ~1e-14 seen). In float32 the costs, and so the peak
 and the validity, are bit-identical (the kernel repeats the reference's order of operations); the disparities differ
@@ -15,16 +15,16 @@ from pathlib import Path
 import pytest
 import torch
 
-import dds_model.sim.matching_fast as mf
+import dds_model.sim.matching_kernels as mf
 from dds_model.base.errors import ShapeError
 from dds_model.config import load_scene
 from dds_model.sim.matcher import SoftBlockMatcher
-from dds_model.sim.matching import MASKED_COST, candidates, prepare_match, soft_block_match
-from dds_model.sim.matching_fast import FastMatcherUnavailable, fast_soft_block_match
+from dds_model.sim.matching_kernels import FastMatcherUnavailable, fast_soft_block_match
+from dds_model.sim.matching_torch import MASKED_COST, candidates, prepare_match, soft_block_match
 from dds_model.sim.pipeline import DDSPipeline
 from dds_model.sim.scene import MitsubaScene
 from tests.conftest import ROOT, small_kinect
-from tests.sim.test_matching import shifted_pair
+from tests.sim.test_matching_torch import shifted_pair
 
 F64_TOL_PX = 1e-9
 F32_MAX_TOL_PX = 2e-4
@@ -262,6 +262,21 @@ def test_gradients_float32_kinect_frame(kinect_frame):
         assert err <= max(F32_GRAD_FACTOR * own, F32_GRAD_TOL), (name, own, err)
 
 
+def test_gradients_are_the_same_from_call_to_call(kinect_frame):
+    """Two threads share the tiles as they come; each accumulates its tiles' gradients (their halos overlap, and
+    beta's is one sum), and those sums are added at the end. With the sums bound to runs of tiles rather than to
+    threads, repeated calls give the same bits (they differed in the last bits of the image's and the references'
+    gradients from call to call, and a diagnosis's IR fits with them at the 4th digit between two runs)."""
+    pipe, cap, refs = kinect_frame
+    m = pipe.matcher
+    kw = dict(d_min=m.d_min, n_d=m.n_d, block=m.block, min_zncc=m.min_zncc, window_px=m.window_px, threads=2)
+    up = upstream_grads(cap.ir.shape, torch.float32)
+    first = match_grads(fast_soft_block_match, cap.ir, refs, m.beta.item(), up, **kw)
+    for _ in range(4):
+        again = match_grads(fast_soft_block_match, cap.ir, refs, m.beta.item(), up, **kw)
+        assert all(torch.equal(a, b) for a, b in zip(first, again, strict=True))
+
+
 def test_training_step_gradients_equal_the_references(kinect_frame):
     # A depth + peak loss through the whole pipeline, fused kernels against the torch reference: every parameter.
     pipe, cap, _ = kinect_frame
@@ -299,7 +314,7 @@ def random_spans(shape, cand, seed=5):
 @pytest.mark.parametrize(("block", "n_sub", "window_px", "first", "n"), [(5, 2, 2.0, 0, 9), (9, 4, 2.0, 2, 6),
                                                                           (7, 3, 0.0, 1, 8)])  # fmt: skip
 def test_search_spans_equal_the_references(dtype, block, n_sub, window_px, first, n):
-    # Each pixel's own span (matching.candidate_spans' output): the kernel computes a tile's candidates within the
+    # Each pixel's own span (matching_torch.candidate_spans' output): the kernel computes a tile's candidates within the
     # union of its pixels' spans only; the reference masks its whole volume. Peaks and validity bit for bit.
     ir, refs = noisy_pair(37, 75, 9, block, n_sub, dtype=dtype, shift=4)
     args = (ir, refs, 5, n, block, 15.0, 0.3)
