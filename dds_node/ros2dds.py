@@ -37,8 +37,8 @@ MAX_PARTICIPANT_INDEX = 31  # unicast discovery reaches participants 0 .. 31 per
 # A reliable writer whose readers do not acknowledge (a stalled subscriber) blocks write() at most this long, then
 # the sample is dropped: a stalled /tf reader never holds up the camera.
 MAX_BLOCKING_MS = 5
-# What `ros2 node list` reads (rmw_dds_common's graph): one ParticipantEntitiesInfo per participant on this DDS topic
-# (no rt/ prefix), reliable, transient local, keep last 1, naming the participant's nodes and their writers' gids.
+# What `ros2 node list` reads (rmw_dds_common's graph): one ParticipantEntitiesInfo per participant on this ROS 2 DDS
+# topic (no rt/ prefix), reliable, transient local, keep last 1, naming the participant's nodes and their writers' gids.
 DISCOVERY_TOPIC = "ros_discovery_info"
 NODE_NAME = "dds_node"
 GID_SIZE = 24  # Humble's RMW_GID_STORAGE_SIZE: the 16-byte DDS GUID, then zeros (rmw_cyclonedds's convention)

@@ -159,22 +159,29 @@ def make_capture(folder, effect=None, params=None, *, preset, scene="room_a", se
     sim = simulate(effect, params, preset=preset, scene=scene, seed=seed, frames=frames, scale=scale)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    moved = False
     try:
-        (tmp / "depth").mkdir()
-        (tmp / "sensor.yaml").write_text(yaml.safe_dump(sim["sensor"], sort_keys=False))
-        (tmp / "scene.yaml").write_text(yaml.safe_dump(sim["scene"], sort_keys=False))
-        lines = [FRAMES_HEADER]
-        for i, (f, (rot, t), stamp) in enumerate(zip(sim["frames"], sim["poses"], sim["stamps_ns"], strict=True)):
-            name = f"depth/{i:06d}.png"
-            if not cv2.imwrite(str(tmp / name), f["depth_mm"]):
-                raise OSError(f"{tmp / name}: could not write PNG")
-            vals = [v + 0.0 for v in (*t, *quaternion_xyzw(rot))]  # + 0.0: no "-0" in the file
-            lines.append(",".join([str(i), str(stamp), name, *(f"{v:.9g}" for v in vals)]))
-        (tmp / "frames.csv").write_text("\n".join(lines) + "\n")
+        _write_files(tmp, sim)
         if folder.exists():
             folder.rmdir()
         os.replace(tmp, folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        moved = True
+    finally:
+        if not moved:  # a failed or interrupted write leaves nothing behind
+            shutil.rmtree(tmp, ignore_errors=True)
     return folder
+
+
+def _write_files(tmp: Path, sim: dict) -> None:
+    """The capture folder's files (docs/formats.md) of ``simulate``'s result, into ``tmp``."""
+    (tmp / "depth").mkdir()
+    (tmp / "sensor.yaml").write_text(yaml.safe_dump(sim["sensor"], sort_keys=False))
+    (tmp / "scene.yaml").write_text(yaml.safe_dump(sim["scene"], sort_keys=False))
+    lines = [FRAMES_HEADER]
+    for i, (f, (rot, t), stamp) in enumerate(zip(sim["frames"], sim["poses"], sim["stamps_ns"], strict=True)):
+        name = f"depth/{i:06d}.png"
+        if not cv2.imwrite(str(tmp / name), f["depth_mm"]):
+            raise OSError(f"{tmp / name}: could not write PNG")
+        vals = [v + 0.0 for v in (*t, *quaternion_xyzw(rot))]  # + 0.0: no "-0" in the file
+        lines.append(",".join([str(i), str(stamp), name, *(f"{v:.9g}" for v in vals)]))
+    (tmp / "frames.csv").write_text("\n".join(lines) + "\n")

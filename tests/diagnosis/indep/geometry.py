@@ -52,13 +52,19 @@ def wall_scene(z_m: float, reflectance: float = 0.8) -> dict:
 ROOMS = {"room_a": room_a, "room_b": room_b}
 
 
+def axis_rotation(axis, deg: float) -> np.ndarray:
+    """The rotation by ``deg`` degrees about ``axis`` (Rodrigues: I + sin a K + (1 - cos a) K^2, K the cross-product
+    matrix of the unit axis)."""
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    a = math.radians(deg)
+    return np.eye(3) + math.sin(a) * cross + (1.0 - math.cos(a)) * cross @ cross
+
+
 def rotation_rpy(rpy_deg) -> np.ndarray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll) of (roll, pitch, yaw) in degrees."""
-    r, p, y = (math.radians(v) for v in rpy_deg)
-    rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
-    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
-    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
-    return rz @ ry @ rx
+    """R = Rz(yaw) Ry(pitch) Rx(roll) of (roll, pitch, yaw) in degrees, composed from three axis rotations."""
+    roll, pitch, yaw = rpy_deg
+    return axis_rotation((0, 0, 1), yaw) @ axis_rotation((0, 1, 0), pitch) @ axis_rotation((1, 0, 0), roll)
 
 
 def quaternion_xyzw(rot: np.ndarray) -> np.ndarray:
