@@ -515,11 +515,13 @@ int for_each_tile(const Problem<T> &p, int threads, Make make, Tile tile) {
   return on_threads(threads, n_tiles, worker);
 }
 
-// As for_each_tile, but the tiles are cut into `runs` runs of consecutive tiles, each done by one thread in tile order
-// after start(state, k) for its run k: what a run accumulates is then the same whichever thread ran it and whenever,
-// so sums reduced in run order are the same from one call to the next (for_each_tile's tiles go to whichever thread
-// asks first, and per-thread sums of overlapping halos or of a scalar differed in their last bits between calls).
-// Returns the number of threads used.
+// As for_each_tile, but the tiles are dealt into `runs` runs (run k: tiles k, k + runs, k + 2 runs, ..., so every run
+// holds tiles from the whole image and the runs cost about the same), each done by one thread in tile order after
+// start(state, k): what a run accumulates is then the same whichever thread ran it and whenever, so sums reduced in
+// run order are the same from one call to the next (for_each_tile's tiles go to whichever thread asks first, and
+// per-thread sums of overlapping halos or of a scalar differed in their last bits between calls; runs of consecutive
+// tiles, the image's halves, were 18 % slower on the tabletop, its halves' costs unequal). Returns the number of
+// threads used.
 template <typename T, typename Make, typename Start, typename Tile>
 int for_each_tile_run(const Problem<T> &p, int threads, int64_t runs, Make make, Start start, Tile tile) {
   const int64_t tiles_y = (p.h + TILE_H - 1) / TILE_H, tiles_x = (p.w + TILE_W - 1) / TILE_W;
@@ -529,7 +531,7 @@ int for_each_tile_run(const Problem<T> &p, int threads, int64_t runs, Make make,
     auto state = make(id);
     for (int64_t k; (k = next.fetch_add(1)) < runs;) {
       start(*state, k);
-      for (int64_t t = k * n_tiles / runs; t < (k + 1) * n_tiles / runs; ++t) {
+      for (int64_t t = k; t < n_tiles; t += runs) {
         const int64_t b = t / (tiles_y * tiles_x), ty = (t / tiles_x) % tiles_y, tx = t % tiles_x;
         const int64_t y0 = ty * TILE_H, x0 = tx * TILE_W;
         const int64_t th = std::min<int64_t>(TILE_H, p.h - y0), tw = std::min<int64_t>(TILE_W, p.w - x0);

@@ -10,8 +10,8 @@
 // over the zero-padded gradient) to the padded I_c and references. Per tile, as the forward: the costs into a buffer
 // that stays in cache, then the softmaxes' statistics per group of pixels, then candidate by candidate the gradients,
 // skipping the candidates whose weights are all below e^-SKIP of their pixels' largest (exactly what the forward skips).
-// The tiles are cut into one run of consecutive tiles per thread (for_each_tile_run); each run accumulates into its own
-// arrays (tiles' halos overlap), summed at the end in run order: the gradients are the same from call to call.
+// The tiles are dealt into one run per thread (for_each_tile_run); each run accumulates into its own arrays (tiles'
+// halos overlap), summed at the end in run order: the gradients are the same from call to call.
 
 #include <memory>
 #include <tuple>
