@@ -495,6 +495,16 @@ int on_threads(int threads, int64_t tasks, Worker worker) {
 #endif
 }
 
+// Tile t of the (batch, tiles_y, tiles_x) tiles in raster order: tile(state, b, y0, x0, th, tw), th x tw pixels from
+// row y0 and column x0 of image b (the last row and column of tiles cut at the image's edge).
+template <typename T, typename State, typename Tile>
+inline void run_tile(const Problem<T> &p, int64_t t, int64_t tiles_y, int64_t tiles_x, State &state, Tile &tile) {
+  const int64_t b = t / (tiles_y * tiles_x), ty = (t / tiles_x) % tiles_y, tx = t % tiles_x;
+  const int64_t y0 = ty * TILE_H, x0 = tx * TILE_W;
+  const int64_t th = std::min<int64_t>(TILE_H, p.h - y0), tw = std::min<int64_t>(TILE_W, p.w - x0);
+  tile(state, b, y0, x0, th, tw);
+}
+
 // The problem's tiles shared by up to `threads` threads (on_threads): thread t makes its state once, state =
 // make(t), then calls tile(state, b, y0, x0, th, tw) for each tile it takes. Returns the number of threads used (ids
 // 0 .. used - 1 made a state).
@@ -505,12 +515,7 @@ int for_each_tile(const Problem<T> &p, int threads, Make make, Tile tile) {
   std::atomic<int64_t> next{0};
   auto worker = [&](int id) {
     auto state = make(id);
-    for (int64_t t; (t = next.fetch_add(1)) < n_tiles;) {
-      const int64_t b = t / (tiles_y * tiles_x), ty = (t / tiles_x) % tiles_y, tx = t % tiles_x;
-      const int64_t y0 = ty * TILE_H, x0 = tx * TILE_W;
-      const int64_t th = std::min<int64_t>(TILE_H, p.h - y0), tw = std::min<int64_t>(TILE_W, p.w - x0);
-      tile(*state, b, y0, x0, th, tw);
-    }
+    for (int64_t t; (t = next.fetch_add(1)) < n_tiles;) run_tile(p, t, tiles_y, tiles_x, *state, tile);
   };
   return on_threads(threads, n_tiles, worker);
 }
@@ -531,12 +536,7 @@ int for_each_tile_run(const Problem<T> &p, int threads, int64_t runs, Make make,
     auto state = make(id);
     for (int64_t k; (k = next.fetch_add(1)) < runs;) {
       start(*state, k);
-      for (int64_t t = k; t < n_tiles; t += runs) {
-        const int64_t b = t / (tiles_y * tiles_x), ty = (t / tiles_x) % tiles_y, tx = t % tiles_x;
-        const int64_t y0 = ty * TILE_H, x0 = tx * TILE_W;
-        const int64_t th = std::min<int64_t>(TILE_H, p.h - y0), tw = std::min<int64_t>(TILE_W, p.w - x0);
-        tile(*state, b, y0, x0, th, tw);
-      }
+      for (int64_t t = k; t < n_tiles; t += runs) run_tile(p, t, tiles_y, tiles_x, *state, tile);
     }
   };
   return on_threads(threads, runs, worker);
