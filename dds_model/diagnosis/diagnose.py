@@ -406,6 +406,7 @@ class Baseline:
     first), its held-out score, statistics and residual structure, its floor, and the paired excess over it."""
 
     sensor: SensorConfig
+    pipe: DDSPipeline  # its pipeline (its references rendered already)
     candidate: Candidate  # the baseline as a candidate of no parameters (its score, stats and structure)
     floor: discrepancy.Score
     floor_stats: discrepancy.TileStats
@@ -507,7 +508,7 @@ def baseline(nominal: SensorConfig, inputs: Inputs, seed: int, nuisance: bool, c
     units = before_stats.crps_sum.size // len(held.frames)
     weights = bootstrap_weights(len(held.frames), units, BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED + seed)
     excess = paired(before_stats, floor_stats, weights)  # how far above its floor the nominal model is
-    return Baseline(nominal, before_c, floor, floor_stats, weights, excess, nominal_score, nuisance_row)
+    return Baseline(nominal, pipe, before_c, floor, floor_stats, weights, excess, nominal_score, nuisance_row)
 
 
 def conclude(found: Rounds, base: Baseline, inputs: Inputs, seed: int) -> Outcome:
@@ -536,7 +537,7 @@ def residual_structure(inputs: Inputs, base: Baseline, outcome: Outcome, seed: i
     obs = inputs.obs
     with torch.no_grad():
         every = list(range(len(inputs.capture.frames)))
-        sim_before = simulate(DDSPipeline(base.sensor).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
+        sim_before = simulate(base.pipe, obs, every, seed + EVAL_SEED_STREAM)[:2]
         sim_after = simulate(DDSPipeline(outcome.extended).eval(), obs, every, seed + EVAL_SEED_STREAM)[:2]
     residual, arrays = structure(obs, sim_before, sim_after, inputs.maps, inputs.distinct)
     residual["explained"] = {"nominal": base.candidate.structure.as_dict(),

@@ -376,7 +376,7 @@ def fast_shade(
 
 def fast_window_means(x: torch.Tensor, size: int, threads: int | None = None) -> torch.Tensor:
     """Means over the size x size window centred on each pixel, zero outside, of (..., H, W) float32 / float64 (no
-    gradients): slope._window_means by running sums in double (``csrc/passes.cpp``), equal to it to float rounding.
+    gradients): recentre._window_means by running sums in double (``csrc/passes.cpp``), equal to it to float rounding.
 
     Raises:
         FastMatcherUnavailable: if the kernel cannot be built, or refuses ``size`` (even).
@@ -415,7 +415,7 @@ def window_means_with_grad(x: torch.Tensor, size: int, threads: int | None = Non
 
 def fast_local_plane(disparity: torch.Tensor, valid: torch.Tensor, window: int, centre: bool = True, lag: int = 1,
                      threads: int | None = None):  # fmt: skip
-    """slope.local_plane by the C++ kernel (no gradients): (g_x, g_y, d_c or None, filled, spread), (B, 1, H, W)
+    """recentre.local_plane by the C++ kernel (no gradients): (g_x, g_y, d_c or None, filled, spread), (B, 1, H, W)
     each, equal to the torch version's to float rounding.
 
     Raises:
@@ -437,12 +437,13 @@ def fast_local_plane(disparity: torch.Tensor, valid: torch.Tensor, window: int, 
 def fast_slant_pass(ir_s, fine, plane, filled_before, disparity, valid, peak, block: int, n_sub: int, pad: int,
                     n_cand: int, consts, threads: int | None = None):  # fmt: skip
     """One pass of slanted_rematch.rematch_slanted after its plane, by the C++ kernel (no gradients): (disparity, peak),
-    (B, 1, H, W), equal to slant._one_pass's torch path to float rounding.
+    (B, 1, H, W), equal to slanted_rematch._one_pass's torch path to float rounding.
 
     Args:
         ir_s: (B, 1, H, W) standardised image; fine: (H, L) fine reference; plane: local_plane's (g_x, g_y, d_c,
             filled, spread); filled_before: the previous pass's filled share or None; disparity, valid, peak: the
-            pass's inputs; block, n_sub, pad, n_cand: see slanted_rematch.slanted_costs; consts: slant.pass_constants.
+            pass's inputs; block, n_sub, pad, n_cand: see slanted_rematch.slanted_costs; consts:
+            slanted_rematch.pass_constants.
     Raises:
         FastMatcherUnavailable: if the kernel cannot be built, or refuses its input.
     """

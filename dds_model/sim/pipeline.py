@@ -229,10 +229,11 @@ class DDSPipeline(nn.Module):
         """``run``'s sense and match stages through ``cache``."""
         if key is None or generator is None:
             raise ValueError("run: a cached run needs the key of its frames and a generator (the entry's inputs)")
-        if torch.is_grad_enabled() and any(p.requires_grad for _, p in self._up_to_matcher()):
+        params = self._up_to_matcher()
+        if torch.is_grad_enabled() and any(p.requires_grad for _, p in params):
             raise ValueError("run: a cached run gives no gradient to the stages up to the matcher, and one of their "
                              "parameters requires it (set requires_grad False, or run without a cache)")  # fmt: skip
-        entry_key = (key, self.matcher_key(), bytes(generator.get_state().numpy()))
+        entry_key = (key, self.matcher_key(params), bytes(generator.get_state().numpy()))
         if entry_key not in cache.entries:
             with torch.no_grad():
                 sensed = self.sense_stage(cap, generator)
@@ -249,15 +250,15 @@ class DDSPipeline(nn.Module):
         after = tuple(f"extensions.{n}." for n, e in self.extensions.items() if e.stage != "ir")
         return [(n, p) for n, p in self.named_parameters() if not n.startswith(("post.", *after))]
 
-    def matcher_key(self) -> str:
+    def matcher_key(self, params=None) -> str:
         """What the stages up to the matcher depend on, as text: the sensor without its post-process and its
         after-matcher extensions, and a digest of those stages' current parameter values (recomputed when one of
-        them changes in place)."""
-        params = self._up_to_matcher()
+        them changes in place). ``params``: ``_up_to_matcher()`` when the caller has it."""
+        params = self._up_to_matcher() if params is None else params
         versions = tuple((n, p._version) for n, p in params)
         memo = getattr(self, "_matcher_key_memo", None)
         if memo is None or memo[0] != versions:
-            ir = {n: b for n, b in self.cfg.extensions.items() if extensions.registry()[n].stage == "ir"}
+            ir = {n: b for n, b in self.cfg.extensions.items() if self.extensions[n].stage == "ir"}
             up_to = self.cfg.replace(postprocess=type(self.cfg.postprocess)(), extensions=ir, source="")
             digest = hashlib.sha1()
             for n, p in params:

@@ -4,12 +4,12 @@
 // dds_window_means: means over the s x s window centred on each pixel of a stack of planes, zero outside (recentre.py's
 // _window_means: box_mean of the zero-padded image), by running sums in double along rows then down columns.
 //
-// dds_local_plane: slope.local_plane (the channels, their window means and the planes in one call).
+// dds_local_plane: recentre.local_plane (the channels, their window means and the planes in one call).
 //
-// dds_slant_pass: one whole slanted pass after its plane (slant._one_pass): per pixel the weight, the slanted-block
-// ZNCC costs (the w x w block of the standardised image against the fine reference signal sampled along the pixel's
-// disparity plane, for the K candidates one fine sample apart: slanted_rematch.slanted_costs's arithmetic in its order, so the
-// costs agree to float rounding), the soft-argmax over the candidates and the blend.
+// dds_slant_pass: one whole slanted pass after its plane (slanted_rematch._one_pass): per pixel the weight, the
+// slanted-block ZNCC costs (the w x w block of the standardised image against the fine reference signal sampled along
+// the pixel's disparity plane, for the K candidates one fine sample apart: slanted_rematch.slanted_costs's arithmetic
+// in its order, so the costs agree to float rounding), the soft-argmax over the candidates and the blend.
 //
 // Built into the fused matcher's library (matching_kernels.py: same flags; no fused multiply-add). Plain C ABI.
 
@@ -84,7 +84,8 @@ void finish_costs(const T *s, const T *ss, const T *cross, T si, T sii, int64_t 
 // 1.09; the fastest runs alike); an explicit FMA through _mm256_fmadd_ps on the 2 x 8 halves made GCC 12 shuffle
 // the 16-lane vectors through the stack (x2.2 slower).
 // Where sample (u, v) of the block of pixel column x lies along its plane (d_c, g_x, g_y): the fine reference's index
-// of the highest candidate's first tap, n (P + x + u - d(u, v) + d_min) + n - 1 - k_half (slanted_rematch.slanted_costs).
+// of the highest candidate's first tap, n (P + x + u - d(u, v) + d_min) + n - 1 - k_half
+// (slanted_rematch.slanted_costs).
 template <typename T>
 struct PlanePosition {
   T n, p, tail, d_c, gx, gy, d_min;
@@ -254,7 +255,7 @@ void plane_row(const T *__restrict q, T *__restrict gx, T *__restrict gy, T *__r
     }
 }
 
-// slope.local_plane's planes of (B, H, W) disparities d and validity m: out = (g_x, g_y, d_c, filled, spread), each
+// recentre.local_plane's planes of (B, H, W) disparities d and validity m: out = (g_x, g_y, d_c, filled, spread), each
 // (B, H, W) (d_c left as it is without `centre`). The channels (m, the x / y neighbour pairs and differences lag
 // apart, their squares, and with `centre` d, m j, m i, indices from the image's centre) are window-summed as they are
 // made, a band of rows per task: each row's channels go into a ring of the window's rows (as T) and their change into
@@ -368,8 +369,8 @@ int local_plane(const void *d_v, const void *m_v, void *out_v, int64_t batch, in
   return 0;
 }
 
-// matching_torch.soft_argmax over one pixel's candidates (offsets off, descending): with gauss > 0 the peak is located by
-// a sharp softmax (locate per unit of ZNCC), then weighted by a Gaussian window around it. The exps by the fused
+// matching_torch.soft_argmax over one pixel's candidates (offsets off, descending): with gauss > 0 the peak is located
+// by a sharp softmax (locate per unit of ZNCC), then weighted by a Gaussian window around it. The exps by the fused
 // matcher's exp_nonpos, all candidates in one vector where they fit (the padding lanes weigh 0).
 template <typename T>
 T soft_argmax_offset(const T *cost, const T *off, int64_t kc, T top, T beta, T gauss, T locate) {
@@ -425,10 +426,10 @@ T soft_argmax_offset(const T *cost, const T *off, int64_t kc, T top, T beta, T g
   return s1 / s0;
 }
 
-// One slanted pass (slant._one_pass after its plane): per pixel inside the border, the weight (slant_weight, times
-// the refill ramp when filled_before is given); where it is > 0 the slanted costs, the local soft-argmax over the
+// One slanted pass (slanted_rematch._one_pass after its plane): per pixel inside the border, the weight (slant_weight,
+// times the refill ramp when filled_before is given); where it is > 0 the slanted costs, the local soft-argmax over the
 // candidates (matching_torch.soft_argmax) and the blend into disparity / peak (in place). consts: the module constants
-// and the matcher's, in the order of slant.PASS_CONSTANTS.
+// and the matcher's, in the order of slanted_rematch.pass_constants.
 template <typename T>
 int slant_pass(const void *ir_v, const void *fine_v, const void *gx_v, const void *gy_v, const void *dc_v,
                const void *filled_v, const void *spread_v, const void *before_v, const void *valid_v, void *disp_v,
@@ -492,10 +493,10 @@ inline int check_slanted(const int64_t *bs, const int64_t *ys, const int64_t *xs
   return 0;
 }
 
-// slanted_rematch.slanted_costs for the selected pixels (bs, ys, xs, each at least block / 2 from the image's edges) with
-// gradients (matching_kernels._FusedSlantedCosts, used where the torch pass needs them): the forward by pixel_costs
-// (the same costs as the no-gradient pass), the backward recomputing each pixel's block sums, so nothing of the
-// (N, w, w, K) samples the torch version gathers is stored.
+// slanted_rematch.slanted_costs for the selected pixels (bs, ys, xs, each at least block / 2 from the image's edges)
+// with gradients (matching_kernels._FusedSlantedCosts, used where the torch pass needs them): the forward by
+// pixel_costs (the same costs as the no-gradient pass), the backward recomputing each pixel's block sums, so nothing of
+// the (N, w, w, K) samples the torch version gathers is stored.
 template <typename T>
 int slanted_costs_forward(const T *ir, const T *fine, const int64_t *bs, const int64_t *ys, const int64_t *xs,
                           const T *dc, const T *gx, const T *gy, int64_t n, int64_t batch, int64_t h, int64_t width,

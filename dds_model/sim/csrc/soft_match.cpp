@@ -2,10 +2,10 @@
 // references, then the local soft-argmax, per tile of pixels, never materialising the whole cost volume.
 //
 // The ZNCC is computed in the input's precision with the reference implementation's exact order of operations
-// (dds_model/sim/matching_torch.py: product, window sums by binary doubling along columns then rows, times 1 / w^2, minus the
-// product of block means, times 1 / sqrt(var_c var_o + eps)), so the costs, the peak and the validity are bit-identical
-// to torch's. The soft-argmax differs in rounding only: exp by a polynomial, sums relative to a per-pixel reference
-// disparity (so a float sum of weights x offsets keeps its precision at disparities near 100 px).
+// (dds_model/sim/matching_torch.py: product, window sums by binary doubling along columns then rows, times 1 / w^2,
+// minus the product of block means, times 1 / sqrt(var_c var_o + eps)), so the costs, the peak and the validity are
+// bit-identical to torch's. The soft-argmax differs in rounding only: exp by a polynomial, sums relative to a per-pixel
+// reference disparity (so a float sum of weights x offsets keeps its precision at disparities near 100 px).
 //
 // Compiled by matching_kernels.py with -O3 -march=native -ffp-contract=off (no fused multiply-add: it would change the
 // costs' rounding) -fno-math-errno -fno-trapping-math (let sqrt vectorise; no value changes). Plain C ABI, called
@@ -19,8 +19,8 @@ namespace {
 
 using namespace dds;
 
-// The local soft-argmax of matching_torch.soft_argmax over a tile's costs, GROUP pixels at a time: weights relative to the
-// largest logit, disparity sums relative to a per-pixel reference disparity (the peak's candidate, then the located
+// The local soft-argmax of matching_torch.soft_argmax over a tile's costs, GROUP pixels at a time: weights relative to
+// the largest logit, disparity sums relative to a per-pixel reference disparity (the peak's candidate, then the located
 // peak), so float sums keep their precision at disparities near 100 px.
 template <typename T>
 void tile_softargmax(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int64_t th, int64_t tw,

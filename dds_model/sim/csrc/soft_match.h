@@ -338,8 +338,8 @@ void tile_costs(const Problem<T> &p, int64_t b, int64_t y0, int64_t x0, int64_t 
   }
 }
 
-// The captured image zero-padded by r on every side, and its block mean and variance (matching_torch.block_stats: mean =
-// window sums / w^2, var = max(mean of squares - mean^2, 0)), in the reference's order of operations.
+// The captured image zero-padded by r on every side, and its block mean and variance (matching_torch.block_stats: mean
+// = window sums / w^2, var = max(mean of squares - mean^2, 0)), in the reference's order of operations.
 template <int W, typename T>
 void image_stats(const T *ir, int64_t batch, int64_t h, int64_t w, int block, T inv_area, std::vector<T> &irp,
                  std::vector<T> &mean, std::vector<T> &var) {
@@ -372,10 +372,10 @@ void image_stats(const T *ir, int64_t batch, int64_t h, int64_t w, int block, T 
 // candidate only if every one of them may.
 constexpr double SKIP = 30.0;
 
-// What both softmaxes of the local soft-argmax (matching_torch.soft_argmax) share, for GROUP pixels of a tile (q0 .. q0 +
-// GROUP - 1; costs in ws.cost[k * stride + q]): the peak, the located peak loc (and the locate softmax's normaliser su,
-// 1 without a window), the window softmax's largest logit top = max_k beta C_k - (d_k - loc)^2 gauss, and the candidate
-// range [k_lo, k_hi] outside which every pixel's window weight is below e^-SKIP of its largest.
+// What both softmaxes of the local soft-argmax (matching_torch.soft_argmax) share, for GROUP pixels of a tile (q0 .. q0
+// + GROUP - 1; costs in ws.cost[k * stride + q]): the peak, the located peak loc (and the locate softmax's normaliser
+// su, 1 without a window), the window softmax's largest logit top = max_k beta C_k - (d_k - loc)^2 gauss, and the
+// candidate range [k_lo, k_hi] outside which every pixel's window weight is below e^-SKIP of its largest.
 template <typename T>
 struct SoftStats {
   Vec<T> best, loc, su, top;
@@ -466,7 +466,7 @@ void with_block(int64_t block, Fn fn) {
 // already loaded, so these are torch's own intra-op threads. Threads of our own (std::thread, as before) raced torch's:
 // after a parallel torch op its OpenMP workers spin-wait for the next one (libgomp's default spin count, about 10 ms
 // on this 2-core AMD EPYC), so a kernel started right after one shared a core with a spinning thread. Measured
-// (slope.local_plane at 640 x 480, 2 threads): 13.6 ms with std::threads, 12.4 ms on one thread, 8.8 ms with the
+// (recentre.local_plane at 640 x 480, 2 threads): 13.6 ms with std::threads, 12.4 ms on one thread, 8.8 ms with the
 // spinning turned off (OMP_WAIT_POLICY=PASSIVE); on the pool it is no longer raced.
 // A build without OpenMP (a compiler that has none: matching_kernels._build retries without -fopenmp) spawns and joins
 // std::threads instead.

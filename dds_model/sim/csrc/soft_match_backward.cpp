@@ -1,9 +1,10 @@
 // Backward of the fused soft block matcher (soft_match.cpp): the gradients of the local soft-argmax disparity and of
 // the peak ZNCC with respect to every input of the cost volume, recomputing each tile's costs instead of storing them.
 //
-// Forward, per pixel (matching_torch.soft_argmax): costs C_k = (cross_k - mc mo_k) / sqrt(vc vo_k + eps), cross_k the block
-// mean of I_c x (reference shifted by candidate k); located peak l = sum_k u_k d_k, u = softmax(B C) (B = LOCATE_BETA);
-// disparity d = sum_k w_k d_k, w = softmax(beta C_k - g (d_k - l)^2) (g = 1 / (2 window^2)); peak P = max_k C_k.
+// Forward, per pixel (matching_torch.soft_argmax): costs C_k = (cross_k - mc mo_k) / sqrt(vc vo_k + eps), cross_k the
+// block mean of I_c x (reference shifted by candidate k); located peak l = sum_k u_k d_k, u = softmax(B C) (B =
+// LOCATE_BETA); disparity d = sum_k w_k d_k, w = softmax(beta C_k - g (d_k - l)^2) (g = 1 / (2 window^2)); peak P =
+// max_k C_k.
 // Backward, with the upstream gradients a = dL/dd, p = dL/dP:
 //   dL/dC_k = a [beta w_k (d_k - d) + 2 g Var_w(d) B u_k (d_k - l)] + p [k = argmax],   dL/dbeta = a sum_k w_k (d_k - d) C_k,
 // then through the ZNCC to cross_k, mc, vc, mo_k, vo_k, and through the block mean (its adjoint: the same window sums
@@ -191,7 +192,9 @@ int backward(Problem<T> p, const Grads<T> &g, T *g_beta, int threads) {
   const int64_t n_own = n_irp + n_refp + 2 * n_c + 2 * n_o;
   const int64_t runs = std::max(1, threads);
   std::vector<Accumulator<T>> accs(static_cast<size_t>(runs));
-  auto make = [&](int) { return std::make_unique<BackwardState<T>>(p.n_d * p.n_sub, static_cast<int>(p.block), nullptr); };
+  auto make = [&](int) {
+    return std::make_unique<BackwardState<T>>(p.n_d * p.n_sub, static_cast<int>(p.block), nullptr);
+  };
   auto start = [&](BackwardState<T> &st, int64_t k) {
     Accumulator<T> &a = accs[k];
     if (k == 0) {
